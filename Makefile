@@ -1,0 +1,28 @@
+# The two commands of the README: `make demo` (the main job end to end) and `make test`.
+# Both start with `make deps`, the one set-up step (scripts/deps.sh).
+SHELL := bash
+CARGO ?= cargo
+
+.PHONY: deps build test demo clean-deps
+
+deps:
+	@scripts/deps.sh
+
+# Release binaries into target/release (ciqld, ciql).
+build: deps
+	$(CARGO) build --release --locked --bins
+
+# Every crate's tests. The end-to-end tests run the real binaries, so they are built first.
+test: deps
+	$(CARGO) build --locked --bins
+	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
+	  $(CARGO) nextest run --workspace --locked --no-fail-fast; \
+	else \
+	  $(CARGO) test --workspace --locked --no-fail-fast; \
+	fi
+
+demo: build
+	@scripts/demo.sh
+
+clean-deps:
+	rm -rf .deps

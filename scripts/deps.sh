@@ -1,0 +1,62 @@
+#!/usr/bin/env bash
+# `make deps`: the one set-up step. Installs ciql's native dependencies into .deps/
+# (git-ignored) from pinned PyPI wheels, checking every wheel's sha256:
+#   .deps/libtorch/          libtorch 2.13.0 (CPU; CUDA with CIQL_CUDA=1), for tch
+#   .deps/mujoco/lib/        libmujoco 3.17.0 plus the libmujoco.so name mujoco-rs links to
+#   .deps/robosuite/assets/  robosuite 1.5.2's model assets (IIWA, grippers, arenas, bases, textures)
+# Nothing is pip-installed: wheels are downloaded, the files we need are copied out, the
+# wheels are deleted. Idempotent: when .deps matches this script and the pins, it touches no
+# network and says so in one line.
+set -euo pipefail
+
+root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
+deps="$root/.deps"
+variant=cpu
+locks=("$root/scripts/wheels-cpu.txt")
+if [ "${CIQL_CUDA:-0}" = 1 ]; then
+  variant=cuda
+  locks+=("$root/scripts/wheels-cuda.txt")
+fi
+
+# The stamp names everything that decides the contents of .deps.
+want=$(cat "${BASH_SOURCE[0]}" "$root/scripts/extract_wheels.py" "${locks[@]}" | sha256sum | cut -d' ' -f1)-$variant
+if [ -f "$deps/.stamp" ] && [ "$(cat "$deps/.stamp")" = "$want" ] \
+  && [ -f "$deps/libtorch/lib/libtorch_cpu.so" ] && [ -e "$deps/mujoco/lib/libmujoco.so" ] \
+  && [ -d "$deps/robosuite/assets/robots/iiwa" ]; then
+  echo "deps: up to date in .deps (libtorch 2.13.0 $variant, libmujoco 3.17.0, robosuite 1.5.2 assets); nothing downloaded"
+  exit 0
+fi
+
+python=${PYTHON:-python3}
+if ! command -v "$python" >/dev/null 2>&1; then
+  echo "deps: python3 is missing; it is needed to download the pinned wheels (apt-get install python3 python3-pip)" >&2
+  exit 1
+fi
+if ! "$python" -m pip --version >/dev/null 2>&1; then
+  echo "deps: pip is missing for $python; it is needed to download the pinned wheels (apt-get install python3-pip)" >&2
+  exit 1
+fi
+
+echo "deps: installing libtorch 2.13.0 ($variant), libmujoco 3.17.0 and robosuite 1.5.2 assets into .deps"
+mkdir -p "$deps"
+download="$deps/.download"
+rm -rf "$download"
+mkdir -p "$download"
+platforms=()
+for tag in manylinux_2_28 manylinux_2_27 manylinux_2_25 manylinux_2_17 manylinux2014; do
+  platforms+=(--platform "${tag}_x86_64")
+done
+for lock in "${locks[@]}"; do
+  # Fixed platform tags: every machine gets exactly the pinned files, whatever its Python.
+  if ! "$python" -m pip download --quiet --no-deps --require-hashes --only-binary=:all: \
+      "${platforms[@]}" --python-version 3.11 --implementation cp \
+      --dest "$download" -r "$lock"; then
+    echo "deps: downloading the wheels pinned in ${lock#"$root"/} failed (see pip's message above); PyPI must be reachable" >&2
+    exit 1
+  fi
+done
+
+"$python" "$root/scripts/extract_wheels.py" --wheels "$download" --dest "$deps" --variant "$variant"
+rm -rf "$download"
+echo "$want" > "$deps/.stamp"
+du -sh "$deps" | awk '{print "deps: done, .deps holds " $1}'

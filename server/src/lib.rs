@@ -1,0 +1,22 @@
+//! ciqld, the ciql server: stores demonstrations, trains policies with Confidence-based
+//! Inverse soft-Q Learning in MuJoCo, and serves them over gRPC.
+//!
+//! # Layout
+//! Adapters on the outside, the domain inside; the domain never sees tonic or sqlx types.
+//! - [`config`]: what `ciqld serve` is told (address, data folder), every field documented.
+//! - [`error`]: the one domain error type; [`api::status`] maps it once onto gRPC codes.
+//! - [`store`]: the SQLite database in the data folder. All SQL lives here; migrations are
+//!   the numbered files in `migrations/`, applied at start-up.
+//! - [`api`]: the gRPC adapter: assembles the tonic server (health, reflection, ciql.v1
+//!   services) and keeps each handler to validate, convert, call, map.
+
+pub mod api;
+pub mod config;
+pub mod error;
+pub mod store;
+
+/// ciqld's own version, reported by `ciql.v1.System/GetInfo`.
+pub const VERSION: &str = env!("CARGO_PKG_VERSION");
+
+/// The libtorch version this binary was built against (read from `$LIBTORCH/build-version`).
+pub const LIBTORCH_VERSION: &str = env!("CIQL_LIBTORCH_VERSION");

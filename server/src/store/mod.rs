@@ -1,0 +1,116 @@
+//! The store: ciqld's SQLite database in the data folder, through sqlx. All SQL lives in this
+//! module; the schema is the numbered migrations in `migrations/` (never edited once landed),
+//! applied when the store opens. Nothing here knows about gRPC or tensors.
+use std::path::Path;
+use std::str::FromStr;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
+use sqlx::SqlitePool;
+
+use crate::error::{Error, Result};
+
+/// File name of the database inside the data folder.
+pub const DATABASE_FILE: &str = "ciql.db";
+
+/// The migrations compiled into the binary, so a deployed ciqld needs no migrations folder.
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+
+impl From<sqlx::Error> for Error {
+    fn from(e: sqlx::Error) -> Self {
+        Self::Internal(anyhow::Error::new(e).context("database"))
+    }
+}
+
+/// A handle to the database; cheap to clone (a connection pool).
+#[derive(Debug, Clone)]
+pub struct Store {
+    pool: SqlitePool,
+}
+
+impl Store {
+    /// Opens `data_dir/ciql.db`, creating the folder and the database when missing, and
+    /// applies every pending migration.
+    pub async fn open(data_dir: &Path) -> Result<Self> {
+        std::fs::create_dir_all(data_dir)
+            .with_context(|| format!("creating data folder {}", data_dir.display()))?;
+        let path = data_dir.join(DATABASE_FILE);
+        let options = SqliteConnectOptions::from_str("sqlite:")
+            .map_err(Error::from)?
+            .filename(&path)
+            .create_if_missing(true)
+            // WAL: readers never block the writer, and a killed process leaves the database
+            // intact (the log is replayed on the next open).
+            .journal_mode(SqliteJournalMode::Wal)
+            // FULL: a committed upload survives power loss too, not just a process crash.
+            .synchronous(SqliteSynchronous::Full)
+            .foreign_keys(true)
+            .busy_timeout(Duration::from_secs(5));
+        let pool = SqlitePoolOptions::new()
+            .max_connections(4)
+            .connect_with(options)
+            .await
+            .with_context(|| format!("opening {}", path.display()))?;
+        MIGRATOR
+            .run(&pool)
+            .await
+            .map_err(|e| anyhow::Error::new(e).context("applying migrations"))?;
+        Ok(Self { pool })
+    }
+
+    /// Records one server start and returns its id.
+    pub async fn record_start(&self, version: &str, pid: u32) -> Result<i64> {
+        let id = sqlx::query_scalar("INSERT INTO server_starts (version, pid) VALUES (?, ?) RETURNING id")
+            .bind(version)
+            .bind(i64::from(pid))
+            .fetch_one(&self.pool)
+            .await?;
+        Ok(id)
+    }
+
+    /// The version of the newest migration applied, 0 for an empty database.
+    pub async fn schema_version(&self) -> Result<i64> {
+        let version: Option<i64> =
+            sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations WHERE success")
+                .fetch_one(&self.pool)
+                .await?;
+        Ok(version.unwrap_or(0))
+    }
+
+    /// The journal mode SQLite reports for this database (`wal` once opened by [`Store::open`]).
+    pub async fn journal_mode(&self) -> Result<String> {
+        Ok(sqlx::query_scalar("PRAGMA journal_mode").fetch_one(&self.pool).await?)
+    }
+
+    /// Waits for open connections to finish and closes them, checkpointing the WAL.
+    pub async fn close(&self) {
+        self.pool.close().await;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[tokio::test]
+    async fn open_creates_a_wal_database_with_every_migration() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(&dir.path().join("nested")).await.unwrap();
+        assert_eq!(store.journal_mode().await.unwrap(), "wal");
+        let newest = MIGRATOR.iter().map(|m| m.version).max().unwrap();
+        assert_eq!(store.schema_version().await.unwrap(), newest);
+        assert!(dir.path().join("nested").join(DATABASE_FILE).exists());
+    }
+
+    #[tokio::test]
+    async fn reopening_keeps_rows_and_applies_nothing_twice() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).await.unwrap();
+        let first = store.record_start("test", 1).await.unwrap();
+        store.close().await;
+        let store = Store::open(dir.path()).await.unwrap();
+        let second = store.record_start("test", 2).await.unwrap();
+        assert_eq!(second, first + 1);
+    }
+}

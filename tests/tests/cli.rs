@@ -1,0 +1,56 @@
+//! Command-line surface and linkage of the two binaries.
+use ciql_tests::{bin, checkout, run, stdout};
+
+#[test]
+fn ciqld_help_describes_every_subcommand_and_flag() {
+    let top = stdout(&run("ciqld", &["--help"]));
+    assert!(top.contains("serve"), "{top}");
+    let serve = stdout(&run("ciqld", &["serve", "--help"]));
+    for flag in ["--addr", "--data-dir", "CIQL_LISTEN", "CIQL_DATA_DIR"] {
+        assert!(serve.contains(flag), "{flag} missing from:\n{serve}");
+    }
+}
+
+#[test]
+fn ciql_help_describes_every_command_and_flag() {
+    let top = stdout(&run("ciql", &["--help"]));
+    for word in ["health", "info", "--addr", "--token", "--json", "CIQL_ADDR", "CIQL_TOKEN"] {
+        assert!(top.contains(word), "{word} missing from:\n{top}");
+    }
+    let health = stdout(&run("ciql", &["health", "--help"]));
+    assert!(health.contains("--service"), "{health}");
+}
+
+/// `ldd` of a binary: (library name, resolved path) for each dependency.
+fn linked(name: &str) -> Vec<(String, String)> {
+    // cargo and nextest put the build scripts' link folders on LD_LIBRARY_PATH for tests;
+    // what matters is how the binary resolves on its own, so drop it.
+    let out = std::process::Command::new("ldd").arg(bin(name)).env_remove("LD_LIBRARY_PATH").output().expect("ldd");
+    assert!(out.status.success(), "ldd {name}: {out:?}");
+    stdout(&out)
+        .lines()
+        .filter_map(|line| {
+            let (lib, rest) = line.trim().split_once(" => ")?;
+            Some((lib.to_owned(), rest.split(" (").next().unwrap_or("").to_owned()))
+        })
+        .collect()
+}
+
+#[test]
+fn ciqld_finds_libtorch_and_mujoco_inside_the_checkout_without_ld_library_path() {
+    let deps = checkout().join(".deps");
+    let libs = linked("ciqld");
+    for wanted in ["libtorch_cpu.so", "libmujoco.so.3.17.0"] {
+        let (_, path) = libs.iter().find(|(lib, _)| lib == wanted).unwrap_or_else(|| panic!("{wanted} not linked: {libs:?}"));
+        let resolved = std::fs::canonicalize(path).unwrap_or_else(|e| panic!("{wanted} => {path}: {e}"));
+        assert!(resolved.starts_with(std::fs::canonicalize(&deps).unwrap()), "{wanted} resolved to {path}");
+    }
+    assert!(libs.iter().all(|(_, path)| path != "not found"), "unresolved: {libs:?}");
+}
+
+#[test]
+fn ciql_links_neither_libtorch_nor_mujoco() {
+    let libs = linked("ciql");
+    let heavy: Vec<_> = libs.iter().filter(|(lib, _)| lib.contains("torch") || lib.contains("mujoco") || lib.contains("c10")).collect();
+    assert!(heavy.is_empty(), "ciql links {heavy:?}");
+}
