@@ -7,12 +7,17 @@
 //! - [`error`]: the one domain error type; [`api::status`] maps it once onto gRPC codes.
 //! - [`store`]: the SQLite database in the data folder. All SQL lives here; migrations are
 //!   the numbered files in `migrations/`, applied at start-up.
+//! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
+//!   and parity checks against recorded robosuite data.
+//! - [`demos`] (domain): demonstrations and the file formats they arrive in.
 //! - [`api`]: the gRPC adapter: assembles the tonic server (health, reflection, ciql.v1
 //!   services) and keeps each handler to validate, convert, call, map.
 
 pub mod api;
 pub mod config;
+pub mod demos;
 pub mod error;
+pub mod sim;
 pub mod store;
 
 /// ciqld's own version, reported by `ciql.v1.System/GetInfo`.

@@ -1,5 +1,6 @@
 //! `ciqld`: the ciql server binary. Parses the command line and hands over to the library.
 use std::io::Write as _;
+use std::path::PathBuf;
 use std::time::Instant;
 
 use anyhow::Context as _;
@@ -25,6 +26,27 @@ enum Command {
     /// Open (or create) the database in the data folder, apply migrations, and serve gRPC
     /// (ciql.v1, grpc.health.v1, reflection) until SIGINT or SIGTERM.
     Serve(ServeConfig),
+    /// Checks and measures the simulation environments.
+    #[command(subcommand)]
+    Env(EnvCommand),
+}
+
+#[derive(Debug, Subcommand)]
+enum EnvCommand {
+    /// Compares the environment with recorded robosuite demonstrations: observations
+    /// recomputed from each recorded MuJoCo state, and the end effector when the recorded
+    /// actions are replayed open loop from the first state (error after 5, 20, 50 actions).
+    Parity {
+        /// The demonstrations' observations (robosuite HDF5, 50-number states).
+        #[arg(long)]
+        obs: PathBuf,
+        /// The same demonstrations' MuJoCo states (robosuite HDF5, [time, qpos, qvel]).
+        #[arg(long)]
+        sim: PathBuf,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -41,7 +63,23 @@ fn main() -> anyhow::Result<()> {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
             runtime.block_on(serve(config))
         }
+        Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
     }
+}
+
+fn env_parity(obs: &std::path::Path, sim: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    let (report, demos) = ciql_server::sim::parity::check_files(obs, sim, &ciql_server::sim::scene::assets_dir())?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    println!("{:<10} {:>12} {:>12} {:>9} {:>9} {:>9} {:>7}", "demo", "obs joint", "obs pose", "eef@5 mm", "eef@20", "eef@50", "lifted");
+    for d in &demos {
+        let at = |h: usize| d.replay_eef_err_mm.iter().find(|(k, _)| *k == h).map_or("-".to_owned(), |(_, e)| format!("{e:.2}"));
+        println!("{:<10} {:>12.2e} {:>12.2e} {:>9} {:>9} {:>9} {:>7}", d.name, d.obs_max_err_joint, d.obs_max_err_pose, at(5), at(20), at(50), d.replay_lifted);
+    }
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
 }
 
 async fn serve(config: ServeConfig) -> anyhow::Result<()> {

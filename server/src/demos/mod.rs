@@ -1,0 +1,6 @@
+//! Demonstrations as data: trajectories of states and actions, and the file formats they
+//! arrive in. No tonic or sqlx types here.
+//!
+//! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
+
+pub mod robosuite_hdf5;

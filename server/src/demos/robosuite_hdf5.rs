@@ -1,0 +1,127 @@
+//! robosuite's HDF5 layout of recorded demonstrations, as its collection tools write it:
+//! group `data` with attributes `env` and `env_args` (JSON), and one group `demo_N` per
+//! demonstration holding `actions` (T x 7), `states` and `next_states` (T x D), `rewards`
+//! (T) and the attribute `model_file` (the scene MJCF). D is 50 for the gym observation
+//! (`.obs.hdf5`) and 40 for the flattened MuJoCo state (`.sim.hdf5`).
+use std::path::Path;
+
+use hdf5_pure::{AttrValue, File};
+
+use crate::error::{Error, Result};
+
+/// One recorded demonstration.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedDemo {
+    /// Its group name, e.g. `demo_7`.
+    pub name: String,
+    pub actions: Vec<[f64; 7]>,
+    /// Row-major T x `state_dim`.
+    pub states: Vec<f64>,
+    pub next_states: Vec<f64>,
+    pub state_dim: usize,
+    pub rewards: Vec<f64>,
+    /// The scene MJCF it was recorded in, when the file carries it.
+    pub model_file: Option<String>,
+}
+
+impl RecordedDemo {
+    pub fn len(&self) -> usize {
+        self.actions.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.actions.is_empty()
+    }
+
+    /// State `t` (0 <= t < T) as a slice.
+    pub fn state(&self, t: usize) -> &[f64] {
+        &self.states[t * self.state_dim..(t + 1) * self.state_dim]
+    }
+
+    /// The state after the last action.
+    pub fn final_state(&self) -> &[f64] {
+        let t = self.len() - 1;
+        &self.next_states[t * self.state_dim..(t + 1) * self.state_dim]
+    }
+
+    /// State after `k` actions, 0 <= k <= T.
+    pub fn state_after(&self, k: usize) -> &[f64] {
+        if k < self.len() { self.state(k) } else { self.final_state() }
+    }
+}
+
+/// A whole file.
+#[derive(Debug, Clone, PartialEq)]
+pub struct RecordedFile {
+    /// robosuite environment name, e.g. `Lift`.
+    pub env: String,
+    /// The recording's environment arguments (robots, controller configuration, ...).
+    pub env_args: serde_json::Value,
+    /// In the file's natural order: demo_1, demo_2, ..., demo_10.
+    pub demos: Vec<RecordedDemo>,
+}
+
+fn bad(path: &Path, what: impl std::fmt::Display) -> Error {
+    Error::invalid("file", format!("{}: {what}", path.display()))
+}
+
+fn string_attr(value: &AttrValue) -> Option<String> {
+    value.as_str().map(str::to_owned).or_else(|| value.as_strings().and_then(|s| s.first().cloned()))
+}
+
+/// Reads a robosuite HDF5 file.
+pub fn read(path: &Path) -> Result<RecordedFile> {
+    let file = File::open(path).map_err(|e| bad(path, format!("not a readable HDF5 file ({e})")))?;
+    let data = file.root().group("data").map_err(|_| bad(path, "no group `data` (not robosuite's layout)"))?;
+    let attrs = data.attrs().map_err(|e| bad(path, e))?;
+    let env = attrs.get("env").and_then(string_attr).unwrap_or_default();
+    let env_args = attrs
+        .get("env_args")
+        .or_else(|| attrs.get("env_info"))
+        .and_then(string_attr)
+        .map(|s| serde_json::from_str(&s).map_err(|e| bad(path, format!("env_args is not JSON ({e})"))))
+        .transpose()?
+        .unwrap_or(serde_json::Value::Null);
+
+    let mut names: Vec<String> = data.groups().map_err(|e| bad(path, e))?.into_iter().filter(|n| n.starts_with("demo_")).collect();
+    names.sort_by_key(|n| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
+    let mut demos = Vec::with_capacity(names.len());
+    for name in names {
+        let read_2d = |field: &str| -> Result<(Vec<f64>, usize, usize)> {
+            let ds = file.dataset(&format!("data/{name}/{field}")).map_err(|_| bad(path, format!("{name} has no `{field}`")))?;
+            let shape = ds.shape().map_err(|e| bad(path, e))?;
+            let values = ds.read_f64().map_err(|e| bad(path, format!("{name}/{field}: {e}")))?;
+            let rows = *shape.first().unwrap_or(&0) as usize;
+            let cols = shape.get(1).copied().unwrap_or(1) as usize;
+            Ok((values, rows, cols))
+        };
+        let (actions, t, action_dim) = read_2d("actions")?;
+        if action_dim != 7 {
+            return Err(bad(path, format!("{name}/actions has {action_dim} columns, expected 7")));
+        }
+        let (states, ts, state_dim) = read_2d("states")?;
+        let (next_states, tn, next_dim) = read_2d("next_states")?;
+        if ts != t || tn != t || next_dim != state_dim {
+            return Err(bad(path, format!("{name}: actions ({t}), states ({ts}) and next_states ({tn}) disagree in length")));
+        }
+        let rewards = match file.dataset(&format!("data/{name}/rewards")) {
+            Ok(ds) => ds.read_f64().map_err(|e| bad(path, format!("{name}/rewards: {e}")))?,
+            Err(_) => Vec::new(),
+        };
+        let model_file = data
+            .group(&name)
+            .ok()
+            .and_then(|g| g.attrs().ok())
+            .and_then(|a| a.get("model_file").and_then(string_attr));
+        demos.push(RecordedDemo {
+            name,
+            actions: actions.chunks_exact(7).map(|c| std::array::from_fn(|i| c[i])).collect(),
+            states,
+            next_states,
+            state_dim,
+            rewards,
+            model_file,
+        });
+    }
+    Ok(RecordedFile { env, env_args, demos })
+}

@@ -1,0 +1,303 @@
+//! The base of every IIWA task: owns stepping, the frame skip and the control rate, the
+//! OSC_POSE controller and the gripper. A [`Task`] adds the observation, the reward terms,
+//! success and object placement. MuJoCo calls block: run environments on their own threads.
+//!
+//! Timing follows robosuite 1.2 exactly. Per physics step: the position and velocity stages
+//! (`mj_step1`), the goal set from that fresh state on the first physics step of an action,
+//! torques from it, then `mj_step2`. Observations are read right after the last physics
+//! step with no extra forward pass, so body and site poses are those computed at the start
+//! of that step, as robosuite reports them.
+use std::sync::Arc;
+
+use mujoco_rs::prelude::*;
+use nalgebra::{Matrix3, Vector3};
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use rand_distr::{Distribution, Normal};
+
+use super::gripper::{Gripper, SPEED_ROBOSUITE_1_2};
+use super::osc::{ArmJacobian, ArmMatrix, ArmState, ArmVector, Osc, OscConfig};
+use super::robot::{RobotIndex, ARM_DOF};
+use crate::error::{Error, Result};
+
+/// IIWA joint positions at reset, radians (robosuite's `init_qpos` for IIWA).
+pub const IIWA_INIT_QPOS: [f64; ARM_DOF] = [0.0, 0.65, 0.0, -1.89, 0.0, 0.6, 0.0];
+/// Robotiq 140 joint positions at reset (robosuite's `init_qpos` for the gripper).
+pub const GRIPPER_INIT_QPOS: [f64; 6] = [0.012, 0.065, 0.065, -0.012, 0.065, 0.065];
+
+/// Settings shared by every task. Defaults are the recording's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct EnvConfig {
+    /// Actions per second. Default 20 (with the 2 ms timestep: 25 physics steps per action).
+    pub control_hz: f64,
+    /// Actions per episode before truncation. Default 500 (evaluation and collection).
+    pub horizon: usize,
+    /// Standard deviation of the Gaussian noise added to each arm joint at reset, radians.
+    /// Default 0.02 (robosuite's "default" initialisation noise).
+    pub init_noise: f64,
+    /// Gripper target increment per physics step. Default 0.01 (robosuite 1.2.0).
+    pub gripper_speed: f64,
+    pub osc: OscConfig,
+}
+
+impl Default for EnvConfig {
+    fn default() -> Self {
+        Self { control_hz: 20.0, horizon: 500, init_noise: 0.02, gripper_speed: SPEED_ROBOSUITE_1_2, osc: OscConfig::default() }
+    }
+}
+
+/// Named reward terms; `total()` is the reward.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct RewardTerms {
+    pub reach: f64,
+    pub grasp: f64,
+    pub lift: f64,
+}
+
+impl RewardTerms {
+    pub fn total(&self) -> f64 {
+        self.reach + self.grasp + self.lift
+    }
+}
+
+/// What a task adds to the base.
+pub trait Task: Send + Sync {
+    /// Length of the observation vector.
+    fn observation_size(&self) -> usize;
+    /// Writes the observation into `out` (length `observation_size`).
+    fn observation(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex, out: &mut [f64]);
+    fn reward(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> RewardTerms;
+    fn is_success(&self, data: &MjData<Arc<MjModel>>) -> bool;
+    /// Whether the gripper holds the task's current object (both finger pads touching it).
+    fn is_grasping(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> bool;
+    /// Places the task's objects for a new episode.
+    fn place_objects(&self, data: &mut MjData<Arc<MjModel>>, rng: &mut ChaCha8Rng);
+}
+
+/// The outcome of one action.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Step {
+    pub observation: Vec<f64>,
+    pub reward: RewardTerms,
+    pub success: bool,
+    pub grasping: bool,
+    /// The horizon was reached (truncation, not termination).
+    pub truncated: bool,
+    /// Actions taken in this episode.
+    pub steps: usize,
+    /// Times the robot started touching the table this episode.
+    pub table_touches: u32,
+}
+
+/// One environment: a task on a compiled model shared with other environments.
+pub struct Env<T: Task> {
+    pub config: EnvConfig,
+    pub task: T,
+    robot: RobotIndex,
+    model: Arc<MjModel>,
+    data: MjData<Arc<MjModel>>,
+    table_geom: Option<usize>,
+    physics_steps_per_action: usize,
+    osc: Option<Osc>,
+    gripper: Gripper,
+    steps: usize,
+    touching_table: bool,
+    table_touches: u32,
+    // Scratch buffers for the controller, reused every physics step.
+    full_mass: Vec<f64>,
+}
+
+impl<T: Task> Env<T> {
+    pub fn new(model: Arc<MjModel>, task: T, config: EnvConfig) -> Result<Self> {
+        let robot = RobotIndex::new(&model)?;
+        let timestep = model.opt().timestep;
+        let ratio = 1.0 / (config.control_hz * timestep);
+        let physics_steps_per_action = ratio.round() as usize;
+        if physics_steps_per_action == 0 || (ratio - ratio.round()).abs() > 1e-6 {
+            return Err(Error::invalid("control_hz", format!("{} Hz is not a whole number of {timestep} s physics steps", config.control_hz)));
+        }
+        let table_geom = model.name_to_id(MjtObjBase::mjOBJ_GEOM, "table_collision");
+        let nv = model.ffi().nv as usize;
+        let data = MjData::new(model.clone());
+        Ok(Self {
+            config,
+            task,
+            robot,
+            model,
+            data,
+            table_geom,
+            physics_steps_per_action,
+            osc: None,
+            gripper: Gripper::new(config.gripper_speed),
+            steps: 0,
+            touching_table: false,
+            table_touches: 0,
+            full_mass: vec![0.0; nv * nv],
+        })
+    }
+
+    pub fn robot(&self) -> &RobotIndex {
+        &self.robot
+    }
+
+    pub fn data(&self) -> &MjData<Arc<MjModel>> {
+        &self.data
+    }
+
+    pub fn physics_steps_per_action(&self) -> usize {
+        self.physics_steps_per_action
+    }
+
+    /// Starts a new episode: the model's default state, the arm at its initial joints plus
+    /// Gaussian noise, the gripper open, the task's objects placed; the same seed gives a
+    /// bit-identical episode.
+    pub fn reset(&mut self, seed: u64) -> Vec<f64> {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        self.data.reset();
+        let noise = Normal::new(0.0, self.config.init_noise.max(0.0)).expect("finite standard deviation");
+        let robot = self.robot.clone();
+        let qpos = self.data.qpos_mut();
+        for i in 0..ARM_DOF {
+            qpos[robot.arm_qpos[i]] = IIWA_INIT_QPOS[i] + noise.sample(&mut rng);
+        }
+        for i in 0..6 {
+            qpos[robot.gripper_qpos[i]] = GRIPPER_INIT_QPOS[i];
+        }
+        self.task.place_objects(&mut self.data, &mut rng);
+        self.data.forward();
+        self.start_episode(Gripper::new(self.config.gripper_speed));
+        self.observe_fresh()
+    }
+
+    /// Starts from a recorded MuJoCo state `[time, qpos(nq), qvel(nv)]`, the layout of the
+    /// robosuite `.sim.hdf5` files. The controller's goal and posture target start at the
+    /// state's pose; the gripper target holds the fingers where they are (the recording
+    /// does not store it).
+    pub fn set_state(&mut self, state: &[f64]) -> Result<Vec<f64>> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if state.len() != 1 + nq + nv {
+            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
+        }
+        self.data.reset();
+        self.data.set_time(state[0]);
+        self.data.qpos_mut().copy_from_slice(&state[1..1 + nq]);
+        self.data.qvel_mut().copy_from_slice(&state[1 + nq..]);
+        self.data.forward();
+        let finger = self.data.qpos()[self.robot.gripper_qpos[0]];
+        self.start_episode(Gripper::holding(self.config.gripper_speed, finger, self.robot.gripper_ctrl_range[0]));
+        Ok(self.observe_fresh())
+    }
+
+    /// The observation robosuite recorded together with MuJoCo state `state`: joint values
+    /// as they are, body and site poses as computed at the start of the physics step that
+    /// produced the state. MuJoCo's Euler step sets qpos += dt * qvel with the new qvel, so
+    /// moving qpos back by one timestep with the recorded qvel recovers that pose exactly.
+    pub fn observe_recorded_state(&mut self, state: &[f64]) -> Result<Vec<f64>> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if state.len() != 1 + nq + nv {
+            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
+        }
+        let (qpos, qvel) = (&state[1..1 + nq], &state[1 + nq..]);
+        let mut previous = qpos.to_vec();
+        self.model.integrate_pos(&mut previous, qvel, -self.model.opt().timestep);
+        self.data.set_time(state[0]);
+        self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.qpos_mut().copy_from_slice(&previous);
+        self.data.kinematics();
+        self.data.qpos_mut().copy_from_slice(qpos);
+        Ok(self.observe_fresh())
+    }
+
+    fn start_episode(&mut self, gripper: Gripper) {
+        let state = self.arm_state();
+        self.osc = Some(Osc::new(self.config.osc, &state));
+        self.gripper = gripper;
+        self.steps = 0;
+        self.touching_table = false;
+        self.table_touches = 0;
+    }
+
+    /// Applies one action `[dx, dy, dz, droll, dpitch, dyaw, grip]` (each clipped to [-1, 1])
+    /// for one control period.
+    pub fn step(&mut self, action: &[f64; 7]) -> Step {
+        let arm_action: [f64; 6] = std::array::from_fn(|i| action[i].clamp(-1.0, 1.0));
+        let grip = action[6].clamp(-1.0, 1.0);
+        let robot = self.robot.clone();
+        let mut touched = false;
+        for physics_step in 0..self.physics_steps_per_action {
+            self.data.step1();
+            let state = self.arm_state();
+            let osc = self.osc.get_or_insert_with(|| Osc::new(self.config.osc, &state));
+            if physics_step == 0 {
+                osc.set_goal(&arm_action, &state);
+            }
+            let torques = osc.torques(&state);
+            let gripper_ctrl = self.gripper.step(grip, &robot.gripper_ctrl_range);
+            let ctrl = self.data.ctrl_mut();
+            for i in 0..ARM_DOF {
+                let [low, high] = robot.arm_torque_limits[i];
+                ctrl[robot.arm_actuators[i]] = torques[i].clamp(low, high);
+            }
+            ctrl[robot.gripper_actuators[0]] = gripper_ctrl[0];
+            ctrl[robot.gripper_actuators[1]] = gripper_ctrl[1];
+            self.data.step2();
+            touched |= self.robot_touches_table();
+        }
+        self.steps += 1;
+        if touched && !self.touching_table {
+            self.table_touches += 1;
+        }
+        self.touching_table = touched;
+        let mut observation = vec![0.0; self.task.observation_size()];
+        self.task.observation(&self.data, &self.robot, &mut observation);
+        Step {
+            observation,
+            reward: self.task.reward(&self.data, &self.robot),
+            success: self.task.is_success(&self.data),
+            grasping: self.task.is_grasping(&self.data, &self.robot),
+            truncated: self.steps >= self.config.horizon,
+            steps: self.steps,
+            table_touches: self.table_touches,
+        }
+    }
+
+    /// The observation of the data as they are (no MuJoCo stage is run).
+    fn observe_fresh(&self) -> Vec<f64> {
+        let mut observation = vec![0.0; self.task.observation_size()];
+        self.task.observation(&self.data, &self.robot, &mut observation);
+        observation
+    }
+
+    fn robot_touches_table(&self) -> bool {
+        let Some(table) = self.table_geom else { return false };
+        self.data.contact().iter().any(|c| {
+            let (a, b) = (c.geom[0] as usize, c.geom[1] as usize);
+            (a == table && self.robot.robot_geoms[b]) || (b == table && self.robot.robot_geoms[a])
+        })
+    }
+
+    /// Reads what OSC needs from the current position and velocity stages.
+    fn arm_state(&mut self) -> ArmState {
+        let robot = &self.robot;
+        let nv = self.data.qvel().len();
+        let (jacp, jacr) = self.data.jac_site(true, true, robot.grip_site);
+        self.data.full_m(&mut self.full_mass).expect("scratch buffer holds nv * nv numbers");
+        let qvel = self.data.qvel();
+        let qpos = self.data.qpos();
+        let ee_lin_vel = Vector3::from_fn(|r, _| (0..nv).map(|c| jacp[r * nv + c] * qvel[c]).sum());
+        let ee_ang_vel = Vector3::from_fn(|r, _| (0..nv).map(|c| jacr[r * nv + c] * qvel[c]).sum());
+        let dof = robot.arm_dof;
+        ArmState {
+            ee_pos: Vector3::from(self.data.site_xpos()[robot.grip_site]),
+            ee_ori: Matrix3::from_row_slice(&self.data.site_xmat()[robot.grip_site]),
+            ee_lin_vel,
+            ee_ang_vel,
+            q: ArmVector::from_fn(|i, _| qpos[robot.arm_qpos[i]]),
+            qd: ArmVector::from_fn(|i, _| qvel[dof[i]]),
+            j_pos: ArmJacobian::from_fn(|r, c| jacp[r * nv + dof[c]]),
+            j_ori: ArmJacobian::from_fn(|r, c| jacr[r * nv + dof[c]]),
+            mass: ArmMatrix::from_fn(|r, c| self.full_mass[dof[r] * nv + dof[c]]),
+            bias: ArmVector::from_fn(|i, _| self.data.qfrc_bias()[dof[i]]),
+        }
+    }
+}

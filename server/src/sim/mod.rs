@@ -1,0 +1,19 @@
+//! The simulation domain: MuJoCo scenes of the KUKA IIWA with a Robotiq 140 gripper, the
+//! OSC_POSE controller and gripper command robosuite applies, and the tasks on top.
+//! No tonic or sqlx types here; every MuJoCo call blocks, so callers run it off the async
+//! executor.
+//!
+//! - [`scene`]: compiled models (recorded robosuite MJCF remapped to the installed assets).
+//! - [`robot`]: where the arm and gripper live in a model, looked up by name.
+//! - [`osc`], [`gripper`]: the controllers, pure math.
+//! - [`env`]: the base (stepping, frame skip, control rate) and the [`env::Task`] trait.
+//! - [`lift`]: the Lift task.
+//! - [`parity`]: checks against recorded robosuite data (observations, action replay).
+
+pub mod env;
+pub mod gripper;
+pub mod lift;
+pub mod osc;
+pub mod parity;
+pub mod robot;
+pub mod scene;

@@ -1,0 +1,85 @@
+//! The environment against the real human demonstrations in ../shared (robosuite 1.2,
+//! IIWA Lift). Skips with a message where that folder is absent.
+use std::path::PathBuf;
+use std::sync::Arc;
+
+use ciql_server::demos::robosuite_hdf5;
+use ciql_server::sim::env::{Env, EnvConfig};
+use ciql_server::sim::lift::LiftTask;
+use ciql_server::sim::{parity, scene};
+
+fn shared_data() -> Option<PathBuf> {
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/robosuite-lift-iiwa-human");
+    if dir.join("better_30.sim.hdf5").exists() {
+        Some(dir)
+    } else {
+        eprintln!("skipped: {} is absent (the shared human demonstrations)", dir.display());
+        None
+    }
+}
+
+#[test]
+fn better_demos_observations_match_and_replays_track_within_5_mm_and_lift() {
+    let Some(dir) = shared_data() else { return };
+    let (report, _) = parity::check_files(&dir.join("better_30.obs.hdf5"), &dir.join("better_30.sim.hdf5"), &scene::assets_dir()).unwrap();
+    assert_eq!(report.demos, 30);
+    assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
+    assert!(report.obs_max_err_pose < 1e-6, "{report:?}");
+    assert!(report.replay_eef_err_mm["20"].median < 5.0, "{report:?}");
+    assert!(report.replay_lift_fraction >= 0.9, "{report:?}");
+}
+
+#[test]
+fn worse_demos_observations_match_and_replays_track_within_5_mm() {
+    let Some(dir) = shared_data() else { return };
+    let (report, _) = parity::check_files(&dir.join("worse_30.obs.hdf5"), &dir.join("worse_30.sim.hdf5"), &scene::assets_dir()).unwrap();
+    assert_eq!(report.demos, 30);
+    assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
+    assert!(report.obs_max_err_pose < 1e-6, "{report:?}");
+    assert!(report.replay_eef_err_mm["20"].median < 5.0, "{report:?}");
+}
+
+fn recorded_env() -> Option<Env<LiftTask>> {
+    let dir = shared_data()?;
+    let file = robosuite_hdf5::read(&dir.join("better_30.sim.hdf5")).unwrap();
+    let model = Arc::new(scene::load_recorded(file.demos[0].model_file.as_deref().unwrap(), &scene::assets_dir()).unwrap());
+    let task = LiftTask::new(&model).unwrap();
+    Some(Env::new(model, task, EnvConfig::default()).unwrap())
+}
+
+fn rollout(env: &mut Env<LiftTask>, seed: u64, steps: usize) -> Vec<Vec<f64>> {
+    let mut observations = vec![env.reset(seed)];
+    let mut action_rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    for _ in 0..steps {
+        let action: [f64; 7] = std::array::from_fn(|_| {
+            action_rng = action_rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            ((action_rng >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+        });
+        let step = env.step(&action);
+        assert!((step.reward.total() - (step.reward.reach + step.reward.grasp + step.reward.lift)).abs() < 1e-15);
+        observations.push(step.observation);
+    }
+    observations
+}
+
+#[test]
+fn the_same_seed_gives_a_bit_identical_rollout_and_another_seed_does_not() {
+    let Some(mut env) = recorded_env() else { return };
+    let a = rollout(&mut env, 7, 40);
+    let b = rollout(&mut env, 7, 40);
+    assert_eq!(a, b);
+    let c = rollout(&mut env, 8, 40);
+    assert_ne!(a[0], c[0]);
+}
+
+#[test]
+fn reset_places_the_cube_on_the_table_within_3_cm_of_its_centre() {
+    let Some(mut env) = recorded_env() else { return };
+    for seed in 0..20 {
+        let obs = env.reset(seed);
+        assert!(obs[0].abs() <= 0.03 + 1e-12 && obs[1].abs() <= 0.03 + 1e-12, "seed {seed}: {:?}", &obs[0..3]);
+        assert!((obs[2] - (env.task.table_top_z() + 0.021 + 0.01)).abs() < 0.0015, "seed {seed}: z {}", obs[2]);
+        let quat_norm: f64 = obs[3..7].iter().map(|q| q * q).sum();
+        assert!((quat_norm - 1.0).abs() < 1e-12);
+    }
+}
