@@ -29,6 +29,9 @@ enum Command {
     /// Checks and measures the simulation environments.
     #[command(subcommand)]
     Env(EnvCommand),
+    /// Benchmarks that print figures (speed targets are measured here, not in tests).
+    #[command(subcommand)]
+    Bench(BenchCommand),
 }
 
 #[derive(Debug, Subcommand)]
@@ -49,6 +52,26 @@ enum EnvCommand {
     },
 }
 
+#[derive(Debug, Subcommand)]
+enum BenchCommand {
+    /// Environment steps per second with random actions on iiwa-lift-v1: one environment,
+    /// then THREADS environments stepping in parallel over one compiled model.
+    Env {
+        /// Take the scene from the first demo of this robosuite HDF5 file (its model_file).
+        #[arg(long)]
+        scene_from: PathBuf,
+        /// Actions per measurement.
+        #[arg(long, default_value_t = 2000)]
+        steps: usize,
+        /// Parallel environments; default: one per core.
+        #[arg(long)]
+        threads: Option<usize>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     tracing_subscriber::fmt()
@@ -64,7 +87,27 @@ fn main() -> anyhow::Result<()> {
             runtime.block_on(serve(config))
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
+        Command::Bench(BenchCommand::Env { scene_from, steps, threads, json }) => bench_env(&scene_from, steps, threads, json),
     }
+}
+
+fn bench_env(scene_from: &std::path::Path, steps: usize, threads: Option<usize>, json: bool) -> anyhow::Result<()> {
+    use ciql_server::sim::{bench, scene};
+    let file = ciql_server::demos::robosuite_hdf5::read(scene_from)?;
+    let xml = file
+        .demos
+        .first()
+        .and_then(|d| d.model_file.as_deref())
+        .with_context(|| format!("{} holds no demo with a model_file", scene_from.display()))?;
+    let model = scene::load_recorded(xml, &scene::assets_dir())?;
+    let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let report = bench::run("iiwa-lift-v1", &format!("recorded: {}", scene_from.display()), model, steps, threads)?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!("{}: {:.0} env steps/s on one thread, {:.0} on {} threads ({})", report.task, report.steps_per_sec_single, report.steps_per_sec_parallel, report.threads, report.scene);
+    }
+    Ok(())
 }
 
 fn env_parity(obs: &std::path::Path, sim: &std::path::Path, json: bool) -> anyhow::Result<()> {

@@ -9,7 +9,9 @@
 //! - [`env`]: the base (stepping, frame skip, control rate) and the [`env::Task`] trait.
 //! - [`lift`]: the Lift task.
 //! - [`parity`]: checks against recorded robosuite data (observations, action replay).
+//! - [`bench`]: environment steps per second, single and parallel.
 
+pub mod bench;
 pub mod env;
 pub mod gripper;
 pub mod lift;
