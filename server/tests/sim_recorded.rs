@@ -83,3 +83,50 @@ fn reset_places_the_cube_on_the_table_within_3_cm_of_its_centre() {
         assert!((quat_norm - 1.0).abs() < 1e-12);
     }
 }
+
+fn names(model: &mujoco_rs::prelude::MjModel, kind: mujoco_rs::prelude::MjtObjBase, count: usize) -> Vec<String> {
+    (0..count).filter_map(|i| model.id_to_name(kind, i).map(str::to_owned)).collect()
+}
+
+#[test]
+fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
+    use mujoco_rs::prelude::MjtObjBase;
+    let Some(dir) = shared_data() else { return };
+    let assets = scene::assets_dir();
+    let mut worst_mm = 0.0f64;
+    for file in ["better_30.sim.hdf5", "worse_30.sim.hdf5"] {
+        let recorded_file = robosuite_hdf5::read(&dir.join(file)).unwrap();
+        for demo in recorded_file.demos.iter().step_by(6) {
+            let recorded = Arc::new(scene::load_recorded(demo.model_file.as_deref().unwrap(), &assets).unwrap());
+            let cube = recorded.name_to_id(MjtObjBase::mjOBJ_GEOM, "cube_g0").unwrap();
+            let config = scene::LiftSceneConfig { cube_half_size: recorded.geom_size()[cube], ..Default::default() };
+            let composed = Arc::new(scene::compose_lift(&assets, &config).unwrap());
+            let (r, c) = (recorded.ffi(), composed.ffi());
+            assert_eq!((r.nq, r.nv, r.nu), (c.nq, c.nv, c.nu));
+            for (kind, nr, nc) in [
+                (MjtObjBase::mjOBJ_JOINT, r.njnt, c.njnt),
+                (MjtObjBase::mjOBJ_ACTUATOR, r.nu, c.nu),
+                (MjtObjBase::mjOBJ_SITE, r.nsite, c.nsite),
+            ] {
+                let ours = names(&composed, kind, nc as usize);
+                for name in names(&recorded, kind, nr as usize) {
+                    assert!(ours.contains(&name), "{kind:?} {name} missing from the composed scene");
+                }
+            }
+            // The same joints in the same order: the recorded state vector means the same.
+            assert_eq!(names(&recorded, MjtObjBase::mjOBJ_JOINT, r.njnt as usize), names(&composed, MjtObjBase::mjOBJ_JOINT, c.njnt as usize));
+
+            let mut env_r = Env::new(recorded.clone(), LiftTask::new(&recorded).unwrap(), EnvConfig::default()).unwrap();
+            let mut env_c = Env::new(composed.clone(), LiftTask::new(&composed).unwrap(), EnvConfig::default()).unwrap();
+            env_r.set_state(demo.state(0)).unwrap();
+            env_c.set_state(demo.state(0)).unwrap();
+            for action in demo.actions.iter().take(50) {
+                let (a, b) = (env_r.step(action), env_c.step(action));
+                let err = (31..34).map(|i| (a.observation[i] - b.observation[i]).powi(2)).sum::<f64>().sqrt();
+                worst_mm = worst_mm.max(err * 1e3);
+            }
+        }
+    }
+    eprintln!("composed vs recorded scene, worst end-effector gap over 50 actions: {worst_mm:.4} mm");
+    assert!(worst_mm < 1.0, "{worst_mm} mm");
+}

@@ -1,12 +1,184 @@
-//! Scenes: compiled MuJoCo models of the IIWA workcell. A dataset recorded in robosuite
-//! carries its scene as MJCF (`model_file`), with mesh and texture paths into the recording
-//! machine's robosuite install; [`load_recorded`] points them at the robosuite 1.5.2 assets
-//! that `make deps` installs, so the data replay in the exact scene they were recorded in.
+//! Scenes: compiled MuJoCo models of the IIWA workcell.
+//!
+//! - [`compose_lift`] builds the Lift scene from the robosuite 1.5.2 assets that `make deps`
+//!   installs, the way robosuite 1.2 assembled the one the human data were recorded in:
+//!   table arena, IIWA (prefix `robot0_`) on its Rethink mount (`mount0_`), Robotiq 140
+//!   (`gripper0_`) on the hand, and the cube, so every joint, actuator and site has the
+//!   recording's name and the state vector the recording's layout.
+//! - [`load_recorded`]: a dataset recorded in robosuite carries its scene as MJCF
+//!   (`model_file`), with mesh and texture paths into the recording machine's robosuite
+//!   install; this points them at the installed assets, so the data replay in the exact
+//!   scene they were recorded in.
 use std::path::{Path, PathBuf};
 
 use mujoco_rs::prelude::*;
 
 use crate::error::{Error, Result};
+
+/// The parts of the Lift scene that are not in the robosuite 1.5.2 asset files, or differ
+/// there from the robosuite 1.2 scene the data were recorded in. Defaults: the recording's.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiftSceneConfig {
+    /// Half sizes of the cube, metres. robosuite samples each in [0.020, 0.022] once per
+    /// environment instance; [`LiftSceneConfig::sampled`] does the same from a seed.
+    pub cube_half_size: [f64; 3],
+    /// Cube density, kg/m^3. Default 1000 (robosuite's BoxObject).
+    pub cube_density: f64,
+    /// Table full size x, y, thickness, metres. Default 0.8 x 0.8 x 0.05.
+    pub table_full_size: [f64; 3],
+    /// Height of the table top, metres. Default 0.8.
+    pub table_top_z: f64,
+    /// Table sliding, torsional and rolling friction. Default (1, 0.005, 0.0001).
+    pub table_friction: [f64; 3],
+    /// Position of the robot base in the world, metres (robosuite's offset for a table
+    /// arena of this size). Default (-0.56, 0, 0.912).
+    pub robot_base: [f64; 3],
+}
+
+impl Default for LiftSceneConfig {
+    fn default() -> Self {
+        Self {
+            cube_half_size: [0.021; 3],
+            cube_density: 1000.0,
+            table_full_size: [0.8, 0.8, 0.05],
+            table_top_z: 0.8,
+            table_friction: [1.0, 0.005, 0.0001],
+            robot_base: [-0.56, 0.0, 0.912],
+        }
+    }
+}
+
+impl LiftSceneConfig {
+    /// The default scene with the cube's half sizes drawn uniformly from [0.020, 0.022], as
+    /// robosuite draws them when it builds an environment.
+    pub fn sampled(seed: u64) -> Self {
+        use rand::{Rng, SeedableRng};
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        Self { cube_half_size: std::array::from_fn(|_| rng.random_range(0.020..=0.022)), ..Self::default() }
+    }
+}
+
+/// Armature of the seven IIWA joints in the recording (robosuite 1.2 adds them to the robot
+/// model; 1.5.2's robot.xml does not carry them).
+const IIWA_ARMATURE: [f64; 7] = [5.0, 2.5, 1.66667, 1.25, 1.0, 0.833333, 0.714286];
+/// Joint damping and friction loss of the IIWA joints in the recording.
+const IIWA_DAMPING: f64 = 0.1;
+const IIWA_FRICTIONLOSS: f64 = 0.1;
+/// Inertia of the Robotiq 140 base link in the recording: robosuite 1.2 left it to MuJoCo 2
+/// to compute from the meshes; MuJoCo 3 computes mesh inertia differently (0.56 kg instead
+/// of 0.297), which would change the arm's dynamics, so the recording's values are fixed
+/// here: mass (kg), centre of mass (m), principal axes (quaternion w x y z), diagonal (kg m^2).
+const GRIPPER_BASE_MASS: f64 = 0.297142;
+const GRIPPER_BASE_IPOS: [f64; 3] = [9.68303e-05, -1.03927e-07, -0.0974778];
+const GRIPPER_BASE_IQUAT: [f64; 4] = [0.00846103, 0.707337, -0.706775, -0.00847087];
+const GRIPPER_BASE_INERTIA: [f64; 3] = [0.000267099, 0.000233174, 0.000188562];
+/// Where robosuite 1.2 put the mount's root under the robot base, and where 1.5.2's mount
+/// file puts its own root (`base` at z = -0.922).
+const MOUNT_OFFSET_Z: f64 = 0.01;
+const MOUNT_FILE_BASE_Z: f64 = -0.922;
+
+fn edit_error(what: &str) -> impl FnOnce(MjEditError) -> Error + '_ {
+    move |e| Error::FailedPrecondition(format!("composing the Lift scene: {what}: {e}"))
+}
+
+fn spec_from(assets: &Path, relative: &str) -> Result<MjSpec> {
+    let path = assets.join(relative);
+    if !path.exists() {
+        return Err(Error::FailedPrecondition(format!("{} is missing (run `make deps`)", path.display())));
+    }
+    MjSpec::from_xml(&path).map_err(edit_error(relative))
+}
+
+fn missing(what: &str) -> Error {
+    Error::FailedPrecondition(format!("composing the Lift scene: the assets have no {what}"))
+}
+
+/// Builds the Lift scene from the installed robosuite assets.
+pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<MjModel> {
+    let mut world = spec_from(assets, "arenas/table_arena.xml")?;
+    {
+        // Physics options of the recording (robosuite 1.2's defaults for every task).
+        let option = world.option_mut();
+        option.timestep = 0.002;
+        option.impratio = 20.0;
+        option.density = 1.2;
+        option.viscosity = 2e-5;
+        option.cone = MjtCone::mjCONE_ELLIPTIC as i32;
+    }
+    // The table: robosuite's TableArena sizes the box and moves it so its top is at
+    // table_top_z; the four legs reach from the top to the floor.
+    let [sx, sy, sz] = config.table_full_size;
+    let half = [sx / 2.0, sy / 2.0, sz / 2.0];
+    *world.body_mut("table").ok_or_else(|| missing("table body"))?.pos_mut() = [0.0, 0.0, config.table_top_z - half[2]];
+    for name in ["table_collision", "table_visual"] {
+        *world.geom_mut(name).ok_or_else(|| missing(name))?.size_mut() = half;
+    }
+    *world.geom_mut("table_collision").ok_or_else(|| missing("table_collision"))?.friction_mut() = config.table_friction;
+    *world.site_mut("table_top").ok_or_else(|| missing("table_top site"))?.pos_mut() = [0.0, 0.0, half[2]];
+    let leg_half_length = (config.table_top_z - half[2]) / 2.0;
+    for (i, (x, y)) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)].into_iter().enumerate() {
+        let leg = world.geom_mut(&format!("table_leg{}_visual", i + 1)).ok_or_else(|| missing("table legs"))?;
+        *leg.pos_mut() = [x * (half[0] - 0.1), y * (half[1] - 0.1), -leg_half_length];
+        *leg.size_mut() = [0.025, leg_half_length, 0.0];
+    }
+
+    let mut robot = spec_from(assets, "robots/iiwa/robot.xml")?;
+    for (i, armature) in IIWA_ARMATURE.iter().enumerate() {
+        let joint = robot.joint_mut(&format!("joint_{}", i + 1)).ok_or_else(|| missing("IIWA joint"))?;
+        joint.set_armature(*armature);
+        joint.set_frictionloss(IIWA_FRICTIONLOSS);
+        joint.damping_mut()[0] = IIWA_DAMPING;
+    }
+    let base = world.world_body_mut().add_frame();
+    *base.pos_mut() = config.robot_base;
+    base.attach_by_deep_copy(&mut robot, "robot0_", "").map_err(edit_error("attaching the IIWA"))?;
+
+    // robosuite 1.2's end-effector marker sites on the hand.
+    let hand = world.body_mut("robot0_right_hand").ok_or_else(|| missing("IIWA right_hand body"))?;
+    for (name, quat) in [("ee_x", [0.707105, 0.707108, 0.0, 0.0]), ("ee_z", [0.707105, 0.0, 0.0, 0.707108]), ("ee_y", [0.707105, 0.0, 0.707108, 0.0])] {
+        let site = hand.add_site();
+        site.set_name(&format!("robot0_{name}")).map_err(edit_error("naming a site"))?;
+        *site.quat_mut() = quat;
+        site.set_type(MjtGeomBase::mjGEOM_CYLINDER);
+        *site.size_mut() = [0.005, 0.1, 0.0];
+        site.set_group(1);
+        *site.rgba_mut() = [0.0; 4];
+    }
+    let ee = hand.add_site();
+    ee.set_name("robot0_ee").map_err(edit_error("naming a site"))?;
+    *ee.size_mut() = [0.01, 0.0, 0.0];
+    ee.set_group(1);
+    let mut gripper = spec_from(assets, "grippers/robotiq_gripper_140.xml")?;
+    hand.add_frame().attach_by_deep_copy(&mut gripper, "gripper0_", "").map_err(edit_error("attaching the gripper"))?;
+    let gripper_base = world.body_mut("gripper0_right_gripper").ok_or_else(|| missing("gripper right_gripper body"))?;
+    gripper_base.set_explicitinertial(true);
+    gripper_base.set_mass(GRIPPER_BASE_MASS);
+    *gripper_base.ipos_mut() = GRIPPER_BASE_IPOS;
+    *gripper_base.iquat_mut() = GRIPPER_BASE_IQUAT;
+    *gripper_base.inertia_mut() = GRIPPER_BASE_INERTIA;
+
+    let mut mount = spec_from(assets, "bases/rethink_mount.xml")?;
+    let mount_frame = world.body_mut("robot0_base").ok_or_else(|| missing("IIWA base body"))?.add_frame();
+    *mount_frame.pos_mut() = [0.0, 0.0, MOUNT_OFFSET_Z - MOUNT_FILE_BASE_Z];
+    mount_frame.attach_by_deep_copy(&mut mount, "mount0_", "").map_err(edit_error("attaching the mount"))?;
+
+    // The cube last, so the state vector is [arm, gripper, cube] as in the recording.
+    let [hx, hy, hz] = config.cube_half_size;
+    let texture = assets.join("textures/red-wood.png");
+    let cube_xml = format!(
+        r#"<mujoco><asset><texture type="cube" name="cube_redwood" file="{tex}"/><material name="cube_redwood_mat" texture="cube_redwood" specular="0.4" shininess="0.1"/></asset>
+<worldbody><body name="cube_main" pos="0 0 {z}"><joint name="cube_joint0" type="free"/>
+<geom name="cube_g0" type="box" size="{hx} {hy} {hz}" density="{density}" friction="1 0.005 0.0001" rgba="0.5 0 0 1"/>
+<geom name="cube_g0_vis" type="box" size="{hx} {hy} {hz}" contype="0" conaffinity="0" group="1" mass="0" material="cube_redwood_mat"/>
+<site name="cube_default_site" size="0.002" rgba="1 0 0 1"/></body></worldbody></mujoco>"#,
+        tex = texture.display(),
+        z = config.table_top_z + hz,
+        density = config.cube_density,
+    );
+    let mut cube = MjSpec::from_xml_string(&cube_xml).map_err(edit_error("the cube"))?;
+    world.world_body_mut().add_frame().attach_by_deep_copy(&mut cube, "", "").map_err(edit_error("attaching the cube"))?;
+    world.compile().map_err(edit_error("compiling"))
+}
 
 /// Where robosuite's model assets sit inside any robosuite install.
 const ROBOSUITE_ASSETS_MARKER: &str = "robosuite/models/assets/";
