@@ -54,12 +54,16 @@ enum EnvCommand {
 
 #[derive(Debug, Subcommand)]
 enum BenchCommand {
-    /// Environment steps per second with random actions on iiwa-lift-v1: one environment,
-    /// then THREADS environments stepping in parallel over one compiled model.
+    /// Environment steps per second with random actions: one environment, then THREADS
+    /// environments stepping in parallel over one compiled model.
     Env {
-        /// Take the scene from the first demo of this robosuite HDF5 file (its model_file).
+        /// The environment.
+        #[arg(long, default_value = "iiwa-lift-v1")]
+        env: String,
+        /// Instead of the scene composed from the installed assets, the one recorded in the
+        /// first demo of this robosuite HDF5 file (its model_file).
         #[arg(long)]
-        scene_from: PathBuf,
+        scene_from: Option<PathBuf>,
         /// Actions per measurement.
         #[arg(long, default_value_t = 2000)]
         steps: usize,
@@ -87,25 +91,31 @@ fn main() -> anyhow::Result<()> {
             runtime.block_on(serve(config))
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
-        Command::Bench(BenchCommand::Env { scene_from, steps, threads, json }) => bench_env(&scene_from, steps, threads, json),
+        Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
     }
 }
 
-fn bench_env(scene_from: &std::path::Path, steps: usize, threads: Option<usize>, json: bool) -> anyhow::Result<()> {
-    use ciql_server::sim::{bench, scene};
-    let file = ciql_server::demos::robosuite_hdf5::read(scene_from)?;
-    let xml = file
-        .demos
-        .first()
-        .and_then(|d| d.model_file.as_deref())
-        .with_context(|| format!("{} holds no demo with a model_file", scene_from.display()))?;
-    let model = scene::load_recorded(xml, &scene::assets_dir())?;
+fn bench_env(id: &str, scene_from: Option<&std::path::Path>, steps: usize, threads: Option<usize>, json: bool) -> anyhow::Result<()> {
+    use ciql_server::sim::{bench, registry::CompiledEnv, scene};
+    let assets = scene::assets_dir();
+    let (compiled, scene_name) = match scene_from {
+        None => (CompiledEnv::build(id, 0, &assets)?, "composed from the installed assets".to_owned()),
+        Some(path) => {
+            let file = ciql_server::demos::robosuite_hdf5::read(path)?;
+            let xml = file
+                .demos
+                .first()
+                .and_then(|d| d.model_file.as_deref())
+                .with_context(|| format!("{} holds no demo with a model_file", path.display()))?;
+            (CompiledEnv::recorded(id, xml, &assets)?, format!("recorded in {}", path.display()))
+        }
+    };
     let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
-    let report = bench::run("iiwa-lift-v1", &format!("recorded: {}", scene_from.display()), model, steps, threads)?;
+    let report = bench::run(&compiled, &scene_name, steps, threads)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        println!("{}: {:.0} env steps/s on one thread, {:.0} on {} threads ({})", report.task, report.steps_per_sec_single, report.steps_per_sec_parallel, report.threads, report.scene);
+        println!("{}: {:.0} env steps/s on one thread, {:.0} on {} threads (scene {})", report.task, report.steps_per_sec_single, report.steps_per_sec_parallel, report.threads, report.scene);
     }
     Ok(())
 }

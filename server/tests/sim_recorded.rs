@@ -39,51 +39,6 @@ fn worse_demos_observations_match_and_replays_track_within_5_mm() {
     assert!(report.replay_eef_err_mm["20"].median < 5.0, "{report:?}");
 }
 
-fn recorded_env() -> Option<Env<LiftTask>> {
-    let dir = shared_data()?;
-    let file = robosuite_hdf5::read(&dir.join("better_30.sim.hdf5")).unwrap();
-    let model = Arc::new(scene::load_recorded(file.demos[0].model_file.as_deref().unwrap(), &scene::assets_dir()).unwrap());
-    let task = LiftTask::new(&model).unwrap();
-    Some(Env::new(model, task, EnvConfig::default()).unwrap())
-}
-
-fn rollout(env: &mut Env<LiftTask>, seed: u64, steps: usize) -> Vec<Vec<f64>> {
-    let mut observations = vec![env.reset(seed)];
-    let mut action_rng = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-    for _ in 0..steps {
-        let action: [f64; 7] = std::array::from_fn(|_| {
-            action_rng = action_rng.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
-            ((action_rng >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
-        });
-        let step = env.step(&action);
-        assert!((step.reward.total() - (step.reward.reach + step.reward.grasp + step.reward.lift)).abs() < 1e-15);
-        observations.push(step.observation);
-    }
-    observations
-}
-
-#[test]
-fn the_same_seed_gives_a_bit_identical_rollout_and_another_seed_does_not() {
-    let Some(mut env) = recorded_env() else { return };
-    let a = rollout(&mut env, 7, 40);
-    let b = rollout(&mut env, 7, 40);
-    assert_eq!(a, b);
-    let c = rollout(&mut env, 8, 40);
-    assert_ne!(a[0], c[0]);
-}
-
-#[test]
-fn reset_places_the_cube_on_the_table_within_3_cm_of_its_centre() {
-    let Some(mut env) = recorded_env() else { return };
-    for seed in 0..20 {
-        let obs = env.reset(seed);
-        assert!(obs[0].abs() <= 0.03 + 1e-12 && obs[1].abs() <= 0.03 + 1e-12, "seed {seed}: {:?}", &obs[0..3]);
-        assert!((obs[2] - (env.task.table_top_z() + 0.021 + 0.01)).abs() < 0.0015, "seed {seed}: z {}", obs[2]);
-        let quat_norm: f64 = obs[3..7].iter().map(|q| q * q).sum();
-        assert!((quat_norm - 1.0).abs() < 1e-12);
-    }
-}
-
 fn names(model: &mujoco_rs::prelude::MjModel, kind: mujoco_rs::prelude::MjtObjBase, count: usize) -> Vec<String> {
     (0..count).filter_map(|i| model.id_to_name(kind, i).map(str::to_owned)).collect()
 }
@@ -116,8 +71,8 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
             // The same joints in the same order: the recorded state vector means the same.
             assert_eq!(names(&recorded, MjtObjBase::mjOBJ_JOINT, r.njnt as usize), names(&composed, MjtObjBase::mjOBJ_JOINT, c.njnt as usize));
 
-            let mut env_r = Env::new(recorded.clone(), LiftTask::new(&recorded).unwrap(), EnvConfig::default()).unwrap();
-            let mut env_c = Env::new(composed.clone(), LiftTask::new(&composed).unwrap(), EnvConfig::default()).unwrap();
+            let mut env_r = Env::new(recorded.clone(), Box::new(LiftTask::new(&recorded).unwrap()), EnvConfig::default()).unwrap();
+            let mut env_c = Env::new(composed.clone(), Box::new(LiftTask::new(&composed).unwrap()), EnvConfig::default()).unwrap();
             env_r.set_state(demo.state(0)).unwrap();
             env_c.set_state(demo.state(0)).unwrap();
             for action in demo.actions.iter().take(50) {

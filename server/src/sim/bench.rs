@@ -1,15 +1,13 @@
 //! `ciqld bench env`: environment steps per second with random actions, on one thread and
 //! on several threads stepping their own environments over one compiled model.
-use std::sync::Arc;
 use std::time::Instant;
 
-use mujoco_rs::prelude::*;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use super::env::{Env, EnvConfig};
-use super::lift::LiftTask;
+use super::env::EnvConfig;
+use super::registry::CompiledEnv;
 use crate::error::Result;
 
 /// The `ciqld bench env --json` object.
@@ -26,9 +24,8 @@ pub struct EnvBench {
 
 /// Steps `steps` random actions (episodes of the configured horizon, then reset) and
 /// returns the rate.
-fn steps_per_sec(model: Arc<MjModel>, steps: usize, seed: u64) -> Result<f64> {
-    let task = LiftTask::new(&model)?;
-    let mut env = Env::new(model, task, EnvConfig::default())?;
+fn steps_per_sec(compiled: &CompiledEnv, steps: usize, seed: u64) -> Result<f64> {
+    let mut env = compiled.instance(EnvConfig::default())?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     env.reset(seed);
     let start = Instant::now();
@@ -42,19 +39,13 @@ fn steps_per_sec(model: Arc<MjModel>, steps: usize, seed: u64) -> Result<f64> {
 }
 
 /// Measures one environment alone, then `threads` environments at once over the same model.
-pub fn run(task: &str, scene: &str, model: MjModel, steps: usize, threads: usize) -> Result<EnvBench> {
-    let model = Arc::new(model);
-    steps_per_sec(model.clone(), steps.min(50), 0)?; // warm caches and page in the model
-    let single = steps_per_sec(model.clone(), steps, 1)?;
+pub fn run(compiled: &CompiledEnv, scene: &str, steps: usize, threads: usize) -> Result<EnvBench> {
+    steps_per_sec(compiled, steps.min(50), 0)?; // warm caches and page in the model
+    let single = steps_per_sec(compiled, steps, 1)?;
     let rates: Vec<Result<f64>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads)
-            .map(|i| {
-                let model = model.clone();
-                s.spawn(move || steps_per_sec(model, steps, 100 + i as u64))
-            })
-            .collect();
+        let handles: Vec<_> = (0..threads).map(|i| s.spawn(move || steps_per_sec(compiled, steps, 100 + i as u64))).collect();
         handles.into_iter().map(|h| h.join().expect("bench thread panicked")).collect()
     });
     let parallel = rates.into_iter().collect::<Result<Vec<_>>>()?.into_iter().sum();
-    Ok(EnvBench { task: task.to_owned(), steps_per_sec_single: single, steps_per_sec_parallel: parallel, threads, scene: scene.to_owned() })
+    Ok(EnvBench { task: compiled.spec.id.clone(), steps_per_sec_single: single, steps_per_sec_parallel: parallel, threads, scene: scene.to_owned() })
 }

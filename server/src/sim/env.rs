@@ -46,17 +46,18 @@ impl Default for EnvConfig {
     }
 }
 
-/// Named reward terms; `total()` is the reward.
-#[derive(Debug, Clone, Copy, Default, PartialEq)]
-pub struct RewardTerms {
-    pub reach: f64,
-    pub grasp: f64,
-    pub lift: f64,
-}
+/// The reward as named terms (e.g. reach, grasp, lift); the reward is their sum.
+#[derive(Debug, Clone, Default, PartialEq)]
+pub struct RewardTerms(pub Vec<(&'static str, f64)>);
 
 impl RewardTerms {
     pub fn total(&self) -> f64 {
-        self.reach + self.grasp + self.lift
+        self.0.iter().map(|(_, v)| v).sum()
+    }
+
+    /// The value of one term, 0 when the task has no such term.
+    pub fn get(&self, name: &str) -> f64 {
+        self.0.iter().find(|(n, _)| *n == name).map_or(0.0, |(_, v)| *v)
     }
 }
 
@@ -67,11 +68,105 @@ pub trait Task: Send + Sync {
     /// Writes the observation into `out` (length `observation_size`).
     fn observation(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex, out: &mut [f64]);
     fn reward(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> RewardTerms;
-    fn is_success(&self, data: &MjData<Arc<MjModel>>) -> bool;
+    fn is_success(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> bool;
     /// Whether the gripper holds the task's current object (both finger pads touching it).
     fn is_grasping(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> bool;
     /// Places the task's objects for a new episode.
     fn place_objects(&self, data: &mut MjData<Arc<MjModel>>, rng: &mut ChaCha8Rng);
+}
+
+/// Length of the robot's part of every task's observation ([`write_proprio`]).
+pub const PROPRIO_SIZE: usize = 40;
+
+/// The robot's part of the observation, robosuite 1.2's `robot0_proprio-state` order:
+/// 0:7 cos and 7:14 sin of the arm joints, 14:21 arm joint velocities, 21:24 eef_pos (grip
+/// site), 24:28 eef_quat (right hand body, x y z w), 28:34 gripper joints, 34:40 their
+/// velocities.
+pub fn write_proprio(data: &MjData<Arc<MjModel>>, robot: &RobotIndex, out: &mut [f64]) {
+    let (qpos, qvel) = (data.qpos(), data.qvel());
+    for i in 0..ARM_DOF {
+        let q = qpos[robot.arm_qpos[i]];
+        out[i] = q.cos();
+        out[7 + i] = q.sin();
+        out[14 + i] = qvel[robot.arm_dof[i]];
+    }
+    out[21..24].copy_from_slice(&data.site_xpos()[robot.grip_site]);
+    let hand = data.xquat()[robot.hand_body];
+    out[24..28].copy_from_slice(&[hand[1], hand[2], hand[3], hand[0]]);
+    for i in 0..6 {
+        out[28 + i] = qpos[robot.gripper_qpos[i]];
+        out[34 + i] = qvel[robot.gripper_dof[i]];
+    }
+}
+
+/// The table every task stands on: read from the scene (body `table`, site `table_top`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Table {
+    pub top_z: f64,
+    pub center: [f64; 2],
+}
+
+impl Table {
+    pub fn new(model: &MjModel) -> Result<Self> {
+        let site = super::robot::id(model, MjtObjBase::mjOBJ_SITE, "table_top")?;
+        let body = model.site_bodyid()[site] as usize;
+        let [x, y, z] = model.body_pos()[body];
+        Ok(Self { top_z: z + model.site_pos()[site][2], center: [x, y] })
+    }
+}
+
+/// A free-floating box on the table, as robosuite's samplers place one.
+#[derive(Debug, Clone, PartialEq)]
+pub struct TableObject {
+    pub body: usize,
+    pub qpos: usize,
+    pub geoms: Vec<usize>,
+    pub half_size: [f64; 3],
+}
+
+impl TableObject {
+    /// The BoxObject `name` of the scene (`NAME_main`, `NAME_joint0`, `NAME_g0`).
+    pub fn new(model: &MjModel, name: &str) -> Result<Self> {
+        let body = super::robot::id(model, MjtObjBase::mjOBJ_BODY, &format!("{name}_main"))?;
+        let joint = super::robot::id(model, MjtObjBase::mjOBJ_JOINT, &format!("{name}_joint0"))?;
+        let geom = super::robot::id(model, MjtObjBase::mjOBJ_GEOM, &format!("{name}_g0"))?;
+        Ok(Self { body, qpos: model.jnt_qposadr()[joint] as usize, geoms: collision_geoms(model, body), half_size: model.geom_size()[geom] })
+    }
+
+    pub fn pos(&self, data: &MjData<Arc<MjModel>>) -> [f64; 3] {
+        data.xpos()[self.body]
+    }
+
+    /// Its radius in the table plane (robosuite's `horizontal_radius`).
+    pub fn horizontal_radius(&self) -> f64 {
+        self.half_size[0].hypot(self.half_size[1])
+    }
+
+    /// Puts it at (x, y) resting 1 cm above the table (robosuite's z_offset), turned by `yaw`.
+    pub fn place(&self, data: &mut MjData<Arc<MjModel>>, table: &Table, x: f64, y: f64, yaw: f64) {
+        let z = table.top_z + self.half_size[2] + 0.01;
+        data.qpos_mut()[self.qpos..self.qpos + 7].copy_from_slice(&[x, y, z, (yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+    }
+}
+
+/// Whether some contact joins a geom of `a` with a geom of `b`.
+pub fn in_contact(data: &MjData<Arc<MjModel>>, a: &[usize], b: &[usize]) -> bool {
+    data.contact().iter().any(|c| {
+        let (g1, g2) = (c.geom[0] as usize, c.geom[1] as usize);
+        (a.contains(&g1) && b.contains(&g2)) || (a.contains(&g2) && b.contains(&g1))
+    })
+}
+
+/// robosuite's grasp check: both finger pads touch one of the object's geoms.
+pub fn is_grasped(data: &MjData<Arc<MjModel>>, robot: &RobotIndex, object_geoms: &[usize]) -> bool {
+    in_contact(data, &robot.finger_pads[..1], object_geoms) && in_contact(data, &robot.finger_pads[1..], object_geoms)
+}
+
+/// The collision geoms of a body (contype non-zero).
+pub fn collision_geoms(model: &MjModel, body: usize) -> Vec<usize> {
+    (0..model.ffi().ngeom as usize)
+        .filter(|&g| model.geom_bodyid()[g] as usize == body && model.geom_contype()[g] != 0)
+        .collect()
 }
 
 /// The outcome of one action.
@@ -90,9 +185,9 @@ pub struct Step {
 }
 
 /// One environment: a task on a compiled model shared with other environments.
-pub struct Env<T: Task> {
+pub struct Env {
     pub config: EnvConfig,
-    pub task: T,
+    pub task: Box<dyn Task>,
     robot: RobotIndex,
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
@@ -107,8 +202,8 @@ pub struct Env<T: Task> {
     full_mass: Vec<f64>,
 }
 
-impl<T: Task> Env<T> {
-    pub fn new(model: Arc<MjModel>, task: T, config: EnvConfig) -> Result<Self> {
+impl Env {
+    pub fn new(model: Arc<MjModel>, task: Box<dyn Task>, config: EnvConfig) -> Result<Self> {
         let robot = RobotIndex::new(&model)?;
         let timestep = model.opt().timestep;
         let ratio = 1.0 / (config.control_hz * timestep);
@@ -253,7 +348,7 @@ impl<T: Task> Env<T> {
         Step {
             observation,
             reward: self.task.reward(&self.data, &self.robot),
-            success: self.task.is_success(&self.data),
+            success: self.task.is_success(&self.data, &self.robot),
             grasping: self.task.is_grasping(&self.data, &self.robot),
             truncated: self.steps >= self.config.horizon,
             steps: self.steps,

@@ -7,8 +7,10 @@
 //! - [`robot`]: where the arm and gripper live in a model, looked up by name.
 //! - [`osc`], [`gripper`]: the controllers, pure math.
 //! - [`env`]: the base (stepping, frame skip, control rate) and the [`env::Task`] trait.
-//! - [`lift`]: the Lift task.
+//! - [`lift`], [`stack`]: the tasks, one file each.
+//! - [`registry`]: environments by name and version, and the spec the rest of the system reads.
 //! - [`parity`]: checks against recorded robosuite data (observations, action replay).
+//! - [`pool`]: several environments stepping in parallel over one compiled model.
 //! - [`bench`]: environment steps per second, single and parallel.
 
 pub mod bench;
@@ -17,5 +19,8 @@ pub mod gripper;
 pub mod lift;
 pub mod osc;
 pub mod parity;
+pub mod pool;
 pub mod robot;
+pub mod registry;
 pub mod scene;
+pub mod stack;

@@ -68,7 +68,7 @@ pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Resu
         .ok_or_else(|| Error::invalid("sim", format!("{} carries no model_file", sim.name)))?;
     let model = Arc::new(scene::load_recorded(xml, assets)?);
     let task = LiftTask::new(&model)?;
-    let mut env = Env::new(model, task, EnvConfig::default())?;
+    let mut env = Env::new(model, Box::new(task), EnvConfig::default())?;
 
     let mut obs_max_err_joint = 0.0f64;
     let mut obs_max_err_pose = 0.0f64;

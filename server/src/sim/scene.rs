@@ -15,15 +15,10 @@ use mujoco_rs::prelude::*;
 
 use crate::error::{Error, Result};
 
-/// The parts of the Lift scene that are not in the robosuite 1.5.2 asset files, or differ
+/// The parts of the workcell that are not in the robosuite 1.5.2 asset files, or differ
 /// there from the robosuite 1.2 scene the data were recorded in. Defaults: the recording's.
 #[derive(Debug, Clone, Copy, PartialEq)]
-pub struct LiftSceneConfig {
-    /// Half sizes of the cube, metres. robosuite samples each in [0.020, 0.022] once per
-    /// environment instance; [`LiftSceneConfig::sampled`] does the same from a seed.
-    pub cube_half_size: [f64; 3],
-    /// Cube density, kg/m^3. Default 1000 (robosuite's BoxObject).
-    pub cube_density: f64,
+pub struct WorkcellConfig {
     /// Table full size x, y, thickness, metres. Default 0.8 x 0.8 x 0.05.
     pub table_full_size: [f64; 3],
     /// Height of the table top, metres. Default 0.8.
@@ -35,16 +30,26 @@ pub struct LiftSceneConfig {
     pub robot_base: [f64; 3],
 }
 
+impl Default for WorkcellConfig {
+    fn default() -> Self {
+        Self { table_full_size: [0.8, 0.8, 0.05], table_top_z: 0.8, table_friction: [1.0, 0.005, 0.0001], robot_base: [-0.56, 0.0, 0.912] }
+    }
+}
+
+/// The Lift scene: the workcell and one cube.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LiftSceneConfig {
+    pub workcell: WorkcellConfig,
+    /// Half sizes of the cube, metres. robosuite samples each in [0.020, 0.022] once per
+    /// environment instance; [`LiftSceneConfig::sampled`] does the same from a seed.
+    pub cube_half_size: [f64; 3],
+    /// Cube density, kg/m^3. Default 1000 (robosuite's BoxObject).
+    pub cube_density: f64,
+}
+
 impl Default for LiftSceneConfig {
     fn default() -> Self {
-        Self {
-            cube_half_size: [0.021; 3],
-            cube_density: 1000.0,
-            table_full_size: [0.8, 0.8, 0.05],
-            table_top_z: 0.8,
-            table_friction: [1.0, 0.005, 0.0001],
-            robot_base: [-0.56, 0.0, 0.912],
-        }
+        Self { workcell: WorkcellConfig::default(), cube_half_size: [0.021; 3], cube_density: 1000.0 }
     }
 }
 
@@ -93,8 +98,54 @@ fn missing(what: &str) -> Error {
     Error::FailedPrecondition(format!("composing the Lift scene: the assets have no {what}"))
 }
 
+/// A robosuite BoxObject named `name` (bodies `NAME_main`, joint `NAME_joint0`, geoms
+/// `NAME_g0` and `NAME_g0_vis`, site `NAME_default_site`), resting on the table.
+#[derive(Debug, Clone)]
+pub struct BoxObject {
+    pub name: &'static str,
+    /// Half sizes, metres.
+    pub half_size: [f64; 3],
+    pub rgba: [f64; 4],
+    /// Texture in the assets' textures/ folder and the name robosuite gives it.
+    pub texture: &'static str,
+    pub texture_name: &'static str,
+}
+
+impl BoxObject {
+    fn spec(&self, assets: &Path, config: &WorkcellConfig, density: f64) -> Result<MjSpec> {
+        let [hx, hy, hz] = self.half_size;
+        let [r, g, b, a] = self.rgba;
+        // Names without the object's prefix: attaching with prefix `NAME_` gives robosuite's.
+        let tex = self.texture_name;
+        let xml = format!(
+            r#"<mujoco><asset><texture type="cube" name="{tex}" file="{file}"/><material name="{tex}_mat" texture="{tex}" specular="0.4" shininess="0.1"/></asset>
+<worldbody><body name="main" pos="0 0 {z}"><joint name="joint0" type="free"/>
+<geom name="g0" type="box" size="{hx} {hy} {hz}" density="{density}" friction="1 0.005 0.0001" rgba="{r} {g} {b} {a}"/>
+<geom name="g0_vis" type="box" size="{hx} {hy} {hz}" contype="0" conaffinity="0" group="1" mass="0" material="{tex}_mat"/>
+<site name="default_site" size="0.002" rgba="1 0 0 1"/></body></worldbody></mujoco>"#,
+            file = assets.join("textures").join(self.texture).display(),
+            z = config.table_top_z + hz,
+        );
+        MjSpec::from_xml_string(&xml).map_err(edit_error(self.name))
+    }
+}
+
 /// Builds the Lift scene from the installed robosuite assets.
 pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<MjModel> {
+    let cube = BoxObject { name: "cube", half_size: config.cube_half_size, rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
+    compose(assets, &config.workcell, &[cube], config.cube_density)
+}
+
+/// Builds the Stack scene (robosuite `Stack`): the 4 cm red cube A and the 5 cm green cube B.
+pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<MjModel> {
+    let a = BoxObject { name: "cubeA", half_size: [0.02; 3], rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
+    let b = BoxObject { name: "cubeB", half_size: [0.025; 3], rgba: [0.0, 0.5, 0.0, 1.0], texture: "green-wood.png", texture_name: "greenwood" };
+    compose(assets, config, &[a, b], 1000.0)
+}
+
+/// The workcell (table arena, IIWA on its mount, Robotiq 140), then the objects, last so the
+/// state vector is [arm, gripper, objects] as in the recordings.
+fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], density: f64) -> Result<MjModel> {
     let mut world = spec_from(assets, "arenas/table_arena.xml")?;
     {
         // Physics options of the recording (robosuite 1.2's defaults for every task).
@@ -162,21 +213,11 @@ pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<MjModel> 
     *mount_frame.pos_mut() = [0.0, 0.0, MOUNT_OFFSET_Z - MOUNT_FILE_BASE_Z];
     mount_frame.attach_by_deep_copy(&mut mount, "mount0_", "").map_err(edit_error("attaching the mount"))?;
 
-    // The cube last, so the state vector is [arm, gripper, cube] as in the recording.
-    let [hx, hy, hz] = config.cube_half_size;
-    let texture = assets.join("textures/red-wood.png");
-    let cube_xml = format!(
-        r#"<mujoco><asset><texture type="cube" name="cube_redwood" file="{tex}"/><material name="cube_redwood_mat" texture="cube_redwood" specular="0.4" shininess="0.1"/></asset>
-<worldbody><body name="cube_main" pos="0 0 {z}"><joint name="cube_joint0" type="free"/>
-<geom name="cube_g0" type="box" size="{hx} {hy} {hz}" density="{density}" friction="1 0.005 0.0001" rgba="0.5 0 0 1"/>
-<geom name="cube_g0_vis" type="box" size="{hx} {hy} {hz}" contype="0" conaffinity="0" group="1" mass="0" material="cube_redwood_mat"/>
-<site name="cube_default_site" size="0.002" rgba="1 0 0 1"/></body></worldbody></mujoco>"#,
-        tex = texture.display(),
-        z = config.table_top_z + hz,
-        density = config.cube_density,
-    );
-    let mut cube = MjSpec::from_xml_string(&cube_xml).map_err(edit_error("the cube"))?;
-    world.world_body_mut().add_frame().attach_by_deep_copy(&mut cube, "", "").map_err(edit_error("attaching the cube"))?;
+    for object in objects {
+        let mut spec = object.spec(assets, config, density)?;
+        let prefix = format!("{}_", object.name);
+        world.world_body_mut().add_frame().attach_by_deep_copy(&mut spec, &prefix, "").map_err(edit_error(object.name))?;
+    }
     world.compile().map_err(edit_error("compiling"))
 }
 

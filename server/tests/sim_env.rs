@@ -1,0 +1,121 @@
+//! The registered environments on the scenes composed from the installed assets: no data
+//! needed, so these always run.
+use ciql_server::sim::env::{EnvConfig, Step};
+use ciql_server::sim::pool::EnvPool;
+use ciql_server::sim::registry::{CompiledEnv, ENV_IDS};
+use ciql_server::sim::scene;
+
+fn compiled(id: &str) -> CompiledEnv {
+    CompiledEnv::build(id, 0, &scene::assets_dir()).unwrap()
+}
+
+/// Deterministic pseudo-random actions in [-1, 1] (an LCG, so the test owns its stream).
+fn actions(seed: u64, n: usize) -> Vec<[f64; 7]> {
+    let mut x = seed.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+    (0..n)
+        .map(|_| {
+            std::array::from_fn(|_| {
+                x = x.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+                ((x >> 11) as f64 / (1u64 << 53) as f64) * 2.0 - 1.0
+            })
+        })
+        .collect()
+}
+
+fn rollout(compiled: &CompiledEnv, seed: u64, steps: usize) -> (Vec<f64>, Vec<Step>) {
+    let mut env = compiled.instance(EnvConfig::default()).unwrap();
+    let first = env.reset(seed);
+    let steps = actions(seed, steps).iter().map(|a| env.step(a)).collect();
+    (first, steps)
+}
+
+#[test]
+fn the_same_seed_gives_a_bit_identical_rollout_and_another_seed_does_not() {
+    for id in ENV_IDS {
+        let c = compiled(id);
+        let a = rollout(&c, 7, 30);
+        let b = rollout(&c, 7, 30);
+        assert_eq!(a, b, "{id}");
+        let other = rollout(&c, 8, 30);
+        assert_ne!(a.0, other.0, "{id}");
+    }
+}
+
+#[test]
+fn observations_have_the_spec_size_and_reward_terms_add_up() {
+    for id in ENV_IDS {
+        let c = compiled(id);
+        let (first, steps) = rollout(&c, 3, 25);
+        assert_eq!(first.len(), c.spec.observation_size);
+        for s in &steps {
+            assert_eq!(s.observation.len(), c.spec.observation_size);
+            assert!(s.observation.iter().all(|v| v.is_finite()), "{id}");
+            let sum: f64 = s.reward.0.iter().map(|(_, v)| v).sum();
+            assert_eq!(s.reward.total(), sum);
+            assert!((0.0..=1.0).contains(&s.reward.total()), "{id}: {:?}", s.reward);
+        }
+        assert_eq!(steps.last().unwrap().steps, 25);
+    }
+}
+
+#[test]
+fn lift_reset_places_the_cube_on_the_table_within_3_cm_of_its_centre() {
+    let c = compiled("iiwa-lift-v1");
+    let mut env = c.instance(EnvConfig::default()).unwrap();
+    let cube = c.spec.slice("cube_pos").unwrap();
+    for seed in 0..20 {
+        let obs = env.reset(seed);
+        let p = &obs[cube.clone()];
+        assert!(p[0].abs() <= 0.03 + 1e-12 && p[1].abs() <= 0.03 + 1e-12, "seed {seed}: {p:?}");
+        // Resting height (0.8 + half size in [0.020, 0.022]) plus robosuite's 1 cm.
+        assert!((0.83 - 1e-9..=0.832 + 1e-9).contains(&p[2]), "seed {seed}: z {}", p[2]);
+    }
+}
+
+#[test]
+fn stack_reset_keeps_the_cubes_apart_and_within_8_cm() {
+    let c = compiled("iiwa-stack-v1");
+    let mut env = c.instance(EnvConfig::default()).unwrap();
+    let (a, b) = (c.spec.slice("cubeA_pos").unwrap(), c.spec.slice("cubeB_pos").unwrap());
+    for seed in 0..20 {
+        let obs = env.reset(seed);
+        let (pa, pb) = (&obs[a.clone()], &obs[b.clone()]);
+        assert!(pa[..2].iter().chain(&pb[..2]).all(|v| v.abs() <= 0.08 + 1e-12), "seed {seed}");
+        let gap = (pa[0] - pb[0]).hypot(pa[1] - pb[1]);
+        assert!(gap > 0.02f64.hypot(0.02) + 0.025f64.hypot(0.025), "seed {seed}: {gap}");
+    }
+}
+
+#[test]
+fn the_horizon_truncates_and_success_is_not_termination() {
+    let c = compiled("iiwa-lift-v1");
+    let mut env = c.instance(EnvConfig { horizon: 10, ..EnvConfig::default() }).unwrap();
+    env.reset(1);
+    let steps: Vec<Step> = actions(1, 10).iter().map(|a| env.step(a)).collect();
+    assert!(steps[..9].iter().all(|s| !s.truncated));
+    assert!(steps[9].truncated);
+    // Truncation is reported, never enforced: the caller decides to reset.
+    let after = env.step(&[0.0; 7]);
+    assert_eq!(after.steps, 11);
+    assert_eq!(c.spec.horizon, 500);
+}
+
+#[test]
+fn a_pool_steps_its_environments_in_parallel_exactly_as_one_by_one() {
+    let c = compiled("iiwa-lift-v1");
+    let seeds: Vec<u64> = (0..4).collect();
+    let plans: Vec<Vec<[f64; 7]>> = seeds.iter().map(|&s| actions(s, 15)).collect();
+    let mut pool = EnvPool::new(&c, 4, 2, EnvConfig::default()).unwrap();
+    let mut pooled = vec![pool.reset(&seeds)];
+    for t in 0..15 {
+        let step: Vec<[f64; 7]> = plans.iter().map(|p| p[t]).collect();
+        pooled.push(pool.step(&step).into_iter().map(|s| s.observation).collect());
+    }
+    for (i, &seed) in seeds.iter().enumerate() {
+        let (first, steps) = rollout(&c, seed, 15);
+        assert_eq!(pooled[0][i], first);
+        for t in 0..15 {
+            assert_eq!(pooled[t + 1][i], steps[t].observation, "env {i} step {t}");
+        }
+    }
+}
