@@ -119,3 +119,19 @@ fn a_pool_steps_its_environments_in_parallel_exactly_as_one_by_one() {
         }
     }
 }
+
+#[test]
+fn the_composed_scene_travels_as_portable_mjcf_and_compiles_back_to_the_same_dynamics() {
+    for id in ENV_IDS {
+        let c = compiled(id);
+        assert!(c.model_xml.contains("file=\"robosuite/models/assets/robots/iiwa/meshes/"), "{id}: asset paths are not portable");
+        let reloaded = CompiledEnv::recorded(id, &c.model_xml, &scene::assets_dir()).unwrap();
+        let (a, b) = (c.model.ffi(), reloaded.model.ffi());
+        assert_eq!((a.nq, a.nv, a.nu, a.nbody, a.ngeom), (b.nq, b.nv, b.nu, b.nbody, b.ngeom), "{id}");
+        // MJCF prints numbers to a finite precision, so the reloaded scene agrees closely,
+        // not to the bit.
+        let (a, b) = (rollout(&c, 5, 20), rollout(&reloaded, 5, 20));
+        let worst = a.1.iter().zip(&b.1).flat_map(|(x, y)| x.observation.iter().zip(&y.observation).map(|(p, q)| (p - q).abs())).fold(0.0, f64::max);
+        assert!(worst < 1e-5, "{id}: observations differ by {worst}");
+    }
+}

@@ -55,7 +55,7 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
             let recorded = Arc::new(scene::load_recorded(demo.model_file.as_deref().unwrap(), &assets).unwrap());
             let cube = recorded.name_to_id(MjtObjBase::mjOBJ_GEOM, "cube_g0").unwrap();
             let config = scene::LiftSceneConfig { cube_half_size: recorded.geom_size()[cube], ..Default::default() };
-            let composed = Arc::new(scene::compose_lift(&assets, &config).unwrap());
+            let composed = Arc::new(scene::compose_lift(&assets, &config).unwrap().model);
             let (r, c) = (recorded.ffi(), composed.ffi());
             assert_eq!((r.nq, r.nv, r.nu), (c.nq, c.nv, c.nu));
             for (kind, nr, nc) in [

@@ -5,7 +5,7 @@
 //! (`.obs.hdf5`) and 40 for the flattened MuJoCo state (`.sim.hdf5`).
 use std::path::Path;
 
-use hdf5_pure::{AttrValue, File};
+use hdf5_pure::{AttrValue, File, FileBuilder};
 
 use crate::error::{Error, Result};
 
@@ -22,6 +22,9 @@ pub struct RecordedDemo {
     pub rewards: Vec<f64>,
     /// The scene MJCF it was recorded in, when the file carries it.
     pub model_file: Option<String>,
+    /// Ground truth per transition where the data come from ciql's scripted demonstrator
+    /// (dataset `labels`: 1 purposeful, 0 noise); robosuite's own tools ignore it.
+    pub labels: Option<Vec<bool>>,
 }
 
 impl RecordedDemo {
@@ -108,6 +111,16 @@ pub fn read(path: &Path) -> Result<RecordedFile> {
             Ok(ds) => ds.read_f64().map_err(|e| bad(path, format!("{name}/rewards: {e}")))?,
             Err(_) => Vec::new(),
         };
+        let labels = match file.dataset(&format!("data/{name}/labels")) {
+            Ok(ds) => {
+                let values = ds.read_f64().map_err(|e| bad(path, format!("{name}/labels: {e}")))?;
+                if values.len() != t {
+                    return Err(bad(path, format!("{name}: {} labels for {t} transitions", values.len())));
+                }
+                Some(values.into_iter().map(|v| v != 0.0).collect())
+            }
+            Err(_) => None,
+        };
         let model_file = data
             .group(&name)
             .ok()
@@ -121,7 +134,51 @@ pub fn read(path: &Path) -> Result<RecordedFile> {
             state_dim,
             rewards,
             model_file,
+            labels,
         });
     }
     Ok(RecordedFile { env, env_args, demos })
+}
+
+/// Writes `file` in robosuite's layout (`dones` as 0/1 bytes, `labels` where present).
+/// The file appears complete or not at all: it is written beside `path` and renamed.
+pub fn write(path: &Path, file: &RecordedFile) -> Result<()> {
+    let mut builder = FileBuilder::new();
+    let mut data = builder.create_group("data");
+    data.set_attr("env", AttrValue::String(file.env.clone()));
+    data.set_attr("env_args", AttrValue::String(file.env_args.to_string()));
+    data.set_attr("repository_version", AttrValue::String(format!("ciql {}", crate::VERSION)));
+    let mut total = 0u64;
+    for demo in &file.demos {
+        let t = demo.len() as u64;
+        total += t;
+        let d = demo.state_dim as u64;
+        let mut group = data.create_group(&demo.name);
+        let actions: Vec<f64> = demo.actions.iter().flatten().copied().collect();
+        group.create_dataset("actions").with_f64_data(&actions).with_shape(&[t, 7]);
+        group.create_dataset("states").with_f64_data(&demo.states).with_shape(&[t, d]);
+        group.create_dataset("next_states").with_f64_data(&demo.next_states).with_shape(&[t, d]);
+        group.create_dataset("rewards").with_f64_data(&demo.rewards);
+        let mut dones = vec![0u8; demo.len()];
+        if let Some(last) = dones.last_mut() {
+            *last = 1;
+        }
+        group.create_dataset("dones").with_u8_data(&dones);
+        if let Some(labels) = &demo.labels {
+            let labels: Vec<u8> = labels.iter().map(|&l| u8::from(l)).collect();
+            group.create_dataset("labels").with_u8_data(&labels);
+        }
+        if let Some(model) = &demo.model_file {
+            group.set_attr("model_file", AttrValue::String(model.clone()));
+        }
+        group.set_attr("num_samples", AttrValue::I64(t as i64));
+        data.add_group(group.finish());
+    }
+    data.set_attr("total", AttrValue::I64(total as i64));
+    builder.add_group(data.finish());
+    let bytes = builder.finish().map_err(|e| Error::Internal(anyhow::anyhow!("encoding {}: {e}", path.display())))?;
+    let tmp = path.with_extension("hdf5.partial");
+    std::fs::write(&tmp, bytes).map_err(|e| Error::Internal(anyhow::anyhow!("writing {}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path).map_err(|e| Error::Internal(anyhow::anyhow!("renaming {}: {e}", tmp.display())))?;
+    Ok(())
 }

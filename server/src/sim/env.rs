@@ -239,6 +239,15 @@ impl Env {
         &self.data
     }
 
+    /// The MuJoCo state as robosuite records it: [time, qpos, qvel].
+    pub fn state(&self) -> Vec<f64> {
+        let mut state = Vec::with_capacity(1 + self.data.qpos().len() + self.data.qvel().len());
+        state.push(self.data.time());
+        state.extend_from_slice(self.data.qpos());
+        state.extend_from_slice(self.data.qvel());
+        state
+    }
+
     pub fn physics_steps_per_action(&self) -> usize {
         self.physics_steps_per_action
     }

@@ -119,6 +119,8 @@ pub fn spec(id: &str) -> Result<EnvSpec> {
 pub struct CompiledEnv {
     pub spec: EnvSpec,
     pub model: Arc<MjModel>,
+    /// The scene's MJCF, portable (robosuite-relative asset paths), for datasets to carry.
+    pub model_xml: String,
 }
 
 impl CompiledEnv {
@@ -126,17 +128,17 @@ impl CompiledEnv {
     /// draws what robosuite draws once per environment instance (Lift's cube size).
     pub fn build(id: &str, scene_seed: u64, assets: &Path) -> Result<Self> {
         let spec = spec(id)?;
-        let model = match id {
+        let composed = match id {
             "iiwa-lift-v1" => scene::compose_lift(assets, &LiftSceneConfig::sampled(scene_seed))?,
             _ => scene::compose_stack(assets, &WorkcellConfig::default())?,
         };
-        Ok(Self { spec, model: Arc::new(model) })
+        Ok(Self { spec, model: Arc::new(composed.model), model_xml: composed.model_xml })
     }
 
     /// A scene recorded in a dataset, run as environment `id` (for replaying data in the
     /// exact scene they were recorded in).
     pub fn recorded(id: &str, model_xml: &str, assets: &Path) -> Result<Self> {
-        Ok(Self { spec: spec(id)?, model: Arc::new(scene::load_recorded(model_xml, assets)?) })
+        Ok(Self { spec: spec(id)?, model: Arc::new(scene::load_recorded(model_xml, assets)?), model_xml: model_xml.to_owned() })
     }
 
     fn task(&self) -> Result<Box<dyn Task>> {

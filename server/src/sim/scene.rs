@@ -86,12 +86,54 @@ fn edit_error(what: &str) -> impl FnOnce(MjEditError) -> Error + '_ {
     move |e| Error::FailedPrecondition(format!("composing the Lift scene: {what}: {e}"))
 }
 
+/// Loads one asset file as a spec, with its mesh and texture paths made absolute (they are
+/// relative to the file and its compiler's meshdir/texturedir, which attaching loses).
 fn spec_from(assets: &Path, relative: &str) -> Result<MjSpec> {
     let path = assets.join(relative);
     if !path.exists() {
         return Err(Error::FailedPrecondition(format!("{} is missing (run `make deps`)", path.display())));
     }
-    MjSpec::from_xml(&path).map_err(edit_error(relative))
+    let mut spec = MjSpec::from_xml(&path).map_err(edit_error(relative))?;
+    let base = path.parent().unwrap_or(assets).to_path_buf();
+    let mesh_dir = base.join(spec.compiler().meshdir());
+    let texture_dir = base.join(spec.compiler().texturedir());
+    let absolute = |dir: &Path, file: &str| normalize(&dir.join(file)).to_string_lossy().into_owned();
+    for mesh in spec.mesh_iter_mut() {
+        if !mesh.file().is_empty() {
+            let file = absolute(&mesh_dir, mesh.file());
+            mesh.set_file(&file);
+        }
+    }
+    for texture in spec.texture_iter_mut() {
+        if !texture.file().is_empty() {
+            let file = absolute(&texture_dir, texture.file());
+            texture.set_file(&file);
+        }
+    }
+    Ok(spec)
+}
+
+/// Resolves `.` and `..` without touching the file system.
+fn normalize(path: &Path) -> PathBuf {
+    let mut out = PathBuf::new();
+    for part in path.components() {
+        match part {
+            std::path::Component::ParentDir => {
+                out.pop();
+            }
+            std::path::Component::CurDir => {}
+            other => out.push(other),
+        }
+    }
+    out
+}
+
+/// A compiled scene and its MJCF, portable: asset paths are written as a robosuite install
+/// has them (`robosuite/models/assets/...`), which [`load_recorded`] maps back onto any
+/// installed asset folder, so datasets carry their scene the way robosuite's do.
+pub struct ComposedScene {
+    pub model: MjModel,
+    pub model_xml: String,
 }
 
 fn missing(what: &str) -> Error {
@@ -131,13 +173,13 @@ impl BoxObject {
 }
 
 /// Builds the Lift scene from the installed robosuite assets.
-pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<MjModel> {
+pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<ComposedScene> {
     let cube = BoxObject { name: "cube", half_size: config.cube_half_size, rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
     compose(assets, &config.workcell, &[cube], config.cube_density)
 }
 
 /// Builds the Stack scene (robosuite `Stack`): the 4 cm red cube A and the 5 cm green cube B.
-pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<MjModel> {
+pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<ComposedScene> {
     let a = BoxObject { name: "cubeA", half_size: [0.02; 3], rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
     let b = BoxObject { name: "cubeB", half_size: [0.025; 3], rgba: [0.0, 0.5, 0.0, 1.0], texture: "green-wood.png", texture_name: "greenwood" };
     compose(assets, config, &[a, b], 1000.0)
@@ -145,7 +187,7 @@ pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<MjModel> 
 
 /// The workcell (table arena, IIWA on its mount, Robotiq 140), then the objects, last so the
 /// state vector is [arm, gripper, objects] as in the recordings.
-fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], density: f64) -> Result<MjModel> {
+fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], density: f64) -> Result<ComposedScene> {
     let mut world = spec_from(assets, "arenas/table_arena.xml")?;
     {
         // Physics options of the recording (robosuite 1.2's defaults for every task).
@@ -218,7 +260,10 @@ fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], densit
         let prefix = format!("{}_", object.name);
         world.world_body_mut().add_frame().attach_by_deep_copy(&mut spec, &prefix, "").map_err(edit_error(object.name))?;
     }
-    world.compile().map_err(edit_error("compiling"))
+    let model = world.compile().map_err(edit_error("compiling"))?;
+    let xml = world.save_xml_string(1 << 22).map_err(edit_error("writing the MJCF"))?;
+    let installed = format!("{}/", normalize(assets).display());
+    Ok(ComposedScene { model, model_xml: xml.replace(&installed, ROBOSUITE_ASSETS_MARKER) })
 }
 
 /// Where robosuite's model assets sit inside any robosuite install.
