@@ -29,6 +29,9 @@ enum Command {
     /// Checks and measures the simulation environments.
     #[command(subcommand)]
     Env(EnvCommand),
+    /// Demonstrations: the scripted demonstrator.
+    #[command(subcommand)]
+    Demos(DemosCommand),
     /// Benchmarks that print figures (speed targets are measured here, not in tests).
     #[command(subcommand)]
     Bench(BenchCommand),
@@ -47,6 +50,31 @@ enum EnvCommand {
         #[arg(long)]
         sim: PathBuf,
         /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+#[derive(Debug, Subcommand)]
+enum DemosCommand {
+    /// Runs the scripted imperfect demonstrator on iiwa-lift-v1 and writes the trajectories
+    /// in robosuite's HDF5 layout: OUT/QUALITY_COUNT.obs.hdf5 and .sim.hdf5, with a
+    /// ground-truth label per transition (dataset `labels`: 1 purposeful, 0 noise).
+    Generate {
+        /// better (100-150 actions), worse (200-400, detours and hesitations) or failed
+        /// (500, never lifts).
+        #[arg(long)]
+        quality: String,
+        /// Number of trajectories.
+        #[arg(long, default_value_t = 30)]
+        count: usize,
+        /// First episode seed; trajectory i uses seed + i.
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Output folder (created when missing).
+        #[arg(long)]
+        out: PathBuf,
+        /// Print a JSON summary.
         #[arg(long)]
         json: bool,
     },
@@ -91,8 +119,52 @@ fn main() -> anyhow::Result<()> {
             runtime.block_on(serve(config))
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
+        Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
         Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
     }
+}
+
+fn demos_generate(quality: &str, count: usize, seed: u64, out: &std::path::Path, json: bool) -> anyhow::Result<()> {
+    use ciql_server::demos::{robosuite_hdf5, scripted};
+    use ciql_server::sim::{registry::CompiledEnv, scene};
+    let quality = scripted::Quality::parse(quality)?;
+    let compiled = CompiledEnv::build("iiwa-lift-v1", seed, &scene::assets_dir())?;
+    let started = std::time::Instant::now();
+    let (demos, drawn) = scripted::generate_set(&compiled, quality, count, seed)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let name = format!("{}_{count}", serde_json::to_value(quality)?.as_str().unwrap_or("demos"));
+    let env_args = serde_json::json!({ "env_name": "Lift", "ciql_env": compiled.spec.id, "robots": ["IIWA"], "controller": "OSC_POSE", "control_freq": compiled.spec.control_hz, "generator": "ciql scripted demonstrator", "quality": quality, "seed": seed });
+    let (obs_path, sim_path) = (out.join(format!("{name}.obs.hdf5")), out.join(format!("{name}.sim.hdf5")));
+    let file = |pick: fn(&scripted::ScriptedDemo) -> &robosuite_hdf5::RecordedDemo| robosuite_hdf5::RecordedFile {
+        env: "Lift".to_owned(),
+        env_args: env_args.clone(),
+        demos: demos.iter().map(|d| pick(d).clone()).collect(),
+    };
+    robosuite_hdf5::write(&obs_path, &file(|d| &d.obs))?;
+    robosuite_hdf5::write(&sim_path, &file(|d| &d.sim))?;
+    let lengths: Vec<usize> = demos.iter().map(|d| d.obs.len()).collect();
+    let successes = demos.iter().filter(|d| d.success).count();
+    let noise: usize = demos.iter().map(|d| d.obs.labels.as_ref().map_or(0, |l| l.iter().filter(|p| !**p).count())).sum();
+    let transitions: usize = lengths.iter().sum();
+    let summary = serde_json::json!({
+        "quality": quality,
+        "count": demos.len(),
+        "episodes_drawn": drawn,
+        "success_rate": successes as f64 / demos.len().max(1) as f64,
+        "length_min": lengths.iter().min(),
+        "length_max": lengths.iter().max(),
+        "length_mean": transitions as f64 / demos.len().max(1) as f64,
+        "noise_fraction": noise as f64 / transitions.max(1) as f64,
+        "obs_file": obs_path,
+        "sim_file": sim_path,
+        "seconds": started.elapsed().as_secs_f64(),
+    });
+    if json {
+        println!("{summary}");
+    } else {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    }
+    Ok(())
 }
 
 fn bench_env(id: &str, scene_from: Option<&std::path::Path>, steps: usize, threads: Option<usize>, json: bool) -> anyhow::Result<()> {

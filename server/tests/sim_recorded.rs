@@ -73,13 +73,26 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
 
             let mut env_r = Env::new(recorded.clone(), Box::new(LiftTask::new(&recorded).unwrap()), EnvConfig::default()).unwrap();
             let mut env_c = Env::new(composed.clone(), Box::new(LiftTask::new(&composed).unwrap()), EnvConfig::default()).unwrap();
+            // Kinematics: every recorded state seen the same in both scenes (all 50 numbers).
+            for t in (0..demo.len()).step_by(10) {
+                let (a, b) = (env_r.observe_recorded_state(demo.state(t)).unwrap(), env_c.observe_recorded_state(demo.state(t)).unwrap());
+                let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+                assert!(worst < 1e-9, "{} state {t}: observations differ by {worst}", demo.name);
+            }
+            // Dynamics: the same actions move both alike, through the grasp and the lift.
             env_r.set_state(demo.state(0)).unwrap();
             env_c.set_state(demo.state(0)).unwrap();
-            for action in demo.actions.iter().take(50) {
+            let (mut lifted_r, mut lifted_c) = (false, false);
+            for (k, action) in demo.actions.iter().enumerate() {
                 let (a, b) = (env_r.step(action), env_c.step(action));
-                let err = (31..34).map(|i| (a.observation[i] - b.observation[i]).powi(2)).sum::<f64>().sqrt();
-                worst_mm = worst_mm.max(err * 1e3);
+                lifted_r |= a.success;
+                lifted_c |= b.success;
+                if k < 50 {
+                    let err = (31..34).map(|i| (a.observation[i] - b.observation[i]).powi(2)).sum::<f64>().sqrt();
+                    worst_mm = worst_mm.max(err * 1e3);
+                }
             }
+            assert_eq!(lifted_r, lifted_c, "{}: lifted in the recorded scene {lifted_r}, in the composed one {lifted_c}", demo.name);
         }
     }
     eprintln!("composed vs recorded scene, worst end-effector gap over 50 actions: {worst_mm:.4} mm");

@@ -2,5 +2,7 @@
 //! arrive in. No tonic or sqlx types here.
 //!
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
+//! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
 
 pub mod robosuite_hdf5;
+pub mod scripted;

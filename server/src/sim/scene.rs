@@ -94,6 +94,10 @@ fn spec_from(assets: &Path, relative: &str) -> Result<MjSpec> {
         return Err(Error::FailedPrecondition(format!("{} is missing (run `make deps`)", path.display())));
     }
     let mut spec = MjSpec::from_xml(&path).map_err(edit_error(relative))?;
+    // robosuite merges every part into one model compiled with angle="radian"; a part file
+    // without that attribute (the 1.5.2 Robotiq 140) would otherwise read its joint ranges
+    // as degrees and lock the fingers.
+    spec.compiler_mut().set_degree(false);
     let base = path.parent().unwrap_or(assets).to_path_buf();
     let mesh_dir = base.join(spec.compiler().meshdir());
     let texture_dir = base.join(spec.compiler().texturedir());
@@ -226,8 +230,11 @@ fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], densit
     *base.pos_mut() = config.robot_base;
     base.attach_by_deep_copy(&mut robot, "robot0_", "").map_err(edit_error("attaching the IIWA"))?;
 
-    // robosuite 1.2's end-effector marker sites on the hand.
+    // robosuite 1.2's hand frame: 1.5.2's robot.xml turns `right_hand` half a turn about z,
+    // which would turn the gripper with it and change the observed eef_quat.
     let hand = world.body_mut("robot0_right_hand").ok_or_else(|| missing("IIWA right_hand body"))?;
+    *hand.quat_mut() = [1.0, 0.0, 0.0, 0.0];
+    // robosuite 1.2's end-effector marker sites on the hand.
     for (name, quat) in [("ee_x", [0.707105, 0.707108, 0.0, 0.0]), ("ee_z", [0.707105, 0.0, 0.0, 0.707108]), ("ee_y", [0.707105, 0.0, 0.707108, 0.0])] {
         let site = hand.add_site();
         site.set_name(&format!("robot0_{name}")).map_err(edit_error("naming a site"))?;
