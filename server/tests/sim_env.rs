@@ -135,3 +135,19 @@ fn the_composed_scene_travels_as_portable_mjcf_and_compiles_back_to_the_same_dyn
         assert!(worst < 1e-5, "{id}: observations differ by {worst}");
     }
 }
+
+#[test]
+fn pressing_the_gripper_into_the_table_counts_one_touch_per_contact() {
+    let c = compiled("iiwa-lift-v1");
+    let mut env = c.instance(EnvConfig::default()).unwrap();
+    env.reset(0);
+    let mut press = |env: &mut ciql_server::sim::env::Env, dz: f64, n: usize| (0..n).map(|_| env.step(&[0.0, 0.3, dz, 0.0, 0.0, 0.0, -1.0])).last().unwrap();
+    // Sideways and down, away from the cube, until the fingers meet the table top.
+    let down = press(&mut env, -1.0, 40);
+    assert_eq!(down.table_touches, 1, "{down:?}");
+    let up = press(&mut env, 1.0, 15);
+    assert_eq!(up.table_touches, 1);
+    let again = press(&mut env, -1.0, 30);
+    assert_eq!(again.table_touches, 2);
+    assert!(!again.success);
+}
