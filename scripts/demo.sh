@@ -27,7 +27,16 @@ echo "demo: ciql health"
 echo "demo: ciql info"
 "$ciql" info
 
+echo "demo: the scripted demonstrator writes Better, Worse and Failed demonstrations (robosuite HDF5)"
+for spec in better:10 worse:5 failed:3; do
+  "$ciqld" demos generate --quality "${spec%%:*}" --count "${spec##*:}" --out "$out/demos" --json
+done
+echo "demo: parity of the environment with the Better files (observations from states, open-loop replay)"
+"$ciqld" env parity --obs "$out/demos/better_10.obs.hdf5" --sim "$out/demos/better_10.sim.hdf5" --json
+echo "demo: environment speed"
+"$ciqld" bench env --steps 500 --json
+
 kill -TERM "$server"
 wait "$server"
 trap - EXIT
-echo "demo: ciqld stopped cleanly; outputs are in ${out#"$root"/} (ciqld.log, data/ciql.db)"
+echo "demo: ciqld stopped cleanly; outputs are in ${out#"$root"/} (ciqld.log, data/ciql.db, demos/*.hdf5)"

@@ -276,7 +276,7 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
     match quality {
         Quality::Better => {
             // A steady hand: a speed that puts the whole demo at 100-150 actions.
-            let speed = rng.random_range(0.15..0.22);
+            let speed = rng.random_range(0.12..0.17);
             run_plan(&mut env, &mut rec, &mut rng, speed, *lengths.end(), |_, _, _| None, 0.0);
         }
         Quality::Worse => {
