@@ -10,12 +10,14 @@
 //! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
 //!   and parity checks against recorded robosuite data.
 //! - [`demos`] (domain): demonstrations and the file formats they arrive in.
+//! - [`learn`] (domain): confidence scoring and the learners (IQ-Learn, CIQL).
 //! - [`api`]: the gRPC adapter: assembles the tonic server (health, reflection, ciql.v1
 //!   services) and keeps each handler to validate, convert, call, map.
 
 pub mod api;
 pub mod config;
 pub mod demos;
+pub mod learn;
 pub mod error;
 pub mod sim;
 pub mod store;
