@@ -1,6 +1,12 @@
 //! The learning domain: confidence scoring of demonstrations, and (on libtorch through tch)
-//! the SAC actor, the Q critic and the four learners of the paper. No tonic or sqlx types.
+//! the SAC actor, the Q critic and the four learners of the paper. No tonic or sqlx types;
+//! libtorch calls block, so callers run them on their own threads.
 //!
 //! - [`confidence`]: noise-angle confidence per transition (pure math).
+//! - [`nets`]: the actor and the critic.
+//! - [`objectives`]: the critic objectives of IQ-Learn, IQ-Learn(filter), CIQL-E, CIQL-A and
+//!   the actor objective, term by term.
 
 pub mod confidence;
+pub mod nets;
+pub mod objectives;

@@ -1,0 +1,152 @@
+//! The networks, on libtorch through tch: the SAC actor (a tanh-squashed diagonal Gaussian)
+//! and the Q critic (single by default, twin as an option). Shapes: observations [B, obs],
+//! actions [B, act], values [B, 1]. All float32.
+use tch::nn::{self, Module};
+use tch::Tensor;
+
+/// log(2 pi) / 2.
+const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
+
+/// A ReLU multilayer perceptron.
+#[derive(Debug)]
+pub struct Mlp {
+    layers: Vec<nn::Linear>,
+}
+
+impl Mlp {
+    pub fn new(path: &nn::Path, input: i64, hidden: &[i64], output: i64) -> Self {
+        let mut sizes = vec![input];
+        sizes.extend_from_slice(hidden);
+        sizes.push(output);
+        let layers = sizes
+            .windows(2)
+            .enumerate()
+            .map(|(i, w)| nn::linear(path / format!("l{i}"), w[0], w[1], Default::default()))
+            .collect();
+        Self { layers }
+    }
+}
+
+impl Module for Mlp {
+    fn forward(&self, x: &Tensor) -> Tensor {
+        let last = self.layers.len() - 1;
+        self.layers.iter().enumerate().fold(x.shallow_clone(), |h, (i, layer)| {
+            let h = layer.forward(&h);
+            if i < last { h.relu() } else { h }
+        })
+    }
+}
+
+/// The policy: mean and log standard deviation of a Gaussian, squashed by tanh into [-1, 1].
+#[derive(Debug)]
+pub struct Actor {
+    net: Mlp,
+    log_std_min: f64,
+    log_std_max: f64,
+}
+
+/// A sampled action with its log-probability under the policy.
+pub struct Sample {
+    pub action: Tensor,
+    /// u, the Gaussian sample before tanh.
+    pub pre_tanh: Tensor,
+    /// log pi(a|s), [B, 1], with the tanh change-of-variables correction.
+    pub log_prob: Tensor,
+}
+
+impl Actor {
+    pub fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2]) -> Self {
+        Self { net: Mlp::new(path, obs, hidden, 2 * act), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
+    }
+
+    /// Mean and log std; the log std squashed smoothly into [min, max] (paper: [-5, 2]).
+    fn gaussian(&self, obs: &Tensor) -> (Tensor, Tensor) {
+        let out = self.net.forward(obs).chunk(2, -1);
+        let (mean, raw) = (&out[0], &out[1]);
+        let log_std = raw.tanh() * (0.5 * (self.log_std_max - self.log_std_min)) + 0.5 * (self.log_std_max + self.log_std_min);
+        (mean.shallow_clone(), log_std)
+    }
+
+    /// a = tanh(mu + sigma eps), eps ~ N(0, I), reparameterised so gradients reach the actor.
+    pub fn sample(&self, obs: &Tensor) -> Sample {
+        let (mean, log_std) = self.gaussian(obs);
+        let eps = mean.randn_like();
+        let u = &mean + log_std.exp() * &eps;
+        let log_prob_u = (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
+        Sample { action: u.tanh(), log_prob: log_prob_u - tanh_log_det(&u), pre_tanh: u }
+    }
+
+    /// The deterministic action tanh(mu), for evaluation and serving.
+    pub fn mean_action(&self, obs: &Tensor) -> Tensor {
+        self.gaussian(obs).0.tanh()
+    }
+}
+
+/// log |d tanh(u) / du| summed over action dimensions, in the numerically stable form
+/// 2 (log 2 - u - softplus(-2u)); [B, 1].
+pub fn tanh_log_det(u: &Tensor) -> Tensor {
+    ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(-1, true, tch::Kind::Float)
+}
+
+/// Q(s, a): one network, or two whose minimum is used (twin, as an option).
+#[derive(Debug)]
+pub struct Critic {
+    q1: Mlp,
+    q2: Option<Mlp>,
+}
+
+impl Critic {
+    pub fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64], twin: bool) -> Self {
+        Self { q1: Mlp::new(&(path / "q1"), obs + act, hidden, 1), q2: twin.then(|| Mlp::new(&(path / "q2"), obs + act, hidden, 1)) }
+    }
+
+    /// Each network's Q on [obs, act] rows.
+    pub fn each(&self, obs: &Tensor, act: &Tensor) -> Vec<Tensor> {
+        let x = Tensor::cat(&[obs, act], -1);
+        std::iter::once(&self.q1).chain(self.q2.as_ref()).map(|q| q.forward(&x)).collect()
+    }
+
+    /// Q(s, a): the minimum over the networks.
+    pub fn q(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        let qs = self.each(obs, act);
+        match qs.as_slice() {
+            [q] => q.shallow_clone(),
+            [a, b] => a.minimum(b),
+            _ => unreachable!("one or two Q networks"),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tanh_correction_matches_log_of_one_minus_tanh_squared() {
+        let u = Tensor::from_slice(&[-3.0f32, -0.5, 0.0, 0.7, 2.5]).reshape([1, 5]);
+        let direct = (u.ones_like() - u.tanh().square()).log().sum(tch::Kind::Float).double_value(&[]);
+        let stable = tanh_log_det(&u).double_value(&[0, 0]);
+        assert!((direct - stable).abs() < 1e-4, "{direct} vs {stable}");
+        // At u = 0 the correction is log 1 = 0 per dimension.
+        assert!(tanh_log_det(&Tensor::zeros([1, 3], (tch::Kind::Float, tch::Device::Cpu))).double_value(&[0, 0]).abs() < 1e-6);
+    }
+
+    #[test]
+    fn the_log_prob_is_the_gaussian_density_minus_the_tanh_correction() {
+        tch::manual_seed(0);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let actor = Actor::new(&vs.root(), 4, 2, &[8], [-5.0, 2.0]);
+        let obs = Tensor::randn([3, 4], (tch::Kind::Float, tch::Device::Cpu));
+        let s = actor.sample(&obs);
+        let (mean, log_std) = actor.gaussian(&obs);
+        let u = &s.pre_tanh;
+        let z = (u - &mean) / log_std.exp();
+        let gaussian = (z.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
+        let expected = gaussian - tanh_log_det(u);
+        assert!(s.action.allclose(&u.tanh(), 1e-6, 1e-6, false));
+        let diff = (s.log_prob - expected).abs().max().double_value(&[]);
+        assert!(diff < 1e-3, "{diff}");
+        assert!(s.action.abs().max().double_value(&[]) <= 1.0);
+        assert!(log_std.min().double_value(&[]) >= -5.0 && log_std.max().double_value(&[]) <= 2.0);
+    }
+}
