@@ -102,6 +102,28 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Updates per second of one full CIQL-A update (critic, actor, target) on random
+    /// batches of the Lift sizes (50 observations, 7 actions).
+    Update {
+        /// Expert and agent batch size each.
+        #[arg(long, default_value_t = 256)]
+        batch: usize,
+        /// Width of the two hidden layers.
+        #[arg(long, default_value_t = 256)]
+        hidden: i64,
+        /// libtorch threads; 0 keeps libtorch's default.
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        /// Updates timed (after 20 of warm-up).
+        #[arg(long, default_value_t = 300)]
+        updates: usize,
+        /// cpu, or cuda on a GPU host.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -120,7 +142,29 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
+        Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, device, json }) => {
+            let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, parse_device(&device)?)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads: {:.1} updates/s", report.threads, report.updates_per_sec);
+            }
+            Ok(())
+        }
         Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
+    }
+}
+
+/// `cpu`, `cuda` or `cuda:N`; CUDA only where libtorch sees a GPU.
+fn parse_device(name: &str) -> anyhow::Result<tch::Device> {
+    match name {
+        "cpu" => Ok(tch::Device::Cpu),
+        cuda if cuda.starts_with("cuda") => {
+            anyhow::ensure!(tch::Cuda::is_available(), "--device {name}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)");
+            let index = cuda.strip_prefix("cuda:").map(str::parse).transpose().context("--device cuda:N needs a number")?.unwrap_or(0);
+            Ok(tch::Device::Cuda(index))
+        }
+        other => anyhow::bail!("--device {other:?}: expected cpu, cuda or cuda:N"),
     }
 }
 

@@ -8,7 +8,9 @@
 //! configured weight in [1, 2]; alpha = mean w.
 use serde::{Deserialize, Serialize};
 
+use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::{Error, Result};
+use crate::sim::registry::EnvSpec;
 
 /// Motion shorter than this counts as no motion, metres (a robosuite end-effector step at
 /// 20 Hz is millimetres; 1e-6 m is numerical rest).
@@ -144,6 +146,28 @@ pub fn score_trajectory(input: &ScoredInput<'_>, params: &ConfidenceParams) -> V
                 Some(theta) => angle_confidence(theta, theta_n, params.mu),
                 None => 0.0,
             })
+        })
+        .collect()
+}
+
+/// Scores every transition of a dataset of observation trajectories (robosuite `.obs`
+/// layout) with the end-effector and target slices the env spec names.
+pub fn score_demos(demos: &[RecordedDemo], spec: &EnvSpec, params: &ConfidenceParams) -> Result<Vec<Vec<f64>>> {
+    params.validate()?;
+    let eef = spec.slice(&spec.confidence_eef).ok_or_else(|| Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_eef)))?;
+    let target = spec.slice(&spec.confidence_target).ok_or_else(|| Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_target)))?;
+    let point = |row: &[f64], r: &std::ops::Range<usize>| [row[r.start], row[r.start + 1], row[r.start + 2]];
+    demos
+        .iter()
+        .map(|d| {
+            if d.state_dim != spec.observation_size {
+                return Err(Error::FailedPrecondition(format!("{}: observations of {} numbers, {} has {}", d.name, d.state_dim, spec.id, spec.observation_size)));
+            }
+            let rows = |v: &[f64]| -> Vec<[f64; 3]> { v.chunks_exact(d.state_dim).map(|row| point(row, &eef)).collect() };
+            let p = rows(&d.states);
+            let p_next = rows(&d.next_states);
+            let o: Vec<[f64; 3]> = d.states.chunks_exact(d.state_dim).map(|row| point(row, &target)).collect();
+            Ok(score_trajectory(&ScoredInput { eef: &p, eef_next: &p_next, target: &o, rewards: &d.rewards }, params))
         })
         .collect()
 }

@@ -6,7 +6,17 @@
 //! - [`nets`]: the actor and the critic.
 //! - [`objectives`]: the critic objectives of IQ-Learn, IQ-Learn(filter), CIQL-E, CIQL-A and
 //!   the actor objective, term by term.
+//! - [`learner`]: the update (critic, actor, temperature, target) and its settings.
+//! - [`bench`]: updates per second of one full CIQL-A update.
+//! - [`buffer`]: the expert set with confidences and the agent replay ring.
+//! - [`checkpoint`]: safetensors weights plus a JSON manifest.
+//! - [`train`]: the online loop, evaluation, best and last checkpoints.
 
 pub mod confidence;
 pub mod nets;
+pub mod bench;
+pub mod buffer;
+pub mod checkpoint;
+pub mod learner;
 pub mod objectives;
+pub mod train;

@@ -1,0 +1,168 @@
+//! Replay memory: the expert set with a confidence per transition, and the agent's own
+//! experience, a ring buffer filled online. Sampling is uniform with the caller's RNG, so a
+//! run is reproducible from its seed.
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use tch::{Device, Kind, Tensor};
+
+use super::learner::Batch;
+use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::error::{Error, Result};
+
+fn rows(values: &[f32], n: usize, width: usize, device: Device) -> Tensor {
+    Tensor::from_slice(values).reshape([n as i64, width as i64]).to_device(device)
+}
+
+fn indices(rng: &mut ChaCha8Rng, len: usize, b: usize, device: Device) -> Tensor {
+    let idx: Vec<i64> = (0..b).map(|_| rng.random_range(0..len as i64)).collect();
+    Tensor::from_slice(&idx).to_device(device)
+}
+
+/// Every expert transition, on the learner's device.
+pub struct ExpertBuffer {
+    obs: Tensor,
+    act: Tensor,
+    next_obs: Tensor,
+    done: Tensor,
+    w: Tensor,
+    len: usize,
+    /// Mean confidence over the whole set (the prior alpha of the paper).
+    pub mean_confidence: f64,
+}
+
+impl ExpertBuffer {
+    /// From observation trajectories and their weights (one per transition).
+    pub fn new(demos: &[RecordedDemo], weights: &[Vec<f64>], device: Device) -> Result<Self> {
+        let obs_dim = demos.first().map(|d| d.state_dim).ok_or_else(|| Error::invalid("datasets", "no demonstrations"))?;
+        let (mut obs, mut next, mut act, mut w) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+        for (d, dw) in demos.iter().zip(weights) {
+            if d.state_dim != obs_dim || dw.len() != d.len() {
+                return Err(Error::invalid("datasets", format!("{}: ragged trajectory", d.name)));
+            }
+            obs.extend(d.states.iter().map(|&v| v as f32));
+            next.extend(d.next_states.iter().map(|&v| v as f32));
+            act.extend(d.actions.iter().flatten().map(|&v| v as f32));
+            w.extend(dw.iter().map(|&v| v as f32));
+        }
+        let len = w.len();
+        if len == 0 {
+            return Err(Error::invalid("datasets", "no transitions"));
+        }
+        let mean_confidence = w.iter().map(|&v| f64::from(v)).sum::<f64>() / len as f64;
+        Ok(Self {
+            obs: rows(&obs, len, obs_dim, device),
+            act: rows(&act, len, 7, device),
+            next_obs: rows(&next, len, obs_dim, device),
+            // robosuite's demonstrations never terminate: the horizon truncates them.
+            done: Tensor::zeros([len as i64, 1], (Kind::Float, device)),
+            w: rows(&w, len, 1, device),
+            len,
+            mean_confidence,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize) -> Batch {
+        let i = indices(rng, self.len, b, self.obs.device());
+        Batch {
+            obs: self.obs.index_select(0, &i),
+            act: self.act.index_select(0, &i),
+            next_obs: self.next_obs.index_select(0, &i),
+            done: self.done.index_select(0, &i),
+            w: self.w.index_select(0, &i),
+        }
+    }
+}
+
+/// The agent's experience: the newest `capacity` transitions.
+pub struct ReplayBuffer {
+    capacity: usize,
+    obs_dim: usize,
+    obs: Vec<f32>,
+    act: Vec<f32>,
+    next_obs: Vec<f32>,
+    done: Vec<f32>,
+    len: usize,
+    head: usize,
+}
+
+impl ReplayBuffer {
+    pub fn new(capacity: usize, obs_dim: usize) -> Self {
+        Self {
+            capacity,
+            obs_dim,
+            obs: vec![0.0; capacity * obs_dim],
+            act: vec![0.0; capacity * 7],
+            next_obs: vec![0.0; capacity * obs_dim],
+            done: vec![0.0; capacity],
+            len: 0,
+            head: 0,
+        }
+    }
+
+    pub fn len(&self) -> usize {
+        self.len
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len == 0
+    }
+
+    pub fn push(&mut self, obs: &[f64], act: &[f64; 7], next_obs: &[f64], done: bool) {
+        let (o, h) = (self.obs_dim, self.head);
+        for (dst, src) in self.obs[h * o..(h + 1) * o].iter_mut().zip(obs) {
+            *dst = *src as f32;
+        }
+        for (dst, src) in self.next_obs[h * o..(h + 1) * o].iter_mut().zip(next_obs) {
+            *dst = *src as f32;
+        }
+        for (dst, src) in self.act[h * 7..(h + 1) * 7].iter_mut().zip(act) {
+            *dst = *src as f32;
+        }
+        self.done[h] = f32::from(u8::from(done));
+        self.head = (h + 1) % self.capacity;
+        self.len = (self.len + 1).min(self.capacity);
+    }
+
+    pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize, device: Device) -> Batch {
+        let o = self.obs_dim;
+        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.len)).collect();
+        let gather = |src: &[f32], width: usize| -> Vec<f32> { picks.iter().flat_map(|&i| src[i * width..(i + 1) * width].iter().copied()).collect() };
+        Batch {
+            obs: rows(&gather(&self.obs, o), b, o, device),
+            act: rows(&gather(&self.act, 7), b, 7, device),
+            next_obs: rows(&gather(&self.next_obs, o), b, o, device),
+            done: rows(&gather(&self.done, 1), b, 1, device),
+            w: Tensor::ones([b as i64, 1], (Kind::Float, device)),
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::SeedableRng;
+
+    #[test]
+    fn the_ring_keeps_the_newest_transitions() {
+        let mut buffer = ReplayBuffer::new(3, 2);
+        for i in 0..5 {
+            let v = i as f64;
+            buffer.push(&[v, v], &[v; 7], &[v + 1.0, v + 1.0], false);
+        }
+        assert_eq!(buffer.len(), 3);
+        let mut rng = ChaCha8Rng::seed_from_u64(0);
+        let batch = buffer.sample(&mut rng, 64, Device::Cpu);
+        let seen: Vec<f32> = Vec::<f32>::try_from(batch.obs.select(1, 0)).unwrap();
+        assert!(seen.iter().all(|&v| (2.0..=4.0).contains(&v)), "{seen:?}");
+        let next: Vec<f32> = Vec::<f32>::try_from(batch.next_obs.select(1, 0)).unwrap();
+        assert!(seen.iter().zip(&next).all(|(a, b)| b - a == 1.0));
+    }
+}

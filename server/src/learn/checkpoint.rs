@@ -1,0 +1,89 @@
+//! Checkpoints: the actor, critic and target weights as safetensors, beside a JSON manifest
+//! of the learner's configuration, the env spec and the run's progress. A checkpoint loads
+//! back into a learner that acts bit-identically.
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use tch::Device;
+
+use super::learner::{Learner, LearnerConfig};
+use crate::error::{Error, Result};
+use crate::sim::registry::EnvSpec;
+
+/// The JSON beside the weights.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Manifest {
+    pub learner: LearnerConfig,
+    pub env: EnvSpec,
+    /// The confidence prior the learner was built with.
+    pub mean_confidence: f64,
+    /// Updates done when saved.
+    pub updates: usize,
+    /// Evaluation success rate (grasp criterion) when saved, if evaluated.
+    pub success_rate: Option<f64>,
+}
+
+const MANIFEST: &str = "manifest.json";
+const ACTOR: &str = "actor.safetensors";
+const CRITIC: &str = "critic.safetensors";
+const TARGET: &str = "target.safetensors";
+
+fn io(e: impl std::fmt::Display, path: &Path) -> Error {
+    Error::Internal(anyhow::anyhow!("checkpoint {}: {e}", path.display()))
+}
+
+/// Writes `dir` (created) atomically: into `dir.partial`, then renamed over `dir`.
+pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
+    let partial = dir.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    std::fs::create_dir_all(&partial).map_err(|e| io(e, &partial))?;
+    learner.actor_vs.save(partial.join(ACTOR)).map_err(|e| io(e, &partial))?;
+    learner.critic_vs.save(partial.join(CRITIC)).map_err(|e| io(e, &partial))?;
+    learner.target_vs.save(partial.join(TARGET)).map_err(|e| io(e, &partial))?;
+    let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, &partial))?;
+    std::fs::write(partial.join(MANIFEST), json).map_err(|e| io(e, &partial))?;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::rename(&partial, dir).map_err(|e| io(e, dir))?;
+    Ok(())
+}
+
+/// Reads a checkpoint back into a learner on `device`.
+pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
+    let bytes = std::fs::read(dir.join(MANIFEST)).map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
+    let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| io(e, dir))?;
+    let mut learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device)?;
+    learner.actor_vs.load(dir.join(ACTOR)).map_err(|e| io(e, dir))?;
+    learner.critic_vs.load(dir.join(CRITIC)).map_err(|e| io(e, dir))?;
+    learner.target_vs.load(dir.join(TARGET)).map_err(|e| io(e, dir))?;
+    Ok((learner, manifest))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::learner::random_batch;
+    use crate::learn::objectives::Algorithm;
+
+    #[test]
+    fn a_saved_learner_loads_back_to_bit_identical_actions_and_values() {
+        tch::manual_seed(3);
+        let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let mut learner = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu).unwrap();
+        for _ in 0..10 {
+            learner.update(&random_batch(16, 50, 7, Device::Cpu), &random_batch(16, 50, 7, Device::Cpu));
+        }
+        let env = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
+        let manifest = Manifest { learner: config, env, mean_confidence: 0.6, updates: 10, success_rate: None };
+        let dir = tempfile::tempdir().unwrap();
+        save(&learner, &manifest, &dir.path().join("ckpt")).unwrap();
+        let (loaded, read) = load(&dir.path().join("ckpt"), Device::Cpu).unwrap();
+        assert_eq!(read, manifest);
+        let obs: Vec<f32> = (0..150).map(|i| (i as f32 * 0.37).sin()).collect();
+        assert_eq!(learner.act(&obs, true), loaded.act(&obs, true));
+        let o = tch::Tensor::from_slice(&obs).reshape([3, 50]);
+        let a = tch::Tensor::zeros([3, 7], (tch::Kind::Float, Device::Cpu));
+        let q = |l: &Learner| Vec::<f32>::try_from(l.critic.q(&o, &a).view([-1])).unwrap();
+        assert_eq!(q(&learner), q(&loaded));
+        assert!(!dir.path().join("ckpt.partial").exists());
+    }
+}

@@ -1,0 +1,330 @@
+//! One learner: the actor, the critic and its target, their optimisers, the temperature,
+//! and the update written in the paper's order (critic, actor, target). Every update is one
+//! step of each optimiser on one expert batch and one equally large agent batch.
+use serde::{Deserialize, Serialize};
+use tch::nn::{self, OptimizerConfig};
+use tch::{Device, Kind, Tensor};
+
+use super::nets::{Actor, Critic};
+use super::objectives::{actor_loss, critic_loss, Algorithm, CriticBatch};
+use crate::error::{Error, Result};
+
+/// Learner settings. Defaults: IQ-Learn's own MuJoCo settings (faster than the paper's;
+/// [`LearnerConfig::paper`] holds the paper's).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LearnerConfig {
+    pub algorithm: Algorithm,
+    /// Hidden layer widths of the actor and the critic. Default [256, 256].
+    pub hidden: Vec<i64>,
+    /// Transitions per batch, expert and agent each. Default 256.
+    pub batch: usize,
+    /// Critic learning rate (Adam). Default 3e-4.
+    pub critic_lr: f64,
+    /// Actor learning rate (Adam). Default 3e-5.
+    pub actor_lr: f64,
+    /// Discount. Default 0.99.
+    pub gamma: f64,
+    /// Soft target update rate per update. Default 0.005.
+    pub tau: f64,
+    /// Entropy temperature alpha_ent (initial value when learned). Default 0.01.
+    pub alpha_ent: f64,
+    /// Learn the temperature toward entropy -|A| (SAC); default false (fixed, as the paper).
+    pub learn_temperature: bool,
+    /// Two Q networks, minimum of both; default false (one, as the paper).
+    pub twin_critic: bool,
+    /// Bounds of the actor's log standard deviation. Default [-5, 2].
+    pub log_std_bounds: [f64; 2],
+    /// CIQL-A's floor on lambda = mean confidence. Default 0.1.
+    pub lambda_min: f64,
+}
+
+impl LearnerConfig {
+    pub fn new(algorithm: Algorithm) -> Self {
+        Self {
+            algorithm,
+            hidden: vec![256, 256],
+            batch: 256,
+            critic_lr: 3e-4,
+            actor_lr: 3e-5,
+            gamma: 0.99,
+            tau: 0.005,
+            alpha_ent: 1e-2,
+            learn_temperature: false,
+            twin_critic: false,
+            log_std_bounds: [-5.0, 2.0],
+            lambda_min: 0.1,
+        }
+    }
+
+    /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3.
+    pub fn paper(algorithm: Algorithm) -> Self {
+        Self { batch: 1024, critic_lr: 5e-6, actor_lr: 5e-6, alpha_ent: 1e-3, ..Self::new(algorithm) }
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        let positive = |field: &str, v: f64| if v > 0.0 && v.is_finite() { Ok(()) } else { Err(Error::invalid(field, format!("{v} must be positive"))) };
+        positive("critic_lr", self.critic_lr)?;
+        positive("actor_lr", self.actor_lr)?;
+        positive("alpha_ent", self.alpha_ent)?;
+        if !(0.0..1.0).contains(&self.gamma) {
+            return Err(Error::invalid("gamma", format!("{} is outside [0, 1)", self.gamma)));
+        }
+        if !(self.tau > 0.0 && self.tau <= 1.0) {
+            return Err(Error::invalid("tau", format!("{} is outside (0, 1]", self.tau)));
+        }
+        if self.batch == 0 || self.hidden.is_empty() || self.hidden.iter().any(|&h| h <= 0) {
+            return Err(Error::invalid("hidden", "batch and every hidden width must be positive"));
+        }
+        Ok(())
+    }
+}
+
+/// A batch of transitions on the learner's device, float32: obs [B, O], act [B, A],
+/// next_obs [B, O], done [B, 1], w [B, 1] (confidence; 1 for agent data).
+pub struct Batch {
+    pub obs: Tensor,
+    pub act: Tensor,
+    pub next_obs: Tensor,
+    pub done: Tensor,
+    pub w: Tensor,
+}
+
+/// What one update reports; names equal the loss variables.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct UpdateMetrics {
+    pub critic_loss: f64,
+    pub expert_term: f64,
+    pub value_term: f64,
+    pub chi2_term: f64,
+    pub noise_term: f64,
+    pub actor_loss: f64,
+    pub alpha_ent: f64,
+}
+
+pub struct Learner {
+    pub config: LearnerConfig,
+    pub device: Device,
+    pub actor_vs: nn::VarStore,
+    pub critic_vs: nn::VarStore,
+    pub target_vs: nn::VarStore,
+    pub actor: Actor,
+    pub critic: Critic,
+    target: Critic,
+    actor_opt: nn::Optimizer,
+    critic_opt: nn::Optimizer,
+    /// log alpha_ent and its optimiser, when the temperature is learned.
+    temperature: Option<(Tensor, nn::Optimizer, nn::VarStore)>,
+    /// (target, online) parameter pairs for the soft update.
+    target_pairs: Vec<(Tensor, Tensor)>,
+    /// The confidence prior lambda for the algorithm (1 for IQ-Learn).
+    pub lambda: f64,
+    obs_dim: i64,
+    act_dim: i64,
+}
+
+impl Learner {
+    /// A fresh learner. `mean_confidence` is mean w over the whole expert set.
+    pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, mean_confidence: f64, device: Device) -> Result<Self> {
+        config.validate()?;
+        let (o, a) = (obs_dim as i64, act_dim as i64);
+        let actor_vs = nn::VarStore::new(device);
+        let critic_vs = nn::VarStore::new(device);
+        let mut target_vs = nn::VarStore::new(device);
+        let actor = Actor::new(&actor_vs.root(), o, a, &config.hidden, config.log_std_bounds);
+        let critic = Critic::new(&critic_vs.root(), o, a, &config.hidden, config.twin_critic);
+        let target = Critic::new(&target_vs.root(), o, a, &config.hidden, config.twin_critic);
+        target_vs.copy(&critic_vs).map_err(|e| Error::Internal(e.into()))?;
+        target_vs.freeze();
+        let adam = nn::Adam::default();
+        let actor_opt = adam.build(&actor_vs, config.actor_lr).map_err(|e| Error::Internal(e.into()))?;
+        let critic_opt = adam.build(&critic_vs, config.critic_lr).map_err(|e| Error::Internal(e.into()))?;
+        let temperature = if config.learn_temperature {
+            let vs = nn::VarStore::new(device);
+            let log_alpha = vs.root().var("log_alpha", &[1], nn::Init::Const(config.alpha_ent.ln()));
+            let opt = adam.build(&vs, config.actor_lr.max(1e-4)).map_err(|e| Error::Internal(e.into()))?;
+            Some((log_alpha, opt, vs))
+        } else {
+            None
+        };
+        let online = critic_vs.variables();
+        let target_pairs: Vec<(Tensor, Tensor)> = target_vs
+            .variables()
+            .into_iter()
+            .map(|(name, t)| (t, online[&name].shallow_clone()))
+            .collect();
+        let lambda = match config.algorithm {
+            Algorithm::IqLearn => 1.0,
+            Algorithm::CiqlA => mean_confidence.max(config.lambda_min),
+            Algorithm::CiqlE | Algorithm::IqLearnFilter => mean_confidence.max(1e-6),
+        };
+        Ok(Self { config, device, actor_vs, critic_vs, target_vs, actor, critic, target, actor_opt, critic_opt, temperature, target_pairs, lambda, obs_dim: o, act_dim: a })
+    }
+
+    pub fn obs_dim(&self) -> usize {
+        self.obs_dim as usize
+    }
+
+    pub fn act_dim(&self) -> usize {
+        self.act_dim as usize
+    }
+
+    /// The current temperature.
+    pub fn alpha_ent(&self) -> f64 {
+        match &self.temperature {
+            Some((log_alpha, _, _)) => log_alpha.exp().double_value(&[0]),
+            None => self.config.alpha_ent,
+        }
+    }
+
+    /// One update: critic, actor, temperature, target.
+    pub fn update(&mut self, expert: &Batch, agent: &Batch) -> UpdateMetrics {
+        let b = expert.obs.size()[0];
+        let alpha = self.alpha_ent();
+        let gamma = self.config.gamma;
+        let obs = Tensor::cat(&[&expert.obs, &agent.obs], 0);
+        let act = Tensor::cat(&[&expert.act, &agent.act], 0);
+        let next_obs = Tensor::cat(&[&expert.next_obs, &agent.next_obs], 0);
+        let done = Tensor::cat(&[&expert.done, &agent.done], 0);
+
+        // Under no-grad, in one actor pass over [s'; s]: y = (1 - done) gamma V_target(s')
+        // and the actions a' ~ pi(.|s) at which V(s) is taken.
+        let (y, current_action, current_log_prob) = tch::no_grad(|| {
+            let sample = self.actor.sample(&Tensor::cat(&[&next_obs, &obs], 0));
+            let (next_action, current_action) = (sample.action.narrow(0, 0, 2 * b), sample.action.narrow(0, 2 * b, 2 * b));
+            let (next_log_prob, current_log_prob) = (sample.log_prob.narrow(0, 0, 2 * b), sample.log_prob.narrow(0, 2 * b, 2 * b));
+            let next_v = self.target.q(&next_obs, &next_action) - next_log_prob * alpha;
+            let y = (done.ones_like() - &done) * next_v * gamma;
+            (y, current_action, current_log_prob)
+        });
+
+        // The critic, in one pass over [(s, a); (s, a')] per Q network.
+        let qs = self.critic.each(&Tensor::cat(&[&obs, &obs], 0), &Tensor::cat(&[&act, &current_action], 0));
+        let (y_expert, y_agent) = (y.narrow(0, 0, b), y.narrow(0, b, b));
+        let mut total = None;
+        let mut terms = None;
+        for q_all in &qs {
+            let q = q_all.narrow(0, 0, 2 * b);
+            let v = q_all.narrow(0, 2 * b, 2 * b) - &current_log_prob * alpha;
+            let batch = CriticBatch {
+                q_expert: &q.narrow(0, 0, b),
+                q_agent: &q.narrow(0, b, b),
+                v_expert: &v.narrow(0, 0, b),
+                v_agent: &v.narrow(0, b, b),
+                y_expert: &y_expert,
+                y_agent: &y_agent,
+                w: &expert.w,
+            };
+            let loss = critic_loss(self.config.algorithm, &batch, self.lambda);
+            total = Some(match total {
+                None => loss.loss.shallow_clone(),
+                Some(t) => t + &loss.loss,
+            });
+            terms.get_or_insert(loss);
+        }
+        let critic_total = total.expect("at least one Q network");
+        self.critic_opt.backward_step(&critic_total);
+        let terms = terms.expect("at least one Q network");
+
+        // The actor, against the updated critic (whose parameters it must not move).
+        self.critic_vs.freeze();
+        let sample = self.actor.sample(&obs);
+        let inside = &sample.log_prob * alpha - self.critic.q(&obs, &sample.action);
+        let actor_objective = actor_loss(self.config.algorithm, &inside.narrow(0, 0, b), &inside.narrow(0, b, b), &expert.w, self.lambda);
+        self.actor_opt.backward_step(&actor_objective);
+        self.critic_vs.unfreeze();
+
+        if let Some((log_alpha, opt, _)) = &mut self.temperature {
+            let target_entropy = -(self.act_dim as f64);
+            let alpha_loss = -(log_alpha.shallow_clone() * (sample.log_prob.detach() + target_entropy)).mean(Kind::Float);
+            opt.backward_step(&alpha_loss);
+        }
+
+        // Soft target update: theta' <- theta' + tau (theta - theta').
+        let tau = self.config.tau;
+        tch::no_grad(|| {
+            for (target, online) in &mut self.target_pairs {
+                let _ = target.lerp_(online, tau);
+            }
+        });
+
+        UpdateMetrics {
+            critic_loss: critic_total.double_value(&[]),
+            expert_term: terms.expert_term,
+            value_term: terms.value_term,
+            chi2_term: terms.chi2_term,
+            noise_term: terms.noise_term,
+            actor_loss: actor_objective.double_value(&[]),
+            alpha_ent: alpha,
+        }
+    }
+
+    /// Actions for a batch of observations (row-major [n, obs]): the mean action, or a sample.
+    pub fn act(&self, observations: &[f32], deterministic: bool) -> Vec<f32> {
+        let n = (observations.len() as i64) / self.obs_dim;
+        let obs = Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device);
+        let action = tch::no_grad(|| if deterministic { self.actor.mean_action(&obs) } else { self.actor.sample(&obs).action });
+        let action = action.to_device(Device::Cpu).contiguous().view([-1]);
+        Vec::<f32>::try_from(&action).expect("float actions")
+    }
+
+    /// Q(s, a) and V(s) = E_{a' ~ pi}[Q(s, a')] - alpha log pi(a'|s) (one sample) for rows.
+    pub fn q_and_v(&self, obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
+        tch::no_grad(|| {
+            let q = self.critic.q(obs, act);
+            let s = self.actor.sample(obs);
+            let v = self.critic.q(obs, &s.action) - s.log_prob * self.alpha_ent();
+            (q, v)
+        })
+    }
+}
+
+/// Random batches shaped like real ones (for the update benchmark and smoke tests).
+pub fn random_batch(b: usize, obs_dim: usize, act_dim: usize, device: Device) -> Batch {
+    let opts = (Kind::Float, device);
+    let b = b as i64;
+    Batch {
+        obs: Tensor::randn([b, obs_dim as i64], opts),
+        act: Tensor::rand([b, act_dim as i64], opts) * 2.0 - 1.0,
+        next_obs: Tensor::randn([b, obs_dim as i64], opts),
+        done: Tensor::zeros([b, 1], opts),
+        w: Tensor::rand([b, 1], opts),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn updates_keep_every_loss_finite_and_move_the_target_toward_the_critic() {
+        tch::manual_seed(1);
+        for algorithm in Algorithm::ALL {
+            let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(algorithm) };
+            let mut learner = Learner::new(config, 10, 3, 0.6, Device::Cpu).unwrap();
+            let before: Vec<Tensor> = learner.target_pairs.iter().map(|(t, _)| t.copy()).collect();
+            for _ in 0..20 {
+                let m = learner.update(&random_batch(16, 10, 3, Device::Cpu), &random_batch(16, 10, 3, Device::Cpu));
+                for v in [m.critic_loss, m.actor_loss, m.expert_term, m.value_term, m.chi2_term, m.noise_term] {
+                    assert!(v.is_finite(), "{algorithm:?}: {m:?}");
+                }
+            }
+            let moved = learner.target_pairs.iter().zip(&before).any(|((t, _), b)| (t - b).abs().max().double_value(&[]) > 0.0);
+            assert!(moved, "{algorithm:?}: target did not move");
+            let actions = learner.act(&vec![0.1; 20], true);
+            assert_eq!(actions.len(), 6);
+            assert!(actions.iter().all(|a| a.abs() <= 1.0));
+        }
+    }
+
+    #[test]
+    fn a_learned_temperature_moves() {
+        tch::manual_seed(2);
+        let config = LearnerConfig { hidden: vec![16], batch: 8, learn_temperature: true, twin_critic: true, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu).unwrap();
+        let start = learner.alpha_ent();
+        for _ in 0..50 {
+            learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+        }
+        assert_ne!(learner.alpha_ent(), start);
+    }
+}

@@ -1,0 +1,236 @@
+//! The online loop: the policy acts in the environment named by the dataset's env spec,
+//! its transitions fill the agent buffer, and each update draws one expert and one agent
+//! batch. Evaluation every N updates over K episodes keeps the best checkpoint by success.
+use std::path::Path;
+
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+use tch::Device;
+
+use super::buffer::{ExpertBuffer, ReplayBuffer};
+use super::checkpoint::{self, Manifest};
+use super::confidence::{self, ConfidenceParams};
+use super::learner::{Learner, LearnerConfig, UpdateMetrics};
+use super::objectives::Algorithm;
+use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::error::Result;
+use crate::sim::env::EnvConfig;
+use crate::sim::registry::CompiledEnv;
+
+/// A training run's settings. Defaults start from the paper's where they cost nothing and
+/// from IQ-Learn's MuJoCo settings for the optimiser (see [`LearnerConfig`]).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    pub learner: LearnerConfig,
+    pub confidence: ConfidenceParams,
+    /// Updates to run (the budget). Paper: 5e5.
+    pub updates: usize,
+    /// Environment steps per update. Default 1 (paper).
+    pub env_steps_per_update: usize,
+    /// Random-action steps before the first update. Default 2000 (paper).
+    pub warmup_steps: usize,
+    /// Agent buffer capacity, transitions. Default 50 000 (paper).
+    pub agent_buffer: usize,
+    /// Episode length while collecting. Default 200 (the reference training runs).
+    pub train_horizon: usize,
+    /// Evaluate every this many updates (0: only at the end). Default 5000.
+    pub eval_every: usize,
+    /// Evaluation episodes (seeds 0..K of the evaluation stream). Default 10.
+    pub eval_episodes: usize,
+    /// Evaluation episode length. Default 500 (paper).
+    pub eval_horizon: usize,
+    /// Seed of the run: networks, sampling, environment episodes.
+    pub seed: u64,
+}
+
+impl TrainConfig {
+    pub fn new(algorithm: Algorithm) -> Self {
+        Self {
+            learner: LearnerConfig::new(algorithm),
+            confidence: ConfidenceParams::default(),
+            updates: 50_000,
+            env_steps_per_update: 1,
+            warmup_steps: 2000,
+            agent_buffer: 50_000,
+            train_horizon: 200,
+            eval_every: 5000,
+            eval_episodes: 10,
+            eval_horizon: 500,
+            seed: 0,
+        }
+    }
+}
+
+/// Success over evaluation episodes with deterministic actions.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+pub struct Evaluation {
+    pub episodes: usize,
+    /// The paper's criterion: a grasp (shaped reward >= 0.45), which ends the episode.
+    pub grasp_success_rate: f64,
+    /// robosuite's criterion: the cube lifted 4 cm.
+    pub lift_success_rate: f64,
+    /// Mean actions per episode under the grasp criterion.
+    pub mean_episode_length: f64,
+    /// Mean robot-table touches per episode.
+    pub mean_table_touches: f64,
+}
+
+/// Progress reported while training; the callback returns false to stop (cancellation).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub enum Progress {
+    Update { step: usize, metrics: UpdateMetrics },
+    Evaluated { step: usize, evaluation: Evaluation },
+    CheckpointSaved { step: usize, best: bool },
+}
+
+/// How a run ended.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct TrainOutcome {
+    pub updates: usize,
+    pub cancelled: bool,
+    pub last_metrics: UpdateMetrics,
+    pub evaluations: Vec<(usize, Evaluation)>,
+    pub best_grasp_success_rate: Option<f64>,
+    pub mean_confidence: f64,
+}
+
+/// Evaluates `learner` on `episodes` episodes of seeds `seed_base..` with the mean action.
+pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64) -> Result<Evaluation> {
+    let mut env = compiled.instance(EnvConfig { horizon, ..EnvConfig::default() })?;
+    let (mut grasps, mut lifts, mut length, mut touches) = (0usize, 0usize, 0usize, 0u32);
+    for episode in 0..episodes {
+        let mut obs = env.reset(seed_base + episode as u64);
+        let (mut grasped_at, mut lifted) = (None, false);
+        let mut last_touches = 0;
+        for t in 0..horizon {
+            let input: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
+            let a = learner.act(&input, true);
+            let action: [f64; 7] = std::array::from_fn(|i| f64::from(a[i]));
+            let step = env.step(&action);
+            // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
+            if grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
+                grasped_at = Some(t + 1);
+            }
+            lifted |= step.success;
+            last_touches = step.table_touches;
+            obs = step.observation;
+            if lifted {
+                break;
+            }
+        }
+        grasps += usize::from(grasped_at.is_some());
+        lifts += usize::from(lifted);
+        length += grasped_at.unwrap_or(horizon);
+        touches += last_touches;
+    }
+    let n = episodes.max(1) as f64;
+    Ok(Evaluation {
+        episodes,
+        grasp_success_rate: grasps as f64 / n,
+        lift_success_rate: lifts as f64 / n,
+        mean_episode_length: length as f64 / n,
+        mean_table_touches: f64::from(touches) / n,
+    })
+}
+
+/// The agent's side of the loop: one environment and the buffer its transitions fill.
+struct Collector {
+    env: crate::sim::env::Env,
+    agent: ReplayBuffer,
+    obs: Vec<f64>,
+    episode_seed: u64,
+}
+
+impl Collector {
+    /// One environment step: a random action during warm-up, else a sample of the policy.
+    fn step(&mut self, learner: Option<&Learner>, rng: &mut ChaCha8Rng) {
+        let action: [f64; 7] = match learner {
+            None => std::array::from_fn(|_| rng.random_range(-1.0..=1.0)),
+            Some(l) => {
+                let input: Vec<f32> = self.obs.iter().map(|&v| v as f32).collect();
+                let a = l.act(&input, false);
+                std::array::from_fn(|i| f64::from(a[i]))
+            }
+        };
+        let step = self.env.step(&action);
+        // Episodes end by truncation only: the stored transition is not terminal.
+        self.agent.push(&self.obs, &action, &step.observation, false);
+        if step.truncated {
+            self.episode_seed += 1;
+            self.obs = self.env.reset(self.episode_seed);
+        } else {
+            self.obs = step.observation;
+        }
+    }
+}
+
+/// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`.
+pub fn train(
+    compiled: &CompiledEnv,
+    demos: &[RecordedDemo],
+    config: &TrainConfig,
+    device: Device,
+    out: &Path,
+    mut progress: impl FnMut(&Progress) -> bool,
+) -> Result<TrainOutcome> {
+    tch::manual_seed(config.seed as i64);
+    let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
+    let mut weights = confidence::score_demos(demos, &compiled.spec, &config.confidence)?;
+    if config.learner.algorithm == Algorithm::IqLearnFilter {
+        // The ablation's hard weights: 1 where theta <= theta_n (any w > 0), else 0.
+        for w in weights.iter_mut().flatten() {
+            *w = if *w > 0.0 { 1.0 } else { 0.0 };
+        }
+    }
+    let expert = ExpertBuffer::new(demos, &weights, device)?;
+    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device)?;
+    let mut collector = Collector {
+        env: compiled.instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
+        agent: ReplayBuffer::new(config.agent_buffer.max(1), compiled.spec.observation_size),
+        obs: Vec::new(),
+        episode_seed: config.seed.wrapping_mul(1_000_003),
+    };
+    collector.obs = collector.env.reset(collector.episode_seed);
+    for _ in 0..config.warmup_steps.max(1) {
+        collector.step(None, &mut rng);
+    }
+
+    let manifest = |updates: usize, success_rate: Option<f64>, learner: &Learner| Manifest {
+        learner: learner.config.clone(),
+        env: compiled.spec.clone(),
+        mean_confidence: expert.mean_confidence,
+        updates,
+        success_rate,
+    };
+    let b = config.learner.batch;
+    let mut outcome = TrainOutcome { updates: 0, cancelled: false, last_metrics: UpdateMetrics::default(), evaluations: Vec::new(), best_grasp_success_rate: None, mean_confidence: expert.mean_confidence };
+    for step in 1..=config.updates {
+        for _ in 0..config.env_steps_per_update {
+            collector.step(Some(&learner), &mut rng);
+        }
+        let metrics = learner.update(&expert.sample(&mut rng, b), &collector.agent.sample(&mut rng, b, device));
+        outcome.updates = step;
+        outcome.last_metrics = metrics;
+        if !progress(&Progress::Update { step, metrics }) {
+            outcome.cancelled = true;
+            break;
+        }
+        let due = (config.eval_every > 0 && step % config.eval_every == 0) || step == config.updates;
+        if due && config.eval_episodes > 0 {
+            let evaluation = evaluate(&learner, compiled, config.eval_episodes, config.eval_horizon, 1_000_000)?;
+            outcome.evaluations.push((step, evaluation));
+            progress(&Progress::Evaluated { step, evaluation });
+            let best = outcome.best_grasp_success_rate.is_none_or(|b| evaluation.grasp_success_rate > b);
+            if best {
+                outcome.best_grasp_success_rate = Some(evaluation.grasp_success_rate);
+                checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
+            }
+            progress(&Progress::CheckpointSaved { step, best });
+        }
+    }
+    let last_rate = outcome.evaluations.last().map(|(_, e)| e.grasp_success_rate);
+    checkpoint::save(&learner, &manifest(outcome.updates, last_rate, &learner), &out.join("last"))?;
+    progress(&Progress::CheckpointSaved { step: outcome.updates, best: false });
+    Ok(outcome)
+}

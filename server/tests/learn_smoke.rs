@@ -1,0 +1,71 @@
+//! A short CPU training run on iiwa-lift-v1 with scripted demonstrations: a few hundred
+//! updates, finite losses, checkpoints that load back to identical actions.
+use ciql_server::demos::scripted::{self, Quality};
+use ciql_server::learn::checkpoint;
+use ciql_server::learn::learner::LearnerConfig;
+use ciql_server::learn::objectives::Algorithm;
+use ciql_server::learn::train::{self, Progress, TrainConfig};
+use ciql_server::sim::registry::CompiledEnv;
+use ciql_server::sim::scene;
+
+#[test]
+fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions() {
+    tch::set_num_threads(2);
+    let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
+    let mut demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 2, 0).unwrap().0.into_iter().map(|d| d.obs).collect();
+    demos.extend(scripted::generate_set(&compiled, Quality::Worse, 1, 0).unwrap().0.into_iter().map(|d| d.obs));
+    let out = tempfile::tempdir().unwrap();
+    for algorithm in [Algorithm::CiqlA, Algorithm::IqLearn] {
+        let config = TrainConfig {
+            learner: LearnerConfig { hidden: vec![64, 64], batch: 64, ..LearnerConfig::new(algorithm) },
+            updates: 300,
+            warmup_steps: 200,
+            eval_every: 150,
+            eval_episodes: 1,
+            eval_horizon: 40,
+            ..TrainConfig::new(algorithm)
+        };
+        let dir = out.path().join(algorithm.name());
+        let mut updates_seen = 0;
+        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, |p| {
+            if let Progress::Update { metrics, .. } = p {
+                updates_seen += 1;
+                for v in [metrics.critic_loss, metrics.actor_loss, metrics.expert_term, metrics.value_term, metrics.chi2_term] {
+                    assert!(v.is_finite(), "{algorithm:?}: {metrics:?}");
+                }
+            }
+            true
+        })
+        .unwrap();
+        assert_eq!((outcome.updates, updates_seen), (300, 300));
+        assert_eq!(outcome.evaluations.len(), 2);
+        assert!(outcome.mean_confidence > 0.0 && outcome.mean_confidence < 1.5);
+
+        // The last checkpoint loads, twice to the same actions (save-load identity is the
+        // checkpoint module's own test).
+        let (a, manifest) = checkpoint::load(&dir.join("last"), tch::Device::Cpu).unwrap();
+        let (b, _) = checkpoint::load(&dir.join("last"), tch::Device::Cpu).unwrap();
+        assert_eq!(manifest.updates, 300);
+        assert_eq!(manifest.env.id, "iiwa-lift-v1");
+        let obs: Vec<f32> = demos[0].states[..50 * 4].iter().map(|&v| v as f32).collect();
+        assert_eq!(a.act(&obs, true), b.act(&obs, true));
+        assert!(dir.join("best/actor.safetensors").exists());
+    }
+}
+
+#[test]
+fn cancelling_stops_at_the_next_update() {
+    let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 3).unwrap().0.into_iter().map(|d| d.obs).collect();
+    let config = TrainConfig {
+        learner: LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlE) },
+        updates: 1000,
+        warmup_steps: 20,
+        eval_episodes: 0,
+        ..TrainConfig::new(Algorithm::CiqlE)
+    };
+    let out = tempfile::tempdir().unwrap();
+    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
+    assert!(outcome.cancelled);
+    assert_eq!(outcome.updates, 25);
+}
