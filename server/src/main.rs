@@ -29,6 +29,8 @@ enum Command {
     /// Checks and measures the simulation environments.
     #[command(subcommand)]
     Env(EnvCommand),
+    /// Trains one policy offline from files (no server): for experiments and benchmarks.
+    Train(TrainArgs),
     /// Demonstrations: the scripted demonstrator.
     #[command(subcommand)]
     Demos(DemosCommand),
@@ -53,6 +55,52 @@ enum EnvCommand {
         #[arg(long)]
         json: bool,
     },
+}
+
+#[derive(Debug, clap::Args)]
+struct TrainArgs {
+    /// iq-learn, iq-learn-filter, ciql-e or ciql-a.
+    #[arg(long)]
+    algorithm: String,
+    /// Demonstrations: robosuite HDF5 files of 50-number observations (repeat the flag).
+    #[arg(long = "demos", required = true)]
+    demos: Vec<PathBuf>,
+    /// Environment the policy trains and is evaluated in.
+    #[arg(long, default_value = "iiwa-lift-v1")]
+    env: String,
+    /// Updates (the budget).
+    #[arg(long, default_value_t = 50_000)]
+    updates: usize,
+    /// Seed of the run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// cpu, or cuda on a GPU host.
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// default (IQ-Learn's MuJoCo optimiser settings) or paper (batch 1024, lr 5e-6, alpha 1e-3).
+    #[arg(long, default_value = "default")]
+    preset: String,
+    /// Noise angle theta_n, degrees.
+    #[arg(long, default_value_t = 60.0)]
+    theta_n: f64,
+    /// Override the preset's batch size (expert and agent each).
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Random-action steps before the first update.
+    #[arg(long, default_value_t = 2000)]
+    warmup: usize,
+    /// Evaluate every N updates (0: only at the end).
+    #[arg(long, default_value_t = 5000)]
+    eval_every: usize,
+    /// Evaluation episodes.
+    #[arg(long, default_value_t = 10)]
+    eval_episodes: usize,
+    /// libtorch threads; 0 keeps libtorch's default.
+    #[arg(long, default_value_t = 0)]
+    threads: usize,
+    /// Output folder: best/ and last/ checkpoints, metrics.jsonl, summary.json.
+    #[arg(long)]
+    out: PathBuf,
 }
 
 #[derive(Debug, Subcommand)]
@@ -141,6 +189,7 @@ fn main() -> anyhow::Result<()> {
             runtime.block_on(serve(config))
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
+        Command::Train(args) => train(&args),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
         Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, device, json }) => {
             let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, parse_device(&device)?)?;
@@ -153,6 +202,66 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
     }
+}
+
+fn train(args: &TrainArgs) -> anyhow::Result<()> {
+    use ciql_server::learn::{learner::LearnerConfig, objectives::Algorithm, train as learn_train};
+    use ciql_server::sim::{registry::CompiledEnv, scene};
+    let algorithm = Algorithm::parse(&args.algorithm)?;
+    let device = parse_device(&args.device)?;
+    if args.threads > 0 {
+        tch::set_num_threads(args.threads as i32);
+    }
+    let mut learner = match args.preset.as_str() {
+        "default" => LearnerConfig::new(algorithm),
+        "paper" => LearnerConfig::paper(algorithm),
+        other => anyhow::bail!("--preset {other:?}: expected default or paper"),
+    };
+    if let Some(batch) = args.batch {
+        learner.batch = batch;
+    }
+    let mut config = learn_train::TrainConfig::new(algorithm);
+    config.learner = learner;
+    config.confidence.theta_n_deg = args.theta_n;
+    config.updates = args.updates;
+    config.seed = args.seed;
+    config.warmup_steps = args.warmup;
+    config.eval_every = args.eval_every;
+    config.eval_episodes = args.eval_episodes;
+    let mut demos = Vec::new();
+    for path in &args.demos {
+        demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
+    }
+    let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
+    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
+    let mut metrics_log = std::io::BufWriter::new(std::fs::File::create(args.out.join("metrics.jsonl"))?);
+    let started = Instant::now();
+    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, |progress| {
+        let keep = match progress {
+            learn_train::Progress::Update { step, .. } => step % 100 == 0,
+            _ => true,
+        };
+        if keep {
+            let line = serde_json::json!({ "seconds": started.elapsed().as_secs_f64(), "progress": progress });
+            let _ = writeln!(metrics_log, "{line}");
+        }
+        if let learn_train::Progress::Evaluated { step, evaluation } = progress {
+            eprintln!(
+                "{} update {step}: grasp success {:.0}%, lift {:.0}%, mean length {:.0}, {:.0} s",
+                algorithm.name(),
+                100.0 * evaluation.grasp_success_rate,
+                100.0 * evaluation.lift_success_rate,
+                evaluation.mean_episode_length,
+                started.elapsed().as_secs_f64()
+            );
+        }
+        true
+    })?;
+    metrics_log.flush()?;
+    let summary = serde_json::json!({ "config": config, "outcome": outcome, "seconds": started.elapsed().as_secs_f64(), "demos": demos.len() });
+    std::fs::write(args.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
+    println!("{}", serde_json::to_string(&summary["outcome"])?);
+    Ok(())
 }
 
 /// `cpu`, `cuda` or `cuda:N`; CUDA only where libtorch sees a GPU.

@@ -186,25 +186,27 @@ impl Learner {
         let next_obs = Tensor::cat(&[&expert.next_obs, &agent.next_obs], 0);
         let done = Tensor::cat(&[&expert.done, &agent.done], 0);
 
-        // Under no-grad, in one actor pass over [s'; s]: y = (1 - done) gamma V_target(s')
-        // and the actions a' ~ pi(.|s) at which V(s) is taken.
-        let (y, current_action, current_log_prob) = tch::no_grad(|| {
-            let sample = self.actor.sample(&Tensor::cat(&[&next_obs, &obs], 0));
-            let (next_action, current_action) = (sample.action.narrow(0, 0, 2 * b), sample.action.narrow(0, 2 * b, 2 * b));
-            let (next_log_prob, current_log_prob) = (sample.log_prob.narrow(0, 0, 2 * b), sample.log_prob.narrow(0, 2 * b, 2 * b));
-            let next_v = self.target.q(&next_obs, &next_action) - next_log_prob * alpha;
-            let y = (done.ones_like() - &done) * next_v * gamma;
-            (y, current_action, current_log_prob)
+        // The policy's actions at the current states, with their graph: detached they are
+        // the a' ~ pi(.|s) at which V(s) is taken; after the critic step the same sample,
+        // reparameterised, drives the actor update (the actor has not moved in between, so
+        // this is one forward pass instead of two, with the same distribution).
+        let current = self.actor.sample(&obs);
+        let (current_action, current_log_prob) = (current.action.detach(), current.log_prob.detach());
+        // y = (1 - done) gamma V_target(s'), under no-grad.
+        let y = tch::no_grad(|| {
+            let next = self.actor.sample(&next_obs);
+            let next_v = self.target.q(&next_obs, &next.action) - next.log_prob * alpha;
+            (done.ones_like() - &done) * next_v * gamma
         });
 
-        // The critic, in one pass over [(s, a); (s, a')] per Q network.
-        let qs = self.critic.each(&Tensor::cat(&[&obs, &obs], 0), &Tensor::cat(&[&act, &current_action], 0));
+        // The critic at (s, a) and (s, a'), the states projected once per Q network.
+        let qs = self.critic.each_at(&obs, &[&act, &current_action]);
         let (y_expert, y_agent) = (y.narrow(0, 0, b), y.narrow(0, b, b));
         let mut total = None;
         let mut terms = None;
-        for q_all in &qs {
-            let q = q_all.narrow(0, 0, 2 * b);
-            let v = q_all.narrow(0, 2 * b, 2 * b) - &current_log_prob * alpha;
+        for pair in &qs {
+            let q = &pair[0];
+            let v = &pair[1] - &current_log_prob * alpha;
             let batch = CriticBatch {
                 q_expert: &q.narrow(0, 0, b),
                 q_agent: &q.narrow(0, b, b),
@@ -227,7 +229,7 @@ impl Learner {
 
         // The actor, against the updated critic (whose parameters it must not move).
         self.critic_vs.freeze();
-        let sample = self.actor.sample(&obs);
+        let sample = current;
         let inside = &sample.log_prob * alpha - self.critic.q(&obs, &sample.action);
         let actor_objective = actor_loss(self.config.algorithm, &inside.narrow(0, 0, b), &inside.narrow(0, b, b), &expert.w, self.lambda);
         self.actor_opt.backward_step(&actor_objective);

@@ -7,7 +7,7 @@ use tch::Tensor;
 /// log(2 pi) / 2.
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
 
-/// A ReLU multilayer perceptron.
+/// A ReLU multilayer perceptron (no activation after the last layer).
 #[derive(Debug)]
 pub struct Mlp {
     layers: Vec<nn::Linear>,
@@ -29,7 +29,7 @@ impl Mlp {
 
 impl Module for Mlp {
     fn forward(&self, x: &Tensor) -> Tensor {
-        let last = self.layers.len() - 1;
+        let last = self.layers.len().saturating_sub(1);
         self.layers.iter().enumerate().fold(x.shallow_clone(), |h, (i, layer)| {
             let h = layer.forward(&h);
             if i < last { h.relu() } else { h }
@@ -88,32 +88,56 @@ pub fn tanh_log_det(u: &Tensor) -> Tensor {
     ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(-1, true, tch::Kind::Float)
 }
 
+/// One Q network. Its first layer is split into the state and the action columns, so that
+/// Q at several actions of the same states projects the states once, and the gradient to
+/// the actions (the actor's update) skips the state columns.
+#[derive(Debug)]
+struct QNet {
+    state_in: nn::Linear,
+    action_in: Tensor,
+    rest: Mlp,
+}
+
+impl QNet {
+    fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64]) -> Self {
+        let first = hidden[0];
+        // The split layer's initialisation is that of one nn::Linear over obs + act inputs.
+        let bound = 1.0 / ((obs + act) as f64).sqrt();
+        let init = nn::Init::Uniform { lo: -bound, up: bound };
+        let state_in = nn::linear(path / "l0", obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
+        let action_in = path.var("l0_action", &[first, act], init);
+        Self { state_in, action_in, rest: Mlp::new(&(path / "rest"), first, &hidden[1..], 1) }
+    }
+
+    /// Q for each action set, all at the same states: [B, 1] each.
+    fn at(&self, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
+        let state = self.state_in.forward(obs);
+        actions.iter().map(|a| self.rest.forward(&(&state + a.matmul(&self.action_in.tr())).relu())).collect()
+    }
+}
+
 /// Q(s, a): one network, or two whose minimum is used (twin, as an option).
 #[derive(Debug)]
 pub struct Critic {
-    q1: Mlp,
-    q2: Option<Mlp>,
+    nets: Vec<QNet>,
 }
 
 impl Critic {
     pub fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64], twin: bool) -> Self {
-        Self { q1: Mlp::new(&(path / "q1"), obs + act, hidden, 1), q2: twin.then(|| Mlp::new(&(path / "q2"), obs + act, hidden, 1)) }
+        let count = if twin { 2 } else { 1 };
+        Self { nets: (0..count).map(|i| QNet::new(&(path / format!("q{}", i + 1)), obs, act, hidden)).collect() }
     }
 
-    /// Each network's Q on [obs, act] rows.
-    pub fn each(&self, obs: &Tensor, act: &Tensor) -> Vec<Tensor> {
-        let x = Tensor::cat(&[obs, act], -1);
-        std::iter::once(&self.q1).chain(self.q2.as_ref()).map(|q| q.forward(&x)).collect()
+    /// Per Q network, Q at each of `actions` (all taken at `obs`).
+    pub fn each_at(&self, obs: &Tensor, actions: &[&Tensor]) -> Vec<Vec<Tensor>> {
+        self.nets.iter().map(|q| q.at(obs, actions)).collect()
     }
 
     /// Q(s, a): the minimum over the networks.
     pub fn q(&self, obs: &Tensor, act: &Tensor) -> Tensor {
-        let qs = self.each(obs, act);
-        match qs.as_slice() {
-            [q] => q.shallow_clone(),
-            [a, b] => a.minimum(b),
-            _ => unreachable!("one or two Q networks"),
-        }
+        let mut qs = self.each_at(obs, &[act]).into_iter().map(|mut v| v.remove(0));
+        let first = qs.next().expect("one or two Q networks");
+        qs.fold(first, |a, b| a.minimum(&b))
     }
 }
 
