@@ -258,7 +258,17 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         true
     })?;
     metrics_log.flush()?;
-    let summary = serde_json::json!({ "config": config, "outcome": outcome, "seconds": started.elapsed().as_secs_f64(), "demos": demos.len() });
+    // The alignment report of the last policy on its own training data.
+    let (last, _) = ciql_server::learn::checkpoint::load(&args.out.join("last"), device)?;
+    let alignment = ciql_server::learn::reward::alignment(&last, &demos);
+    let returns: Vec<_> = alignment.trajectories.iter().map(|t| serde_json::json!({ "name": t.name, "length": t.length, "return": t.discounted_return })).collect();
+    let summary = serde_json::json!({
+        "config": config,
+        "outcome": outcome,
+        "alignment": { "pearson_return_length": alignment.pearson_return_length, "trajectories": returns },
+        "seconds": started.elapsed().as_secs_f64(),
+        "demos": demos.len(),
+    });
     std::fs::write(args.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
     println!("{}", serde_json::to_string(&summary["outcome"])?);
     Ok(())

@@ -50,6 +50,15 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         let obs: Vec<f32> = demos[0].states[..50 * 4].iter().map(|&v| v as f32).collect();
         assert_eq!(a.act(&obs, true), b.act(&obs, true));
         assert!(dir.join("best/actor.safetensors").exists());
+
+        // Rewards recovered along each demonstration, finite, one per transition.
+        let report = ciql_server::learn::reward::alignment(&a, &demos);
+        assert_eq!(report.trajectories.len(), demos.len());
+        for (t, d) in report.trajectories.iter().zip(&demos) {
+            assert_eq!(t.rewards.len(), d.len());
+            assert!(t.rewards.iter().all(|r| r.is_finite()) && t.discounted_return.is_finite());
+        }
+        assert!(report.pearson_return_length.is_some_and(|r| (-1.0..=1.0).contains(&r)));
     }
 }
 

@@ -11,6 +11,7 @@
 //! - [`buffer`]: the expert set with confidences and the agent replay ring.
 //! - [`checkpoint`]: safetensors weights plus a JSON manifest.
 //! - [`train`]: the online loop, evaluation, best and last checkpoints.
+//! - [`reward`]: recovered rewards, returns and the alignment report.
 
 pub mod confidence;
 pub mod nets;
@@ -19,4 +20,5 @@ pub mod buffer;
 pub mod checkpoint;
 pub mod learner;
 pub mod objectives;
+pub mod reward;
 pub mod train;
