@@ -126,6 +126,28 @@ enum DemosCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Scores every transition's confidence by the noise angle and prints the summary
+    /// (alpha, noise fraction, histogram, and ROC AUC against the files' labels if any).
+    Score(ScoreArgs),
+}
+
+#[derive(Debug, clap::Args)]
+struct ScoreArgs {
+    /// robosuite HDF5 files of 50-number observations (repeat the flag).
+    #[arg(long = "demos", required = true)]
+    demos: Vec<PathBuf>,
+    /// The environment whose spec names the end-effector and target slices.
+    #[arg(long, default_value = "iiwa-lift-v1")]
+    env: String,
+    /// Noise angle theta_n, degrees, in (0, 180].
+    #[arg(long, default_value_t = 60.0)]
+    theta_n: f64,
+    /// Sigmoid sharpness mu.
+    #[arg(long, default_value_t = 10.0)]
+    mu: f64,
+    /// Actuator-stage rule: paper (reward >= 0.45 -> 1.5, 0.40..0.45 -> 1.0) or none.
+    #[arg(long, default_value = "paper")]
+    actuator: String,
 }
 
 #[derive(Debug, Subcommand)]
@@ -190,6 +212,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
+        Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
         Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, device, json }) => {
             let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, parse_device(&device)?)?;
@@ -202,6 +225,27 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
     }
+}
+
+fn score(args: &ScoreArgs) -> anyhow::Result<()> {
+    use ciql_server::learn::confidence::{self, ActuatorRule, ConfidenceParams};
+    let actuator = match args.actuator.as_str() {
+        "paper" => ActuatorRule::PAPER_LIFT,
+        "none" => ActuatorRule::None,
+        other => anyhow::bail!("--actuator {other:?}: expected paper or none"),
+    };
+    let params = ConfidenceParams { theta_n_deg: args.theta_n, mu: args.mu, actuator };
+    let spec = ciql_server::sim::registry::spec(&args.env)?;
+    let mut demos = Vec::new();
+    for path in &args.demos {
+        demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
+    }
+    let weights = confidence::score_demos(&demos, &spec, &params)?;
+    let flat: Vec<f64> = weights.iter().flatten().copied().collect();
+    let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
+    let summary = confidence::summarise(&flat, labels.as_deref());
+    println!("{}", serde_json::to_string(&summary)?);
+    Ok(())
 }
 
 fn train(args: &TrainArgs) -> anyhow::Result<()> {
