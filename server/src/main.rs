@@ -98,9 +98,16 @@ struct TrainArgs {
     /// libtorch threads; 0 keeps libtorch's default.
     #[arg(long, default_value_t = 0)]
     threads: usize,
-    /// Output folder: best/ and last/ checkpoints, metrics.jsonl, summary.json.
+    /// Output folder: best/ and last/ checkpoints, resume/ (the whole run), metrics.jsonl,
+    /// summary.json.
     #[arg(long)]
     out: PathBuf,
+    /// Save the whole run every N updates.
+    #[arg(long, default_value_t = 10_000)]
+    checkpoint_every: usize,
+    /// Continue the run saved in OUT/resume exactly where it stopped (same settings).
+    #[arg(long)]
+    resume: bool,
 }
 
 #[derive(Debug, Subcommand)]
@@ -272,15 +279,16 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.warmup_steps = args.warmup;
     config.eval_every = args.eval_every;
     config.eval_episodes = args.eval_episodes;
+    config.checkpoint_every = args.checkpoint_every;
     let mut demos = Vec::new();
     for path in &args.demos {
         demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
     }
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let mut metrics_log = std::io::BufWriter::new(std::fs::File::create(args.out.join("metrics.jsonl"))?);
+    let mut metrics_log = std::io::BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(args.out.join("metrics.jsonl"))?);
     let started = Instant::now();
-    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, |progress| {
+    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, args.resume, |progress| {
         let keep = match progress {
             learn_train::Progress::Update { step, .. } => step % 100 == 0,
             _ => true,

@@ -27,7 +27,7 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         };
         let dir = out.path().join(algorithm.name());
         let mut updates_seen = 0;
-        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, |p| {
+        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, false, |p| {
             if let Progress::Update { metrics, .. } = p {
                 updates_seen += 1;
                 for v in [metrics.critic_loss, metrics.actor_loss, metrics.expert_term, metrics.value_term, metrics.chi2_term] {
@@ -48,7 +48,7 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         assert_eq!(manifest.updates, 300);
         assert_eq!(manifest.env.id, "iiwa-lift-v1");
         let obs: Vec<f32> = demos[0].states[..50 * 4].iter().map(|&v| v as f32).collect();
-        assert_eq!(a.act(&obs, true), b.act(&obs, true));
+        assert_eq!(a.act_mean(&obs), b.act_mean(&obs));
         assert!(dir.join("best/actor.safetensors").exists());
 
         // Rewards recovered along each demonstration, finite, one per transition.
@@ -74,7 +74,34 @@ fn cancelling_stops_at_the_next_update() {
         ..TrainConfig::new(Algorithm::CiqlE)
     };
     let out = tempfile::tempdir().unwrap();
-    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
+    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), false, |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
     assert!(outcome.cancelled);
     assert_eq!(outcome.updates, 25);
+}
+
+#[test]
+fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
+    let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Worse, 1, 7).unwrap().0.into_iter().map(|d| d.obs).collect();
+    let config = TrainConfig {
+        learner: LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) },
+        updates: 60,
+        warmup_steps: 30,
+        eval_every: 40,
+        eval_episodes: 1,
+        eval_horizon: 10,
+        train_horizon: 25,
+        checkpoint_every: 0,
+        ..TrainConfig::new(Algorithm::CiqlA)
+    };
+    let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
+    let a = train::train(&compiled, &demos, &config, tch::Device::Cpu, straight.path(), false, |_| true).unwrap();
+    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), false, |p| !matches!(p, Progress::Update { step: 33, .. })).unwrap();
+    assert!(cut.cancelled && cut.updates == 33);
+    let b = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), true, |_| true).unwrap();
+    assert_eq!(a, b);
+    let (la, _) = checkpoint::load(&straight.path().join("last"), tch::Device::Cpu).unwrap();
+    let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();
+    let obs: Vec<f32> = demos[0].states[..50 * 5].iter().map(|&v| v as f32).collect();
+    assert_eq!(la.act_mean(&obs), lb.act_mean(&obs));
 }

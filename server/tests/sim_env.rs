@@ -141,7 +141,7 @@ fn pressing_the_gripper_into_the_table_counts_one_touch_per_contact() {
     let c = compiled("iiwa-lift-v1");
     let mut env = c.instance(EnvConfig::default()).unwrap();
     env.reset(0);
-    let mut press = |env: &mut ciql_server::sim::env::Env, dz: f64, n: usize| (0..n).map(|_| env.step(&[0.0, 0.3, dz, 0.0, 0.0, 0.0, -1.0])).last().unwrap();
+    let press = |env: &mut ciql_server::sim::env::Env, dz: f64, n: usize| (0..n).map(|_| env.step(&[0.0, 0.3, dz, 0.0, 0.0, 0.0, -1.0])).last().unwrap();
     // Sideways and down, away from the cube, until the fingers meet the table top.
     let down = press(&mut env, -1.0, 40);
     assert_eq!(down.table_touches, 1, "{down:?}");
@@ -150,4 +150,22 @@ fn pressing_the_gripper_into_the_table_counts_one_touch_per_contact() {
     let again = press(&mut env, -1.0, 30);
     assert_eq!(again.table_touches, 2);
     assert!(!again.success);
+}
+
+#[test]
+fn a_snapshot_continues_the_episode_bit_identically_in_another_environment() {
+    let c = compiled("iiwa-lift-v1");
+    let plan = actions(9, 30);
+    let mut a = c.instance(EnvConfig::default()).unwrap();
+    a.reset(4);
+    for act in &plan[..15] {
+        a.step(act);
+    }
+    let snapshot = a.snapshot();
+    let straight: Vec<Step> = plan[15..].iter().map(|act| a.step(act)).collect();
+    let mut b = c.instance(EnvConfig::default()).unwrap();
+    b.reset(99);
+    b.restore(&snapshot).unwrap();
+    let resumed: Vec<Step> = plan[15..].iter().map(|act| b.step(act)).collect();
+    assert_eq!(straight, resumed);
 }

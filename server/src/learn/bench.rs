@@ -28,7 +28,7 @@ pub fn run(batch: usize, hidden: i64, threads: usize, updates: usize, device: De
     tch::manual_seed(0);
     let config = LearnerConfig { hidden: vec![hidden, hidden], batch, ..LearnerConfig::new(Algorithm::CiqlA) };
     // 50 observations and 7 actions: iiwa-lift-v1.
-    let mut learner = Learner::new(config, 50, 7, 0.5, device)?;
+    let mut learner = Learner::new(config, 50, 7, 0.5, device, 0)?;
     let (expert, agent) = (random_batch(batch, 50, 7, device), random_batch(batch, 50, 7, device));
     for _ in 0..20 {
         learner.update(&expert, &agent);

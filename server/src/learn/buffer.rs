@@ -131,6 +131,36 @@ impl ReplayBuffer {
         self.len = (self.len + 1).min(self.capacity);
     }
 
+    /// The whole buffer as named tensors (for saving a run).
+    pub fn to_tensors(&self) -> Vec<(String, Tensor)> {
+        let meta = [self.capacity, self.obs_dim, self.len, self.head].map(|v| v as i64);
+        vec![
+            ("replay.meta".to_owned(), Tensor::from_slice(&meta)),
+            ("replay.obs".to_owned(), Tensor::from_slice(&self.obs)),
+            ("replay.act".to_owned(), Tensor::from_slice(&self.act)),
+            ("replay.next_obs".to_owned(), Tensor::from_slice(&self.next_obs)),
+            ("replay.done".to_owned(), Tensor::from_slice(&self.done)),
+        ]
+    }
+
+    /// A buffer as [`ReplayBuffer::to_tensors`] saved it.
+    pub fn from_tensors(saved: &std::collections::HashMap<String, Tensor>) -> Result<Self> {
+        let get = |name: &str| saved.get(name).ok_or_else(|| Error::FailedPrecondition(format!("the saved run has no {name}")));
+        let floats = |name: &str| -> Result<Vec<f32>> { Vec::<f32>::try_from(get(name)?).map_err(|e| Error::Internal(e.into())) };
+        let meta = Vec::<i64>::try_from(get("replay.meta")?).map_err(|e| Error::Internal(e.into()))?;
+        let [capacity, obs_dim, len, head] = <[i64; 4]>::try_from(meta).map_err(|_| Error::FailedPrecondition("replay.meta has the wrong size".into()))?;
+        Ok(Self {
+            capacity: capacity as usize,
+            obs_dim: obs_dim as usize,
+            obs: floats("replay.obs")?,
+            act: floats("replay.act")?,
+            next_obs: floats("replay.next_obs")?,
+            done: floats("replay.done")?,
+            len: len as usize,
+            head: head as usize,
+        })
+    }
+
     pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize, device: Device) -> Batch {
         let o = self.obs_dim;
         let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.len)).collect();

@@ -51,7 +51,7 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
 pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
     let bytes = std::fs::read(dir.join(MANIFEST)).map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| io(e, dir))?;
-    let mut learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device)?;
+    let mut learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device, 0)?;
     learner.actor_vs.load(dir.join(ACTOR)).map_err(|e| io(e, dir))?;
     learner.critic_vs.load(dir.join(CRITIC)).map_err(|e| io(e, dir))?;
     learner.target_vs.load(dir.join(TARGET)).map_err(|e| io(e, dir))?;
@@ -68,7 +68,7 @@ mod tests {
     fn a_saved_learner_loads_back_to_bit_identical_actions_and_values() {
         tch::manual_seed(3);
         let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) };
-        let mut learner = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu).unwrap();
+        let mut learner = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu, 0).unwrap();
         for _ in 0..10 {
             learner.update(&random_batch(16, 50, 7, Device::Cpu), &random_batch(16, 50, 7, Device::Cpu));
         }
@@ -79,7 +79,7 @@ mod tests {
         let (loaded, read) = load(&dir.path().join("ckpt"), Device::Cpu).unwrap();
         assert_eq!(read, manifest);
         let obs: Vec<f32> = (0..150).map(|i| (i as f32 * 0.37).sin()).collect();
-        assert_eq!(learner.act(&obs, true), loaded.act(&obs, true));
+        assert_eq!(learner.act_mean(&obs), loaded.act_mean(&obs));
         let o = tch::Tensor::from_slice(&obs).reshape([3, 50]);
         let a = tch::Tensor::zeros([3, 7], (tch::Kind::Float, Device::Cpu));
         let q = |l: &Learner| Vec::<f32>::try_from(l.critic.q(&o, &a).view([-1])).unwrap();

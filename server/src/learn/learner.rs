@@ -1,11 +1,14 @@
 //! One learner: the actor, the critic and its target, their optimisers, the temperature,
 //! and the update written in the paper's order (critic, actor, target). Every update is one
 //! step of each optimiser on one expert batch and one equally large agent batch.
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::nn::{self, OptimizerConfig};
+use tch::nn;
 use tch::{Device, Kind, Tensor};
 
-use super::nets::{Actor, Critic};
+use super::adam::Adam;
+use super::nets::{standard_normal, Actor, Critic};
 use super::objectives::{actor_loss, critic_loss, Algorithm, CriticBatch};
 use crate::error::{Error, Result};
 
@@ -110,10 +113,12 @@ pub struct Learner {
     pub actor: Actor,
     pub critic: Critic,
     target: Critic,
-    actor_opt: nn::Optimizer,
-    critic_opt: nn::Optimizer,
+    actor_opt: Adam,
+    critic_opt: Adam,
     /// log alpha_ent and its optimiser, when the temperature is learned.
-    temperature: Option<(Tensor, nn::Optimizer, nn::VarStore)>,
+    temperature: Option<(Tensor, Adam, nn::VarStore)>,
+    /// The policy's sampling noise: a stream of our own, saved with the learner.
+    pub noise: ChaCha8Rng,
     /// (target, online) parameter pairs for the soft update.
     target_pairs: Vec<(Tensor, Tensor)>,
     /// The confidence prior lambda for the algorithm (1 for IQ-Learn).
@@ -123,8 +128,10 @@ pub struct Learner {
 }
 
 impl Learner {
-    /// A fresh learner. `mean_confidence` is mean w over the whole expert set.
-    pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, mean_confidence: f64, device: Device) -> Result<Self> {
+    /// A fresh learner. `mean_confidence` is mean w over the whole expert set. Weights are
+    /// drawn from libtorch's generator (seed it with `tch::manual_seed`), sampling noise
+    /// from a stream seeded with `seed`.
+    pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, mean_confidence: f64, device: Device, seed: u64) -> Result<Self> {
         config.validate()?;
         let (o, a) = (obs_dim as i64, act_dim as i64);
         let actor_vs = nn::VarStore::new(device);
@@ -135,13 +142,12 @@ impl Learner {
         let target = Critic::new(&target_vs.root(), o, a, &config.hidden, config.twin_critic);
         target_vs.copy(&critic_vs).map_err(|e| Error::Internal(e.into()))?;
         target_vs.freeze();
-        let adam = nn::Adam::default();
-        let actor_opt = adam.build(&actor_vs, config.actor_lr).map_err(|e| Error::Internal(e.into()))?;
-        let critic_opt = adam.build(&critic_vs, config.critic_lr).map_err(|e| Error::Internal(e.into()))?;
+        let actor_opt = Adam::new(&actor_vs, config.actor_lr);
+        let critic_opt = Adam::new(&critic_vs, config.critic_lr);
         let temperature = if config.learn_temperature {
             let vs = nn::VarStore::new(device);
             let log_alpha = vs.root().var("log_alpha", &[1], nn::Init::Const(config.alpha_ent.ln()));
-            let opt = adam.build(&vs, config.actor_lr.max(1e-4)).map_err(|e| Error::Internal(e.into()))?;
+            let opt = Adam::new(&vs, config.actor_lr.max(1e-4));
             Some((log_alpha, opt, vs))
         } else {
             None
@@ -157,7 +163,8 @@ impl Learner {
             Algorithm::CiqlA => mean_confidence.max(config.lambda_min),
             Algorithm::CiqlE | Algorithm::IqLearnFilter => mean_confidence.max(1e-6),
         };
-        Ok(Self { config, device, actor_vs, critic_vs, target_vs, actor, critic, target, actor_opt, critic_opt, temperature, target_pairs, lambda, obs_dim: o, act_dim: a })
+        let noise = ChaCha8Rng::seed_from_u64(seed);
+        Ok(Self { config, device, actor_vs, critic_vs, target_vs, actor, critic, target, actor_opt, critic_opt, temperature, noise, target_pairs, lambda, obs_dim: o, act_dim: a })
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -190,11 +197,12 @@ impl Learner {
         // the a' ~ pi(.|s) at which V(s) is taken; after the critic step the same sample,
         // reparameterised, drives the actor update (the actor has not moved in between, so
         // this is one forward pass instead of two, with the same distribution).
-        let current = self.actor.sample(&obs);
+        let eps = standard_normal(&mut self.noise, 4 * b, self.act_dim, self.device);
+        let current = self.actor.sample(&obs, &eps.narrow(0, 0, 2 * b));
         let (current_action, current_log_prob) = (current.action.detach(), current.log_prob.detach());
         // y = (1 - done) gamma V_target(s'), under no-grad.
         let y = tch::no_grad(|| {
-            let next = self.actor.sample(&next_obs);
+            let next = self.actor.sample(&next_obs, &eps.narrow(0, 2 * b, 2 * b));
             let next_v = self.target.q(&next_obs, &next.action) - next.log_prob * alpha;
             (done.ones_like() - &done) * next_v * gamma
         });
@@ -260,23 +268,63 @@ impl Learner {
         }
     }
 
-    /// Actions for a batch of observations (row-major [n, obs]): the mean action, or a sample.
-    pub fn act(&self, observations: &[f32], deterministic: bool) -> Vec<f32> {
-        let n = (observations.len() as i64) / self.obs_dim;
-        let obs = Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device);
-        let action = tch::no_grad(|| if deterministic { self.actor.mean_action(&obs) } else { self.actor.sample(&obs).action });
-        let action = action.to_device(Device::Cpu).contiguous().view([-1]);
-        Vec::<f32>::try_from(&action).expect("float actions")
+    /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
+    pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
+        let obs = self.rows(observations);
+        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&obs)))
     }
 
-    /// Q(s, a) and V(s) = E_{a' ~ pi}[Q(s, a')] - alpha log pi(a'|s) (one sample) for rows.
-    pub fn q_and_v(&self, obs: &Tensor, act: &Tensor) -> (Tensor, Tensor) {
-        tch::no_grad(|| {
-            let q = self.critic.q(obs, act);
-            let s = self.actor.sample(obs);
-            let v = self.critic.q(obs, &s.action) - s.log_prob * self.alpha_ent();
-            (q, v)
-        })
+    /// Actions sampled from the policy, with the learner's noise stream.
+    pub fn act_sample(&mut self, observations: &[f32]) -> Vec<f32> {
+        let obs = self.rows(observations);
+        let eps = standard_normal(&mut self.noise, obs.size()[0], self.act_dim, self.device);
+        Self::to_vec(tch::no_grad(|| self.actor.sample(&obs, &eps).action))
+    }
+
+    fn rows(&self, observations: &[f32]) -> Tensor {
+        let n = (observations.len() as i64) / self.obs_dim;
+        Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device)
+    }
+
+    fn to_vec(t: Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1])).expect("float actions")
+    }
+
+    /// Every tensor of the learner's state (weights, optimiser moments, temperature), named.
+    pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (prefix, vs) in [("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs)] {
+            out.extend(vs.variables().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
+        }
+        out.extend(self.actor_opt.state("actor_opt"));
+        out.extend(self.critic_opt.state("critic_opt"));
+        if let Some((log_alpha, opt, _)) = &self.temperature {
+            out.push(("log_alpha".to_owned(), log_alpha.shallow_clone()));
+            out.extend(opt.state("alpha_opt"));
+        }
+        out
+    }
+
+    /// Restores [`Learner::state_tensors`]; an error names what is missing.
+    pub fn restore_state(&mut self, saved: &std::collections::HashMap<String, Tensor>) -> Result<()> {
+        let missing = |what: &str| Error::FailedPrecondition(format!("the saved learner state has no {what}"));
+        for (prefix, vs) in [("actor", &mut self.actor_vs), ("critic", &mut self.critic_vs), ("target", &mut self.target_vs)] {
+            for (name, mut t) in vs.variables() {
+                let src = saved.get(&format!("{prefix}.{name}")).ok_or_else(|| missing(&format!("{prefix}.{name}")))?;
+                tch::no_grad(|| t.copy_(src));
+            }
+        }
+        if !self.actor_opt.restore("actor_opt", saved) || !self.critic_opt.restore("critic_opt", saved) {
+            return Err(missing("optimiser state"));
+        }
+        if let Some((log_alpha, opt, _)) = &mut self.temperature {
+            let src = saved.get("log_alpha").ok_or_else(|| missing("log_alpha"))?;
+            tch::no_grad(|| log_alpha.copy_(src));
+            if !opt.restore("alpha_opt", saved) {
+                return Err(missing("temperature optimiser state"));
+            }
+        }
+        Ok(())
     }
 }
 
@@ -302,7 +350,7 @@ mod tests {
         tch::manual_seed(1);
         for algorithm in Algorithm::ALL {
             let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(algorithm) };
-            let mut learner = Learner::new(config, 10, 3, 0.6, Device::Cpu).unwrap();
+            let mut learner = Learner::new(config, 10, 3, 0.6, Device::Cpu, 0).unwrap();
             let before: Vec<Tensor> = learner.target_pairs.iter().map(|(t, _)| t.copy()).collect();
             for _ in 0..20 {
                 let m = learner.update(&random_batch(16, 10, 3, Device::Cpu), &random_batch(16, 10, 3, Device::Cpu));
@@ -312,7 +360,7 @@ mod tests {
             }
             let moved = learner.target_pairs.iter().zip(&before).any(|((t, _), b)| (t - b).abs().max().double_value(&[]) > 0.0);
             assert!(moved, "{algorithm:?}: target did not move");
-            let actions = learner.act(&vec![0.1; 20], true);
+            let actions = learner.act_mean(&vec![0.1; 20]);
             assert_eq!(actions.len(), 6);
             assert!(actions.iter().all(|a| a.abs() <= 1.0));
         }
@@ -322,7 +370,7 @@ mod tests {
     fn a_learned_temperature_moves() {
         tch::manual_seed(2);
         let config = LearnerConfig { hidden: vec![16], batch: 8, learn_temperature: true, twin_critic: true, ..LearnerConfig::new(Algorithm::CiqlA) };
-        let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu).unwrap();
+        let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu, 0).unwrap();
         let start = learner.alpha_ent();
         for _ in 0..50 {
             learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));

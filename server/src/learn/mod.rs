@@ -6,6 +6,7 @@
 //! - [`nets`]: the actor and the critic.
 //! - [`objectives`]: the critic objectives of IQ-Learn, IQ-Learn(filter), CIQL-E, CIQL-A and
 //!   the actor objective, term by term.
+//! - [`adam`]: Adam with its moments as our own tensors (exact resume).
 //! - [`learner`]: the update (critic, actor, temperature, target) and its settings.
 //! - [`bench`]: updates per second of one full CIQL-A update.
 //! - [`buffer`]: the expert set with confidences and the agent replay ring.
@@ -15,6 +16,7 @@
 
 pub mod confidence;
 pub mod nets;
+pub mod adam;
 pub mod bench;
 pub mod buffer;
 pub mod checkpoint;

@@ -67,11 +67,12 @@ impl Actor {
         (mean.shallow_clone(), log_std)
     }
 
-    /// a = tanh(mu + sigma eps), eps ~ N(0, I), reparameterised so gradients reach the actor.
-    pub fn sample(&self, obs: &Tensor) -> Sample {
+    /// a = tanh(mu + sigma eps) for given standard normal noise eps [B, act] (drawn by the
+    /// caller from its own seeded stream, so runs replay exactly), reparameterised so
+    /// gradients reach the actor.
+    pub fn sample(&self, obs: &Tensor, eps: &Tensor) -> Sample {
         let (mean, log_std) = self.gaussian(obs);
-        let eps = mean.randn_like();
-        let u = &mean + log_std.exp() * &eps;
+        let u = &mean + log_std.exp() * eps;
         let log_prob_u = (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
         Sample { action: u.tanh(), log_prob: log_prob_u - tanh_log_det(&u), pre_tanh: u }
     }
@@ -80,6 +81,13 @@ impl Actor {
     pub fn mean_action(&self, obs: &Tensor) -> Tensor {
         self.gaussian(obs).0.tanh()
     }
+}
+
+/// Standard normal noise [rows, cols] from `rng`, on `device`.
+pub fn standard_normal(rng: &mut rand_chacha::ChaCha8Rng, rows: i64, cols: i64, device: tch::Device) -> Tensor {
+    use rand_distr::Distribution;
+    let values: Vec<f32> = (0..rows * cols).map(|_| rand_distr::StandardNormal.sample(rng)).collect();
+    Tensor::from_slice(&values).reshape([rows, cols]).to_device(device)
 }
 
 /// log |d tanh(u) / du| summed over action dimensions, in the numerically stable form
@@ -161,7 +169,8 @@ mod tests {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let actor = Actor::new(&vs.root(), 4, 2, &[8], [-5.0, 2.0]);
         let obs = Tensor::randn([3, 4], (tch::Kind::Float, tch::Device::Cpu));
-        let s = actor.sample(&obs);
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+        let s = actor.sample(&obs, &standard_normal(&mut rng, 3, 2, tch::Device::Cpu));
         let (mean, log_std) = actor.gaussian(&obs);
         let u = &s.pre_tanh;
         let z = (u - &mean) / log_std.exp();

@@ -70,7 +70,10 @@ pub fn alignment(learner: &Learner, demos: &[RecordedDemo]) -> Alignment {
                 let q = learner.critic.q(&obs, &act);
                 // V(s') averaged over policy samples: repeat the states, sample, mean per state.
                 let repeated = next.repeat([VALUE_SAMPLES, 1]);
-                let s = learner.actor.sample(&repeated);
+                // A fixed noise stream: the same learner recovers the same rewards every time.
+                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+                let eps = super::nets::standard_normal(&mut rng, VALUE_SAMPLES * t, 7, learner.device);
+                let s = learner.actor.sample(&repeated, &eps);
                 let v = (learner.critic.q(&repeated, &s.action) - s.log_prob * alpha).view([VALUE_SAMPLES, t]).mean_dim(0, false, Kind::Float);
                 (q.view([-1]), v)
             });

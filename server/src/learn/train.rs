@@ -42,6 +42,8 @@ pub struct TrainConfig {
     pub eval_horizon: usize,
     /// Seed of the run: networks, sampling, environment episodes.
     pub seed: u64,
+    /// Save the whole run (for exact resume) every this many updates. Default 10 000.
+    pub checkpoint_every: usize,
 }
 
 impl TrainConfig {
@@ -58,6 +60,7 @@ impl TrainConfig {
             eval_episodes: 10,
             eval_horizon: 500,
             seed: 0,
+            checkpoint_every: 10_000,
         }
     }
 }
@@ -82,6 +85,8 @@ pub enum Progress {
     Update { step: usize, metrics: UpdateMetrics },
     Evaluated { step: usize, evaluation: Evaluation },
     CheckpointSaved { step: usize, best: bool },
+    /// The whole run was saved for resuming (`out/resume`).
+    RunSaved { step: usize },
 }
 
 /// How a run ended.
@@ -105,7 +110,7 @@ pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, hori
         let mut last_touches = 0;
         for t in 0..horizon {
             let input: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-            let a = learner.act(&input, true);
+            let a = learner.act_mean(&input);
             let action: [f64; 7] = std::array::from_fn(|i| f64::from(a[i]));
             let step = env.step(&action);
             // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
@@ -134,6 +139,42 @@ pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, hori
     })
 }
 
+/// What, beside the learner's tensors and the replay buffer, a resumed run needs.
+#[derive(Serialize, Deserialize)]
+struct RunState {
+    config: TrainConfig,
+    step: usize,
+    rng: ChaCha8Rng,
+    noise: ChaCha8Rng,
+    env: crate::sim::env::EnvSnapshot,
+    obs: Vec<f64>,
+    episode_seed: u64,
+    outcome: TrainOutcome,
+}
+
+const RUN_STATE: &str = "run.json";
+const RUN_TENSORS: &str = "tensors.safetensors";
+
+fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffer) -> Result<()> {
+    let err = |e: &dyn std::fmt::Display| crate::error::Error::Internal(anyhow::anyhow!("saving the run in {}: {e}", dir.display()));
+    let partial = dir.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    std::fs::create_dir_all(&partial).map_err(|e| err(&e))?;
+    let mut tensors = learner.state_tensors();
+    tensors.extend(agent.to_tensors());
+    tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS)).map_err(|e| err(&e))?;
+    std::fs::write(partial.join(RUN_STATE), serde_json::to_vec(state).map_err(|e| err(&e))?).map_err(|e| err(&e))?;
+    let _ = std::fs::remove_dir_all(dir);
+    std::fs::rename(&partial, dir).map_err(|e| err(&e))
+}
+
+fn load_run(dir: &Path) -> Result<(RunState, std::collections::HashMap<String, tch::Tensor>)> {
+    let err = |e: &dyn std::fmt::Display| crate::error::Error::FailedPrecondition(format!("the saved run in {} does not load: {e}", dir.display()));
+    let state: RunState = serde_json::from_slice(&std::fs::read(dir.join(RUN_STATE)).map_err(|e| err(&e))?).map_err(|e| err(&e))?;
+    let tensors = tch::Tensor::read_safetensors(dir.join(RUN_TENSORS)).map_err(|e| err(&e))?.into_iter().collect();
+    Ok((state, tensors))
+}
+
 /// The agent's side of the loop: one environment and the buffer its transitions fill.
 struct Collector {
     env: crate::sim::env::Env,
@@ -144,12 +185,12 @@ struct Collector {
 
 impl Collector {
     /// One environment step: a random action during warm-up, else a sample of the policy.
-    fn step(&mut self, learner: Option<&Learner>, rng: &mut ChaCha8Rng) {
+    fn step(&mut self, learner: Option<&mut Learner>, rng: &mut ChaCha8Rng) {
         let action: [f64; 7] = match learner {
             None => std::array::from_fn(|_| rng.random_range(-1.0..=1.0)),
             Some(l) => {
                 let input: Vec<f32> = self.obs.iter().map(|&v| v as f32).collect();
-                let a = l.act(&input, false);
+                let a = l.act_sample(&input);
                 std::array::from_fn(|i| f64::from(a[i]))
             }
         };
@@ -165,13 +206,16 @@ impl Collector {
     }
 }
 
-/// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`.
+/// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`, the
+/// whole run to `out/resume` every `checkpoint_every` updates and when cancelled. With
+/// `resume`, a run saved there continues exactly where it stopped (same settings required).
 pub fn train(
     compiled: &CompiledEnv,
     demos: &[RecordedDemo],
     config: &TrainConfig,
     device: Device,
     out: &Path,
+    resume: bool,
     mut progress: impl FnMut(&Progress) -> bool,
 ) -> Result<TrainOutcome> {
     tch::manual_seed(config.seed as i64);
@@ -184,16 +228,36 @@ pub fn train(
         }
     }
     let expert = ExpertBuffer::new(demos, &weights, device)?;
-    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device)?;
+    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device, config.seed)?;
     let mut collector = Collector {
         env: compiled.instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
         agent: ReplayBuffer::new(config.agent_buffer.max(1), compiled.spec.observation_size),
         obs: Vec::new(),
         episode_seed: config.seed.wrapping_mul(1_000_003),
     };
-    collector.obs = collector.env.reset(collector.episode_seed);
-    for _ in 0..config.warmup_steps.max(1) {
-        collector.step(None, &mut rng);
+    let mut outcome = TrainOutcome { updates: 0, cancelled: false, last_metrics: UpdateMetrics::default(), evaluations: Vec::new(), best_grasp_success_rate: None, mean_confidence: expert.mean_confidence };
+    let resume_dir = out.join("resume");
+    let mut first_step = 1;
+    if resume && resume_dir.join(RUN_STATE).exists() {
+        let (state, tensors) = load_run(&resume_dir)?;
+        if &state.config != config {
+            return Err(crate::error::Error::FailedPrecondition(format!("the run saved in {} has other settings", resume_dir.display())));
+        }
+        learner.restore_state(&tensors)?;
+        learner.noise = state.noise;
+        collector.agent = ReplayBuffer::from_tensors(&tensors)?;
+        collector.env.restore(&state.env)?;
+        collector.obs = state.obs;
+        collector.episode_seed = state.episode_seed;
+        rng = state.rng;
+        outcome = state.outcome;
+        outcome.cancelled = false;
+        first_step = state.step + 1;
+    } else {
+        collector.obs = collector.env.reset(collector.episode_seed);
+        for _ in 0..config.warmup_steps.max(1) {
+            collector.step(None, &mut rng);
+        }
     }
 
     let manifest = |updates: usize, success_rate: Option<f64>, learner: &Learner| Manifest {
@@ -204,15 +268,30 @@ pub fn train(
         success_rate,
     };
     let b = config.learner.batch;
-    let mut outcome = TrainOutcome { updates: 0, cancelled: false, last_metrics: UpdateMetrics::default(), evaluations: Vec::new(), best_grasp_success_rate: None, mean_confidence: expert.mean_confidence };
-    for step in 1..=config.updates {
+    let save = |step: usize, outcome: &TrainOutcome, learner: &Learner, collector: &Collector, rng: &ChaCha8Rng| {
+        let state = RunState {
+            config: config.clone(),
+            step,
+            rng: rng.clone(),
+            noise: learner.noise.clone(),
+            env: collector.env.snapshot(),
+            obs: collector.obs.clone(),
+            episode_seed: collector.episode_seed,
+            outcome: outcome.clone(),
+        };
+        save_run(&resume_dir, &state, learner, &collector.agent)
+    };
+    for step in first_step..=config.updates {
         for _ in 0..config.env_steps_per_update {
-            collector.step(Some(&learner), &mut rng);
+            collector.step(Some(&mut learner), &mut rng);
         }
         let metrics = learner.update(&expert.sample(&mut rng, b), &collector.agent.sample(&mut rng, b, device));
         outcome.updates = step;
         outcome.last_metrics = metrics;
         if !progress(&Progress::Update { step, metrics }) {
+            // Cancelled: keep the whole run so that it can resume from here.
+            save(step, &outcome, &learner, &collector, &rng)?;
+            progress(&Progress::RunSaved { step });
             outcome.cancelled = true;
             break;
         }
@@ -227,6 +306,10 @@ pub fn train(
                 checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
             }
             progress(&Progress::CheckpointSaved { step, best });
+        }
+        if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
+            save(step, &outcome, &learner, &collector, &rng)?;
+            progress(&Progress::RunSaved { step });
         }
     }
     let last_rate = outcome.evaluations.last().map(|(_, e)| e.grasp_success_rate);

@@ -184,6 +184,23 @@ pub struct Step {
     pub table_touches: u32,
 }
 
+/// Everything that decides an environment's future: MuJoCo's integration state, the
+/// controller's goal and posture, the gripper's target, the episode counters. Restoring it
+/// continues the episode bit-identically (for exact resume of a training run).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EnvSnapshot {
+    pub mujoco: Vec<f64>,
+    /// Goal position, goal orientation (row-major), posture target.
+    pub osc: Option<([f64; 3], [f64; 9], [f64; ARM_DOF])>,
+    pub gripper_target: [f64; 2],
+    pub steps: usize,
+    pub touching_table: bool,
+    pub table_touches: u32,
+}
+
+/// MuJoCo's state signature for everything integration depends on.
+const INTEGRATION_STATE: u32 = MjtState::mjSTATE_INTEGRATION as u32;
+
 /// One environment: a task on a compiled model shared with other environments.
 pub struct Env {
     pub config: EnvConfig,
@@ -237,6 +254,38 @@ impl Env {
 
     pub fn data(&self) -> &MjData<Arc<MjModel>> {
         &self.data
+    }
+
+    pub fn snapshot(&self) -> EnvSnapshot {
+        EnvSnapshot {
+            mujoco: self.data.state(INTEGRATION_STATE).into_vec(),
+            osc: self.osc.as_ref().map(|o| {
+                let ori: [f64; 9] = std::array::from_fn(|i| o.goal_ori[(i / 3, i % 3)]);
+                (o.goal_pos.into(), ori, o.posture.into())
+            }),
+            gripper_target: self.gripper.target,
+            steps: self.steps,
+            touching_table: self.touching_table,
+            table_touches: self.table_touches,
+        }
+    }
+
+    /// Continues from a snapshot of an environment of the same compiled model.
+    pub fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<()> {
+        self.data
+            .set_state(&snapshot.mujoco, INTEGRATION_STATE)
+            .map_err(|e| Error::FailedPrecondition(format!("the environment snapshot does not fit this scene: {e}")))?;
+        self.osc = snapshot.osc.map(|(pos, ori, posture)| Osc {
+            config: self.config.osc,
+            goal_pos: Vector3::from(pos),
+            goal_ori: Matrix3::from_row_slice(&ori),
+            posture: ArmVector::from(posture),
+        });
+        self.gripper = Gripper { speed: self.config.gripper_speed, target: snapshot.gripper_target };
+        self.steps = snapshot.steps;
+        self.touching_table = snapshot.touching_table;
+        self.table_touches = snapshot.table_touches;
+        Ok(())
     }
 
     /// The MuJoCo state as robosuite records it: [time, qpos, qvel].
