@@ -4,7 +4,22 @@ use ciql_tests::{bin, checkout, run, stdout};
 #[test]
 fn ciqld_help_describes_every_subcommand_and_flag() {
     let top = stdout(&run("ciqld", &["--help"]));
-    assert!(top.contains("serve"), "{top}");
+    for command in ["serve", "env", "train", "demos", "bench"] {
+        assert!(top.contains(command), "{command} missing from:\n{top}");
+    }
+    for (args, flags) in [
+        (&["env", "parity", "--help"][..], &["--obs", "--sim", "--json"][..]),
+        (&["bench", "env", "--help"], &["--env", "--steps", "--threads", "--json"]),
+        (&["bench", "update", "--help"], &["--batch", "--hidden", "--threads", "--device", "--json"]),
+        (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume"]),
+        (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--out"]),
+        (&["demos", "score", "--help"], &["--demos", "--theta-n", "--mu", "--actuator"]),
+    ] {
+        let help = stdout(&run("ciqld", args));
+        for flag in flags {
+            assert!(help.contains(flag), "ciqld {args:?}: {flag} missing from:\n{help}");
+        }
+    }
     let serve = stdout(&run("ciqld", &["serve", "--help"]));
     for flag in ["--addr", "--data-dir", "CIQL_LISTEN", "CIQL_DATA_DIR"] {
         assert!(serve.contains(flag), "{flag} missing from:\n{serve}");

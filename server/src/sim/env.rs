@@ -327,14 +327,11 @@ impl Env {
     /// state's pose; the gripper target holds the fingers where they are (the recording
     /// does not store it).
     pub fn set_state(&mut self, state: &[f64]) -> Result<Vec<f64>> {
-        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
-        if state.len() != 1 + nq + nv {
-            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
-        }
+        let (qpos, qvel) = self.split_state(state)?;
         self.data.reset();
         self.data.set_time(state[0]);
-        self.data.qpos_mut().copy_from_slice(&state[1..1 + nq]);
-        self.data.qvel_mut().copy_from_slice(&state[1 + nq..]);
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
         let finger = self.data.qpos()[self.robot.gripper_qpos[0]];
         self.start_episode(Gripper::holding(self.config.gripper_speed, finger, self.robot.gripper_ctrl_range[0]));
@@ -346,11 +343,7 @@ impl Env {
     /// produced the state. MuJoCo's Euler step sets qpos += dt * qvel with the new qvel, so
     /// moving qpos back by one timestep with the recorded qvel recovers that pose exactly.
     pub fn observe_recorded_state(&mut self, state: &[f64]) -> Result<Vec<f64>> {
-        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
-        if state.len() != 1 + nq + nv {
-            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
-        }
-        let (qpos, qvel) = (&state[1..1 + nq], &state[1 + nq..]);
+        let (qpos, qvel) = self.split_state(state)?;
         let mut previous = qpos.to_vec();
         self.model.integrate_pos(&mut previous, qvel, -self.model.opt().timestep);
         self.data.set_time(state[0]);
@@ -359,6 +352,15 @@ impl Env {
         self.data.kinematics();
         self.data.qpos_mut().copy_from_slice(qpos);
         Ok(self.observe_fresh())
+    }
+
+    /// qpos and qvel of a recorded state `[time, qpos(nq), qvel(nv)]`, checked for length.
+    fn split_state<'a>(&self, state: &'a [f64]) -> Result<(&'a [f64], &'a [f64])> {
+        let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
+        if state.len() != 1 + nq + nv {
+            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
+        }
+        Ok((&state[1..1 + nq], &state[1 + nq..]))
     }
 
     fn start_episode(&mut self, gripper: Gripper) {
