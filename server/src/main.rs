@@ -234,6 +234,15 @@ fn main() -> anyhow::Result<()> {
     }
 }
 
+/// Every demonstration of the given robosuite HDF5 files, in order.
+fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<ciql_server::demos::robosuite_hdf5::RecordedDemo>> {
+    let mut demos = Vec::new();
+    for path in paths {
+        demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
+    }
+    Ok(demos)
+}
+
 fn score(args: &ScoreArgs) -> anyhow::Result<()> {
     use ciql_server::learn::confidence::{self, ActuatorRule, ConfidenceParams};
     let actuator = match args.actuator.as_str() {
@@ -243,10 +252,7 @@ fn score(args: &ScoreArgs) -> anyhow::Result<()> {
     };
     let params = ConfidenceParams { theta_n_deg: args.theta_n, mu: args.mu, actuator };
     let spec = ciql_server::sim::registry::spec(&args.env)?;
-    let mut demos = Vec::new();
-    for path in &args.demos {
-        demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
-    }
+    let demos = read_demos(&args.demos)?;
     let weights = confidence::score_demos(&demos, &spec, &params)?;
     let flat: Vec<f64> = weights.iter().flatten().copied().collect();
     let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
@@ -280,10 +286,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.eval_every = args.eval_every;
     config.eval_episodes = args.eval_episodes;
     config.checkpoint_every = args.checkpoint_every;
-    let mut demos = Vec::new();
-    for path in &args.demos {
-        demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
-    }
+    let demos = read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut metrics_log = std::io::BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(args.out.join("metrics.jsonl"))?);

@@ -100,6 +100,16 @@ pub struct TrainOutcome {
     pub mean_confidence: f64,
 }
 
+/// An observation as the networks take it.
+fn to_f32(obs: &[f64]) -> Vec<f32> {
+    obs.iter().map(|&v| v as f32).collect()
+}
+
+/// The first (only) action of a policy output, as the environment takes it.
+fn to_action(a: &[f32]) -> [f64; 7] {
+    std::array::from_fn(|i| f64::from(a[i]))
+}
+
 /// Evaluates `learner` on `episodes` episodes of seeds `seed_base..` with the mean action.
 pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64) -> Result<Evaluation> {
     let mut env = compiled.instance(EnvConfig { horizon, ..EnvConfig::default() })?;
@@ -109,9 +119,7 @@ pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, hori
         let (mut grasped_at, mut lifted) = (None, false);
         let mut last_touches = 0;
         for t in 0..horizon {
-            let input: Vec<f32> = obs.iter().map(|&v| v as f32).collect();
-            let a = learner.act_mean(&input);
-            let action: [f64; 7] = std::array::from_fn(|i| f64::from(a[i]));
+            let action = to_action(&learner.act_mean(&to_f32(&obs)));
             let step = env.step(&action);
             // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
             if grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
@@ -188,11 +196,7 @@ impl Collector {
     fn step(&mut self, learner: Option<&mut Learner>, rng: &mut ChaCha8Rng) {
         let action: [f64; 7] = match learner {
             None => std::array::from_fn(|_| rng.random_range(-1.0..=1.0)),
-            Some(l) => {
-                let input: Vec<f32> = self.obs.iter().map(|&v| v as f32).collect();
-                let a = l.act_sample(&input);
-                std::array::from_fn(|i| f64::from(a[i]))
-            }
+            Some(l) => to_action(&l.act_sample(&to_f32(&self.obs))),
         };
         let step = self.env.step(&action);
         // Episodes end by truncation only: the stored transition is not terminal.

@@ -205,7 +205,8 @@ const INTEGRATION_STATE: u32 = MjtState::mjSTATE_INTEGRATION as u32;
 pub struct Env {
     pub config: EnvConfig,
     pub task: Box<dyn Task>,
-    robot: RobotIndex,
+    /// Shared so that the stepping loop can hold it beside `&mut self` without a copy.
+    robot: Arc<RobotIndex>,
     model: Arc<MjModel>,
     data: MjData<Arc<MjModel>>,
     table_geom: Option<usize>,
@@ -221,7 +222,7 @@ pub struct Env {
 
 impl Env {
     pub fn new(model: Arc<MjModel>, task: Box<dyn Task>, config: EnvConfig) -> Result<Self> {
-        let robot = RobotIndex::new(&model)?;
+        let robot = Arc::new(RobotIndex::new(&model)?);
         let timestep = model.opt().timestep;
         let ratio = 1.0 / (config.control_hz * timestep);
         let physics_steps_per_action = ratio.round() as usize;
@@ -319,7 +320,7 @@ impl Env {
         self.task.place_objects(&mut self.data, &mut rng);
         self.data.forward();
         self.start_episode(Gripper::new(self.config.gripper_speed));
-        self.observe_fresh()
+        self.observe()
     }
 
     /// Starts from a recorded MuJoCo state `[time, qpos(nq), qvel(nv)]`, the layout of the
@@ -335,7 +336,7 @@ impl Env {
         self.data.forward();
         let finger = self.data.qpos()[self.robot.gripper_qpos[0]];
         self.start_episode(Gripper::holding(self.config.gripper_speed, finger, self.robot.gripper_ctrl_range[0]));
-        Ok(self.observe_fresh())
+        Ok(self.observe())
     }
 
     /// The observation robosuite recorded together with MuJoCo state `state`: joint values
@@ -351,7 +352,7 @@ impl Env {
         self.data.qpos_mut().copy_from_slice(&previous);
         self.data.kinematics();
         self.data.qpos_mut().copy_from_slice(qpos);
-        Ok(self.observe_fresh())
+        Ok(self.observe())
     }
 
     /// qpos and qvel of a recorded state `[time, qpos(nq), qvel(nv)]`, checked for length.
@@ -403,10 +404,8 @@ impl Env {
             self.table_touches += 1;
         }
         self.touching_table = touched;
-        let mut observation = vec![0.0; self.task.observation_size()];
-        self.task.observation(&self.data, &self.robot, &mut observation);
         Step {
-            observation,
+            observation: self.observe(),
             reward: self.task.reward(&self.data, &self.robot),
             success: self.task.is_success(&self.data, &self.robot),
             grasping: self.task.is_grasping(&self.data, &self.robot),
@@ -417,7 +416,7 @@ impl Env {
     }
 
     /// The observation of the data as they are (no MuJoCo stage is run).
-    fn observe_fresh(&self) -> Vec<f64> {
+    fn observe(&self) -> Vec<f64> {
         let mut observation = vec![0.0; self.task.observation_size()];
         self.task.observation(&self.data, &self.robot, &mut observation);
         observation
