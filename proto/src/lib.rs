@@ -23,6 +23,8 @@ mod tests {
             .filter(|f| f.package() == "ciql.v1")
             .flat_map(|f| f.service.iter().map(|s| format!("ciql.v1.{}", s.name())))
             .collect();
-        assert!(services.contains(&"ciql.v1.System".to_owned()), "{services:?}");
+        for name in ["System", "Datasets", "Jobs", "Policies"] {
+            assert!(services.contains(&format!("ciql.v1.{name}")), "{services:?}");
+        }
     }
 }

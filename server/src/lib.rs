@@ -17,8 +17,10 @@
 pub mod api;
 pub mod config;
 pub mod demos;
-pub mod learn;
 pub mod error;
+pub mod learn;
+pub mod jobs;
+pub mod serving;
 pub mod sim;
 pub mod store;
 

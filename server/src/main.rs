@@ -201,6 +201,31 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A real ciqld on loopback with one policy: Act latency at batch 1 (p50, p99), then
+    /// actions per second with CALLERS concurrent callers.
+    Serve {
+        /// Concurrent callers of the throughput run.
+        #[arg(long, default_value_t = 32)]
+        callers: usize,
+        /// HTTP/2 connections the callers share.
+        #[arg(long, default_value_t = 4)]
+        connections: usize,
+        /// Calls timed one at a time for the latency figures (after 200 of warm-up).
+        #[arg(long, default_value_t = 3000)]
+        latency_calls: usize,
+        /// Seconds of the throughput run.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+        /// Hidden width of the freshly initialised policy.
+        #[arg(long, default_value_t = 256)]
+        hidden: i64,
+        /// A trained checkpoint folder (best/ or last/ of a job) instead.
+        #[arg(long)]
+        checkpoint: Option<PathBuf>,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
 }
 
 fn main() -> anyhow::Result<()> {
@@ -227,6 +252,20 @@ fn main() -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads: {:.1} updates/s", report.threads, report.updates_per_sec);
+            }
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Serve { callers, connections, latency_calls, seconds, hidden, checkpoint, json }) => {
+            let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+            let bench = ciql_server::api::bench::ServeBench { callers, connections, latency_calls, seconds, hidden, checkpoint };
+            let report = runtime.block_on(ciql_server::api::bench::run(bench))?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "act at batch 1: p50 {:.0} us, p99 {:.0} us; {} callers on {} connections: {:.0} actions/s ({})",
+                    report.p50_us, report.p99_us, report.callers, report.connections, report.throughput_per_sec, report.policy
+                );
             }
             Ok(())
         }
@@ -329,17 +368,8 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// `cpu`, `cuda` or `cuda:N`; CUDA only where libtorch sees a GPU.
 fn parse_device(name: &str) -> anyhow::Result<tch::Device> {
-    match name {
-        "cpu" => Ok(tch::Device::Cpu),
-        cuda if cuda.starts_with("cuda") => {
-            anyhow::ensure!(tch::Cuda::is_available(), "--device {name}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)");
-            let index = cuda.strip_prefix("cuda:").map(str::parse).transpose().context("--device cuda:N needs a number")?.unwrap_or(0);
-            Ok(tch::Device::Cuda(index))
-        }
-        other => anyhow::bail!("--device {other:?}: expected cpu, cuda or cuda:N"),
-    }
+    Ok(ciql_server::learn::parse_device(name)?)
 }
 
 fn demos_generate(quality: &str, count: usize, seed: u64, out: &std::path::Path, json: bool) -> anyhow::Result<()> {
@@ -426,20 +456,46 @@ fn env_parity(obs: &std::path::Path, sim: &std::path::Path, json: bool) -> anyho
 }
 
 async fn serve(config: ServeConfig) -> anyhow::Result<()> {
-    let started = Instant::now();
+    use ciql_server::jobs::{Scheduler, SchedulerConfig};
+    let token = config.token()?;
+    let tls = match (&config.tls_cert, &config.tls_key) {
+        (Some(cert), Some(key)) => Some(api::Tls {
+            cert: std::fs::read(cert).with_context(|| format!("reading --tls-cert {}", cert.display()))?,
+            key: std::fs::read(key).with_context(|| format!("reading --tls-key {}", key.display()))?,
+        }),
+        _ => None,
+    };
     let store = Store::open(&config.data_dir).await?;
     let start_id = store.record_start(ciql_server::VERSION, std::process::id()).await?;
+    // Spools of uploads a killed server left behind were never stored: remove them.
+    let _ = std::fs::remove_dir_all(config.data_dir.join("tmp"));
     let listener = TcpListener::bind(config.addr)
         .await
         .with_context(|| format!("binding {}", config.addr))?;
     let addr = listener.local_addr()?;
-    tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, "ciqld serving");
+    if token.is_none() && !addr.ip().is_loopback() {
+        tracing::warn!(%addr, "serving without a token on a non-loopback address: anyone who reaches it can call every RPC (set CIQL_TOKEN)");
+    }
+    let scheduler = Scheduler::start(
+        store.clone(),
+        SchedulerConfig { max_concurrent: config.concurrent_jobs(), max_queued: config.max_queued_jobs, data_dir: config.data_dir.clone(), assets: ciql_server::sim::scene::assets_dir() },
+        start_id,
+    )
+    .await?;
+    let limits = api::Limits {
+        max_message_bytes: config.max_message_bytes,
+        max_upload_bytes: config.max_upload_bytes,
+        dataset: ciql_server::demos::dataset::Limits { max_trajectory_length: config.max_trajectory_length, ..Default::default() },
+    };
+    let ctx = Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), ciql_server::sim::scene::assets_dir(), limits);
+    tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
     // The first line on stdout is the contract with scripts and tests that pass port 0.
     println!("ciqld: listening on {addr}");
     std::io::stdout().flush()?;
 
-    let ctx = Context { store: store.clone(), started };
-    api::run(listener, ctx, shutdown_signal()?).await?;
+    api::run(listener, ctx, api::Auth::new(token), tls, shutdown_signal()?).await?;
+    // Running jobs save their whole run and go back to the queue; they resume at the next start.
+    scheduler.shutdown(std::time::Duration::from_secs(60)).await;
     store.close().await;
     tracing::info!("ciqld stopped");
     Ok(())

@@ -1,37 +1,102 @@
 //! The gRPC adapter: assembles the tonic server and owns every handler. Handlers validate
 //! the request, convert it to domain types, call the domain or the store, and map the
 //! result; they hold no SQL and no tensor math.
+use std::collections::HashMap;
 use std::future::Future;
-use std::sync::Arc;
+use std::path::PathBuf;
+use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
-use ciql_proto::v1::system_server::SystemServer;
+use ciql_proto::v1::{
+    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer, system_server::SystemServer,
+};
 use tokio::net::TcpListener;
-use tokio_stream::wrappers::TcpListenerStream;
+use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
 
+use crate::demos::dataset::Limits as DatasetLimits;
+use crate::jobs::Scheduler;
+use crate::serving::PolicyCache;
+use crate::sim::registry::CompiledEnv;
 use crate::store::Store;
 
+mod auth;
+pub mod bench;
+mod convert;
+mod datasets;
+mod jobs;
+mod policies;
 pub mod status;
 mod system;
 
-/// What every handler shares: the store and process-wide facts. Cheap to clone.
-#[derive(Debug, Clone)]
+pub use auth::Auth;
+
+/// Limits on what a request may hold.
+#[derive(Debug, Clone, Copy)]
+pub struct Limits {
+    /// Largest gRPC message decoded, bytes.
+    pub max_message_bytes: usize,
+    /// Largest upload (all its chunks or trajectories), bytes.
+    pub max_upload_bytes: u64,
+    pub dataset: DatasetLimits,
+}
+
+/// What every handler shares. Built once per server.
 pub struct Context {
     pub store: Store,
     pub started: Instant,
+    pub scheduler: Scheduler,
+    pub policies: Arc<PolicyCache>,
+    pub limits: Limits,
+    pub data_dir: PathBuf,
+    /// robosuite's assets, for composing scenes.
+    pub assets: PathBuf,
+    /// Scenes compiled for evaluation, by env id.
+    pub envs: Mutex<HashMap<String, CompiledEnv>>,
+}
+
+impl std::fmt::Debug for Context {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Context").field("data_dir", &self.data_dir).field("limits", &self.limits).finish_non_exhaustive()
+    }
+}
+
+impl Context {
+    pub fn new(store: Store, scheduler: Scheduler, data_dir: PathBuf, assets: PathBuf, limits: Limits) -> Self {
+        Self {
+            policies: Arc::new(PolicyCache::new(store.clone(), data_dir.clone())),
+            store,
+            started: Instant::now(),
+            scheduler,
+            limits,
+            data_dir,
+            assets,
+            envs: Mutex::new(HashMap::new()),
+        }
+    }
+}
+
+/// TLS material, PEM.
+pub struct Tls {
+    pub cert: Vec<u8>,
+    pub key: Vec<u8>,
 }
 
 /// Serves gRPC on `listener` until `shutdown` completes, then stops accepting, lets running
 /// calls finish, and returns. Health reports NOT_SERVING as soon as shutdown begins, so a
-/// load balancer stops sending new calls.
+/// load balancer stops sending new calls. Every service but health asks `auth`.
 pub async fn run(
     listener: TcpListener,
     ctx: Context,
+    auth: Auth,
+    tls: Option<Tls>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SystemServer<system::SystemApi>>().await;
+    for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies"] {
+        health.set_service_status(name, ServingStatus::Serving).await;
+    }
 
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(ciql_proto::v1::FILE_DESCRIPTOR_SET)
@@ -43,6 +108,7 @@ pub async fn run(
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
         .build_v1alpha()?;
 
+    let limit = ctx.limits.max_message_bytes;
     let ctx = Arc::new(ctx);
     let draining = {
         let health = health.clone();
@@ -51,15 +117,29 @@ pub async fn run(
             tracing::info!("shutting down: draining calls in flight");
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_not_serving::<SystemServer<system::SystemApi>>().await;
+            for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies"] {
+                health.set_service_status(name, ServingStatus::NotServing).await;
+            }
         }
     };
 
-    tonic::transport::Server::builder()
+    let mut builder = tonic::transport::Server::builder();
+    if let Some(tls) = tls {
+        let identity = tonic::transport::Identity::from_pem(tls.cert, tls.key);
+        builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+    }
+    // Small messages (one observation, one action) must not wait for Nagle's algorithm.
+    let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
+    let guarded = |svc| InterceptedService::new(svc, auth.clone());
+    builder
         .add_service(health_service)
-        .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(SystemServer::new(system::SystemApi::new(ctx)))
-        .serve_with_incoming_shutdown(TcpListenerStream::new(listener), draining)
+        .add_service(InterceptedService::new(reflection_v1, auth.clone()))
+        .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
+        .add_service(InterceptedService::new(SystemServer::new(system::SystemApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
+        .add_service(guarded(DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone())).max_decoding_message_size(limit)))
+        .add_service(InterceptedService::new(JobsServer::new(jobs::JobsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
+        .add_service(InterceptedService::new(PoliciesServer::new(policies::PoliciesApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
+        .serve_with_incoming_shutdown(incoming, draining)
         .await?;
     Ok(())
 }

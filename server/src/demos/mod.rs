@@ -1,8 +1,10 @@
 //! Demonstrations as data: trajectories of states and actions, and the file formats they
 //! arrive in. No tonic or sqlx types here.
 //!
+//! - [`dataset`]: checks of demonstrations against an env before storing, length statistics.
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
 //! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
 
+pub mod dataset;
 pub mod robosuite_hdf5;
 pub mod scripted;

@@ -47,6 +47,22 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     Ok(())
 }
 
+/// sha256 (hex) over a checkpoint folder's files, in a fixed order, and their total bytes.
+/// Recorded when the checkpoint is registered and checked whenever it is loaded.
+pub fn digest(dir: &Path) -> Result<(String, u64)> {
+    use sha2::{Digest, Sha256};
+    let mut h = Sha256::new();
+    let mut bytes = 0u64;
+    for name in [MANIFEST, ACTOR, CRITIC, TARGET] {
+        let data = std::fs::read(dir.join(name)).map_err(|e| io(e, &dir.join(name)))?;
+        h.update(name.as_bytes());
+        h.update((data.len() as u64).to_le_bytes());
+        h.update(&data);
+        bytes += data.len() as u64;
+    }
+    Ok((hex::encode(h.finalize()), bytes))
+}
+
 /// Reads a checkpoint back into a learner on `device`.
 pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
     let bytes = std::fs::read(dir.join(MANIFEST)).map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
@@ -85,5 +101,10 @@ mod tests {
         let q = |l: &Learner| Vec::<f32>::try_from(l.critic.q(&o, &a).view([-1])).unwrap();
         assert_eq!(q(&learner), q(&loaded));
         assert!(!dir.path().join("ckpt.partial").exists());
+        let (sha, bytes) = digest(&dir.path().join("ckpt")).unwrap();
+        assert_eq!(sha.len(), 64);
+        assert!(bytes > 0);
+        std::fs::write(dir.path().join("ckpt").join(MANIFEST), b"{}").unwrap();
+        assert_ne!(digest(&dir.path().join("ckpt")).unwrap().0, sha);
     }
 }

@@ -62,7 +62,7 @@ impl ConfidenceParams {
 
     pub fn validate(&self) -> Result<()> {
         if !(self.theta_n_deg > 0.0 && self.theta_n_deg <= 180.0) {
-            return Err(Error::invalid("theta_n", format!("{} degrees is outside (0, 180]", self.theta_n_deg)));
+            return Err(Error::invalid("theta_n_deg", format!("{} degrees is outside (0, 180]", self.theta_n_deg)));
         }
         if !(self.mu.is_finite() && self.mu > 0.0) {
             return Err(Error::invalid("mu", format!("{} must be a positive number", self.mu)));
@@ -73,16 +73,16 @@ impl ConfidenceParams {
         match self.actuator {
             ActuatorRule::None => Ok(()),
             ActuatorRule::Reward { grasp_reward, near_reward, weight, near_weight } => {
-                check_weight("actuator.weight", weight)?;
-                check_weight("actuator.near_weight", near_weight)?;
+                check_weight("actuator_weight", weight)?;
+                check_weight("actuator_near_weight", near_weight)?;
                 if near_reward > grasp_reward {
-                    return Err(Error::invalid("actuator.near_reward", "must not exceed grasp_reward"));
+                    return Err(Error::invalid("actuator_near_reward", "must not exceed grasp_reward"));
                 }
                 Ok(())
             }
             ActuatorRule::Distance { radius, weight } => {
-                check_weight("actuator.weight", weight)?;
-                if radius > 0.0 { Ok(()) } else { Err(Error::invalid("actuator.radius", "must be positive")) }
+                check_weight("actuator_weight", weight)?;
+                if radius > 0.0 { Ok(()) } else { Err(Error::invalid("actuator_radius", "must be positive")) }
             }
         }
     }

@@ -24,3 +24,22 @@ pub mod learner;
 pub mod objectives;
 pub mod reward;
 pub mod train;
+
+/// A device by name: `cpu`, `cuda` or `cuda:N` (CUDA only where libtorch sees a GPU).
+pub fn parse_device(name: &str) -> crate::error::Result<tch::Device> {
+    use crate::error::Error;
+    match name {
+        "" | "cpu" => Ok(tch::Device::Cpu),
+        cuda if cuda.starts_with("cuda") => {
+            if !tch::Cuda::is_available() {
+                return Err(Error::FailedPrecondition(format!("device {name:?}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)")));
+            }
+            match cuda.strip_prefix("cuda:").map(str::parse::<usize>) {
+                None => Ok(tch::Device::Cuda(0)),
+                Some(Ok(i)) => Ok(tch::Device::Cuda(i)),
+                Some(Err(_)) => Err(Error::invalid("device", format!("{name:?}: cuda:N needs a number"))),
+            }
+        }
+        other => Err(Error::invalid("device", format!("{other:?} is not cpu, cuda or cuda:N"))),
+    }
+}

@@ -54,31 +54,37 @@ pub struct Alignment {
     pub pearson_return_length: Option<f64>,
 }
 
+/// Recovered rewards of N transitions given as row-major float32 arrays: observations and
+/// next observations N x obs_dim, actions N x act_dim. V(s') is averaged over
+/// [`VALUE_SAMPLES`] policy samples drawn from a fixed stream, so the same learner recovers
+/// the same rewards every time.
+pub fn recover_transitions(learner: &Learner, obs: &[f32], actions: &[f32], next_obs: &[f32]) -> Vec<f64> {
+    let (o, a) = (learner.obs_dim() as i64, learner.act_dim() as i64);
+    let n = obs.len() as i64 / o;
+    let rows = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(learner.device);
+    let (obs, act, next) = (rows(obs, o), rows(actions, a), rows(next_obs, o));
+    let (q, v_next) = tch::no_grad(|| {
+        let q = learner.critic.q(&obs, &act);
+        let repeated = next.repeat([VALUE_SAMPLES, 1]);
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
+        let eps = super::nets::standard_normal(&mut rng, VALUE_SAMPLES * n, a, learner.device);
+        let s = learner.actor.sample(&repeated, &eps);
+        let v = (learner.critic.q(&repeated, &s.action) - s.log_prob * learner.alpha_ent()).view([VALUE_SAMPLES, n]).mean_dim(0, false, Kind::Float);
+        (q.view([-1]), v)
+    });
+    let to_vec = |x: Tensor| Vec::<f32>::try_from(x.to_device(tch::Device::Cpu)).expect("floats").into_iter().map(f64::from).collect::<Vec<_>>();
+    recover(&to_vec(q), &to_vec(v_next), learner.config.gamma)
+}
+
 /// Recovers the rewards of every transition of `demos` with `learner`'s critic and policy.
 pub fn alignment(learner: &Learner, demos: &[RecordedDemo]) -> Alignment {
     let gamma = learner.config.gamma;
-    let alpha = learner.alpha_ent();
+    let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
     let trajectories: Vec<TrajectoryReward> = demos
         .iter()
         .map(|d| {
-            let (t, dim) = (d.len() as i64, d.state_dim as i64);
-            let rows = |v: &[f64], w: i64| Tensor::from_slice(&v.iter().map(|&x| x as f32).collect::<Vec<_>>()).reshape([t, w]).to_device(learner.device);
-            let obs = rows(&d.states, dim);
-            let next = rows(&d.next_states, dim);
-            let act = rows(&d.actions.iter().flatten().copied().collect::<Vec<_>>(), 7);
-            let (q, v_next) = tch::no_grad(|| {
-                let q = learner.critic.q(&obs, &act);
-                // V(s') averaged over policy samples: repeat the states, sample, mean per state.
-                let repeated = next.repeat([VALUE_SAMPLES, 1]);
-                // A fixed noise stream: the same learner recovers the same rewards every time.
-                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-                let eps = super::nets::standard_normal(&mut rng, VALUE_SAMPLES * t, 7, learner.device);
-                let s = learner.actor.sample(&repeated, &eps);
-                let v = (learner.critic.q(&repeated, &s.action) - s.log_prob * alpha).view([VALUE_SAMPLES, t]).mean_dim(0, false, Kind::Float);
-                (q.view([-1]), v)
-            });
-            let to_vec = |x: Tensor| Vec::<f32>::try_from(x.to_device(tch::Device::Cpu)).expect("floats").into_iter().map(f64::from).collect::<Vec<_>>();
-            let rewards = recover(&to_vec(q), &to_vec(v_next), gamma);
+            let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
+            let rewards = recover_transitions(learner, &f32s(&d.states), &f32s(&actions), &f32s(&d.next_states));
             TrajectoryReward { name: d.name.clone(), length: d.len(), discounted_return: discounted_return(&rewards, gamma), rewards }
         })
         .collect();

@@ -84,6 +84,7 @@ pub struct Evaluation {
 pub enum Progress {
     Update { step: usize, metrics: UpdateMetrics },
     Evaluated { step: usize, evaluation: Evaluation },
+    /// `out/best` (a new best evaluation) or, at the end, `out/last` was written.
     CheckpointSaved { step: usize, best: bool },
     /// The whole run was saved for resuming (`out/resume`).
     RunSaved { step: usize },
@@ -174,6 +175,13 @@ fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffe
     std::fs::write(partial.join(RUN_STATE), serde_json::to_vec(state).map_err(|e| err(&e))?).map_err(|e| err(&e))?;
     let _ = std::fs::remove_dir_all(dir);
     std::fs::rename(&partial, dir).map_err(|e| err(&e))
+}
+
+/// The update a run saved in `out/resume` stopped at, if one is saved there.
+pub fn saved_run_step(out: &Path) -> Option<usize> {
+    let bytes = std::fs::read(out.join("resume").join(RUN_STATE)).ok()?;
+    let value: serde_json::Value = serde_json::from_slice(&bytes).ok()?;
+    value["step"].as_u64().map(|s| s as usize)
 }
 
 fn load_run(dir: &Path) -> Result<(RunState, std::collections::HashMap<String, tch::Tensor>)> {
@@ -308,8 +316,8 @@ pub fn train(
             if best {
                 outcome.best_grasp_success_rate = Some(evaluation.grasp_success_rate);
                 checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
+                progress(&Progress::CheckpointSaved { step, best: true });
             }
-            progress(&Progress::CheckpointSaved { step, best });
         }
         if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
             save(step, &outcome, &learner, &collector, &rng)?;

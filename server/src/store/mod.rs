@@ -11,6 +11,15 @@ use sqlx::SqlitePool;
 
 use crate::error::{Error, Result};
 
+pub mod codec;
+pub mod datasets;
+pub mod jobs;
+pub mod policies;
+
+pub use datasets::{DatasetInfo, Format, NewDataset};
+pub use jobs::{EventRow, JobChange, JobFilter, JobRow, JobState, NewJob};
+pub use policies::{CheckpointRow, NewPolicy, PolicyRow};
+
 /// File name of the database inside the data folder.
 pub const DATABASE_FILE: &str = "ciql.db";
 

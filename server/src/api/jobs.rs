@@ -1,0 +1,153 @@
+//! `ciql.v1.Jobs`: create, get, list, watch, cancel.
+use std::pin::Pin;
+use std::sync::Arc;
+
+use ciql_proto::v1::{self as pb, jobs_server::Jobs};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use super::convert;
+use super::Context;
+use crate::error::{Error, Result};
+use crate::learn::objectives::Algorithm;
+use crate::learn::parse_device;
+use crate::sim::registry;
+use crate::store::{JobFilter, NewJob};
+
+/// Events read from the store per round while catching up.
+const WATCH_PAGE: u32 = 500;
+
+#[derive(Debug)]
+pub struct JobsApi {
+    ctx: Arc<Context>,
+}
+
+impl JobsApi {
+    pub fn new(ctx: Arc<Context>) -> Self {
+        Self { ctx }
+    }
+
+    async fn create(&self, r: pb::CreateJobRequest) -> Result<pb::CreateJobResponse> {
+        let algorithm = Algorithm::parse(&r.algorithm)?;
+        if !r.name.is_empty() {
+            convert::name("name", &r.name)?;
+        }
+        if r.dataset_ids.is_empty() {
+            return Err(Error::invalid("dataset_ids", "name at least one dataset to learn from"));
+        }
+        let mut datasets = Vec::new();
+        for &id in &r.dataset_ids {
+            datasets.push(self.ctx.store.dataset(id).await?);
+        }
+        let env = if r.env.is_empty() { datasets[0].env.clone() } else { registry::spec(&r.env)?.id };
+        if let Some(d) = datasets.iter().find(|d| d.env != env) {
+            return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {} was recorded in {}, the job trains in {env}", d.id, d.env)));
+        }
+        let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
+        parse_device(&device)?;
+        let confidence = convert::confidence_from_pb(r.confidence.as_ref(), "confidence")?;
+        let settings = r.settings.unwrap_or_default();
+        let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+        let mut jobs = Vec::with_capacity(seeds.len());
+        for &seed in &seeds {
+            let (config, report_every) = convert::train_config(algorithm, &settings, confidence, seed)?;
+            let name = if r.name.is_empty() { algorithm.name().to_owned() } else { r.name.clone() };
+            jobs.push(NewJob {
+                name: if seeds.len() > 1 { format!("{name}-s{seed}") } else { name },
+                algorithm: algorithm.name().to_owned(),
+                env: env.clone(),
+                seed,
+                device: device.clone(),
+                config: serde_json::to_string(&config).expect("settings serialise"),
+                report_every,
+                updates: config.updates as u64,
+                dataset_ids: r.dataset_ids.clone(),
+            });
+        }
+        let ids = self.ctx.store.insert_jobs(&jobs, self.ctx.scheduler.config().max_queued).await?;
+        self.ctx.scheduler.wake();
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            out.push(convert::job_to_pb(&self.ctx.store.job(id).await?));
+        }
+        Ok(pb::CreateJobResponse { jobs: out })
+    }
+}
+
+type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Jobs for JobsApi {
+    async fn create(&self, request: Request<pb::CreateJobRequest>) -> Result<Response<pb::CreateJobResponse>, Status> {
+        Ok(Response::new(self.create(request.into_inner()).await?))
+    }
+
+    async fn get(&self, request: Request<pb::GetJobRequest>) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(convert::job_to_pb(&self.ctx.store.job(request.into_inner().id).await?)))
+    }
+
+    async fn list(&self, request: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
+        let r = request.into_inner();
+        let states = r.states.iter().enumerate().map(|(i, &s)| convert::state_from_pb(&format!("states[{i}]"), s)).collect::<Result<Vec<_>>>()?;
+        if !r.algorithm.is_empty() {
+            Algorithm::parse(&r.algorithm)?;
+        }
+        let filter = JobFilter { states, algorithm: (!r.algorithm.is_empty()).then_some(r.algorithm), dataset_id: (r.dataset_id != 0).then_some(r.dataset_id), limit: r.limit };
+        let jobs = self.ctx.store.jobs(&filter).await?;
+        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(convert::job_to_pb).collect() }))
+    }
+
+    type WatchStream = WatchStream;
+
+    async fn watch(&self, request: Request<pb::WatchJobRequest>) -> Result<Response<WatchStream>, Status> {
+        let r = request.into_inner();
+        if r.after_seq < 0 {
+            return Err(Error::invalid("after_seq", "must not be negative").into());
+        }
+        let store = self.ctx.store.clone();
+        let job = store.job(r.id).await?;
+        let mut changes = self.ctx.scheduler.subscribe();
+        let (tx, rx) = tokio::sync::mpsc::channel(64);
+        tokio::spawn(async move {
+            let snapshot = pb::JobEvent { job_id: job.id, seq: 0, at: String::new(), body: Some(pb::job_event::Body::Snapshot(convert::job_to_pb(&job))) };
+            if tx.send(Ok(snapshot)).await.is_err() {
+                return;
+            }
+            let mut last = r.after_seq;
+            loop {
+                // Seen before reading: an event stored after the read wakes the wait below.
+                changes.borrow_and_update();
+                let page = match store.job_events(r.id, last, WATCH_PAGE).await {
+                    Ok(page) => page,
+                    Err(e) => return drop(tx.send(Err(e.into())).await),
+                };
+                for row in &page {
+                    last = row.seq;
+                    let event = convert::event_to_pb(row).map_err(Status::from);
+                    let finished = matches!(&event, Ok(pb::JobEvent { body: Some(pb::job_event::Body::Finished(_)), .. }));
+                    if tx.send(event).await.is_err() || finished {
+                        return;
+                    }
+                }
+                if page.len() as u32 == WATCH_PAGE {
+                    continue;
+                }
+                // A job that ended before `after_seq` has nothing more to say.
+                match store.job(r.id).await {
+                    Ok(job) if job.state.is_finished() && job.last_seq <= last => return,
+                    Ok(_) => {}
+                    Err(e) => return drop(tx.send(Err(e.into())).await),
+                }
+                tokio::select! {
+                    changed = changes.changed() => if changed.is_err() { return },
+                    () = tx.closed() => return,
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn cancel(&self, request: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(convert::job_to_pb(&self.ctx.scheduler.cancel(request.into_inner().id).await?)))
+    }
+}

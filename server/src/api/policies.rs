@@ -1,0 +1,173 @@
+//! `ciql.v1.Policies`: list, get, act, control sessions, reward recovery, evaluation.
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use ciql_proto::v1::{self as pb, policies_server::Policies};
+use tokio_stream::{Stream, StreamExt as _};
+use tonic::{Request, Response, Status, Streaming};
+
+use super::convert;
+use super::Context;
+use crate::error::{Error, Result};
+use crate::learn::{reward, train};
+use crate::sim::registry::CompiledEnv;
+
+/// Evaluation episodes per call, at most.
+const MAX_EVAL_EPISODES: u32 = 1000;
+
+#[derive(Debug)]
+pub struct PoliciesApi {
+    ctx: Arc<Context>,
+}
+
+fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> impl std::future::Future<Output = Result<T>> {
+    async move { tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))? }
+}
+
+impl PoliciesApi {
+    pub fn new(ctx: Arc<Context>) -> Self {
+        Self { ctx }
+    }
+
+    async fn act(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
+        let loaded = self.ctx.policies.get(r.policy_id, &r.checkpoint).await?;
+        let rows = convert::rows("observations", &r.observations, loaded.policy.observation_size, "observation")?;
+        let actions = loaded.act(r.observations, rows, r.sample).await?;
+        Ok(pb::ActResponse { actions, batch: rows as u32 })
+    }
+
+    async fn recover(&self, r: pb::RecoverRewardRequest) -> Result<pb::RecoverRewardResponse> {
+        let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
+        let (o, a) = (policy.observation_size, policy.action_size);
+        match r.input {
+            Some(pb::recover_reward_request::Input::Transitions(t)) => {
+                let n = convert::rows("transitions.observations", &t.observations, o, "observation")?;
+                for (field, values, width, what) in [("transitions.actions", &t.actions, a, "action"), ("transitions.next_observations", &t.next_observations, o, "observation")] {
+                    let m = convert::rows(field, values, width, what)?;
+                    if m != n {
+                        return Err(Error::invalid(field, format!("{m} rows for {n} observations")));
+                    }
+                }
+                let cache = self.ctx.policies.clone();
+                let rewards = blocking(move || {
+                    let learner = cache.load_learner(&policy, &checkpoint)?;
+                    Ok(reward::recover_transitions(&learner, &t.observations, &t.actions, &t.next_observations))
+                })
+                .await?;
+                Ok(pb::RecoverRewardResponse { rewards, trajectories: vec![], pearson_return_length: None })
+            }
+            Some(pb::recover_reward_request::Input::DatasetId(id)) => {
+                let info = self.ctx.store.dataset(id).await?;
+                if info.env != policy.env {
+                    return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {id} was recorded in {}, policy {} acts in {}", info.env, policy.id, policy.env)));
+                }
+                let demos = self.ctx.store.dataset_demos(id).await?;
+                let cache = self.ctx.policies.clone();
+                let alignment = blocking(move || Ok(reward::alignment(&cache.load_learner(&policy, &checkpoint)?, &demos))).await?;
+                Ok(pb::RecoverRewardResponse {
+                    rewards: vec![],
+                    trajectories: alignment
+                        .trajectories
+                        .iter()
+                        .enumerate()
+                        .map(|(i, t)| pb::TrajectoryReturn { index: i as u32, name: t.name.clone(), length: t.length as u32, discounted_return: t.discounted_return })
+                        .collect(),
+                    pearson_return_length: alignment.pearson_return_length,
+                })
+            }
+            None => Err(Error::invalid("input", "send transitions or a dataset_id")),
+        }
+    }
+
+    async fn evaluate(&self, r: pb::EvaluateRequest) -> Result<pb::EvaluateResponse> {
+        let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
+        let episodes = if r.episodes == 0 { 10 } else { r.episodes };
+        if episodes > MAX_EVAL_EPISODES {
+            return Err(Error::invalid("episodes", format!("{episodes} is over the limit of {MAX_EVAL_EPISODES}")));
+        }
+        let compiled = self.compiled(&policy.env).await?;
+        let horizon = if r.horizon == 0 { compiled.spec.horizon } else { r.horizon as usize };
+        let seed = r.seed.unwrap_or(1_000_000);
+        let cache = self.ctx.policies.clone();
+        let started = Instant::now();
+        let evaluation = blocking(move || {
+            let learner = cache.load_learner(&policy, &checkpoint)?;
+            train::evaluate(&learner, &compiled, episodes as usize, horizon, seed)
+        })
+        .await?;
+        Ok(pb::EvaluateResponse { evaluation: Some(convert::evaluation_to_pb(&evaluation)), seconds: started.elapsed().as_secs_f64() })
+    }
+
+    /// The compiled scene of `env`, built once per server.
+    async fn compiled(&self, env: &str) -> Result<CompiledEnv> {
+        if let Some(c) = self.ctx.envs.lock().expect("envs").get(env) {
+            return Ok(c.clone());
+        }
+        let (id, assets) = (env.to_owned(), self.ctx.assets.clone());
+        let compiled = blocking(move || CompiledEnv::build(&id, 0, &assets)).await?;
+        self.ctx.envs.lock().expect("envs").insert(env.to_owned(), compiled.clone());
+        Ok(compiled)
+    }
+}
+
+type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Policies for PoliciesApi {
+    async fn list(&self, request: Request<pb::ListPoliciesRequest>) -> Result<Response<pb::ListPoliciesResponse>, Status> {
+        let r = request.into_inner();
+        let policies = self.ctx.store.policies((r.job_id != 0).then_some(r.job_id), (!r.env.is_empty()).then_some(r.env.as_str()), None).await?;
+        Ok(Response::new(pb::ListPoliciesResponse { policies: policies.iter().map(convert::policy_to_pb).collect() }))
+    }
+
+    async fn get(&self, request: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
+        Ok(Response::new(convert::policy_to_pb(&self.ctx.store.policy(request.into_inner().id).await?)))
+    }
+
+    async fn act(&self, request: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+        Ok(Response::new(self.act(request.into_inner()).await?))
+    }
+
+    type ControlStream = ControlStream;
+
+    async fn control(&self, request: Request<Streaming<pb::ControlRequest>>) -> Result<Response<ControlStream>, Status> {
+        let mut inbound = request.into_inner();
+        let open = match inbound.message().await? {
+            Some(pb::ControlRequest { item: Some(pb::control_request::Item::Open(open)) }) => open,
+            _ => return Err(Error::invalid("open", "the first message must open the session (policy_id, checkpoint)").into()),
+        };
+        let loaded = self.ctx.policies.get(open.policy_id, &open.checkpoint).await?;
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        tokio::spawn(async move {
+            while let Some(message) = inbound.next().await {
+                let reply = async {
+                    match message?.item {
+                        Some(pb::control_request::Item::Observation(o)) => {
+                            convert::rows("observation.values", &o.values, loaded.policy.observation_size, "observation").and_then(|rows| {
+                                if rows == 1 { Ok(()) } else { Err(Error::invalid("observation.values", format!("{rows} observations; a control step takes one"))) }
+                            })?;
+                            let action = loaded.act(o.values, 1, open.sample).await?;
+                            Ok(pb::ControlResponse { tick: o.tick, action })
+                        }
+                        _ => Err(Status::from(Error::invalid("observation", "after the open message, send observations"))),
+                    }
+                };
+                let reply: Result<pb::ControlResponse, Status> = reply.await;
+                let failed = reply.is_err();
+                if tx.send(reply).await.is_err() || failed {
+                    return;
+                }
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn recover_reward(&self, request: Request<pb::RecoverRewardRequest>) -> Result<Response<pb::RecoverRewardResponse>, Status> {
+        Ok(Response::new(self.recover(request.into_inner()).await?))
+    }
+
+    async fn evaluate(&self, request: Request<pb::EvaluateRequest>) -> Result<Response<pb::EvaluateResponse>, Status> {
+        Ok(Response::new(self.evaluate(request.into_inner()).await?))
+    }
+}

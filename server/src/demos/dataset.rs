@@ -1,0 +1,227 @@
+//! Checks a set of demonstrations against an environment before it is stored, and the
+//! statistics a dataset reports. Field names in errors are the request's own paths
+//! (`trajectories[2].observations`), so a caller can find what it sent wrong.
+use serde::{Deserialize, Serialize};
+
+use super::robosuite_hdf5::RecordedDemo;
+use crate::error::{Error, Result};
+use crate::sim::registry::EnvSpec;
+
+/// Limits on what one upload may hold.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Limits {
+    /// Actions per trajectory, at most.
+    pub max_trajectory_length: usize,
+    /// Trajectories per dataset, at most.
+    pub max_trajectories: usize,
+}
+
+impl Default for Limits {
+    fn default() -> Self {
+        Self { max_trajectory_length: 10_000, max_trajectories: 100_000 }
+    }
+}
+
+/// A trajectory as a live recorder sends it: T + 1 observations, T actions, and optional
+/// T rewards and labels. Converted to a [`RecordedDemo`] by [`from_structured`].
+#[derive(Debug, Clone, PartialEq, Default)]
+pub struct Structured {
+    pub name: String,
+    pub observations: Vec<f64>,
+    pub actions: Vec<f64>,
+    pub rewards: Vec<f64>,
+    pub labels: Vec<bool>,
+}
+
+fn first_non_finite(values: &[f64]) -> Option<(usize, f64)> {
+    values.iter().position(|v| !v.is_finite()).map(|i| (i, values[i]))
+}
+
+fn finite(field: &str, values: &[f64]) -> Result<()> {
+    match first_non_finite(values) {
+        Some((i, v)) => Err(Error::invalid(format!("{field}[{i}]"), format!("{v} is not a finite number"))),
+        None => Ok(()),
+    }
+}
+
+/// Checks trajectory `index` of a structured upload and converts it.
+pub fn from_structured(index: usize, t: Structured, spec: &EnvSpec, limits: &Limits) -> Result<RecordedDemo> {
+    let field = |name: &str| format!("trajectories[{index}].{name}");
+    let (o, a) = (spec.observation_size, spec.action_size);
+    if t.actions.is_empty() {
+        return Err(Error::invalid(field("actions"), "empty trajectory: at least one action is needed"));
+    }
+    if t.actions.len() % a != 0 {
+        return Err(Error::invalid(field("actions"), format!("{} numbers is not a whole number of {a}-number actions ({})", t.actions.len(), spec.id)));
+    }
+    let len = t.actions.len() / a;
+    if len > limits.max_trajectory_length {
+        return Err(Error::ResourceExhausted(format!("{}: {len} actions, over the limit of {}", field("actions"), limits.max_trajectory_length)));
+    }
+    if t.observations.len() % o != 0 {
+        return Err(Error::invalid(field("observations"), format!("{} numbers is not a whole number of {o}-number observations ({})", t.observations.len(), spec.id)));
+    }
+    let rows = t.observations.len() / o;
+    if rows != len + 1 {
+        return Err(Error::invalid(field("observations"), format!("ragged trajectory: {rows} observations for {len} actions (T actions need T + 1 observations)")));
+    }
+    if !t.rewards.is_empty() && t.rewards.len() != len {
+        return Err(Error::invalid(field("rewards"), format!("ragged trajectory: {} rewards for {len} actions", t.rewards.len())));
+    }
+    if !t.labels.is_empty() && t.labels.len() != len {
+        return Err(Error::invalid(field("labels"), format!("ragged trajectory: {} labels for {len} actions", t.labels.len())));
+    }
+    finite(&field("observations"), &t.observations)?;
+    finite(&field("actions"), &t.actions)?;
+    finite(&field("rewards"), &t.rewards)?;
+    let name = if t.name.is_empty() { format!("demo_{}", index + 1) } else { t.name };
+    Ok(RecordedDemo {
+        name,
+        actions: t.actions.chunks_exact(a).map(|c| std::array::from_fn(|i| c[i])).collect(),
+        states: t.observations[..len * o].to_vec(),
+        next_states: t.observations[o..].to_vec(),
+        state_dim: o,
+        rewards: t.rewards,
+        model_file: None,
+        labels: (!t.labels.is_empty()).then_some(t.labels),
+    })
+}
+
+/// Checks demonstrations read from a file against `spec`: the observation size must be the
+/// env's (FAILED_PRECONDITION otherwise: the file and the env disagree), every number
+/// finite, lengths within the limits.
+pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -> Result<()> {
+    if demos.is_empty() {
+        return Err(Error::invalid("chunk", "the file holds no demonstrations (no data/demo_N groups)"));
+    }
+    if demos.len() > limits.max_trajectories {
+        return Err(Error::ResourceExhausted(format!("{} trajectories, over the limit of {}", demos.len(), limits.max_trajectories)));
+    }
+    for d in demos {
+        if d.state_dim != spec.observation_size {
+            let hint = if d.state_dim == 40 { " (this looks like a file of MuJoCo states, .sim.hdf5; upload the observations, .obs.hdf5)" } else { "" };
+            return Err(Error::FailedPrecondition(format!(
+                "dataset and env disagree: {} has states of {} numbers, {} observations have {}{hint}",
+                d.name, d.state_dim, spec.id, spec.observation_size
+            )));
+        }
+        if d.is_empty() {
+            return Err(Error::invalid("chunk", format!("{}: empty trajectory", d.name)));
+        }
+        if d.len() > limits.max_trajectory_length {
+            return Err(Error::ResourceExhausted(format!("{}: {} actions, over the limit of {}", d.name, d.len(), limits.max_trajectory_length)));
+        }
+        if !d.rewards.is_empty() && d.rewards.len() != d.len() {
+            return Err(Error::invalid("chunk", format!("{}: ragged trajectory: {} rewards for {} actions", d.name, d.rewards.len(), d.len())));
+        }
+        let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
+        for (what, values) in [("states", &d.states), ("next_states", &d.next_states), ("actions", &actions), ("rewards", &d.rewards)] {
+            if let Some((i, v)) = first_non_finite(values) {
+                return Err(Error::invalid("chunk", format!("{}/{what}[{i}]: {v} is not a finite number", d.name)));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Lengths of a dataset's trajectories, summarised.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct LengthStats {
+    pub trajectories: usize,
+    pub transitions: usize,
+    pub min: usize,
+    pub max: usize,
+    pub mean: f64,
+    /// Bin edges (bins + 1 of them) and counts; the last bin is closed.
+    pub edges: Vec<f64>,
+    pub counts: Vec<u64>,
+}
+
+/// Bins of the length histogram.
+pub const LENGTH_BINS: usize = 10;
+
+pub fn length_stats(lengths: &[usize]) -> LengthStats {
+    let n = lengths.len();
+    let transitions: usize = lengths.iter().sum();
+    let (min, max) = (lengths.iter().copied().min().unwrap_or(0), lengths.iter().copied().max().unwrap_or(0));
+    // Integer-friendly bins: at least one action wide.
+    let width = ((max - min) as f64 / LENGTH_BINS as f64).max(1.0);
+    let edges: Vec<f64> = (0..=LENGTH_BINS).map(|i| min as f64 + width * i as f64).collect();
+    let mut counts = vec![0u64; LENGTH_BINS];
+    for &l in lengths {
+        let bin = (((l - min) as f64 / width) as usize).min(LENGTH_BINS - 1);
+        counts[bin] += 1;
+    }
+    LengthStats { trajectories: n, transitions, min, max, mean: if n == 0 { 0.0 } else { transitions as f64 / n as f64 }, edges, counts }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn spec() -> EnvSpec {
+        crate::sim::registry::spec("iiwa-lift-v1").unwrap()
+    }
+
+    fn structured(len: usize) -> Structured {
+        Structured { name: String::new(), observations: vec![0.1; (len + 1) * 50], actions: vec![0.0; len * 7], rewards: vec![0.0; len], labels: vec![] }
+    }
+
+    #[test]
+    fn a_structured_trajectory_becomes_states_and_next_states() {
+        let mut t = structured(3);
+        t.observations = (0..200).map(f64::from).collect();
+        let d = from_structured(4, t, &spec(), &Limits::default()).unwrap();
+        assert_eq!((d.name.as_str(), d.len(), d.state_dim), ("demo_5", 3, 50));
+        assert_eq!(d.state(1)[0], 50.0);
+        assert_eq!(d.final_state()[0], 150.0);
+        assert_eq!(d.next_states[0], 50.0);
+    }
+
+    #[test]
+    fn bad_trajectories_name_their_field() {
+        let limits = Limits { max_trajectory_length: 5, ..Limits::default() };
+        let cases: Vec<(Structured, &str)> = vec![
+            (Structured { actions: vec![], ..structured(1) }, "trajectories[0].actions"),
+            (Structured { actions: vec![0.0; 8], ..structured(1) }, "trajectories[0].actions"),
+            (Structured { observations: vec![0.0; 49], ..structured(1) }, "trajectories[0].observations"),
+            (Structured { observations: vec![0.0; 150], ..structured(1) }, "trajectories[0].observations"),
+            (Structured { rewards: vec![0.0; 2], ..structured(1) }, "trajectories[0].rewards"),
+            (Structured { labels: vec![true; 3], ..structured(1) }, "trajectories[0].labels"),
+            (
+                Structured { observations: { let mut o = vec![0.0; 100]; o[57] = f64::NAN; o }, ..structured(1) },
+                "trajectories[0].observations[57]",
+            ),
+            (Structured { actions: vec![f64::INFINITY; 7], ..structured(1) }, "trajectories[0].actions[0]"),
+        ];
+        for (t, want) in cases {
+            match from_structured(0, t, &spec(), &limits) {
+                Err(Error::InvalidArgument { field, .. }) => assert_eq!(field, want),
+                other => panic!("{want}: {other:?}"),
+            }
+        }
+        assert!(matches!(from_structured(0, structured(6), &spec(), &limits), Err(Error::ResourceExhausted(_))));
+    }
+
+    #[test]
+    fn recorded_states_of_the_wrong_size_disagree_with_the_env() {
+        let mut d = from_structured(0, structured(2), &spec(), &Limits::default()).unwrap();
+        d.state_dim = 40;
+        d.states.truncate(80);
+        d.next_states.truncate(80);
+        let e = check_recorded(&[d], &spec(), &Limits::default()).unwrap_err();
+        assert!(matches!(&e, Error::FailedPrecondition(m) if m.contains("MuJoCo states")), "{e}");
+    }
+
+    #[test]
+    fn length_histogram_covers_every_trajectory() {
+        let s = length_stats(&[100, 110, 150, 200]);
+        assert_eq!((s.min, s.max, s.transitions), (100, 200, 560));
+        assert_eq!(s.counts.iter().sum::<u64>(), 4);
+        assert_eq!(s.counts[0], 1);
+        assert_eq!(s.counts[9], 1);
+        assert_eq!(s.edges.len(), 11);
+        let one = length_stats(&[7]);
+        assert_eq!(one.counts[0], 1);
+    }
+}

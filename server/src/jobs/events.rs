@@ -1,0 +1,32 @@
+//! The events of a job, stored as JSON (one row each, numbered per job).
+use serde::{Deserialize, Serialize};
+
+use crate::learn::learner::UpdateMetrics;
+use crate::learn::train::Evaluation;
+use crate::store::JobState;
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "type", rename_all = "snake_case")]
+pub enum Event {
+    /// A (re)start: attempt 1 is the first; resumed_from_step is 0 for a fresh start.
+    Started { attempt: u32, resumed_from_step: u64 },
+    Progress { step: u64, updates: u64, losses: UpdateMetrics, updates_per_sec: f64, eta_s: f64 },
+    Evaluated { step: u64, evaluation: Evaluation },
+    /// `best`, `last`, or `resume` (the whole run, for resuming).
+    Checkpoint { step: u64, kind: String },
+    Finished { state: JobState, message: String, policy_id: Option<i64> },
+}
+
+impl Event {
+    pub fn to_json(&self) -> String {
+        serde_json::to_string(self).expect("events serialise")
+    }
+
+    pub fn from_json(body: &str) -> crate::error::Result<Self> {
+        serde_json::from_str(body).map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("stored job event {body:?}: {e}")))
+    }
+
+    pub fn cancelled_while_queued() -> Self {
+        Self::Finished { state: JobState::Cancelled, message: "cancelled before it started".to_owned(), policy_id: None }
+    }
+}

@@ -1,0 +1,10 @@
+//! Training jobs: the events a job emits, and the scheduler that runs a bounded number of
+//! them at a time on their own threads, persists every event, honours cancellation at the
+//! next update, and after a crash or restart resumes interrupted jobs from their saved run.
+//! Talks to the store and the learning domain; knows nothing of gRPC.
+
+mod events;
+mod scheduler;
+
+pub use events::Event;
+pub use scheduler::{Scheduler, SchedulerConfig};

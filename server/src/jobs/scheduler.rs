@@ -1,0 +1,281 @@
+//! The scheduler: a queue in the database, at most `max_concurrent` jobs training at once,
+//! each on a blocking thread. Every event is written to the store before training goes on,
+//! and a watch channel wakes the streams that follow jobs.
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::atomic::{AtomicBool, Ordering};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::{watch, Notify};
+
+use super::Event;
+use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::error::{Error, Result};
+use crate::learn::{checkpoint, parse_device, train};
+use crate::sim::registry::CompiledEnv;
+use crate::store::{CheckpointRow, JobChange, JobRow, JobState, NewPolicy, Store};
+
+#[derive(Debug, Clone)]
+pub struct SchedulerConfig {
+    /// Jobs training at once.
+    pub max_concurrent: usize,
+    /// Jobs waiting, at most (creating more is RESOURCE_EXHAUSTED).
+    pub max_queued: usize,
+    /// The data folder: checkpoints go to `jobs/<id>/` inside it.
+    pub data_dir: PathBuf,
+    /// robosuite's assets, for composing the scenes.
+    pub assets: PathBuf,
+}
+
+/// Cheap to clone; one per server.
+#[derive(Clone)]
+pub struct Scheduler {
+    inner: Arc<Inner>,
+}
+
+struct Inner {
+    store: Store,
+    config: SchedulerConfig,
+    start_id: i64,
+    wake: Notify,
+    /// Cancel flags of the running jobs.
+    running: Mutex<HashMap<i64, Arc<AtomicBool>>>,
+    /// Set when the server stops: running jobs save their run and go back to the queue.
+    stopping: AtomicBool,
+    /// Bumped after every stored event.
+    events: watch::Sender<u64>,
+    idle: Notify,
+}
+
+impl std::fmt::Debug for Scheduler {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Scheduler").field("config", &self.inner.config).finish_non_exhaustive()
+    }
+}
+
+impl Scheduler {
+    /// Requeues the jobs a previous process left running, then starts scheduling.
+    pub async fn start(store: Store, config: SchedulerConfig, start_id: i64) -> Result<Self> {
+        for (id, state) in store.requeue_interrupted_jobs(&Event::Finished { state: JobState::Cancelled, message: "cancelled (the server stopped before the job saw the request)".into(), policy_id: None }.to_json()).await? {
+            tracing::info!(job = id, state = state.as_str(), "job interrupted by the last shutdown");
+        }
+        let (events, _) = watch::channel(0);
+        let inner = Arc::new(Inner { store, config, start_id, wake: Notify::new(), running: Mutex::new(HashMap::new()), stopping: AtomicBool::new(false), events, idle: Notify::new() });
+        tokio::spawn(schedule(inner.clone()));
+        inner.wake.notify_one();
+        Ok(Self { inner })
+    }
+
+    pub fn config(&self) -> &SchedulerConfig {
+        &self.inner.config
+    }
+
+    /// Looks at the queue now (after jobs were created).
+    pub fn wake(&self) {
+        self.inner.wake.notify_one();
+    }
+
+    /// A receiver that changes after every stored event of any job.
+    pub fn subscribe(&self) -> watch::Receiver<u64> {
+        self.inner.events.subscribe()
+    }
+
+    /// Cancels job `id`: at once when queued, at its next update when running.
+    pub async fn cancel(&self, id: i64) -> Result<JobRow> {
+        let state = self.inner.store.request_cancel(id, &Event::cancelled_while_queued().to_json()).await?;
+        if state == JobState::Running {
+            if let Some(flag) = self.inner.running.lock().expect("running jobs").get(&id) {
+                flag.store(true, Ordering::SeqCst);
+            }
+        }
+        self.inner.events.send_modify(|v| *v += 1);
+        self.inner.store.job(id).await
+    }
+
+    /// Stops scheduling; running jobs save their whole run and return to the queue, to
+    /// resume at the next start. Waits up to `timeout` for them.
+    pub async fn shutdown(&self, timeout: Duration) {
+        self.inner.stopping.store(true, Ordering::SeqCst);
+        self.inner.wake.notify_one();
+        let deadline = Instant::now() + timeout;
+        while !self.inner.running.lock().expect("running jobs").is_empty() {
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                tracing::warn!("jobs still running at shutdown; they resume from their last saved run");
+                return;
+            }
+            let _ = tokio::time::timeout(left.min(Duration::from_millis(200)), self.inner.idle.notified()).await;
+        }
+    }
+}
+
+async fn schedule(inner: Arc<Inner>) {
+    loop {
+        let _ = tokio::time::timeout(Duration::from_secs(2), inner.wake.notified()).await;
+        if inner.stopping.load(Ordering::SeqCst) {
+            return;
+        }
+        while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent.max(1) {
+            match inner.store.claim_next_job(inner.start_id).await {
+                Ok(Some(job)) => {
+                    let flag = Arc::new(AtomicBool::new(job.cancel_requested));
+                    inner.running.lock().expect("running jobs").insert(job.id, flag.clone());
+                    let inner = inner.clone();
+                    tokio::spawn(async move {
+                        let id = job.id;
+                        run(&inner, job, flag).await;
+                        inner.running.lock().expect("running jobs").remove(&id);
+                        inner.wake.notify_one();
+                        inner.idle.notify_waiters();
+                    });
+                }
+                Ok(None) => break,
+                Err(e) => {
+                    tracing::error!(error = %e, "claiming the next job");
+                    break;
+                }
+            }
+        }
+    }
+}
+
+impl Inner {
+    async fn record(&self, id: i64, event: &Event, change: &JobChange) {
+        if let Err(e) = self.store.append_job_event(id, &event.to_json(), change).await {
+            tracing::error!(job = id, error = %e, "storing a job event");
+        }
+        self.events.send_modify(|v| *v += 1);
+    }
+
+    async fn finish(&self, id: i64, state: JobState, message: String, policy: Option<NewPolicy>) {
+        let body = |policy_id| Event::Finished { state, message: message.clone(), policy_id }.to_json();
+        match self.store.finish_job(id, state, &message, body, policy.as_ref()).await {
+            Ok(policy_id) => tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished"),
+            Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
+        }
+        self.events.send_modify(|v| *v += 1);
+    }
+}
+
+/// Runs one claimed job to its end (or back to the queue when the server stops).
+async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
+    let id = job.id;
+    let out = inner.config.data_dir.join("jobs").join(id.to_string());
+    let prepared = prepare(inner, &job).await;
+    let (config, demos) = match prepared {
+        Ok(p) => p,
+        Err(e) => return inner.finish(id, JobState::Failed, e.to_string(), None).await,
+    };
+    let resumed_from_step = train::saved_run_step(&out).unwrap_or(0) as u64;
+    inner.record(id, &Event::Started { attempt: job.attempts, resumed_from_step }, &JobChange::default()).await;
+    tracing::info!(job = id, attempt = job.attempts, resumed_from_step, "job started");
+
+    let handle = tokio::runtime::Handle::current();
+    let (inner2, job2, out2, cancel2) = (inner.clone(), job.clone(), out.clone(), cancel.clone());
+    let trained = tokio::task::spawn_blocking(move || {
+        let device = parse_device(&job2.device)?;
+        let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
+        std::fs::create_dir_all(&out2).map_err(|e| Error::Internal(anyhow::anyhow!("creating {}: {e}", out2.display())))?;
+        let started = Instant::now();
+        let first = resumed_from_step;
+        let mut best = job2.best_success;
+        let outcome = train::train(&compiled, &demos, &config, device, &out2, true, |progress| {
+            let (event, change) = match *progress {
+                train::Progress::Update { step, metrics } => {
+                    let step = step as u64;
+                    if step % job2.report_every.max(1) == 0 || step == job2.updates {
+                        let rate = (step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                        let eta_s = if rate > 0.0 { (job2.updates - step) as f64 / rate } else { 0.0 };
+                        let event = Event::Progress { step, updates: job2.updates, losses: metrics, updates_per_sec: rate, eta_s };
+                        handle.block_on(inner2.record(id, &event, &JobChange { step: Some(step), ..JobChange::default() }));
+                    }
+                    return !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
+                }
+                train::Progress::Evaluated { step, evaluation } => {
+                    let better = best.is_none_or(|b| evaluation.grasp_success_rate > b);
+                    if better {
+                        best = Some(evaluation.grasp_success_rate);
+                    }
+                    let change = JobChange {
+                        step: Some(step as u64),
+                        last_evaluation: Some(serde_json::to_string(&evaluation).expect("evaluation serialises")),
+                        best_success: better.then_some(evaluation.grasp_success_rate),
+                    };
+                    (Event::Evaluated { step: step as u64, evaluation }, change)
+                }
+                train::Progress::CheckpointSaved { step, best } => {
+                    (Event::Checkpoint { step: step as u64, kind: if best { "best" } else { "last" }.to_owned() }, JobChange::default())
+                }
+                train::Progress::RunSaved { step } => (Event::Checkpoint { step: step as u64, kind: "resume".to_owned() }, JobChange::default()),
+            };
+            handle.block_on(inner2.record(id, &event, &change));
+            true
+        })?;
+        Ok::<_, Error>(outcome)
+    })
+    .await;
+
+    let outcome = match trained {
+        Ok(Ok(outcome)) => outcome,
+        Ok(Err(e)) => {
+            if let Error::Internal(cause) = &e {
+                tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
+            }
+            return inner.finish(id, JobState::Failed, e.to_string(), None).await;
+        }
+        Err(panic) => return inner.finish(id, JobState::Failed, format!("training stopped unexpectedly: {panic}"), None).await,
+    };
+    if outcome.cancelled && !cancel.load(Ordering::SeqCst) {
+        // The server is stopping: the run is saved; the job resumes at the next start.
+        if let Err(e) = inner.store.requeue_job(id).await {
+            tracing::error!(job = id, error = %e, "returning a job to the queue");
+        }
+        return;
+    }
+    let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
+    match policy_of(&job, &out, &inner.config.data_dir) {
+        Ok(policy) => inner.finish(id, state, String::new(), Some(policy)).await,
+        Err(e) => inner.finish(id, JobState::Failed, format!("registering the policy: {e}"), None).await,
+    }
+}
+
+/// The job's settings and its demonstrations, concatenated in the job's dataset order.
+async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<RecordedDemo>)> {
+    let config: train::TrainConfig = serde_json::from_str(&job.config).map_err(|e| Error::Internal(anyhow::anyhow!("stored job settings: {e}")))?;
+    let mut demos = Vec::new();
+    for &dataset in &job.dataset_ids {
+        demos.extend(inner.store.dataset_demos(dataset).await.map_err(|e| match e {
+            Error::NotFound(what) => Error::FailedPrecondition(format!("{what} was deleted")),
+            other => other,
+        })?);
+    }
+    Ok((config, demos))
+}
+
+/// The policy a finished job registers: its best checkpoint (if it evaluated) and its last.
+fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) -> Result<NewPolicy> {
+    let mut checkpoints = Vec::new();
+    let mut sizes = None;
+    for kind in ["best", "last"] {
+        let dir = out.join(kind);
+        if !dir.exists() {
+            continue;
+        }
+        let manifest: checkpoint::Manifest = serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?)
+            .map_err(|e| Error::Internal(e.into()))?;
+        let (sha256, bytes) = checkpoint::digest(&dir)?;
+        sizes = Some((manifest.env.observation_size, manifest.env.action_size));
+        let path = dir.strip_prefix(data_dir).unwrap_or(&dir).to_string_lossy().into_owned();
+        checkpoints.push(CheckpointRow { kind: kind.to_owned(), step: manifest.updates as u64, success_rate: manifest.success_rate, path, sha256, bytes });
+    }
+    let (observation_size, action_size) = sizes.ok_or_else(|| Error::Internal(anyhow::anyhow!("job {} left no checkpoint", job.id)))?;
+    Ok(NewPolicy {
+        name: if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() },
+        algorithm: job.algorithm.clone(),
+        env: job.env.clone(),
+        observation_size,
+        action_size,
+        checkpoints,
+    })
+}

@@ -1,0 +1,196 @@
+//! Serving trained policies: checkpoints loaded once (their sha256 checked against the
+//! store), cached, and run on a thread of their own per checkpoint, off the async executor.
+//! Act calls that arrive while a forward pass runs are batched into the next one, so many
+//! concurrent callers cost one forward pass each round instead of one each.
+use std::collections::HashMap;
+use std::path::PathBuf;
+use std::sync::{mpsc, Arc, Mutex};
+
+use tokio::sync::oneshot;
+
+use crate::error::{Error, Result};
+use crate::learn::checkpoint;
+use crate::learn::learner::Learner;
+use crate::store::{CheckpointRow, PolicyRow, Store};
+
+/// Rows per forward pass, at most.
+pub const MAX_BATCH_ROWS: usize = 1024;
+/// Checkpoints kept loaded.
+pub const CACHE_CAPACITY: usize = 16;
+
+struct Request {
+    observations: Vec<f32>,
+    rows: usize,
+    sample: bool,
+    reply: oneshot::Sender<Vec<f32>>,
+}
+
+/// One loaded checkpoint and the thread that runs it.
+pub struct Loaded {
+    pub policy: PolicyRow,
+    pub checkpoint: CheckpointRow,
+    requests: mpsc::Sender<Request>,
+}
+
+impl Loaded {
+    /// Actions for `rows` observations (row-major), the mean of the policy or a sample.
+    pub async fn act(&self, observations: Vec<f32>, rows: usize, sample: bool) -> Result<Vec<f32>> {
+        let (reply, answer) = oneshot::channel();
+        self.requests.send(Request { observations, rows, sample, reply }).map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} stopped", self.policy.id)))?;
+        answer.await.map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} dropped a request", self.policy.id)))
+    }
+}
+
+/// How long the inference thread keeps polling after a batch before it sleeps. A caller in
+/// a control loop sends its next observation within a few hundred microseconds; a thread
+/// that is still awake (and whose weights are still in cache) answers it about twice as fast
+/// as one woken from sleep. Idle policies cost nothing after this.
+const SPIN: std::time::Duration = std::time::Duration::from_micros(500);
+
+/// The next request: polled for [`SPIN`], then waited for; `None` once every sender is gone.
+fn next_request(requests: &mpsc::Receiver<Request>) -> Option<Request> {
+    let until = std::time::Instant::now() + SPIN;
+    while std::time::Instant::now() < until {
+        match requests.try_recv() {
+            Ok(r) => return Some(r),
+            Err(mpsc::TryRecvError::Disconnected) => return None,
+            Err(mpsc::TryRecvError::Empty) => std::thread::yield_now(),
+        }
+    }
+    requests.recv().ok()
+}
+
+/// Runs requests in batches until every sender is gone.
+fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
+    // One libtorch thread here (the setting is per thread): at these sizes a forward pass
+    // takes tens of microseconds, less than waking a second thread, and training jobs keep
+    // the cores.
+    tch::set_num_threads(1);
+    let act_dim = learner.act_dim();
+    while let Some(first) = next_request(&requests) {
+        let mut rows = first.rows;
+        let mut batch = vec![first];
+        while rows < MAX_BATCH_ROWS {
+            match requests.try_recv() {
+                Ok(r) => {
+                    rows += r.rows;
+                    batch.push(r);
+                }
+                Err(_) => break,
+            }
+        }
+        for sample in [false, true] {
+            let group: Vec<Request> = batch.extract_if(.., |r| r.sample == sample).collect();
+            if group.is_empty() {
+                continue;
+            }
+            let observations: Vec<f32> = if group.len() == 1 { group[0].observations.clone() } else { group.iter().flat_map(|r| r.observations.iter().copied()).collect() };
+            let actions = if sample { learner.act_sample(&observations) } else { learner.act_mean(&observations) };
+            let mut at = 0;
+            for r in group {
+                let n = r.rows * act_dim;
+                let _ = r.reply.send(actions[at..at + n].to_vec());
+                at += n;
+            }
+        }
+    }
+}
+
+/// The loaded checkpoints, by (policy, kind).
+pub struct PolicyCache {
+    store: Store,
+    data_dir: PathBuf,
+    loaded: Mutex<(HashMap<(i64, String), (u64, Arc<Loaded>)>, u64)>,
+}
+
+impl std::fmt::Debug for PolicyCache {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("PolicyCache").field("data_dir", &self.data_dir).finish_non_exhaustive()
+    }
+}
+
+impl PolicyCache {
+    pub fn new(store: Store, data_dir: PathBuf) -> Self {
+        Self { store, data_dir, loaded: Mutex::new((HashMap::new(), 0)) }
+    }
+
+    /// The policy and its checkpoint `kind` ("best", "last", or "" for best where there is
+    /// one, else last).
+    pub async fn checkpoint(&self, policy_id: i64, kind: &str) -> Result<(PolicyRow, CheckpointRow)> {
+        let policy = self.store.policy(policy_id).await?;
+        let pick = |k: &str| policy.checkpoints.iter().find(|c| c.kind == k).cloned();
+        let checkpoint = match kind {
+            "" => pick("best").or_else(|| pick("last")),
+            "best" | "last" => pick(kind),
+            other => return Err(Error::invalid("checkpoint", format!("{other:?} is not best or last"))),
+        }
+        .ok_or_else(|| Error::NotFound(format!("checkpoint {kind:?} of policy {policy_id}")))?;
+        Ok((policy, checkpoint))
+    }
+
+    /// A fresh learner from a checkpoint, its files checked against the recorded sha256.
+    /// Blocks: call it off the executor.
+    pub fn load_learner(&self, policy: &PolicyRow, checkpoint: &CheckpointRow) -> Result<Learner> {
+        let dir = self.data_dir.join(&checkpoint.path);
+        let (sha, _) = checkpoint::digest(&dir)?;
+        if sha != checkpoint.sha256 {
+            return Err(Error::FailedPrecondition(format!(
+                "checkpoint {} of policy {} does not match its recorded sha256 (its files changed on disk); refusing to load it",
+                checkpoint.kind, policy.id
+            )));
+        }
+        Ok(checkpoint::load(&dir, tch::Device::Cpu)?.0)
+    }
+
+    /// The cached checkpoint under `key`, marked as just used.
+    fn lookup(&self, key: &(i64, String)) -> Option<Arc<Loaded>> {
+        let mut guard = self.loaded.lock().expect("policy cache");
+        let (map, clock) = &mut *guard;
+        *clock += 1;
+        let now = *clock;
+        map.get_mut(key).map(|(used, loaded)| {
+            *used = now;
+            loaded.clone()
+        })
+    }
+
+    fn insert(&self, keys: &[(i64, String)], loaded: &Arc<Loaded>) {
+        let mut guard = self.loaded.lock().expect("policy cache");
+        let (map, clock) = &mut *guard;
+        while map.len() + keys.len() > CACHE_CAPACITY {
+            // Evict the least recently used; its thread ends with its last request.
+            let Some(oldest) = map.iter().min_by_key(|(_, (used, _))| *used).map(|(k, _)| k.clone()) else { break };
+            map.remove(&oldest);
+        }
+        for key in keys {
+            map.insert(key.clone(), (*clock, loaded.clone()));
+        }
+    }
+
+    /// The loaded checkpoint, loading it on first use. A cache hit touches no database:
+    /// policies and their checkpoints never change once registered.
+    pub async fn get(self: &Arc<Self>, policy_id: i64, kind: &str) -> Result<Arc<Loaded>> {
+        let asked = (policy_id, kind.to_owned());
+        if let Some(hit) = self.lookup(&asked) {
+            return Ok(hit);
+        }
+        let (policy, checkpoint) = self.checkpoint(policy_id, kind).await?;
+        let resolved = (policy_id, checkpoint.kind.clone());
+        if let Some(hit) = self.lookup(&resolved) {
+            self.insert(&[asked], &hit);
+            return Ok(hit);
+        }
+        let this = self.clone();
+        let (p, c) = (policy.clone(), checkpoint.clone());
+        let learner = tokio::task::spawn_blocking(move || this.load_learner(&p, &c)).await.map_err(|e| Error::Internal(e.into()))??;
+        let (requests, receiver) = mpsc::channel();
+        std::thread::Builder::new()
+            .name(format!("policy-{policy_id}-{}", checkpoint.kind))
+            .spawn(move || infer(learner, receiver))
+            .map_err(|e| Error::Internal(e.into()))?;
+        let loaded = Arc::new(Loaded { policy, checkpoint, requests });
+        let keys = if asked == resolved { vec![resolved] } else { vec![asked, resolved] };
+        self.insert(&keys, &loaded);
+        Ok(loaded)
+    }
+}
