@@ -129,3 +129,110 @@ impl Drop for Server {
 pub fn stdout(output: &Output) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()
 }
+
+/// Runs the scripted demonstrator (`ciqld demos generate`) into `out` and returns the
+/// observation file it wrote.
+pub fn generate(out: &Path, quality: &str, count: usize, seed: u64) -> PathBuf {
+    let output = command("ciqld")
+        .args(["demos", "generate", "--quality", quality, "--count", &count.to_string(), "--seed", &seed.to_string(), "--json", "--out"])
+        .arg(out)
+        .output()
+        .expect("running ciqld demos generate");
+    assert!(output.status.success(), "{output:?}");
+    out.join(format!("{quality}_{count}.obs.hdf5"))
+}
+
+/// gRPC clients of one server, adding the bearer token (if any) to every call.
+pub mod grpc {
+    use ciql_proto::v1 as pb;
+    use pb::datasets_client::DatasetsClient;
+    use pb::jobs_client::JobsClient;
+    use pb::policies_client::PoliciesClient;
+    use tonic::service::interceptor::InterceptedService;
+    use tonic::transport::Channel;
+
+    #[derive(Clone)]
+    pub struct Token(pub Option<String>);
+
+    impl tonic::service::Interceptor for Token {
+        fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+            if let Some(t) = &self.0 {
+                request.metadata_mut().insert("authorization", format!("Bearer {t}").parse().expect("ascii token"));
+            }
+            Ok(request)
+        }
+    }
+
+    pub type Svc = InterceptedService<Channel, Token>;
+
+    pub struct Clients {
+        pub datasets: DatasetsClient<Svc>,
+        pub jobs: JobsClient<Svc>,
+        pub policies: PoliciesClient<Svc>,
+    }
+
+    impl Clients {
+        pub fn new(channel: Channel, token: Option<&str>) -> Self {
+            let token = Token(token.map(str::to_owned));
+            Self {
+                datasets: DatasetsClient::with_interceptor(channel.clone(), token.clone()),
+                jobs: JobsClient::with_interceptor(channel.clone(), token.clone()),
+                policies: PoliciesClient::with_interceptor(channel, token),
+            }
+        }
+
+        /// Uploads an HDF5 file in 64 KiB chunks.
+        pub async fn upload_file(&mut self, name: &str, env: &str, path: &std::path::Path) -> Result<pb::UploadResponse, tonic::Status> {
+            let bytes = std::fs::read(path).expect("reading the file to upload");
+            let mut messages = vec![header(name, env, pb::DatasetFormat::Hdf5)];
+            messages.extend(bytes.chunks(64 << 10).map(|c| pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(c.to_vec())) }));
+            self.datasets.upload(tokio_stream::iter(messages)).await.map(tonic::Response::into_inner)
+        }
+
+        /// Uploads structured trajectories, one per message.
+        pub async fn upload_trajectories(&mut self, name: &str, env: &str, trajectories: Vec<pb::Trajectory>) -> Result<pb::UploadResponse, tonic::Status> {
+            let mut messages = vec![header(name, env, pb::DatasetFormat::Trajectories)];
+            messages.extend(trajectories.into_iter().map(|t| pb::UploadRequest { item: Some(pb::upload_request::Item::Trajectory(t)) }));
+            self.datasets.upload(tokio_stream::iter(messages)).await.map(tonic::Response::into_inner)
+        }
+
+        /// Every event of job `id` after `after_seq` until it finishes (the snapshot first).
+        pub async fn watch_to_end(&mut self, id: i64, after_seq: i64) -> Vec<pb::JobEvent> {
+            let mut stream = self.jobs.watch(pb::WatchJobRequest { id, after_seq }).await.expect("watch").into_inner();
+            let mut events = Vec::new();
+            while let Some(event) = stream.message().await.expect("watch stream") {
+                events.push(event);
+            }
+            events
+        }
+    }
+
+    pub fn header(name: &str, env: &str, format: pb::DatasetFormat) -> pb::UploadRequest {
+        pb::UploadRequest {
+            item: Some(pb::upload_request::Item::Header(pb::UploadHeader { name: name.into(), env: env.into(), format: format.into(), description: String::new() })),
+        }
+    }
+
+    /// A smooth synthetic Lift trajectory of `len` actions (50-number observations).
+    pub fn trajectory(len: usize, seed: u64) -> pb::Trajectory {
+        let observations = (0..=len).flat_map(|t| (0..50).map(move |i| ((t as f64) * 0.01 + (i as f64) * 0.1 + seed as f64).sin() * 0.3)).collect();
+        let actions = (0..len).flat_map(|t| (0..7).map(move |i| ((t + i) as f64 * 0.05 + seed as f64).cos() * 0.5)).collect();
+        pb::Trajectory { name: format!("synthetic_{seed}"), observations, actions, rewards: vec![0.0; len], labels: vec![] }
+    }
+
+    /// Small, fast training settings for tests.
+    pub fn quick_settings(updates: u64) -> pb::TrainSettings {
+        pb::TrainSettings {
+            updates: Some(updates),
+            batch: Some(32),
+            hidden: vec![64, 64],
+            warmup_steps: Some(200),
+            eval_every: Some(0),
+            eval_episodes: Some(2),
+            eval_horizon: Some(40),
+            train_horizon: Some(100),
+            report_every: Some(50),
+            ..Default::default()
+        }
+    }
+}

@@ -1,0 +1,388 @@
+//! The gRPC service end to end against a real ciqld on port 0 with a temporary data folder:
+//! datasets (HDF5 and structured uploads), confidence scoring, training jobs watched to the
+//! end, actions, recovered rewards and evaluation; a server killed mid-job resumes with no
+//! gap in its events; cut uploads store nothing; bad input gets its code and field.
+use std::time::Duration;
+
+use ciql_proto::v1 as pb;
+use ciql_tests::grpc::{quick_settings, trajectory, Clients};
+use ciql_tests::{generate, Server};
+use pb::job_event::Body;
+use tonic::Code;
+
+fn obs(len: usize) -> Vec<f32> {
+    (0..len).map(|i| (i as f32 * 0.37).sin() * 0.3).collect()
+}
+
+fn finished(events: &[pb::JobEvent]) -> &pb::JobFinished {
+    match events.last().and_then(|e| e.body.as_ref()) {
+        Some(Body::Finished(f)) => f,
+        other => panic!("the stream did not end with Finished: {other:?}"),
+    }
+}
+
+#[tokio::test]
+async fn upload_score_train_watch_act_reward_evaluate() {
+    let dir = tempfile::tempdir().unwrap();
+    let better = generate(&dir.path().join("demos"), "better", 2, 0);
+    let worse = generate(&dir.path().join("demos"), "worse", 1, 7);
+    let server = Server::start(&dir.path().join("data"), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+
+    // Upload: HDF5 files and structured trajectories.
+    let b = c.upload_file("better-2", "iiwa-lift-v1", &better).await.unwrap();
+    assert!(!b.existing);
+    let b = b.dataset.unwrap();
+    assert_eq!((b.trajectories, b.env.as_str(), b.format()), (2, "iiwa-lift-v1", pb::DatasetFormat::Hdf5));
+    assert!(b.labelled);
+    assert_eq!(b.length_histogram.as_ref().unwrap().counts.iter().sum::<u64>(), 2);
+    let w = c.upload_file("worse-1", "iiwa-lift-v1", &worse).await.unwrap().dataset.unwrap();
+    let s = c.upload_trajectories("live", "iiwa-lift-v1", vec![trajectory(30, 1), trajectory(45, 2)]).await.unwrap().dataset.unwrap();
+    assert_eq!((s.trajectories, s.transitions, s.min_length, s.max_length), (2, 75, 30, 45));
+    let again = c.upload_file("better-2-again", "iiwa-lift-v1", &better).await.unwrap();
+    assert!(again.existing, "the same content twice is the same dataset");
+    assert_eq!(again.dataset.unwrap().id, b.id);
+
+    // Combine, list, get.
+    let mix = c.datasets.combine(pb::CombineRequest { name: "bw".into(), dataset_ids: vec![b.id, w.id], total: 3, ..Default::default() }).await.unwrap().into_inner();
+    assert_eq!(mix.format(), pb::DatasetFormat::Combination);
+    assert_eq!(mix.parts.iter().map(|p| p.trajectories).collect::<Vec<_>>(), vec![2, 1]);
+    assert_eq!(mix.transitions, b.transitions + w.transitions);
+    let listed = c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
+    assert_eq!(listed.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(), ["better-2", "worse-1", "live", "bw"]);
+    let by_name = c.datasets.get(pb::GetDatasetRequest { id: 0, name: "worse-1".into() }).await.unwrap().into_inner();
+    assert_eq!(by_name.id, w.id);
+
+    // Score: the summary first, then weights per trajectory.
+    let mut scored = c.datasets.score(pb::ScoreRequest { dataset_id: mix.id, params: None, include_weights: true }).await.unwrap().into_inner();
+    let Some(pb::score_response::Item::Summary(summary)) = scored.message().await.unwrap().unwrap().item else { panic!("summary first") };
+    assert_eq!(summary.transitions, mix.transitions);
+    assert!(summary.alpha > 0.0 && summary.alpha < 1.5, "{summary:?}");
+    let auc = summary.roc_auc.expect("labelled data have an AUC");
+    assert!(auc > 0.6, "scripted noise is told apart: AUC {auc}");
+    assert_eq!(summary.params.unwrap().theta_n_deg, Some(60.0));
+    let mut weights = 0;
+    while let Some(m) = scored.message().await.unwrap() {
+        let Some(pb::score_response::Item::Weights(t)) = m.item else { panic!("weights after the summary") };
+        weights += t.weights.len();
+    }
+    assert_eq!(weights as u64, mix.transitions);
+
+    // A short CIQL-A job, watched to completion.
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![mix.id], settings: Some(quick_settings(300)), ..Default::default() })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    assert_eq!(job.updates, 300);
+    let events = c.watch_to_end(job.id, 0).await;
+    assert!(matches!(events[0].body, Some(Body::Snapshot(_))) && events[0].seq == 0);
+    let seqs: Vec<i64> = events[1..].iter().map(|e| e.seq).collect();
+    assert_eq!(seqs, (1..=seqs.len() as i64).collect::<Vec<_>>(), "events numbered with no gap");
+    let steps: Vec<u64> = events.iter().filter_map(|e| match &e.body { Some(Body::Progress(p)) => Some(p.step), _ => None }).collect();
+    assert_eq!(steps, [50, 100, 150, 200, 250, 300]);
+    for e in &events {
+        if let Some(Body::Progress(p)) = &e.body {
+            let l = p.losses.as_ref().unwrap();
+            assert!(l.critic_loss.is_finite() && l.actor_loss.is_finite(), "{p:?}");
+        }
+    }
+    assert!(events.iter().any(|e| matches!(&e.body, Some(Body::Evaluated(v)) if v.step == 300)));
+    let end = finished(&events);
+    assert_eq!(end.state(), pb::JobState::Succeeded, "{end:?}");
+    let done = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+    assert_eq!((done.state(), done.step, done.policy_id, done.attempts), (pb::JobState::Succeeded, 300, end.policy_id, 1));
+    assert_eq!(done.last_seq, *seqs.last().unwrap());
+
+    // The policy: listed with its checkpoints, acting deterministically in [-1, 1].
+    let policies = c.policies.list(pb::ListPoliciesRequest { job_id: job.id, env: String::new() }).await.unwrap().into_inner().policies;
+    assert_eq!(policies.len(), 1);
+    let policy = &policies[0];
+    assert_eq!((policy.id, policy.algorithm.as_str(), policy.observation_size), (end.policy_id, "ciql-a", 50));
+    let kinds: Vec<&str> = policy.checkpoints.iter().map(|k| k.kind.as_str()).collect();
+    assert_eq!(kinds, ["best", "last"]);
+    let act = |sample| pb::ActRequest { policy_id: policy.id, checkpoint: String::new(), observations: obs(150), sample };
+    let a1 = c.policies.act(act(false)).await.unwrap().into_inner();
+    let a2 = c.policies.act(act(false)).await.unwrap().into_inner();
+    assert_eq!((a1.batch, a1.actions.len()), (3, 21));
+    assert_eq!(a1.actions, a2.actions, "the mean action is deterministic");
+    assert!(a1.actions.iter().all(|a| (-1.0..=1.0).contains(a)));
+    let sampled = c.policies.act(act(true)).await.unwrap().into_inner();
+    assert_ne!(sampled.actions, a1.actions);
+
+    // Rewards: per transition, and per trajectory with the alignment report.
+    let t = pb::Transitions { observations: obs(100), actions: vec![0.1; 14], next_observations: obs(100) };
+    let r = c
+        .policies
+        .recover_reward(pb::RecoverRewardRequest { policy_id: policy.id, checkpoint: "last".into(), input: Some(pb::recover_reward_request::Input::Transitions(t)) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.rewards.len(), 2);
+    assert!(r.rewards.iter().all(|x| x.is_finite()));
+    let r = c
+        .policies
+        .recover_reward(pb::RecoverRewardRequest { policy_id: policy.id, checkpoint: String::new(), input: Some(pb::recover_reward_request::Input::DatasetId(mix.id)) })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(r.trajectories.len(), 3);
+    assert!(r.pearson_return_length.is_some_and(|p| (-1.0..=1.0).contains(&p)));
+
+    // Evaluation in the simulation.
+    let e = c.policies.evaluate(pb::EvaluateRequest { policy_id: policy.id, checkpoint: String::new(), episodes: 2, seed: Some(5), horizon: 30 }).await.unwrap().into_inner();
+    let ev = e.evaluation.unwrap();
+    assert_eq!(ev.episodes, 2);
+    assert!((0.0..=1.0).contains(&ev.grasp_success_rate));
+    assert!(ev.mean_episode_length > 0.0 && ev.mean_episode_length <= 30.0);
+
+    // A closed loop on one stream: one action per observation, in order.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(pb::ControlRequest { item: Some(pb::control_request::Item::Open(pb::ControlOpen { policy_id: policy.id, checkpoint: String::new(), sample: false })) }).await.unwrap();
+    let mut replies = c.policies.control(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    for tick in 0..5u64 {
+        tx.send(pb::ControlRequest { item: Some(pb::control_request::Item::Observation(pb::ControlObservation { tick, values: obs(50) })) }).await.unwrap();
+        let reply = replies.message().await.unwrap().unwrap();
+        assert_eq!(reply.tick, tick);
+        // Batches of other sizes round differently in float32: equal to 1e-5, not bit for bit.
+        assert!(reply.action.iter().zip(&a1.actions[..7]).all(|(x, y)| (x - y).abs() < 1e-5), "{:?} vs {:?}", reply.action, &a1.actions[..7]);
+    }
+    drop(tx);
+    assert!(replies.message().await.unwrap().is_none());
+
+    // Datasets used by no running job can be deleted; shared trajectories stay for the mix.
+    let removed = c.datasets.delete(pb::DeleteDatasetRequest { id: w.id }).await.unwrap().into_inner();
+    assert_eq!(removed.trajectories_removed, 0, "the mix still holds worse-1's trajectory");
+    assert_eq!(c.datasets.get(pb::GetDatasetRequest { id: mix.id, name: String::new() }).await.unwrap().into_inner().trajectories, 3);
+    let removed = c.datasets.delete(pb::DeleteDatasetRequest { id: s.id }).await.unwrap().into_inner();
+    assert_eq!(removed.trajectories_removed, 2);
+}
+
+#[tokio::test]
+async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", (0..4).map(|i| trajectory(60, i)).collect()).await.unwrap().dataset.unwrap();
+    let settings = pb::TrainSettings { checkpoint_every: Some(300), report_every: Some(100), ..quick_settings(2000) };
+    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+
+    // Follow the job until its whole run is saved once, then kill the server outright.
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut seen = Vec::new();
+    loop {
+        let event = stream.message().await.unwrap().expect("the job ended before its run was saved");
+        let saved = matches!(&event.body, Some(Body::Checkpoint(k)) if k.kind == "resume");
+        seen.push(event);
+        if saved {
+            break;
+        }
+    }
+    server.signal(libc::SIGKILL);
+    server.wait_exit(Duration::from_secs(10));
+    let last_seen = seen.last().unwrap().seq;
+    let saved_at = match &seen.last().unwrap().body {
+        Some(Body::Checkpoint(k)) => k.step,
+        _ => unreachable!(),
+    };
+
+    // Restarted on the same data folder, the job resumes from its saved run and finishes;
+    // watching from the last sequence number seen continues the stream with no gap.
+    let server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let rest = c.watch_to_end(job.id, last_seen).await;
+    let seqs: Vec<i64> = rest[1..].iter().map(|e| e.seq).collect();
+    assert_eq!(seqs[0], last_seen + 1, "no gap after the last event seen");
+    assert!(seqs.windows(2).all(|w| w[1] == w[0] + 1), "{seqs:?}");
+    let restart = rest.iter().find_map(|e| match &e.body {
+        Some(Body::Started(s)) if s.attempt == 2 => Some(s.clone()),
+        _ => None,
+    });
+    let restart = restart.expect("a second start");
+    assert!(restart.resumed_from_step >= saved_at, "{restart:?} after a save at {saved_at}");
+    assert_eq!(finished(&rest).state(), pb::JobState::Succeeded);
+    let done = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+    assert_eq!((done.state(), done.step, done.attempts), (pb::JobState::Succeeded, 2000, 2));
+    // Every event from the first is still there, numbered 1, 2, 3, ...
+    let all = c.watch_to_end(job.id, 0).await;
+    let all: Vec<i64> = all[1..].iter().map(|e| e.seq).collect();
+    assert_eq!(all, (1..=all.len() as i64).collect::<Vec<_>>());
+}
+
+#[tokio::test]
+async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &["--max-concurrent-jobs", "1"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)]).await.unwrap().dataset.unwrap();
+    let create = pb::CreateJobRequest { algorithm: "iq-learn".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(1_000_000)), seeds: vec![0, 1], ..Default::default() };
+    let jobs = c.jobs.create(create).await.unwrap().into_inner().jobs;
+    assert_eq!(jobs.iter().map(|j| j.name.as_str()).collect::<Vec<_>>(), ["iq-learn-s0", "iq-learn-s1"]);
+    let (running, queued) = (jobs[0].id, jobs[1].id);
+    // Wait for the first to run.
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: running, after_seq: 0 }).await.unwrap().into_inner();
+    while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
+    assert_eq!(c.jobs.get(pb::GetJobRequest { id: queued }).await.unwrap().into_inner().state(), pb::JobState::Queued);
+    // A dataset in use by an unfinished job cannot be deleted.
+    let refused = c.datasets.delete(pb::DeleteDatasetRequest { id: d.id }).await.unwrap_err();
+    assert_eq!(refused.code(), Code::FailedPrecondition, "{refused:?}");
+
+    let q = c.jobs.cancel(pb::CancelJobRequest { id: queued }).await.unwrap().into_inner();
+    assert_eq!(q.state(), pb::JobState::Cancelled);
+    let r = c.jobs.cancel(pb::CancelJobRequest { id: running }).await.unwrap().into_inner();
+    assert!(r.cancel_requested);
+    let rest = c.watch_to_end(running, 0).await;
+    let end = finished(&rest);
+    assert_eq!(end.state(), pb::JobState::Cancelled);
+    assert!(end.policy_id > 0, "a cancelled job keeps its last checkpoint as a policy");
+    assert!(rest.iter().any(|e| matches!(&e.body, Some(Body::Checkpoint(k)) if k.kind == "resume")));
+    let again = c.jobs.cancel(pb::CancelJobRequest { id: running }).await.unwrap_err();
+    assert_eq!(again.code(), Code::FailedPrecondition);
+    let cancelled = c.jobs.list(pb::ListJobsRequest { states: vec![pb::JobState::Cancelled.into()], ..Default::default() }).await.unwrap().into_inner().jobs;
+    assert_eq!(cancelled.len(), 2);
+    assert!(c.jobs.list(pb::ListJobsRequest { states: vec![pb::JobState::Running.into()], ..Default::default() }).await.unwrap().into_inner().jobs.is_empty());
+}
+
+async fn hold_open_upload(c: &mut Clients, name: &str) -> tokio::sync::mpsc::Sender<pb::UploadRequest> {
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(ciql_tests::grpc::header(name, "iiwa-lift-v1", pb::DatasetFormat::Hdf5)).await.unwrap();
+    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![7u8; 100_000])) }).await.unwrap();
+    let mut datasets = c.datasets.clone();
+    tokio::spawn(async move { datasets.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await });
+    tx
+}
+
+fn spooled_files(data_dir: &std::path::Path) -> usize {
+    std::fs::read_dir(data_dir.join("tmp")).map_or(0, |d| d.count())
+}
+
+#[tokio::test]
+async fn an_upload_cut_midway_or_by_a_killed_server_stores_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+
+    // The client goes away mid-stream.
+    let tx = hold_open_upload(&mut c, "cut").await;
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while spooled_files(dir.path()) == 0 {
+        assert!(std::time::Instant::now() < deadline, "the server never spooled the upload");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    drop(c);
+    drop(tx);
+    // Dropping the sender ends the stream cleanly with junk bytes: rejected, nothing kept.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while spooled_files(dir.path()) > 0 {
+        assert!(std::time::Instant::now() < deadline, "the spool of a refused upload stayed");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let mut c = Clients::new(server.channel().await, None);
+    assert!(c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets.is_empty());
+
+    // The server is killed mid-upload.
+    let _tx = hold_open_upload(&mut c, "killed").await;
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while spooled_files(dir.path()) == 0 {
+        assert!(std::time::Instant::now() < deadline, "the server never spooled the upload");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    server.signal(libc::SIGKILL);
+    server.wait_exit(Duration::from_secs(10));
+    let server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    assert!(c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets.is_empty());
+    assert_eq!(spooled_files(dir.path()), 0, "a restart clears spools of a killed server");
+}
+
+fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, field: &str) {
+    let status = result.expect_err("the call should fail");
+    assert_eq!(status.code(), code, "{status:?}");
+    assert!(status.message().starts_with(field) || status.message().contains(field), "{field:?} not named in {:?}", status.message());
+}
+
+#[tokio::test]
+async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = dir.path().join("demos");
+    generate(&demos, "better", 1, 3);
+    let server = Server::start(&dir.path().join("data"), &["--max-trajectory-length", "200", "--max-upload-bytes", "2000000"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let good = c.upload_trajectories("good", "iiwa-lift-v1", vec![trajectory(20, 0)]).await.unwrap().dataset.unwrap();
+
+    // Uploads.
+    expect(c.upload_trajectories("x", "iiwa-fly-v9", vec![trajectory(5, 0)]).await, Code::InvalidArgument, "header.env");
+    expect(c.upload_trajectories("bad name!", "iiwa-lift-v1", vec![trajectory(5, 0)]).await, Code::InvalidArgument, "header.name");
+    let mut ragged = trajectory(5, 1);
+    ragged.observations.truncate(5 * 50);
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(5, 0), ragged]).await, Code::InvalidArgument, "trajectories[1].observations");
+    let mut nan = trajectory(5, 1);
+    nan.observations[61] = f64::NAN;
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![nan]).await, Code::InvalidArgument, "trajectories[0].observations[61]");
+    let mut wide = trajectory(5, 1);
+    wide.observations.push(0.0);
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![wide]).await, Code::InvalidArgument, "trajectories[0].observations");
+    let empty = pb::Trajectory { observations: vec![0.0; 50], ..Default::default() };
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![empty]).await, Code::InvalidArgument, "trajectories[0].actions");
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![]).await, Code::InvalidArgument, "trajectories");
+    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(201, 0)]).await, Code::ResourceExhausted, "trajectories[0].actions");
+    let junk = dir.path().join("junk.hdf5");
+    std::fs::write(&junk, b"not an hdf5 file at all").unwrap();
+    expect(c.upload_file("x", "iiwa-lift-v1", &junk).await, Code::InvalidArgument, "chunk");
+    expect(c.upload_file("x", "iiwa-lift-v1", &demos.join("better_1.sim.hdf5")).await, Code::FailedPrecondition, "dataset and env disagree");
+    let big = dir.path().join("big.hdf5");
+    std::fs::write(&big, vec![0u8; 2_100_000]).unwrap();
+    expect(c.upload_file("x", "iiwa-lift-v1", &big).await, Code::ResourceExhausted, "upload over the limit");
+    let other = c.upload_trajectories("good", "iiwa-lift-v1", vec![trajectory(21, 0)]).await;
+    expect(other, Code::AlreadyExists, "dataset name \"good\"");
+    let no_header = c.datasets.upload(tokio_stream::iter(vec![pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![1, 2])) }])).await;
+    expect(no_header, Code::InvalidArgument, "header");
+
+    // Scoring.
+    let theta = |t: f64| pb::ScoreRequest { dataset_id: good.id, params: Some(pb::ConfidenceParams { theta_n_deg: Some(t), ..Default::default() }), include_weights: false };
+    expect(c.datasets.score(theta(0.0)).await, Code::InvalidArgument, "params.theta_n_deg");
+    expect(c.datasets.score(theta(180.5)).await, Code::InvalidArgument, "params.theta_n_deg");
+    assert!(c.datasets.score(theta(180.0)).await.is_ok());
+    let both = pb::ScoreRequest { dataset_id: good.id, params: Some(pb::ConfidenceParams { mu: Some(5.0), epsilon: Some(0.9), ..Default::default() }), include_weights: false };
+    expect(c.datasets.score(both).await, Code::InvalidArgument, "params.epsilon");
+    expect(c.datasets.score(pb::ScoreRequest { dataset_id: 999, ..Default::default() }).await, Code::NotFound, "dataset 999");
+
+    // Jobs.
+    let job = |algorithm: &str, env: &str, datasets: Vec<i64>| pb::CreateJobRequest { algorithm: algorithm.into(), env: env.into(), dataset_ids: datasets, settings: Some(quick_settings(10)), ..Default::default() };
+    expect(c.jobs.create(job("gail", "", vec![good.id])).await, Code::InvalidArgument, "algorithm");
+    expect(c.jobs.create(job("ciql-a", "", vec![])).await, Code::InvalidArgument, "dataset_ids");
+    expect(c.jobs.create(job("ciql-a", "", vec![999])).await, Code::NotFound, "dataset 999");
+    expect(c.jobs.create(job("ciql-a", "iiwa-fly-v9", vec![good.id])).await, Code::InvalidArgument, "env");
+    expect(c.jobs.create(job("ciql-a", "iiwa-stack-v1", vec![good.id])).await, Code::FailedPrecondition, "dataset and env disagree");
+    let bad_lr = pb::CreateJobRequest { settings: Some(pb::TrainSettings { critic_lr: Some(-1.0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(bad_lr).await, Code::InvalidArgument, "settings.critic_lr");
+    let zero = pb::CreateJobRequest { settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(zero).await, Code::InvalidArgument, "settings.updates");
+    let theta = pb::CreateJobRequest { confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(-3.0), ..Default::default() }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(theta).await, Code::InvalidArgument, "confidence.theta_n_deg");
+    expect(c.jobs.get(pb::GetJobRequest { id: 42 }).await, Code::NotFound, "job 42");
+
+    // Policies.
+    expect(c.policies.act(pb::ActRequest { policy_id: 7, observations: obs(50), ..Default::default() }).await, Code::NotFound, "policy 7");
+    let trained = c.jobs.create(job("ciql-a", "", vec![good.id])).await.unwrap().into_inner().jobs.remove(0);
+    let end = c.watch_to_end(trained.id, 0).await;
+    let policy = finished(&end).policy_id;
+    let act = |o: Vec<f32>| pb::ActRequest { policy_id: policy, observations: o, ..Default::default() };
+    expect(c.policies.act(act(obs(49))).await, Code::InvalidArgument, "observations");
+    expect(c.policies.act(act(vec![])).await, Code::InvalidArgument, "observations");
+    let mut o = obs(100);
+    o[53] = f32::INFINITY;
+    expect(c.policies.act(act(o)).await, Code::InvalidArgument, "observations[53]");
+    expect(c.policies.act(pb::ActRequest { checkpoint: "middle".into(), ..act(obs(50)) }).await, Code::InvalidArgument, "checkpoint");
+    let t = pb::Transitions { observations: obs(100), actions: vec![0.0; 7], next_observations: obs(100) };
+    let r = pb::RecoverRewardRequest { policy_id: policy, checkpoint: String::new(), input: Some(pb::recover_reward_request::Input::Transitions(t)) };
+    expect(c.policies.recover_reward(r).await, Code::InvalidArgument, "transitions.actions");
+
+    // Nothing stored was lost along the way.
+    let datasets = c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
+    assert_eq!(datasets.len(), 1);
+    assert_eq!(datasets[0], good);
+}
