@@ -21,7 +21,7 @@ CREATE TABLE datasets (
     id               INTEGER PRIMARY KEY,
     name             TEXT    NOT NULL UNIQUE,
     env              TEXT    NOT NULL,
-    format           TEXT    NOT NULL CHECK (format IN ('hdf5', 'trajectories', 'combination')),
+    format           TEXT    NOT NULL CHECK (format IN ('hdf5', 'trajectories', 'combination', 'generated')),
     description      TEXT    NOT NULL DEFAULT '',
     -- sha256 of the env and the trajectories' sha256 in order: the same content is stored once.
     content_sha256   TEXT    NOT NULL UNIQUE,

@@ -41,6 +41,7 @@ pub fn format_to_pb(f: Format) -> pb::DatasetFormat {
         Format::Hdf5 => pb::DatasetFormat::Hdf5,
         Format::Trajectories => pb::DatasetFormat::Trajectories,
         Format::Combination => pb::DatasetFormat::Combination,
+        Format::Generated => pb::DatasetFormat::Generated,
     }
 }
 

@@ -11,7 +11,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::convert;
 use super::Context;
-use crate::demos::{dataset, robosuite_hdf5};
+use crate::demos::{dataset, robomimic_hdf5, robosuite_hdf5};
 use crate::error::{Error, Result};
 use crate::learn::confidence;
 use crate::sim::registry;
@@ -29,7 +29,7 @@ impl DatasetsApi {
 
     /// Spools HDF5 chunks to a temporary file in the data folder (removed however the call
     /// ends), then parses it off the executor.
-    async fn receive_hdf5(&self, stream: &mut Streaming<pb::UploadRequest>) -> Result<robosuite_hdf5::RecordedFile> {
+    async fn receive_hdf5(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec) -> Result<robosuite_hdf5::RecordedFile> {
         let tmp = self.ctx.data_dir.join("tmp");
         tokio::fs::create_dir_all(&tmp).await.map_err(|e| Error::Internal(e.into()))?;
         let spool = tempfile::Builder::new().prefix("upload-").suffix(".hdf5").tempfile_in(&tmp).map_err(|e| Error::Internal(e.into()))?;
@@ -54,9 +54,11 @@ impl DatasetsApi {
         }
         file.flush().await.map_err(|e| Error::Internal(e.into()))?;
         drop(file);
+        let spec = spec.clone();
         tokio::task::spawn_blocking(move || {
             let path = spool.path().to_owned();
-            robosuite_hdf5::read(&path).map_err(|e| match e {
+            let read = if robomimic_hdf5::is_robomimic(&path) { robomimic_hdf5::read(&path, &spec) } else { robosuite_hdf5::read(&path) };
+            read.map_err(|e| match e {
                 // The spool's path means nothing to the caller.
                 Error::InvalidArgument { reason, .. } => Error::invalid("chunk", reason.replace(&format!("{}: ", path.display()), "")),
                 other => other,
@@ -103,7 +105,7 @@ impl DatasetsApi {
         let spec = registry::spec(&header.env).map_err(|e| e.within("header"))?;
         let (format, demos, source) = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Hdf5) => {
-                let file = self.receive_hdf5(&mut stream).await?;
+                let file = self.receive_hdf5(&mut stream, &spec).await?;
                 dataset::check_recorded(&file.demos, &spec, &self.ctx.limits.dataset)?;
                 (Format::Hdf5, file.demos, serde_json::json!({ "file_env": file.env, "env_args": file.env_args }))
             }
@@ -160,6 +162,39 @@ impl DatasetsApi {
         Ok(convert::dataset_to_pb(&info))
     }
 
+    async fn generate(&self, r: pb::GenerateRequest) -> Result<pb::Dataset> {
+        use crate::demos::scripted;
+        convert::name("name", &r.name)?;
+        let env = if r.env.is_empty() { "iiwa-lift-v1" } else { r.env.as_str() };
+        let spec = registry::spec(env)?;
+        if spec.id != "iiwa-lift-v1" {
+            return Err(Error::invalid("env", format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only")));
+        }
+        let quality = scripted::Quality::parse(&r.quality)?;
+        if !(1..=MAX_GENERATED).contains(&r.count) {
+            return Err(Error::invalid("count", format!("{} is outside 1..={MAX_GENERATED}", r.count)));
+        }
+        let (assets, seed, count) = (self.ctx.assets.clone(), r.seed, r.count as usize);
+        let (demos, drawn) = tokio::task::spawn_blocking(move || {
+            let compiled = registry::CompiledEnv::build("iiwa-lift-v1", seed, &assets)?;
+            scripted::generate_set(&compiled, quality, count, seed)
+        })
+        .await
+        .map_err(|e| Error::Internal(e.into()))??;
+        let new = NewDataset {
+            name: r.name,
+            env: spec.id.clone(),
+            format: Format::Generated,
+            description: r.description,
+            source: serde_json::json!({ "generator": "ciql scripted demonstrator", "quality": quality, "seed": seed, "episodes_drawn": drawn }),
+            observation_size: spec.observation_size,
+            action_size: spec.action_size,
+            demos: demos.into_iter().map(|d| d.obs).collect(),
+        };
+        let (info, _) = self.ctx.store.insert_dataset(new).await?;
+        Ok(convert::dataset_to_pb(&info))
+    }
+
     async fn score(&self, r: pb::ScoreRequest) -> Result<Vec<pb::ScoreResponse>> {
         let params = convert::confidence_from_pb(r.params.as_ref(), "params")?;
         let info = self.ctx.store.dataset(r.dataset_id).await?;
@@ -170,16 +205,20 @@ impl DatasetsApi {
             let flat: Vec<f64> = weights.iter().flatten().copied().collect();
             let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
             let summary = confidence::summarise(&flat, labels.as_deref());
-            let names: Vec<String> = demos.iter().map(|d| d.name.clone()).collect();
-            Ok((names.into_iter().zip(weights).collect::<Vec<_>>(), summary))
+            let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
+            let paths: Vec<(String, Vec<f64>)> = demos
+                .iter()
+                .map(|d| (d.name.clone(), d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect()))
+                .collect();
+            Ok((paths.into_iter().zip(weights).collect::<Vec<_>>(), summary))
         })
         .await
         .map_err(|e| Error::Internal(e.into()))??;
         let run_id = self.ctx.store.insert_confidence_run(r.dataset_id, &serde_json::to_value(params).expect("params"), &serde_json::to_value(&summary).expect("summary")).await?;
         let mut out = vec![pb::ScoreResponse { item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(run_id, &summary, &params))) }];
         if r.include_weights {
-            out.extend(weights.into_iter().enumerate().map(|(index, (name, weights))| pb::ScoreResponse {
-                item: Some(pb::score_response::Item::Weights(pb::TrajectoryWeights { index: index as u32, name, weights })),
+            out.extend(weights.into_iter().enumerate().map(|(index, ((name, eef_positions), weights))| pb::ScoreResponse {
+                item: Some(pb::score_response::Item::Weights(pb::TrajectoryWeights { index: index as u32, name, weights, eef_positions })),
             }));
         }
         Ok(out)
@@ -190,6 +229,9 @@ impl DatasetsApi {
 fn broken(status: Status) -> Error {
     Error::invalid("stream", format!("the upload broke off ({}); nothing was stored", status.message()))
 }
+
+/// Trajectories one Generate call may ask for.
+const MAX_GENERATED: u32 = 1000;
 
 type ScoreStream = Pin<Box<dyn Stream<Item = Result<pb::ScoreResponse, Status>> + Send>>;
 
@@ -229,5 +271,9 @@ impl Datasets for DatasetsApi {
 
     async fn combine(&self, request: Request<pb::CombineRequest>) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.combine(request.into_inner()).await?))
+    }
+
+    async fn generate(&self, request: Request<pb::GenerateRequest>) -> Result<Response<pb::Dataset>, Status> {
+        Ok(Response::new(self.generate(request.into_inner()).await?))
     }
 }

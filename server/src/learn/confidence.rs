@@ -283,7 +283,7 @@ mod tests {
     fn theta_n_outside_0_180_is_refused_naming_the_field() {
         for bad in [0.0, -5.0, 180.5, f64::NAN] {
             let err = ConfidenceParams { theta_n_deg: bad, ..Default::default() }.validate().unwrap_err();
-            assert!(err.to_string().starts_with("theta_n:"), "{err}");
+            assert!(err.to_string().starts_with("theta_n_deg:"), "{err}");
         }
         assert!(ConfidenceParams { theta_n_deg: 180.0, ..Default::default() }.validate().is_ok());
     }

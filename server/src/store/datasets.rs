@@ -15,6 +15,7 @@ pub enum Format {
     Hdf5,
     Trajectories,
     Combination,
+    Generated,
 }
 
 impl Format {
@@ -23,6 +24,7 @@ impl Format {
             Self::Hdf5 => "hdf5",
             Self::Trajectories => "trajectories",
             Self::Combination => "combination",
+            Self::Generated => "generated",
         }
     }
 
@@ -31,6 +33,7 @@ impl Format {
             "hdf5" => Ok(Self::Hdf5),
             "trajectories" => Ok(Self::Trajectories),
             "combination" => Ok(Self::Combination),
+            "generated" => Ok(Self::Generated),
             other => Err(Error::Internal(anyhow::anyhow!("stored dataset format {other:?}"))),
         }
     }
