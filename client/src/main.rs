@@ -1,14 +1,19 @@
 //! `ciql`: the thin command-line client of ciqld. It speaks gRPC only; it links neither
 //! libtorch nor MuJoCo, so it builds in a minute and runs anywhere.
+use std::path::PathBuf;
 use std::process::ExitCode;
 
 use anyhow::Context as _;
-use clap::{Parser, Subcommand};
-use tonic::transport::{Channel, Endpoint};
+use clap::{Args, Parser, Subcommand};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 
 mod commands;
+mod output;
+mod plot;
 
-/// ciql talks to a ciqld server: datasets of demonstrations, training jobs, policies.
+/// ciql talks to a ciqld server: datasets of demonstrations, confidence scores, training
+/// jobs, and the policies and rewards they produce. Human-readable tables by default,
+/// --json for scripts.
 #[derive(Debug, Parser)]
 #[command(name = "ciql", version, propagate_version = true)]
 struct Cli {
@@ -19,6 +24,11 @@ struct Cli {
     /// Bearer token, when ciqld requires one (sent on every call except health).
     #[arg(long, global = true, env = "CIQL_TOKEN", hide_env_values = true)]
     token: Option<String>,
+
+    /// PEM certificate to trust for https:// (e.g. ciqld's self-signed one); default: the
+    /// web's public roots.
+    #[arg(long, global = true, env = "CIQL_CA_CERT")]
+    ca_cert: Option<PathBuf>,
 
     /// Print JSON for scripts instead of human-readable text.
     #[arg(long, global = true)]
@@ -43,6 +53,264 @@ enum Command {
     },
     /// Show ciqld's version, its libtorch and MuJoCo versions, devices and schema version.
     Info,
+    /// Upload demonstrations: robosuite or robomimic HDF5 files (the layout is detected),
+    /// one dataset per file, with a progress bar.
+    Upload(UploadArgs),
+    /// Datasets: list, show, delete, combine.
+    #[command(subcommand)]
+    Datasets(DatasetsCommand),
+    /// Score every transition's confidence by the noise angle; --plot writes PNGs of the
+    /// histogram and of the trajectories coloured by confidence.
+    Score(ScoreArgs),
+    /// Queue training jobs (one per seed); --watch follows the first to its end.
+    Train(TrainArgs),
+    /// List jobs, newest first.
+    Jobs {
+        /// Only jobs in this state: queued, running, succeeded, failed, cancelled.
+        #[arg(long)]
+        state: Vec<String>,
+        /// Only jobs of this algorithm.
+        #[arg(long)]
+        algorithm: Option<String>,
+        /// Only jobs training on this dataset id.
+        #[arg(long)]
+        dataset: Option<i64>,
+        /// At most this many.
+        #[arg(long, default_value_t = 50)]
+        limit: u32,
+    },
+    /// Show one job.
+    Job {
+        id: i64,
+    },
+    /// Follow a job: a live progress bar with the losses and the last success rate, until it
+    /// ends. Ctrl-C detaches; the job keeps running.
+    Watch {
+        id: i64,
+    },
+    /// Cancel a job: a queued one at once, a running one at its next update.
+    Cancel {
+        id: i64,
+    },
+    /// List trained policies with their checkpoints and metrics.
+    Policies {
+        /// Only the policy of this job.
+        #[arg(long)]
+        job: Option<i64>,
+    },
+    /// Actions of a policy for observations given on the command line or in a file.
+    Act(ActArgs),
+    /// Recover rewards with a policy's critic over a dataset: each trajectory's return, and
+    /// the Pearson correlation of return with length; --plot draws them.
+    Reward(RewardArgs),
+    /// Evaluate a policy in the simulation (deterministic actions).
+    Eval(EvalArgs),
+    /// Demonstrations made on the server.
+    #[command(subcommand)]
+    Demos(DemosCommand),
+}
+
+#[derive(Debug, Args)]
+struct UploadArgs {
+    /// HDF5 files of demonstrations.
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Dataset name (one file only); default: the file name without .hdf5 and .obs.
+    #[arg(long)]
+    name: Option<String>,
+    /// The environment they were recorded in.
+    #[arg(long, default_value = "iiwa-lift-v1")]
+    env: String,
+    #[arg(long, default_value = "")]
+    description: String,
+}
+
+#[derive(Debug, Subcommand)]
+enum DatasetsCommand {
+    /// Every dataset (of --env, when given).
+    List {
+        #[arg(long)]
+        env: Option<String>,
+    },
+    /// One dataset by id or name, with its length histogram.
+    Show { dataset: String },
+    /// Delete a dataset (refused while an unfinished job uses it).
+    Delete { id: i64 },
+    /// A named combination, e.g. Better-Worse-Failed(60): TOTAL trajectories split evenly.
+    Combine {
+        /// The new dataset's name.
+        #[arg(long)]
+        name: String,
+        /// Dataset ids, in order.
+        #[arg(required = true)]
+        datasets: Vec<i64>,
+        /// Trajectories in all (0: every trajectory of each).
+        #[arg(long, default_value_t = 0)]
+        total: u32,
+        /// Sample each part's trajectories with this seed (default: the first ones).
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value = "")]
+        description: String,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct ConfidenceArgs {
+    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
+    #[arg(long)]
+    pub theta_n: Option<f64>,
+    /// Sigmoid sharpness mu; default 10.
+    #[arg(long, conflicts_with = "epsilon")]
+    pub mu: Option<f64>,
+    /// The paper's epsilon = Sigmoid(mu / 2), in (0.5, 1).
+    #[arg(long)]
+    pub epsilon: Option<f64>,
+    /// Actuator-stage rule: paper, distance or none.
+    #[arg(long, default_value = "paper")]
+    pub actuator: String,
+    /// Weight of actuator-stage transitions, in [1, 2]; default 1.5.
+    #[arg(long)]
+    pub actuator_weight: Option<f64>,
+}
+
+#[derive(Debug, Args)]
+struct ScoreArgs {
+    /// Dataset id.
+    dataset: i64,
+    #[command(flatten)]
+    confidence: ConfidenceArgs,
+    /// Write confidence_histogram.png and confidence_trajectories.png into this folder.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+    /// Print (or with --json, include) the weights of every transition.
+    #[arg(long)]
+    weights: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// iq-learn, iq-learn-filter, ciql-e or ciql-a.
+    #[arg(long)]
+    pub algorithm: String,
+    /// Dataset ids, concatenated in order.
+    #[arg(long = "dataset", required = true)]
+    pub datasets: Vec<i64>,
+    /// The environment; default: the datasets'.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// Job name; default: the algorithm (with -sSEED for several seeds).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Seeds, one job each (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seeds: Vec<u64>,
+    /// default or paper.
+    #[arg(long, default_value = "default")]
+    pub preset: String,
+    /// Updates (the budget).
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Expert and agent batch size each.
+    #[arg(long)]
+    pub batch: Option<u32>,
+    /// Hidden layer widths, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Vec<u32>,
+    #[arg(long)]
+    pub critic_lr: Option<f64>,
+    #[arg(long)]
+    pub actor_lr: Option<f64>,
+    /// Random-action environment steps before the first update.
+    #[arg(long)]
+    pub warmup: Option<u64>,
+    /// Evaluate every N updates (0: only at the end).
+    #[arg(long)]
+    pub eval_every: Option<u64>,
+    #[arg(long)]
+    pub eval_episodes: Option<u32>,
+    #[arg(long)]
+    pub eval_horizon: Option<u32>,
+    /// Save the whole run every N updates (for resuming after a restart).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// A progress event every N updates.
+    #[arg(long)]
+    pub report_every: Option<u64>,
+    #[command(flatten)]
+    pub confidence: ConfidenceArgs,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Follow the (first) job to its end.
+    #[arg(long)]
+    pub watch: bool,
+}
+
+#[derive(Debug, Args)]
+struct ActArgs {
+    /// Policy id.
+    policy: i64,
+    /// One observation: comma-separated numbers.
+    #[arg(long, conflicts_with = "obs_file", required_unless_present = "obs_file")]
+    obs: Option<String>,
+    /// Observations, one per line (numbers separated by commas or spaces), or a JSON array.
+    #[arg(long)]
+    obs_file: Option<PathBuf>,
+    /// best (default) or last.
+    #[arg(long, default_value = "")]
+    checkpoint: String,
+    /// Sample from the policy instead of taking its mean.
+    #[arg(long)]
+    sample: bool,
+}
+
+#[derive(Debug, Args)]
+struct RewardArgs {
+    /// Policy id.
+    policy: i64,
+    /// Dataset id whose trajectories get their rewards recovered.
+    #[arg(long)]
+    dataset: i64,
+    #[arg(long, default_value = "")]
+    checkpoint: String,
+    /// Write return against trajectory length (the paper's alignment figure) to this PNG.
+    #[arg(long)]
+    plot: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    /// Policy id.
+    policy: i64,
+    #[arg(long, default_value_t = 10)]
+    episodes: u32,
+    /// First episode seed; default 1000000 (training's evaluation seeds).
+    #[arg(long)]
+    seed: Option<u64>,
+    /// Actions per episode; default the env's horizon.
+    #[arg(long, default_value_t = 0)]
+    horizon: u32,
+    #[arg(long, default_value = "")]
+    checkpoint: String,
+}
+
+#[derive(Debug, Subcommand)]
+enum DemosCommand {
+    /// Run the scripted imperfect demonstrator on the server and store its trajectories
+    /// (with ground-truth labels) as a dataset.
+    Generate {
+        /// better (100-150 actions), worse (200-400) or failed (500, never lifts).
+        #[arg(long)]
+        quality: String,
+        #[arg(long, default_value_t = 30)]
+        count: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Dataset name; default QUALITY-COUNT-sSEED.
+        #[arg(long)]
+        name: Option<String>,
+    },
 }
 
 /// How a command connects: shared by every command module.
@@ -50,6 +318,7 @@ pub struct Conn {
     pub channel: Channel,
     pub token: Option<String>,
     pub json: bool,
+    pub addr: String,
 }
 
 fn main() -> ExitCode {
@@ -64,23 +333,50 @@ fn main() -> ExitCode {
     match runtime.block_on(run(cli)) {
         Ok(code) => code,
         Err(e) => {
-            eprintln!("ciql: {e:#}");
+            eprintln!("ciql: {}", commands::describe(&e));
             ExitCode::FAILURE
         }
     }
 }
 
-async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
-    let endpoint = Endpoint::from_shared(cli.addr.clone())
+async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
+    let mut endpoint = Endpoint::from_shared(cli.addr.clone())
         .with_context(|| format!("--addr {:?} is not a valid URI", cli.addr))?
-        .connect_timeout(std::time::Duration::from_secs_f64(cli.connect_timeout));
-    let channel = endpoint
-        .connect()
-        .await
-        .with_context(|| format!("cannot connect to ciqld at {}", cli.addr))?;
-    let conn = Conn { channel, token: cli.token, json: cli.json };
+        .connect_timeout(std::time::Duration::from_secs_f64(cli.connect_timeout))
+        .tcp_nodelay(true);
+    if cli.addr.starts_with("https://") {
+        let mut tls = ClientTlsConfig::new().with_webpki_roots();
+        if let Some(ca) = &cli.ca_cert {
+            let pem = std::fs::read(ca).with_context(|| format!("reading --ca-cert {}", ca.display()))?;
+            tls = tls.ca_certificate(Certificate::from_pem(pem));
+        }
+        endpoint = endpoint.tls_config(tls)?;
+    }
+    endpoint.connect().await.with_context(|| format!("cannot connect to ciqld at {}", cli.addr))
+}
+
+async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    let channel = connect(&cli).await?;
+    let conn = Conn { channel, token: cli.token, json: cli.json, addr: cli.addr };
+    use commands::{datasets, jobs, policies, system};
     match cli.command {
-        Command::Health { service } => commands::health(&conn, service).await,
-        Command::Info => commands::info(&conn).await,
+        Command::Health { service } => system::health(&conn, service).await,
+        Command::Info => system::info(&conn).await,
+        Command::Upload(a) => datasets::upload(&conn, &a.files, a.name, &a.env, &a.description).await,
+        Command::Datasets(DatasetsCommand::List { env }) => datasets::list(&conn, env).await,
+        Command::Datasets(DatasetsCommand::Show { dataset }) => datasets::show(&conn, &dataset).await,
+        Command::Datasets(DatasetsCommand::Delete { id }) => datasets::delete(&conn, id).await,
+        Command::Datasets(DatasetsCommand::Combine { name, datasets: ids, total, seed, description }) => datasets::combine(&conn, name, ids, total, seed, description).await,
+        Command::Score(a) => datasets::score(&conn, a.dataset, &a.confidence, a.plot.as_deref(), a.weights).await,
+        Command::Demos(DemosCommand::Generate { quality, count, seed, name }) => datasets::generate(&conn, quality, count, seed, name).await,
+        Command::Train(a) => jobs::train(&conn, &a).await,
+        Command::Jobs { state, algorithm, dataset, limit } => jobs::list(&conn, &state, algorithm, dataset, limit).await,
+        Command::Job { id } => jobs::show(&conn, id).await,
+        Command::Watch { id } => jobs::watch(&conn, id).await,
+        Command::Cancel { id } => jobs::cancel(&conn, id).await,
+        Command::Policies { job } => policies::list(&conn, job).await,
+        Command::Act(a) => policies::act(&conn, a.policy, a.obs.as_deref(), a.obs_file.as_deref(), a.checkpoint, a.sample).await,
+        Command::Reward(a) => policies::reward(&conn, a.policy, a.dataset, a.checkpoint, a.plot.as_deref()).await,
+        Command::Eval(a) => policies::eval(&conn, a.policy, a.episodes, a.seed, a.horizon, a.checkpoint).await,
     }
 }

@@ -14,6 +14,7 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
         (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--out"]),
         (&["demos", "score", "--help"], &["--demos", "--theta-n", "--mu", "--actuator"]),
+        (&["bench", "serve", "--help"], &["--callers", "--connections", "--seconds", "--checkpoint", "--json"]),
     ] {
         let help = stdout(&run("ciqld", args));
         for flag in flags {
@@ -21,7 +22,10 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
         }
     }
     let serve = stdout(&run("ciqld", &["serve", "--help"]));
-    for flag in ["--addr", "--data-dir", "CIQL_LISTEN", "CIQL_DATA_DIR"] {
+    for flag in [
+        "--addr", "--data-dir", "--token", "--token-file", "--tls-cert", "--tls-key", "--max-message-bytes", "--max-upload-bytes",
+        "--max-trajectory-length", "--max-concurrent-jobs", "--max-queued-jobs", "CIQL_LISTEN", "CIQL_DATA_DIR", "CIQL_TOKEN",
+    ] {
         assert!(serve.contains(flag), "{flag} missing from:\n{serve}");
     }
 }
@@ -29,11 +33,30 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
 #[test]
 fn ciql_help_describes_every_command_and_flag() {
     let top = stdout(&run("ciql", &["--help"]));
-    for word in ["health", "info", "--addr", "--token", "--json", "CIQL_ADDR", "CIQL_TOKEN"] {
+    for word in [
+        "health", "info", "upload", "datasets", "score", "train", "jobs", "job", "watch", "cancel", "policies", "act", "reward", "eval", "demos",
+        "--addr", "--token", "--ca-cert", "--json", "CIQL_ADDR", "CIQL_TOKEN",
+    ] {
         assert!(top.contains(word), "{word} missing from:\n{top}");
     }
-    let health = stdout(&run("ciql", &["health", "--help"]));
-    assert!(health.contains("--service"), "{health}");
+    for (args, flags) in [
+        (&["health", "--help"][..], &["--service"][..]),
+        (&["upload", "--help"], &["--name", "--env", "--description"]),
+        (&["datasets", "--help"], &["list", "show", "delete", "combine"]),
+        (&["datasets", "combine", "--help"], &["--name", "--total", "--seed"]),
+        (&["score", "--help"], &["--theta-n", "--mu", "--epsilon", "--actuator", "--plot", "--weights"]),
+        (&["train", "--help"], &["--algorithm", "--dataset", "--seeds", "--updates", "--preset", "--batch", "--hidden", "--eval-every", "--watch", "--device"]),
+        (&["jobs", "--help"], &["--state", "--algorithm", "--dataset", "--limit"]),
+        (&["act", "--help"], &["--obs", "--obs-file", "--checkpoint", "--sample"]),
+        (&["reward", "--help"], &["--dataset", "--plot"]),
+        (&["eval", "--help"], &["--episodes", "--seed", "--horizon"]),
+        (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--name"]),
+    ] {
+        let help = stdout(&run("ciql", args));
+        for flag in flags {
+            assert!(help.contains(flag), "ciql {args:?}: {flag} missing from:\n{help}");
+        }
+    }
 }
 
 /// `ldd` of a binary: (library name, resolved path) for each dependency.

@@ -1,0 +1,209 @@
+//! train, jobs, job, watch, cancel.
+use std::process::ExitCode;
+use std::time::Duration;
+
+use ciql_proto::v1::{self as pb, jobs_client::JobsClient};
+use pb::job_event::Body;
+
+use super::datasets::confidence_params;
+use crate::output::{event_json, job_json, percent, state_from_name, state_name, table};
+use crate::{Conn, TrainArgs};
+
+fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
+    JobsClient::new(conn.channel.clone())
+}
+
+pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
+    let settings = pb::TrainSettings {
+        preset: a.preset.clone(),
+        updates: a.updates,
+        batch: a.batch,
+        hidden: a.hidden.clone(),
+        critic_lr: a.critic_lr,
+        actor_lr: a.actor_lr,
+        warmup_steps: a.warmup,
+        eval_every: a.eval_every,
+        eval_episodes: a.eval_episodes,
+        eval_horizon: a.eval_horizon,
+        checkpoint_every: a.checkpoint_every,
+        report_every: a.report_every,
+        ..Default::default()
+    };
+    let request = pb::CreateJobRequest {
+        name: a.name.clone().unwrap_or_default(),
+        algorithm: a.algorithm.clone(),
+        dataset_ids: a.datasets.clone(),
+        env: a.env.clone().unwrap_or_default(),
+        settings: Some(settings),
+        confidence: Some(confidence_params(&a.confidence)),
+        seeds: a.seeds.clone(),
+        device: a.device.clone(),
+    };
+    let jobs = client(conn).create(conn.request(request)?).await?.into_inner().jobs;
+    if conn.json && !a.watch {
+        println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
+    } else if !conn.json {
+        for j in &jobs {
+            println!("job {} {:?} queued: {} on datasets {:?}, seed {}, {} updates", j.id, j.name, j.algorithm, j.dataset_ids, j.seed, j.updates);
+        }
+    }
+    match (a.watch, jobs.first()) {
+        (true, Some(first)) => watch(conn, first.id).await,
+        _ => Ok(ExitCode::SUCCESS),
+    }
+}
+
+fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
+    jobs.iter()
+        .map(|j| {
+            vec![
+                j.id.to_string(),
+                j.name.clone(),
+                state_name(j.state).to_owned(),
+                j.algorithm.clone(),
+                format!("{:?}", j.dataset_ids),
+                j.seed.to_string(),
+                format!("{}/{}", j.step, j.updates),
+                j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
+                j.best_grasp_success_rate.map_or("-".to_owned(), percent),
+                if j.policy_id > 0 { j.policy_id.to_string() } else { "-".to_owned() },
+            ]
+        })
+        .collect()
+}
+
+pub async fn list(conn: &Conn, states: &[String], algorithm: Option<String>, dataset: Option<i64>, limit: u32) -> anyhow::Result<ExitCode> {
+    let states = states.iter().map(|s| state_from_name(s).map(i32::from)).collect::<anyhow::Result<Vec<_>>>()?;
+    let request = pb::ListJobsRequest { states, algorithm: algorithm.unwrap_or_default(), dataset_id: dataset.unwrap_or(0), limit };
+    let jobs = client(conn).list(conn.request(request)?).await?.into_inner().jobs;
+    if conn.json {
+        println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
+    } else {
+        println!("{}", table(&["id", "name", "state", "algorithm", "datasets", "seed", "step", "success", "best", "policy"], job_rows(&jobs)));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let j = client(conn).get(conn.request(pb::GetJobRequest { id })?).await?.into_inner();
+    if conn.json {
+        println!("{}", job_json(&j));
+    } else {
+        println!("{}", table(&["id", "name", "state", "algorithm", "datasets", "seed", "step", "success", "best", "policy"], job_rows(std::slice::from_ref(&j))));
+        if !j.message.is_empty() {
+            println!("message: {}", j.message);
+        }
+        println!("settings: {}", j.config_json);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let j = client(conn).cancel(conn.request(pb::CancelJobRequest { id })?).await?.into_inner();
+    if conn.json {
+        println!("{}", job_json(&j));
+    } else if j.state == i32::from(pb::JobState::Cancelled) {
+        println!("job {id} cancelled");
+    } else {
+        println!("job {id}: cancel requested; it stops at its next update");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Follows job `id` until it ends, reconnecting (from the last event seen) if the server
+/// goes away for a while. Ctrl-C detaches.
+pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let bar = if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
+    bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
+    bar.set_prefix(format!("job {id}"));
+    let mut last_seq = 0i64;
+    let mut last_success = String::from("-");
+    let mut failures = 0;
+    loop {
+        let stream = client(conn).watch(conn.request(pb::WatchJobRequest { id, after_seq: last_seq })?).await;
+        let mut stream = match stream {
+            Ok(s) => s.into_inner(),
+            Err(s) if s.code() == tonic::Code::Unavailable && failures < 60 => {
+                failures += 1;
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+            Err(s) => return Err(s.into()),
+        };
+        loop {
+            let message = tokio::select! {
+                m = stream.message() => m,
+                _ = tokio::signal::ctrl_c() => {
+                    bar.abandon();
+                    eprintln!("detached from job {id}; it keeps running (ciql watch {id} follows it again)");
+                    return Ok(ExitCode::SUCCESS);
+                }
+            };
+            let event = match message {
+                Ok(Some(e)) => e,
+                Ok(None) => return Ok(ExitCode::SUCCESS),
+                Err(s) if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled) && failures < 60 => {
+                    failures += 1;
+                    bar.println(format!("connection to ciqld lost ({}); reconnecting from event {last_seq}", s.message()));
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    break;
+                }
+                Err(s) => return Err(s.into()),
+            };
+            failures = 0;
+            if event.seq > 0 {
+                last_seq = event.seq;
+            }
+            if conn.json {
+                println!("{}", event_json(&event));
+            }
+            match &event.body {
+                Some(Body::Snapshot(j)) => {
+                    bar.set_length(j.updates);
+                    bar.set_position(j.step);
+                    if let Some(e) = &j.last_evaluation {
+                        last_success = percent(e.grasp_success_rate);
+                    }
+                    bar.set_message(state_name(j.state));
+                }
+                Some(Body::Started(s)) => {
+                    if s.resumed_from_step > 0 {
+                        bar.println(format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
+                    }
+                }
+                Some(Body::Progress(p)) => {
+                    bar.set_length(p.updates);
+                    bar.set_position(p.step);
+                    let l = p.losses.clone().unwrap_or_default();
+                    bar.set_message(format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s));
+                }
+                Some(Body::Evaluated(v)) => {
+                    let e = v.evaluation.clone().unwrap_or_default();
+                    last_success = percent(e.grasp_success_rate);
+                    bar.println(format!(
+                        "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1} ({} episodes)",
+                        v.step,
+                        percent(e.grasp_success_rate),
+                        percent(e.lift_success_rate),
+                        e.mean_episode_length,
+                        e.mean_table_touches,
+                        e.episodes
+                    ));
+                }
+                Some(Body::Checkpoint(c)) if c.kind == "best" => bar.println(format!("update {}: new best checkpoint", c.step)),
+                Some(Body::Checkpoint(_)) => {}
+                Some(Body::Finished(f)) => {
+                    bar.finish_and_clear();
+                    let state = state_name(f.state);
+                    if !conn.json {
+                        let policy = if f.policy_id > 0 { format!("; policy {}", f.policy_id) } else { String::new() };
+                        let why = if f.message.is_empty() { String::new() } else { format!(": {}", f.message) };
+                        println!("job {id} {state}{why}{policy}");
+                    }
+                    return Ok(if f.state == i32::from(pb::JobState::Succeeded) { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+                }
+                None => {}
+            }
+        }
+    }
+}

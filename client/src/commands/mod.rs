@@ -1,0 +1,63 @@
+//! One function per `ciql` command, grouped by service: build the request, call, print
+//! (a table, or JSON with --json).
+use tonic::metadata::MetadataValue;
+use tonic::Request;
+
+use crate::Conn;
+
+pub mod datasets;
+pub mod jobs;
+pub mod policies;
+pub mod system;
+
+impl Conn {
+    /// Wraps a request message, adding the bearer token when one is configured.
+    pub fn request<T>(&self, message: T) -> anyhow::Result<Request<T>> {
+        let mut request = Request::new(message);
+        if let Some(token) = &self.token {
+            let value = MetadataValue::try_from(format!("Bearer {token}"))
+                .map_err(|_| anyhow::anyhow!("--token holds characters not allowed in a header"))?;
+            request.metadata_mut().insert("authorization", value);
+        }
+        Ok(request)
+    }
+}
+
+/// An error as the user should read it: a gRPC status as its code and message.
+pub fn describe(e: &anyhow::Error) -> String {
+    match e.downcast_ref::<tonic::Status>() {
+        Some(s) => format!("{:?}: {}", s.code(), s.message()),
+        None => format!("{e:#}"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn conn(token: Option<&str>) -> Conn {
+        // A lazy channel never connects, so no server is needed to build requests.
+        let channel = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
+        Conn { channel, token: token.map(str::to_owned), json: false, addr: String::new() }
+    }
+
+    #[tokio::test]
+    async fn the_token_travels_as_a_bearer_authorization_header() {
+        let request = conn(Some("s3cret")).request(()).unwrap();
+        assert_eq!(request.metadata().get("authorization").unwrap(), "Bearer s3cret");
+        let request = conn(None).request(()).unwrap();
+        assert!(request.metadata().get("authorization").is_none());
+    }
+
+    #[tokio::test]
+    async fn a_token_that_cannot_be_a_header_is_refused() {
+        let err = conn(Some("line\nbreak")).request(()).unwrap_err();
+        assert!(err.to_string().contains("--token"), "{err}");
+    }
+
+    #[test]
+    fn statuses_read_as_code_and_message() {
+        let e = anyhow::Error::new(tonic::Status::invalid_argument("header.env: unknown env"));
+        assert_eq!(describe(&e), "InvalidArgument: header.env: unknown env");
+    }
+}

@@ -1,0 +1,112 @@
+//! What the client prints: messages as JSON (for --json) and as tables.
+use ciql_proto::v1 as pb;
+use comfy_table::{presets::NOTHING, Table};
+use serde_json::{json, Value};
+
+pub fn table(header: &[&str], rows: Vec<Vec<String>>) -> String {
+    let mut t = Table::new();
+    t.load_style(NOTHING);
+    t.set_header(header.iter().map(|h| h.to_uppercase()).collect::<Vec<_>>());
+    for r in rows {
+        t.add_row(r);
+    }
+    t.to_string()
+}
+
+pub fn percent(x: f64) -> String {
+    format!("{:.0}%", 100.0 * x)
+}
+
+pub fn format_name(f: i32) -> &'static str {
+    match pb::DatasetFormat::try_from(f) {
+        Ok(pb::DatasetFormat::Hdf5) => "hdf5",
+        Ok(pb::DatasetFormat::Trajectories) => "trajectories",
+        Ok(pb::DatasetFormat::Combination) => "combination",
+        Ok(pb::DatasetFormat::Generated) => "generated",
+        _ => "unspecified",
+    }
+}
+
+pub fn state_name(s: i32) -> &'static str {
+    match pb::JobState::try_from(s) {
+        Ok(pb::JobState::Queued) => "queued",
+        Ok(pb::JobState::Running) => "running",
+        Ok(pb::JobState::Succeeded) => "succeeded",
+        Ok(pb::JobState::Failed) => "failed",
+        Ok(pb::JobState::Cancelled) => "cancelled",
+        _ => "unspecified",
+    }
+}
+
+pub fn state_from_name(s: &str) -> anyhow::Result<pb::JobState> {
+    Ok(match s {
+        "queued" => pb::JobState::Queued,
+        "running" => pb::JobState::Running,
+        "succeeded" => pb::JobState::Succeeded,
+        "failed" => pb::JobState::Failed,
+        "cancelled" => pb::JobState::Cancelled,
+        other => anyhow::bail!("--state {other:?}: expected queued, running, succeeded, failed or cancelled"),
+    })
+}
+
+pub fn histogram_json(h: Option<&pb::Histogram>) -> Value {
+    h.map_or(Value::Null, |h| json!({ "edges": h.edges, "counts": h.counts }))
+}
+
+pub fn dataset_json(d: &pb::Dataset) -> Value {
+    json!({
+        "id": d.id, "name": d.name, "env": d.env, "format": format_name(d.format), "description": d.description,
+        "trajectories": d.trajectories, "transitions": d.transitions, "min_length": d.min_length, "max_length": d.max_length,
+        "mean_length": d.mean_length, "length_histogram": histogram_json(d.length_histogram.as_ref()), "labelled": d.labelled,
+        "sha256": d.sha256, "created_at": d.created_at,
+        "parts": d.parts.iter().map(|p| json!({ "dataset_id": p.dataset_id, "trajectories": p.trajectories })).collect::<Vec<_>>(),
+        "observation_size": d.observation_size, "action_size": d.action_size,
+    })
+}
+
+pub fn evaluation_json(e: Option<&pb::Evaluation>) -> Value {
+    e.map_or(Value::Null, |e| {
+        json!({
+            "episodes": e.episodes, "grasp_success_rate": e.grasp_success_rate, "lift_success_rate": e.lift_success_rate,
+            "mean_episode_length": e.mean_episode_length, "mean_table_touches": e.mean_table_touches,
+        })
+    })
+}
+
+pub fn job_json(j: &pb::Job) -> Value {
+    json!({
+        "id": j.id, "name": j.name, "state": state_name(j.state), "algorithm": j.algorithm, "env": j.env,
+        "dataset_ids": j.dataset_ids, "seed": j.seed, "device": j.device,
+        "config": serde_json::from_str::<Value>(&j.config_json).unwrap_or(Value::Null),
+        "step": j.step, "updates": j.updates, "attempts": j.attempts, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
+        "best_grasp_success_rate": j.best_grasp_success_rate, "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
+        "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested,
+    })
+}
+
+pub fn event_json(e: &pb::JobEvent) -> Value {
+    use pb::job_event::Body;
+    let (kind, body) = match &e.body {
+        Some(Body::Snapshot(j)) => ("snapshot", job_json(j)),
+        Some(Body::Started(s)) => ("started", json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step })),
+        Some(Body::Progress(p)) => {
+            let l = p.losses.clone().unwrap_or_default();
+            let losses = json!({ "critic_loss": l.critic_loss, "expert_term": l.expert_term, "value_term": l.value_term, "chi2_term": l.chi2_term, "noise_term": l.noise_term, "actor_loss": l.actor_loss, "alpha_ent": l.alpha_ent });
+            ("progress", json!({ "step": p.step, "updates": p.updates, "losses": losses, "updates_per_sec": p.updates_per_sec, "eta_s": p.eta_s }))
+        }
+        Some(Body::Evaluated(v)) => ("evaluated", json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()) })),
+        Some(Body::Checkpoint(c)) => ("checkpoint", json!({ "step": c.step, "kind": c.kind })),
+        Some(Body::Finished(f)) => ("finished", json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id })),
+        None => ("unknown", Value::Null),
+    };
+    json!({ "job_id": e.job_id, "seq": e.seq, "at": e.at, "type": kind, "body": body })
+}
+
+pub fn policy_json(p: &pb::Policy) -> Value {
+    json!({
+        "id": p.id, "job_id": p.job_id, "name": p.name, "algorithm": p.algorithm, "env": p.env,
+        "observation_size": p.observation_size, "action_size": p.action_size,
+        "checkpoints": p.checkpoints.iter().map(|c| json!({ "kind": c.kind, "step": c.step, "grasp_success_rate": c.grasp_success_rate, "sha256": c.sha256, "bytes": c.bytes })).collect::<Vec<_>>(),
+        "last_evaluation": evaluation_json(p.last_evaluation.as_ref()), "created_at": p.created_at,
+    })
+}

@@ -1,0 +1,159 @@
+//! PNG figures drawn with plotters (bitmap backend, a font compiled in: no Python, no
+//! system fonts): the confidence histogram, trajectories coloured by confidence, and the
+//! paper's alignment figure (return against trajectory length).
+use std::path::Path;
+use std::sync::Once;
+
+use ciql_proto::v1 as pb;
+use plotters::prelude::*;
+
+const SIZE: (u32, u32) = (1000, 640);
+
+fn fonts() -> anyhow::Result<()> {
+    static REGISTER: Once = Once::new();
+    let mut result = Ok(());
+    REGISTER.call_once(|| {
+        result = plotters::style::register_font("sans-serif", FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT).map_err(|_| anyhow::anyhow!("the compiled-in font does not load"));
+    });
+    result
+}
+
+fn err(e: impl std::fmt::Display) -> anyhow::Error {
+    anyhow::anyhow!("drawing: {e}")
+}
+
+/// The colour of confidence w: red (noise, 0) through yellow to green (1); blue above 1
+/// (the actuator stage's weights).
+pub fn confidence_colour(w: f64) -> RGBColor {
+    if w > 1.0 {
+        return RGBColor(40, 90, 220);
+    }
+    let w = w.clamp(0.0, 1.0);
+    let (r, g) = if w < 0.5 { (220.0, 40.0 + 360.0 * w) } else { (220.0 - 400.0 * (w - 0.5), 220.0) };
+    RGBColor(r as u8, g as u8, 40)
+}
+
+pub fn confidence_histogram(path: &Path, h: &pb::Histogram, title: &str) -> anyhow::Result<()> {
+    fonts()?;
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let top = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.1;
+    let right = h.edges.last().copied().unwrap_or(1.0);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(80)
+        .build_cartesian_2d(0f64..right, 0f64..top)
+        .map_err(err)?;
+    chart.configure_mesh().x_desc("confidence w (bins above 1: actuator stage)").y_desc("transitions").disable_x_mesh().draw().map_err(err)?;
+    chart
+        .draw_series(h.counts.iter().enumerate().map(|(i, &c)| {
+            let (lo, hi) = (h.edges[i], h.edges[i + 1]);
+            Rectangle::new([(lo + 0.005, 0.0), (hi - 0.005, c as f64)], confidence_colour((lo + hi) / 2.0).filled())
+        }))
+        .map_err(err)?;
+    root.present().map_err(err)
+}
+
+/// Each trajectory's end-effector path in two views (top: x-y, side: x-z), every segment
+/// coloured by the confidence of its transition.
+pub fn trajectories_by_confidence(path: &Path, trajectories: &[pb::TrajectoryWeights], title: &str) -> anyhow::Result<()> {
+    fonts()?;
+    let root = BitMapBackend::new(path, (1400, 700)).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let root = root.titled(title, ("sans-serif", 26)).map_err(err)?;
+    let points: Vec<&[f64]> = trajectories.iter().flat_map(|t| t.eef_positions.chunks_exact(3)).collect();
+    let range = |i: usize| {
+        let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[i]), hi.max(p[i])));
+        if lo.is_finite() { (lo - 0.02)..(hi + 0.02) } else { -1.0..1.0 }
+    };
+    let panels = root.split_evenly((1, 2));
+    for (panel, (axis, name)) in panels.iter().zip([(1usize, "y (m), top view"), (2, "z (m), side view")]) {
+        let mut chart = ChartBuilder::on(panel).margin(20).x_label_area_size(45).y_label_area_size(70).build_cartesian_2d(range(0), range(axis)).map_err(err)?;
+        chart.configure_mesh().x_desc("x (m)").y_desc(name).draw().map_err(err)?;
+        for t in trajectories {
+            let p: Vec<&[f64]> = t.eef_positions.chunks_exact(3).collect();
+            chart
+                .draw_series(p.windows(2).zip(&t.weights).map(|(seg, &w)| PathElement::new(vec![(seg[0][0], seg[0][axis]), (seg[1][0], seg[1][axis])], confidence_colour(w).stroke_width(2))))
+                .map_err(err)?;
+        }
+    }
+    root.present().map_err(err)
+}
+
+/// Least-squares line y = a + b x.
+fn fit(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
+    let n = x.len() as f64;
+    let (mx, my) = (x.iter().sum::<f64>() / n, y.iter().sum::<f64>() / n);
+    let sxx: f64 = x.iter().map(|v| (v - mx).powi(2)).sum();
+    if sxx == 0.0 {
+        return None;
+    }
+    let b = x.iter().zip(y).map(|(a, c)| (a - mx) * (c - my)).sum::<f64>() / sxx;
+    Some((my - b * mx, b))
+}
+
+/// The paper's alignment figure: each trajectory's recovered return against its length.
+pub fn return_against_length(path: &Path, trajectories: &[pb::TrajectoryReturn], pearson: Option<f64>, title: &str) -> anyhow::Result<()> {
+    fonts()?;
+    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
+    root.fill(&WHITE).map_err(err)?;
+    let x: Vec<f64> = trajectories.iter().map(|t| f64::from(t.length)).collect();
+    let y: Vec<f64> = trajectories.iter().map(|t| t.discounted_return).collect();
+    let span = |v: &[f64]| {
+        let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
+        if !lo.is_finite() {
+            return 0.0..1.0;
+        }
+        let pad = ((hi - lo) * 0.08).max(1e-6);
+        (lo - pad)..(hi + pad)
+    };
+    let r = pearson.map_or("undefined".to_owned(), |p| format!("{p:.3}"));
+    let mut chart = ChartBuilder::on(&root)
+        .caption(format!("{title}: Pearson r = {r}"), ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(50)
+        .y_label_area_size(90)
+        .build_cartesian_2d(span(&x), span(&y))
+        .map_err(err)?;
+    chart.configure_mesh().x_desc("trajectory length (actions)").y_desc("recovered discounted return").draw().map_err(err)?;
+    chart.draw_series(x.iter().zip(&y).map(|(&a, &b)| Circle::new((a, b), 5, BLUE.filled()))).map_err(err)?;
+    if let (Some((a, b)), Some(lo), Some(hi)) = (fit(&x, &y), x.iter().copied().reduce(f64::min), x.iter().copied().reduce(f64::max)) {
+        chart.draw_series(LineSeries::new([(lo, a + b * lo), (hi, a + b * hi)], RED.stroke_width(2))).map_err(err)?;
+    }
+    root.present().map_err(err)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn png_size(path: &Path) -> (u32, u32) {
+        let bytes = std::fs::read(path).unwrap();
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is a PNG", path.display());
+        (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()))
+    }
+
+    #[test]
+    fn the_three_figures_are_written_as_pngs() {
+        let dir = tempfile::tempdir().unwrap();
+        let h = pb::Histogram { edges: (0..=10).map(|i| f64::from(i) / 10.0).chain([2.0]).collect(), counts: vec![5, 1, 2, 3, 4, 5, 6, 7, 8, 9, 3] };
+        confidence_histogram(&dir.path().join("h.png"), &h, "histogram").unwrap();
+        assert_eq!(png_size(&dir.path().join("h.png")), SIZE);
+        let t = pb::TrajectoryWeights { index: 0, name: "demo_1".into(), weights: vec![0.0, 0.5, 1.0, 1.5], eef_positions: (0..15).map(|i| f64::from(i) * 0.01).collect() };
+        trajectories_by_confidence(&dir.path().join("t.png"), &[t], "paths").unwrap();
+        assert_eq!(png_size(&dir.path().join("t.png")), (1400, 700));
+        let r: Vec<pb::TrajectoryReturn> = (0..5).map(|i| pb::TrajectoryReturn { index: i, name: format!("demo_{i}"), length: 100 + 20 * i, discounted_return: 10.0 - f64::from(i) }).collect();
+        return_against_length(&dir.path().join("r.png"), &r, Some(-1.0), "alignment").unwrap();
+        assert_eq!(png_size(&dir.path().join("r.png")), SIZE);
+    }
+
+    #[test]
+    fn colours_run_from_red_noise_to_green_and_blue_actuation() {
+        assert_eq!(confidence_colour(0.0), RGBColor(220, 40, 40));
+        assert_eq!(confidence_colour(1.0), RGBColor(20, 220, 40));
+        assert_eq!(confidence_colour(1.5), RGBColor(40, 90, 220));
+        assert_eq!(fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]), Some((1.0, 2.0)));
+    }
+}
