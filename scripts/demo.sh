@@ -1,15 +1,26 @@
 #!/usr/bin/env bash
 # `make demo`: the main job end to end on the embedded default (SQLite, local files).
-# Starts a release ciqld on a fresh data folder under out/demo, talks to it with ciql, and
-# stops it. It grows with the project into the full upload -> score -> train -> evaluate run.
+# Starts a release ciqld (token required) on a fresh data folder under out/demo, then with
+# ciql: generates Better, Worse and Failed demonstrations, uploads them, scores them, trains
+# CIQL-A and IQ-Learn on the same mix, watches both, evaluates both side by side, writes the
+# plots, queries an action and the rewards, and stops the server.
+# DEMO_UPDATES (default 4000) sets the training budget of each job.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 out="$root/out/demo"
 ciqld="$root/target/release/ciqld"
 ciql="$root/target/release/ciql"
+updates="${DEMO_UPDATES:-4000}"
 rm -rf "$out"
-mkdir -p "$out"
+mkdir -p "$out/plots"
+started=$(date +%s)
 
+step() { echo; echo "demo: $*"; }
+# The first `"id":N` of a JSON document.
+id_of() { grep -o '"id":[0-9]*' | head -n 1 | cut -d: -f2; }
+
+export CIQL_TOKEN
+CIQL_TOKEN=$(head -c 18 /dev/urandom | od -An -tx1 | tr -d ' \n')
 "$ciqld" serve --addr 127.0.0.1:0 --data-dir "$out/data" > "$out/ciqld.out" 2> "$out/ciqld.log" &
 server=$!
 trap 'kill "$server" 2>/dev/null || true' EXIT
@@ -18,25 +29,59 @@ for _ in $(seq 1 600); do
   kill -0 "$server" 2>/dev/null || { cat "$out/ciqld.log" >&2; echo "demo: ciqld exited early" >&2; exit 1; }
   sleep 0.1
 done
-addr="http://$(sed -n 's/^ciqld: listening on //p' "$out/ciqld.out")"
-export CIQL_ADDR="$addr"
-echo "demo: ciqld is listening on $addr (data in ${out#"$root"/}/data)"
-
-echo "demo: ciql health"
+export CIQL_ADDR="http://$(sed -n 's/^ciqld: listening on //p' "$out/ciqld.out")"
+echo "demo: ciqld is listening on $CIQL_ADDR (data in ${out#"$root"/}/data; every call carries CIQL_TOKEN)"
 "$ciql" health
-echo "demo: ciql info"
 "$ciql" info
 
-echo "demo: the scripted demonstrator writes Better, Worse and Failed demonstrations (robosuite HDF5)"
-for spec in better:10 worse:5 failed:3; do
-  "$ciqld" demos generate --quality "${spec%%:*}" --count "${spec##*:}" --out "$out/demos" --json
+step "the scripted demonstrator records Better (10), Worse (10) and Failed (10) demonstrations as robosuite HDF5 files"
+for quality in better worse failed; do
+  "$ciqld" demos generate --quality "$quality" --count 10 --seed 100 --out "$out/demos" --json
 done
-echo "demo: parity of the environment with the Better files (observations from states, open-loop replay)"
-"$ciqld" env parity --obs "$out/demos/better_10.obs.hdf5" --sim "$out/demos/better_10.sim.hdf5" --json
-echo "demo: environment speed"
-"$ciqld" bench env --steps 500 --json
+
+step "upload them (the HDF5 layout is detected on the server)"
+"$ciql" upload "$out/demos/better_10.obs.hdf5" "$out/demos/worse_10.obs.hdf5" "$out/demos/failed_10.obs.hdf5"
+better=$("$ciql" datasets show better_10 --json | id_of)
+worse=$("$ciql" datasets show worse_10 --json | id_of)
+failed=$("$ciql" datasets show failed_10 --json | id_of)
+mix=$("$ciql" datasets combine --name better-worse-failed-30 "$better" "$worse" "$failed" --json | id_of)
+"$ciql" datasets list
+
+step "score every transition's confidence (noise angle theta_n = 60 degrees)"
+"$ciql" score "$mix" --plot "$out/plots"
+
+step "train CIQL-A and IQ-Learn on the same mix, $updates updates each, seed 0"
+common=(--dataset "$mix" --updates "$updates" --eval-every "$((updates / 2))" --eval-episodes 10 --report-every 200 --checkpoint-every 2000)
+ciql_a=$("$ciql" train --algorithm ciql-a --name demo-ciql-a "${common[@]}" --json | id_of)
+iq=$("$ciql" train --algorithm iq-learn --name demo-iq-learn "${common[@]}" --json | id_of)
+"$ciql" jobs
+"$ciql" watch "$ciql_a"
+"$ciql" watch "$iq"
+
+step "evaluate both policies on the same 10 held-out episodes"
+p_ciql_a=$("$ciql" job "$ciql_a" --json | grep -o '"policy_id":[0-9]*' | cut -d: -f2)
+p_iq=$("$ciql" job "$iq" --json | grep -o '"policy_id":[0-9]*' | cut -d: -f2)
+for p in "$p_ciql_a" "$p_iq"; do
+  "$ciql" eval "$p" --episodes 10 --seed 2000000 | tee -a "$out/comparison.txt"
+done
+"$ciql" policies | tee -a "$out/comparison.txt"
+
+step "the rewards each recovered: return against length over the mix (the paper's alignment figure)"
+"$ciql" reward "$p_ciql_a" --dataset "$mix" --plot "$out/plots/alignment_ciql-a.png" | tail -n 2
+"$ciql" reward "$p_iq" --dataset "$mix" --plot "$out/plots/alignment_iq-learn.png" | tail -n 2
+
+step "ask CIQL-A's policy for an action: the first state of the first Better demonstration"
+"$ciqld" demos inspect --demos "$out/demos/better_10.obs.hdf5" --demo 0 --step 0 > "$out/observation.json"
+observation=$(sed -n 's/.*"observation":\[\([^]]*\)\].*/\1/p' "$out/observation.json")
+"$ciql" act "$p_ciql_a" --obs "$observation"
+echo "(the demonstrator did: $(sed -n 's/.*"action":\[\([^]]*\)\].*/\1/p' "$out/observation.json"))"
 
 kill -TERM "$server"
 wait "$server"
 trap - EXIT
-echo "demo: ciqld stopped cleanly; outputs are in ${out#"$root"/} (ciqld.log, data/ciql.db, demos/*.hdf5)"
+step "done in $(( $(date +%s) - started )) s; ciqld stopped cleanly. Outputs are in ${out#"$root"/}:"
+echo "  comparison.txt  the two policies side by side"
+echo "  plots/          confidence_histogram.png, confidence_trajectories.png, alignment_ciql-a.png, alignment_iq-learn.png"
+echo "  demos/          the generated robosuite HDF5 files"
+echo "  data/ciql.db    the SQLite database (datasets, jobs, events, policies); data/jobs/ the checkpoints"
+echo "  ciqld.log       the server's log"

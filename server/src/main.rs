@@ -133,6 +133,19 @@ enum DemosCommand {
         #[arg(long)]
         json: bool,
     },
+    /// Prints one transition of a robosuite HDF5 file as JSON: the observation, the action,
+    /// the reward and the next observation (e.g. to query a policy with `ciql act`).
+    Inspect {
+        /// A robosuite HDF5 file.
+        #[arg(long)]
+        demos: PathBuf,
+        /// Which demonstration, counting from 0 in the file's order.
+        #[arg(long, default_value_t = 0)]
+        demo: usize,
+        /// Which transition of it, counting from 0.
+        #[arg(long, default_value_t = 0)]
+        step: usize,
+    },
     /// Scores every transition's confidence by the noise angle and prints the summary
     /// (alpha, noise fraction, histogram, and ROC AUC against the files' labels if any).
     Score(ScoreArgs),
@@ -245,6 +258,7 @@ fn main() -> anyhow::Result<()> {
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
         Command::Demos(DemosCommand::Score(args)) => score(&args),
+        Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
         Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, device, json }) => {
             let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, parse_device(&device)?)?;
@@ -280,6 +294,26 @@ fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<ciql_server::demos::robos
         demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
     }
     Ok(demos)
+}
+
+fn inspect(path: &std::path::Path, demo: usize, step: usize) -> anyhow::Result<()> {
+    let file = ciql_server::demos::robosuite_hdf5::read(path)?;
+    let n = file.demos.len();
+    let d = file.demos.get(demo).with_context(|| format!("--demo {demo}: {} holds {n} demonstrations", path.display()))?;
+    anyhow::ensure!(step < d.len(), "--step {step}: {} has {} transitions", d.name, d.len());
+    let row = |v: &[f64]| v[step * d.state_dim..(step + 1) * d.state_dim].to_vec();
+    let json = serde_json::json!({
+        "name": d.name,
+        "length": d.len(),
+        "step": step,
+        "observation": row(&d.states),
+        "action": d.actions[step],
+        "reward": d.rewards.get(step),
+        "next_observation": row(&d.next_states),
+        "label": d.labels.as_ref().map(|l| l[step]),
+    });
+    println!("{json}");
+    Ok(())
 }
 
 fn score(args: &ScoreArgs) -> anyhow::Result<()> {

@@ -110,10 +110,23 @@ pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+/// A line above the progress bar, or on stdout where there is no bar (not a terminal).
+fn say(bar: &indicatif::ProgressBar, json: bool, line: String) {
+    if json {
+        return;
+    }
+    if bar.is_hidden() {
+        println!("{line}");
+    } else {
+        bar.println(line);
+    }
+}
+
 /// Follows job `id` until it ends, reconnecting (from the last event seen) if the server
 /// goes away for a while. Ctrl-C detaches.
 pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     let bar = if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
+    let mut reported_tenth = None;
     bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
     bar.set_prefix(format!("job {id}"));
     let mut last_seq = 0i64;
@@ -144,7 +157,7 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 Ok(None) => return Ok(ExitCode::SUCCESS),
                 Err(s) if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled) && failures < 60 => {
                     failures += 1;
-                    bar.println(format!("connection to ciqld lost ({}); reconnecting from event {last_seq}", s.message()));
+                    say(&bar, conn.json, format!("connection to ciqld lost ({}); reconnecting from event {last_seq}", s.message()));
                     tokio::time::sleep(Duration::from_secs(1)).await;
                     break;
                 }
@@ -168,19 +181,26 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 }
                 Some(Body::Started(s)) => {
                     if s.resumed_from_step > 0 {
-                        bar.println(format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
+                        say(&bar, conn.json, format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
                     }
                 }
                 Some(Body::Progress(p)) => {
                     bar.set_length(p.updates);
                     bar.set_position(p.step);
                     let l = p.losses.clone().unwrap_or_default();
-                    bar.set_message(format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s));
+                    let line = format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s);
+                    // Without a terminal, one line per tenth of the budget.
+                    let tenth = 10 * p.step / p.updates.max(1);
+                    if bar.is_hidden() && reported_tenth != Some(tenth) {
+                        reported_tenth = Some(tenth);
+                        say(&bar, conn.json, format!("job {id} update {}/{}: {line}", p.step, p.updates));
+                    }
+                    bar.set_message(line);
                 }
                 Some(Body::Evaluated(v)) => {
                     let e = v.evaluation.clone().unwrap_or_default();
                     last_success = percent(e.grasp_success_rate);
-                    bar.println(format!(
+                    say(&bar, conn.json, format!(
                         "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1} ({} episodes)",
                         v.step,
                         percent(e.grasp_success_rate),
@@ -190,7 +210,7 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                         e.episodes
                     ));
                 }
-                Some(Body::Checkpoint(c)) if c.kind == "best" => bar.println(format!("update {}: new best checkpoint", c.step)),
+                Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("update {}: new best checkpoint", c.step)),
                 Some(Body::Checkpoint(_)) => {}
                 Some(Body::Finished(f)) => {
                     bar.finish_and_clear();
