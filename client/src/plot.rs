@@ -13,13 +13,44 @@ fn fonts() -> anyhow::Result<()> {
     static REGISTER: Once = Once::new();
     let mut result = Ok(());
     REGISTER.call_once(|| {
-        result = plotters::style::register_font("sans-serif", FontStyle::Normal, epaint_default_fonts::UBUNTU_LIGHT).map_err(|_| anyhow::anyhow!("the compiled-in font does not load"));
+        result = plotters::style::register_font(
+            "sans-serif",
+            FontStyle::Normal,
+            epaint_default_fonts::UBUNTU_LIGHT,
+        )
+        .map_err(|_| anyhow::anyhow!("the compiled-in font does not load"));
     });
     result
 }
 
 fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing: {e}")
+}
+
+/// Draws into an RGB buffer of `size` with `draw`, then writes it to `path` as a PNG (the
+/// `png` crate: plotters' own encoder would pull in a whole image library).
+fn render(
+    path: &Path,
+    size: (u32, u32),
+    draw: impl FnOnce(DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>) -> anyhow::Result<()>,
+) -> anyhow::Result<()> {
+    fonts()?;
+    let mut pixels = vec![0u8; (size.0 * size.1 * 3) as usize];
+    {
+        let root = BitMapBackend::with_buffer(&mut pixels, size).into_drawing_area();
+        root.fill(&WHITE).map_err(err)?;
+        draw(root.clone())?;
+        root.present().map_err(err)?;
+    }
+    let file = std::fs::File::create(path)
+        .map_err(|e| anyhow::anyhow!("creating {}: {e}", path.display()))?;
+    let mut encoder = png::Encoder::new(std::io::BufWriter::new(file), size.0, size.1);
+    encoder.set_color(png::ColorType::Rgb);
+    encoder.set_depth(png::BitDepth::Eight);
+    let mut writer = encoder.write_header()?;
+    writer.write_image_data(&pixels)?;
+    writer.finish()?;
+    Ok(())
 }
 
 /// The colour of confidence w: red (noise, 0) through yellow to green (1); blue above 1
@@ -29,57 +60,101 @@ pub fn confidence_colour(w: f64) -> RGBColor {
         return RGBColor(40, 90, 220);
     }
     let w = w.clamp(0.0, 1.0);
-    let (r, g) = if w < 0.5 { (220.0, 40.0 + 360.0 * w) } else { (220.0 - 400.0 * (w - 0.5), 220.0) };
+    let (r, g) = if w < 0.5 {
+        (220.0, 40.0 + 360.0 * w)
+    } else {
+        (220.0 - 400.0 * (w - 0.5), 220.0)
+    };
     RGBColor(r as u8, g as u8, 40)
 }
 
 pub fn confidence_histogram(path: &Path, h: &pb::Histogram, title: &str) -> anyhow::Result<()> {
-    fonts()?;
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let top = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.1;
-    let right = h.edges.last().copied().unwrap_or(1.0);
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 26))
-        .margin(20)
-        .x_label_area_size(50)
-        .y_label_area_size(80)
-        .build_cartesian_2d(0f64..right, 0f64..top)
-        .map_err(err)?;
-    chart.configure_mesh().x_desc("confidence w (bins above 1: actuator stage)").y_desc("transitions").disable_x_mesh().draw().map_err(err)?;
-    chart
-        .draw_series(h.counts.iter().enumerate().map(|(i, &c)| {
-            let (lo, hi) = (h.edges[i], h.edges[i + 1]);
-            Rectangle::new([(lo + 0.005, 0.0), (hi - 0.005, c as f64)], confidence_colour((lo + hi) / 2.0).filled())
-        }))
-        .map_err(err)?;
-    root.present().map_err(err)
+    render(path, SIZE, |root| {
+        let top = h.counts.iter().copied().max().unwrap_or(1).max(1) as f64 * 1.1;
+        let right = h.edges.last().copied().unwrap_or(1.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(80)
+            .build_cartesian_2d(0f64..right, 0f64..top)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("confidence w (bins above 1: actuator stage)")
+            .y_desc("transitions")
+            .disable_x_mesh()
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(h.counts.iter().enumerate().map(|(i, &c)| {
+                let (lo, hi) = (h.edges[i], h.edges[i + 1]);
+                Rectangle::new(
+                    [(lo + 0.005, 0.0), (hi - 0.005, c as f64)],
+                    confidence_colour((lo + hi) / 2.0).filled(),
+                )
+            }))
+            .map_err(err)?;
+        Ok(())
+    })
 }
 
 /// Each trajectory's end-effector path in two views (top: x-y, side: x-z), every segment
 /// coloured by the confidence of its transition.
-pub fn trajectories_by_confidence(path: &Path, trajectories: &[pb::TrajectoryWeights], title: &str) -> anyhow::Result<()> {
-    fonts()?;
-    let root = BitMapBackend::new(path, (1400, 700)).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let root = root.titled(title, ("sans-serif", 26)).map_err(err)?;
-    let points: Vec<&[f64]> = trajectories.iter().flat_map(|t| t.eef_positions.chunks_exact(3)).collect();
-    let range = |i: usize| {
-        let (lo, hi) = points.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| (lo.min(p[i]), hi.max(p[i])));
-        if lo.is_finite() { (lo - 0.02)..(hi + 0.02) } else { -1.0..1.0 }
-    };
-    let panels = root.split_evenly((1, 2));
-    for (panel, (axis, name)) in panels.iter().zip([(1usize, "y (m), top view"), (2, "z (m), side view")]) {
-        let mut chart = ChartBuilder::on(panel).margin(20).x_label_area_size(45).y_label_area_size(70).build_cartesian_2d(range(0), range(axis)).map_err(err)?;
-        chart.configure_mesh().x_desc("x (m)").y_desc(name).draw().map_err(err)?;
-        for t in trajectories {
-            let p: Vec<&[f64]> = t.eef_positions.chunks_exact(3).collect();
-            chart
-                .draw_series(p.windows(2).zip(&t.weights).map(|(seg, &w)| PathElement::new(vec![(seg[0][0], seg[0][axis]), (seg[1][0], seg[1][axis])], confidence_colour(w).stroke_width(2))))
+pub fn trajectories_by_confidence(
+    path: &Path,
+    trajectories: &[pb::TrajectoryWeights],
+    title: &str,
+) -> anyhow::Result<()> {
+    render(path, (1400, 700), |root| {
+        let root = root.titled(title, ("sans-serif", 26)).map_err(err)?;
+        let points: Vec<&[f64]> = trajectories
+            .iter()
+            .flat_map(|t| t.eef_positions.chunks_exact(3))
+            .collect();
+        let range = |i: usize| {
+            let (lo, hi) = points
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
+                    (lo.min(p[i]), hi.max(p[i]))
+                });
+            if lo.is_finite() {
+                (lo - 0.02)..(hi + 0.02)
+            } else {
+                -1.0..1.0
+            }
+        };
+        let panels = root.split_evenly((1, 2));
+        for (panel, (axis, name)) in panels
+            .iter()
+            .zip([(1usize, "y (m), top view"), (2, "z (m), side view")])
+        {
+            let mut chart = ChartBuilder::on(panel)
+                .margin(20)
+                .x_label_area_size(45)
+                .y_label_area_size(70)
+                .build_cartesian_2d(range(0), range(axis))
                 .map_err(err)?;
+            chart
+                .configure_mesh()
+                .x_desc("x (m)")
+                .y_desc(name)
+                .draw()
+                .map_err(err)?;
+            for t in trajectories {
+                let p: Vec<&[f64]> = t.eef_positions.chunks_exact(3).collect();
+                chart
+                    .draw_series(p.windows(2).zip(&t.weights).map(|(seg, &w)| {
+                        PathElement::new(
+                            vec![(seg[0][0], seg[0][axis]), (seg[1][0], seg[1][axis])],
+                            confidence_colour(w).stroke_width(2),
+                        )
+                    }))
+                    .map_err(err)?;
+            }
         }
-    }
-    root.present().map_err(err)
+        Ok(())
+    })
 }
 
 /// Least-squares line y = a + b x.
@@ -90,39 +165,72 @@ fn fit(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
     if sxx == 0.0 {
         return None;
     }
-    let b = x.iter().zip(y).map(|(a, c)| (a - mx) * (c - my)).sum::<f64>() / sxx;
+    let b = x
+        .iter()
+        .zip(y)
+        .map(|(a, c)| (a - mx) * (c - my))
+        .sum::<f64>()
+        / sxx;
     Some((my - b * mx, b))
 }
 
 /// The paper's alignment figure: each trajectory's recovered return against its length.
-pub fn return_against_length(path: &Path, trajectories: &[pb::TrajectoryReturn], pearson: Option<f64>, title: &str) -> anyhow::Result<()> {
-    fonts()?;
-    let root = BitMapBackend::new(path, SIZE).into_drawing_area();
-    root.fill(&WHITE).map_err(err)?;
-    let x: Vec<f64> = trajectories.iter().map(|t| f64::from(t.length)).collect();
-    let y: Vec<f64> = trajectories.iter().map(|t| t.discounted_return).collect();
-    let span = |v: &[f64]| {
-        let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &p| (lo.min(p), hi.max(p)));
-        if !lo.is_finite() {
-            return 0.0..1.0;
+pub fn return_against_length(
+    path: &Path,
+    trajectories: &[pb::TrajectoryReturn],
+    pearson: Option<f64>,
+    title: &str,
+) -> anyhow::Result<()> {
+    render(path, SIZE, |root| {
+        let x: Vec<f64> = trajectories.iter().map(|t| f64::from(t.length)).collect();
+        let y: Vec<f64> = trajectories.iter().map(|t| t.discounted_return).collect();
+        let span = |v: &[f64]| {
+            let (lo, hi) = v
+                .iter()
+                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &p| {
+                    (lo.min(p), hi.max(p))
+                });
+            if !lo.is_finite() {
+                return 0.0..1.0;
+            }
+            let pad = ((hi - lo) * 0.08).max(1e-6);
+            (lo - pad)..(hi + pad)
+        };
+        let r = pearson.map_or("undefined".to_owned(), |p| format!("{p:.3}"));
+        let mut chart = ChartBuilder::on(&root)
+            .caption(format!("{title}: Pearson r = {r}"), ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(90)
+            .build_cartesian_2d(span(&x), span(&y))
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("trajectory length (actions)")
+            .y_desc("recovered discounted return")
+            .draw()
+            .map_err(err)?;
+        chart
+            .draw_series(
+                x.iter()
+                    .zip(&y)
+                    .map(|(&a, &b)| Circle::new((a, b), 5, BLUE.filled())),
+            )
+            .map_err(err)?;
+        if let (Some((a, b)), Some(lo), Some(hi)) = (
+            fit(&x, &y),
+            x.iter().copied().reduce(f64::min),
+            x.iter().copied().reduce(f64::max),
+        ) {
+            chart
+                .draw_series(LineSeries::new(
+                    [(lo, a + b * lo), (hi, a + b * hi)],
+                    RED.stroke_width(2),
+                ))
+                .map_err(err)?;
         }
-        let pad = ((hi - lo) * 0.08).max(1e-6);
-        (lo - pad)..(hi + pad)
-    };
-    let r = pearson.map_or("undefined".to_owned(), |p| format!("{p:.3}"));
-    let mut chart = ChartBuilder::on(&root)
-        .caption(format!("{title}: Pearson r = {r}"), ("sans-serif", 26))
-        .margin(20)
-        .x_label_area_size(50)
-        .y_label_area_size(90)
-        .build_cartesian_2d(span(&x), span(&y))
-        .map_err(err)?;
-    chart.configure_mesh().x_desc("trajectory length (actions)").y_desc("recovered discounted return").draw().map_err(err)?;
-    chart.draw_series(x.iter().zip(&y).map(|(&a, &b)| Circle::new((a, b), 5, BLUE.filled()))).map_err(err)?;
-    if let (Some((a, b)), Some(lo), Some(hi)) = (fit(&x, &y), x.iter().copied().reduce(f64::min), x.iter().copied().reduce(f64::max)) {
-        chart.draw_series(LineSeries::new([(lo, a + b * lo), (hi, a + b * hi)], RED.stroke_width(2))).map_err(err)?;
-    }
-    root.present().map_err(err)
+        Ok(())
+    })
 }
 
 #[cfg(test)]
@@ -131,20 +239,43 @@ mod tests {
 
     fn png_size(path: &Path) -> (u32, u32) {
         let bytes = std::fs::read(path).unwrap();
-        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is a PNG", path.display());
-        (u32::from_be_bytes(bytes[16..20].try_into().unwrap()), u32::from_be_bytes(bytes[20..24].try_into().unwrap()))
+        assert_eq!(
+            &bytes[..8],
+            b"\x89PNG\r\n\x1a\n",
+            "{} is a PNG",
+            path.display()
+        );
+        (
+            u32::from_be_bytes(bytes[16..20].try_into().unwrap()),
+            u32::from_be_bytes(bytes[20..24].try_into().unwrap()),
+        )
     }
 
     #[test]
     fn the_three_figures_are_written_as_pngs() {
         let dir = tempfile::tempdir().unwrap();
-        let h = pb::Histogram { edges: (0..=10).map(|i| f64::from(i) / 10.0).chain([2.0]).collect(), counts: vec![5, 1, 2, 3, 4, 5, 6, 7, 8, 9, 3] };
+        let h = pb::Histogram {
+            edges: (0..=10).map(|i| f64::from(i) / 10.0).chain([2.0]).collect(),
+            counts: vec![5, 1, 2, 3, 4, 5, 6, 7, 8, 9, 3],
+        };
         confidence_histogram(&dir.path().join("h.png"), &h, "histogram").unwrap();
         assert_eq!(png_size(&dir.path().join("h.png")), SIZE);
-        let t = pb::TrajectoryWeights { index: 0, name: "demo_1".into(), weights: vec![0.0, 0.5, 1.0, 1.5], eef_positions: (0..15).map(|i| f64::from(i) * 0.01).collect() };
+        let t = pb::TrajectoryWeights {
+            index: 0,
+            name: "demo_1".into(),
+            weights: vec![0.0, 0.5, 1.0, 1.5],
+            eef_positions: (0..15).map(|i| f64::from(i) * 0.01).collect(),
+        };
         trajectories_by_confidence(&dir.path().join("t.png"), &[t], "paths").unwrap();
         assert_eq!(png_size(&dir.path().join("t.png")), (1400, 700));
-        let r: Vec<pb::TrajectoryReturn> = (0..5).map(|i| pb::TrajectoryReturn { index: i, name: format!("demo_{i}"), length: 100 + 20 * i, discounted_return: 10.0 - f64::from(i) }).collect();
+        let r: Vec<pb::TrajectoryReturn> = (0..5)
+            .map(|i| pb::TrajectoryReturn {
+                index: i,
+                name: format!("demo_{i}"),
+                length: 100 + 20 * i,
+                discounted_return: 10.0 - f64::from(i),
+            })
+            .collect();
         return_against_length(&dir.path().join("r.png"), &r, Some(-1.0), "alignment").unwrap();
         assert_eq!(png_size(&dir.path().join("r.png")), SIZE);
     }

@@ -41,7 +41,7 @@ pub struct ServeBench {
 
 async fn register(store: &Store, data_dir: &Path, bench: &ServeBench) -> anyhow::Result<(i64, usize, String)> {
     let (dir, label) = match &bench.checkpoint {
-        Some(dir) => (dir.clone(), dir.display().to_string()),
+        Some(dir) => (std::fs::canonicalize(dir).map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", dir.display()))?, dir.display().to_string()),
         None => {
             let dir = data_dir.join("bench").join("last");
             let config = LearnerConfig { hidden: vec![bench.hidden, bench.hidden], ..LearnerConfig::new(Algorithm::CiqlA) };
