@@ -108,6 +108,10 @@ enum Command {
     /// Demonstrations made on the server.
     #[command(subcommand)]
     Demos(DemosCommand),
+    /// Sweeps: grids of jobs over algorithms, datasets, noise angles and seeds, and their
+    /// reports.
+    #[command(subcommand)]
+    Sweep(SweepCommand),
 }
 
 #[derive(Debug, Args)]
@@ -157,9 +161,6 @@ enum DatasetsCommand {
 
 #[derive(Debug, Args)]
 pub struct ConfidenceArgs {
-    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
-    #[arg(long)]
-    pub theta_n: Option<f64>,
     /// Sigmoid sharpness mu; default 10.
     #[arg(long, conflicts_with = "epsilon")]
     pub mu: Option<f64>,
@@ -178,6 +179,9 @@ pub struct ConfidenceArgs {
 struct ScoreArgs {
     /// Dataset id.
     dataset: i64,
+    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
+    #[arg(long)]
+    theta_n: Option<f64>,
     #[command(flatten)]
     confidence: ConfidenceArgs,
     /// Write confidence_histogram.png and confidence_trajectories.png into this folder.
@@ -196,15 +200,28 @@ pub struct TrainArgs {
     /// Dataset ids, concatenated in order.
     #[arg(long = "dataset", required = true)]
     pub datasets: Vec<i64>,
-    /// The environment; default: the datasets'.
-    #[arg(long)]
-    pub env: Option<String>,
     /// Job name; default: the algorithm (with -sSEED for several seeds).
     #[arg(long)]
     pub name: Option<String>,
     /// Seeds, one job each (comma-separated).
     #[arg(long, value_delimiter = ',', default_value = "0")]
     pub seeds: Vec<u64>,
+    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
+    #[arg(long)]
+    pub theta_n: Option<f64>,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+    /// Follow the (first) job to its end.
+    #[arg(long)]
+    pub watch: bool,
+}
+
+/// Training settings shared by `train` and `sweep create`; unset ones take the preset's.
+#[derive(Debug, Args)]
+pub struct SettingsArgs {
+    /// The environment; default: the datasets'.
+    #[arg(long)]
+    pub env: Option<String>,
     /// default or paper.
     #[arg(long, default_value = "default")]
     pub preset: String,
@@ -242,7 +259,49 @@ pub struct TrainArgs {
     /// cpu or cuda.
     #[arg(long, default_value = "cpu")]
     pub device: String,
-    /// Follow the (first) job to its end.
+}
+
+#[derive(Debug, Subcommand)]
+enum SweepCommand {
+    /// A grid of jobs: algorithms x datasets x noise angles x seeds.
+    Create(SweepArgs),
+    /// Every sweep, newest first.
+    List,
+    /// One sweep and its jobs.
+    Show { id: i64 },
+    /// Follow a sweep until every job has ended (Ctrl-C detaches).
+    Watch { id: i64 },
+    /// Cancel every job of the sweep that has not ended.
+    Cancel { id: i64 },
+    /// The paper's reports over the sweep: Table I, success against theta_n, alignment,
+    /// completion time and table touches; writes report.md and the figures into --out.
+    Report {
+        id: i64,
+        /// Folder for report.md, success_vs_theta.png and alignment.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    #[arg(long)]
+    pub name: String,
+    /// Algorithms, comma-separated.
+    #[arg(long = "algorithms", value_delimiter = ',', required = true)]
+    pub algorithms: Vec<String>,
+    /// Dataset (or combination) ids, comma-separated: one job each.
+    #[arg(long = "datasets", value_delimiter = ',', required = true)]
+    pub datasets: Vec<i64>,
+    /// Noise angles in degrees, comma-separated; default 60.
+    #[arg(long = "theta-n", value_delimiter = ',')]
+    pub theta_n: Vec<f64>,
+    /// Seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seeds: Vec<u64>,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+    /// Follow the sweep to its end.
     #[arg(long)]
     pub watch: bool,
 }
@@ -358,7 +417,7 @@ async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     let channel = connect(&cli).await?;
     let conn = Conn { channel, token: cli.token, json: cli.json, addr: cli.addr };
-    use commands::{datasets, jobs, policies, system};
+    use commands::{datasets, jobs, policies, sweeps, system};
     match cli.command {
         Command::Health { service } => system::health(&conn, service).await,
         Command::Info => system::info(&conn).await,
@@ -367,7 +426,7 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Datasets(DatasetsCommand::Show { dataset }) => datasets::show(&conn, &dataset).await,
         Command::Datasets(DatasetsCommand::Delete { id }) => datasets::delete(&conn, id).await,
         Command::Datasets(DatasetsCommand::Combine { name, datasets: ids, total, seed, description }) => datasets::combine(&conn, name, ids, total, seed, description).await,
-        Command::Score(a) => datasets::score(&conn, a.dataset, &a.confidence, a.plot.as_deref(), a.weights).await,
+        Command::Score(a) => datasets::score(&conn, a.dataset, a.theta_n, &a.confidence, a.plot.as_deref(), a.weights).await,
         Command::Demos(DemosCommand::Generate { quality, count, seed, name }) => datasets::generate(&conn, quality, count, seed, name).await,
         Command::Train(a) => jobs::train(&conn, &a).await,
         Command::Jobs { state, algorithm, dataset, limit } => jobs::list(&conn, &state, algorithm, dataset, limit).await,
@@ -377,6 +436,12 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Policies { job } => policies::list(&conn, job).await,
         Command::Act(a) => policies::act(&conn, a.policy, a.obs.as_deref(), a.obs_file.as_deref(), a.checkpoint, a.sample).await,
         Command::Reward(a) => policies::reward(&conn, a.policy, a.dataset, a.checkpoint, a.plot.as_deref()).await,
+        Command::Sweep(SweepCommand::Create(a)) => sweeps::create(&conn, &a).await,
+        Command::Sweep(SweepCommand::List) => sweeps::list(&conn).await,
+        Command::Sweep(SweepCommand::Show { id }) => sweeps::show(&conn, id).await,
+        Command::Sweep(SweepCommand::Watch { id }) => sweeps::watch(&conn, id).await,
+        Command::Sweep(SweepCommand::Cancel { id }) => sweeps::cancel(&conn, id).await,
+        Command::Sweep(SweepCommand::Report { id, out }) => sweeps::report(&conn, id, out.as_deref()).await,
         Command::Eval(a) => policies::eval(&conn, a.policy, a.episodes, a.seed, a.horizon, a.checkpoint).await,
     }
 }

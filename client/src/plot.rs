@@ -278,6 +278,14 @@ mod tests {
             .collect();
         return_against_length(&dir.path().join("r.png"), &r, Some(-1.0), "alignment").unwrap();
         assert_eq!(png_size(&dir.path().join("r.png")), SIZE);
+        let algorithms = vec!["iq-learn".to_owned(), "ciql-a".to_owned()];
+        let stat = |m: f64| pb::Stat { mean: m, std: 0.1, n: 3 };
+        let rows: Vec<pb::TableRow> = [30.0, 60.0, 90.0].iter().map(|&t| pb::TableRow { key: format!("{t}"), cells: vec![stat(0.2), stat(t / 100.0)] }).collect();
+        success_against_theta(&dir.path().join("f4.png"), &algorithms, &rows, "figure 4").unwrap();
+        assert_eq!(png_size(&dir.path().join("f4.png")), SIZE);
+        let points: Vec<pb::AlignmentPoint> = (0..6).map(|i| pb::AlignmentPoint { algorithm: algorithms[i % 2].clone(), length: 100 + 10 * i as u32, discounted_return: i as f64 }).collect();
+        alignment_by_algorithm(&dir.path().join("a.png"), &algorithms, &points, &[], "alignment").unwrap();
+        assert_eq!(png_size(&dir.path().join("a.png")), SIZE);
     }
 
     #[test]
@@ -287,4 +295,73 @@ mod tests {
         assert_eq!(confidence_colour(1.5), RGBColor(40, 90, 220));
         assert_eq!(fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]), Some((1.0, 2.0)));
     }
+}
+
+/// A distinct colour per algorithm, in the report's order.
+fn series_colour(i: usize) -> RGBColor {
+    [RGBColor(120, 120, 120), RGBColor(230, 140, 20), RGBColor(40, 120, 220), RGBColor(200, 30, 60), RGBColor(40, 160, 80)][i % 5]
+}
+
+/// The paper's Figure 4: grasp success (mean ± std over seeds) against theta_n, one line
+/// per algorithm.
+pub fn success_against_theta(path: &Path, algorithms: &[String], rows: &[pb::TableRow], title: &str) -> anyhow::Result<()> {
+    render(path, SIZE, |root| {
+        let thetas: Vec<f64> = rows.iter().filter_map(|r| r.key.parse().ok()).collect();
+        let (lo, hi) = thetas.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
+        let (lo, hi) = if lo.is_finite() { (lo - 5.0, hi + 5.0) } else { (0.0, 180.0) };
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(70)
+            .build_cartesian_2d(lo..hi, 0f64..100f64)
+            .map_err(err)?;
+        chart.configure_mesh().x_desc("noise angle theta_n (degrees)").y_desc("grasp success (%)").draw().map_err(err)?;
+        for (i, a) in algorithms.iter().enumerate() {
+            let colour = series_colour(i);
+            let points: Vec<(f64, f64, f64)> = rows
+                .iter()
+                .filter_map(|r| Some((r.key.parse::<f64>().ok()?, r.cells.get(i).filter(|c| c.n > 0)?)))
+                .map(|(t, c)| (t, 100.0 * c.mean, 100.0 * c.std))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(points.iter().map(|&(t, m, _)| (t, m)), colour.stroke_width(2)))
+                .map_err(err)?
+                .label(a.as_str())
+                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
+            chart.draw_series(points.iter().map(|&(t, m, s)| ErrorBar::new_vertical(t, (m - s).max(0.0), m, (m + s).min(100.0), colour.filled(), 8))).map_err(err)?;
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        Ok(())
+    })
+}
+
+/// The alignment figure over a sweep: recovered return against length, one colour per
+/// algorithm, with each algorithm's mean Pearson r in the legend.
+pub fn alignment_by_algorithm(path: &Path, algorithms: &[String], points: &[pb::AlignmentPoint], summary: &[pb::AlgorithmSummary], title: &str) -> anyhow::Result<()> {
+    render(path, SIZE, |root| {
+        let xs: Vec<f64> = points.iter().map(|p| f64::from(p.length)).collect();
+        let ys: Vec<f64> = points.iter().map(|p| p.discounted_return).collect();
+        let span = |v: &[f64]| {
+            let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &p| (a.min(p), b.max(p)));
+            if !lo.is_finite() {
+                return 0.0..1.0;
+            }
+            let pad = ((hi - lo) * 0.08).max(1e-6);
+            (lo - pad)..(hi + pad)
+        };
+        let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 26)).margin(20).x_label_area_size(50).y_label_area_size(90).build_cartesian_2d(span(&xs), span(&ys)).map_err(err)?;
+        chart.configure_mesh().x_desc("trajectory length (actions)").y_desc("recovered discounted return").draw().map_err(err)?;
+        for (i, a) in algorithms.iter().enumerate() {
+            let colour = series_colour(i);
+            let r = summary.iter().find(|s| &s.algorithm == a).and_then(|s| s.pearson_return_length).map_or("undefined".to_owned(), |p| format!("{p:.3}"));
+            chart
+                .draw_series(points.iter().filter(|p| &p.algorithm == a).map(|p| Circle::new((f64::from(p.length), p.discounted_return), 4, colour.filled())))
+                .map_err(err)?
+                .label(format!("{a} (Pearson r {r})"))
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+        }
+        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
+        Ok(())
+    })
 }

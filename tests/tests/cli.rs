@@ -34,7 +34,7 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
 fn ciql_help_describes_every_command_and_flag() {
     let top = stdout(&run("ciql", &["--help"]));
     for word in [
-        "health", "info", "upload", "datasets", "score", "train", "jobs", "job", "watch", "cancel", "policies", "act", "reward", "eval", "demos",
+        "health", "info", "upload", "datasets", "score", "train", "jobs", "job", "watch", "cancel", "policies", "act", "reward", "eval", "demos", "sweep",
         "--addr", "--token", "--ca-cert", "--json", "CIQL_ADDR", "CIQL_TOKEN",
     ] {
         assert!(top.contains(word), "{word} missing from:\n{top}");
@@ -51,6 +51,9 @@ fn ciql_help_describes_every_command_and_flag() {
         (&["reward", "--help"], &["--dataset", "--plot"]),
         (&["eval", "--help"], &["--episodes", "--seed", "--horizon"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--name"]),
+        (&["sweep", "--help"], &["create", "list", "show", "watch", "cancel", "report"]),
+        (&["sweep", "create", "--help"], &["--algorithms", "--datasets", "--theta-n", "--seeds", "--updates", "--watch"]),
+        (&["sweep", "report", "--help"], &["--out"]),
     ] {
         let help = stdout(&run("ciql", args));
         for flag in flags {

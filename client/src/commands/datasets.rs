@@ -176,9 +176,9 @@ pub async fn generate(conn: &Conn, quality: String, count: u32, seed: u64, name:
     Ok(ExitCode::SUCCESS)
 }
 
-pub fn confidence_params(a: &ConfidenceArgs) -> pb::ConfidenceParams {
+pub fn confidence_params(theta_n: Option<f64>, a: &ConfidenceArgs) -> pb::ConfidenceParams {
     pb::ConfidenceParams {
-        theta_n_deg: a.theta_n,
+        theta_n_deg: theta_n,
         mu: a.mu,
         epsilon: a.epsilon,
         actuator_rule: a.actuator.clone(),
@@ -187,8 +187,8 @@ pub fn confidence_params(a: &ConfidenceArgs) -> pb::ConfidenceParams {
     }
 }
 
-pub async fn score(conn: &Conn, dataset: i64, confidence: &ConfidenceArgs, plot: Option<&Path>, weights: bool) -> anyhow::Result<ExitCode> {
-    let request = pb::ScoreRequest { dataset_id: dataset, params: Some(confidence_params(confidence)), include_weights: weights || plot.is_some() };
+pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: &ConfidenceArgs, plot: Option<&Path>, weights: bool) -> anyhow::Result<ExitCode> {
+    let request = pb::ScoreRequest { dataset_id: dataset, params: Some(confidence_params(theta_n, confidence)), include_weights: weights || plot.is_some() };
     let mut stream = client(conn).score(conn.request(request)?).await?.into_inner();
     let mut summary = None;
     let mut trajectories = Vec::new();

@@ -7,14 +7,15 @@ use pb::job_event::Body;
 
 use super::datasets::confidence_params;
 use crate::output::{event_json, job_json, percent, state_from_name, state_name, table};
-use crate::{Conn, TrainArgs};
+use crate::{Conn, SettingsArgs, TrainArgs};
 
 fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
     JobsClient::new(conn.channel.clone())
 }
 
-pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
-    let settings = pb::TrainSettings {
+/// The settings of `train` and `sweep create` as the request's message.
+pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
+    pb::TrainSettings {
         preset: a.preset.clone(),
         updates: a.updates,
         batch: a.batch,
@@ -28,16 +29,19 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
         checkpoint_every: a.checkpoint_every,
         report_every: a.report_every,
         ..Default::default()
-    };
+    }
+}
+
+pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
     let request = pb::CreateJobRequest {
         name: a.name.clone().unwrap_or_default(),
         algorithm: a.algorithm.clone(),
         dataset_ids: a.datasets.clone(),
-        env: a.env.clone().unwrap_or_default(),
-        settings: Some(settings),
-        confidence: Some(confidence_params(&a.confidence)),
+        env: a.settings.env.clone().unwrap_or_default(),
+        settings: Some(settings(&a.settings)),
+        confidence: Some(confidence_params(a.theta_n, &a.settings.confidence)),
         seeds: a.seeds.clone(),
-        device: a.device.clone(),
+        device: a.settings.device.clone(),
     };
     let jobs = client(conn).create(conn.request(request)?).await?.into_inner().jobs;
     if conn.json && !a.watch {

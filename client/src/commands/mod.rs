@@ -8,6 +8,7 @@ use crate::Conn;
 pub mod datasets;
 pub mod jobs;
 pub mod policies;
+pub mod sweeps;
 pub mod system;
 
 impl Conn {

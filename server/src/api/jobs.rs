@@ -28,42 +28,7 @@ impl JobsApi {
     }
 
     async fn create(&self, r: pb::CreateJobRequest) -> Result<pb::CreateJobResponse> {
-        let algorithm = Algorithm::parse(&r.algorithm)?;
-        if !r.name.is_empty() {
-            convert::name("name", &r.name)?;
-        }
-        if r.dataset_ids.is_empty() {
-            return Err(Error::invalid("dataset_ids", "name at least one dataset to learn from"));
-        }
-        let mut datasets = Vec::new();
-        for &id in &r.dataset_ids {
-            datasets.push(self.ctx.store.dataset(id).await?);
-        }
-        let env = if r.env.is_empty() { datasets[0].env.clone() } else { registry::spec(&r.env)?.id };
-        if let Some(d) = datasets.iter().find(|d| d.env != env) {
-            return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {} was recorded in {}, the job trains in {env}", d.id, d.env)));
-        }
-        let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
-        parse_device(&device)?;
-        let confidence = convert::confidence_from_pb(r.confidence.as_ref(), "confidence")?;
-        let settings = r.settings.unwrap_or_default();
-        let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
-        let mut jobs = Vec::with_capacity(seeds.len());
-        for &seed in &seeds {
-            let (config, report_every) = convert::train_config(algorithm, &settings, confidence, seed)?;
-            let name = if r.name.is_empty() { algorithm.name().to_owned() } else { r.name.clone() };
-            jobs.push(NewJob {
-                name: if seeds.len() > 1 { format!("{name}-s{seed}") } else { name },
-                algorithm: algorithm.name().to_owned(),
-                env: env.clone(),
-                seed,
-                device: device.clone(),
-                config: serde_json::to_string(&config).expect("settings serialise"),
-                report_every,
-                updates: config.updates as u64,
-                dataset_ids: r.dataset_ids.clone(),
-            });
-        }
+        let jobs = prepare(&self.ctx, &r).await?;
         let ids = self.ctx.store.insert_jobs(&jobs, self.ctx.scheduler.config().max_queued).await?;
         self.ctx.scheduler.wake();
         let mut out = Vec::with_capacity(ids.len());
@@ -72,6 +37,47 @@ impl JobsApi {
         }
         Ok(pb::CreateJobResponse { jobs: out })
     }
+}
+
+/// Checks a job request against the store and expands it into one job per seed.
+pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<Vec<NewJob>> {
+    let algorithm = Algorithm::parse(&r.algorithm)?;
+    if !r.name.is_empty() {
+        convert::name("name", &r.name)?;
+    }
+    if r.dataset_ids.is_empty() {
+        return Err(Error::invalid("dataset_ids", "name at least one dataset to learn from"));
+    }
+    let mut datasets = Vec::new();
+    for &id in &r.dataset_ids {
+        datasets.push(ctx.store.dataset(id).await?);
+    }
+    let env = if r.env.is_empty() { datasets[0].env.clone() } else { registry::spec(&r.env)?.id };
+    if let Some(d) = datasets.iter().find(|d| d.env != env) {
+        return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {} was recorded in {}, the job trains in {env}", d.id, d.env)));
+    }
+    let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
+    parse_device(&device)?;
+    let confidence = convert::confidence_from_pb(r.confidence.as_ref(), "confidence")?;
+    let settings = r.settings.clone().unwrap_or_default();
+    let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+    let mut jobs = Vec::with_capacity(seeds.len());
+    for &seed in &seeds {
+        let (config, report_every) = convert::train_config(algorithm, &settings, confidence, seed)?;
+        let name = if r.name.is_empty() { algorithm.name().to_owned() } else { r.name.clone() };
+        jobs.push(NewJob {
+            name: if seeds.len() > 1 { format!("{name}-s{seed}") } else { name },
+            algorithm: algorithm.name().to_owned(),
+            env: env.clone(),
+            seed,
+            device: device.clone(),
+            config: serde_json::to_string(&config).expect("settings serialise"),
+            report_every,
+            updates: config.updates as u64,
+            dataset_ids: r.dataset_ids.clone(),
+        });
+    }
+    Ok(jobs)
 }
 
 type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send>>;

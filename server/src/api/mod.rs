@@ -8,7 +8,7 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ciql_proto::v1::{
-    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer, system_server::SystemServer,
+    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer, sweeps_server::SweepsServer, system_server::SystemServer,
 };
 use tokio::net::TcpListener;
 use tonic::service::interceptor::InterceptedService;
@@ -27,6 +27,7 @@ mod datasets;
 mod jobs;
 mod policies;
 pub mod status;
+mod sweeps;
 mod system;
 
 pub use auth::Auth;
@@ -94,7 +95,7 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SystemServer<system::SystemApi>>().await;
-    for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies"] {
+    for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"] {
         health.set_service_status(name, ServingStatus::Serving).await;
     }
 
@@ -117,7 +118,7 @@ pub async fn run(
             tracing::info!("shutting down: draining calls in flight");
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_not_serving::<SystemServer<system::SystemApi>>().await;
-            for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies"] {
+            for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"] {
                 health.set_service_status(name, ServingStatus::NotServing).await;
             }
         }
@@ -130,15 +131,15 @@ pub async fn run(
     }
     // Small messages (one observation, one action) must not wait for Nagle's algorithm.
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
-    let guarded = |svc| InterceptedService::new(svc, auth.clone());
     builder
         .add_service(health_service)
         .add_service(InterceptedService::new(reflection_v1, auth.clone()))
         .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
         .add_service(InterceptedService::new(SystemServer::new(system::SystemApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
-        .add_service(guarded(DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone())).max_decoding_message_size(limit)))
+        .add_service(InterceptedService::new(DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
         .add_service(InterceptedService::new(JobsServer::new(jobs::JobsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
         .add_service(InterceptedService::new(PoliciesServer::new(policies::PoliciesApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
+        .add_service(InterceptedService::new(SweepsServer::new(sweeps::SweepsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
         .serve_with_incoming_shutdown(incoming, draining)
         .await?;
     Ok(())

@@ -4,6 +4,7 @@
 //! Talks to the store and the learning domain; knows nothing of gRPC.
 
 mod events;
+pub mod report;
 mod scheduler;
 
 pub use events::Event;

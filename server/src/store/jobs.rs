@@ -68,6 +68,7 @@ pub struct JobRow {
 }
 
 /// A job to queue.
+#[derive(Debug, Clone)]
 pub struct NewJob {
     pub name: String,
     pub algorithm: String,
@@ -113,7 +114,7 @@ const JOB_COLUMNS: &str = "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,
     (SELECT group_concat(jd.dataset_id) FROM (SELECT dataset_id FROM job_datasets WHERE job_id = j.id ORDER BY position) jd) AS dataset_ids";
 
-type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
+pub(super) type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
 
 async fn append(tx: &mut Tx, job_id: i64, body: &str) -> Result<EventRow> {
     let row = sqlx::query("INSERT INTO job_events (job_id, seq, body) VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = ?1), ?2) RETURNING seq, at")
@@ -124,34 +125,40 @@ async fn append(tx: &mut Tx, job_id: i64, body: &str) -> Result<EventRow> {
     Ok(EventRow { job_id, seq: row.get(0), at: row.get(1), body: body.to_owned() })
 }
 
+/// Inserts queued jobs inside `tx`.
+pub(super) async fn insert_jobs(tx: &mut Tx, jobs: &[NewJob], max_queued: usize) -> Result<Vec<i64>> {
+    let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetch_one(&mut **tx).await?;
+    if queued as usize + jobs.len() > max_queued {
+        return Err(Error::ResourceExhausted(format!("{queued} jobs queued; {} more would pass the limit of {max_queued}", jobs.len())));
+    }
+    let mut ids = Vec::with_capacity(jobs.len());
+    for job in jobs {
+        let id: i64 = sqlx::query_scalar(
+            "INSERT INTO jobs (name, state, algorithm, env, seed, device, config, report_every, updates) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+        )
+        .bind(&job.name)
+        .bind(&job.algorithm)
+        .bind(&job.env)
+        .bind(job.seed as i64)
+        .bind(&job.device)
+        .bind(&job.config)
+        .bind(job.report_every as i64)
+        .bind(job.updates as i64)
+        .fetch_one(&mut **tx)
+        .await?;
+        for (position, dataset) in job.dataset_ids.iter().enumerate() {
+            sqlx::query("INSERT INTO job_datasets (job_id, position, dataset_id) VALUES (?, ?, ?)").bind(id).bind(position as i64).bind(dataset).execute(&mut **tx).await?;
+        }
+        ids.push(id);
+    }
+    Ok(ids)
+}
+
 impl Store {
-    /// Queues jobs in one transaction; every dataset must exist.
+    /// Queues jobs in one transaction, refusing more than `max_queued` waiting in all.
     pub async fn insert_jobs(&self, jobs: &[NewJob], max_queued: usize) -> Result<Vec<i64>> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetch_one(&mut *tx).await?;
-        if queued as usize + jobs.len() > max_queued {
-            return Err(Error::ResourceExhausted(format!("{queued} jobs queued; {} more would pass the limit of {max_queued}", jobs.len())));
-        }
-        let mut ids = Vec::with_capacity(jobs.len());
-        for job in jobs {
-            let id: i64 = sqlx::query_scalar(
-                "INSERT INTO jobs (name, state, algorithm, env, seed, device, config, report_every, updates) VALUES (?, 'queued', ?, ?, ?, ?, ?, ?, ?) RETURNING id",
-            )
-            .bind(&job.name)
-            .bind(&job.algorithm)
-            .bind(&job.env)
-            .bind(job.seed as i64)
-            .bind(&job.device)
-            .bind(&job.config)
-            .bind(job.report_every as i64)
-            .bind(job.updates as i64)
-            .fetch_one(&mut *tx)
-            .await?;
-            for (position, dataset) in job.dataset_ids.iter().enumerate() {
-                sqlx::query("INSERT INTO job_datasets (job_id, position, dataset_id) VALUES (?, ?, ?)").bind(id).bind(position as i64).bind(dataset).execute(&mut *tx).await?;
-            }
-            ids.push(id);
-        }
+        let ids = insert_jobs(&mut tx, jobs, max_queued).await?;
         tx.commit().await?;
         Ok(ids)
     }

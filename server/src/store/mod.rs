@@ -15,10 +15,12 @@ pub mod codec;
 pub mod datasets;
 pub mod jobs;
 pub mod policies;
+pub mod sweeps;
 
 pub use datasets::{DatasetInfo, Format, NewDataset};
 pub use jobs::{EventRow, JobChange, JobFilter, JobRow, JobState, NewJob};
 pub use policies::{CheckpointRow, NewPolicy, PolicyRow};
+pub use sweeps::{SweepCell, SweepRow};
 
 /// File name of the database inside the data folder.
 pub const DATABASE_FILE: &str = "ciql.db";

@@ -1,0 +1,180 @@
+//! sweep create|list|show|watch|cancel|report.
+use std::path::Path;
+use std::process::ExitCode;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use ciql_proto::v1::{self as pb, sweeps_client::SweepsClient};
+use serde_json::{json, Value};
+
+use super::datasets::confidence_params;
+use super::jobs::settings;
+use crate::output::{evaluation_json, percent, state_name, table};
+use crate::{Conn, SweepArgs};
+
+fn client(conn: &Conn) -> SweepsClient<tonic::transport::Channel> {
+    SweepsClient::new(conn.channel.clone()).max_decoding_message_size(64 << 20)
+}
+
+fn sweep_json(s: &pb::Sweep) -> Value {
+    json!({
+        "id": s.id, "name": s.name, "created_at": s.created_at, "finished": s.finished,
+        "queued": s.queued, "running": s.running, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
+        "jobs": s.jobs.iter().map(|j| json!({
+            "job_id": j.job_id, "algorithm": j.algorithm, "dataset_id": j.dataset_id, "theta_n_deg": j.theta_n_deg, "seed": j.seed,
+            "state": state_name(j.state), "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "policy_id": j.policy_id,
+        })).collect::<Vec<_>>(),
+    })
+}
+
+fn summary_line(s: &pb::Sweep) -> String {
+    format!("sweep {} {:?}: {} jobs: {} queued, {} running, {} succeeded, {} failed, {} cancelled", s.id, s.name, s.jobs.len(), s.queued, s.running, s.succeeded, s.failed, s.cancelled)
+}
+
+fn print(conn: &Conn, s: &pb::Sweep) {
+    if conn.json {
+        println!("{}", sweep_json(s));
+        return;
+    }
+    println!("{}", summary_line(s));
+    let rows = s
+        .jobs
+        .iter()
+        .map(|j| {
+            vec![
+                j.job_id.to_string(),
+                j.algorithm.clone(),
+                j.dataset_id.to_string(),
+                format!("{}", j.theta_n_deg),
+                j.seed.to_string(),
+                state_name(j.state).to_owned(),
+                format!("{}/{}", j.step, j.updates),
+                j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
+            ]
+        })
+        .collect();
+    println!("{}", table(&["job", "algorithm", "dataset", "theta_n", "seed", "state", "step", "success"], rows));
+}
+
+pub async fn create(conn: &Conn, a: &SweepArgs) -> anyhow::Result<ExitCode> {
+    let request = pb::CreateSweepRequest {
+        name: a.name.clone(),
+        algorithms: a.algorithms.clone(),
+        dataset_ids: a.datasets.clone(),
+        theta_n_deg: a.theta_n.clone(),
+        seeds: a.seeds.clone(),
+        settings: Some(settings(&a.settings)),
+        confidence: Some(confidence_params(None, &a.settings.confidence)),
+        env: a.settings.env.clone().unwrap_or_default(),
+        device: a.settings.device.clone(),
+    };
+    let s = client(conn).create(conn.request(request)?).await?.into_inner();
+    print(conn, &s);
+    if a.watch { watch(conn, s.id).await } else { Ok(ExitCode::SUCCESS) }
+}
+
+pub async fn list(conn: &Conn) -> anyhow::Result<ExitCode> {
+    let sweeps = client(conn).list(conn.request(pb::ListSweepsRequest {})?).await?.into_inner().sweeps;
+    if conn.json {
+        println!("{}", Value::Array(sweeps.iter().map(sweep_json).collect()));
+    } else {
+        let rows = sweeps.iter().map(|s| vec![s.id.to_string(), s.name.clone(), s.jobs.len().to_string(), s.running.to_string(), s.succeeded.to_string(), (s.failed + s.cancelled).to_string(), s.created_at.clone()]).collect();
+        println!("{}", table(&["id", "name", "jobs", "running", "succeeded", "failed or cancelled", "created"], rows));
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    print(conn, &client(conn).get(conn.request(pb::GetSweepRequest { id })?).await?.into_inner());
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    print(conn, &client(conn).cancel(conn.request(pb::GetSweepRequest { id })?).await?.into_inner());
+    Ok(ExitCode::SUCCESS)
+}
+
+/// Follows the sweep: one line per change, until every job has ended; Ctrl-C detaches.
+pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let mut failures = 0;
+    loop {
+        let mut stream = match client(conn).watch(conn.request(pb::GetSweepRequest { id })?).await {
+            Ok(s) => s.into_inner(),
+            Err(s) if s.code() == tonic::Code::Unavailable && failures < 60 => {
+                failures += 1;
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+            Err(s) => return Err(s.into()),
+        };
+        let mut last = String::new();
+        loop {
+            let message = tokio::select! {
+                m = stream.message() => m,
+                _ = tokio::signal::ctrl_c() => {
+                    eprintln!("detached from sweep {id}; its jobs keep running (ciql sweep watch {id} follows it again)");
+                    return Ok(ExitCode::SUCCESS);
+                }
+            };
+            match message {
+                Ok(Some(s)) => {
+                    failures = 0;
+                    let line = summary_line(&s);
+                    if conn.json {
+                        println!("{}", sweep_json(&s));
+                    } else if line != last {
+                        println!("{line}");
+                    }
+                    last = line;
+                    if s.finished {
+                        return Ok(if s.failed == 0 && s.cancelled == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+                    }
+                }
+                Ok(None) => return Ok(ExitCode::SUCCESS),
+                Err(s) if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled) && failures < 60 => {
+                    failures += 1;
+                    tokio::time::sleep(Duration::from_secs(1)).await;
+                    break;
+                }
+                Err(s) => return Err(s.into()),
+            }
+        }
+    }
+}
+
+pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let r = client(conn).report(conn.request(pb::GetSweepRequest { id })?).await?.into_inner();
+    let mut written = Vec::new();
+    if let Some(dir) = out {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let md = dir.join("report.md");
+        std::fs::write(&md, &r.markdown).with_context(|| format!("writing {}", md.display()))?;
+        let theta = dir.join("success_vs_theta.png");
+        crate::plot::success_against_theta(&theta, &r.algorithms, &r.success_by_theta, &format!("sweep {id}: grasp success against theta_n"))?;
+        let alignment = dir.join("alignment.png");
+        crate::plot::alignment_by_algorithm(&alignment, &r.algorithms, &r.alignment, &r.algorithms_summary, &format!("sweep {id}: recovered return against length"))?;
+        written = vec![md, theta, alignment];
+    }
+    if conn.json {
+        let stat = |s: &Option<pb::Stat>| s.as_ref().map_or(Value::Null, |s| json!({ "mean": s.mean, "std": s.std, "n": s.n }));
+        let rows = |t: &[pb::TableRow]| t.iter().map(|row| json!({ "key": row.key, "cells": row.cells.iter().map(|c| json!({ "mean": c.mean, "std": c.std, "n": c.n })).collect::<Vec<_>>() })).collect::<Vec<_>>();
+        println!(
+            "{}",
+            json!({
+                "sweep_id": r.sweep_id, "algorithms": r.algorithms, "jobs_counted": r.jobs_counted, "jobs_left_out": r.jobs_left_out,
+                "success_by_dataset": rows(&r.success_by_dataset), "success_by_theta": rows(&r.success_by_theta),
+                "algorithms_summary": r.algorithms_summary.iter().map(|s| json!({
+                    "algorithm": s.algorithm, "pearson_return_length": s.pearson_return_length, "completion_steps": stat(&s.completion_steps),
+                    "table_touches": stat(&s.table_touches), "grasp_success": stat(&s.grasp_success), "lift_success": stat(&s.lift_success),
+                })).collect::<Vec<_>>(),
+                "markdown": r.markdown, "files": written,
+            })
+        );
+    } else {
+        println!("{}", r.markdown);
+        for path in written {
+            println!("wrote {}", path.display());
+        }
+    }
+    Ok(ExitCode::SUCCESS)
+}

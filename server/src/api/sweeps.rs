@@ -1,0 +1,242 @@
+//! `ciql.v1.Sweeps`: a grid of jobs from one request, watched, cancelled and reported as a
+//! whole.
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Duration;
+
+use ciql_proto::v1::{self as pb, sweeps_server::Sweeps};
+use tokio_stream::Stream;
+use tonic::{Request, Response, Status};
+
+use super::{convert, jobs, Context};
+use crate::error::{Error, Result};
+use crate::jobs::report;
+use crate::learn::objectives::Algorithm;
+use crate::learn::reward;
+use crate::store::{JobState, SweepCell, SweepRow};
+
+/// Jobs one sweep may make, at most.
+const MAX_SWEEP_JOBS: usize = 1000;
+
+#[derive(Debug)]
+pub struct SweepsApi {
+    ctx: Arc<Context>,
+}
+
+fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
+    let count = |state: JobState| s.jobs.iter().filter(|(_, j)| j.state == state).count() as u32;
+    pb::Sweep {
+        id: s.id,
+        name: s.name.clone(),
+        created_at: s.created_at.clone(),
+        jobs: s
+            .jobs
+            .iter()
+            .map(|(c, j)| {
+                let job = convert::job_to_pb(j);
+                pb::SweepJob {
+                    job_id: j.id,
+                    algorithm: c.algorithm.clone(),
+                    dataset_id: c.dataset_id,
+                    theta_n_deg: c.theta_n_deg,
+                    seed: c.seed,
+                    state: job.state,
+                    step: j.step,
+                    updates: j.updates,
+                    last_evaluation: job.last_evaluation,
+                    policy_id: job.policy_id,
+                }
+            })
+            .collect(),
+        queued: count(JobState::Queued),
+        running: count(JobState::Running),
+        succeeded: count(JobState::Succeeded),
+        failed: count(JobState::Failed),
+        cancelled: count(JobState::Cancelled),
+        finished: s.jobs.iter().all(|(_, j)| j.state.is_finished()),
+    }
+}
+
+fn stat_to_pb(s: &report::Stat) -> pb::Stat {
+    pb::Stat { mean: s.mean, std: s.std, n: s.n as u32 }
+}
+
+impl SweepsApi {
+    pub fn new(ctx: Arc<Context>) -> Self {
+        Self { ctx }
+    }
+
+    async fn create(&self, r: pb::CreateSweepRequest) -> Result<pb::Sweep> {
+        convert::name("name", &r.name)?;
+        if r.algorithms.is_empty() {
+            return Err(Error::invalid("algorithms", "name at least one algorithm"));
+        }
+        for (i, a) in r.algorithms.iter().enumerate() {
+            Algorithm::parse(a).map_err(|_| Error::invalid(format!("algorithms[{i}]"), format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a")))?;
+        }
+        if r.dataset_ids.is_empty() {
+            return Err(Error::invalid("dataset_ids", "name at least one dataset (or combination)"));
+        }
+        let base = r.confidence.clone().unwrap_or_default();
+        let thetas: Vec<f64> = if r.theta_n_deg.is_empty() { vec![convert::confidence_from_pb(Some(&base), "confidence")?.theta_n_deg] } else { r.theta_n_deg.clone() };
+        for (i, &t) in thetas.iter().enumerate() {
+            if !(t > 0.0 && t <= 180.0) {
+                return Err(Error::invalid(format!("theta_n_deg[{i}]"), format!("{t} degrees is outside (0, 180]")));
+            }
+        }
+        let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+        let size = r.algorithms.len() * r.dataset_ids.len() * thetas.len() * seeds.len();
+        if size > MAX_SWEEP_JOBS {
+            return Err(Error::ResourceExhausted(format!("the grid has {size} jobs; a sweep makes at most {MAX_SWEEP_JOBS}")));
+        }
+        let mut jobs = Vec::with_capacity(size);
+        for algorithm in &r.algorithms {
+            for &dataset in &r.dataset_ids {
+                for &theta in &thetas {
+                    let request = pb::CreateJobRequest {
+                        name: format!("{}-{algorithm}-d{dataset}-t{theta}", r.name),
+                        algorithm: algorithm.clone(),
+                        dataset_ids: vec![dataset],
+                        env: r.env.clone(),
+                        settings: r.settings.clone(),
+                        confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(theta), ..base.clone() }),
+                        seeds: seeds.clone(),
+                        device: r.device.clone(),
+                    };
+                    for (job, &seed) in jobs::prepare(&self.ctx, &request).await?.into_iter().zip(&seeds) {
+                        jobs.push((SweepCell { algorithm: algorithm.clone(), dataset_id: dataset, theta_n_deg: theta, seed }, job));
+                    }
+                }
+            }
+        }
+        let spec = serde_json::json!({ "algorithms": r.algorithms, "dataset_ids": r.dataset_ids, "theta_n_deg": thetas, "seeds": seeds, "env": r.env, "device": r.device });
+        let id = self.ctx.store.insert_sweep(&r.name, &spec.to_string(), &jobs, self.ctx.scheduler.config().max_queued).await?;
+        self.ctx.scheduler.wake();
+        Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
+    }
+
+    async fn cancel(&self, id: i64) -> Result<pb::Sweep> {
+        let sweep = self.ctx.store.sweep(id).await?;
+        for (_, job) in sweep.jobs.iter().filter(|(_, j)| !j.state.is_finished()) {
+            match self.ctx.scheduler.cancel(job.id).await {
+                // It ended between the read and the cancel.
+                Ok(_) | Err(Error::FailedPrecondition(_)) => {}
+                Err(e) => return Err(e),
+            }
+        }
+        Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
+    }
+
+    async fn report(&self, id: i64) -> Result<pb::SweepReport> {
+        let sweep = self.ctx.store.sweep(id).await?;
+        let mut finished = Vec::new();
+        let mut left_out = 0;
+        for (cell, job) in &sweep.jobs {
+            let evaluation = job.last_evaluation.as_deref().and_then(|e| serde_json::from_str(e).ok());
+            let (Some(evaluation), Some(policy), JobState::Succeeded) = (evaluation, job.policy_id, job.state) else {
+                left_out += 1;
+                continue;
+            };
+            let dataset = self.ctx.store.dataset(cell.dataset_id).await.map(|d| d.name).unwrap_or_else(|_| format!("dataset {} (deleted)", cell.dataset_id));
+            // The returns the job's policy recovers over its own demonstrations.
+            let (returns, pearson) = match self.ctx.store.dataset_demos(cell.dataset_id).await {
+                Ok(demos) => {
+                    let (p, c) = self.ctx.policies.checkpoint(policy, "").await?;
+                    let cache = self.ctx.policies.clone();
+                    let alignment = tokio::task::spawn_blocking(move || cache.load_learner(&p, &c).map(|l| reward::alignment(&l, &demos)))
+                        .await
+                        .map_err(|e| Error::Internal(e.into()))??;
+                    (alignment.trajectories.iter().map(|t| (t.length, t.discounted_return)).collect(), alignment.pearson_return_length)
+                }
+                Err(_) => (Vec::new(), None),
+            };
+            finished.push(report::Finished { algorithm: cell.algorithm.clone(), dataset, theta_n_deg: cell.theta_n_deg, seed: cell.seed, evaluation, returns, pearson_return_length: pearson });
+        }
+        let r = report::build(&finished, left_out);
+        let markdown = report::markdown(&format!("Sweep {} ({})", sweep.id, sweep.name), &r);
+        let row = |key: String, cells: &[report::Stat]| pb::TableRow { key, cells: cells.iter().map(stat_to_pb).collect() };
+        Ok(pb::SweepReport {
+            sweep_id: sweep.id,
+            algorithms: r.algorithms.clone(),
+            success_by_dataset: r.by_dataset.iter().map(|(d, c)| row(d.clone(), c)).collect(),
+            success_by_theta: r.by_theta.iter().map(|(t, c)| row(format!("{t}"), c)).collect(),
+            algorithms_summary: r
+                .summaries
+                .iter()
+                .map(|s| pb::AlgorithmSummary {
+                    algorithm: s.algorithm.clone(),
+                    pearson_return_length: s.pearson_return_length,
+                    completion_steps: Some(stat_to_pb(&s.completion_steps)),
+                    table_touches: Some(stat_to_pb(&s.table_touches)),
+                    grasp_success: Some(stat_to_pb(&s.grasp_success)),
+                    lift_success: Some(stat_to_pb(&s.lift_success)),
+                })
+                .collect(),
+            alignment: finished
+                .iter()
+                .flat_map(|f| f.returns.iter().map(|&(length, ret)| pb::AlignmentPoint { algorithm: f.algorithm.clone(), length: length as u32, discounted_return: ret }))
+                .collect(),
+            markdown,
+            jobs_counted: r.counted as u32,
+            jobs_left_out: r.left_out as u32,
+        })
+    }
+}
+
+type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::Sweep, Status>> + Send>>;
+
+#[tonic::async_trait]
+impl Sweeps for SweepsApi {
+    async fn create(&self, request: Request<pb::CreateSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        Ok(Response::new(self.create(request.into_inner()).await?))
+    }
+
+    async fn get(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        Ok(Response::new(sweep_to_pb(&self.ctx.store.sweep(request.into_inner().id).await?)))
+    }
+
+    async fn list(&self, _: Request<pb::ListSweepsRequest>) -> Result<Response<pb::ListSweepsResponse>, Status> {
+        let sweeps = self.ctx.store.sweeps().await?;
+        Ok(Response::new(pb::ListSweepsResponse { sweeps: sweeps.iter().map(sweep_to_pb).collect() }))
+    }
+
+    type WatchStream = WatchStream;
+
+    async fn watch(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<WatchStream>, Status> {
+        let id = request.into_inner().id;
+        let store = self.ctx.store.clone();
+        let first = store.sweep(id).await?;
+        let mut changes = self.ctx.scheduler.subscribe();
+        let (tx, rx) = tokio::sync::mpsc::channel(16);
+        tokio::spawn(async move {
+            let mut sweep = first;
+            loop {
+                changes.borrow_and_update();
+                let message = sweep_to_pb(&sweep);
+                let done = message.finished;
+                if tx.send(Ok(message)).await.is_err() || done {
+                    return;
+                }
+                tokio::select! {
+                    changed = changes.changed() => if changed.is_err() { return },
+                    () = tx.closed() => return,
+                }
+                // Many jobs report often: one snapshot per 200 ms is plenty for a whole grid.
+                tokio::time::sleep(Duration::from_millis(200)).await;
+                sweep = match store.sweep(id).await {
+                    Ok(s) => s,
+                    Err(e) => return drop(tx.send(Err(e.into())).await),
+                };
+            }
+        });
+        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+    }
+
+    async fn cancel(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+        Ok(Response::new(self.cancel(request.into_inner().id).await?))
+    }
+
+    async fn report(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::SweepReport>, Status> {
+        Ok(Response::new(self.report(request.into_inner().id).await?))
+    }
+}

@@ -1,0 +1,69 @@
+//! Sweeps: a grid of ordinary jobs made by one request, and where each job sits in it.
+use sqlx::Row;
+
+use super::jobs::{insert_jobs, JobRow};
+use super::{NewJob, Store};
+use crate::error::{Error, Result};
+
+/// Where a job sits in its sweep's grid.
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepCell {
+    pub algorithm: String,
+    pub dataset_id: i64,
+    pub theta_n_deg: f64,
+    pub seed: u64,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct SweepRow {
+    pub id: i64,
+    pub name: String,
+    /// JSON of the request's axes and shared settings.
+    pub spec: String,
+    pub created_at: String,
+    pub jobs: Vec<(SweepCell, JobRow)>,
+}
+
+impl Store {
+    /// The sweep and all its jobs, queued in one transaction.
+    pub async fn insert_sweep(&self, name: &str, spec: &str, jobs: &[(SweepCell, NewJob)], max_queued: usize) -> Result<i64> {
+        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
+        let id: i64 = sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES (?, ?) RETURNING id").bind(name).bind(spec).fetch_one(&mut *tx).await?;
+        let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
+        let ids = insert_jobs(&mut tx, &new, max_queued).await?;
+        for ((cell, _), job) in jobs.iter().zip(ids) {
+            sqlx::query("INSERT INTO sweep_jobs (sweep_id, job_id, algorithm, dataset_id, theta_n_deg, seed) VALUES (?, ?, ?, ?, ?, ?)")
+                .bind(id)
+                .bind(job)
+                .bind(&cell.algorithm)
+                .bind(cell.dataset_id)
+                .bind(cell.theta_n_deg)
+                .bind(cell.seed as i64)
+                .execute(&mut *tx)
+                .await?;
+        }
+        tx.commit().await?;
+        Ok(id)
+    }
+
+    pub async fn sweep(&self, id: i64) -> Result<SweepRow> {
+        let row = sqlx::query("SELECT id, name, spec, created_at FROM sweeps WHERE id = ?").bind(id).fetch_optional(&self.pool).await?.ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
+        let cells = sqlx::query("SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = ? ORDER BY job_id").bind(id).fetch_all(&self.pool).await?;
+        let mut jobs = Vec::with_capacity(cells.len());
+        for c in cells {
+            let cell = SweepCell { algorithm: c.get(1), dataset_id: c.get(2), theta_n_deg: c.get(3), seed: c.get::<i64, _>(4) as u64 };
+            jobs.push((cell, self.job(c.get(0)).await?));
+        }
+        Ok(SweepRow { id, name: row.get(1), spec: row.get(2), created_at: row.get(3), jobs })
+    }
+
+    /// Every sweep, newest first.
+    pub async fn sweeps(&self) -> Result<Vec<SweepRow>> {
+        let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id DESC").fetch_all(&self.pool).await?;
+        let mut out = Vec::with_capacity(ids.len());
+        for id in ids {
+            out.push(self.sweep(id).await?);
+        }
+        Ok(out)
+    }
+}
