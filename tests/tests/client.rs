@@ -122,12 +122,23 @@ fn ctrl_c_detaches_from_watch_and_the_job_keeps_running() {
     let mut args = vec!["train", "--algorithm", "ciql-a", "--dataset", &dataset, "--updates", "1000000", "--json"];
     args.extend(QUICK);
     let job = json(&server.ciql(&args))[0]["id"].to_string();
-    let watch = command("ciql").args(["--addr", &server.url, "watch", &job, "--json"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    // Let it print something, then Ctrl-C.
-    std::thread::sleep(Duration::from_secs(3));
+    let mut watch = command("ciql").args(["--addr", &server.url, "watch", &job, "--json"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    // Once it has printed the job's snapshot it is following the stream (and listening for
+    // Ctrl-C): interrupt it then.
+    let stdout = watch.stdout.take().unwrap();
+    let (tx, rx) = std::sync::mpsc::channel();
+    let drain = std::thread::spawn(move || {
+        let mut lines = std::io::BufRead::lines(std::io::BufReader::new(stdout));
+        let _ = tx.send(lines.next());
+        lines.count()
+    });
+    let first = rx.recv_timeout(Duration::from_secs(30)).expect("ciql watch printed nothing").expect("a line").unwrap();
+    assert!(first.contains("\"snapshot\""), "{first}");
+    std::thread::sleep(Duration::from_millis(300));
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(watch.id() as libc::pid_t, libc::SIGINT) }, 0);
     let out = watch.wait_with_output().unwrap();
+    drain.join().unwrap();
     assert!(out.status.success(), "{out:?}");
     assert!(String::from_utf8_lossy(&out.stderr).contains("detached"), "{}", String::from_utf8_lossy(&out.stderr));
     let state = json(&server.ciql(&["job", &job, "--json"]))["state"].clone();
