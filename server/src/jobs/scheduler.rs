@@ -173,7 +173,12 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
 
     let handle = tokio::runtime::Handle::current();
     let (inner2, job2, out2, cancel2) = (inner.clone(), job.clone(), out.clone(), cancel.clone());
+    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get()) / inner.config.max_concurrent.max(1)).max(1);
     let trained = tokio::task::spawn_blocking(move || {
+        // libtorch's thread count is per thread: each job gets its share of the cores, so
+        // concurrent jobs do not oversubscribe them (OpenMP threads spin-waiting on each
+        // other cut updates/s tenfold on this project's 2-core machine).
+        tch::set_num_threads(threads as i32);
         let device = parse_device(&job2.device)?;
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
         std::fs::create_dir_all(&out2).map_err(|e| Error::Internal(anyhow::anyhow!("creating {}: {e}", out2.display())))?;
