@@ -527,13 +527,37 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     println!("ciqld: listening on {addr}");
     std::io::stdout().flush()?;
 
-    api::run(listener, ctx, api::Auth::new(token), tls, shutdown_signal()?).await?;
+    let (stop, stopping) = tokio::sync::watch::channel(false);
+    let signal = shutdown_signal()?;
+    tokio::spawn(async move {
+        signal.await;
+        let _ = stop.send(true);
+    });
+    let mut on_stop = stopping.clone();
+    let mut server = tokio::spawn(api::run(listener, ctx, api::Auth::new(token), tls, async move {
+        let _ = on_stop.wait_for(|s| *s).await;
+    }));
+    let mut stopped = stopping.clone();
+    tokio::select! {
+        served = &mut server => served??,
+        _ = stopped.wait_for(|s| *s) => match tokio::time::timeout(DRAIN, &mut server).await {
+            Ok(served) => served??,
+            // Long-lived streams (watch, control) would hold the server open forever.
+            Err(_) => {
+                tracing::warn!("calls still open {} s after the signal; closing them", DRAIN.as_secs());
+                server.abort();
+            }
+        },
+    }
     // Running jobs save their whole run and go back to the queue; they resume at the next start.
     scheduler.shutdown(std::time::Duration::from_secs(60)).await;
     store.close().await;
     tracing::info!("ciqld stopped");
     Ok(())
 }
+
+/// How long calls in flight may run on after SIGINT or SIGTERM.
+const DRAIN: std::time::Duration = std::time::Duration::from_secs(10);
 
 /// Completes on the first SIGINT or SIGTERM.
 fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {

@@ -386,3 +386,31 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
     assert_eq!(datasets.len(), 1);
     assert_eq!(datasets[0], good);
 }
+
+#[tokio::test]
+async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)]).await.unwrap().dataset.unwrap();
+    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(1_000_000)), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    // A watcher that stays connected.
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
+    server.signal(libc::SIGTERM);
+    let status = server.wait_exit(Duration::from_secs(30));
+    assert!(status.success(), "{status:?}");
+    drop(stream);
+
+    let server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let resumed = loop {
+        match stream.message().await.unwrap().expect("the job ended").body {
+            Some(Body::Started(s)) if s.attempt == 2 => break s,
+            _ => {}
+        }
+    };
+    assert!(resumed.resumed_from_step > 0, "the stop saved the run: {resumed:?}");
+    c.jobs.cancel(pb::CancelJobRequest { id: job.id }).await.unwrap();
+}
