@@ -9,6 +9,7 @@
 //! - [`adam`]: Adam with its moments as our own tensors (exact resume).
 //! - [`learner`]: the update (critic, actor, temperature, target) and its settings.
 //! - [`bench`]: updates per second of one full CIQL-A update.
+//! - [`memory`]: allocator thresholds that keep freed tensor memory for the next update.
 //! - [`buffer`]: the expert set with confidences and the agent replay ring.
 //! - [`checkpoint`]: safetensors weights plus a JSON manifest.
 //! - [`train`]: the online loop, evaluation, best and last checkpoints.
@@ -21,6 +22,7 @@ pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
 pub mod learner;
+pub mod memory;
 pub mod objectives;
 pub mod reward;
 pub mod train;
