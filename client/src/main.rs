@@ -222,7 +222,8 @@ pub struct SettingsArgs {
     /// The environment; default: the datasets'.
     #[arg(long)]
     pub env: Option<String>,
-    /// default or paper.
+    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (batch 1024, lr 5e-6) or iq-learn
+    /// (IQ-Learn's MuJoCo settings: critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
     #[arg(long, default_value = "default")]
     pub preset: String,
     /// Updates (the budget).

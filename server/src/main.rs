@@ -31,6 +31,29 @@ enum Command {
     Env(EnvCommand),
     /// Trains one policy offline from files (no server): for experiments and benchmarks.
     Train(TrainArgs),
+    /// Evaluates a saved checkpoint offline (a training's DIR/best or DIR/last): grasp and
+    /// lift success over episodes with deterministic actions, mean length, table touches.
+    Eval {
+        /// The checkpoint folder (manifest.json and the safetensors weights).
+        #[arg(long)]
+        checkpoint: PathBuf,
+        /// Episodes.
+        #[arg(long, default_value_t = 50)]
+        episodes: usize,
+        /// Seed of the first episode; training evaluates on 1000000.., so the default is a
+        /// held-out set.
+        #[arg(long, default_value_t = 2_000_000)]
+        seed: u64,
+        /// Episode length.
+        #[arg(long, default_value_t = 500)]
+        horizon: usize,
+        /// cpu, or cuda on a GPU host.
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// Demonstrations: the scripted demonstrator.
     #[command(subcommand)]
     Demos(DemosCommand),
@@ -77,7 +100,8 @@ struct TrainArgs {
     /// cpu, or cuda on a GPU host.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// default (IQ-Learn's MuJoCo optimiser settings) or paper (batch 1024, lr 5e-6, alpha 1e-3).
+    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (batch 1024, lr 5e-6, alpha 1e-3) or
+    /// iq-learn (IQ-Learn's MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
     #[arg(long, default_value = "default")]
     preset: String,
     /// Noise angle theta_n, degrees.
@@ -86,6 +110,18 @@ struct TrainArgs {
     /// Override the preset's batch size (expert and agent each).
     #[arg(long)]
     batch: Option<usize>,
+    /// Override the preset's critic learning rate.
+    #[arg(long)]
+    critic_lr: Option<f64>,
+    /// Override the preset's actor learning rate.
+    #[arg(long)]
+    actor_lr: Option<f64>,
+    /// Override the preset's entropy temperature alpha_ent.
+    #[arg(long)]
+    alpha_ent: Option<f64>,
+    /// Two Q networks, their minimum used (default: one, as the paper).
+    #[arg(long)]
+    twin_critic: bool,
     /// Random-action steps before the first update.
     #[arg(long, default_value_t = 2000)]
     warmup: usize,
@@ -242,6 +278,7 @@ enum BenchCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    ciql_server::learn::memory::keep_freed_tensor_memory();
     let cli = Cli::parse();
     tracing_subscriber::fmt()
         .with_env_filter(
@@ -257,6 +294,7 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
+        Command::Eval { checkpoint, episodes, seed, horizon, device, json } => eval(&checkpoint, episodes, seed, horizon, &device, json),
         Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
@@ -342,14 +380,14 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     if args.threads > 0 {
         tch::set_num_threads(args.threads as i32);
     }
-    let mut learner = match args.preset.as_str() {
-        "default" => LearnerConfig::new(algorithm),
-        "paper" => LearnerConfig::paper(algorithm),
-        other => anyhow::bail!("--preset {other:?}: expected default or paper"),
-    };
+    let mut learner = LearnerConfig::preset(&args.preset, algorithm)?;
     if let Some(batch) = args.batch {
         learner.batch = batch;
     }
+    learner.critic_lr = args.critic_lr.unwrap_or(learner.critic_lr);
+    learner.actor_lr = args.actor_lr.unwrap_or(learner.actor_lr);
+    learner.alpha_ent = args.alpha_ent.unwrap_or(learner.alpha_ent);
+    learner.twin_critic |= args.twin_critic;
     let mut config = learn_train::TrainConfig::new(algorithm);
     config.learner = learner;
     config.confidence.theta_n_deg = args.theta_n;
@@ -399,6 +437,30 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     });
     std::fs::write(args.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
     println!("{}", serde_json::to_string(&summary["outcome"])?);
+    Ok(())
+}
+
+fn eval(checkpoint: &std::path::Path, episodes: usize, seed: u64, horizon: usize, device: &str, json: bool) -> anyhow::Result<()> {
+    use ciql_server::learn::{checkpoint as ckpt, train as learn_train};
+    use ciql_server::sim::{registry::CompiledEnv, scene};
+    let (learner, manifest) = ckpt::load(checkpoint, parse_device(device)?)?;
+    let compiled = CompiledEnv::build(&manifest.env.id, 0, &scene::assets_dir())?;
+    let started = Instant::now();
+    let e = learn_train::evaluate(&learner, &compiled, episodes, horizon, seed)?;
+    let seconds = started.elapsed().as_secs_f64();
+    if json {
+        println!("{}", serde_json::json!({ "checkpoint": checkpoint, "updates": manifest.updates, "seed": seed, "evaluation": e, "seconds": seconds }));
+    } else {
+        println!(
+            "{} ({} updates), {episodes} episodes from seed {seed}: grasp {:.0}%, lift {:.0}%, mean length {:.0}, table touches {:.1} ({seconds:.0} s)",
+            checkpoint.display(),
+            manifest.updates,
+            100.0 * e.grasp_success_rate,
+            100.0 * e.lift_success_rate,
+            e.mean_episode_length,
+            e.mean_table_touches
+        );
+    }
     Ok(())
 }
 

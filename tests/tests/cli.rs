@@ -1,17 +1,18 @@
 //! Command-line surface and linkage of the two binaries.
-use ciql_tests::{bin, checkout, run, stdout};
+use ciql_tests::{bin, checkout, generate, run, stdout};
 
 #[test]
 fn ciqld_help_describes_every_subcommand_and_flag() {
     let top = stdout(&run("ciqld", &["--help"]));
-    for command in ["serve", "env", "train", "demos", "bench"] {
+    for command in ["serve", "env", "train", "eval", "demos", "bench"] {
         assert!(top.contains(command), "{command} missing from:\n{top}");
     }
     for (args, flags) in [
         (&["env", "parity", "--help"][..], &["--obs", "--sim", "--json"][..]),
         (&["bench", "env", "--help"], &["--env", "--steps", "--threads", "--json"]),
         (&["bench", "update", "--help"], &["--batch", "--hidden", "--threads", "--device", "--json"]),
-        (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume"]),
+        (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume", "--preset", "--critic-lr", "--actor-lr", "--alpha-ent", "--twin-critic"]),
+        (&["eval", "--help"], &["--checkpoint", "--episodes", "--seed", "--horizon", "--device", "--json"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--out"]),
         (&["demos", "score", "--help"], &["--demos", "--theta-n", "--mu", "--actuator"]),
         (&["bench", "serve", "--help"], &["--callers", "--connections", "--seconds", "--checkpoint", "--json"]),
@@ -60,6 +61,36 @@ fn ciql_help_describes_every_command_and_flag() {
             assert!(help.contains(flag), "ciql {args:?}: {flag} missing from:\n{help}");
         }
     }
+}
+
+#[test]
+fn ciqld_trains_from_files_and_evaluates_the_checkpoint_it_wrote() {
+    let dir = tempfile::tempdir().unwrap();
+    let demos = generate(&dir.path().join("demos"), "better", 2, 3);
+    let out = dir.path().join("run");
+    let train = run("ciqld", &[
+        "train", "--algorithm", "ciql-a", "--demos", demos.to_str().unwrap(), "--updates", "60", "--warmup", "100", "--batch", "16",
+        "--eval-every", "0", "--eval-episodes", "1", "--threads", "1", "--preset", "iq-learn", "--out", out.to_str().unwrap(),
+    ]);
+    assert!(train.status.success(), "{train:?}");
+    let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();
+    assert_eq!(summary["config"]["learner"]["critic_lr"], 3e-4, "the iq-learn preset's critic lr");
+    let last = out.join("last");
+    let eval = |seed: &str| {
+        let o = run("ciqld", &["eval", "--checkpoint", last.to_str().unwrap(), "--episodes", "2", "--horizon", "30", "--seed", seed, "--json"]);
+        assert!(o.status.success(), "{o:?}");
+        serde_json::from_str::<serde_json::Value>(&stdout(&o)).unwrap()
+    };
+    let first = eval("7");
+    assert_eq!(first["updates"], 60);
+    assert_eq!(first["evaluation"]["episodes"], 2);
+    let length = first["evaluation"]["mean_episode_length"].as_f64().unwrap();
+    assert!(length > 0.0 && length <= 30.0, "{first}");
+    // Deterministic actions from the same seeds: the same episodes.
+    assert_eq!(first["evaluation"], eval("7")["evaluation"]);
+    let missing = run("ciqld", &["eval", "--checkpoint", dir.path().join("nothing").to_str().unwrap()]);
+    assert!(!missing.status.success());
+    assert!(String::from_utf8_lossy(&missing.stderr).contains("nothing"), "{missing:?}");
 }
 
 /// `ldd` of a binary: (library name, resolved path) for each dependency.

@@ -361,6 +361,8 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
     expect(c.jobs.create(bad_lr).await, Code::InvalidArgument, "settings.critic_lr");
     let zero = pb::CreateJobRequest { settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(zero).await, Code::InvalidArgument, "settings.updates");
+    let preset = pb::CreateJobRequest { settings: Some(pb::TrainSettings { preset: "fastest".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(preset).await, Code::InvalidArgument, "settings.preset");
     let theta = pb::CreateJobRequest { confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(-3.0), ..Default::default() }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(theta).await, Code::InvalidArgument, "confidence.theta_n_deg");
     expect(c.jobs.get(pb::GetJobRequest { id: 42 }).await, Code::NotFound, "job 42");

@@ -130,11 +130,7 @@ fn positive<T: PartialEq + Default + Copy>(field: &str, v: Option<T>) -> Result<
 /// The learner's whole configuration from a job request: the preset, then every field set.
 /// Returns it with the progress-report interval.
 pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: ConfidenceParams, seed: u64) -> Result<(TrainConfig, u64)> {
-    let mut learner = match s.preset.as_str() {
-        "" | "default" => LearnerConfig::new(algorithm),
-        "paper" => LearnerConfig::paper(algorithm),
-        other => return Err(Error::invalid("settings.preset", format!("{other:?} is not default or paper"))),
-    };
+    let mut learner = LearnerConfig::preset(&s.preset, algorithm).map_err(|e| e.within("settings"))?;
     if let Some(b) = positive("settings.batch", s.batch)? {
         learner.batch = b as usize;
     }

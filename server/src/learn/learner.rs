@@ -12,8 +12,10 @@ use super::nets::{standard_normal, Actor, Critic};
 use super::objectives::{actor_loss, critic_loss, Algorithm, CriticBatch};
 use crate::error::{Error, Result};
 
-/// Learner settings. Defaults: IQ-Learn's own MuJoCo settings (faster than the paper's;
-/// [`LearnerConfig::paper`] holds the paper's).
+/// Learner settings. Defaults: the paper's objectives and temperature with a smaller batch
+/// and faster learning rates, measured to reach the paper's success on the human Lift data
+/// sooner (see [`LearnerConfig::new`]); [`LearnerConfig::paper`] holds the paper's runs and
+/// [`LearnerConfig::iq_learn`] IQ-Learn's own MuJoCo settings.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct LearnerConfig {
     pub algorithm: Algorithm,
@@ -21,7 +23,7 @@ pub struct LearnerConfig {
     pub hidden: Vec<i64>,
     /// Transitions per batch, expert and agent each. Default 256.
     pub batch: usize,
-    /// Critic learning rate (Adam). Default 3e-4.
+    /// Critic learning rate (Adam). Default 3e-5.
     pub critic_lr: f64,
     /// Actor learning rate (Adam). Default 3e-5.
     pub actor_lr: f64,
@@ -29,7 +31,7 @@ pub struct LearnerConfig {
     pub gamma: f64,
     /// Soft target update rate per update. Default 0.005.
     pub tau: f64,
-    /// Entropy temperature alpha_ent (initial value when learned). Default 0.01.
+    /// Entropy temperature alpha_ent (initial value when learned). Default 1e-3.
     pub alpha_ent: f64,
     /// Learn the temperature toward entropy -|A| (SAC); default false (fixed, as the paper).
     pub learn_temperature: bool,
@@ -41,17 +43,25 @@ pub struct LearnerConfig {
     pub lambda_min: f64,
 }
 
+/// The named presets, as [`LearnerConfig::preset`] takes them.
+pub const PRESETS: [&str; 3] = ["default", "paper", "iq-learn"];
+
 impl LearnerConfig {
+    /// The default preset: batch 256 + 256, critic and actor lr 3e-5, alpha_ent 1e-3. On
+    /// the shared human Better(30) data (CIQL-A, seed 0) it grasped in 7 of 10 evaluation
+    /// episodes after 30 000 updates, where IQ-Learn's MuJoCo settings ([`Self::iq_learn`])
+    /// grasped in none after 60 000 and their critic's Bellman residual grew (chi-square
+    /// term 15); the paper's runs ([`Self::paper`]) take 500 000 updates at lr 5e-6.
     pub fn new(algorithm: Algorithm) -> Self {
         Self {
             algorithm,
             hidden: vec![256, 256],
             batch: 256,
-            critic_lr: 3e-4,
+            critic_lr: 3e-5,
             actor_lr: 3e-5,
             gamma: 0.99,
             tau: 0.005,
-            alpha_ent: 1e-2,
+            alpha_ent: 1e-3,
             learn_temperature: false,
             twin_critic: false,
             log_std_bounds: [-5.0, 2.0],
@@ -62,6 +72,21 @@ impl LearnerConfig {
     /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3.
     pub fn paper(algorithm: Algorithm) -> Self {
         Self { batch: 1024, critic_lr: 5e-6, actor_lr: 5e-6, alpha_ent: 1e-3, ..Self::new(algorithm) }
+    }
+
+    /// IQ-Learn's own MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha_ent 1e-2.
+    pub fn iq_learn(algorithm: Algorithm) -> Self {
+        Self { batch: 256, critic_lr: 3e-4, actor_lr: 3e-5, alpha_ent: 1e-2, ..Self::new(algorithm) }
+    }
+
+    /// A preset by name (one of [`PRESETS`]; empty means `default`).
+    pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
+        match name {
+            "" | "default" => Ok(Self::new(algorithm)),
+            "paper" => Ok(Self::paper(algorithm)),
+            "iq-learn" => Ok(Self::iq_learn(algorithm)),
+            other => Err(Error::invalid("preset", format!("{other:?} is not one of {}", PRESETS.join(", ")))),
+        }
     }
 
     pub fn validate(&self) -> Result<()> {
@@ -363,6 +388,21 @@ mod tests {
             let actions = learner.act_mean(&vec![0.1; 20]);
             assert_eq!(actions.len(), 6);
             assert!(actions.iter().all(|a| a.abs() <= 1.0));
+        }
+    }
+
+    #[test]
+    fn presets_are_found_by_name_and_an_unknown_one_names_the_field() {
+        let a = Algorithm::CiqlA;
+        assert_eq!(LearnerConfig::preset("", a).unwrap(), LearnerConfig::new(a));
+        assert_eq!(LearnerConfig::preset("default", a).unwrap(), LearnerConfig::new(a));
+        let paper = LearnerConfig::preset("paper", a).unwrap();
+        assert_eq!((paper.batch, paper.critic_lr, paper.actor_lr, paper.alpha_ent), (1024, 5e-6, 5e-6, 1e-3));
+        let iq = LearnerConfig::preset("iq-learn", a).unwrap();
+        assert_eq!((iq.batch, iq.critic_lr, iq.actor_lr, iq.alpha_ent), (256, 3e-4, 3e-5, 1e-2));
+        match LearnerConfig::preset("fastest", a) {
+            Err(Error::InvalidArgument { field, reason }) => assert!(field == "preset" && reason.contains("iq-learn"), "{field}: {reason}"),
+            other => panic!("{other:?}"),
         }
     }
 
