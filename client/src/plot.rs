@@ -23,6 +23,17 @@ fn fonts() -> anyhow::Result<()> {
     result
 }
 
+/// The range of `values` widened on both sides by `pad(max - min)`; `empty` when there are
+/// no (finite) values.
+fn padded_range(values: impl Iterator<Item = f64>, pad: impl Fn(f64) -> f64, empty: std::ops::Range<f64>) -> std::ops::Range<f64> {
+    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+    if !lo.is_finite() {
+        return empty;
+    }
+    let pad = pad(hi - lo);
+    (lo - pad)..(hi + pad)
+}
+
 fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing: {e}")
 }
@@ -112,18 +123,7 @@ pub fn trajectories_by_confidence(
             .iter()
             .flat_map(|t| t.eef_positions.chunks_exact(3))
             .collect();
-        let range = |i: usize| {
-            let (lo, hi) = points
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), p| {
-                    (lo.min(p[i]), hi.max(p[i]))
-                });
-            if lo.is_finite() {
-                (lo - 0.02)..(hi + 0.02)
-            } else {
-                -1.0..1.0
-            }
-        };
+        let range = |i: usize| padded_range(points.iter().map(|p| p[i]), |_| 0.02, -1.0..1.0);
         let panels = root.split_evenly((1, 2));
         for (panel, (axis, name)) in panels
             .iter()
@@ -184,18 +184,7 @@ pub fn return_against_length(
     render(path, SIZE, |root| {
         let x: Vec<f64> = trajectories.iter().map(|t| f64::from(t.length)).collect();
         let y: Vec<f64> = trajectories.iter().map(|t| t.discounted_return).collect();
-        let span = |v: &[f64]| {
-            let (lo, hi) = v
-                .iter()
-                .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &p| {
-                    (lo.min(p), hi.max(p))
-                });
-            if !lo.is_finite() {
-                return 0.0..1.0;
-            }
-            let pad = ((hi - lo) * 0.08).max(1e-6);
-            (lo - pad)..(hi + pad)
-        };
+        let span = |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
         let r = pearson.map_or("undefined".to_owned(), |p| format!("{p:.3}"));
         let mut chart = ChartBuilder::on(&root)
             .caption(format!("{title}: Pearson r = {r}"), ("sans-serif", 26))
@@ -342,14 +331,7 @@ pub fn alignment_by_algorithm(path: &Path, algorithms: &[String], points: &[pb::
     render(path, SIZE, |root| {
         let xs: Vec<f64> = points.iter().map(|p| f64::from(p.length)).collect();
         let ys: Vec<f64> = points.iter().map(|p| p.discounted_return).collect();
-        let span = |v: &[f64]| {
-            let (lo, hi) = v.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &p| (a.min(p), b.max(p)));
-            if !lo.is_finite() {
-                return 0.0..1.0;
-            }
-            let pad = ((hi - lo) * 0.08).max(1e-6);
-            (lo - pad)..(hi + pad)
-        };
+        let span = |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
         let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 26)).margin(20).x_label_area_size(50).y_label_area_size(90).build_cartesian_2d(span(&xs), span(&ys)).map_err(err)?;
         chart.configure_mesh().x_desc("trajectory length (actions)").y_desc("recovered discounted return").draw().map_err(err)?;
         for (i, a) in algorithms.iter().enumerate() {

@@ -135,10 +135,7 @@ pub async fn show(conn: &Conn, dataset: &str) -> anyhow::Result<ExitCode> {
     println!("created      {}", d.created_at);
     if let Some(h) = &d.length_histogram {
         println!("lengths");
-        let most = h.counts.iter().copied().max().unwrap_or(1).max(1);
-        for (i, c) in h.counts.iter().enumerate() {
-            println!("  {:>6.0} - {:<6.0} {:>4} {}", h.edges[i], h.edges[i + 1], c, "#".repeat((40 * c / most) as usize));
-        }
+        print_histogram(h, |lo, hi| format!("{lo:>6.0} - {hi:<6.0} "), 4);
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -231,10 +228,7 @@ pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: 
         println!("ROC AUC against labels   {auc:.3}");
     }
     if let Some(h) = &s.histogram {
-        let most = h.counts.iter().copied().max().unwrap_or(1).max(1);
-        for (i, c) in h.counts.iter().enumerate() {
-            println!("  w {:.1} - {:<4.1} {:>7} {}", h.edges[i], h.edges[i + 1], c, "#".repeat((40 * c / most) as usize));
-        }
+        print_histogram(h, |lo, hi| format!("w {lo:.1} - {hi:<4.1} "), 7);
     }
     if weights {
         for t in &trajectories {
@@ -246,6 +240,15 @@ pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: 
         println!("wrote {}", path.display());
     }
     Ok(ExitCode::SUCCESS)
+}
+
+/// A histogram as text: each bin's label, its count right-aligned in `count_width`, and a
+/// bar of up to 40 `#` scaled to the fullest bin.
+fn print_histogram(h: &pb::Histogram, label: impl Fn(f64, f64) -> String, count_width: usize) {
+    let most = h.counts.iter().copied().max().unwrap_or(1).max(1);
+    for (i, c) in h.counts.iter().enumerate() {
+        println!("  {}{c:>count_width$} {}", label(h.edges[i], h.edges[i + 1]), "#".repeat((40 * c / most) as usize));
+    }
 }
 
 #[cfg(test)]

@@ -1,6 +1,5 @@
 //! train, jobs, job, watch, cancel.
 use std::process::ExitCode;
-use std::time::Duration;
 
 use ciql_proto::v1::{self as pb, jobs_client::JobsClient};
 use pb::job_event::Body;
@@ -133,101 +132,79 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     let mut reported_tenth = None;
     bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
     bar.set_prefix(format!("job {id}"));
-    let mut last_seq = 0i64;
+    let last_seq = std::cell::Cell::new(0i64);
     let mut last_success = String::from("-");
-    let mut failures = 0;
-    loop {
-        let stream = client(conn).watch(conn.request(pb::WatchJobRequest { id, after_seq: last_seq })?).await;
-        let mut stream = match stream {
-            Ok(s) => s.into_inner(),
-            Err(s) if s.code() == tonic::Code::Unavailable && failures < 60 => {
-                failures += 1;
-                tokio::time::sleep(Duration::from_secs(1)).await;
-                continue;
-            }
-            Err(s) => return Err(s.into()),
-        };
-        loop {
-            let message = tokio::select! {
-                m = stream.message() => m,
-                _ = tokio::signal::ctrl_c() => {
-                    bar.abandon();
-                    eprintln!("detached from job {id}; it keeps running (ciql watch {id} follows it again)");
-                    return Ok(ExitCode::SUCCESS);
-                }
-            };
-            let event = match message {
-                Ok(Some(e)) => e,
-                Ok(None) => return Ok(ExitCode::SUCCESS),
-                Err(s) if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled) && failures < 60 => {
-                    failures += 1;
-                    say(&bar, conn.json, format!("connection to ciqld lost ({}); reconnecting from event {last_seq}", s.message()));
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    break;
-                }
-                Err(s) => return Err(s.into()),
-            };
-            failures = 0;
-            if event.seq > 0 {
-                last_seq = event.seq;
-            }
-            if conn.json {
-                println!("{}", event_json(&event));
-            }
-            match &event.body {
-                Some(Body::Snapshot(j)) => {
-                    bar.set_length(j.updates);
-                    bar.set_position(j.step);
-                    if let Some(e) = &j.last_evaluation {
-                        last_success = percent(e.grasp_success_rate);
-                    }
-                    bar.set_message(state_name(j.state));
-                }
-                Some(Body::Started(s)) => {
-                    if s.resumed_from_step > 0 {
-                        say(&bar, conn.json, format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
-                    }
-                }
-                Some(Body::Progress(p)) => {
-                    bar.set_length(p.updates);
-                    bar.set_position(p.step);
-                    let l = p.losses.clone().unwrap_or_default();
-                    let line = format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s);
-                    // Without a terminal, one line per tenth of the budget.
-                    let tenth = 10 * p.step / p.updates.max(1);
-                    if bar.is_hidden() && reported_tenth != Some(tenth) {
-                        reported_tenth = Some(tenth);
-                        say(&bar, conn.json, format!("job {id} update {}/{}: {line}", p.step, p.updates));
-                    }
-                    bar.set_message(line);
-                }
-                Some(Body::Evaluated(v)) => {
-                    let e = v.evaluation.clone().unwrap_or_default();
-                    last_success = percent(e.grasp_success_rate);
-                    say(&bar, conn.json, format!(
-                        "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1} ({} episodes)",
-                        v.step,
-                        percent(e.grasp_success_rate),
-                        percent(e.lift_success_rate),
-                        e.mean_episode_length,
-                        e.mean_table_touches,
-                        e.episodes
-                    ));
-                }
-                Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("update {}: new best checkpoint", c.step)),
-                Some(Body::Checkpoint(_)) => {}
-                Some(Body::Finished(f)) => {
-                    bar.finish_and_clear();
-                    let state = state_name(f.state);
-                    if !conn.json {
-                        let policy = if f.policy_id > 0 { format!("; policy {}", f.policy_id) } else { String::new() };
-                        let why = if f.message.is_empty() { String::new() } else { format!(": {}", f.message) };
-                        println!("job {id} {state}{why}{policy}");
-                    }
-                    return Ok(if f.state == i32::from(pb::JobState::Succeeded) { ExitCode::SUCCESS } else { ExitCode::FAILURE });
-                }
-                None => {}
-            }
+    let open = || {
+        let request = conn.request(pb::WatchJobRequest { id, after_seq: last_seq.get() });
+        async move { Ok(client(conn).watch(request?).await?.into_inner()) }
+    };
+    let handle = |event: pb::JobEvent| {
+        if event.seq > 0 {
+            last_seq.set(event.seq);
         }
-    }
+        if conn.json {
+            println!("{}", event_json(&event));
+        }
+        match &event.body {
+            Some(Body::Snapshot(j)) => {
+                bar.set_length(j.updates);
+                bar.set_position(j.step);
+                if let Some(e) = &j.last_evaluation {
+                    last_success = percent(e.grasp_success_rate);
+                }
+                bar.set_message(state_name(j.state));
+            }
+            Some(Body::Started(s)) => {
+                if s.resumed_from_step > 0 {
+                    say(&bar, conn.json, format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
+                }
+            }
+            Some(Body::Progress(p)) => {
+                bar.set_length(p.updates);
+                bar.set_position(p.step);
+                let l = p.losses.clone().unwrap_or_default();
+                let line = format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s);
+                // Without a terminal, one line per tenth of the budget.
+                let tenth = 10 * p.step / p.updates.max(1);
+                if bar.is_hidden() && reported_tenth != Some(tenth) {
+                    reported_tenth = Some(tenth);
+                    say(&bar, conn.json, format!("job {id} update {}/{}: {line}", p.step, p.updates));
+                }
+                bar.set_message(line);
+            }
+            Some(Body::Evaluated(v)) => {
+                let e = v.evaluation.clone().unwrap_or_default();
+                last_success = percent(e.grasp_success_rate);
+                say(&bar, conn.json, format!(
+                    "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1} ({} episodes)",
+                    v.step,
+                    percent(e.grasp_success_rate),
+                    percent(e.lift_success_rate),
+                    e.mean_episode_length,
+                    e.mean_table_touches,
+                    e.episodes
+                ));
+            }
+            Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("update {}: new best checkpoint", c.step)),
+            Some(Body::Checkpoint(_)) => {}
+            Some(Body::Finished(f)) => {
+                bar.finish_and_clear();
+                let state = state_name(f.state);
+                if !conn.json {
+                    let policy = if f.policy_id > 0 { format!("; policy {}", f.policy_id) } else { String::new() };
+                    let why = if f.message.is_empty() { String::new() } else { format!(": {}", f.message) };
+                    println!("job {id} {state}{why}{policy}");
+                }
+                return Some(if f.state == i32::from(pb::JobState::Succeeded) { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+            }
+            None => {}
+        }
+        None
+    };
+    let lost = |s: &tonic::Status| say(&bar, conn.json, format!("connection to ciqld lost ({}); reconnecting from event {}", s.message(), last_seq.get()));
+    let detached = || {
+        bar.abandon();
+        eprintln!("detached from job {id}; it keeps running (ciql watch {id} follows it again)");
+    };
+    super::follow(open, handle, lost, detached).await
 }

@@ -24,6 +24,67 @@ impl Conn {
     }
 }
 
+/// Consecutive failed (re)connections after which a follow gives up, one second apart.
+const RECONNECT_TRIES: u32 = 60;
+
+/// Whether a stream error means the connection (not the request) failed.
+fn connection_lost(s: &tonic::Status) -> bool {
+    matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled)
+}
+
+/// Follows a server stream until it ends or `handle` returns an exit code, reopening it with
+/// `open` (which resumes where the caller's state says) when the connection drops, for up
+/// to a minute of failures in a row; `lost` hears of each drop. Ctrl-C calls `detached` and
+/// ends the follow successfully: what the server runs keeps running.
+pub async fn follow<T, Fut>(
+    mut open: impl FnMut() -> Fut,
+    mut handle: impl FnMut(T) -> Option<std::process::ExitCode>,
+    mut lost: impl FnMut(&tonic::Status),
+    detached: impl FnOnce(),
+) -> anyhow::Result<std::process::ExitCode>
+where
+    Fut: std::future::Future<Output = anyhow::Result<tonic::Streaming<T>>>,
+{
+    let pause = || tokio::time::sleep(std::time::Duration::from_secs(1));
+    let mut failures = 0;
+    loop {
+        let mut stream = match open().await {
+            Ok(stream) => stream,
+            Err(e) if failures < RECONNECT_TRIES && e.downcast_ref::<tonic::Status>().is_some_and(|s| s.code() == tonic::Code::Unavailable) => {
+                failures += 1;
+                pause().await;
+                continue;
+            }
+            Err(e) => return Err(e),
+        };
+        loop {
+            let message = tokio::select! {
+                m = stream.message() => m,
+                _ = tokio::signal::ctrl_c() => {
+                    detached();
+                    return Ok(std::process::ExitCode::SUCCESS);
+                }
+            };
+            match message {
+                Ok(Some(m)) => {
+                    failures = 0;
+                    if let Some(code) = handle(m) {
+                        return Ok(code);
+                    }
+                }
+                Ok(None) => return Ok(std::process::ExitCode::SUCCESS),
+                Err(s) if failures < RECONNECT_TRIES && connection_lost(&s) => {
+                    failures += 1;
+                    lost(&s);
+                    pause().await;
+                    break;
+                }
+                Err(s) => return Err(s.into()),
+            }
+        }
+    }
+}
+
 /// An error as the user should read it: a gRPC status as its code and message.
 pub fn describe(e: &anyhow::Error) -> String {
     match e.downcast_ref::<tonic::Status>() {

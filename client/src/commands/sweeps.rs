@@ -1,13 +1,13 @@
 //! sweep create|list|show|watch|cancel|report.
 use std::path::Path;
 use std::process::ExitCode;
-use std::time::Duration;
 
 use anyhow::Context as _;
 use ciql_proto::v1::{self as pb, sweeps_client::SweepsClient};
 use serde_json::{json, Value};
 
 use super::datasets::confidence_params;
+use super::follow;
 use super::jobs::settings;
 use crate::output::{evaluation_json, percent, state_name, table};
 use crate::{Conn, SweepArgs};
@@ -96,50 +96,23 @@ pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
 
 /// Follows the sweep: one line per change, until every job has ended; Ctrl-C detaches.
 pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
-    let mut failures = 0;
-    loop {
-        let mut stream = match client(conn).watch(conn.request(pb::GetSweepRequest { id })?).await {
-            Ok(s) => s.into_inner(),
-            Err(s) if s.code() == tonic::Code::Unavailable && failures < 60 => {
-                failures += 1;
-                tokio::time::sleep(Duration::from_secs(1)).await;
-                continue;
-            }
-            Err(s) => return Err(s.into()),
-        };
-        let mut last = String::new();
-        loop {
-            let message = tokio::select! {
-                m = stream.message() => m,
-                _ = tokio::signal::ctrl_c() => {
-                    eprintln!("detached from sweep {id}; its jobs keep running (ciql sweep watch {id} follows it again)");
-                    return Ok(ExitCode::SUCCESS);
-                }
-            };
-            match message {
-                Ok(Some(s)) => {
-                    failures = 0;
-                    let line = summary_line(&s);
-                    if conn.json {
-                        println!("{}", sweep_json(&s));
-                    } else if line != last {
-                        println!("{line}");
-                    }
-                    last = line;
-                    if s.finished {
-                        return Ok(if s.failed == 0 && s.cancelled == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE });
-                    }
-                }
-                Ok(None) => return Ok(ExitCode::SUCCESS),
-                Err(s) if matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Cancelled) && failures < 60 => {
-                    failures += 1;
-                    tokio::time::sleep(Duration::from_secs(1)).await;
-                    break;
-                }
-                Err(s) => return Err(s.into()),
-            }
+    let mut last = String::new();
+    let open = || {
+        let request = conn.request(pb::GetSweepRequest { id });
+        async move { Ok(client(conn).watch(request?).await?.into_inner()) }
+    };
+    let handle = |s: pb::Sweep| {
+        let line = summary_line(&s);
+        if conn.json {
+            println!("{}", sweep_json(&s));
+        } else if line != last {
+            println!("{line}");
         }
-    }
+        last = line;
+        s.finished.then_some(if s.failed == 0 && s.cancelled == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+    };
+    let detached = || eprintln!("detached from sweep {id}; its jobs keep running (ciql sweep watch {id} follows it again)");
+    follow(open, handle, |_| {}, detached).await
 }
 
 pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<ExitCode> {
