@@ -220,36 +220,28 @@ impl Store {
             .bind(env)
             .fetch_all(&self.pool)
             .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for row in rows {
-            out.push(self.info(row).await?);
-        }
-        Ok(out)
-    }
-
-    async fn info(&self, row: sqlx::sqlite::SqliteRow) -> Result<DatasetInfo> {
-        let id: i64 = row.get("id");
-        let members = sqlx::query("SELECT t.length, t.labels IS NOT NULL AS labelled FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position")
-            .bind(id)
+        // Every listed dataset's members in one query, not one query per dataset.
+        let mut members: std::collections::HashMap<i64, Vec<Member>> = std::collections::HashMap::new();
+        let all = sqlx::query(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE (?1 IS NULL OR env = ?1)) ORDER BY dt.dataset_id, dt.position")))
+            .bind(env)
             .fetch_all(&self.pool)
             .await?;
-        let lengths: Vec<usize> = members.iter().map(|m| m.get::<i64, _>(0) as usize).collect();
-        let labelled = !members.is_empty() && members.iter().all(|m| m.get::<bool, _>(1));
-        let source: String = row.get("source");
-        Ok(DatasetInfo {
-            id,
-            name: row.get("name"),
-            env: row.get("env"),
-            format: Format::parse(row.get("format"))?,
-            description: row.get("description"),
-            content_sha256: row.get("content_sha256"),
-            observation_size: row.get::<i64, _>("observation_size") as usize,
-            action_size: row.get::<i64, _>("action_size") as usize,
-            source: serde_json::from_str(&source).unwrap_or(serde_json::Value::Null),
-            created_at: row.get("created_at"),
-            lengths,
-            labelled,
-        })
+        for m in &all {
+            members.entry(m.get("dataset_id")).or_default().push(Member::of(m));
+        }
+        rows.into_iter().map(|row| {
+            let id: i64 = row.get("id");
+            info(row, members.remove(&id).unwrap_or_default())
+        }).collect()
+    }
+
+    /// Dataset `id`'s row as [`DatasetInfo`].
+    async fn info(&self, row: sqlx::sqlite::SqliteRow) -> Result<DatasetInfo> {
+        let members = sqlx::query(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position")))
+            .bind(row.get::<i64, _>("id"))
+            .fetch_all(&self.pool)
+            .await?;
+        info(row, members.iter().map(Member::of).collect())
     }
 
     /// The trajectories of dataset `id`, in order.
@@ -319,4 +311,40 @@ impl Store {
             .fetch_one(&self.pool)
             .await?)
     }
+}
+
+/// A dataset member's length and whether it carries labels, as [`MEMBERS`] selects them.
+struct Member {
+    length: usize,
+    labelled: bool,
+}
+
+impl Member {
+    fn of(row: &sqlx::sqlite::SqliteRow) -> Self {
+        Self { length: row.get::<i64, _>("length") as usize, labelled: row.get("labelled") }
+    }
+}
+
+/// The members of datasets, with the dataset id, to be filtered and ordered by the caller.
+const MEMBERS: &str = "SELECT dt.dataset_id, t.length, t.labels IS NOT NULL AS labelled FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id";
+
+fn info(row: sqlx::sqlite::SqliteRow, members: Vec<Member>) -> Result<DatasetInfo> {
+    let id: i64 = row.get("id");
+    let lengths: Vec<usize> = members.iter().map(|m| m.length).collect();
+    let labelled = !members.is_empty() && members.iter().all(|m| m.labelled);
+    let source: String = row.get("source");
+    Ok(DatasetInfo {
+        id,
+        name: row.get("name"),
+        env: row.get("env"),
+        format: Format::parse(row.get("format"))?,
+        description: row.get("description"),
+        content_sha256: row.get("content_sha256"),
+        observation_size: row.get::<i64, _>("observation_size") as usize,
+        action_size: row.get::<i64, _>("action_size") as usize,
+        source: serde_json::from_str(&source).unwrap_or(serde_json::Value::Null),
+        created_at: row.get("created_at"),
+        lengths,
+        labelled,
+    })
 }
