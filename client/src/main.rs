@@ -239,6 +239,9 @@ pub struct SettingsArgs {
     pub critic_lr: Option<f64>,
     #[arg(long)]
     pub actor_lr: Option<f64>,
+    /// Both learning rates fall linearly to this fraction of theirs by the last update (1: constant).
+    #[arg(long)]
+    pub lr_end_factor: Option<f64>,
     /// Random-action environment steps before the first update.
     #[arg(long)]
     pub warmup: Option<u64>,

@@ -50,6 +50,11 @@ enum Command {
         /// cpu, or cuda on a GPU host.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// libtorch threads. The policy acts on one observation at a time, where more threads
+        /// do not help and, with several evaluations side by side, oversubscribe the cores;
+        /// 0 keeps libtorch's default.
+        #[arg(long, default_value_t = 1)]
+        threads: usize,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -122,6 +127,10 @@ struct TrainArgs {
     /// Two Q networks, their minimum used (default: one, as the paper).
     #[arg(long)]
     twin_critic: bool,
+    /// Both learning rates fall linearly to this fraction of the preset's by the last update
+    /// (1: constant).
+    #[arg(long, default_value_t = 1.0)]
+    lr_end_factor: f64,
     /// Random-action steps before the first update.
     #[arg(long, default_value_t = 2000)]
     warmup: usize,
@@ -294,7 +303,12 @@ fn main() -> anyhow::Result<()> {
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
-        Command::Eval { checkpoint, episodes, seed, horizon, device, json } => eval(&checkpoint, episodes, seed, horizon, &device, json),
+        Command::Eval { checkpoint, episodes, seed, horizon, device, threads, json } => {
+            if threads > 0 {
+                tch::set_num_threads(threads as i32);
+            }
+            eval(&checkpoint, episodes, seed, horizon, &device, json)
+        }
         Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
@@ -397,6 +411,7 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.eval_every = args.eval_every;
     config.eval_episodes = args.eval_episodes;
     config.checkpoint_every = args.checkpoint_every;
+    config.lr_end_factor = args.lr_end_factor;
     let demos = read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;

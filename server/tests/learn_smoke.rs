@@ -92,6 +92,7 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         eval_horizon: 10,
         train_horizon: 25,
         checkpoint_every: 0,
+        lr_end_factor: 0.5,
         ..TrainConfig::new(Algorithm::CiqlA)
     };
     let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());

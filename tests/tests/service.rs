@@ -359,6 +359,8 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
     expect(c.jobs.create(job("ciql-a", "iiwa-stack-v1", vec![good.id])).await, Code::FailedPrecondition, "dataset and env disagree");
     let bad_lr = pb::CreateJobRequest { settings: Some(pb::TrainSettings { critic_lr: Some(-1.0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(bad_lr).await, Code::InvalidArgument, "settings.critic_lr");
+    let bad_decay = pb::CreateJobRequest { settings: Some(pb::TrainSettings { lr_end_factor: Some(1.5), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(bad_decay).await, Code::InvalidArgument, "settings.lr_end_factor");
     let zero = pb::CreateJobRequest { settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(zero).await, Code::InvalidArgument, "settings.updates");
     let preset = pb::CreateJobRequest { settings: Some(pb::TrainSettings { preset: "fastest".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };

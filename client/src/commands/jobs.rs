@@ -21,6 +21,7 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         hidden: a.hidden.clone(),
         critic_lr: a.critic_lr,
         actor_lr: a.actor_lr,
+        lr_end_factor: a.lr_end_factor,
         warmup_steps: a.warmup,
         eval_every: a.eval_every,
         eval_episodes: a.eval_episodes,

@@ -145,7 +145,6 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     learner.learn_temperature = s.learn_temperature.unwrap_or(learner.learn_temperature);
     learner.twin_critic = s.twin_critic.unwrap_or(learner.twin_critic);
     learner.lambda_min = s.lambda_min.unwrap_or(learner.lambda_min);
-    learner.validate().map_err(|e| e.within("settings"))?;
     let mut c = TrainConfig::new(algorithm);
     c.learner = learner;
     c.confidence = confidence;
@@ -159,6 +158,8 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.eval_episodes = s.eval_episodes.map_or(c.eval_episodes, |v| v as usize);
     c.eval_horizon = positive("settings.eval_horizon", s.eval_horizon)?.map_or(c.eval_horizon, |v| v as usize);
     c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, |v| v as usize);
+    c.lr_end_factor = s.lr_end_factor.unwrap_or(c.lr_end_factor);
+    c.validate().map_err(|e| e.within("settings"))?;
     let report_every = positive("settings.report_every", s.report_every)?.unwrap_or(100);
     Ok((c, report_every))
 }

@@ -208,6 +208,12 @@ impl Learner {
         }
     }
 
+    /// Scales both learning rates to `factor` times the configured ones (a schedule).
+    pub fn set_lr_scale(&mut self, factor: f64) {
+        self.actor_opt.lr = self.config.actor_lr * factor;
+        self.critic_opt.lr = self.config.critic_lr * factor;
+    }
+
     /// One update: critic, actor, temperature, target.
     pub fn update(&mut self, expert: &Batch, agent: &Batch) -> UpdateMetrics {
         let b = expert.obs.size()[0];
@@ -404,6 +410,24 @@ mod tests {
             Err(Error::InvalidArgument { field, reason }) => assert!(field == "preset" && reason.contains("iq-learn"), "{field}: {reason}"),
             other => panic!("{other:?}"),
         }
+    }
+
+    #[test]
+    fn a_learning_rate_scaled_to_zero_leaves_the_actor_and_critic_where_they_are() {
+        tch::manual_seed(3);
+        let config = LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu, 0).unwrap();
+        let weights = |l: &Learner| {
+            let sorted = |vs: &nn::VarStore| vs.variables().into_iter().collect::<std::collections::BTreeMap<_, _>>().into_values();
+            sorted(&l.actor_vs).chain(sorted(&l.critic_vs)).map(|t| t.copy()).collect::<Vec<_>>()
+        };
+        let before = weights(&learner);
+        learner.set_lr_scale(0.0);
+        learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+        assert!(weights(&learner).iter().zip(&before).all(|(a, b)| a.equal(b)));
+        learner.set_lr_scale(1.0);
+        learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+        assert!(!weights(&learner).iter().zip(&before).all(|(a, b)| a.equal(b)));
     }
 
     #[test]

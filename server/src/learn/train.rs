@@ -44,9 +44,26 @@ pub struct TrainConfig {
     pub seed: u64,
     /// Save the whole run (for exact resume) every this many updates. Default 10 000.
     pub checkpoint_every: usize,
+    /// Both learning rates fall linearly from the preset's values at the first update to
+    /// this fraction of them at the last (PyTorch's `LinearLR` end_factor); 1 keeps them
+    /// constant. Default 1.
+    #[serde(default = "one")]
+    pub lr_end_factor: f64,
+}
+
+fn one() -> f64 {
+    1.0
 }
 
 impl TrainConfig {
+    /// Checks what the learner's settings do not cover.
+    pub fn validate(&self) -> Result<()> {
+        if !(self.lr_end_factor > 0.0 && self.lr_end_factor <= 1.0) {
+            return Err(crate::error::Error::invalid("lr_end_factor", format!("{} is outside (0, 1]", self.lr_end_factor)));
+        }
+        self.learner.validate()
+    }
+
     pub fn new(algorithm: Algorithm) -> Self {
         Self {
             learner: LearnerConfig::new(algorithm),
@@ -61,6 +78,7 @@ impl TrainConfig {
             eval_horizon: 500,
             seed: 0,
             checkpoint_every: 10_000,
+            lr_end_factor: 1.0,
         }
     }
 }
@@ -99,6 +117,16 @@ pub struct TrainOutcome {
     pub evaluations: Vec<(usize, Evaluation)>,
     pub best_grasp_success_rate: Option<f64>,
     pub mean_confidence: f64,
+}
+
+/// The learning-rate factor at update `step` of `updates` (1-based): 1 at the first, `end` at
+/// the last, linear between.
+fn lr_scale(step: usize, updates: usize, end: f64) -> f64 {
+    if updates <= 1 {
+        return 1.0;
+    }
+    let t = (step.saturating_sub(1)) as f64 / (updates - 1) as f64;
+    1.0 + (end - 1.0) * t.min(1.0)
 }
 
 /// An observation as the networks take it.
@@ -230,6 +258,7 @@ pub fn train(
     resume: bool,
     mut progress: impl FnMut(&Progress) -> bool,
 ) -> Result<TrainOutcome> {
+    config.validate()?;
     tch::manual_seed(config.seed as i64);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut weights = confidence::score_demos(demos, &compiled.spec, &config.confidence)?;
@@ -294,6 +323,7 @@ pub fn train(
         save_run(&resume_dir, &state, learner, &collector.agent)
     };
     for step in first_step..=config.updates {
+        learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
         for _ in 0..config.env_steps_per_update {
             collector.step(Some(&mut learner), &mut rng);
         }
@@ -328,4 +358,30 @@ pub fn train(
     checkpoint::save(&learner, &manifest(outcome.updates, last_rate, &learner), &out.join("last"))?;
     progress(&Progress::CheckpointSaved { step: outcome.updates, best: false });
     Ok(outcome)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_learning_rate_falls_linearly_from_the_first_update_to_the_last() {
+        assert_eq!(lr_scale(1, 101, 0.1), 1.0);
+        assert!((lr_scale(51, 101, 0.1) - 0.55).abs() < 1e-12);
+        assert!((lr_scale(101, 101, 0.1) - 0.1).abs() < 1e-12);
+        assert_eq!(lr_scale(40, 101, 1.0), 1.0);
+        assert_eq!(lr_scale(1, 1, 0.1), 1.0);
+    }
+
+    #[test]
+    fn an_end_factor_outside_zero_to_one_names_the_field() {
+        for bad in [0.0, -0.5, 1.5, f64::NAN] {
+            let config = TrainConfig { lr_end_factor: bad, ..TrainConfig::new(Algorithm::CiqlA) };
+            match config.validate() {
+                Err(crate::error::Error::InvalidArgument { field, .. }) => assert_eq!(field, "lr_end_factor"),
+                other => panic!("{bad}: {other:?}"),
+            }
+        }
+        assert!(TrainConfig::new(Algorithm::CiqlA).validate().is_ok());
+    }
 }
