@@ -45,6 +45,26 @@ pub struct ServeConfig {
     #[arg(long, env = "CIQL_MAX_TRAJECTORY_LENGTH", default_value_t = 10_000)]
     pub max_trajectory_length: usize,
 
+    /// Demonstration transitions one dataset may hold (an upload, a generated set, a
+    /// combination), at most. Checked from the file's declared shapes before anything is read.
+    #[arg(long, env = "CIQL_MAX_DATASET_TRANSITIONS", default_value_t = 1_000_000)]
+    pub max_dataset_transitions: usize,
+
+    /// Bytes all uploads in progress may hold together, spooled or parsed; an upload that
+    /// would pass it is RESOURCE_EXHAUSTED (retry when others finish).
+    #[arg(long, env = "CIQL_MAX_INFLIGHT_UPLOAD_BYTES", default_value_t = 1 << 30)]
+    pub max_inflight_upload_bytes: u64,
+
+    /// Memory one training job may need, bytes, by the estimate from its settings and its
+    /// demonstrations; a job over it is refused when created. Default: half the machine's RAM.
+    #[arg(long, env = "CIQL_MAX_JOB_MEMORY")]
+    pub max_job_memory: Option<u64>,
+
+    /// A job that was running when the process died this many times is failed instead of
+    /// resumed again (a job that crashes the server must not crash it at every start).
+    #[arg(long, env = "CIQL_MAX_JOB_CRASHES", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_job_crashes: u32,
+
     /// Jobs training at once; default one per two cores (at least one).
     #[arg(long, env = "CIQL_MAX_CONCURRENT_JOBS")]
     pub max_concurrent_jobs: Option<usize>,
@@ -69,7 +89,19 @@ impl ServeConfig {
         Ok(token)
     }
 
+    /// --max-job-memory, or half the physical memory.
+    pub fn job_memory(&self) -> u64 {
+        self.max_job_memory.unwrap_or_else(|| physical_memory() / 2)
+    }
+
     pub fn concurrent_jobs(&self) -> usize {
         self.max_concurrent_jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() / 2).max(1))
     }
+}
+
+/// The machine's physical memory, bytes (4 GiB where the system does not say).
+pub fn physical_memory() -> u64 {
+    // SAFETY: sysconf only reads system configuration values.
+    let (pages, page) = unsafe { (libc::sysconf(libc::_SC_PHYS_PAGES), libc::sysconf(libc::_SC_PAGESIZE)) };
+    if pages > 0 && page > 0 { pages as u64 * page as u64 } else { 4 << 30 }
 }

@@ -3,6 +3,7 @@
 //!
 //! # Layout
 //! Adapters on the outside, the domain inside; the domain never sees tonic or sqlx types.
+//! - [`bounds`] (domain): the range of every number a request may set, in one table.
 //! - [`config`]: what `ciqld serve` is told (address, data folder), every field documented.
 //! - [`error`]: the one domain error type; [`api::status`] maps it once onto gRPC codes.
 //! - [`store`]: the SQLite database in the data folder. All SQL lives here; migrations are
@@ -15,6 +16,7 @@
 //!   services) and keeps each handler to validate, convert, call, map.
 
 pub mod api;
+pub mod bounds;
 pub mod config;
 pub mod demos;
 pub mod error;

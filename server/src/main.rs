@@ -299,7 +299,11 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Serve(config) => {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            runtime.block_on(serve(config))
+            let served = runtime.block_on(serve(config));
+            // Blocking work still running now (a parse or an evaluation that has not yet
+            // seen its cancellation) must not hold the process: jobs have saved by now.
+            runtime.shutdown_timeout(std::time::Duration::from_secs(2));
+            served
         }
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
@@ -576,10 +580,14 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         }),
         _ => None,
     };
+    // Before anything in the folder is touched: a second server on it exits here.
+    let _lock = ciql_server::store::lock::FolderLock::acquire(&config.data_dir)?;
     let store = Store::open(&config.data_dir).await?;
     let start_id = store.record_start(ciql_server::VERSION, std::process::id()).await?;
-    // Spools of uploads a killed server left behind were never stored: remove them.
+    // Spools of uploads a killed server left behind were never stored: remove them, and
+    // so are half-written saves of runs (the last whole save beside them stays).
     let _ = std::fs::remove_dir_all(config.data_dir.join("tmp"));
+    ciql_server::learn::train::remove_partial_saves(&config.data_dir.join("jobs"));
     let listener = TcpListener::bind(config.addr)
         .await
         .with_context(|| format!("binding {}", config.addr))?;
@@ -589,14 +597,26 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     }
     let scheduler = Scheduler::start(
         store.clone(),
-        SchedulerConfig { max_concurrent: config.concurrent_jobs(), max_queued: config.max_queued_jobs, data_dir: config.data_dir.clone(), assets: ciql_server::sim::scene::assets_dir() },
+        SchedulerConfig {
+            max_concurrent: config.concurrent_jobs(),
+            max_queued: config.max_queued_jobs,
+            data_dir: config.data_dir.clone(),
+            assets: ciql_server::sim::scene::assets_dir(),
+            max_crashes: config.max_job_crashes,
+        },
         start_id,
     )
     .await?;
     let limits = api::Limits {
         max_message_bytes: config.max_message_bytes,
         max_upload_bytes: config.max_upload_bytes,
-        dataset: ciql_server::demos::dataset::Limits { max_trajectory_length: config.max_trajectory_length, ..Default::default() },
+        max_inflight_upload_bytes: config.max_inflight_upload_bytes,
+        max_job_memory_bytes: config.job_memory(),
+        dataset: ciql_server::demos::dataset::Limits {
+            max_trajectory_length: config.max_trajectory_length,
+            max_transitions: config.max_dataset_transitions,
+            ..Default::default()
+        },
     };
     let ctx = Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), ciql_server::sim::scene::assets_dir(), limits);
     tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");

@@ -74,8 +74,8 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
     let store = Store::open(&data_dir).await?;
     let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
     let (policy_id, obs_dim, label) = register(&store, &data_dir, &bench).await?;
-    let scheduler = Scheduler::start(store.clone(), SchedulerConfig { max_concurrent: 1, max_queued: 1, data_dir: data_dir.clone(), assets: crate::sim::scene::assets_dir() }, start_id).await?;
-    let limits = Limits { max_message_bytes: 16 << 20, max_upload_bytes: 1 << 30, dataset: Default::default() };
+    let scheduler = Scheduler::start(store.clone(), SchedulerConfig { max_concurrent: 1, max_queued: 1, data_dir: data_dir.clone(), assets: crate::sim::scene::assets_dir(), max_crashes: 3 }, start_id).await?;
+    let limits = Limits::default();
     let ctx = Context::new(store.clone(), scheduler, data_dir.clone(), crate::sim::scene::assets_dir(), limits);
     let listener = TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;

@@ -21,17 +21,18 @@ pub fn name(field: &str, value: &str) -> Result<()> {
     Ok(())
 }
 
-/// A row-major batch of `width`-number rows: its row count, refusing empty, ragged or
-/// non-finite input.
-pub fn rows(field: &str, values: &[f32], width: usize, what: &str) -> Result<usize> {
+/// A row-major batch of `width`-number rows: its row count, refusing empty or ragged input
+/// and numbers outside `bound` (non-finite ones included).
+pub fn rows(field: &str, values: &[f32], width: usize, what: &str, bound: crate::bounds::Bound<f32>) -> Result<usize> {
     if values.is_empty() {
         return Err(Error::invalid(field, format!("empty: send at least one {what} of {width} numbers")));
     }
     if values.len() % width != 0 {
         return Err(Error::invalid(field, format!("{} numbers is not a whole number of {width}-number {what}s", values.len())));
     }
-    if let Some(i) = values.iter().position(|v| !v.is_finite()) {
-        return Err(Error::invalid(format!("{field}[{i}]"), format!("{} is not a finite number", values[i])));
+    if let Some(i) = values.iter().position(|&v| !bound.contains(v)) {
+        let reason = if values[i].is_finite() { format!("{} is outside {bound}", values[i]) } else { format!("{} is not a finite number", values[i]) };
+        return Err(Error::invalid(format!("{field}[{i}]"), reason));
     }
     Ok(values.len() / width)
 }
@@ -120,20 +121,16 @@ pub fn score_summary_to_pb(run_id: i64, s: &ConfidenceSummary, params: &Confiden
     }
 }
 
-fn positive<T: PartialEq + Default + Copy>(field: &str, v: Option<T>) -> Result<Option<T>> {
-    match v {
-        Some(x) if x == T::default() => Err(Error::invalid(field, "must be positive")),
-        other => Ok(other),
-    }
-}
-
 /// The learner's whole configuration from a job request: the preset, then every field set.
-/// Returns it with the progress-report interval.
+/// Every value is checked against its bound ([`crate::bounds::train`]) by
+/// `TrainConfig::validate`; widths are converted with checks, never truncated. Returns it
+/// with the progress-report interval.
 pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: ConfidenceParams, seed: u64) -> Result<(TrainConfig, u64)> {
+    // u64 and u32 settings become usize on the 64-bit targets ciqld builds for; saturate
+    // rather than wrap anywhere else, so that the bound refuses them.
+    let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX);
     let mut learner = LearnerConfig::preset(&s.preset, algorithm).map_err(|e| e.within("settings"))?;
-    if let Some(b) = positive("settings.batch", s.batch)? {
-        learner.batch = b as usize;
-    }
+    learner.batch = s.batch.map_or(learner.batch, |v| size(v.into()));
     if !s.hidden.is_empty() {
         learner.hidden = s.hidden.iter().map(|&h| i64::from(h)).collect();
     }
@@ -149,18 +146,18 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.learner = learner;
     c.confidence = confidence;
     c.seed = seed;
-    c.updates = positive("settings.updates", s.updates)?.map_or(c.updates, |v| v as usize);
-    c.warmup_steps = s.warmup_steps.map_or(c.warmup_steps, |v| v as usize);
-    c.env_steps_per_update = s.env_steps_per_update.map_or(c.env_steps_per_update, |v| v as usize);
-    c.agent_buffer = positive("settings.agent_buffer", s.agent_buffer)?.map_or(c.agent_buffer, |v| v as usize);
-    c.train_horizon = positive("settings.train_horizon", s.train_horizon)?.map_or(c.train_horizon, |v| v as usize);
-    c.eval_every = s.eval_every.map_or(c.eval_every, |v| v as usize);
-    c.eval_episodes = s.eval_episodes.map_or(c.eval_episodes, |v| v as usize);
-    c.eval_horizon = positive("settings.eval_horizon", s.eval_horizon)?.map_or(c.eval_horizon, |v| v as usize);
-    c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, |v| v as usize);
+    c.updates = s.updates.map_or(c.updates, size);
+    c.warmup_steps = s.warmup_steps.map_or(c.warmup_steps, size);
+    c.env_steps_per_update = s.env_steps_per_update.map_or(c.env_steps_per_update, |v| size(v.into()));
+    c.agent_buffer = s.agent_buffer.map_or(c.agent_buffer, size);
+    c.train_horizon = s.train_horizon.map_or(c.train_horizon, |v| size(v.into()));
+    c.eval_every = s.eval_every.map_or(c.eval_every, size);
+    c.eval_episodes = s.eval_episodes.map_or(c.eval_episodes, |v| size(v.into()));
+    c.eval_horizon = s.eval_horizon.map_or(c.eval_horizon, |v| size(v.into()));
+    c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, size);
     c.lr_end_factor = s.lr_end_factor.unwrap_or(c.lr_end_factor);
     c.validate().map_err(|e| e.within("settings"))?;
-    let report_every = positive("settings.report_every", s.report_every)?.unwrap_or(100);
+    let report_every = crate::bounds::train::REPORT_EVERY.check(s.report_every.unwrap_or(100)).map_err(|e| e.within("settings"))?;
     Ok((c, report_every))
 }
 

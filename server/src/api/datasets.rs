@@ -27,13 +27,30 @@ impl DatasetsApi {
         Self { ctx }
     }
 
+    /// Takes `bytes` more of the in-flight upload budget for this call (merged into
+    /// `held`), or answers RESOURCE_EXHAUSTED when other uploads hold it.
+    fn reserve(&self, held: &mut Option<tokio::sync::OwnedSemaphorePermit>, bytes: u64) -> Result<()> {
+        let over = || Error::ResourceExhausted(format!(
+            "uploads in progress hold the server's upload budget of {} bytes (--max-inflight-upload-bytes); retry when they finish",
+            self.ctx.limits.max_inflight_upload_bytes
+        ));
+        let n = u32::try_from(bytes).map_err(|_| over())?;
+        let permit = self.ctx.upload_budget.clone().try_acquire_many_owned(n).map_err(|_| over())?;
+        match held {
+            Some(h) => h.merge(permit),
+            None => *held = Some(permit),
+        }
+        Ok(())
+    }
+
     /// Spools HDF5 chunks to a temporary file in the data folder (removed however the call
-    /// ends), then parses it off the executor.
-    async fn receive_hdf5(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec) -> Result<robosuite_hdf5::RecordedFile> {
+    /// ends), then parses it off the executor, checking every array's declared shape
+    /// before reading it. The parse stops when the call is dropped or the server stops.
+    async fn receive_hdf5(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec, held: &mut Option<tokio::sync::OwnedSemaphorePermit>) -> Result<robosuite_hdf5::RecordedFile> {
         let tmp = self.ctx.data_dir.join("tmp");
-        tokio::fs::create_dir_all(&tmp).await.map_err(|e| Error::Internal(e.into()))?;
-        let spool = tempfile::Builder::new().prefix("upload-").suffix(".hdf5").tempfile_in(&tmp).map_err(|e| Error::Internal(e.into()))?;
-        let mut file = tokio::fs::File::from_std(spool.reopen().map_err(|e| Error::Internal(e.into()))?);
+        tokio::fs::create_dir_all(&tmp).await.map_err(|e| Error::io("creating the upload spool folder", e))?;
+        let spool = tempfile::Builder::new().prefix("upload-").suffix(".hdf5").tempfile_in(&tmp).map_err(|e| Error::io("creating an upload spool", e))?;
+        let mut file = tokio::fs::File::from_std(spool.reopen().map_err(|e| Error::io("opening an upload spool", e))?);
         let mut total = 0u64;
         while let Some(message) = stream.message().await.map_err(broken)? {
             match message.item {
@@ -42,7 +59,8 @@ impl DatasetsApi {
                     if total > self.ctx.limits.max_upload_bytes {
                         return Err(Error::ResourceExhausted(format!("upload over the limit of {} bytes", self.ctx.limits.max_upload_bytes)));
                     }
-                    file.write_all(&bytes).await.map_err(|e| Error::Internal(e.into()))?;
+                    self.reserve(held, bytes.len() as u64)?;
+                    file.write_all(&bytes).await.map_err(|e| Error::io("writing an upload spool", e))?;
                 }
                 Some(Item::Header(_)) => return Err(Error::invalid("header", "a second header; send it once, first")),
                 Some(Item::Trajectory(_)) => return Err(Error::invalid("trajectory", "format HDF5 takes file chunks, not trajectories")),
@@ -52,15 +70,17 @@ impl DatasetsApi {
         if total == 0 {
             return Err(Error::invalid("chunk", "no file bytes were sent"));
         }
-        file.flush().await.map_err(|e| Error::Internal(e.into()))?;
+        file.flush().await.map_err(|e| Error::io("writing an upload spool", e))?;
         drop(file);
-        let spec = spec.clone();
+        let (spec, limits) = (spec.clone(), self.ctx.limits.dataset);
+        let (token, _cancel_on_drop) = self.ctx.call_token();
         tokio::task::spawn_blocking(move || {
             let path = spool.path().to_owned();
-            let read = if robomimic_hdf5::is_robomimic(&path) { robomimic_hdf5::read(&path, &spec) } else { robosuite_hdf5::read(&path) };
+            let stop = || token.is_cancelled();
+            let read = if robomimic_hdf5::is_robomimic(&path) { robomimic_hdf5::read(&path, &spec, &limits, &stop) } else { robosuite_hdf5::read_with(&path, &limits, None, &stop) };
+            // The file's problems are the chunks' problems, as the caller sent them.
             read.map_err(|e| match e {
-                // The spool's path means nothing to the caller.
-                Error::InvalidArgument { reason, .. } => Error::invalid("chunk", reason.replace(&format!("{}: ", path.display()), "")),
+                Error::InvalidArgument { reason, .. } => Error::invalid("chunk", reason),
                 other => other,
             })
         })
@@ -68,22 +88,26 @@ impl DatasetsApi {
         .map_err(|e| Error::Internal(e.into()))?
     }
 
-    async fn receive_trajectories(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec) -> Result<Vec<robosuite_hdf5::RecordedDemo>> {
+    /// Converts each trajectory as it arrives. The budget holds what the call keeps: a
+    /// converted trajectory (states and next states, float64) is about twice its message.
+    async fn receive_trajectories(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec, held: &mut Option<tokio::sync::OwnedSemaphorePermit>) -> Result<Vec<robosuite_hdf5::RecordedDemo>> {
         let limits = self.ctx.limits.dataset;
         let mut demos = Vec::new();
-        let mut total = 0u64;
+        let (mut total, mut transitions) = (0u64, 0usize);
         while let Some(message) = stream.message().await.map_err(broken)? {
             match message.item {
                 Some(Item::Trajectory(t)) => {
-                    total += t.encoded_len() as u64;
+                    let size = t.encoded_len() as u64;
+                    total += size;
                     if total > self.ctx.limits.max_upload_bytes {
                         return Err(Error::ResourceExhausted(format!("upload over the limit of {} bytes", self.ctx.limits.max_upload_bytes)));
                     }
-                    if demos.len() >= limits.max_trajectories {
-                        return Err(Error::ResourceExhausted(format!("more than {} trajectories", limits.max_trajectories)));
-                    }
+                    self.reserve(held, 2 * size)?;
                     let structured = dataset::Structured { name: t.name, observations: t.observations, actions: t.actions, rewards: t.rewards, labels: t.labels };
-                    demos.push(dataset::from_structured(demos.len(), structured, spec, &limits)?);
+                    let demo = dataset::from_structured(demos.len(), structured, spec, &limits)?;
+                    transitions += demo.len();
+                    limits.check_size(demos.len() + 1, transitions)?;
+                    demos.push(demo);
                 }
                 Some(Item::Header(_)) => return Err(Error::invalid("header", "a second header; send it once, first")),
                 Some(Item::Chunk(_)) => return Err(Error::invalid("chunk", "format TRAJECTORIES takes trajectories, not file chunks")),
@@ -103,13 +127,15 @@ impl DatasetsApi {
         };
         convert::name("header.name", &header.name)?;
         let spec = registry::spec(&header.env).map_err(|e| e.within("header"))?;
+        // The call's share of the upload budget, given back when the call ends.
+        let mut held = None;
         let (format, demos, source) = match pb::DatasetFormat::try_from(header.format) {
             Ok(pb::DatasetFormat::Hdf5) => {
-                let file = self.receive_hdf5(&mut stream, &spec).await?;
+                let file = self.receive_hdf5(&mut stream, &spec, &mut held).await?;
                 dataset::check_recorded(&file.demos, &spec, &self.ctx.limits.dataset)?;
                 (Format::Hdf5, file.demos, serde_json::json!({ "file_env": file.env, "env_args": file.env_args }))
             }
-            Ok(pb::DatasetFormat::Trajectories) => (Format::Trajectories, self.receive_trajectories(&mut stream, &spec).await?, serde_json::json!({})),
+            Ok(pb::DatasetFormat::Trajectories) => (Format::Trajectories, self.receive_trajectories(&mut stream, &spec, &mut held).await?, serde_json::json!({})),
             _ => return Err(Error::invalid("header.format", format!("{} is not HDF5 or TRAJECTORIES", header.format))),
         };
         let new = NewDataset {
@@ -123,16 +149,24 @@ impl DatasetsApi {
             demos,
         };
         let (info, existing) = self.ctx.store.insert_dataset(new).await?;
+        drop(held);
+        crate::learn::memory::return_freed();
         Ok(pb::UploadResponse { dataset: Some(convert::dataset_to_pb(&info)), existing })
     }
 
     async fn combine(&self, r: pb::CombineRequest) -> Result<pb::Dataset> {
+        use crate::bounds::datasets as b;
         convert::name("name", &r.name)?;
         if r.dataset_ids.is_empty() {
             return Err(Error::invalid("dataset_ids", "name at least one dataset"));
         }
+        b::COMBINE_PARTS.check(r.dataset_ids.len())?;
+        b::COMBINE_TOTAL.check(r.total)?;
         let mut parts = Vec::new();
-        for &id in &r.dataset_ids {
+        for (i, &id) in r.dataset_ids.iter().enumerate() {
+            if let Some(first) = r.dataset_ids[..i].iter().position(|&d| d == id) {
+                return Err(Error::invalid(format!("dataset_ids[{i}]"), format!("dataset {id} is named twice (also at dataset_ids[{first}]); name each part once")));
+            }
             parts.push(self.ctx.store.dataset(id).await?);
         }
         let env = parts[0].env.clone();
@@ -142,6 +176,7 @@ impl DatasetsApi {
         let k = parts.len();
         let mut rng = r.seed.map(rand_chacha::ChaCha8Rng::seed_from_u64);
         let mut picks = Vec::with_capacity(k);
+        let mut transitions = 0usize;
         for (i, part) in parts.iter().enumerate() {
             let have = part.lengths.len();
             let want = if r.total == 0 { have } else { r.total as usize / k + usize::from(i < r.total as usize % k) };
@@ -156,8 +191,10 @@ impl DatasetsApi {
                 }
                 None => (0..want).collect(),
             };
+            transitions += positions.iter().map(|&p| part.lengths[p]).sum::<usize>();
             picks.push((part.id, positions));
         }
+        self.ctx.limits.dataset.check_size(picks.iter().map(|(_, p)| p.len()).sum(), transitions)?;
         let (info, _) = self.ctx.store.insert_combination(&r.name, &env, &r.description, &picks).await?;
         Ok(convert::dataset_to_pb(&info))
     }
@@ -171,13 +208,13 @@ impl DatasetsApi {
             return Err(Error::invalid("env", format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only")));
         }
         let quality = scripted::Quality::parse(&r.quality)?;
-        if !(1..=MAX_GENERATED).contains(&r.count) {
-            return Err(Error::invalid("count", format!("{} is outside 1..={MAX_GENERATED}", r.count)));
-        }
-        let (assets, seed, count) = (self.ctx.assets.clone(), r.seed, r.count as usize);
+        let count = crate::bounds::datasets::GENERATE_COUNT.check(r.count)? as usize;
+        let seed = crate::bounds::datasets::GENERATE_SEED.check(r.seed)?;
+        let assets = self.ctx.assets.clone();
+        let (token, _cancel_on_drop) = self.ctx.call_token();
         let (demos, drawn) = tokio::task::spawn_blocking(move || {
             let compiled = registry::CompiledEnv::build("iiwa-lift-v1", seed, &assets)?;
-            scripted::generate_set(&compiled, quality, count, seed)
+            scripted::generate_set_until(&compiled, quality, count, seed, &|| token.is_cancelled())
         })
         .await
         .map_err(|e| Error::Internal(e.into()))??;
@@ -195,33 +232,47 @@ impl DatasetsApi {
         Ok(convert::dataset_to_pb(&info))
     }
 
-    async fn score(&self, r: pb::ScoreRequest) -> Result<Vec<pb::ScoreResponse>> {
+    /// The summary first, then (on request) one message per trajectory, produced as the
+    /// caller reads them: at most a few messages are held at a time, and the producer stops
+    /// when the caller goes away.
+    async fn score(&self, r: pb::ScoreRequest) -> Result<ScoreStream> {
         let params = convert::confidence_from_pb(r.params.as_ref(), "params")?;
         let info = self.ctx.store.dataset(r.dataset_id).await?;
         let spec = registry::spec(&info.env)?;
         let demos = self.ctx.store.dataset_demos(r.dataset_id).await?;
-        let (weights, summary) = tokio::task::spawn_blocking(move || -> Result<_> {
+        let (token, cancel_on_drop) = self.ctx.call_token();
+        let (demos, weights, summary, spec) = tokio::task::spawn_blocking(move || -> Result<_> {
             let weights = confidence::score_demos(&demos, &spec, &params)?;
+            if token.is_cancelled() {
+                return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+            }
             let flat: Vec<f64> = weights.iter().flatten().copied().collect();
             let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
             let summary = confidence::summarise(&flat, labels.as_deref());
-            let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
-            let paths: Vec<(String, Vec<f64>)> = demos
-                .iter()
-                .map(|d| (d.name.clone(), d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect()))
-                .collect();
-            Ok((paths.into_iter().zip(weights).collect::<Vec<_>>(), summary))
+            Ok((demos, weights, summary, spec))
         })
         .await
         .map_err(|e| Error::Internal(e.into()))??;
         let run_id = self.ctx.store.insert_confidence_run(r.dataset_id, &serde_json::to_value(params).expect("params"), &serde_json::to_value(&summary).expect("summary")).await?;
-        let mut out = vec![pb::ScoreResponse { item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(run_id, &summary, &params))) }];
-        if r.include_weights {
-            out.extend(weights.into_iter().enumerate().map(|(index, ((name, eef_positions), weights))| pb::ScoreResponse {
-                item: Some(pb::score_response::Item::Weights(pb::TrajectoryWeights { index: index as u32, name, weights, eef_positions })),
-            }));
-        }
-        Ok(out)
+        let first = pb::ScoreResponse { item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(run_id, &summary, &params))) };
+        let (tx, rx) = tokio::sync::mpsc::channel(4);
+        let include_weights = r.include_weights;
+        tokio::spawn(async move {
+            // Dropped with the producer: the call's token stays alive while it streams.
+            let _cancel_on_drop = cancel_on_drop;
+            if tx.send(Ok(first)).await.is_err() || !include_weights {
+                return;
+            }
+            let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
+            for (index, (d, weights)) in demos.iter().zip(weights).enumerate() {
+                let eef_positions = d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect();
+                let item = pb::TrajectoryWeights { index: index as u32, name: d.name.clone(), weights, eef_positions };
+                if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
+                    return;
+                }
+            }
+        });
+        Ok(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)))
     }
 }
 
@@ -229,9 +280,6 @@ impl DatasetsApi {
 fn broken(status: Status) -> Error {
     Error::invalid("stream", format!("the upload broke off ({}); nothing was stored", status.message()))
 }
-
-/// Trajectories one Generate call may ask for.
-const MAX_GENERATED: u32 = 1000;
 
 type ScoreStream = Pin<Box<dyn Stream<Item = Result<pb::ScoreResponse, Status>> + Send>>;
 
@@ -265,8 +313,7 @@ impl Datasets for DatasetsApi {
     type ScoreStream = ScoreStream;
 
     async fn score(&self, request: Request<pb::ScoreRequest>) -> Result<Response<ScoreStream>, Status> {
-        let messages = self.score(request.into_inner()).await?;
-        Ok(Response::new(Box::pin(tokio_stream::iter(messages.into_iter().map(Ok)))))
+        Ok(Response::new(self.score(request.into_inner()).await?))
     }
 
     async fn combine(&self, request: Request<pb::CombineRequest>) -> Result<Response<pb::Dataset>, Status> {

@@ -61,9 +61,23 @@ pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<V
     let confidence = convert::confidence_from_pb(r.confidence.as_ref(), "confidence")?;
     let settings = r.settings.clone().unwrap_or_default();
     let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+    crate::bounds::train::SEEDS.check(seeds.len())?;
+    let expert_transitions: usize = datasets.iter().map(|d| d.lengths.iter().sum::<usize>()).sum();
     let mut jobs = Vec::with_capacity(seeds.len());
     for &seed in &seeds {
         let (config, report_every) = convert::train_config(algorithm, &settings, confidence, seed)?;
+        let (spec, limit) = (registry::spec(&env)?, ctx.limits.max_job_memory_bytes);
+        let need = config.estimated_memory_bytes(spec.observation_size, spec.action_size, expert_transitions);
+        if need > limit {
+            return Err(Error::ResourceExhausted(format!(
+                "settings: the job would need about {} MiB (agent_buffer {}, batch {}, hidden {:?}, {expert_transitions} demonstration transitions), over the server's limit of {} MiB per job (--max-job-memory)",
+                need >> 20,
+                config.agent_buffer,
+                config.learner.batch,
+                config.learner.hidden,
+                limit >> 20
+            )));
+        }
         let name = if r.name.is_empty() { algorithm.name().to_owned() } else { r.name.clone() };
         jobs.push(NewJob {
             name: if seeds.len() > 1 { format!("{name}-s{seed}") } else { name },

@@ -13,6 +13,7 @@ use ciql_proto::v1::{
 use tokio::net::TcpListener;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
+use tokio_util::sync::CancellationToken;
 
 use crate::demos::dataset::Limits as DatasetLimits;
 use crate::jobs::Scheduler;
@@ -39,7 +40,18 @@ pub struct Limits {
     pub max_message_bytes: usize,
     /// Largest upload (all its chunks or trajectories), bytes.
     pub max_upload_bytes: u64,
+    /// Bytes all uploads in progress may hold together (spooled or parsed).
+    pub max_inflight_upload_bytes: u64,
+    /// Memory one job may need, by its estimate (`TrainConfig::estimated_memory_bytes`).
+    pub max_job_memory_bytes: u64,
     pub dataset: DatasetLimits,
+}
+
+impl Default for Limits {
+    /// `ciqld serve`'s defaults.
+    fn default() -> Self {
+        Self { max_message_bytes: 16 << 20, max_upload_bytes: 1 << 30, max_inflight_upload_bytes: 1 << 30, max_job_memory_bytes: crate::config::physical_memory() / 2, dataset: DatasetLimits::default() }
+    }
 }
 
 /// What every handler shares. Built once per server.
@@ -54,6 +66,11 @@ pub struct Context {
     pub assets: PathBuf,
     /// Scenes compiled for evaluation, by env id.
     pub envs: Mutex<HashMap<String, CompiledEnv>>,
+    /// Bytes of uploads in progress, one permit a byte ([`Limits::max_inflight_upload_bytes`]).
+    pub upload_budget: Arc<tokio::sync::Semaphore>,
+    /// Cancelled when the server begins to stop: long calls (evaluations, parses) end then
+    /// instead of keeping the process alive.
+    pub stopping: CancellationToken,
 }
 
 impl std::fmt::Debug for Context {
@@ -73,7 +90,17 @@ impl Context {
             data_dir,
             assets,
             envs: Mutex::new(HashMap::new()),
+            upload_budget: Arc::new(tokio::sync::Semaphore::new(usize::try_from(limits.max_inflight_upload_bytes).unwrap_or(usize::MAX).min(tokio::sync::Semaphore::MAX_PERMITS))),
+            stopping: CancellationToken::new(),
         }
+    }
+
+    /// A token for one call's blocking work: cancelled when the call's future is dropped
+    /// (the caller went away or its deadline passed: tonic drops the handler then) or when
+    /// the server stops. Keep the guard in the handler's future; hand the token to the work.
+    pub fn call_token(&self) -> (CancellationToken, tokio_util::sync::DropGuard) {
+        let token = self.stopping.child_token();
+        (token.clone(), token.drop_guard())
     }
 }
 
@@ -113,9 +140,11 @@ pub async fn run(
     let ctx = Arc::new(ctx);
     let draining = {
         let health = health.clone();
+        let stopping = ctx.stopping.clone();
         async move {
             shutdown.await;
             tracing::info!("shutting down: draining calls in flight");
+            stopping.cancel();
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_not_serving::<SystemServer<system::SystemApi>>().await;
             for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"] {

@@ -13,8 +13,7 @@ use crate::error::{Error, Result};
 use crate::learn::{reward, train};
 use crate::sim::registry::CompiledEnv;
 
-/// Evaluation episodes per call, at most.
-const MAX_EVAL_EPISODES: u32 = 1000;
+use crate::bounds::policies::{ACTION, OBSERVATION};
 
 #[derive(Debug)]
 pub struct PoliciesApi {
@@ -32,7 +31,7 @@ impl PoliciesApi {
 
     async fn act(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
         let loaded = self.ctx.policies.get(r.policy_id, &r.checkpoint).await?;
-        let rows = convert::rows("observations", &r.observations, loaded.policy.observation_size, "observation")?;
+        let rows = convert::rows("observations", &r.observations, loaded.policy.observation_size, "observation", OBSERVATION)?;
         let actions = loaded.act(r.observations, rows, r.sample).await?;
         Ok(pb::ActResponse { actions, batch: rows as u32 })
     }
@@ -42,9 +41,9 @@ impl PoliciesApi {
         let (o, a) = (policy.observation_size, policy.action_size);
         match r.input {
             Some(pb::recover_reward_request::Input::Transitions(t)) => {
-                let n = convert::rows("transitions.observations", &t.observations, o, "observation")?;
-                for (field, values, width, what) in [("transitions.actions", &t.actions, a, "action"), ("transitions.next_observations", &t.next_observations, o, "observation")] {
-                    let m = convert::rows(field, values, width, what)?;
+                let n = convert::rows("transitions.observations", &t.observations, o, "observation", OBSERVATION)?;
+                for (field, values, width, what, bound) in [("transitions.actions", &t.actions, a, "action", ACTION), ("transitions.next_observations", &t.next_observations, o, "observation", OBSERVATION)] {
+                    let m = convert::rows(field, values, width, what, bound)?;
                     if m != n {
                         return Err(Error::invalid(field, format!("{m} rows for {n} observations")));
                     }
@@ -80,20 +79,21 @@ impl PoliciesApi {
         }
     }
 
+    /// Runs on a blocking thread; stops (CANCELLED) at the next step once the caller goes
+    /// away, its deadline passes, or the server stops.
     async fn evaluate(&self, r: pb::EvaluateRequest) -> Result<pb::EvaluateResponse> {
+        use crate::bounds::policies as b;
         let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
-        let episodes = if r.episodes == 0 { 10 } else { r.episodes };
-        if episodes > MAX_EVAL_EPISODES {
-            return Err(Error::invalid("episodes", format!("{episodes} is over the limit of {MAX_EVAL_EPISODES}")));
-        }
+        let episodes = b::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
         let compiled = self.compiled(&policy.env).await?;
-        let horizon = if r.horizon == 0 { compiled.spec.horizon } else { r.horizon as usize };
-        let seed = r.seed.unwrap_or(1_000_000);
+        let horizon = if r.horizon == 0 { compiled.spec.horizon } else { b::EVAL_HORIZON.check(r.horizon)? as usize };
+        let seed = b::EVAL_SEED.check(r.seed.unwrap_or(1_000_000))?;
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
+        let (token, _cancel_on_drop) = self.ctx.call_token();
         let evaluation = blocking(move || {
             let learner = cache.load_learner(&policy, &checkpoint)?;
-            train::evaluate(&learner, &compiled, episodes as usize, horizon, seed)
+            train::evaluate_until(&learner, &compiled, episodes as usize, horizon, seed, &|| token.is_cancelled())
         })
         .await?;
         Ok(pb::EvaluateResponse { evaluation: Some(convert::evaluation_to_pb(&evaluation)), seconds: started.elapsed().as_secs_f64() })
@@ -144,7 +144,7 @@ impl Policies for PoliciesApi {
                 let reply = async {
                     match message?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
-                            convert::rows("observation.values", &o.values, loaded.policy.observation_size, "observation").and_then(|rows| {
+                            convert::rows("observation.values", &o.values, loaded.policy.observation_size, "observation", OBSERVATION).and_then(|rows| {
                                 if rows == 1 { Ok(()) } else { Err(Error::invalid("observation.values", format!("{rows} observations; a control step takes one"))) }
                             })?;
                             let action = loaded.act(o.values, 1, open.sample).await?;

@@ -13,6 +13,9 @@ impl From<Error> for Status {
             Error::AlreadyExists(_) => Code::AlreadyExists,
             Error::Unauthenticated(_) => Code::Unauthenticated,
             Error::ResourceExhausted(_) => Code::ResourceExhausted,
+            Error::Cancelled(_) => Code::Cancelled,
+            Error::Storage(crate::error::Storage::Full) => Code::ResourceExhausted,
+            Error::Storage(crate::error::Storage::ReadOnly) => Code::FailedPrecondition,
             Error::Internal(cause) => {
                 tracing::error!(error = format!("{cause:#}"), "internal error");
                 return Status::internal("internal error (details are in the server log)");
@@ -41,6 +44,18 @@ mod tests {
     }
 
     #[test]
+    fn a_full_disk_is_a_storage_problem_without_paths() {
+        let e = Error::io("writing /data/jobs/3/best", std::io::Error::from_raw_os_error(28));
+        let s = Status::from(e);
+        assert_eq!(s.code(), Code::ResourceExhausted);
+        assert!(s.message().contains("disk is full") && !s.message().contains("/data"), "{}", s.message());
+        let e = Error::native("saving a checkpoint", "Internal torch error: No space left on device (os error 28)");
+        assert!(matches!(e, Error::Storage(crate::error::Storage::Full)));
+        let e = Error::io("opening", std::io::Error::from_raw_os_error(30));
+        assert_eq!(Status::from(e).code(), Code::FailedPrecondition);
+    }
+
+    #[test]
     fn each_kind_has_its_code() {
         let cases = [
             (Error::NotFound("dataset 7".into()), Code::NotFound, "dataset 7 not found"),
@@ -48,6 +63,8 @@ mod tests {
             (Error::AlreadyExists("dataset 3".into()), Code::AlreadyExists, "dataset 3 already exists"),
             (Error::Unauthenticated("missing token".into()), Code::Unauthenticated, "missing token"),
             (Error::ResourceExhausted("upload over 1 GiB".into()), Code::ResourceExhausted, "upload over 1 GiB"),
+            (Error::Storage(crate::error::Storage::Full), Code::ResourceExhausted, crate::error::Storage::Full.message()),
+            (Error::Storage(crate::error::Storage::ReadOnly), Code::FailedPrecondition, crate::error::Storage::ReadOnly.message()),
         ];
         for (e, code, message) in cases {
             let s = Status::from(e);

@@ -80,12 +80,11 @@ impl SweepsApi {
         let base = r.confidence.clone().unwrap_or_default();
         let thetas: Vec<f64> = if r.theta_n_deg.is_empty() { vec![convert::confidence_from_pb(Some(&base), "confidence")?.theta_n_deg] } else { r.theta_n_deg.clone() };
         for (i, &t) in thetas.iter().enumerate() {
-            if !(t > 0.0 && t <= 180.0) {
-                return Err(Error::invalid(format!("theta_n_deg[{i}]"), format!("{t} degrees is outside (0, 180]")));
-            }
+            crate::bounds::confidence::THETA_N_DEG.check_as(&format!("theta_n_deg[{i}]"), t)?;
         }
         let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
-        let size = r.algorithms.len() * r.dataset_ids.len() * thetas.len() * seeds.len();
+        // Each list is bounded only by the message size: their product may not fit a usize.
+        let size = [r.algorithms.len(), r.dataset_ids.len(), thetas.len(), seeds.len()].into_iter().fold(1usize, usize::saturating_mul);
         if size > MAX_SWEEP_JOBS {
             return Err(Error::ResourceExhausted(format!("the grid has {size} jobs; a sweep makes at most {MAX_SWEEP_JOBS}")));
         }

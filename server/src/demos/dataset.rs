@@ -14,11 +14,27 @@ pub struct Limits {
     pub max_trajectory_length: usize,
     /// Trajectories per dataset, at most.
     pub max_trajectories: usize,
+    /// Transitions per dataset (all trajectories together), at most.
+    pub max_transitions: usize,
 }
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_trajectory_length: 10_000, max_trajectories: 100_000 }
+        Self { max_trajectory_length: 10_000, max_trajectories: 100_000, max_transitions: 1_000_000 }
+    }
+}
+
+impl Limits {
+    /// Checks a dataset's size as declared (before its arrays are read): `trajectories`
+    /// counted so far, `transitions` over all of them.
+    pub fn check_size(&self, trajectories: usize, transitions: usize) -> Result<()> {
+        if trajectories > self.max_trajectories {
+            return Err(Error::ResourceExhausted(format!("{trajectories} trajectories, over the limit of {}", self.max_trajectories)));
+        }
+        if transitions > self.max_transitions {
+            return Err(Error::ResourceExhausted(format!("{transitions} transitions, over the limit of {} per dataset (--max-dataset-transitions)", self.max_transitions)));
+        }
+        Ok(())
     }
 }
 

@@ -5,22 +5,22 @@
 //! name); slices no key names, taken together, from `object` (robosuite's object state).
 use std::path::Path;
 
-use hdf5_pure::File;
 
+use super::dataset::Limits;
+use super::hdf5::{self, Rows, Shape, Width};
 use super::robosuite_hdf5::{RecordedDemo, RecordedFile};
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
 
 fn bad(what: impl std::fmt::Display) -> Error {
-    Error::invalid("chunk", what.to_string())
+    hdf5::invalid(what.to_string())
 }
 
 /// Whether `path` is in robomimic's layout (its first demo has an `obs` group).
 pub fn is_robomimic(path: &Path) -> bool {
-    let Ok(file) = File::open(path) else { return false };
-    let Ok(data) = file.root().group("data") else { return false };
-    let Ok(groups) = data.groups() else { return false };
-    groups.iter().find(|g| g.starts_with("demo_")).is_some_and(|demo| data.group(&format!("{demo}/obs")).is_ok())
+    let Ok(file) = hdf5::open(path) else { return false };
+    let Ok((_, demos)) = hdf5::demos(&file) else { return false };
+    demos.first().is_some_and(|(_, demo)| demo.group("obs").is_ok())
 }
 
 /// Which keys make the observation of `spec`, in order, with their widths.
@@ -69,46 +69,52 @@ fn layout(keys: &[(String, usize)], spec: &EnvSpec, demo: &str) -> Result<Vec<(S
 }
 
 /// Reads a robomimic file, joining each demo's observation keys into `spec`'s observation.
-pub fn read(path: &Path, spec: &EnvSpec) -> Result<RecordedFile> {
-    let file = File::open(path).map_err(|e| bad(format!("not a readable HDF5 file ({e})")))?;
-    let data = file.root().group("data").map_err(|_| bad("no group `data`"))?;
+/// Every array's shape is checked against `limits` before it is read (see [`hdf5`]);
+/// `next_obs` must have the keys and widths of `obs`. `stop` is asked before each demo.
+/// Errors name the key (`data/demo_3/next_obs/object`).
+pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> bool) -> Result<RecordedFile> {
+    let file = hdf5::open(path)?;
+    let (data, groups) = hdf5::demos(&file)?;
     let env_args = data
         .attrs()
         .ok()
         .and_then(|a| a.get("env_args").and_then(|v| v.as_str().map(str::to_owned)))
         .and_then(|s| serde_json::from_str(&s).ok())
         .unwrap_or(serde_json::Value::Null);
-    let mut names: Vec<String> = data.groups().map_err(bad)?.into_iter().filter(|n| n.starts_with("demo_")).collect();
-    names.sort_by_key(|n| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
-    let mut demos = Vec::with_capacity(names.len());
-    for name in names {
-        let read = |p: &str| -> Result<(Vec<f64>, usize, usize)> {
-            let ds = file.dataset(&format!("data/{name}/{p}")).map_err(|_| bad(format!("{name} has no `{p}`")))?;
-            let shape = ds.shape().map_err(bad)?;
-            let values = ds.read_f64().map_err(|e| bad(format!("{name}/{p}: {e}")))?;
-            Ok((values, *shape.first().unwrap_or(&0) as usize, shape.get(1).copied().unwrap_or(1) as usize))
-        };
-        let (actions, t, a) = read("actions")?;
-        if a != spec.action_size {
-            return Err(Error::FailedPrecondition(format!("dataset and env disagree: {name}/actions has {a} columns, {} actions have {}", spec.id, spec.action_size)));
+    limits.check_size(groups.len(), 0)?;
+    let mut demos = Vec::with_capacity(groups.len());
+    let mut transitions = 0usize;
+    for (name, group) in groups {
+        if stop() {
+            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
         }
+        let key = |field: &str| format!("data/{name}/{field}");
+        let (actions, t, _) = hdf5::read(&group, "actions", &key("actions"), Shape { rows: Rows::AtMost(limits.max_trajectory_length), width: Width::Exactly(spec.action_size), vector: false })
+            .map_err(|e| match e {
+                Error::InvalidArgument { reason, .. } if reason.contains("numbers per row") => {
+                    Error::FailedPrecondition(format!("dataset and env disagree: {reason} ({} actions have {})", spec.id, spec.action_size))
+                }
+                other => other,
+            })?;
+        transitions = transitions.saturating_add(t);
+        limits.check_size(demos.len() + 1, transitions)?;
+        let rows = Rows::Exactly(t);
+        let obs = group.group("obs").map_err(|_| bad(format!("{} is missing", key("obs"))))?;
         let mut keys = Vec::new();
-        for key in data.group(&format!("{name}/obs")).map_err(bad)?.datasets().map_err(bad)? {
-            let ds = file.dataset(&format!("data/{name}/obs/{key}")).map_err(bad)?;
-            keys.push((key, ds.shape().map_err(bad)?.get(1).copied().unwrap_or(1) as usize));
+        for k in obs.datasets().map_err(|e| bad(format!("{}: unreadable ({e})", key("obs"))))? {
+            let ds = obs.dataset(&k).map_err(|e| bad(format!("{}: unreadable ({e})", key(&format!("obs/{k}")))))?;
+            let (_, width) = hdf5::check(&ds, &key(&format!("obs/{k}")), Shape { rows, width: Width::AtMost(hdf5::MAX_WIDTH), vector: true })?;
+            keys.push((k, width));
         }
         let parts = layout(&keys, spec, &name)?;
-        let join = |group: &str| -> Result<Vec<f64>> {
-            let columns: Vec<(Vec<f64>, usize)> = parts
-                .iter()
-                .map(|(k, w)| {
-                    let (v, rows, _) = read(&format!("{group}/{k}"))?;
-                    if rows != t {
-                        return Err(bad(format!("{name}/{group}/{k} has {rows} rows for {t} actions")));
-                    }
-                    Ok((v, *w))
-                })
-                .collect::<Result<_>>()?;
+        let join = |which: &str| -> Result<Vec<f64>> {
+            let g = group.group(which).map_err(|_| bad(format!("{} is missing", key(which))))?;
+            let mut columns = Vec::with_capacity(parts.len());
+            for (k, w) in &parts {
+                // The width obs has: next_obs must agree with it, key by key.
+                let (v, _, _) = hdf5::read(&g, k, &key(&format!("{which}/{k}")), Shape { rows, width: Width::Exactly(*w), vector: true })?;
+                columns.push((v, *w));
+            }
             let mut out = Vec::with_capacity(t * spec.observation_size);
             for row in 0..t {
                 for (v, w) in &columns {
@@ -119,14 +125,12 @@ pub fn read(path: &Path, spec: &EnvSpec) -> Result<RecordedFile> {
         };
         let states = join("obs")?;
         let next_states = join("next_obs")?;
-        let rewards = read("rewards").map(|r| r.0).unwrap_or_default();
-        let labels = read("labels").ok().map(|(v, _, _)| v.into_iter().map(|x| x != 0.0).collect::<Vec<bool>>());
-        if labels.as_ref().is_some_and(|l| l.len() != t) {
-            return Err(bad(format!("{name}: labels disagree with the {t} actions in length")));
-        }
+        let vector = Shape { rows, width: Width::Exactly(1), vector: true };
+        let rewards = hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
+        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?.map(|v| v.into_iter().map(|x| x != 0.0).collect::<Vec<bool>>());
         demos.push(RecordedDemo {
             name,
-            actions: actions.chunks_exact(7).map(|c| std::array::from_fn(|i| c[i])).collect(),
+            actions: actions.chunks_exact(spec.action_size).map(|c| std::array::from_fn(|i| c[i])).collect(),
             states,
             next_states,
             state_dim: spec.observation_size,
@@ -181,14 +185,14 @@ mod tests {
         let expected = write(&path, 4);
         assert!(is_robomimic(&path));
         let spec = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
-        let file = read(&path, &spec).unwrap();
+        let file = read(&path, &spec, &Limits::default(), &|| false).unwrap();
         let d = &file.demos[0];
         assert_eq!((d.len(), d.state_dim), (4, 50));
         assert_eq!(d.states, expected);
         assert_eq!(d.next_states, expected);
         // Stack needs keys this file lacks; the error names them.
         let stack = crate::sim::registry::spec("iiwa-stack-v1").unwrap();
-        let e = read(&path, &stack).unwrap_err().to_string();
+        let e = read(&path, &stack, &Limits::default(), &|| false).unwrap_err().to_string();
         assert!(e.contains("cubeA_pos"), "{e}");
     }
 }

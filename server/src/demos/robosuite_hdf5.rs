@@ -5,7 +5,10 @@
 //! (`.obs.hdf5`) and 40 for the flattened MuJoCo state (`.sim.hdf5`).
 use std::path::Path;
 
-use hdf5_pure::{AttrValue, File, FileBuilder};
+use hdf5_pure::{AttrValue, FileBuilder};
+
+use super::dataset::Limits;
+use super::hdf5::{self, Rows, Shape, Width};
 
 use crate::error::{Error, Result};
 
@@ -64,68 +67,53 @@ pub struct RecordedFile {
     pub demos: Vec<RecordedDemo>,
 }
 
-fn bad(path: &Path, what: impl std::fmt::Display) -> Error {
-    Error::invalid("file", format!("{}: {what}", path.display()))
-}
-
 fn string_attr(value: &AttrValue) -> Option<String> {
     value.as_str().map(str::to_owned).or_else(|| value.as_strings().and_then(|s| s.first().cloned()))
 }
 
-/// Reads a robosuite HDF5 file.
+/// Reads a robosuite HDF5 file within the default [`Limits`] (for local files: the CLI).
 pub fn read(path: &Path) -> Result<RecordedFile> {
-    let file = File::open(path).map_err(|e| bad(path, format!("not a readable HDF5 file ({e})")))?;
-    let data = file.root().group("data").map_err(|_| bad(path, "no group `data` (not robosuite's layout)"))?;
-    let attrs = data.attrs().map_err(|e| bad(path, e))?;
+    read_with(path, &Limits::default(), None, &|| false).map_err(|e| match e {
+        Error::InvalidArgument { field, reason } => Error::InvalidArgument { field, reason: format!("{}: {reason}", path.display()) },
+        other => other,
+    })
+}
+
+/// Reads a robosuite HDF5 file a stranger sent: every array's shape is checked against
+/// `limits` before it is read (see [`hdf5`]); with `state_dim`, states must have exactly
+/// that many numbers. `stop` is asked before each demo; when it says so the read ends with
+/// CANCELLED. Errors name the key (`data/demo_3/states`) and not the file's path.
+pub fn read_with(path: &Path, limits: &Limits, state_dim: Option<usize>, stop: &dyn Fn() -> bool) -> Result<RecordedFile> {
+    let file = hdf5::open(path)?;
+    let (data, groups) = hdf5::demos(&file)?;
+    let attrs = data.attrs().map_err(|e| hdf5::invalid(format!("data: unreadable attributes ({e})")))?;
     let env = attrs.get("env").and_then(string_attr).unwrap_or_default();
     let env_args = attrs
         .get("env_args")
         .or_else(|| attrs.get("env_info"))
         .and_then(string_attr)
-        .map(|s| serde_json::from_str(&s).map_err(|e| bad(path, format!("env_args is not JSON ({e})"))))
+        .map(|s| serde_json::from_str(&s).map_err(|e| hdf5::invalid(format!("data: env_args is not JSON ({e})"))))
         .transpose()?
         .unwrap_or(serde_json::Value::Null);
-
-    let mut names: Vec<String> = data.groups().map_err(|e| bad(path, e))?.into_iter().filter(|n| n.starts_with("demo_")).collect();
-    names.sort_by_key(|n| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
-    let mut demos = Vec::with_capacity(names.len());
-    for name in names {
-        let read_2d = |field: &str| -> Result<(Vec<f64>, usize, usize)> {
-            let ds = file.dataset(&format!("data/{name}/{field}")).map_err(|_| bad(path, format!("{name} has no `{field}`")))?;
-            let shape = ds.shape().map_err(|e| bad(path, e))?;
-            let values = ds.read_f64().map_err(|e| bad(path, format!("{name}/{field}: {e}")))?;
-            let rows = *shape.first().unwrap_or(&0) as usize;
-            let cols = shape.get(1).copied().unwrap_or(1) as usize;
-            Ok((values, rows, cols))
-        };
-        let (actions, t, action_dim) = read_2d("actions")?;
-        if action_dim != 7 {
-            return Err(bad(path, format!("{name}/actions has {action_dim} columns, expected 7")));
+    limits.check_size(groups.len(), 0)?;
+    let width = state_dim.map_or(Width::AtMost(hdf5::MAX_WIDTH), Width::Exactly);
+    let mut demos = Vec::with_capacity(groups.len());
+    let mut transitions = 0usize;
+    for (name, group) in groups {
+        if stop() {
+            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
         }
-        let (states, ts, state_dim) = read_2d("states")?;
-        let (next_states, tn, next_dim) = read_2d("next_states")?;
-        if ts != t || tn != t || next_dim != state_dim {
-            return Err(bad(path, format!("{name}: actions ({t}), states ({ts}) and next_states ({tn}) disagree in length")));
-        }
-        let rewards = match file.dataset(&format!("data/{name}/rewards")) {
-            Ok(ds) => ds.read_f64().map_err(|e| bad(path, format!("{name}/rewards: {e}")))?,
-            Err(_) => Vec::new(),
-        };
-        let labels = match file.dataset(&format!("data/{name}/labels")) {
-            Ok(ds) => {
-                let values = ds.read_f64().map_err(|e| bad(path, format!("{name}/labels: {e}")))?;
-                if values.len() != t {
-                    return Err(bad(path, format!("{name}: {} labels for {t} transitions", values.len())));
-                }
-                Some(values.into_iter().map(|v| v != 0.0).collect())
-            }
-            Err(_) => None,
-        };
-        let model_file = data
-            .group(&name)
-            .ok()
-            .and_then(|g| g.attrs().ok())
-            .and_then(|a| a.get("model_file").and_then(string_attr));
+        let key = |field: &str| format!("data/{name}/{field}");
+        let (actions, t, _) = hdf5::read(&group, "actions", &key("actions"), Shape { rows: Rows::AtMost(limits.max_trajectory_length), width: Width::Exactly(7), vector: false })?;
+        transitions = transitions.saturating_add(t);
+        limits.check_size(demos.len() + 1, transitions)?;
+        let rows = Rows::Exactly(t);
+        let (states, _, state_dim) = hdf5::read(&group, "states", &key("states"), Shape { rows, width, vector: false })?;
+        let (next_states, _, _) = hdf5::read(&group, "next_states", &key("next_states"), Shape { rows, width: Width::Exactly(state_dim), vector: false })?;
+        let vector = Shape { rows, width: Width::Exactly(1), vector: true };
+        let rewards = hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
+        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?.map(|v| v.into_iter().map(|x| x != 0.0).collect());
+        let model_file = group.attrs().ok().and_then(|a| a.get("model_file").and_then(string_attr));
         demos.push(RecordedDemo {
             name,
             actions: actions.chunks_exact(7).map(|c| std::array::from_fn(|i| c[i])).collect(),

@@ -352,11 +352,21 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
 ///
 /// Returns the trajectories and how many episodes were drawn in all.
 pub fn generate_set(compiled: &CompiledEnv, quality: Quality, count: usize, seed: u64) -> Result<(Vec<ScriptedDemo>, usize)> {
+    generate_set_until(compiled, quality, count, seed, &|| false)
+}
+
+/// [`generate_set`], asking `stop` before each episode (CANCELLED when it says so).
+pub fn generate_set_until(compiled: &CompiledEnv, quality: Quality, count: usize, seed: u64, stop: &dyn Fn() -> bool) -> Result<(Vec<ScriptedDemo>, usize)> {
     let mut demos = Vec::with_capacity(count);
     let mut next = seed;
     // Bounded: a demonstrator that cannot produce its kind is a bug to report, not a hang.
-    let limit = seed + 20 * count as u64 + 100;
+    let limit = (count as u64).checked_mul(20).and_then(|d| d.checked_add(100)).and_then(|d| seed.checked_add(d)).ok_or_else(|| {
+        Error::invalid("seed", format!("{seed}: the episodes after it (up to 20 per trajectory) would pass the largest seed; see bounds::datasets::GENERATE_SEED"))
+    })?;
     while demos.len() < count {
+        if stop() {
+            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+        }
         if next >= limit {
             return Err(Error::Internal(anyhow::anyhow!("the {quality:?} demonstrator kept {} of {} episodes", demos.len(), next - seed)));
         }

@@ -26,6 +26,8 @@ pub struct SchedulerConfig {
     pub data_dir: PathBuf,
     /// robosuite's assets, for composing the scenes.
     pub assets: PathBuf,
+    /// Process deaths while a job ran before it fails instead of resuming.
+    pub max_crashes: u32,
 }
 
 /// Cheap to clone; one per server.
@@ -46,7 +48,12 @@ struct Inner {
     /// Bumped after every stored event.
     events: watch::Sender<u64>,
     idle: Notify,
+    /// No job is claimed before this (after a save failed for lack of disk space).
+    paused_until: Mutex<Option<Instant>>,
 }
+
+/// How long the scheduler waits after a job's save could not be written.
+const STORAGE_PAUSE: Duration = Duration::from_secs(30);
 
 impl std::fmt::Debug for Scheduler {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -57,11 +64,13 @@ impl std::fmt::Debug for Scheduler {
 impl Scheduler {
     /// Requeues the jobs a previous process left running, then starts scheduling.
     pub async fn start(store: Store, config: SchedulerConfig, start_id: i64) -> Result<Self> {
-        for (id, state) in store.requeue_interrupted_jobs(&Event::Finished { state: JobState::Cancelled, message: "cancelled (the server stopped before the job saw the request)".into(), policy_id: None }.to_json()).await? {
+        let cancelled = Event::Finished { state: JobState::Cancelled, message: "cancelled (the server stopped before the job saw the request)".into(), policy_id: None }.to_json();
+        let failed = |message: &str| Event::Finished { state: JobState::Failed, message: message.to_owned(), policy_id: None }.to_json();
+        for (id, state) in store.requeue_interrupted_jobs(&cancelled, config.max_crashes, failed).await? {
             tracing::info!(job = id, state = state.as_str(), "job interrupted by the last shutdown");
         }
         let (events, _) = watch::channel(0);
-        let inner = Arc::new(Inner { store, config, start_id, wake: Notify::new(), running: Mutex::new(HashMap::new()), stopping: AtomicBool::new(false), events, idle: Notify::new() });
+        let inner = Arc::new(Inner { store, config, start_id, wake: Notify::new(), running: Mutex::new(HashMap::new()), stopping: AtomicBool::new(false), events, idle: Notify::new(), paused_until: Mutex::new(None) });
         tokio::spawn(schedule(inner.clone()));
         inner.wake.notify_one();
         Ok(Self { inner })
@@ -115,6 +124,9 @@ async fn schedule(inner: Arc<Inner>) {
         let _ = tokio::time::timeout(Duration::from_secs(2), inner.wake.notified()).await;
         if inner.stopping.load(Ordering::SeqCst) {
             return;
+        }
+        if inner.paused_until.lock().expect("pause").is_some_and(|until| Instant::now() < until) {
+            continue;
         }
         while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent.max(1) {
             match inner.store.claim_next_job(inner.start_id).await {
@@ -181,7 +193,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         tch::set_num_threads(threads as i32);
         let device = parse_device(&job2.device)?;
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
-        std::fs::create_dir_all(&out2).map_err(|e| Error::Internal(anyhow::anyhow!("creating {}: {e}", out2.display())))?;
+        std::fs::create_dir_all(&out2).map_err(|e| Error::io(format_args!("creating {}", out2.display()), e))?;
         let started = Instant::now();
         let first = resumed_from_step;
         let mut best = job2.best_success;
@@ -223,11 +235,26 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
 
     let outcome = match trained {
         Ok(Ok(outcome)) => outcome,
-        Ok(Err(e)) => {
-            if let Error::Internal(cause) = &e {
-                tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
+        Ok(Err(Error::Storage(storage))) => {
+            // Not the job's fault: it goes back to the queue (from its last whole save) and
+            // the scheduler waits before it claims anything again.
+            tracing::warn!(job = id, problem = storage.message(), "job returned to the queue: its save could not be written");
+            *inner.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
+            if let Err(e) = inner.store.requeue_job(id).await {
+                tracing::error!(job = id, error = %e, "returning a job to the queue");
             }
-            return inner.finish(id, JobState::Failed, e.to_string(), None).await;
+            return;
+        }
+        Ok(Err(e)) => {
+            // Internal causes name server paths: they go to the log, not to the job.
+            let message = match &e {
+                Error::Internal(cause) => {
+                    tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
+                    "failed: an internal error (details are in the server log)".to_owned()
+                }
+                other => other.to_string(),
+            };
+            return inner.finish(id, JobState::Failed, message, None).await;
         }
         Err(panic) => return inner.finish(id, JobState::Failed, format!("training stopped unexpectedly: {panic}"), None).await,
     };
@@ -248,6 +275,8 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
 /// The job's settings and its demonstrations, concatenated in the job's dataset order.
 async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<RecordedDemo>)> {
     let config: train::TrainConfig = serde_json::from_str(&job.config).map_err(|e| Error::Internal(anyhow::anyhow!("stored job settings: {e}")))?;
+    // Jobs stored by an older ciqld were not checked against today's bounds.
+    config.validate().map_err(|e| Error::FailedPrecondition(format!("the job's stored settings are out of range: {e}")))?;
     let mut demos = Vec::new();
     for &dataset in &job.dataset_ids {
         demos.extend(inner.store.dataset_demos(dataset).await.map_err(|e| match e {

@@ -29,22 +29,28 @@ const CRITIC: &str = "critic.safetensors";
 const TARGET: &str = "target.safetensors";
 
 fn io(e: impl std::fmt::Display, path: &Path) -> Error {
-    Error::Internal(anyhow::anyhow!("checkpoint {}: {e}", path.display()))
+    Error::native(format_args!("checkpoint {}", path.display()), e)
 }
 
-/// Writes `dir` (created) atomically: into `dir.partial`, then renamed over `dir`.
+/// Writes `dir` (created) atomically: into `dir.partial`, then renamed over `dir`. A write
+/// that fails (a full disk) removes the partial folder and leaves `dir` as it was.
 pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     let partial = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
-    std::fs::create_dir_all(&partial).map_err(|e| io(e, &partial))?;
-    learner.actor_vs.save(partial.join(ACTOR)).map_err(|e| io(e, &partial))?;
-    learner.critic_vs.save(partial.join(CRITIC)).map_err(|e| io(e, &partial))?;
-    learner.target_vs.save(partial.join(TARGET)).map_err(|e| io(e, &partial))?;
-    let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, &partial))?;
-    std::fs::write(partial.join(MANIFEST), json).map_err(|e| io(e, &partial))?;
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::rename(&partial, dir).map_err(|e| io(e, dir))?;
-    Ok(())
+    let written = (|| {
+        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        learner.actor_vs.save(partial.join(ACTOR)).map_err(|e| io(e, &partial))?;
+        learner.critic_vs.save(partial.join(CRITIC)).map_err(|e| io(e, &partial))?;
+        learner.target_vs.save(partial.join(TARGET)).map_err(|e| io(e, &partial))?;
+        let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, &partial))?;
+        std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::rename(&partial, dir).map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    written
 }
 
 /// sha256 (hex) over a checkpoint folder's files, in a fixed order, and their total bytes.

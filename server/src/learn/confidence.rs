@@ -54,35 +54,28 @@ impl Default for ConfidenceParams {
 impl ConfidenceParams {
     /// mu from the paper's epsilon: Sigmoid(0.5 mu) = epsilon, 0.5 < epsilon < 1.
     pub fn mu_from_epsilon(epsilon: f64) -> Result<f64> {
-        if !(epsilon > 0.5 && epsilon < 1.0) {
-            return Err(Error::invalid("epsilon", format!("{epsilon} is outside (0.5, 1)")));
-        }
+        let epsilon = crate::bounds::confidence::EPSILON.check(epsilon)?;
         Ok(2.0 * (epsilon / (1.0 - epsilon)).ln())
     }
 
+    /// Checks every parameter against its bound in [`crate::bounds::confidence`].
     pub fn validate(&self) -> Result<()> {
-        if !(self.theta_n_deg > 0.0 && self.theta_n_deg <= 180.0) {
-            return Err(Error::invalid("theta_n_deg", format!("{} degrees is outside (0, 180]", self.theta_n_deg)));
-        }
-        if !(self.mu.is_finite() && self.mu > 0.0) {
-            return Err(Error::invalid("mu", format!("{} must be a positive number", self.mu)));
-        }
-        let check_weight = |field: &str, w: f64| {
-            if (1.0..=2.0).contains(&w) { Ok(()) } else { Err(Error::invalid(field, format!("{w} is outside [1, 2]"))) }
-        };
+        use crate::bounds::confidence as b;
+        b::THETA_N_DEG.check(self.theta_n_deg)?;
+        b::MU.check(self.mu)?;
         match self.actuator {
             ActuatorRule::None => Ok(()),
             ActuatorRule::Reward { grasp_reward, near_reward, weight, near_weight } => {
-                check_weight("actuator_weight", weight)?;
-                check_weight("actuator_near_weight", near_weight)?;
-                if near_reward > grasp_reward {
+                b::ACTUATOR_WEIGHT.check(weight)?;
+                b::ACTUATOR_WEIGHT.check_as("actuator_near_weight", near_weight)?;
+                if !(near_reward <= grasp_reward) {
                     return Err(Error::invalid("actuator_near_reward", "must not exceed grasp_reward"));
                 }
                 Ok(())
             }
             ActuatorRule::Distance { radius, weight } => {
-                check_weight("actuator_weight", weight)?;
-                if radius > 0.0 { Ok(()) } else { Err(Error::invalid("actuator_radius", "must be positive")) }
+                b::ACTUATOR_WEIGHT.check(weight)?;
+                b::ACTUATOR_RADIUS.check(radius).map(|_| ())
             }
         }
     }

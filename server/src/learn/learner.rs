@@ -89,21 +89,39 @@ impl LearnerConfig {
         }
     }
 
+    /// Checks every setting against its bound in [`crate::bounds::train`].
     pub fn validate(&self) -> Result<()> {
-        let positive = |field: &str, v: f64| if v > 0.0 && v.is_finite() { Ok(()) } else { Err(Error::invalid(field, format!("{v} must be positive"))) };
-        positive("critic_lr", self.critic_lr)?;
-        positive("actor_lr", self.actor_lr)?;
-        positive("alpha_ent", self.alpha_ent)?;
-        if !(0.0..1.0).contains(&self.gamma) {
-            return Err(Error::invalid("gamma", format!("{} is outside [0, 1)", self.gamma)));
+        use crate::bounds::train as b;
+        b::BATCH.check(self.batch)?;
+        b::HIDDEN_LAYERS.check(self.hidden.len())?;
+        for (i, &h) in self.hidden.iter().enumerate() {
+            b::HIDDEN_WIDTH.check_as(&format!("hidden[{i}]"), h)?;
         }
-        if !(self.tau > 0.0 && self.tau <= 1.0) {
-            return Err(Error::invalid("tau", format!("{} is outside (0, 1]", self.tau)));
-        }
-        if self.batch == 0 || self.hidden.is_empty() || self.hidden.iter().any(|&h| h <= 0) {
-            return Err(Error::invalid("hidden", "batch and every hidden width must be positive"));
+        b::CRITIC_LR.check(self.critic_lr)?;
+        b::ACTOR_LR.check(self.actor_lr)?;
+        b::ALPHA_ENT.check(self.alpha_ent)?;
+        b::GAMMA.check(self.gamma)?;
+        b::TAU.check(self.tau)?;
+        b::LAMBDA_MIN.check(self.lambda_min)?;
+        let [low, high] = self.log_std_bounds;
+        b::LOG_STD.check_as("log_std_bounds[0]", low)?;
+        b::LOG_STD.check_as("log_std_bounds[1]", high)?;
+        if low >= high {
+            return Err(Error::invalid("log_std_bounds", format!("[{low}, {high}]: the lower end must be below the upper")));
         }
         Ok(())
+    }
+
+    /// Weights of the actor and the critic (and the critic's twin), float32 numbers.
+    pub fn parameter_count(&self, obs: usize, act: usize) -> u64 {
+        let mlp = |input: usize, output: usize| {
+            let mut widths = vec![input as u64];
+            widths.extend(self.hidden.iter().map(|&h| h.max(0) as u64));
+            widths.push(output as u64);
+            widths.windows(2).map(|w| w[0] * w[1] + w[1]).sum::<u64>()
+        };
+        let critics = if self.twin_critic { 2 } else { 1 };
+        mlp(obs, 2 * act) + critics * mlp(obs + act, 1)
     }
 }
 

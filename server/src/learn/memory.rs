@@ -24,3 +24,14 @@ pub fn keep_freed_tensor_memory() {
         libc::mallopt(libc::M_TRIM_THRESHOLD, TRIM_THRESHOLD);
     }
 }
+
+/// Hands free heap memory back to the system. The thresholds above keep freed blocks for
+/// the next training update; a large upload, score or combination frees hundreds of MB at
+/// once, which an idle server should not keep. Call after such a call ends.
+pub fn return_freed() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    // SAFETY: malloc_trim only releases free memory at the top of the heaps and unused pages.
+    unsafe {
+        libc::malloc_trim(0);
+    }
+}

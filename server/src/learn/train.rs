@@ -56,12 +56,49 @@ fn one() -> f64 {
 }
 
 impl TrainConfig {
-    /// Checks what the learner's settings do not cover.
+    /// Checks every setting against its bound in [`crate::bounds::train`] (the learner's
+    /// and the confidence parameters' included).
     pub fn validate(&self) -> Result<()> {
-        if !(self.lr_end_factor > 0.0 && self.lr_end_factor <= 1.0) {
-            return Err(crate::error::Error::invalid("lr_end_factor", format!("{} is outside (0, 1]", self.lr_end_factor)));
-        }
-        self.learner.validate()
+        use crate::bounds::train as b;
+        b::UPDATES.check(self.updates)?;
+        b::ENV_STEPS_PER_UPDATE.check(self.env_steps_per_update)?;
+        b::WARMUP_STEPS.check(self.warmup_steps)?;
+        b::AGENT_BUFFER.check(self.agent_buffer)?;
+        b::TRAIN_HORIZON.check(self.train_horizon)?;
+        b::EVAL_EVERY.check(self.eval_every)?;
+        b::EVAL_EPISODES.check(self.eval_episodes)?;
+        b::EVAL_HORIZON.check(self.eval_horizon)?;
+        b::CHECKPOINT_EVERY.check(self.checkpoint_every)?;
+        b::LR_END_FACTOR.check(self.lr_end_factor)?;
+        self.learner.validate()?;
+        self.confidence.validate().map_err(|e| e.within("confidence"))
+    }
+
+    /// Bytes a job with these settings holds at its peak, for `expert_transitions` of
+    /// demonstrations of `obs`-number observations and `act`-number actions. An estimate
+    /// from the parts that grow with the settings, each counted at its largest:
+    /// - the demonstrations as read from the store (float64) and the expert buffer
+    ///   (float32 tensors: obs, act, next_obs, done, weight);
+    /// - the agent buffer (float32 obs, act, next_obs, done), twice: saving the run copies
+    ///   it into tensors;
+    /// - the networks: weights, gradients and two Adam moments of every parameter, and the
+    ///   critic's target copy;
+    /// - one update's activations: the critic sees expert and agent observations and next
+    ///   observations, the actor both batches (pre-activations, activations and their
+    ///   gradients of every hidden layer);
+    /// - a fixed part for the simulation (the compiled scene, its data) and libtorch.
+    pub fn estimated_memory_bytes(&self, obs: usize, act: usize, expert_transitions: usize) -> u64 {
+        const F32: u64 = 4;
+        const F64: u64 = 8;
+        const FIXED: u64 = 96 << 20;
+        let (o, a) = (obs as u64, act as u64);
+        let row = 2 * o + a + 1;
+        let demos = expert_transitions as u64 * (row * F64 + (row + 1) * F32);
+        let agent = 2 * self.agent_buffer as u64 * row * F32;
+        let networks = 5 * self.learner.parameter_count(obs, act) * F32;
+        let widths: u64 = self.learner.hidden.iter().map(|&h| h.max(0) as u64).sum::<u64>() + o + a;
+        let activations = 6 * 2 * self.learner.batch as u64 * widths * 3 * F32;
+        demos + agent + networks + activations + FIXED
     }
 
     pub fn new(algorithm: Algorithm) -> Self {
@@ -141,13 +178,22 @@ fn to_action(a: &[f32]) -> [f64; 7] {
 
 /// Evaluates `learner` on `episodes` episodes of seeds `seed_base..` with the mean action.
 pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64) -> Result<Evaluation> {
+    evaluate_until(learner, compiled, episodes, horizon, seed_base, &|| false)
+}
+
+/// [`evaluate`], asking `stop` every 50 steps: when it says so the evaluation ends with
+/// CANCELLED (a caller that went away must not keep a core busy).
+pub fn evaluate_until(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, stop: &dyn Fn() -> bool) -> Result<Evaluation> {
     let mut env = compiled.instance(EnvConfig { horizon, ..EnvConfig::default() })?;
     let (mut grasps, mut lifts, mut length, mut touches) = (0usize, 0usize, 0usize, 0u32);
     for episode in 0..episodes {
-        let mut obs = env.reset(seed_base + episode as u64);
+        let mut obs = env.reset(seed_base.wrapping_add(episode as u64));
         let (mut grasped_at, mut lifted) = (None, false);
         let mut last_touches = 0;
         for t in 0..horizon {
+            if t % 50 == 0 && stop() {
+                return Err(crate::error::Error::Cancelled("the caller went away or the server is stopping".into()));
+            }
             let action = to_action(&learner.act_mean(&to_f32(&obs)));
             let step = env.step(&action);
             // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
@@ -193,16 +239,39 @@ const RUN_STATE: &str = "run.json";
 const RUN_TENSORS: &str = "tensors.safetensors";
 
 fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffer) -> Result<()> {
-    let err = |e: &dyn std::fmt::Display| crate::error::Error::Internal(anyhow::anyhow!("saving the run in {}: {e}", dir.display()));
+    let what = || format!("saving the run in {}", dir.display());
     let partial = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
-    std::fs::create_dir_all(&partial).map_err(|e| err(&e))?;
-    let mut tensors = learner.state_tensors();
-    tensors.extend(agent.to_tensors());
-    tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS)).map_err(|e| err(&e))?;
-    std::fs::write(partial.join(RUN_STATE), serde_json::to_vec(state).map_err(|e| err(&e))?).map_err(|e| err(&e))?;
-    let _ = std::fs::remove_dir_all(dir);
-    std::fs::rename(&partial, dir).map_err(|e| err(&e))
+    let written = (|| {
+        std::fs::create_dir_all(&partial).map_err(|e| crate::error::Error::io(what(), e))?;
+        let mut tensors = learner.state_tensors();
+        tensors.extend(agent.to_tensors());
+        tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS)).map_err(|e| crate::error::Error::native(what(), e))?;
+        let json = serde_json::to_vec(state).map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("{}: {e}", what())))?;
+        std::fs::write(partial.join(RUN_STATE), json).map_err(|e| crate::error::Error::io(what(), e))?;
+        let _ = std::fs::remove_dir_all(dir);
+        std::fs::rename(&partial, dir).map_err(|e| crate::error::Error::io(what(), e))
+    })();
+    if written.is_err() {
+        // A full disk must not keep a half-written save taking its space.
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    written
+}
+
+/// Removes the half-written saves (`resume.partial`, `best.partial`, ...) under each job
+/// folder of `jobs`: a process that died while saving leaves them; the whole save before
+/// it is beside them.
+pub fn remove_partial_saves(jobs: &Path) {
+    let Ok(entries) = std::fs::read_dir(jobs) else { return };
+    for job in entries.flatten() {
+        let Ok(inner) = std::fs::read_dir(job.path()) else { continue };
+        for entry in inner.flatten() {
+            if entry.path().extension().is_some_and(|e| e == "partial") {
+                let _ = std::fs::remove_dir_all(entry.path());
+            }
+        }
+    }
 }
 
 /// The update a run saved in `out/resume` stopped at, if one is saved there.
@@ -371,6 +440,42 @@ mod tests {
         assert!((lr_scale(101, 101, 0.1) - 0.1).abs() < 1e-12);
         assert_eq!(lr_scale(40, 101, 1.0), 1.0);
         assert_eq!(lr_scale(1, 1, 0.1), 1.0);
+    }
+
+    #[test]
+    fn settings_out_of_range_name_their_field() {
+        let base = || TrainConfig::new(Algorithm::CiqlA);
+        let cases: Vec<(TrainConfig, &str)> = vec![
+            (TrainConfig { updates: 0, ..base() }, "updates"),
+            (TrainConfig { env_steps_per_update: 0, ..base() }, "env_steps_per_update"),
+            (TrainConfig { agent_buffer: 1_000_000_000, ..base() }, "agent_buffer"),
+            (TrainConfig { eval_horizon: usize::MAX, ..base() }, "eval_horizon"),
+            (TrainConfig { eval_episodes: 100_000, ..base() }, "eval_episodes"),
+            (TrainConfig { learner: LearnerConfig { batch: 4_294_967_295, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "batch"),
+            (TrainConfig { learner: LearnerConfig { hidden: vec![256, 1 << 20], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden[1]"),
+            (TrainConfig { learner: LearnerConfig { hidden: vec![8; 9], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden"),
+            (TrainConfig { learner: LearnerConfig { lambda_min: f64::NAN, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "lambda_min"),
+            (TrainConfig { learner: LearnerConfig { critic_lr: f64::INFINITY, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "critic_lr"),
+        ];
+        for (config, want) in cases {
+            match config.validate() {
+                Err(crate::error::Error::InvalidArgument { field, .. }) => assert_eq!(field, want),
+                other => panic!("{want}: {other:?}"),
+            }
+        }
+    }
+
+    #[test]
+    fn the_memory_estimate_grows_with_the_buffer_and_the_batch() {
+        let base = TrainConfig::new(Algorithm::CiqlA);
+        let small = base.estimated_memory_bytes(50, 7, 20_000);
+        // The default job on the human data: well under a gigabyte.
+        assert!(small > 96 << 20 && small < 1 << 30, "{small}");
+        let buffer = TrainConfig { agent_buffer: 10_000_000, ..base.clone() }.estimated_memory_bytes(50, 7, 20_000);
+        // Two copies of 10 M rows of 108 float32s.
+        assert!(buffer > 8_000_000_000, "{buffer}");
+        let batch = TrainConfig { learner: LearnerConfig { batch: 8192, ..base.learner.clone() }, ..base.clone() }.estimated_memory_bytes(50, 7, 20_000);
+        assert!(batch > small);
     }
 
     #[test]

@@ -37,7 +37,22 @@ impl Loaded {
     pub async fn act(&self, observations: Vec<f32>, rows: usize, sample: bool) -> Result<Vec<f32>> {
         let (reply, answer) = oneshot::channel();
         self.requests.send(Request { observations, rows, sample, reply }).map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} stopped", self.policy.id)))?;
-        answer.await.map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} dropped a request", self.policy.id)))
+        let mut actions = answer.await.map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} dropped a request", self.policy.id)))?;
+        // The actor squashes with tanh, so a finite output is already in [-1, 1]; float32
+        // rounding can leave it a hair outside, and a diverged network can give NaN. The
+        // controller is never sent either.
+        let width = actions.len() / rows.max(1);
+        if let Some(i) = actions.iter().position(|a| !a.is_finite()) {
+            return Err(Error::FailedPrecondition(format!(
+                "policy {} gave a non-finite action for observation {} of this call; its weights may have diverged, or the observation is far outside what it was trained on",
+                self.policy.id,
+                i / width.max(1)
+            )));
+        }
+        for a in &mut actions {
+            *a = a.clamp(-1.0, 1.0);
+        }
+        Ok(actions)
     }
 }
 

@@ -86,8 +86,9 @@ impl Store {
     /// Stores `new` in one transaction, or answers the dataset that already holds the same
     /// content (`true`). A name taken by other content is ALREADY_EXISTS.
     pub async fn insert_dataset(&self, new: NewDataset) -> Result<(DatasetInfo, bool)> {
-        let encoded: Vec<codec::Encoded> = new.demos.iter().map(codec::encode).collect();
-        let shas: Vec<String> = encoded.iter().map(|e| e.sha256.clone()).collect();
+        // Hashes first, blobs one trajectory at a time below: holding every trajectory's
+        // blobs beside the parsed arrays would double what a large upload costs.
+        let shas: Vec<String> = new.demos.iter().map(|d| codec::encode(d).sha256).collect();
         let content = codec::content_sha256(&new.env, &shas);
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?").bind(&content).fetch_optional(&mut *tx).await? {
@@ -111,7 +112,8 @@ impl Store {
         .bind(new.source.to_string())
         .fetch_one(&mut *tx)
         .await?;
-        for (position, (demo, e)) in new.demos.iter().zip(&encoded).enumerate() {
+        for (position, demo) in new.demos.iter().enumerate() {
+            let e = codec::encode(demo);
             sqlx::query(
                 "INSERT INTO trajectories (sha256, length, observation_size, action_size, states, next_states, actions, rewards, labels)
                  VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sha256) DO NOTHING",

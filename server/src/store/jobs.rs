@@ -204,22 +204,34 @@ impl Store {
     }
 
     /// After a crash or restart: jobs left running go back to the queue (to resume from their
-    /// saved run), or are cancelled where a cancel was asked. Returns (id, new state) of each,
-    /// with the event `cancelled_body` appended to the cancelled ones.
-    pub async fn requeue_interrupted_jobs(&self, cancelled_body: &str) -> Result<Vec<(i64, JobState)>> {
+    /// saved run), or are cancelled where a cancel was asked, or fail where this was the
+    /// `max_crashes`-th time the process died while they ran. Returns (id, new state) of
+    /// each; the cancelled ones get the event `cancelled_body`, the failed ones
+    /// `failed_body(message)`.
+    pub async fn requeue_interrupted_jobs(&self, cancelled_body: &str, max_crashes: u32, failed_body: impl Fn(&str) -> String) -> Result<Vec<(i64, JobState)>> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let rows = sqlx::query(
-            "UPDATE jobs SET state = CASE WHEN cancel_requested THEN 'cancelled' ELSE 'queued' END,
-             finished_at = CASE WHEN cancel_requested THEN strftime('%Y-%m-%dT%H:%M:%fZ', 'now') END
-             WHERE state = 'running' RETURNING id, state",
+            "UPDATE jobs SET crashes = crashes + 1,
+             state = CASE WHEN cancel_requested THEN 'cancelled' WHEN crashes + 1 >= ?1 THEN 'failed' ELSE 'queued' END,
+             finished_at = CASE WHEN cancel_requested OR crashes + 1 >= ?1 THEN strftime('%Y-%m-%dT%H:%M:%fZ', 'now') END
+             WHERE state = 'running' RETURNING id, state, crashes",
         )
+        .bind(i64::from(max_crashes))
         .fetch_all(&mut *tx)
         .await?;
         let mut out = Vec::new();
         for row in rows {
-            let (id, state): (i64, JobState) = (row.get(0), JobState::parse(row.get(1))?);
-            if state == JobState::Cancelled {
-                append(&mut tx, id, cancelled_body).await?;
+            let (id, state, crashes): (i64, JobState, i64) = (row.get(0), JobState::parse(row.get(1))?, row.get(2));
+            match state {
+                JobState::Cancelled => drop(append(&mut tx, id, cancelled_body).await?),
+                JobState::Failed => {
+                    let message = format!(
+                        "failed: the server process died {crashes} times while this job ran (killed, out of memory, or a crash); it is not resumed again (--max-job-crashes {max_crashes})"
+                    );
+                    sqlx::query("UPDATE jobs SET message = ? WHERE id = ?").bind(&message).bind(id).execute(&mut *tx).await?;
+                    append(&mut tx, id, &failed_body(&message)).await?;
+                }
+                _ => {}
             }
             out.push((id, state));
         }

@@ -14,6 +14,7 @@ use crate::error::{Error, Result};
 pub mod codec;
 pub mod datasets;
 pub mod jobs;
+pub mod lock;
 pub mod policies;
 pub mod sweeps;
 
@@ -30,7 +31,27 @@ static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
 
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Self {
-        Self::Internal(anyhow::Error::new(e).context("database"))
+        // SQLite's primary result codes (the low byte of an extended code).
+        const SQLITE_READONLY: i64 = 8;
+        const SQLITE_IOERR: i64 = 10;
+        const SQLITE_FULL: i64 = 13;
+        let storage = match &e {
+            sqlx::Error::Database(db) => match db.code().and_then(|c| c.parse::<i64>().ok()).map(|c| c & 0xff) {
+                Some(SQLITE_FULL) => Some(crate::error::Storage::Full),
+                Some(SQLITE_READONLY) => Some(crate::error::Storage::ReadOnly),
+                Some(SQLITE_IOERR) => crate::error::Storage::of_message(db.message()),
+                _ => None,
+            },
+            sqlx::Error::Io(io) => crate::error::Storage::of_io(io),
+            _ => None,
+        };
+        match storage {
+            Some(s) => {
+                tracing::warn!(error = %e, "the database refused a write");
+                Self::Storage(s)
+            }
+            None => Self::Internal(anyhow::Error::new(e).context("database")),
+        }
     }
 }
 

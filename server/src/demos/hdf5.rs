@@ -1,0 +1,133 @@
+//! Reading HDF5 files that strangers send. A few-MB file can declare arrays of millions of
+//! rows (chunked, compressed, or never written), so every dataset's type, rank, shape and
+//! chunk size is checked against what the layout expects *before* it is read, and the file
+//! is read on demand (streaming), never whole. What passes the checks is small by
+//! construction: at most `max_trajectory_length` rows of at most [`MAX_WIDTH`] numbers.
+use std::path::Path;
+
+use hdf5_pure::{DType, Dataset, File, Group};
+
+use crate::error::{Error, Result};
+
+/// Numbers per row of any array (observation keys, states), at most. robosuite's Lift
+/// observation has 50, its MuJoCo state 40; the largest robosuite scenes stay well below.
+pub const MAX_WIDTH: usize = 512;
+
+/// Bytes of one stored chunk, at most: reading a dataset decompresses a chunk at a time.
+const MAX_CHUNK_BYTES: u64 = 64 << 20;
+
+/// Opens `path` for reads on demand (metadata and chunks fetched as needed).
+pub fn open(path: &Path) -> Result<File> {
+    File::open_streaming(path).map_err(|e| invalid(format!("not a readable HDF5 file ({e})")))
+}
+
+pub fn invalid(reason: impl Into<String>) -> Error {
+    Error::invalid("file", reason)
+}
+
+/// The rows a dataset must have.
+#[derive(Debug, Clone, Copy)]
+pub enum Rows {
+    /// Exactly this many (an array beside the actions).
+    Exactly(usize),
+    /// Any number up to this (the actions, which set the trajectory's length).
+    AtMost(usize),
+}
+
+/// The numbers per row a dataset must have.
+#[derive(Debug, Clone, Copy)]
+pub enum Width {
+    Exactly(usize),
+    AtMost(usize),
+}
+
+/// What a dataset must look like: rank 1 (`[rows]`, width 1) or rank 2 (`[rows, width]`).
+#[derive(Debug, Clone, Copy)]
+pub struct Shape {
+    pub rows: Rows,
+    pub width: Width,
+    /// A `[rows]` array is accepted as `[rows, 1]` (rewards, labels, dones).
+    pub vector: bool,
+}
+
+/// Checks dataset `key` against `shape` without reading it; returns (rows, width).
+pub fn check(ds: &Dataset, key: &str, shape: Shape) -> Result<(usize, usize)> {
+    let dims = ds.shape().map_err(|e| invalid(format!("{key}: unreadable shape ({e})")))?;
+    let (rows, width) = match (dims.as_slice(), shape.vector) {
+        ([rows], true) => (*rows, 1),
+        ([rows, width], _) => (*rows, *width),
+        (other, _) => {
+            let want = if shape.vector { "[T] or [T, 1]" } else { "[T, N]" };
+            return Err(invalid(format!("{key}: an array of shape {other:?}, expected {want}")));
+        }
+    };
+    match ds.dtype() {
+        Ok(DType::F32 | DType::F64 | DType::I8 | DType::I16 | DType::I32 | DType::I64 | DType::U8 | DType::U16 | DType::U32 | DType::U64) => {}
+        Ok(other) => return Err(invalid(format!("{key}: elements of type {other}, expected numbers"))),
+        Err(e) => return Err(invalid(format!("{key}: unreadable type ({e})"))),
+    }
+    let rows_ok = match shape.rows {
+        Rows::Exactly(n) => rows == n as u64,
+        Rows::AtMost(n) => rows <= n as u64,
+    };
+    if !rows_ok {
+        let want = match shape.rows {
+            Rows::Exactly(n) => format!("{n} (one per action)"),
+            Rows::AtMost(n) => format!("at most {n} (the longest trajectory accepted)"),
+        };
+        return Err(match shape.rows {
+            Rows::AtMost(_) => Error::ResourceExhausted(format!("{key}: {rows} rows, expected {want}")),
+            Rows::Exactly(_) => invalid(format!("{key}: {rows} rows, expected {want}")),
+        });
+    }
+    let width_ok = match shape.width {
+        Width::Exactly(n) => width == n as u64,
+        Width::AtMost(n) => (1..=n as u64).contains(&width),
+    };
+    if !width_ok {
+        let want = match shape.width {
+            Width::Exactly(n) => format!("{n}"),
+            Width::AtMost(n) => format!("1 to {n}"),
+        };
+        return Err(invalid(format!("{key}: {width} numbers per row, expected {want}")));
+    }
+    if let Ok(Some(chunk)) = ds.chunk_shape() {
+        let element = ds.element_size().unwrap_or(8).max(1);
+        let bytes = chunk.iter().try_fold(element, |acc, &d| acc.checked_mul(d.max(1)));
+        if bytes.is_none_or(|b| b > MAX_CHUNK_BYTES) {
+            return Err(invalid(format!("{key}: chunks of shape {chunk:?}, over {} MiB each", MAX_CHUNK_BYTES >> 20)));
+        }
+    }
+    Ok((rows as usize, width as usize))
+}
+
+/// Checks dataset `name` of `group` against `shape`, then reads it as float64; errors call
+/// it `key` (its path in the file). Returns (values, rows, width).
+pub fn read(group: &Group, name: &str, key: &str, shape: Shape) -> Result<(Vec<f64>, usize, usize)> {
+    let ds = group.dataset(name).map_err(|_| invalid(format!("{key} is missing")))?;
+    let (rows, width) = check(&ds, key, shape)?;
+    let values = ds.read_f64().map_err(|e| invalid(format!("{key}: unreadable ({e})")))?;
+    if values.len() != rows * width {
+        return Err(invalid(format!("{key}: {} numbers read for a [{rows}, {width}] array", values.len())));
+    }
+    Ok((values, rows, width))
+}
+
+/// Like [`read`], but `None` when the group has no dataset `name`.
+pub fn read_optional(group: &Group, name: &str, key: &str, shape: Shape) -> Result<Option<Vec<f64>>> {
+    match group.dataset(name) {
+        Ok(_) => read(group, name, key, shape).map(|(v, _, _)| Some(v)),
+        Err(_) => Ok(None),
+    }
+}
+
+/// The `data` group and its `demo_N` groups, in natural order (demo_2 before demo_10).
+/// The groups are listed once, with their handles, so that a file of many demos reads in
+/// time linear in their number (a path lookup per demo searches `data` each time).
+pub fn demos(file: &File) -> Result<(Group, Vec<(String, Group)>)> {
+    let data = file.root().group("data").map_err(|_| invalid("no group `data` (not robosuite's or robomimic's layout)"))?;
+    let mut groups: Vec<(String, Group)> =
+        data.iter_groups().map_err(|e| invalid(format!("data: unreadable ({e})")))?.filter(|(n, _)| n.starts_with("demo_")).collect();
+    groups.sort_by_cached_key(|(n, _)| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
+    Ok((data, groups))
+}

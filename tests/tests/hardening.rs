@@ -1,0 +1,305 @@
+//! A hostile but legitimate caller against a real ciqld (port 0, temporary data folder):
+//! every defect of the hardening issue, each checked for its status code and field, a
+//! server still alive after, nothing stored, and (for the memory cases) the server's peak
+//! RSS read from /proc.
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use ciql_proto::v1 as pb;
+use ciql_tests::grpc::{quick_settings, trajectory, Clients};
+use ciql_tests::Server;
+use hdf5_pure::FileBuilder;
+use pb::job_event::Body;
+use tonic::Code;
+
+/// The server's peak resident memory (VmHWM), bytes.
+fn peak_rss(server: &Server) -> u64 {
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).expect("reading /proc/PID/status");
+    let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM in /proc/PID/status");
+    line.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()).expect("VmHWM in kB") * 1024
+}
+
+fn expect<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Code, field: &str) -> tonic::Status {
+    let status = result.expect_err("the call should fail");
+    assert_eq!(status.code(), code, "{field}: {status:?}");
+    assert!(status.message().contains(field), "{field:?} not named in {:?}", status.message());
+    status
+}
+
+/// The server answers and holds exactly `datasets` datasets and `jobs` jobs.
+async fn alive_with(c: &mut Clients, datasets: usize, jobs: usize) {
+    let d = c.datasets.list(pb::ListDatasetsRequest::default()).await.expect("the server is alive").into_inner().datasets;
+    assert_eq!(d.len(), datasets, "{d:?}");
+    let j = c.jobs.list(pb::ListJobsRequest::default()).await.expect("the server is alive").into_inner().jobs;
+    assert_eq!(j.len(), jobs, "{j:?}");
+}
+
+#[tokio::test]
+async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_server_lives() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &["--max-job-memory", "2000000000"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
+    let job = |settings: pb::TrainSettings| pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() };
+    let q = || quick_settings(10);
+    let cases: Vec<(pb::TrainSettings, &str)> = vec![
+        (pb::TrainSettings { batch: Some(u32::MAX), ..q() }, "settings.batch: 4294967295 is outside [1, 8192]"),
+        (pb::TrainSettings { agent_buffer: Some(1_000_000_000), ..q() }, "settings.agent_buffer"),
+        (pb::TrainSettings { hidden: vec![256, 1 << 20], ..q() }, "settings.hidden[1]"),
+        (pb::TrainSettings { hidden: vec![16; 9], ..q() }, "settings.hidden"),
+        (pb::TrainSettings { updates: Some(u64::MAX), ..q() }, "settings.updates"),
+        (pb::TrainSettings { warmup_steps: Some(u64::MAX), ..q() }, "settings.warmup_steps"),
+        (pb::TrainSettings { eval_horizon: Some(u32::MAX), ..q() }, "settings.eval_horizon"),
+        (pb::TrainSettings { eval_episodes: Some(u32::MAX), ..q() }, "settings.eval_episodes"),
+        (pb::TrainSettings { env_steps_per_update: Some(0), ..q() }, "settings.env_steps_per_update"),
+        (pb::TrainSettings { train_horizon: Some(0), ..q() }, "settings.train_horizon"),
+        (pb::TrainSettings { lambda_min: Some(f64::NAN), ..q() }, "settings.lambda_min"),
+        (pb::TrainSettings { gamma: Some(1.0), ..q() }, "settings.gamma"),
+        (pb::TrainSettings { tau: Some(f64::INFINITY), ..q() }, "settings.tau"),
+        (pb::TrainSettings { alpha_ent: Some(0.0), ..q() }, "settings.alpha_ent"),
+        (pb::TrainSettings { report_every: Some(0), ..q() }, "settings.report_every"),
+    ];
+    for (settings, field) in cases {
+        expect(c.jobs.create(job(settings)).await, Code::InvalidArgument, field);
+    }
+    // Inside every bound, but 10 M transitions of buffer would need about 8.6 GB.
+    let big = expect(c.jobs.create(job(pb::TrainSettings { agent_buffer: Some(10_000_000), ..q() })).await, Code::ResourceExhausted, "--max-job-memory");
+    assert!(big.message().contains("agent_buffer 10000000"), "{big:?}");
+    let seeds = pb::CreateJobRequest { seeds: (0..1001).collect(), ..job(q()) };
+    expect(c.jobs.create(seeds).await, Code::InvalidArgument, "seeds");
+    alive_with(&mut c, 1, 0).await;
+}
+
+/// Waits until job `id` of `server` runs and reports progress in this server's attempt.
+async fn wait_for_progress(server: &Server, id: i64) {
+    let mut c = Clients::new(server.channel().await, None);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let attempt = loop {
+        let j = c.jobs.get(pb::GetJobRequest { id }).await.unwrap().into_inner();
+        if j.state() == pb::JobState::Running {
+            break j.attempts;
+        }
+        assert!(j.state() == pb::JobState::Queued && Instant::now() < deadline, "{j:?}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    };
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut started = false;
+    loop {
+        match stream.message().await.unwrap().expect("the job ended").body {
+            Some(Body::Started(s)) => started = s.attempt == attempt,
+            Some(Body::Progress(_)) if started => return,
+            _ => {}
+        }
+    }
+}
+
+#[tokio::test]
+async fn a_job_running_each_time_the_server_dies_fails_at_the_limit_instead_of_resuming_forever() {
+    let dir = tempfile::tempdir().unwrap();
+    let args = ["--max-job-crashes", "2"];
+    let mut server = Server::start(dir.path(), &args);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)]).await.unwrap().dataset.unwrap();
+    let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
+    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    for crash in 1..=2 {
+        wait_for_progress(&server, job.id).await;
+        server.signal(libc::SIGKILL);
+        server.wait_exit(Duration::from_secs(30));
+        server = Server::start(dir.path(), &args);
+        let j = Clients::new(server.channel().await, None).jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+        if crash == 1 {
+            assert!(matches!(j.state(), pb::JobState::Queued | pb::JobState::Running), "one death resumes: {j:?}");
+        } else {
+            assert_eq!(j.state(), pb::JobState::Failed, "{j:?}");
+            assert!(j.message.contains("died 2 times") && j.message.contains("--max-job-crashes 2"), "{}", j.message);
+        }
+    }
+    let mut c = Clients::new(server.channel().await, None);
+    let events = c.watch_to_end(job.id, 0).await;
+    assert!(matches!(&events.last().unwrap().body, Some(Body::Finished(f)) if f.state() == pb::JobState::Failed), "{events:?}");
+    // A clean stop does not count: the server itself is fine.
+    alive_with(&mut c, 1, 1).await;
+}
+
+#[tokio::test]
+async fn a_second_server_on_a_held_data_folder_exits_at_once_naming_the_folder_and_the_holder() {
+    let dir = tempfile::tempdir().unwrap();
+    let first = Server::start(dir.path(), &[]);
+    let started = Instant::now();
+    let second = ciql_tests::command("ciqld").args(["serve", "--addr", "127.0.0.1:0", "--data-dir"]).arg(dir.path()).output().unwrap();
+    let took = started.elapsed();
+    assert!(!second.status.success(), "{second:?}");
+    let stderr = String::from_utf8_lossy(&second.stderr);
+    assert!(stderr.contains(&dir.path().display().to_string()) && stderr.contains(&format!("pid {}", first.child.id())), "{stderr}");
+    assert!(second.stdout.is_empty(), "the second server never listened");
+    // Not a timing test: a second server that went on to open the database, resume jobs
+    // and listen would print its address and keep running; this bounds a hang.
+    assert!(took < Duration::from_secs(20), "{took:?}");
+    let mut c = Clients::new(first.channel().await, None);
+    alive_with(&mut c, 0, 0).await;
+}
+
+/// A robosuite-layout file with one demo whose arrays are given.
+fn robosuite_file(path: &Path, arrays: &[(&str, Vec<f64>, Vec<u64>, Option<Vec<u64>>)]) {
+    let mut builder = FileBuilder::new();
+    let mut data = builder.create_group("data");
+    let mut demo = data.create_group("demo_1");
+    for (name, values, shape, chunks) in arrays {
+        let ds = demo.create_dataset(name);
+        ds.with_f64_data(values).with_shape(shape);
+        if let Some(chunks) = chunks {
+            ds.with_chunks(chunks).with_deflate(6);
+        }
+    }
+    data.add_group(demo.finish());
+    builder.add_group(data.finish());
+    std::fs::write(path, builder.finish().unwrap()).unwrap();
+}
+
+#[tokio::test]
+async fn hostile_hdf5_files_are_refused_by_their_declared_shapes_before_they_are_read() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(&dir.path().join("data"), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+
+    // Two million rows declared, a few MB on the wire (gzip of zeros).
+    let rows = 2_000_000u64;
+    let huge = dir.path().join("huge.hdf5");
+    robosuite_file(
+        &huge,
+        &[("actions", vec![0.0; (rows * 7) as usize], vec![rows, 7], Some(vec![65536, 7])), ("states", vec![0.0; 50], vec![1, 50], None), ("next_states", vec![0.0; 50], vec![1, 50], None)],
+    );
+    let bytes = std::fs::metadata(&huge).unwrap().len();
+    assert!(bytes < 16 << 20, "the hostile file is small: {bytes} bytes");
+    expect(c.upload_file("huge", "iiwa-lift-v1", &huge).await, Code::ResourceExhausted, "data/demo_1/actions: 2000000 rows");
+
+    // Wrong ranks and widths name the key.
+    let rank = dir.path().join("rank.hdf5");
+    robosuite_file(&rank, &[("actions", vec![0.0; 70], vec![70], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 500], vec![10, 50], None)]);
+    expect(c.upload_file("rank", "iiwa-lift-v1", &rank).await, Code::InvalidArgument, "data/demo_1/actions: an array of shape [70]");
+    let cube = dir.path().join("cube.hdf5");
+    robosuite_file(&cube, &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 1000], vec![10, 50, 2], None), ("next_states", vec![0.0; 500], vec![10, 50], None)]);
+    expect(c.upload_file("cube", "iiwa-lift-v1", &cube).await, Code::InvalidArgument, "data/demo_1/states");
+    let narrow = dir.path().join("narrow.hdf5");
+    robosuite_file(&narrow, &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 490], vec![10, 49], None)]);
+    expect(c.upload_file("narrow", "iiwa-lift-v1", &narrow).await, Code::InvalidArgument, "data/demo_1/next_states: 49 numbers per row, expected 50");
+    let short = dir.path().join("short.hdf5");
+    robosuite_file(
+        &short,
+        &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 500], vec![10, 50], None), ("rewards", vec![0.0; 9], vec![9], None)],
+    );
+    expect(c.upload_file("short", "iiwa-lift-v1", &short).await, Code::InvalidArgument, "data/demo_1/rewards: 9 rows");
+
+    // robomimic: next_obs narrower than obs (this panicked the reader).
+    let robomimic = dir.path().join("robomimic.hdf5");
+    {
+        let mut builder = FileBuilder::new();
+        let mut data = builder.create_group("data");
+        let mut demo = data.create_group("demo_1");
+        demo.create_dataset("actions").with_f64_data(&[0.0; 14]).with_shape(&[2, 7]);
+        for (group, object) in [("obs", 10u64), ("next_obs", 4)] {
+            let mut g = demo.create_group(group);
+            g.create_dataset("object").with_f64_data(&vec![0.0; 2 * object as usize]).with_shape(&[2, object]);
+            for (key, width) in [("robot0_joint_pos_cos", 7u64), ("robot0_joint_pos_sin", 7), ("robot0_joint_vel", 7), ("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 6), ("robot0_gripper_qvel", 6)] {
+                g.create_dataset(key).with_f64_data(&vec![0.0; 2 * width as usize]).with_shape(&[2, width]);
+            }
+            demo.add_group(g.finish());
+        }
+        data.add_group(demo.finish());
+        builder.add_group(data.finish());
+        std::fs::write(&robomimic, builder.finish().unwrap()).unwrap();
+    }
+    expect(c.upload_file("robomimic", "iiwa-lift-v1", &robomimic).await, Code::InvalidArgument, "data/demo_1/next_obs/object: 4 numbers per row, expected 10");
+
+    alive_with(&mut c, 0, 0).await;
+    let peak = peak_rss(&server);
+    println!("ciqld peak RSS after the hostile files: {} MB", peak >> 20);
+    assert!(peak < 600 << 20, "peak RSS {} MB", peak >> 20);
+}
+
+#[tokio::test]
+async fn uploads_share_one_in_flight_budget() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &["--max-inflight-upload-bytes", "100000"]);
+    let mut c = Clients::new(server.channel().await, None);
+    // An upload that sends 90 kB and then waits, holding its share.
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    tx.send(ciql_tests::grpc::header("slow", "iiwa-lift-v1", pb::DatasetFormat::Hdf5)).await.unwrap();
+    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![0; 90_000])) }).await.unwrap();
+    let mut slow_client = c.datasets.clone();
+    let slow = tokio::spawn(async move { slow_client.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await });
+    // The chunk is in the server's spool once its share is held.
+    let spooled = || {
+        std::fs::read_dir(dir.path().join("tmp")).into_iter().flatten().flatten().any(|e| e.metadata().is_ok_and(|m| m.len() == 90_000))
+    };
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while !spooled() {
+        assert!(Instant::now() < deadline, "the slow upload's chunk never reached the spool");
+        tokio::time::sleep(Duration::from_millis(20)).await;
+    }
+    let refused = expect(c.upload_trajectories("second", "iiwa-lift-v1", vec![trajectory(20, 1)]).await, Code::ResourceExhausted, "upload budget");
+    assert!(refused.message().contains("--max-inflight-upload-bytes"), "{refused:?}");
+    drop(tx);
+    let slow = slow.await.unwrap();
+    assert_eq!(slow.unwrap_err().code(), Code::InvalidArgument, "90 kB of zeros is no HDF5 file");
+    // The budget came back with the call.
+    c.upload_trajectories("second", "iiwa-lift-v1", vec![trajectory(20, 1)]).await.unwrap();
+}
+
+#[tokio::test]
+async fn combine_refuses_duplicates_and_results_over_the_transition_limit() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &["--max-dataset-transitions", "50"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let a = c.upload_trajectories("a", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
+    let b = c.upload_trajectories("b", "iiwa-lift-v1", vec![trajectory(30, 1)]).await.unwrap().dataset.unwrap();
+    let combine = |ids: Vec<i64>| pb::CombineRequest { name: "mix".into(), dataset_ids: ids, ..Default::default() };
+    expect(c.datasets.combine(combine(vec![a.id; 10_000])).await, Code::InvalidArgument, "dataset_ids");
+    expect(c.datasets.combine(combine(vec![a.id, b.id, a.id])).await, Code::InvalidArgument, "dataset_ids[2]");
+    expect(c.datasets.combine(combine(vec![a.id, b.id])).await, Code::ResourceExhausted, "60 transitions");
+    expect(c.upload_trajectories("c", "iiwa-lift-v1", vec![trajectory(30, 2), trajectory(30, 3)]).await, Code::ResourceExhausted, "--max-dataset-transitions");
+    alive_with(&mut c, 2, 0).await;
+}
+
+#[tokio::test]
+async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_caller() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
+    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(10)), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let policy = match &c.watch_to_end(job.id, 0).await.last().unwrap().body {
+        Some(Body::Finished(f)) => f.policy_id,
+        other => panic!("{other:?}"),
+    };
+
+    // Huge finite observations: refused by their bound; large ones inside it act in [-1, 1].
+    let act = |observations: Vec<f32>| pb::ActRequest { policy_id: policy, observations, ..Default::default() };
+    let mut huge = vec![0.1f32; 50];
+    huge[7] = 3.0e38;
+    expect(c.policies.act(act(huge)).await, Code::InvalidArgument, "observations[7]: 300000000000000000000000000000000000000 is outside [-1000000, 1000000]");
+    let large: Vec<f32> = (0..100).map(|i| if i % 2 == 0 { 1.0e6 } else { -1.0e6 }).collect();
+    let actions = c.policies.act(act(large)).await.unwrap().into_inner().actions;
+    assert!(actions.iter().all(|a| a.is_finite() && (-1.0..=1.0).contains(a)), "{actions:?}");
+
+    // Evaluate: bounds, then a long evaluation abandoned by its caller's deadline.
+    let eval = |episodes: u32, horizon: u32, seed: Option<u64>| pb::EvaluateRequest { policy_id: policy, checkpoint: String::new(), episodes, seed, horizon };
+    expect(c.policies.evaluate(eval(1, u32::MAX, None)).await, Code::InvalidArgument, "horizon");
+    expect(c.policies.evaluate(eval(1001, 10, None)).await, Code::InvalidArgument, "episodes");
+    expect(c.policies.evaluate(eval(2, 10, Some(u64::MAX - 1))).await, Code::InvalidArgument, "seed");
+    expect(c.datasets.generate(pb::GenerateRequest { name: "g".into(), quality: "better".into(), count: 2, seed: u64::MAX - 5, ..Default::default() }).await, Code::InvalidArgument, "seed");
+    let mut long = tonic::Request::new(eval(1000, 10_000, None));
+    long.set_timeout(Duration::from_millis(1500));
+    let status = c.policies.evaluate(long).await.expect_err("a million steps take longer than 1.5 s");
+    assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
+    alive_with(&mut c, 1, 1).await;
+
+    // The abandoned evaluation does not keep the server from stopping: it would run for
+    // many minutes; shutdown waits at most its grace period for calls.
+    let stopping = Instant::now();
+    server.signal(libc::SIGTERM);
+    let status = server.wait_exit(Duration::from_secs(60));
+    assert!(status.success(), "{status:?}");
+    println!("ciqld stopped {:?} after SIGTERM", stopping.elapsed());
+}
