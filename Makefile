@@ -3,7 +3,7 @@
 SHELL := bash
 CARGO ?= cargo
 
-.PHONY: deps build test demo clean-deps
+.PHONY: deps build test demo fuzz clean-deps
 
 deps:
 	@scripts/deps.sh
@@ -23,6 +23,15 @@ test: deps
 
 demo: build
 	@scripts/demo.sh
+
+# Fuzzing (nightly and cargo-fuzz; not part of `make test`): every target in server/fuzz for
+# FUZZ_SECONDS each, from the seeds in server/fuzz/seeds (plus the shared human
+# demonstrations for the HDF5 reader, where ../shared has them). The corpus grows in
+# target/fuzz-corpus; crashes land in server/fuzz/artifacts/TARGET/.
+FUZZ_SECONDS ?= 60
+FUZZ_TARGETS := hdf5_file structured_trajectory job_request
+fuzz: deps
+	@scripts/fuzz.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
 
 clean-deps:
 	rm -rf .deps

@@ -303,3 +303,109 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     assert!(status.success(), "{status:?}");
     println!("ciqld stopped {:?} after SIGTERM", stopping.elapsed());
 }
+
+/// A mount made by this test (it runs as root, as CI does), unmounted when dropped: a tmpfs
+/// to fill, or a read-only view of a folder bound over itself.
+struct Mount(std::path::PathBuf);
+
+fn mount(args: &[&str], dir: &Path) {
+    let out = std::process::Command::new("mount").args(args).arg(dir).output().expect("running mount");
+    assert!(out.status.success(), "mount {args:?} needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+}
+
+impl Mount {
+    fn tmpfs(dir: &Path, size: &str) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let options = format!("size={size}");
+        let out = std::process::Command::new("mount").args(["-t", "tmpfs", "-o", &options, "tmpfs"]).arg(dir).output().expect("running mount");
+        assert!(out.status.success(), "mounting a tmpfs needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+        Self(dir.to_owned())
+    }
+
+    /// `dir` read-only from now on, for every process (files open in it stay writable).
+    fn read_only(dir: &Path) -> Self {
+        std::fs::create_dir_all(dir).unwrap();
+        let src = dir.to_owned();
+        let out = std::process::Command::new("mount").arg("--bind").arg(&src).arg(dir).output().expect("running mount");
+        assert!(out.status.success(), "a bind mount needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+        mount(&["-o", "remount,ro,bind"], dir);
+        Self(dir.to_owned())
+    }
+}
+
+impl Drop for Mount {
+    fn drop(&mut self) {
+        let _ = std::process::Command::new("umount").arg("-l").arg(&self.0).status();
+    }
+}
+
+/// Fills the file system of `dir` but for about `leave` bytes; returns the filler's path.
+fn fill(dir: &Path, leave: u64) -> std::path::PathBuf {
+    use std::io::Write as _;
+    let path = dir.join("filler");
+    let mut f = std::fs::File::create(&path).unwrap();
+    let block = vec![0u8; 64 << 10];
+    let mut written = 0u64;
+    while f.write_all(&block).is_ok() {
+        written += block.len() as u64;
+    }
+    drop(f);
+    std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(written.saturating_sub(leave)).unwrap();
+    path
+}
+
+#[tokio::test]
+async fn a_full_or_read_only_disk_refuses_uploads_with_a_message_to_act_on_and_stores_nothing() {
+    let dir = tempfile::tempdir().unwrap();
+    let disk = Mount::tmpfs(&dir.path().join("data"), "8m");
+    let server = Server::start(&disk.0, &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    c.upload_trajectories("kept", "iiwa-lift-v1", vec![trajectory(20, 0)]).await.unwrap();
+    let junk = dir.path().join("junk.hdf5");
+    std::fs::write(&junk, vec![7u8; 2 << 20]).unwrap();
+
+    let filler = fill(&disk.0, 512 << 10);
+    let full = expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::ResourceExhausted, "disk is full");
+    assert!(!full.message().contains("/tmp"), "no server paths: {full:?}");
+    alive_with(&mut c, 1, 0).await;
+    std::fs::remove_file(filler).unwrap();
+    // With space again, the same upload gets as far as its contents.
+    expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::InvalidArgument, "chunk");
+
+    let spools = Mount::read_only(&disk.0.join("tmp"));
+    let read_only = expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::FailedPrecondition, "cannot write its data folder");
+    assert!(!read_only.message().contains("/tmp"), "{read_only:?}");
+    alive_with(&mut c, 1, 0).await;
+    drop(spools);
+    drop(server);
+}
+
+#[tokio::test]
+async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_when_it_can() {
+    let dir = tempfile::tempdir().unwrap();
+    let server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)]).await.unwrap().dataset.unwrap();
+    let settings = pb::TrainSettings { checkpoint_every: Some(100), report_every: Some(10), ..quick_settings(1_000_000) };
+    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Checkpoint(_))) {}
+    let folder = dir.path().join("jobs").join(job.id.to_string());
+    let read_only = Mount::read_only(&folder);
+    // Saves every 100 updates: the next one fails within seconds; the job is not failed.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    let j = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+    assert_eq!(j.state(), pb::JobState::Queued, "back in the queue: {j:?}");
+    drop(read_only);
+    // Claimed again after the scheduler's pause, from its last whole save.
+    let resumed = loop {
+        match stream.message().await.unwrap().expect("the job ended").body {
+            Some(Body::Started(s)) if s.attempt == 2 => break s,
+            Some(Body::Finished(f)) => panic!("{f:?}"),
+            _ => {}
+        }
+    };
+    assert!(resumed.resumed_from_step >= 100, "{resumed:?}");
+    assert!(!folder.join("resume.partial").exists(), "a failed save leaves nothing half-written");
+    c.jobs.cancel(pb::CancelJobRequest { id: job.id }).await.unwrap();
+}

@@ -268,9 +268,11 @@ impl DatasetsApi {
                 let eef_positions = d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect();
                 let item = pb::TrajectoryWeights { index: index as u32, name: d.name.clone(), weights, eef_positions };
                 if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
-                    return;
+                    break;
                 }
             }
+            drop(demos);
+            crate::learn::memory::return_freed();
         });
         Ok(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)))
     }

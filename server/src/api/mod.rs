@@ -23,7 +23,7 @@ use crate::store::Store;
 
 mod auth;
 pub mod bench;
-mod convert;
+pub mod convert;
 mod datasets;
 mod jobs;
 mod policies;

@@ -7,6 +7,7 @@ use std::path::Path;
 
 use hdf5_pure::{DType, Dataset, File, Group};
 
+use super::dataset::Limits;
 use crate::error::{Error, Result};
 
 /// Numbers per row of any array (observation keys, states), at most. robosuite's Lift
@@ -130,4 +131,36 @@ pub fn demos(file: &File) -> Result<(Group, Vec<(String, Group)>)> {
         data.iter_groups().map_err(|e| invalid(format!("data: unreadable ({e})")))?.filter(|(n, _)| n.starts_with("demo_")).collect();
     groups.sort_by_cached_key(|(n, _)| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
     Ok((data, groups))
+}
+
+/// What a file has declared so far, against the limits: asked before each demo's arrays
+/// are read, it refuses a file past them, and stops the read when `stop` says so.
+pub struct Tally<'a> {
+    limits: &'a Limits,
+    stop: &'a dyn Fn() -> bool,
+    demos: usize,
+    transitions: usize,
+}
+
+impl<'a> Tally<'a> {
+    /// Starts the count for a file of `demos` demos (refused at once when too many).
+    pub fn new(limits: &'a Limits, stop: &'a dyn Fn() -> bool, demos: usize) -> Result<Self> {
+        limits.check_size(demos, 0)?;
+        Ok(Self { limits, stop, demos: 0, transitions: 0 })
+    }
+
+    /// Reads the next demo's `actions` (`[T, width]`, T within the longest trajectory) after
+    /// the checks, counting its T against the dataset's limits.
+    pub fn actions(&mut self, group: &Group, key: &str, width: usize) -> Result<(Vec<f64>, usize)> {
+        if (self.stop)() {
+            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+        }
+        let ds = group.dataset("actions").map_err(|_| invalid(format!("{key} is missing")))?;
+        let (t, _) = check(&ds, key, Shape { rows: Rows::AtMost(self.limits.max_trajectory_length), width: Width::Exactly(width), vector: false })?;
+        self.demos += 1;
+        self.transitions = self.transitions.saturating_add(t);
+        self.limits.check_size(self.demos, self.transitions)?;
+        let (values, _, _) = read(group, "actions", key, Shape { rows: Rows::Exactly(t), width: Width::Exactly(width), vector: false })?;
+        Ok((values, t))
+    }
 }

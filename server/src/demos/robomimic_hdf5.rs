@@ -81,23 +81,16 @@ pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> boo
         .and_then(|a| a.get("env_args").and_then(|v| v.as_str().map(str::to_owned)))
         .and_then(|s| serde_json::from_str(&s).ok())
         .unwrap_or(serde_json::Value::Null);
-    limits.check_size(groups.len(), 0)?;
+    let mut tally = hdf5::Tally::new(limits, stop, groups.len())?;
     let mut demos = Vec::with_capacity(groups.len());
-    let mut transitions = 0usize;
     for (name, group) in groups {
-        if stop() {
-            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
-        }
         let key = |field: &str| format!("data/{name}/{field}");
-        let (actions, t, _) = hdf5::read(&group, "actions", &key("actions"), Shape { rows: Rows::AtMost(limits.max_trajectory_length), width: Width::Exactly(spec.action_size), vector: false })
-            .map_err(|e| match e {
-                Error::InvalidArgument { reason, .. } if reason.contains("numbers per row") => {
-                    Error::FailedPrecondition(format!("dataset and env disagree: {reason} ({} actions have {})", spec.id, spec.action_size))
-                }
-                other => other,
-            })?;
-        transitions = transitions.saturating_add(t);
-        limits.check_size(demos.len() + 1, transitions)?;
+        let (actions, t) = tally.actions(&group, &key("actions"), spec.action_size).map_err(|e| match e {
+            Error::InvalidArgument { reason, .. } if reason.contains("numbers per row") => {
+                Error::FailedPrecondition(format!("dataset and env disagree: {reason} ({} actions have {})", spec.id, spec.action_size))
+            }
+            other => other,
+        })?;
         let rows = Rows::Exactly(t);
         let obs = group.group("obs").map_err(|_| bad(format!("{} is missing", key("obs"))))?;
         let mut keys = Vec::new();

@@ -95,18 +95,12 @@ pub fn read_with(path: &Path, limits: &Limits, state_dim: Option<usize>, stop: &
         .map(|s| serde_json::from_str(&s).map_err(|e| hdf5::invalid(format!("data: env_args is not JSON ({e})"))))
         .transpose()?
         .unwrap_or(serde_json::Value::Null);
-    limits.check_size(groups.len(), 0)?;
+    let mut tally = hdf5::Tally::new(limits, stop, groups.len())?;
     let width = state_dim.map_or(Width::AtMost(hdf5::MAX_WIDTH), Width::Exactly);
     let mut demos = Vec::with_capacity(groups.len());
-    let mut transitions = 0usize;
     for (name, group) in groups {
-        if stop() {
-            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
-        }
         let key = |field: &str| format!("data/{name}/{field}");
-        let (actions, t, _) = hdf5::read(&group, "actions", &key("actions"), Shape { rows: Rows::AtMost(limits.max_trajectory_length), width: Width::Exactly(7), vector: false })?;
-        transitions = transitions.saturating_add(t);
-        limits.check_size(demos.len() + 1, transitions)?;
+        let (actions, t) = tally.actions(&group, &key("actions"), 7)?;
         let rows = Rows::Exactly(t);
         let (states, _, state_dim) = hdf5::read(&group, "states", &key("states"), Shape { rows, width, vector: false })?;
         let (next_states, _, _) = hdf5::read(&group, "next_states", &key("next_states"), Shape { rows, width: Width::Exactly(state_dim), vector: false })?;

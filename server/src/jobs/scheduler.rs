@@ -53,7 +53,7 @@ struct Inner {
 }
 
 /// How long the scheduler waits after a job's save could not be written.
-const STORAGE_PAUSE: Duration = Duration::from_secs(30);
+const STORAGE_PAUSE: Duration = Duration::from_secs(10);
 
 impl std::fmt::Debug for Scheduler {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
@@ -240,8 +240,14 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
             // the scheduler waits before it claims anything again.
             tracing::warn!(job = id, problem = storage.message(), "job returned to the queue: its save could not be written");
             *inner.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
-            if let Err(e) = inner.store.requeue_job(id).await {
-                tracing::error!(job = id, error = %e, "returning a job to the queue");
+            // The database may refuse the write too while the disk is full or read-only:
+            // keep trying, so that the job does not stay `running` with nothing running it.
+            while let Err(e) = inner.store.requeue_job(id).await {
+                if inner.stopping.load(Ordering::SeqCst) {
+                    return;
+                }
+                tracing::warn!(job = id, error = %e, "returning a job to the queue; retrying in 1 s");
+                tokio::time::sleep(Duration::from_secs(1)).await;
             }
             return;
         }

@@ -1,0 +1,2 @@
+iq-learn*
+paper Â2"distance1{®Gáz”?
