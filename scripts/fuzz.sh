@@ -15,6 +15,9 @@ fi
 root=$PWD
 corpus=$root/target/fuzz-corpus
 shared=$root/../shared/data/robosuite-lift-iiwa-human
+# The fuzz binaries get no rpath (server/build.rs gives one to ciqld only).
+export LD_LIBRARY_PATH="$root/.deps/libtorch/lib:$root/.deps/mujoco/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+export CIQL_ASSETS="$root/.deps/robosuite/assets"
 cd server/fuzz
 # One build for every target; ASan (cargo fuzz's default) on the Rust code.
 cargo +nightly fuzz build --release

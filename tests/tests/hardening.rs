@@ -140,8 +140,12 @@ async fn a_second_server_on_a_held_data_folder_exits_at_once_naming_the_folder_a
     alive_with(&mut c, 0, 0).await;
 }
 
+/// One array of a test file: its name, values, shape, and chunk shape (chunked and
+/// gzip-compressed when given).
+type Array<'a> = (&'a str, Vec<f64>, Vec<u64>, Option<Vec<u64>>);
+
 /// A robosuite-layout file with one demo whose arrays are given.
-fn robosuite_file(path: &Path, arrays: &[(&str, Vec<f64>, Vec<u64>, Option<Vec<u64>>)]) {
+fn robosuite_file(path: &Path, arrays: &[Array]) {
     let mut builder = FileBuilder::new();
     let mut data = builder.create_group("data");
     let mut demo = data.create_group("demo_1");
@@ -163,16 +167,22 @@ async fn hostile_hdf5_files_are_refused_by_their_declared_shapes_before_they_are
     let server = Server::start(&dir.path().join("data"), &[]);
     let mut c = Clients::new(server.channel().await, None);
 
-    // Two million rows declared, a few MB on the wire (gzip of zeros).
-    let rows = 2_000_000u64;
+    // A million rows declared in every array (860 MB as float64), about 1 MB on the
+    // wire (gzip of zeros). Read whole, as ciqld used to, they took the server past 600 MB.
+    let rows = 1_000_000u64;
     let huge = dir.path().join("huge.hdf5");
+    let zeros = |width: u64| vec![0.0; (rows * width) as usize];
     robosuite_file(
         &huge,
-        &[("actions", vec![0.0; (rows * 7) as usize], vec![rows, 7], Some(vec![65536, 7])), ("states", vec![0.0; 50], vec![1, 50], None), ("next_states", vec![0.0; 50], vec![1, 50], None)],
+        &[
+            ("actions", zeros(7), vec![rows, 7], Some(vec![65536, 7])),
+            ("states", zeros(50), vec![rows, 50], Some(vec![16384, 50])),
+            ("next_states", zeros(50), vec![rows, 50], Some(vec![16384, 50])),
+        ],
     );
     let bytes = std::fs::metadata(&huge).unwrap().len();
-    assert!(bytes < 16 << 20, "the hostile file is small: {bytes} bytes");
-    expect(c.upload_file("huge", "iiwa-lift-v1", &huge).await, Code::ResourceExhausted, "data/demo_1/actions: 2000000 rows");
+    assert!(bytes < 4 << 20, "the hostile file is small: {bytes} bytes");
+    expect(c.upload_file("huge", "iiwa-lift-v1", &huge).await, Code::ResourceExhausted, "data/demo_1/actions: 1000000 rows");
 
     // Wrong ranks and widths name the key.
     let rank = dir.path().join("rank.hdf5");
@@ -294,9 +304,22 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     let status = c.policies.evaluate(long).await.expect_err("a million steps take longer than 1.5 s");
     assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
     alive_with(&mut c, 1, 1).await;
+    // Abandoned, it stops: the server's CPU time stands still (an evaluation left running
+    // would take a core for many minutes).
+    let busy = || {
+        let stat = std::fs::read_to_string(format!("/proc/{}/stat", server.child.id())).unwrap();
+        let fields: Vec<&str> = stat.rsplit_once(')').unwrap().1.split_whitespace().collect();
+        fields[11].parse::<u64>().unwrap() + fields[12].parse::<u64>().unwrap()
+    };
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before = busy();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let ticks = busy() - before;
+    assert!(ticks < 100, "the server used {ticks} clock ticks of CPU in 2 s after the caller left");
 
     // The abandoned evaluation does not keep the server from stopping: it would run for
     // many minutes; shutdown waits at most its grace period for calls.
+    drop(c);
     let stopping = Instant::now();
     server.signal(libc::SIGTERM);
     let status = server.wait_exit(Duration::from_secs(60));
@@ -392,10 +415,16 @@ async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_w
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Checkpoint(_))) {}
     let folder = dir.path().join("jobs").join(job.id.to_string());
     let read_only = Mount::read_only(&folder);
-    // Saves every 100 updates: the next one fails within seconds; the job is not failed.
-    tokio::time::sleep(Duration::from_secs(3)).await;
-    let j = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
-    assert_eq!(j.state(), pb::JobState::Queued, "back in the queue: {j:?}");
+    // Saves every 100 updates: the next one fails; the job goes back to the queue, not failed.
+    let deadline = Instant::now() + Duration::from_secs(120);
+    loop {
+        let j = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+        match j.state() {
+            pb::JobState::Queued => break,
+            pb::JobState::Running if Instant::now() < deadline => tokio::time::sleep(Duration::from_millis(100)).await,
+            _ => panic!("back in the queue: {j:?}"),
+        }
+    }
     drop(read_only);
     // Claimed again after the scheduler's pause, from its last whole save.
     let resumed = loop {

@@ -258,7 +258,11 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                     tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
                     "failed: an internal error (details are in the server log)".to_owned()
                 }
-                other => other.to_string(),
+                // The data folder's and the assets' paths mean nothing to the caller.
+                other => other
+                    .to_string()
+                    .replace(&inner.config.data_dir.display().to_string(), "<data folder>")
+                    .replace(&inner.config.assets.display().to_string(), "<assets>"),
             };
             return inner.finish(id, JobState::Failed, message, None).await;
         }

@@ -68,7 +68,7 @@ impl ConfidenceParams {
             ActuatorRule::Reward { grasp_reward, near_reward, weight, near_weight } => {
                 b::ACTUATOR_WEIGHT.check(weight)?;
                 b::ACTUATOR_WEIGHT.check_as("actuator_near_weight", near_weight)?;
-                if !(near_reward <= grasp_reward) {
+                if near_reward > grasp_reward {
                     return Err(Error::invalid("actuator_near_reward", "must not exceed grasp_reward"));
                 }
                 Ok(())
