@@ -232,31 +232,46 @@ impl DatasetsApi {
         Ok(convert::dataset_to_pb(&info))
     }
 
-    /// The summary first, then (on request) one message per trajectory, produced as the
-    /// caller reads them: at most a few messages are held at a time, and the producer stops
-    /// when the caller goes away.
+    /// The summary first, then (on request) one message per trajectory. The dataset is read
+    /// a page of trajectories at a time, twice (scoring, then the messages): the call holds
+    /// one page and the weights (8 bytes a transition), and at most a few messages wait for
+    /// the caller at a time. It stops when the caller goes away.
     async fn score(&self, r: pb::ScoreRequest) -> Result<ScoreStream> {
         let params = convert::confidence_from_pb(r.params.as_ref(), "params")?;
         let info = self.ctx.store.dataset(r.dataset_id).await?;
         let spec = registry::spec(&info.env)?;
-        let demos = self.ctx.store.dataset_demos(r.dataset_id).await?;
         let (token, cancel_on_drop) = self.ctx.call_token();
-        let (demos, weights, summary, spec) = tokio::task::spawn_blocking(move || -> Result<_> {
-            let weights = confidence::score_demos(&demos, &spec, &params)?;
+        let (mut weights, mut labels) = (Vec::with_capacity(info.lengths.len()), Some(Vec::new()));
+        let mut first = 0;
+        loop {
+            let page = self.ctx.store.dataset_demos_page(r.dataset_id, first, SCORE_PAGE).await?;
+            if page.is_empty() {
+                break;
+            }
+            first += page.len();
             if token.is_cancelled() {
                 return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
             }
-            let flat: Vec<f64> = weights.iter().flatten().copied().collect();
-            let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
-            let summary = confidence::summarise(&flat, labels.as_deref());
-            Ok((demos, weights, summary, spec))
-        })
-        .await
-        .map_err(|e| Error::Internal(e.into()))??;
+            let (spec, params) = (spec.clone(), params);
+            let (page_weights, page_labels) = tokio::task::spawn_blocking(move || -> Result<_> {
+                let labels: Option<Vec<bool>> = page.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
+                Ok((confidence::score_demos(&page, &spec, &params)?, labels))
+            })
+            .await
+            .map_err(|e| Error::Internal(e.into()))??;
+            weights.extend(page_weights);
+            labels = labels.zip(page_labels).map(|(mut all, page)| {
+                all.extend(page);
+                all
+            });
+        }
+        let flat: Vec<f64> = weights.iter().flatten().copied().collect();
+        let summary = confidence::summarise(&flat, labels.as_deref());
+        drop((flat, labels));
         let run_id = self.ctx.store.insert_confidence_run(r.dataset_id, &serde_json::to_value(params).expect("params"), &serde_json::to_value(&summary).expect("summary")).await?;
         let first = pb::ScoreResponse { item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(run_id, &summary, &params))) };
         let (tx, rx) = tokio::sync::mpsc::channel(4);
-        let include_weights = r.include_weights;
+        let (store, id, include_weights) = (self.ctx.store.clone(), r.dataset_id, r.include_weights);
         tokio::spawn(async move {
             // Dropped with the producer: the call's token stays alive while it streams.
             let _cancel_on_drop = cancel_on_drop;
@@ -264,19 +279,30 @@ impl DatasetsApi {
                 return;
             }
             let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
-            for (index, (d, weights)) in demos.iter().zip(weights).enumerate() {
-                let eef_positions = d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect();
-                let item = pb::TrajectoryWeights { index: index as u32, name: d.name.clone(), weights, eef_positions };
-                if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
-                    break;
+            let mut weights = weights.into_iter();
+            let mut index = 0;
+            loop {
+                let page = match store.dataset_demos_page(id, index, SCORE_PAGE).await {
+                    Ok(page) if page.is_empty() => break,
+                    Ok(page) => page,
+                    Err(e) => return drop(tx.send(Err(e.into())).await),
+                };
+                for d in page {
+                    let eef_positions = d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect();
+                    let item = pb::TrajectoryWeights { index: index as u32, name: d.name, weights: weights.next().unwrap_or_default(), eef_positions };
+                    index += 1;
+                    if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
+                        return;
+                    }
                 }
             }
-            drop(demos);
-            crate::learn::memory::return_freed();
         });
         Ok(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)))
     }
 }
+
+/// Trajectories Score reads from the store at a time.
+const SCORE_PAGE: usize = 32;
 
 /// A stream that broke before its end (the caller went away or sent garbage).
 fn broken(status: Status) -> Error {

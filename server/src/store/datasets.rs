@@ -249,11 +249,19 @@ impl Store {
     /// The trajectories of dataset `id`, in order.
     pub async fn dataset_demos(&self, id: i64) -> Result<Vec<RecordedDemo>> {
         self.dataset(id).await?;
+        self.dataset_demos_page(id, 0, i64::MAX as usize).await
+    }
+
+    /// At most `limit` trajectories of dataset `id` from position `first` on, in order: for
+    /// reading a large dataset a page at a time. Past the end: none.
+    pub async fn dataset_demos_page(&self, id: i64, first: usize, limit: usize) -> Result<Vec<RecordedDemo>> {
         let rows = sqlx::query(
             "SELECT dt.name, t.observation_size, t.action_size, t.states, t.next_states, t.actions, t.rewards, t.labels FROM dataset_trajectories dt
-             JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position",
+             JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
         )
         .bind(id)
+        .bind(i64::try_from(limit).unwrap_or(i64::MAX))
+        .bind(i64::try_from(first).unwrap_or(i64::MAX))
         .fetch_all(&self.pool)
         .await?;
         rows.into_iter()
