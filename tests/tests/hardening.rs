@@ -438,3 +438,36 @@ async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_w
     assert!(!folder.join("resume.partial").exists(), "a failed save leaves nothing half-written");
     c.jobs.cancel(pb::CancelJobRequest { id: job.id }).await.unwrap();
 }
+
+#[tokio::test]
+async fn score_streams_a_large_dataset_in_bounded_memory_and_an_idle_server_gives_memory_back() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    // 200 000 transitions (171 MB as stored float64 arrays).
+    let trajectories: Vec<pb::Trajectory> = (0..40).map(|i| trajectory(5000, i)).collect();
+    let d = c.upload_trajectories("large", "iiwa-lift-v1", trajectories).await.unwrap().dataset.unwrap();
+    assert_eq!(d.transitions, 200_000);
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
+    let rss: u64 = status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()).unwrap();
+    println!("ciqld RSS after the upload: {} MB (peak {} MB)", rss >> 10, peak_rss(&server) >> 20);
+    assert!(rss << 10 < 400 << 20, "freed upload memory is given back: RSS {} MB", rss >> 10);
+    drop(c);
+    server.signal(libc::SIGTERM);
+    server.wait_exit(Duration::from_secs(60));
+
+    // A fresh process, so that its peak is the Score call's alone.
+    let server = Server::start(dir.path(), &[]);
+    let mut c = Clients::new(server.channel().await, None);
+    let mut scored = c.datasets.score(pb::ScoreRequest { dataset_id: d.id, params: None, include_weights: true }).await.unwrap().into_inner();
+    let mut weights = 0;
+    while let Some(m) = scored.message().await.unwrap() {
+        if let Some(pb::score_response::Item::Weights(t)) = m.item {
+            weights += t.weights.len();
+        }
+    }
+    assert_eq!(weights, 200_000);
+    let peak = peak_rss(&server);
+    println!("ciqld peak RSS scoring 200 000 transitions with weights: {} MB", peak >> 20);
+    assert!(peak < 350 << 20, "peak RSS {} MB", peak >> 20);
+}

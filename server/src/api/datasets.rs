@@ -241,14 +241,10 @@ impl DatasetsApi {
         let info = self.ctx.store.dataset(r.dataset_id).await?;
         let spec = registry::spec(&info.env)?;
         let (token, cancel_on_drop) = self.ctx.call_token();
+        let pages = pages(&info.lengths);
         let (mut weights, mut labels) = (Vec::with_capacity(info.lengths.len()), Some(Vec::new()));
-        let mut first = 0;
-        loop {
-            let page = self.ctx.store.dataset_demos_page(r.dataset_id, first, SCORE_PAGE).await?;
-            if page.is_empty() {
-                break;
-            }
-            first += page.len();
+        for &(first, count) in &pages {
+            let page = self.ctx.store.dataset_demos_page(r.dataset_id, first, count).await?;
             if token.is_cancelled() {
                 return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
             }
@@ -281,9 +277,8 @@ impl DatasetsApi {
             let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
             let mut weights = weights.into_iter();
             let mut index = 0;
-            loop {
-                let page = match store.dataset_demos_page(id, index, SCORE_PAGE).await {
-                    Ok(page) if page.is_empty() => break,
+            'pages: for (first, count) in pages {
+                let page = match store.dataset_demos_page(id, first, count).await {
                     Ok(page) => page,
                     Err(e) => return drop(tx.send(Err(e.into())).await),
                 };
@@ -292,17 +287,35 @@ impl DatasetsApi {
                     let item = pb::TrajectoryWeights { index: index as u32, name: d.name, weights: weights.next().unwrap_or_default(), eef_positions };
                     index += 1;
                     if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
-                        return;
+                        break 'pages;
                     }
                 }
             }
+            crate::learn::memory::return_freed();
         });
         Ok(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)))
     }
 }
 
-/// Trajectories Score reads from the store at a time.
-const SCORE_PAGE: usize = 32;
+/// Transitions Score reads from the store at a time (at least one trajectory).
+const SCORE_PAGE_TRANSITIONS: usize = 20_000;
+
+/// (first position, trajectories) of each page of a dataset with these lengths.
+fn pages(lengths: &[usize]) -> Vec<(usize, usize)> {
+    let mut pages = Vec::new();
+    let (mut first, mut held) = (0, 0);
+    for (i, &length) in lengths.iter().enumerate() {
+        if held > 0 && held + length > SCORE_PAGE_TRANSITIONS {
+            pages.push((first, i - first));
+            (first, held) = (i, 0);
+        }
+        held += length;
+    }
+    if first < lengths.len() {
+        pages.push((first, lengths.len() - first));
+    }
+    pages
+}
 
 /// A stream that broke before its end (the caller went away or sent garbage).
 fn broken(status: Status) -> Error {
@@ -350,5 +363,26 @@ impl Datasets for DatasetsApi {
 
     async fn generate(&self, request: Request<pb::GenerateRequest>) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.generate(request.into_inner()).await?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn pages_cover_every_trajectory_once_in_order_within_the_page_size() {
+        let lengths = vec![15_000, 4_000, 3_000, 30_000, 1, 19_999, 2];
+        let pages = pages(&lengths);
+        assert_eq!(pages, vec![(0, 2), (2, 1), (3, 1), (4, 2), (6, 1)]);
+        let mut next = 0;
+        for &(first, count) in &pages {
+            assert_eq!(first, next);
+            let held: usize = lengths[first..first + count].iter().sum();
+            assert!(count == 1 || held <= SCORE_PAGE_TRANSITIONS, "{first}: {held}");
+            next = first + count;
+        }
+        assert_eq!(next, lengths.len());
+        assert!(super::pages(&[]).is_empty());
     }
 }
