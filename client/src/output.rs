@@ -17,6 +17,21 @@ pub fn percent(x: f64) -> String {
     format!("{:.0}%", 100.0 * x)
 }
 
+/// A success rate with its 95% interval and episode count: `64% [50, 76] of 50`.
+pub fn rate(x: f64, low: f64, high: f64, episodes: u32) -> String {
+    format!("{:.0}% [{:.0}, {:.0}] of {episodes}", 100.0 * x, 100.0 * low, 100.0 * high)
+}
+
+/// An evaluation's grasp rate, as [`rate`].
+pub fn grasp(e: &pb::Evaluation) -> String {
+    rate(e.grasp_success_rate, e.grasp_ci95_low, e.grasp_ci95_high, e.episodes)
+}
+
+/// An evaluation's lift rate, as [`rate`].
+pub fn lift(e: &pb::Evaluation) -> String {
+    rate(e.lift_success_rate, e.lift_ci95_low, e.lift_ci95_high, e.episodes)
+}
+
 pub fn format_name(f: i32) -> &'static str {
     match pb::DatasetFormat::try_from(f) {
         Ok(pb::DatasetFormat::Hdf5) => "hdf5",
@@ -67,7 +82,8 @@ pub fn dataset_json(d: &pb::Dataset) -> Value {
 pub fn evaluation_json(e: Option<&pb::Evaluation>) -> Value {
     e.map_or(Value::Null, |e| {
         json!({
-            "episodes": e.episodes, "grasp_success_rate": e.grasp_success_rate, "lift_success_rate": e.lift_success_rate,
+            "episodes": e.episodes, "grasp_success_rate": e.grasp_success_rate, "grasp_ci95": [e.grasp_ci95_low, e.grasp_ci95_high],
+            "lift_success_rate": e.lift_success_rate, "lift_ci95": [e.lift_ci95_low, e.lift_ci95_high],
             "mean_episode_length": e.mean_episode_length, "mean_table_touches": e.mean_table_touches,
         })
     })

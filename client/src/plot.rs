@@ -268,7 +268,7 @@ mod tests {
         return_against_length(&dir.path().join("r.png"), &r, Some(-1.0), "alignment").unwrap();
         assert_eq!(png_size(&dir.path().join("r.png")), SIZE);
         let algorithms = vec!["iq-learn".to_owned(), "ciql-a".to_owned()];
-        let stat = |m: f64| pb::Stat { mean: m, std: 0.1, n: 3 };
+        let stat = |m: f64| pb::Stat { mean: m, std: 0.1, n: 3, ..Default::default() };
         let rows: Vec<pb::TableRow> = [30.0, 60.0, 90.0].iter().map(|&t| pb::TableRow { key: format!("{t}"), cells: vec![stat(0.2), stat(t / 100.0)] }).collect();
         success_against_theta(&dir.path().join("f4.png"), &algorithms, &rows, "figure 4").unwrap();
         assert_eq!(png_size(&dir.path().join("f4.png")), SIZE);

@@ -432,10 +432,10 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         }
         if let learn_train::Progress::Evaluated { step, evaluation } = progress {
             eprintln!(
-                "{} update {step}: grasp success {:.0}%, lift {:.0}%, mean length {:.0}, {:.0} s",
+                "{} update {step}: grasp success {}, lift {}, mean length {:.0}, {:.0} s",
                 algorithm.name(),
-                100.0 * evaluation.grasp_success_rate,
-                100.0 * evaluation.lift_success_rate,
+                evaluation.describe_grasp(),
+                evaluation.describe_lift(),
                 evaluation.mean_episode_length,
                 started.elapsed().as_secs_f64()
             );
@@ -468,14 +468,23 @@ fn eval(checkpoint: &std::path::Path, episodes: usize, seed: u64, horizon: usize
     let e = learn_train::evaluate(&learner, &compiled, episodes, horizon, seed)?;
     let seconds = started.elapsed().as_secs_f64();
     if json {
-        println!("{}", serde_json::json!({ "checkpoint": checkpoint, "updates": manifest.updates, "seed": seed, "evaluation": e, "seconds": seconds }));
+        let (grasp, lift) = (e.grasp_ci95(), e.lift_ci95());
+        println!(
+            "{}",
+            serde_json::json!({
+                "checkpoint": checkpoint, "updates": manifest.updates, "seed": seed, "episodes": e.episodes,
+                "grasp_success_rate": e.grasp_success_rate, "grasp_ci95": [grasp.0, grasp.1],
+                "lift_success_rate": e.lift_success_rate, "lift_ci95": [lift.0, lift.1],
+                "evaluation": e, "seconds": seconds,
+            })
+        );
     } else {
         println!(
-            "{} ({} updates), {episodes} episodes from seed {seed}: grasp {:.0}%, lift {:.0}%, mean length {:.0}, table touches {:.1} ({seconds:.0} s)",
+            "{} ({} updates), {episodes} episodes from seed {seed}: grasp {}, lift {} (95% Wilson intervals), mean length {:.0}, table touches {:.1} ({seconds:.0} s)",
             checkpoint.display(),
             manifest.updates,
-            100.0 * e.grasp_success_rate,
-            100.0 * e.lift_success_rate,
+            e.describe_grasp(),
+            e.describe_lift(),
             e.mean_episode_length,
             e.mean_table_touches
         );

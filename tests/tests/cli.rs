@@ -86,6 +86,19 @@ fn ciqld_trains_from_files_and_evaluates_the_checkpoint_it_wrote() {
     assert_eq!(first["evaluation"]["episodes"], 2);
     let length = first["evaluation"]["mean_episode_length"].as_f64().unwrap();
     assert!(length > 0.0 && length <= 30.0, "{first}");
+    // Every success rate comes with its episode count and 95% Wilson interval: over 2
+    // episodes, 0, 1 or 2 successes give [0, 0.658], [0.095, 0.905] or [0.342, 1].
+    assert_eq!(first["episodes"], 2);
+    for (rate, ci) in [("grasp_success_rate", "grasp_ci95"), ("lift_success_rate", "lift_ci95")] {
+        let p = first[rate].as_f64().unwrap();
+        let [low, high] = [0, 1].map(|i| first[ci][i].as_f64().unwrap());
+        let want = match (p * 2.0).round() as u32 {
+            0 => (0.0, 0.657_619_772_493_346_9),
+            1 => (0.094_531_205_734_230_74, 0.905_468_794_265_769_3),
+            _ => (0.342_380_227_506_653, 1.0),
+        };
+        assert!((low - want.0).abs() < 1e-9 && (high - want.1).abs() < 1e-9, "{rate} {p}: [{low}, {high}]");
+    }
     // Deterministic actions from the same seeds: the same episodes.
     assert_eq!(first["evaluation"], eval("7")["evaluation"]);
     let missing = run("ciqld", &["eval", "--checkpoint", dir.path().join("nothing").to_str().unwrap()]);

@@ -5,7 +5,7 @@ use ciql_proto::v1::{self as pb, jobs_client::JobsClient};
 use pb::job_event::Body;
 
 use super::datasets::confidence_params;
-use crate::output::{event_json, job_json, percent, state_from_name, state_name, table};
+use crate::output::{self, event_json, job_json, percent, state_from_name, state_name, table};
 use crate::{Conn, SettingsArgs, TrainArgs};
 
 fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
@@ -177,13 +177,12 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 let e = v.evaluation.clone().unwrap_or_default();
                 last_success = percent(e.grasp_success_rate);
                 say(&bar, conn.json, format!(
-                    "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1} ({} episodes)",
+                    "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1}",
                     v.step,
-                    percent(e.grasp_success_rate),
-                    percent(e.lift_success_rate),
+                    output::grasp(&e),
+                    output::lift(&e),
                     e.mean_episode_length,
-                    e.mean_table_touches,
-                    e.episodes
+                    e.mean_table_touches
                 ));
             }
             Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("update {}: new best checkpoint", c.step)),

@@ -6,7 +6,7 @@ use anyhow::Context as _;
 use ciql_proto::v1::{self as pb, policies_client::PoliciesClient};
 use serde_json::json;
 
-use crate::output::{evaluation_json, percent, policy_json, table};
+use crate::output::{self, evaluation_json, percent, policy_json, table};
 use crate::Conn;
 
 fn client(conn: &Conn) -> PoliciesClient<tonic::transport::Channel> {
@@ -36,7 +36,7 @@ pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
                 if p.job_id > 0 { p.job_id.to_string() } else { "-".to_owned() },
                 ckpt("best"),
                 ckpt("last"),
-                p.last_evaluation.as_ref().map_or("-".to_owned(), |e| format!("{} grasp, {} lift", percent(e.grasp_success_rate), percent(e.lift_success_rate))),
+                p.last_evaluation.as_ref().map_or("-".to_owned(), |e| format!("{} grasp, {} lift", output::grasp(e), output::lift(e))),
             ]
         })
         .collect();
@@ -118,12 +118,11 @@ pub async fn eval(conn: &Conn, policy: i64, episodes: u32, seed: Option<u64>, ho
         println!("{}", json!({ "policy_id": policy, "evaluation": evaluation_json(r.evaluation.as_ref()), "seconds": r.seconds }));
     } else {
         println!(
-            "policy {policy}: grasp success {}, lift success {}, mean length {:.1}, table touches {:.2} per episode ({} episodes, {:.1} s)",
-            percent(e.grasp_success_rate),
-            percent(e.lift_success_rate),
+            "policy {policy}: grasp success {}, lift success {} (95% Wilson intervals), mean length {:.1}, table touches {:.2} per episode ({:.1} s)",
+            output::grasp(&e),
+            output::lift(&e),
             e.mean_episode_length,
             e.mean_table_touches,
-            e.episodes,
             r.seconds
         );
     }

@@ -129,8 +129,16 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
         written = vec![md, theta, alignment];
     }
     if conn.json {
-        let stat = |s: &Option<pb::Stat>| s.as_ref().map_or(Value::Null, |s| json!({ "mean": s.mean, "std": s.std, "n": s.n }));
-        let rows = |t: &[pb::TableRow]| t.iter().map(|row| json!({ "key": row.key, "cells": row.cells.iter().map(|c| json!({ "mean": c.mean, "std": c.std, "n": c.n })).collect::<Vec<_>>() })).collect::<Vec<_>>();
+        let cell = |s: &pb::Stat| {
+            let rate = s.episodes > 0;
+            json!({
+                "mean": s.mean, "std": s.std, "n": s.n,
+                "successes": rate.then_some(s.successes), "episodes": rate.then_some(s.episodes),
+                "ci95": rate.then_some([s.ci95_low, s.ci95_high]),
+            })
+        };
+        let stat = |s: &Option<pb::Stat>| s.as_ref().map_or(Value::Null, cell);
+        let rows = |t: &[pb::TableRow]| t.iter().map(|row| json!({ "key": row.key, "cells": row.cells.iter().map(cell).collect::<Vec<_>>() })).collect::<Vec<_>>();
         println!(
             "{}",
             json!({

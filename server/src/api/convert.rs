@@ -162,12 +162,17 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
 }
 
 pub fn evaluation_to_pb(e: &Evaluation) -> pb::Evaluation {
+    let ((grasp_ci95_low, grasp_ci95_high), (lift_ci95_low, lift_ci95_high)) = (e.grasp_ci95(), e.lift_ci95());
     pb::Evaluation {
         episodes: e.episodes as u32,
         grasp_success_rate: e.grasp_success_rate,
         lift_success_rate: e.lift_success_rate,
         mean_episode_length: e.mean_episode_length,
         mean_table_touches: e.mean_table_touches,
+        grasp_ci95_low,
+        grasp_ci95_high,
+        lift_ci95_low,
+        lift_ci95_high,
     }
 }
 

@@ -58,7 +58,8 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
 }
 
 fn stat_to_pb(s: &report::Stat) -> pb::Stat {
-    pb::Stat { mean: s.mean, std: s.std, n: s.n as u32 }
+    let (ci95_low, ci95_high) = s.ci95();
+    pb::Stat { mean: s.mean, std: s.std, n: s.n as u32, successes: s.successes as u32, episodes: s.episodes as u32, ci95_low, ci95_high }
 }
 
 impl SweepsApi {

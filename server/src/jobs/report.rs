@@ -17,12 +17,16 @@ pub struct Finished {
     pub pearson_return_length: Option<f64>,
 }
 
-/// Mean and sample standard deviation.
+/// Mean and sample standard deviation over jobs; for success rates also the successes and
+/// episodes of all of them pooled, for their 95% Wilson interval.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct Stat {
     pub mean: f64,
     pub std: f64,
     pub n: usize,
+    /// Pooled over the jobs (0 where the values are not success rates).
+    pub successes: usize,
+    pub episodes: usize,
 }
 
 impl Stat {
@@ -34,7 +38,19 @@ impl Stat {
         }
         let mean = v.iter().sum::<f64>() / n as f64;
         let std = if n > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
-        Self { mean, std, n }
+        Self { mean, std, n, successes: 0, episodes: 0 }
+    }
+
+    /// Success rates of evaluations, each given as (successes, episodes).
+    pub fn of_rates(counts: impl IntoIterator<Item = (usize, usize)>) -> Self {
+        let counts: Vec<(usize, usize)> = counts.into_iter().collect();
+        let stat = Self::of(counts.iter().map(|&(k, n)| if n == 0 { 0.0 } else { k as f64 / n as f64 }));
+        Self { successes: counts.iter().map(|c| c.0).sum(), episodes: counts.iter().map(|c| c.1).sum(), ..stat }
+    }
+
+    /// The pooled rate's 95% Wilson interval.
+    pub fn ci95(&self) -> (f64, f64) {
+        crate::learn::train::wilson_ci95(self.successes, self.episodes)
     }
 }
 
@@ -84,7 +100,9 @@ pub fn build(jobs: &[Finished], left_out: usize) -> Report {
     };
     // Table I is at the paper's 60 degrees where the sweep has it, else its first angle.
     let table_theta = thetas.iter().copied().find(|t| (*t - 60.0).abs() < 1e-9).or_else(|| thetas.first().copied()).unwrap_or(60.0);
-    let cell = |keep: &dyn Fn(&Finished) -> bool, algorithm: &str| Stat::of(jobs.iter().filter(|j| j.algorithm == algorithm && keep(j)).map(|j| j.evaluation.grasp_success_rate));
+    let cell = |keep: &dyn Fn(&Finished) -> bool, algorithm: &str| {
+        Stat::of_rates(jobs.iter().filter(|j| j.algorithm == algorithm && keep(j)).map(|j| (j.evaluation.grasps(), j.evaluation.episodes)))
+    };
     let by_dataset = ordered_unique(jobs.iter().map(|j| j.dataset.clone()))
         .into_iter()
         .map(|d| {
@@ -103,16 +121,22 @@ pub fn build(jobs: &[Finished], left_out: usize) -> Report {
                 pearson_return_length: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
                 completion_steps: Stat::of(mine.iter().map(|j| j.evaluation.mean_episode_length)),
                 table_touches: Stat::of(mine.iter().map(|j| j.evaluation.mean_table_touches)),
-                grasp_success: Stat::of(mine.iter().map(|j| j.evaluation.grasp_success_rate)),
-                lift_success: Stat::of(mine.iter().map(|j| j.evaluation.lift_success_rate)),
+                grasp_success: Stat::of_rates(mine.iter().map(|j| (j.evaluation.grasps(), j.evaluation.episodes))),
+                lift_success: Stat::of_rates(mine.iter().map(|j| (j.evaluation.lifts(), j.evaluation.episodes))),
             }
         })
         .collect();
     Report { algorithms, table_theta, by_dataset, by_theta, summaries, counted: jobs.len(), left_out }
 }
 
+/// A rate cell: mean ± sd over the n jobs, then the pooled rate's 95% Wilson interval and
+/// its episodes.
 fn pct(s: &Stat) -> String {
-    if s.n == 0 { "-".to_owned() } else { format!("{:.1} ± {:.1} (n={})", 100.0 * s.mean, 100.0 * s.std, s.n) }
+    if s.n == 0 {
+        return "-".to_owned();
+    }
+    let (low, high) = s.ci95();
+    format!("{:.1} ± {:.1} (n={}); [{:.0}, {:.0}] of {}", 100.0 * s.mean, 100.0 * s.std, s.n, 100.0 * low, 100.0 * high, s.episodes)
 }
 
 fn plain(s: &Stat, digits: usize) -> String {
@@ -123,7 +147,7 @@ fn plain(s: &Stat, digits: usize) -> String {
 pub fn markdown(title: &str, r: &Report) -> String {
     let mut md = format!("# {title}\n\n{} jobs counted (succeeded), {} left out (failed, cancelled or unfinished).\n", r.counted, r.left_out);
     let header = |first: &str| format!("| {first} | {} |\n|---|{}\n", r.algorithms.join(" | "), "---|".repeat(r.algorithms.len()));
-    md += &format!("\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nMean ± standard deviation over seeds of the last evaluation.\n\n", r.table_theta);
+    md += &format!("\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nMean ± standard deviation over seeds of the last evaluation; then the 95% Wilson interval of all their episodes pooled, and how many.\n\n", r.table_theta);
     md += &header("dataset");
     for (d, cells) in &r.by_dataset {
         md += &format!("| {d} | {} |\n", cells.iter().map(pct).collect::<Vec<_>>().join(" | "));
@@ -175,8 +199,12 @@ mod tests {
         assert_eq!(r.by_theta.iter().map(|(t, _)| *t).collect::<Vec<_>>(), [30.0, 60.0]);
         assert_eq!(r.by_theta[0].1[0].n, 0, "no IQ-Learn job at 30 degrees");
         let md = markdown("Sweep 1", &r);
-        assert!(md.contains("| bwf | 20.0 ± 0.0 (n=1) | 70.0 ± 14.1 (n=2) |"), "{md}");
-        assert!(md.contains("| 30 | - | 40.0 ± 0.0 (n=1) |"), "{md}");
+        // Pooled: 2 of 10 episodes (Wilson [5.7%, 51.0%]) and 6 + 8 of 20 ([48.1%, 85.5%]).
+        assert_eq!((cells[1].successes, cells[1].episodes), (14, 20));
+        let (low, high) = cells[1].ci95();
+        assert!((low - 0.481_027_181_646_476_5).abs() < 1e-12 && (high - 0.854_522_755_132_395_6).abs() < 1e-12, "({low}, {high})");
+        assert!(md.contains("| bwf | 20.0 ± 0.0 (n=1); [6, 51] of 10 | 70.0 ± 14.1 (n=2); [48, 85] of 20 |"), "{md}");
+        assert!(md.contains("| 30 | - | 40.0 ± 0.0 (n=1); [17, 69] of 10 |"), "{md}");
         assert!(md.contains("4 jobs counted") && md.contains("2 left out"));
         assert_eq!(r.summaries[1].pearson_return_length, Some(-1.0));
     }

@@ -134,6 +134,57 @@ pub struct Evaluation {
     pub mean_table_touches: f64,
 }
 
+/// The 95% Wilson score interval of `successes` in `n` Bernoulli trials, (low, high):
+/// centre (p + z^2/2n) / (1 + z^2/n), half-width z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n),
+/// z = 1.959964 (the 97.5% normal quantile). Unlike the normal approximation it stays in
+/// [0, 1] and is not empty at 0 or n successes. (0, 1) for no trials.
+pub fn wilson_ci95(successes: usize, n: usize) -> (f64, f64) {
+    const Z: f64 = 1.959_963_984_540_054;
+    if n == 0 {
+        return (0.0, 1.0);
+    }
+    let (k, n) = (successes.min(n) as f64, n as f64);
+    let p = k / n;
+    let d = 1.0 + Z * Z / n;
+    let centre = (p + Z * Z / (2.0 * n)) / d;
+    let half = Z * (p * (1.0 - p) / n + Z * Z / (4.0 * n * n)).sqrt() / d;
+    ((centre - half).max(0.0), (centre + half).min(1.0))
+}
+
+impl Evaluation {
+    /// Episodes that grasped (the rate times the episodes, which it was made from).
+    pub fn grasps(&self) -> usize {
+        (self.grasp_success_rate * self.episodes as f64).round() as usize
+    }
+
+    /// Episodes that lifted.
+    pub fn lifts(&self) -> usize {
+        (self.lift_success_rate * self.episodes as f64).round() as usize
+    }
+
+    /// The grasp success rate's 95% Wilson interval.
+    pub fn grasp_ci95(&self) -> (f64, f64) {
+        wilson_ci95(self.grasps(), self.episodes)
+    }
+
+    /// The lift success rate's 95% Wilson interval.
+    pub fn lift_ci95(&self) -> (f64, f64) {
+        wilson_ci95(self.lifts(), self.episodes)
+    }
+
+    /// `52% grasp [38, 65] of 50` style text: rate, interval, episodes.
+    pub fn describe_grasp(&self) -> String {
+        let (low, high) = self.grasp_ci95();
+        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.grasp_success_rate, 100.0 * low, 100.0 * high, self.episodes)
+    }
+
+    /// The same for lifting.
+    pub fn describe_lift(&self) -> String {
+        let (low, high) = self.lift_ci95();
+        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.lift_success_rate, 100.0 * low, 100.0 * high, self.episodes)
+    }
+}
+
 /// Progress reported while training; the callback returns false to stop (cancellation).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Progress {
@@ -440,6 +491,26 @@ mod tests {
         assert!((lr_scale(101, 101, 0.1) - 0.1).abs() < 1e-12);
         assert_eq!(lr_scale(40, 101, 1.0), 1.0);
         assert_eq!(lr_scale(1, 1, 0.1), 1.0);
+    }
+
+    #[test]
+    fn the_wilson_interval_matches_hand_computed_values() {
+        // (p + z^2/2n) / (1 + z^2/n) -+ z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n), z = 1.959964.
+        let cases = [
+            (32, 50, 0.501_410_168_761_127, 0.758_612_503_481_532_5),
+            (0, 10, 0.0, 0.277_532_799_862_889_2),
+            (10, 10, 0.722_467_200_137_110_7, 1.0),
+            (7, 10, 0.396_778_147_461_145_37, 0.892_208_732_593_698_9),
+            (1, 2, 0.094_531_205_734_230_74, 0.905_468_794_265_769_3),
+        ];
+        for (k, n, low, high) in cases {
+            let (l, h) = wilson_ci95(k, n);
+            assert!((l - low).abs() < 1e-12 && (h - high).abs() < 1e-12, "{k}/{n}: ({l}, {h})");
+        }
+        assert_eq!(wilson_ci95(0, 0), (0.0, 1.0));
+        let e = Evaluation { episodes: 50, grasp_success_rate: 0.64, lift_success_rate: 0.36, ..Evaluation::default() };
+        assert_eq!((e.grasps(), e.lifts()), (32, 18));
+        assert_eq!(e.describe_grasp(), "64% [50, 76] of 50");
     }
 
     #[test]
