@@ -25,8 +25,8 @@ pub enum Error {
     ResourceExhausted(String),
     /// The call was abandoned: its caller went away, its deadline passed, or the server
     /// is stopping.
-    #[error("cancelled: {0}")]
-    Cancelled(String),
+    #[error("cancelled: the caller went away or the server is stopping")]
+    Cancelled,
     /// The data folder cannot take the write: the disk is full, or the folder is read-only.
     /// Not the caller's fault and not a bug: the operator can fix it, and the same call
     /// succeeds after. Training jobs that meet it go back to the queue.

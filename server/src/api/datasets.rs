@@ -246,7 +246,7 @@ impl DatasetsApi {
         for &(first, count) in &pages {
             let page = self.ctx.store.dataset_demos_page(r.dataset_id, first, count).await?;
             if token.is_cancelled() {
-                return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+                return Err(Error::Cancelled);
             }
             let (spec, params) = (spec.clone(), params);
             let (page_weights, page_labels) = tokio::task::spawn_blocking(move || -> Result<_> {

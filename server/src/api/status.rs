@@ -13,7 +13,7 @@ impl From<Error> for Status {
             Error::AlreadyExists(_) => Code::AlreadyExists,
             Error::Unauthenticated(_) => Code::Unauthenticated,
             Error::ResourceExhausted(_) => Code::ResourceExhausted,
-            Error::Cancelled(_) => Code::Cancelled,
+            Error::Cancelled => Code::Cancelled,
             Error::Storage(crate::error::Storage::Full) => Code::ResourceExhausted,
             Error::Storage(crate::error::Storage::ReadOnly) => Code::FailedPrecondition,
             Error::Internal(cause) => {

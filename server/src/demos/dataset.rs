@@ -110,9 +110,7 @@ pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -
     if demos.is_empty() {
         return Err(Error::invalid("chunk", "the file holds no demonstrations (no data/demo_N groups)"));
     }
-    if demos.len() > limits.max_trajectories {
-        return Err(Error::ResourceExhausted(format!("{} trajectories, over the limit of {}", demos.len(), limits.max_trajectories)));
-    }
+    limits.check_size(demos.len(), demos.iter().map(RecordedDemo::len).sum())?;
     for d in demos {
         if d.state_dim != spec.observation_size {
             let hint = if d.state_dim == 40 { " (this looks like a file of MuJoCo states, .sim.hdf5; upload the observations, .obs.hdf5)" } else { "" };

@@ -153,7 +153,7 @@ impl<'a> Tally<'a> {
     /// the checks, counting its T against the dataset's limits.
     pub fn actions(&mut self, group: &Group, key: &str, width: usize) -> Result<(Vec<f64>, usize)> {
         if (self.stop)() {
-            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+            return Err(Error::Cancelled);
         }
         let ds = group.dataset("actions").map_err(|_| invalid(format!("{key} is missing")))?;
         let (t, _) = check(&ds, key, Shape { rows: Rows::AtMost(self.limits.max_trajectory_length), width: Width::Exactly(width), vector: false })?;

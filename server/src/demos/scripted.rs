@@ -365,7 +365,7 @@ pub fn generate_set_until(compiled: &CompiledEnv, quality: Quality, count: usize
     })?;
     while demos.len() < count {
         if stop() {
-            return Err(Error::Cancelled("the caller went away or the server is stopping".into()));
+            return Err(Error::Cancelled);
         }
         if next >= limit {
             return Err(Error::Internal(anyhow::anyhow!("the {quality:?} demonstrator kept {} of {} episodes", demos.len(), next - seed)));

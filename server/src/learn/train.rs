@@ -243,7 +243,7 @@ pub fn evaluate_until(learner: &Learner, compiled: &CompiledEnv, episodes: usize
         let mut last_touches = 0;
         for t in 0..horizon {
             if t % 50 == 0 && stop() {
-                return Err(crate::error::Error::Cancelled("the caller went away or the server is stopping".into()));
+                return Err(crate::error::Error::Cancelled);
             }
             let action = to_action(&learner.act_mean(&to_f32(&obs)));
             let step = env.step(&action);
