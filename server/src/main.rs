@@ -252,6 +252,10 @@ enum BenchCommand {
         /// Updates timed (after 20 of warm-up).
         #[arg(long, default_value_t = 300)]
         updates: usize,
+        /// The update's matmuls: auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16), fp32
+        /// or bf16.
+        #[arg(long, default_value = "auto")]
+        precision: String,
         /// cpu, or cuda on a GPU host.
         #[arg(long, default_value = "cpu")]
         device: String,
@@ -316,12 +320,13 @@ fn main() -> anyhow::Result<()> {
         Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
         Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
-        Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, device, json }) => {
-            let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, parse_device(&device)?)?;
+        Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, precision, device, json }) => {
+            let precision = ciql_server::learn::precision::PrecisionSetting::parse(&precision)?;
+            let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, precision, parse_device(&device)?)?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
-                println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads: {:.1} updates/s", report.threads, report.updates_per_sec);
+                println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads, {}: {:.1} updates/s", report.threads, report.precision, report.updates_per_sec);
             }
             Ok(())
         }

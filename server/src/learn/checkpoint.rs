@@ -39,9 +39,9 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     let _ = std::fs::remove_dir_all(&partial);
     let written = (|| {
         std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
-        learner.actor_vs.save(partial.join(ACTOR)).map_err(|e| io(e, &partial))?;
-        learner.critic_vs.save(partial.join(CRITIC)).map_err(|e| io(e, &partial))?;
-        learner.target_vs.save(partial.join(TARGET)).map_err(|e| io(e, &partial))?;
+        for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
+            tch::Tensor::write_safetensors(&params.named(), partial.join(name)).map_err(|e| io(e, &partial))?;
+        }
         let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, &partial))?;
         std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         let _ = std::fs::remove_dir_all(dir);
@@ -73,10 +73,11 @@ pub fn digest(dir: &Path) -> Result<(String, u64)> {
 pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
     let bytes = std::fs::read(dir.join(MANIFEST)).map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| io(e, dir))?;
-    let mut learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device, 0)?;
-    learner.actor_vs.load(dir.join(ACTOR)).map_err(|e| io(e, dir))?;
-    learner.critic_vs.load(dir.join(CRITIC)).map_err(|e| io(e, dir))?;
-    learner.target_vs.load(dir.join(TARGET)).map_err(|e| io(e, dir))?;
+    let learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device, 0)?;
+    for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
+        let saved: std::collections::HashMap<String, tch::Tensor> = tch::Tensor::read_safetensors(dir.join(name)).map_err(|e| io(e, dir))?.into_iter().collect();
+        params.load("", &saved).map_err(|e| io(format_args!("{name}: {e}"), dir))?;
+    }
     Ok((learner, manifest))
 }
 
@@ -104,7 +105,7 @@ mod tests {
         assert_eq!(learner.act_mean(&obs), loaded.act_mean(&obs));
         let o = tch::Tensor::from_slice(&obs).reshape([3, 50]);
         let a = tch::Tensor::zeros([3, 7], (tch::Kind::Float, Device::Cpu));
-        let q = |l: &Learner| Vec::<f32>::try_from(l.critic.q(&o, &a).view([-1])).unwrap();
+        let q = |l: &Learner| Vec::<f32>::try_from(l.q_values(&o, &a).view([-1])).unwrap();
         assert_eq!(q(&learner), q(&loaded));
         assert!(!dir.path().join("ckpt.partial").exists());
         let (sha, bytes) = digest(&dir.path().join("ckpt")).unwrap();

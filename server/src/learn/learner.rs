@@ -8,7 +8,8 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use super::adam::Adam;
-use super::nets::{standard_normal, Actor, Critic};
+use super::nets::{standard_normal, Actor, Critic, Params, Registry, Sample};
+use super::precision::Precision;
 use super::objectives::{actor_loss, critic_loss, Algorithm, CriticBatch};
 use crate::error::{Error, Result};
 
@@ -150,20 +151,20 @@ pub struct UpdateMetrics {
 pub struct Learner {
     pub config: LearnerConfig,
     pub device: Device,
-    pub actor_vs: nn::VarStore,
-    pub critic_vs: nn::VarStore,
-    pub target_vs: nn::VarStore,
+    /// The format of the update's matmuls (acting and evaluating are always float32).
+    pub precision: Precision,
     pub actor: Actor,
     pub critic: Critic,
-    target: Critic,
+    pub actor_params: Params,
+    pub critic_params: Params,
+    /// The critic's target copy (no gradients).
+    pub target_params: Params,
     actor_opt: Adam,
     critic_opt: Adam,
     /// log alpha_ent and its optimiser, when the temperature is learned.
-    temperature: Option<(Tensor, Adam, nn::VarStore)>,
+    temperature: Option<(Params, Adam)>,
     /// The policy's sampling noise: a stream of our own, saved with the learner.
     pub noise: ChaCha8Rng,
-    /// (target, online) parameter pairs for the soft update.
-    target_pairs: Vec<(Tensor, Tensor)>,
     /// The confidence prior lambda for the algorithm (1 for IQ-Learn).
     pub lambda: f64,
     obs_dim: i64,
@@ -171,43 +172,64 @@ pub struct Learner {
 }
 
 impl Learner {
-    /// A fresh learner. `mean_confidence` is mean w over the whole expert set. Weights are
-    /// drawn from libtorch's generator (seed it with `tch::manual_seed`), sampling noise
-    /// from a stream seeded with `seed`.
+    /// A fresh learner (float32 updates; see [`Learner::with_precision`]). `mean_confidence`
+    /// is mean w over the whole expert set. Weights are drawn from libtorch's generator (seed
+    /// it with `tch::manual_seed`), sampling noise from a stream seeded with `seed`.
     pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, mean_confidence: f64, device: Device, seed: u64) -> Result<Self> {
         config.validate()?;
         let (o, a) = (obs_dim as i64, act_dim as i64);
-        let actor_vs = nn::VarStore::new(device);
-        let critic_vs = nn::VarStore::new(device);
-        let mut target_vs = nn::VarStore::new(device);
-        let actor = Actor::new(&actor_vs.root(), o, a, &config.hidden, config.log_std_bounds);
-        let critic = Critic::new(&critic_vs.root(), o, a, &config.hidden, config.twin_critic);
-        let target = Critic::new(&target_vs.root(), o, a, &config.hidden, config.twin_critic);
-        target_vs.copy(&critic_vs).map_err(|e| Error::Internal(e.into()))?;
-        target_vs.freeze();
-        let actor_opt = Adam::new(&actor_vs, config.actor_lr);
-        let critic_opt = Adam::new(&critic_vs, config.critic_lr);
+        // The var stores only initialise (libtorch's generator, in a fixed order) and name
+        // the variables; the networks' parameters are the flat tensors made from them.
+        let (actor_vs, critic_vs, target_vs) = (nn::VarStore::new(device), nn::VarStore::new(device), nn::VarStore::new(device));
+        let (mut actor_reg, mut critic_reg, mut target_reg) = (Registry::new(&actor_vs), Registry::new(&critic_vs), Registry::new(&target_vs));
+        let actor = Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds);
+        let critic = Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic);
+        let _target = Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic);
+        let actor_params = actor_reg.into_params(true);
+        let critic_params = critic_reg.into_params(true);
+        let mut target_params = target_reg.into_params(false);
+        target_params.copy_from(&critic_params);
+        let actor_opt = Adam::new(&actor_params, config.actor_lr);
+        let critic_opt = Adam::new(&critic_params, config.critic_lr);
         let temperature = if config.learn_temperature {
             let vs = nn::VarStore::new(device);
-            let log_alpha = vs.root().var("log_alpha", &[1], nn::Init::Const(config.alpha_ent.ln()));
-            let opt = Adam::new(&vs, config.actor_lr.max(1e-4));
-            Some((log_alpha, opt, vs))
+            let mut reg = Registry::new(&vs);
+            reg.var(&[], "log_alpha", &[1], nn::Init::Const(config.alpha_ent.ln()));
+            let log_alpha = reg.into_params(true);
+            let opt = Adam::new(&log_alpha, config.actor_lr.max(1e-4));
+            Some((log_alpha, opt))
         } else {
             None
         };
-        let online = critic_vs.variables();
-        let target_pairs: Vec<(Tensor, Tensor)> = target_vs
-            .variables()
-            .into_iter()
-            .map(|(name, t)| (t, online[&name].shallow_clone()))
-            .collect();
         let lambda = match config.algorithm {
             Algorithm::IqLearn => 1.0,
             Algorithm::CiqlA => mean_confidence.max(config.lambda_min),
             Algorithm::CiqlE | Algorithm::IqLearnFilter => mean_confidence.max(1e-6),
         };
         let noise = ChaCha8Rng::seed_from_u64(seed);
-        Ok(Self { config, device, actor_vs, critic_vs, target_vs, actor, critic, target, actor_opt, critic_opt, temperature, noise, target_pairs, lambda, obs_dim: o, act_dim: a })
+        Ok(Self {
+            config,
+            device,
+            precision: Precision::Fp32,
+            actor,
+            critic,
+            actor_params,
+            critic_params,
+            target_params,
+            actor_opt,
+            critic_opt,
+            temperature,
+            noise,
+            lambda,
+            obs_dim: o,
+            act_dim: a,
+        })
+    }
+
+    /// The same learner, its updates run in `precision`.
+    pub fn with_precision(mut self, precision: Precision) -> Self {
+        self.precision = precision;
+        self
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -221,7 +243,7 @@ impl Learner {
     /// The current temperature.
     pub fn alpha_ent(&self) -> f64 {
         match &self.temperature {
-            Some((log_alpha, _, _)) => log_alpha.exp().double_value(&[0]),
+            Some((log_alpha, _)) => log_alpha.flat().exp().double_value(&[0]),
             None => self.config.alpha_ent,
         }
     }
@@ -237,6 +259,7 @@ impl Learner {
         let b = expert.obs.size()[0];
         let alpha = self.alpha_ent();
         let gamma = self.config.gamma;
+        let kind = self.precision.kind();
         let obs = Tensor::cat(&[&expert.obs, &agent.obs], 0);
         let act = Tensor::cat(&[&expert.act, &agent.act], 0);
         let next_obs = Tensor::cat(&[&expert.next_obs, &agent.next_obs], 0);
@@ -246,18 +269,21 @@ impl Learner {
         // the a' ~ pi(.|s) at which V(s) is taken; after the critic step the same sample,
         // reparameterised, drives the actor update (the actor has not moved in between, so
         // this is one forward pass instead of two, with the same distribution).
+        let actor_w = self.actor_params.weights(kind);
         let eps = standard_normal(&mut self.noise, 4 * b, self.act_dim, self.device);
-        let current = self.actor.sample(&obs, &eps.narrow(0, 0, 2 * b));
+        let current = self.actor.sample(&actor_w, &obs, &eps.narrow(0, 0, 2 * b));
         let (current_action, current_log_prob) = (current.action.detach(), current.log_prob.detach());
         // y = (1 - done) gamma V_target(s'), under no-grad.
         let y = tch::no_grad(|| {
-            let next = self.actor.sample(&next_obs, &eps.narrow(0, 2 * b, 2 * b));
-            let next_v = self.target.q(&next_obs, &next.action) - next.log_prob * alpha;
+            let next = self.actor.sample(&actor_w, &next_obs, &eps.narrow(0, 2 * b, 2 * b));
+            let target_w = self.target_params.weights_detached(kind);
+            let next_v = self.critic.q(&target_w, &next_obs, &next.action) - next.log_prob * alpha;
             (done.ones_like() - &done) * next_v * gamma
         });
 
         // The critic at (s, a) and (s, a'), the states projected once per Q network.
-        let qs = self.critic.each_at(&obs, &[&act, &current_action]);
+        let critic_w = self.critic_params.weights(kind);
+        let qs = self.critic.each_at(&critic_w, &obs, &[&act, &current_action]);
         let (y_expert, y_agent) = (y.narrow(0, 0, b), y.narrow(0, b, b));
         let mut total = None;
         let mut terms = None;
@@ -284,26 +310,25 @@ impl Learner {
         self.critic_opt.backward_step(&critic_total);
         let terms = terms.expect("at least one Q network");
 
-        // The actor, against the updated critic (whose parameters it must not move).
-        self.critic_vs.freeze();
+        // The actor, against the updated critic, whose weights it reads detached: the
+        // gradient reaches the actions, not the critic's parameters.
+        let critic_w = self.critic_params.weights_detached(kind);
         let sample = current;
-        let inside = &sample.log_prob * alpha - self.critic.q(&obs, &sample.action);
+        let inside = &sample.log_prob * alpha - self.critic.q(&critic_w, &obs, &sample.action);
         let actor_objective = actor_loss(self.config.algorithm, &inside.narrow(0, 0, b), &inside.narrow(0, b, b), &expert.w, self.lambda);
         self.actor_opt.backward_step(&actor_objective);
-        self.critic_vs.unfreeze();
 
-        if let Some((log_alpha, opt, _)) = &mut self.temperature {
+        if let Some((log_alpha, opt)) = &mut self.temperature {
             let target_entropy = -(self.act_dim as f64);
-            let alpha_loss = -(log_alpha.shallow_clone() * (sample.log_prob.detach() + target_entropy)).mean(Kind::Float);
+            let alpha_loss = -(log_alpha.flat().shallow_clone() * (sample.log_prob.detach() + target_entropy)).mean(Kind::Float);
             opt.backward_step(&alpha_loss);
         }
 
         // Soft target update: theta' <- theta' + tau (theta - theta').
         let tau = self.config.tau;
         tch::no_grad(|| {
-            for (target, online) in &mut self.target_pairs {
-                let _ = target.lerp_(online, tau);
-            }
+            let mut target = self.target_params.flat().shallow_clone();
+            let _ = target.lerp_(self.critic_params.flat(), tau);
         });
 
         UpdateMetrics {
@@ -317,17 +342,27 @@ impl Learner {
         }
     }
 
+    /// Q(s, a) of the critic, float32, no gradients.
+    pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
+        tch::no_grad(|| self.critic.q(&self.critic_params.weights_detached(Kind::Float), obs, act))
+    }
+
+    /// Actions sampled from the policy for given noise, float32, no gradients.
+    pub fn policy_sample(&self, obs: &Tensor, eps: &Tensor) -> Sample {
+        tch::no_grad(|| self.actor.sample(&self.actor_params.weights_detached(Kind::Float), obs, eps))
+    }
+
     /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
     pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
         let obs = self.rows(observations);
-        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&obs)))
+        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&self.actor_params.weights_detached(Kind::Float), &obs)))
     }
 
     /// Actions sampled from the policy, with the learner's noise stream.
     pub fn act_sample(&mut self, observations: &[f32]) -> Vec<f32> {
         let obs = self.rows(observations);
         let eps = standard_normal(&mut self.noise, obs.size()[0], self.act_dim, self.device);
-        Self::to_vec(tch::no_grad(|| self.actor.sample(&obs, &eps).action))
+        Self::to_vec(self.policy_sample(&obs, &eps).action)
     }
 
     fn rows(&self, observations: &[f32]) -> Tensor {
@@ -342,13 +377,13 @@ impl Learner {
     /// Every tensor of the learner's state (weights, optimiser moments, temperature), named.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
-        for (prefix, vs) in [("actor", &self.actor_vs), ("critic", &self.critic_vs), ("target", &self.target_vs)] {
-            out.extend(vs.variables().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
+        for (prefix, params) in [("actor", &self.actor_params), ("critic", &self.critic_params), ("target", &self.target_params)] {
+            out.extend(params.named().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
         }
         out.extend(self.actor_opt.state("actor_opt"));
         out.extend(self.critic_opt.state("critic_opt"));
-        if let Some((log_alpha, opt, _)) = &self.temperature {
-            out.push(("log_alpha".to_owned(), log_alpha.shallow_clone()));
+        if let Some((log_alpha, opt)) = &self.temperature {
+            out.push(("log_alpha".to_owned(), log_alpha.flat().detach()));
             out.extend(opt.state("alpha_opt"));
         }
         out
@@ -357,18 +392,15 @@ impl Learner {
     /// Restores [`Learner::state_tensors`]; an error names what is missing.
     pub fn restore_state(&mut self, saved: &std::collections::HashMap<String, Tensor>) -> Result<()> {
         let missing = |what: &str| Error::FailedPrecondition(format!("the saved learner state has no {what}"));
-        for (prefix, vs) in [("actor", &mut self.actor_vs), ("critic", &mut self.critic_vs), ("target", &mut self.target_vs)] {
-            for (name, mut t) in vs.variables() {
-                let src = saved.get(&format!("{prefix}.{name}")).ok_or_else(|| missing(&format!("{prefix}.{name}")))?;
-                tch::no_grad(|| t.copy_(src));
-            }
+        for (prefix, params) in [("actor.", &self.actor_params), ("critic.", &self.critic_params), ("target.", &self.target_params)] {
+            params.load(prefix, saved).map_err(|e| Error::FailedPrecondition(format!("the saved learner state does not fit: {e}")))?;
         }
         if !self.actor_opt.restore("actor_opt", saved) || !self.critic_opt.restore("critic_opt", saved) {
             return Err(missing("optimiser state"));
         }
-        if let Some((log_alpha, opt, _)) = &mut self.temperature {
+        if let Some((log_alpha, opt)) = &mut self.temperature {
             let src = saved.get("log_alpha").ok_or_else(|| missing("log_alpha"))?;
-            tch::no_grad(|| log_alpha.copy_(src));
+            tch::no_grad(|| log_alpha.flat().shallow_clone().copy_(&src.reshape([-1])));
             if !opt.restore("alpha_opt", saved) {
                 return Err(missing("temperature optimiser state"));
             }
@@ -400,14 +432,14 @@ mod tests {
         for algorithm in Algorithm::ALL {
             let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(algorithm) };
             let mut learner = Learner::new(config, 10, 3, 0.6, Device::Cpu, 0).unwrap();
-            let before: Vec<Tensor> = learner.target_pairs.iter().map(|(t, _)| t.copy()).collect();
+            let before = learner.target_params.flat().copy();
             for _ in 0..20 {
                 let m = learner.update(&random_batch(16, 10, 3, Device::Cpu), &random_batch(16, 10, 3, Device::Cpu));
                 for v in [m.critic_loss, m.actor_loss, m.expert_term, m.value_term, m.chi2_term, m.noise_term] {
                     assert!(v.is_finite(), "{algorithm:?}: {m:?}");
                 }
             }
-            let moved = learner.target_pairs.iter().zip(&before).any(|((t, _), b)| (t - b).abs().max().double_value(&[]) > 0.0);
+            let moved = (learner.target_params.flat() - &before).abs().max().double_value(&[]) > 0.0;
             assert!(moved, "{algorithm:?}: target did not move");
             let actions = learner.act_mean(&vec![0.1; 20]);
             assert_eq!(actions.len(), 6);
@@ -435,10 +467,7 @@ mod tests {
         tch::manual_seed(3);
         let config = LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlA) };
         let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu, 0).unwrap();
-        let weights = |l: &Learner| {
-            let sorted = |vs: &nn::VarStore| vs.variables().into_iter().collect::<std::collections::BTreeMap<_, _>>().into_values();
-            sorted(&l.actor_vs).chain(sorted(&l.critic_vs)).map(|t| t.copy()).collect::<Vec<_>>()
-        };
+        let weights = |l: &Learner| vec![l.actor_params.flat().copy(), l.critic_params.flat().copy()];
         let before = weights(&learner);
         learner.set_lr_scale(0.0);
         learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
@@ -458,5 +487,33 @@ mod tests {
             learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
         }
         assert_ne!(learner.alpha_ent(), start);
+    }
+
+    #[test]
+    fn bf16_and_fp32_updates_agree() {
+        // The same learner (same weights and noise stream: the second is restored from the
+        // first, not re-seeded, since tests share libtorch's generator) updated once in each
+        // precision on one batch of the Lift sizes.
+        let config = LearnerConfig { hidden: vec![256, 256], batch: 256, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let mut fp32 = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu, 0).unwrap();
+        let mut bf16 = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0).unwrap().with_precision(Precision::Bf16);
+        bf16.restore_state(&fp32.state_tensors().into_iter().map(|(n, t)| (n, t.copy())).collect()).unwrap();
+        let (expert, agent) = (random_batch(256, 50, 7, Device::Cpu), random_batch(256, 50, 7, Device::Cpu));
+        let (a, b) = (fp32.update(&expert, &agent), bf16.update(&expert, &agent));
+        // bfloat16 keeps 8 significant bits (rounding 2^-9 relative per number); the layers
+        // sum 50-256 products, so outputs stay within about 1%. The critic's terms partly
+        // cancel, so each is held to 1% of their summed magnitudes, not of itself.
+        let scale = [a.expert_term, a.value_term, a.chi2_term, a.noise_term].iter().map(|t| t.abs()).sum::<f64>();
+        for (name, x, y) in [("expert_term", a.expert_term, b.expert_term), ("value_term", a.value_term, b.value_term), ("chi2_term", a.chi2_term, b.chi2_term), ("noise_term", a.noise_term, b.noise_term), ("critic_loss", a.critic_loss, b.critic_loss)] {
+            assert!((x - y).abs() <= 0.01 * scale, "{name}: fp32 {x} vs bf16 {y} (scale {scale})");
+        }
+        assert!((a.actor_loss - b.actor_loss).abs() <= 0.01 * a.actor_loss.abs(), "actor_loss {} vs {}", a.actor_loss, b.actor_loss);
+        // The gradients the update stepped with (left in the flat tensors' grad) point the
+        // same way: cosine similarity above 0.99 for the critic and the actor.
+        let cosine = |x: &Tensor, y: &Tensor| (x * y).sum(Kind::Double).double_value(&[]) / (x.norm().double_value(&[]) * y.norm().double_value(&[]));
+        let critic = cosine(&fp32.critic_params.flat().grad(), &bf16.critic_params.flat().grad());
+        let actor = cosine(&fp32.actor_params.flat().grad(), &bf16.actor_params.flat().grad());
+        assert!(critic > 0.99 && actor > 0.99, "cosine: critic {critic}, actor {actor}");
+        assert_eq!(bf16.critic_params.flat().kind(), Kind::Float, "master weights stay float32");
     }
 }

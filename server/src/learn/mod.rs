@@ -3,7 +3,8 @@
 //! libtorch calls block, so callers run them on their own threads.
 //!
 //! - [`confidence`]: noise-angle confidence per transition (pure math).
-//! - [`nets`]: the actor and the critic.
+//! - [`nets`]: the actor and the critic, each network's parameters in one flat tensor.
+//! - [`precision`]: float32 or bfloat16 matmuls in the update, and `auto`'s choice.
 //! - [`objectives`]: the critic objectives of IQ-Learn, IQ-Learn(filter), CIQL-E, CIQL-A and
 //!   the actor objective, term by term.
 //! - [`adam`]: Adam with its moments as our own tensors (exact resume).
@@ -24,6 +25,7 @@ pub mod checkpoint;
 pub mod learner;
 pub mod memory;
 pub mod objectives;
+pub mod precision;
 pub mod reward;
 pub mod train;
 

@@ -1,39 +1,211 @@
 //! The networks, on libtorch through tch: the SAC actor (a tanh-squashed diagonal Gaussian)
 //! and the Q critic (single by default, twin as an option). Shapes: observations [B, obs],
-//! actions [B, act], values [B, 1]. All float32.
-use tch::nn::{self, Module};
-use tch::Tensor;
+//! actions [B, act], values [B, 1].
+//!
+//! Each network's parameters live in one flat float32 tensor ([`Params`]); a forward pass
+//! takes [`Weights`], views of that tensor in the pass's precision. One flat tensor makes the
+//! optimiser step, the soft target update and the bfloat16 cast one libtorch call per network
+//! instead of one per layer (an update is small enough that per-call costs show). In bfloat16
+//! the matmuls and the activations between layers are bfloat16 (AMX or AVX512-BF16 do them,
+//! accumulating in float32); every network output is cast back to float32 before anything
+//! else is computed from it, so log-probabilities, Q values, TD targets and the losses stay
+//! float32 (see [`crate::learn::precision`]).
+use tch::nn;
+use tch::{Kind, Tensor};
 
 /// log(2 pi) / 2.
 const HALF_LOG_2PI: f64 = 0.918_938_533_204_672_8;
 
+/// The variables modules create while they are built, in creation order, under the names a
+/// `tch::nn::VarStore` gives them (the names checkpoints store).
+pub struct Registry<'a> {
+    root: nn::Path<'a>,
+    vars: Vec<(String, Tensor)>,
+}
+
+/// Where a linear layer's weight and bias are in a network's [`Weights`].
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct Layer {
+    pub(crate) weight: usize,
+    pub(crate) bias: usize,
+}
+
+impl<'a> Registry<'a> {
+    /// Variables are initialised through `vs` (libtorch's generator, in creation order), then
+    /// copied into [`Params`] by [`Registry::into_params`].
+    pub fn new(vs: &'a nn::VarStore) -> Self {
+        Self { root: vs.root(), vars: Vec::new() }
+    }
+
+    fn add(&mut self, name: String, t: Tensor) -> usize {
+        self.vars.push((name, t));
+        self.vars.len() - 1
+    }
+
+    /// An `nn::linear` layer (its initialisation) at `path`.
+    pub(crate) fn linear(&mut self, path: &[&str], input: i64, output: i64, config: nn::LinearConfig) -> Layer {
+        let at = path.iter().fold(self.root.clone(), |p, c| p / *c);
+        let lin = nn::linear(&at, input, output, config);
+        let weight = self.add(at.path("weight"), lin.ws);
+        let bias = self.add(at.path("bias"), lin.bs.expect("layers have a bias"));
+        Layer { weight, bias }
+    }
+
+    pub(crate) fn var(&mut self, path: &[&str], name: &str, dims: &[i64], init: nn::Init) -> usize {
+        let at = path.iter().fold(self.root.clone(), |p, c| p / *c);
+        let t = at.var(name, dims, init);
+        self.add(at.path(name), t)
+    }
+
+    /// One flat float32 tensor holding every variable, with gradients when `trainable`.
+    pub fn into_params(self, trainable: bool) -> Params {
+        let mut entries = Vec::with_capacity(self.vars.len());
+        let mut offset = 0;
+        for (name, t) in &self.vars {
+            let numel = t.numel() as i64;
+            entries.push(Entry { name: name.clone(), shape: t.size(), offset, numel });
+            offset += numel;
+        }
+        let parts: Vec<Tensor> = self.vars.iter().map(|(_, t)| t.detach().reshape([-1])).collect();
+        let flat = tch::no_grad(|| Tensor::cat(&parts, 0)).set_requires_grad(trainable);
+        Params { flat, entries }
+    }
+}
+
+#[derive(Debug, Clone)]
+struct Entry {
+    name: String,
+    shape: Vec<i64>,
+    offset: i64,
+    numel: i64,
+}
+
+/// A network's parameters: one flat float32 tensor and where each named variable is in it.
+#[derive(Debug)]
+pub struct Params {
+    flat: Tensor,
+    entries: Vec<Entry>,
+}
+
+/// The parameters as one forward pass uses them, in its precision.
+pub struct Weights {
+    views: Vec<Tensor>,
+    kind: Kind,
+}
+
+impl Weights {
+    pub(crate) fn get(&self, i: usize) -> &Tensor {
+        &self.views[i]
+    }
+
+    /// `x` in this pass's precision.
+    fn input(&self, x: &Tensor) -> Tensor {
+        if x.kind() == self.kind { x.shallow_clone() } else { x.to_kind(self.kind) }
+    }
+}
+
+impl Params {
+    /// Views in `kind` that stay in the autograd graph: a loss computed from them puts its
+    /// gradient (float32, through the cast) in the flat tensor's `grad`.
+    pub fn weights(&self, kind: Kind) -> Weights {
+        self.split(&self.flat.to_kind(kind), kind)
+    }
+
+    /// Views in `kind` that no gradient reaches (acting, targets, the critic under the actor).
+    pub fn weights_detached(&self, kind: Kind) -> Weights {
+        tch::no_grad(|| self.split(&self.flat.detach().to_kind(kind), kind))
+    }
+
+    fn split(&self, src: &Tensor, kind: Kind) -> Weights {
+        let sizes: Vec<i64> = self.entries.iter().map(|e| e.numel).collect();
+        let views = src.split_with_sizes(sizes.as_slice(), 0).into_iter().zip(&self.entries).map(|(p, e)| p.view(e.shape.as_slice())).collect();
+        Weights { views, kind }
+    }
+
+    /// The flat float32 tensor (a leaf when trainable).
+    pub fn flat(&self) -> &Tensor {
+        &self.flat
+    }
+
+    pub fn shallow_clone(&self) -> Self {
+        Self { flat: self.flat.shallow_clone(), entries: self.entries.clone() }
+    }
+
+    /// Numbers held.
+    pub fn numel(&self) -> i64 {
+        self.entries.iter().map(|e| e.numel).sum()
+    }
+
+    /// Each variable of `flat` (this layout: the parameters themselves, or an optimiser's
+    /// moments), named and shaped, sharing its storage.
+    pub fn named_in(&self, flat: &Tensor) -> Vec<(String, Tensor)> {
+        let flat = flat.detach();
+        self.entries.iter().map(|e| (e.name.clone(), flat.narrow(0, e.offset, e.numel).view(e.shape.as_slice()))).collect()
+    }
+
+    /// The parameters, named as a `tch::nn::VarStore` names them (what checkpoints store).
+    pub fn named(&self) -> Vec<(String, Tensor)> {
+        self.named_in(&self.flat)
+    }
+
+    /// Copies every variable of `flat`'s layout from `saved[prefix + name]`; the error names
+    /// the first variable missing or of another shape.
+    pub fn load_into(&self, flat: &Tensor, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> std::result::Result<(), String> {
+        for (name, mut view) in self.named_in(flat) {
+            let key = format!("{prefix}{name}");
+            let src = saved.get(&key).ok_or_else(|| format!("no {key}"))?;
+            if src.size() != view.size() {
+                return Err(format!("{key} has shape {:?}, expected {:?}", src.size(), view.size()));
+            }
+            tch::no_grad(|| view.copy_(src));
+        }
+        Ok(())
+    }
+
+    /// [`Params::load_into`] for the parameters themselves.
+    pub fn load(&self, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> std::result::Result<(), String> {
+        self.load_into(&self.flat, prefix, saved)
+    }
+
+    /// Copies `other`'s values (same layout).
+    pub fn copy_from(&mut self, other: &Params) {
+        tch::no_grad(|| self.flat.copy_(&other.flat));
+    }
+}
+
 /// A ReLU multilayer perceptron (no activation after the last layer).
 #[derive(Debug)]
 pub struct Mlp {
-    layers: Vec<nn::Linear>,
+    layers: Vec<Layer>,
 }
 
 impl Mlp {
-    pub fn new(path: &nn::Path, input: i64, hidden: &[i64], output: i64) -> Self {
+    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64) -> Self {
         let mut sizes = vec![input];
         sizes.extend_from_slice(hidden);
         sizes.push(output);
         let layers = sizes
             .windows(2)
             .enumerate()
-            .map(|(i, w)| nn::linear(path / format!("l{i}"), w[0], w[1], Default::default()))
+            .map(|(i, w)| {
+                let name = format!("l{i}");
+                let mut at: Vec<&str> = path.to_vec();
+                at.push(&name);
+                reg.linear(&at, w[0], w[1], Default::default())
+            })
             .collect();
         Self { layers }
     }
-}
 
-impl Module for Mlp {
-    fn forward(&self, x: &Tensor) -> Tensor {
+    /// The output in float32, whatever the precision of `w`.
+    fn forward(&self, w: &Weights, x: &Tensor) -> Tensor {
         let last = self.layers.len().saturating_sub(1);
-        self.layers.iter().enumerate().fold(x.shallow_clone(), |h, (i, layer)| {
-            let h = layer.forward(&h);
-            if i < last { h.relu() } else { h }
-        })
+        let out = self.layers.iter().enumerate().fold(w.input(x), |h, (i, layer)| {
+            let mut h = h.linear(w.get(layer.weight), Some(w.get(layer.bias)));
+            // In place: the layer's backward keeps its input, not its output.
+            if i < last { h.relu_() } else { h }
+        });
+        out.to_kind(Kind::Float)
     }
 }
 
@@ -55,13 +227,13 @@ pub struct Sample {
 }
 
 impl Actor {
-    pub fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2]) -> Self {
-        Self { net: Mlp::new(path, obs, hidden, 2 * act), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
+    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2]) -> Self {
+        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
     }
 
-    /// Mean and log std; the log std squashed smoothly into [min, max] (paper: [-5, 2]).
-    fn gaussian(&self, obs: &Tensor) -> (Tensor, Tensor) {
-        let out = self.net.forward(obs).chunk(2, -1);
+    /// Mean and log std (float32); the log std squashed smoothly into [min, max] (paper: [-5, 2]).
+    fn gaussian(&self, w: &Weights, obs: &Tensor) -> (Tensor, Tensor) {
+        let out = self.net.forward(w, obs).chunk(2, -1);
         let (mean, raw) = (&out[0], &out[1]);
         let log_std = raw.tanh() * (0.5 * (self.log_std_max - self.log_std_min)) + 0.5 * (self.log_std_max + self.log_std_min);
         (mean.shallow_clone(), log_std)
@@ -70,16 +242,16 @@ impl Actor {
     /// a = tanh(mu + sigma eps) for given standard normal noise eps [B, act] (drawn by the
     /// caller from its own seeded stream, so runs replay exactly), reparameterised so
     /// gradients reach the actor.
-    pub fn sample(&self, obs: &Tensor, eps: &Tensor) -> Sample {
-        let (mean, log_std) = self.gaussian(obs);
+    pub fn sample(&self, w: &Weights, obs: &Tensor, eps: &Tensor) -> Sample {
+        let (mean, log_std) = self.gaussian(w, obs);
         let u = &mean + log_std.exp() * eps;
-        let log_prob_u = (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
+        let log_prob_u = (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, Kind::Float);
         Sample { action: u.tanh(), log_prob: log_prob_u - tanh_log_det(&u), pre_tanh: u }
     }
 
     /// The deterministic action tanh(mu), for evaluation and serving.
-    pub fn mean_action(&self, obs: &Tensor) -> Tensor {
-        self.gaussian(obs).0.tanh()
+    pub fn mean_action(&self, w: &Weights, obs: &Tensor) -> Tensor {
+        self.gaussian(w, obs).0.tanh()
     }
 }
 
@@ -93,7 +265,7 @@ pub fn standard_normal(rng: &mut rand_chacha::ChaCha8Rng, rows: i64, cols: i64, 
 /// log |d tanh(u) / du| summed over action dimensions, in the numerically stable form
 /// 2 (log 2 - u - softplus(-2u)); [B, 1].
 pub fn tanh_log_det(u: &Tensor) -> Tensor {
-    ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(-1, true, tch::Kind::Float)
+    ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(-1, true, Kind::Float)
 }
 
 /// One Q network. Its first layer is split into the state and the action columns, so that
@@ -101,26 +273,32 @@ pub fn tanh_log_det(u: &Tensor) -> Tensor {
 /// the actions (the actor's update) skips the state columns.
 #[derive(Debug)]
 struct QNet {
-    state_in: nn::Linear,
-    action_in: Tensor,
+    state_in: Layer,
+    action_in: usize,
     rest: Mlp,
 }
 
 impl QNet {
-    fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64]) -> Self {
+    fn new(reg: &mut Registry<'_>, name: &str, obs: i64, act: i64, hidden: &[i64]) -> Self {
         let first = hidden[0];
         // The split layer's initialisation is that of one nn::Linear over obs + act inputs.
         let bound = 1.0 / ((obs + act) as f64).sqrt();
         let init = nn::Init::Uniform { lo: -bound, up: bound };
-        let state_in = nn::linear(path / "l0", obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
-        let action_in = path.var("l0_action", &[first, act], init);
-        Self { state_in, action_in, rest: Mlp::new(&(path / "rest"), first, &hidden[1..], 1) }
+        let state_in = reg.linear(&[name, "l0"], obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
+        let action_in = reg.var(&[name], "l0_action", &[first, act], init);
+        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1) }
     }
 
-    /// Q for each action set, all at the same states: [B, 1] each.
-    fn at(&self, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
-        let state = self.state_in.forward(obs);
-        actions.iter().map(|a| self.rest.forward(&(&state + a.matmul(&self.action_in.tr())).relu())).collect()
+    /// Q for each action set, all at the same states: [B, 1] each, float32. The action sets
+    /// go through the layers after the first as one batch (fewer, larger matmuls).
+    fn at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
+        let state = w.input(obs).linear(w.get(self.state_in.weight), Some(w.get(self.state_in.bias)));
+        let (n, rows, width) = (actions.len() as i64, state.size()[0], state.size()[1]);
+        let all = if actions.len() == 1 { actions[0].shallow_clone() } else { Tensor::cat(actions, 0) };
+        // [n, B, H] + [B, H]: each action set's projection added to the same state projection.
+        let mut hidden = w.input(&all).matmul(&w.get(self.action_in).tr()).view([n, rows, width]) + &state;
+        let q = self.rest.forward(w, &hidden.relu_().view([n * rows, width]));
+        q.chunk(n, 0)
     }
 }
 
@@ -131,19 +309,19 @@ pub struct Critic {
 }
 
 impl Critic {
-    pub fn new(path: &nn::Path, obs: i64, act: i64, hidden: &[i64], twin: bool) -> Self {
+    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], twin: bool) -> Self {
         let count = if twin { 2 } else { 1 };
-        Self { nets: (0..count).map(|i| QNet::new(&(path / format!("q{}", i + 1)), obs, act, hidden)).collect() }
+        Self { nets: (0..count).map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden)).collect() }
     }
 
     /// Per Q network, Q at each of `actions` (all taken at `obs`).
-    pub fn each_at(&self, obs: &Tensor, actions: &[&Tensor]) -> Vec<Vec<Tensor>> {
-        self.nets.iter().map(|q| q.at(obs, actions)).collect()
+    pub fn each_at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Vec<Tensor>> {
+        self.nets.iter().map(|q| q.at(w, obs, actions)).collect()
     }
 
     /// Q(s, a): the minimum over the networks.
-    pub fn q(&self, obs: &Tensor, act: &Tensor) -> Tensor {
-        let mut qs = self.each_at(obs, &[act]).into_iter().map(|mut v| v.remove(0));
+    pub fn q(&self, w: &Weights, obs: &Tensor, act: &Tensor) -> Tensor {
+        let mut qs = self.each_at(w, obs, &[act]).into_iter().map(|mut v| v.remove(0));
         let first = qs.next().expect("one or two Q networks");
         qs.fold(first, |a, b| a.minimum(&b))
     }
@@ -167,11 +345,13 @@ mod tests {
     fn the_log_prob_is_the_gaussian_density_minus_the_tanh_correction() {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(tch::Device::Cpu);
-        let actor = Actor::new(&vs.root(), 4, 2, &[8], [-5.0, 2.0]);
+        let mut reg = Registry::new(&vs);
+        let actor = Actor::new(&mut reg, 4, 2, &[8], [-5.0, 2.0]);
+        let w = reg.into_params(true).weights(Kind::Float);
         let obs = Tensor::randn([3, 4], (tch::Kind::Float, tch::Device::Cpu));
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
-        let s = actor.sample(&obs, &standard_normal(&mut rng, 3, 2, tch::Device::Cpu));
-        let (mean, log_std) = actor.gaussian(&obs);
+        let s = actor.sample(&w, &obs, &standard_normal(&mut rng, 3, 2, tch::Device::Cpu));
+        let (mean, log_std) = actor.gaussian(&w, &obs);
         let u = &s.pre_tanh;
         let z = (u - &mean) / log_std.exp();
         let gaussian = (z.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
@@ -181,5 +361,53 @@ mod tests {
         assert!(diff < 1e-3, "{diff}");
         assert!(s.action.abs().max().double_value(&[]) <= 1.0);
         assert!(log_std.min().double_value(&[]) >= -5.0 && log_std.max().double_value(&[]) <= 2.0);
+    }
+
+    #[test]
+    fn parameters_keep_the_var_store_names_and_share_the_flat_storage() {
+        tch::manual_seed(5);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut reg = Registry::new(&vs);
+        let _critic = Critic::new(&mut reg, 4, 2, &[8, 8], false);
+        let params = reg.into_params(true);
+        let names: Vec<String> = params.named().into_iter().map(|(n, _)| n).collect();
+        assert_eq!(names, ["q1.l0.weight", "q1.l0.bias", "q1.l0_action", "q1.rest.l0.weight", "q1.rest.l0.bias", "q1.rest.l1.weight", "q1.rest.l1.bias"]);
+        // The flat tensor holds what the var store initialised, variable after variable.
+        let vars = vs.variables();
+        let flat = params.flat();
+        assert!(flat.narrow(0, 0, 32).view([8, 4]).equal(&vars["q1.l0.weight"]));
+        assert_eq!(params.numel(), 8 * 4 + 8 + 8 * 2 + 8 * 8 + 8 + 8 + 1);
+        // Named views alias the flat tensor: writing through one shows in the other.
+        let (_, mut bias) = params.named().remove(1);
+        let _ = tch::no_grad(|| bias.fill_(0.25));
+        assert_eq!(flat.double_value(&[32]), 0.25);
+    }
+
+    #[test]
+    fn gradients_through_bfloat16_weights_reach_the_float32_parameters() {
+        tch::manual_seed(6);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut reg = Registry::new(&vs);
+        let critic = Critic::new(&mut reg, 6, 3, &[32, 32], false);
+        let params = reg.into_params(true);
+        let obs = Tensor::randn([16, 6], (Kind::Float, tch::Device::Cpu));
+        let act = Tensor::rand([16, 3], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0;
+        let grad_in = |kind: Kind| {
+            let q = critic.q(&params.weights(kind), &obs, &act);
+            assert_eq!(q.kind(), Kind::Float);
+            let mut g = params.flat().grad();
+            if g.defined() {
+                let _ = g.zero_();
+            }
+            q.square().mean(Kind::Float).backward();
+            (q.detach(), params.flat().grad().copy())
+        };
+        let (q32, g32) = grad_in(Kind::Float);
+        let (q16, g16) = grad_in(Kind::BFloat16);
+        assert_eq!(g16.kind(), Kind::Float);
+        // bfloat16 keeps 8 significant bits: relative errors of about 1%.
+        let rel = |a: &Tensor, b: &Tensor| ((a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12));
+        assert!(rel(&q16, &q32) < 0.02, "{}", rel(&q16, &q32));
+        assert!(rel(&g16, &g32) < 0.05, "{}", rel(&g16, &g32));
     }
 }

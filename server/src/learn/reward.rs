@@ -64,12 +64,12 @@ pub fn recover_transitions(learner: &Learner, obs: &[f32], actions: &[f32], next
     let rows = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(learner.device);
     let (obs, act, next) = (rows(obs, o), rows(actions, a), rows(next_obs, o));
     let (q, v_next) = tch::no_grad(|| {
-        let q = learner.critic.q(&obs, &act);
+        let q = learner.q_values(&obs, &act);
         let repeated = next.repeat([VALUE_SAMPLES, 1]);
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let eps = super::nets::standard_normal(&mut rng, VALUE_SAMPLES * n, a, learner.device);
-        let s = learner.actor.sample(&repeated, &eps);
-        let v = (learner.critic.q(&repeated, &s.action) - s.log_prob * learner.alpha_ent()).view([VALUE_SAMPLES, n]).mean_dim(0, false, Kind::Float);
+        let s = learner.policy_sample(&repeated, &eps);
+        let v = (learner.q_values(&repeated, &s.action) - s.log_prob * learner.alpha_ent()).view([VALUE_SAMPLES, n]).mean_dim(0, false, Kind::Float);
         (q.view([-1]), v)
     });
     let to_vec = |x: Tensor| Vec::<f32>::try_from(x.to_device(tch::Device::Cpu)).expect("floats").into_iter().map(f64::from).collect::<Vec<_>>();
