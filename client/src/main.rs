@@ -258,6 +258,13 @@ pub struct SettingsArgs {
     /// A progress event every N updates.
     #[arg(long)]
     pub report_every: Option<u64>,
+    /// The update's matmuls: auto (bf16 where the server's CPU has AMX-BF16 or AVX512-BF16),
+    /// fp32 or bf16.
+    #[arg(long)]
+    pub precision: Option<String>,
+    /// Step the environment after each update instead of beside it.
+    #[arg(long)]
+    pub no_overlap: bool,
     #[command(flatten)]
     pub confidence: ConfidenceArgs,
     /// cpu or cuda.

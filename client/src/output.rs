@@ -104,7 +104,7 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
     use pb::job_event::Body;
     let (kind, body) = match &e.body {
         Some(Body::Snapshot(j)) => ("snapshot", job_json(j)),
-        Some(Body::Started(s)) => ("started", json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step })),
+        Some(Body::Started(s)) => ("started", json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step, "precision": s.precision, "overlap": s.overlap, "threads": s.threads })),
         Some(Body::Progress(p)) => {
             let l = p.losses.clone().unwrap_or_default();
             let losses = json!({ "critic_loss": l.critic_loss, "expert_term": l.expert_term, "value_term": l.value_term, "chi2_term": l.chi2_term, "noise_term": l.noise_term, "actor_loss": l.actor_loss, "alpha_ent": l.alpha_ent });

@@ -50,9 +50,8 @@ enum Command {
         /// cpu, or cuda on a GPU host.
         #[arg(long, default_value = "cpu")]
         device: String,
-        /// libtorch threads. The policy acts on one observation at a time, where more threads
-        /// do not help and, with several evaluations side by side, oversubscribe the cores;
-        /// 0 keeps libtorch's default.
+        /// Threads stepping the episodes' environments (16 episodes at a time, one batched
+        /// actor forward per step on one libtorch thread); 0: one per core.
         #[arg(long, default_value_t = 1)]
         threads: usize,
         /// Print one JSON object.
@@ -134,13 +133,21 @@ struct TrainArgs {
     /// Random-action steps before the first update.
     #[arg(long, default_value_t = 2000)]
     warmup: usize,
+    /// The update's matmuls: auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16), fp32 or
+    /// bf16.
+    #[arg(long, default_value = "auto")]
+    precision: String,
+    /// Step the environment after each update instead of beside it.
+    #[arg(long)]
+    no_overlap: bool,
     /// Evaluate every N updates (0: only at the end).
     #[arg(long, default_value_t = 5000)]
     eval_every: usize,
     /// Evaluation episodes.
     #[arg(long, default_value_t = 10)]
     eval_episodes: usize,
-    /// libtorch threads; 0 keeps libtorch's default.
+    /// Cores the run may use (libtorch's threads for the updates, one fewer with the
+    /// environment beside them; evaluations step over all); 0: all.
     #[arg(long, default_value_t = 0)]
     threads: usize,
     /// Output folder: best/ and last/ checkpoints, resume/ (the whole run), metrics.jsonl,
@@ -263,6 +270,32 @@ enum BenchCommand {
         #[arg(long)]
         json: bool,
     },
+    /// A real training run (CIQL-A, default settings, the final 10-episode evaluation) on
+    /// FILE: updates, environment steps and evaluation episodes per second.
+    Train {
+        /// Demonstrations: robosuite HDF5 files (repeat the flag).
+        #[arg(long = "demos", required = true)]
+        demos: Vec<PathBuf>,
+        /// The environment.
+        #[arg(long, default_value = "iiwa-lift-v1")]
+        env: String,
+        #[arg(long, default_value_t = 3000)]
+        updates: usize,
+        /// auto, fp32 or bf16.
+        #[arg(long, default_value = "auto")]
+        precision: String,
+        /// Step the environment after each update instead of beside it.
+        #[arg(long)]
+        no_overlap: bool,
+        /// Cores the run may use; 0: all.
+        #[arg(long, default_value_t = 0)]
+        threads: usize,
+        #[arg(long, default_value = "cpu")]
+        device: String,
+        /// Print one JSON object.
+        #[arg(long)]
+        json: bool,
+    },
     /// A real ciqld on loopback with one policy: Act latency at batch 1 (p50, p99), then
     /// actions per second with CALLERS concurrent callers.
     Serve {
@@ -312,10 +345,10 @@ fn main() -> anyhow::Result<()> {
         Command::Env(EnvCommand::Parity { obs, sim, json }) => env_parity(&obs, &sim, json),
         Command::Train(args) => train(&args),
         Command::Eval { checkpoint, episodes, seed, horizon, device, threads, json } => {
-            if threads > 0 {
-                tch::set_num_threads(threads as i32);
-            }
-            eval(&checkpoint, episodes, seed, horizon, &device, json)
+            // The episodes' environments step over `threads` threads; the batched actor
+            // forward is small enough for one libtorch thread.
+            tch::set_num_threads(1);
+            eval(&checkpoint, episodes, seed, horizon, &device, if threads > 0 { threads } else { cores() }, json)
         }
         Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
@@ -327,6 +360,22 @@ fn main() -> anyhow::Result<()> {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads, {}: {:.1} updates/s", report.threads, report.precision, report.updates_per_sec);
+            }
+            Ok(())
+        }
+        Command::Bench(BenchCommand::Train { demos, env, updates, precision, no_overlap, threads, device, json }) => {
+            let precision = ciql_server::learn::precision::PrecisionSetting::parse(&precision)?;
+            let demos = read_demos(&demos)?;
+            let compiled = ciql_server::sim::registry::CompiledEnv::build(&env, 0, &ciql_server::sim::scene::assets_dir())?;
+            let threads = if threads > 0 { threads } else { cores() };
+            let report = ciql_server::learn::bench::train(&compiled, &demos, updates, precision, !no_overlap, threads, parse_device(&device)?)?;
+            if json {
+                println!("{}", serde_json::to_string(&report)?);
+            } else {
+                println!(
+                    "training loop, {updates} updates, {}, overlap {}, {} cores: {:.1} updates/s, {:.1} env steps/s, {:.2} evaluation episodes/s",
+                    report.precision, report.overlap, report.threads, report.updates_per_sec, report.env_steps_per_sec, report.eval_episodes_per_sec
+                );
             }
             Ok(())
         }
@@ -349,6 +398,11 @@ fn main() -> anyhow::Result<()> {
 }
 
 /// Every demonstration of the given robosuite HDF5 files, in order.
+/// The cores this process may use.
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
 fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<ciql_server::demos::robosuite_hdf5::RecordedDemo>> {
     let mut demos = Vec::new();
     for path in paths {
@@ -400,9 +454,6 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let algorithm = Algorithm::parse(&args.algorithm)?;
     let device = parse_device(&args.device)?;
-    if args.threads > 0 {
-        tch::set_num_threads(args.threads as i32);
-    }
     let mut learner = LearnerConfig::preset(&args.preset, algorithm)?;
     if let Some(batch) = args.batch {
         learner.batch = batch;
@@ -421,12 +472,15 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     config.eval_episodes = args.eval_episodes;
     config.checkpoint_every = args.checkpoint_every;
     config.lr_end_factor = args.lr_end_factor;
+    config.precision = ciql_server::learn::precision::PrecisionSetting::parse(&args.precision)?;
+    config.overlap = !args.no_overlap;
     let demos = read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
     let mut metrics_log = std::io::BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(args.out.join("metrics.jsonl"))?);
     let started = Instant::now();
-    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, args.resume, |progress| {
+    let threads = if args.threads > 0 { args.threads } else { cores() };
+    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, args.resume, threads, |progress| {
         let keep = match progress {
             learn_train::Progress::Update { step, .. } => step % 100 == 0,
             _ => true,
@@ -464,13 +518,13 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn eval(checkpoint: &std::path::Path, episodes: usize, seed: u64, horizon: usize, device: &str, json: bool) -> anyhow::Result<()> {
+fn eval(checkpoint: &std::path::Path, episodes: usize, seed: u64, horizon: usize, device: &str, threads: usize, json: bool) -> anyhow::Result<()> {
     use ciql_server::learn::{checkpoint as ckpt, train as learn_train};
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let (learner, manifest) = ckpt::load(checkpoint, parse_device(device)?)?;
     let compiled = CompiledEnv::build(&manifest.env.id, 0, &scene::assets_dir())?;
     let started = Instant::now();
-    let e = learn_train::evaluate(&learner, &compiled, episodes, horizon, seed)?;
+    let e = learn_train::evaluate(&learner.policy(), &compiled, episodes, horizon, seed, threads)?;
     let seconds = started.elapsed().as_secs_f64();
     if json {
         let (grasp, lift) = (e.grasp_ci95(), e.lift_ci95());

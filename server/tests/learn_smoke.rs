@@ -27,7 +27,7 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         };
         let dir = out.path().join(algorithm.name());
         let mut updates_seen = 0;
-        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, false, |p| {
+        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, false, 1, |p| {
             if let Progress::Update { metrics, .. } = p {
                 updates_seen += 1;
                 for v in [metrics.critic_loss, metrics.actor_loss, metrics.expert_term, metrics.value_term, metrics.chi2_term] {
@@ -74,7 +74,7 @@ fn cancelling_stops_at_the_next_update() {
         ..TrainConfig::new(Algorithm::CiqlE)
     };
     let out = tempfile::tempdir().unwrap();
-    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), false, |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
+    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), false, 1, |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
     assert!(outcome.cancelled);
     assert_eq!(outcome.updates, 25);
 }
@@ -96,10 +96,10 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         ..TrainConfig::new(Algorithm::CiqlA)
     };
     let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let a = train::train(&compiled, &demos, &config, tch::Device::Cpu, straight.path(), false, |_| true).unwrap();
-    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), false, |p| !matches!(p, Progress::Update { step: 33, .. })).unwrap();
+    let a = train::train(&compiled, &demos, &config, tch::Device::Cpu, straight.path(), false, 1, |_| true).unwrap();
+    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), false, 1, |p| !matches!(p, Progress::Update { step: 33, .. })).unwrap();
     assert!(cut.cancelled && cut.updates == 33);
-    let b = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), true, |_| true).unwrap();
+    let b = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), true, 1, |_| true).unwrap();
     assert_eq!(a, b);
     let (la, _) = checkpoint::load(&straight.path().join("last"), tch::Device::Cpu).unwrap();
     let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();

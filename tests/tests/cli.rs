@@ -10,8 +10,9 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
     for (args, flags) in [
         (&["env", "parity", "--help"][..], &["--obs", "--sim", "--json"][..]),
         (&["bench", "env", "--help"], &["--env", "--steps", "--threads", "--json"]),
-        (&["bench", "update", "--help"], &["--batch", "--hidden", "--threads", "--device", "--json"]),
-        (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume", "--preset", "--critic-lr", "--actor-lr", "--alpha-ent", "--twin-critic"]),
+        (&["bench", "update", "--help"], &["--batch", "--hidden", "--threads", "--precision", "--device", "--json"]),
+        (&["bench", "train", "--help"], &["--demos", "--updates", "--precision", "--no-overlap", "--threads", "--json"]),
+        (&["train", "--help"], &["--algorithm", "--demos", "--updates", "--seed", "--device", "--out", "--resume", "--preset", "--critic-lr", "--actor-lr", "--alpha-ent", "--twin-critic", "--precision", "--no-overlap", "--threads"]),
         (&["eval", "--help"], &["--checkpoint", "--episodes", "--seed", "--horizon", "--device", "--json"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--out"]),
         (&["demos", "score", "--help"], &["--demos", "--theta-n", "--mu", "--actuator"]),
@@ -46,14 +47,14 @@ fn ciql_help_describes_every_command_and_flag() {
         (&["datasets", "--help"], &["list", "show", "delete", "combine"]),
         (&["datasets", "combine", "--help"], &["--name", "--total", "--seed"]),
         (&["score", "--help"], &["--theta-n", "--mu", "--epsilon", "--actuator", "--plot", "--weights"]),
-        (&["train", "--help"], &["--algorithm", "--dataset", "--seeds", "--updates", "--preset", "--batch", "--hidden", "--eval-every", "--watch", "--device"]),
+        (&["train", "--help"], &["--algorithm", "--dataset", "--seeds", "--updates", "--preset", "--batch", "--hidden", "--eval-every", "--watch", "--device", "--precision", "--no-overlap"]),
         (&["jobs", "--help"], &["--state", "--algorithm", "--dataset", "--limit"]),
         (&["act", "--help"], &["--obs", "--obs-file", "--checkpoint", "--sample"]),
         (&["reward", "--help"], &["--dataset", "--plot"]),
         (&["eval", "--help"], &["--episodes", "--seed", "--horizon"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--name"]),
         (&["sweep", "--help"], &["create", "list", "show", "watch", "cancel", "report"]),
-        (&["sweep", "create", "--help"], &["--algorithms", "--datasets", "--theta-n", "--seeds", "--updates", "--watch"]),
+        (&["sweep", "create", "--help"], &["--algorithms", "--datasets", "--theta-n", "--seeds", "--updates", "--watch", "--precision", "--no-overlap"]),
         (&["sweep", "report", "--help"], &["--out"]),
     ] {
         let help = stdout(&run("ciql", args));
@@ -139,3 +140,32 @@ fn ciql_links_neither_libtorch_nor_mujoco() {
     let heavy: Vec<_> = libs.iter().filter(|(lib, _)| lib.contains("torch") || lib.contains("mujoco") || lib.contains("c10")).collect();
     assert!(heavy.is_empty(), "ciql links {heavy:?}");
 }
+
+/// Whether this machine's CPU reports AMX-BF16 or AVX512-BF16 (its /proc/cpuinfo flags).
+fn cpu_has_bf16() -> bool {
+    std::fs::read_to_string("/proc/cpuinfo").is_ok_and(|info| info.lines().filter(|l| l.starts_with("flags")).any(|l| l.split_whitespace().any(|f| f == "amx_bf16" || f == "avx512_bf16")))
+}
+
+#[test]
+fn auto_precision_runs_bf16_only_where_the_cpu_has_the_instructions() {
+    let bench = |hide: bool, precision: &str| {
+        let mut cmd = ciql_tests::command("ciqld");
+        cmd.args(["bench", "update", "--batch", "8", "--hidden", "16", "--threads", "1", "--updates", "3", "--precision", precision, "--json"]);
+        if hide {
+            cmd.env("CIQL_CPU_BF16", "off");
+        }
+        let out = cmd.output().expect("ciqld runs");
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let report: serde_json::Value = serde_json::from_slice(&out.stdout).expect("one JSON object");
+        assert!(report["updates_per_sec"].as_f64().is_some_and(|r| r > 0.0), "{report}");
+        report["precision"].as_str().expect("precision").to_owned()
+    };
+    // A CPU without the instructions (simulated): auto runs fp32; an explicit bf16 still runs.
+    assert_eq!(bench(true, "auto"), "fp32");
+    assert_eq!(bench(true, "bf16"), "bf16");
+    assert_eq!(bench(false, "auto"), if cpu_has_bf16() { "bf16" } else { "fp32" });
+    assert_eq!(bench(false, "fp32"), "fp32");
+    let bad = run("ciqld", &["bench", "update", "--precision", "fp16", "--updates", "1"]);
+    assert!(!bad.status.success() && String::from_utf8_lossy(&bad.stderr).contains("precision"), "{bad:?}");
+}
+

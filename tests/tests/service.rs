@@ -84,6 +84,9 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert_eq!(seqs, (1..=seqs.len() as i64).collect::<Vec<_>>(), "events numbered with no gap");
     let steps: Vec<u64> = events.iter().filter_map(|e| match &e.body { Some(Body::Progress(p)) => Some(p.step), _ => None }).collect();
     assert_eq!(steps, [50, 100, 150, 200, 250, 300]);
+    // The started event says how the updates run: `auto` resolved, the environment beside them.
+    let Some(Body::Started(started)) = &events[1].body else { panic!("the first event after the snapshot is started: {:?}", events[1]) };
+    assert!(["fp32", "bf16"].contains(&started.precision.as_str()) && started.overlap && started.threads >= 1, "{started:?}");
     for e in &events {
         if let Some(Body::Progress(p)) = &e.body {
             let l = p.losses.as_ref().unwrap();
@@ -365,6 +368,8 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
     expect(c.jobs.create(zero).await, Code::InvalidArgument, "settings.updates");
     let preset = pb::CreateJobRequest { settings: Some(pb::TrainSettings { preset: "fastest".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(preset).await, Code::InvalidArgument, "settings.preset");
+    let precision = pb::CreateJobRequest { settings: Some(pb::TrainSettings { precision: "fp16".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(c.jobs.create(precision).await, Code::InvalidArgument, "settings.precision");
     let theta = pb::CreateJobRequest { confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(-3.0), ..Default::default() }), ..job("ciql-a", "", vec![good.id]) };
     expect(c.jobs.create(theta).await, Code::InvalidArgument, "confidence.theta_n_deg");
     expect(c.jobs.get(pb::GetJobRequest { id: 42 }).await, Code::NotFound, "job 42");

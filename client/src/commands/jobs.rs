@@ -28,6 +28,8 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         eval_horizon: a.eval_horizon,
         checkpoint_every: a.checkpoint_every,
         report_every: a.report_every,
+        precision: a.precision.clone().unwrap_or_default(),
+        overlap: a.no_overlap.then_some(false),
         ..Default::default()
     }
 }
@@ -156,8 +158,11 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_message(state_name(j.state));
             }
             Some(Body::Started(s)) => {
+                let how = if s.precision.is_empty() { String::new() } else { format!(" ({}, {} libtorch threads{})", s.precision, s.threads, if s.overlap { ", env beside the update" } else { "" }) };
                 if s.resumed_from_step > 0 {
-                    say(&bar, conn.json, format!("attempt {}: resumed from update {}", s.attempt, s.resumed_from_step));
+                    say(&bar, conn.json, format!("attempt {}: resumed from update {}{how}", s.attempt, s.resumed_from_step));
+                } else if !how.is_empty() {
+                    say(&bar, conn.json, format!("attempt {}: started{how}", s.attempt));
                 }
             }
             Some(Body::Progress(p)) => {

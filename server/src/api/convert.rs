@@ -1,5 +1,6 @@
 //! Conversions between ciql.v1 messages and domain types, each written once. Checks that
 //! need only the request happen here, with the request's field names in the errors.
+use crate::learn::precision::PrecisionSetting;
 use ciql_proto::v1 as pb;
 
 use crate::error::{Error, Result};
@@ -156,6 +157,8 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.eval_horizon = s.eval_horizon.map_or(c.eval_horizon, |v| size(v.into()));
     c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, size);
     c.lr_end_factor = s.lr_end_factor.unwrap_or(c.lr_end_factor);
+    c.precision = PrecisionSetting::parse(&s.precision).map_err(|e| e.within("settings"))?;
+    c.overlap = s.overlap.unwrap_or(c.overlap);
     c.validate().map_err(|e| e.within("settings"))?;
     let report_every = crate::bounds::train::REPORT_EVERY.check(s.report_every.unwrap_or(100)).map_err(|e| e.within("settings"))?;
     Ok((c, report_every))
@@ -242,7 +245,9 @@ fn losses_to_pb(m: &UpdateMetrics) -> pb::UpdateLosses {
 pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
     use pb::job_event::Body;
     let body = match Event::from_json(&e.body)? {
-        Event::Started { attempt, resumed_from_step } => Body::Started(pb::JobStarted { attempt, resumed_from_step }),
+        Event::Started { attempt, resumed_from_step, precision, overlap, threads } => {
+            Body::Started(pb::JobStarted { attempt, resumed_from_step, precision: precision.map(|p| p.name().to_owned()).unwrap_or_default(), overlap, threads })
+        }
         Event::Progress { step, updates, losses, updates_per_sec, eta_s } => {
             Body::Progress(pb::JobProgress { step, updates, losses: Some(losses_to_pb(&losses)), updates_per_sec, eta_s })
         }

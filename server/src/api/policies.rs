@@ -93,7 +93,10 @@ impl PoliciesApi {
         let (token, _cancel_on_drop) = self.ctx.call_token();
         let evaluation = blocking(move || {
             let learner = cache.load_learner(&policy, &checkpoint)?;
-            train::evaluate_until(&learner, &compiled, episodes as usize, horizon, seed, &|| token.is_cancelled())
+            // The episodes' environments step on every core (no spin-waiting threads: a
+            // training job beside it only shares the cores).
+            let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
+            train::evaluate_until(&learner.policy(), &compiled, episodes as usize, horizon, seed, threads, &|| token.is_cancelled())
         })
         .await?;
         Ok(pb::EvaluateResponse { evaluation: Some(convert::evaluation_to_pb(&evaluation)), seconds: started.elapsed().as_secs_f64() })

@@ -2,6 +2,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::learn::learner::UpdateMetrics;
+use crate::learn::precision::Precision;
 use crate::learn::train::Evaluation;
 use crate::store::JobState;
 
@@ -9,7 +10,18 @@ use crate::store::JobState;
 #[serde(tag = "type", rename_all = "snake_case")]
 pub enum Event {
     /// A (re)start: attempt 1 is the first; resumed_from_step is 0 for a fresh start.
-    Started { attempt: u32, resumed_from_step: u64 },
+    /// `precision`, `overlap` and `threads` say how the updates run (absent from events
+    /// stored by older servers).
+    Started {
+        attempt: u32,
+        resumed_from_step: u64,
+        #[serde(default)]
+        precision: Option<Precision>,
+        #[serde(default)]
+        overlap: bool,
+        #[serde(default)]
+        threads: u32,
+    },
     Progress { step: u64, updates: u64, losses: UpdateMetrics, updates_per_sec: f64, eta_s: f64 },
     Evaluated { step: u64, evaluation: Evaluation },
     /// `best`, `last`, or `resume` (the whole run, for resuming).

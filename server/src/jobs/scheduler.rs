@@ -179,25 +179,30 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         Ok(p) => p,
         Err(e) => return inner.finish(id, JobState::Failed, e.to_string(), None).await,
     };
+    let device = match parse_device(&job.device) {
+        Ok(device) => device,
+        Err(e) => return inner.finish(id, JobState::Failed, e.to_string(), None).await,
+    };
     let resumed_from_step = train::saved_run_step(&out).unwrap_or(0) as u64;
-    inner.record(id, &Event::Started { attempt: job.attempts, resumed_from_step }, &JobChange::default()).await;
-    tracing::info!(job = id, attempt = job.attempts, resumed_from_step, "job started");
+    // Each job gets its share of the cores, so that concurrent jobs do not oversubscribe
+    // them (OpenMP threads spin-waiting on each other cut updates/s tenfold on this
+    // project's 2-core machine); `train` sets libtorch's thread count (per thread) from it,
+    // one fewer when the environment steps on its own thread.
+    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get()) / inner.config.max_concurrent.max(1)).max(1);
+    let (precision, overlap) = (config.resolved_precision(device), config.overlap);
+    let started = Event::Started { attempt: job.attempts, resumed_from_step, precision: Some(precision), overlap, threads: config.update_threads(threads) as u32 };
+    inner.record(id, &started, &JobChange::default()).await;
+    tracing::info!(job = id, attempt = job.attempts, resumed_from_step, precision = precision.name(), overlap, "job started");
 
     let handle = tokio::runtime::Handle::current();
     let (inner2, job2, out2, cancel2) = (inner.clone(), job.clone(), out.clone(), cancel.clone());
-    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get()) / inner.config.max_concurrent.max(1)).max(1);
     let trained = tokio::task::spawn_blocking(move || {
-        // libtorch's thread count is per thread: each job gets its share of the cores, so
-        // concurrent jobs do not oversubscribe them (OpenMP threads spin-waiting on each
-        // other cut updates/s tenfold on this project's 2-core machine).
-        tch::set_num_threads(threads as i32);
-        let device = parse_device(&job2.device)?;
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
         std::fs::create_dir_all(&out2).map_err(|e| Error::io(format_args!("creating {}", out2.display()), e))?;
         let started = Instant::now();
         let first = resumed_from_step;
         let mut best = job2.best_success;
-        let outcome = train::train(&compiled, &demos, &config, device, &out2, true, |progress| {
+        let outcome = train::train(&compiled, &demos, &config, device, &out2, true, threads, |progress| {
             let (event, change) = match *progress {
                 train::Progress::Update { step, metrics } => {
                     let step = step as u64;

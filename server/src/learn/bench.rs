@@ -1,6 +1,7 @@
 //! `ciqld bench update`: updates per second of one full CIQL-A update (critic, actor,
 //! target) on random batches of the Lift sizes, for timing beside
 //! ../shared/bench/torch_ciql_update.py with the same batch, width and threads.
+//! `ciqld bench train`: a real training run's loop, evaluation included.
 use std::time::Instant;
 
 use serde::Serialize;
@@ -9,6 +10,9 @@ use tch::Device;
 use super::learner::{random_batch, Learner, LearnerConfig};
 use super::objectives::Algorithm;
 use super::precision::{cpu_has_bf16, PrecisionSetting};
+use super::train::{Progress, TrainConfig};
+use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::sim::registry::CompiledEnv;
 use crate::error::Result;
 
 /// The `ciqld bench update --json` object.
@@ -43,4 +47,52 @@ pub fn run(batch: usize, hidden: i64, threads: usize, updates: usize, precision:
     }
     let updates_per_sec = updates as f64 / start.elapsed().as_secs_f64();
     Ok(UpdateBench { updates_per_sec, batch, hidden, threads: if threads > 0 { threads } else { tch::get_num_threads() as usize }, precision: precision.name().to_owned() })
+}
+
+/// The `ciqld bench train --json` object.
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainBench {
+    /// Updates per second of the training loop (environment steps, batches and updates;
+    /// between the first and the last update, evaluations excluded).
+    pub updates_per_sec: f64,
+    /// Environment steps per second taken in that loop.
+    pub env_steps_per_sec: f64,
+    /// Evaluation episodes per second of the run's final evaluation.
+    pub eval_episodes_per_sec: f64,
+    pub precision: String,
+    pub overlap: bool,
+    /// Cores the run used: libtorch's threads for the updates, plus the environment's with
+    /// overlap (evaluations step over all of them).
+    pub threads: usize,
+    pub updates: usize,
+}
+
+/// A real training run of `updates` updates with the default settings (CIQL-A, the default
+/// preset, warm-up, the final evaluation of 10 episodes) on `demos`, in a temporary folder.
+pub fn train(compiled: &CompiledEnv, demos: &[RecordedDemo], updates: usize, precision: PrecisionSetting, overlap: bool, threads: usize, device: Device) -> Result<TrainBench> {
+    let config = TrainConfig { updates, precision, overlap, ..TrainConfig::new(Algorithm::CiqlA) };
+    let out = tempfile::tempdir().map_err(|e| crate::error::Error::io("a temporary folder for the run", e))?;
+    let (mut first, mut last, mut evaluated) = (None, None, None);
+    let outcome = super::train::train(compiled, demos, &config, device, out.path(), false, threads, |progress| {
+        match progress {
+            Progress::Update { step, .. } if *step == 1 => first = Some(Instant::now()),
+            Progress::Update { step, .. } if *step == updates => last = Some(Instant::now()),
+            Progress::Evaluated { .. } => evaluated = Some(Instant::now()),
+            _ => {}
+        }
+        true
+    })?;
+    let (first, last) = (first.expect("the first update reports"), last.expect("the last update reports"));
+    let loop_seconds = (last - first).as_secs_f64().max(1e-9);
+    let updates_per_sec = updates.saturating_sub(1) as f64 / loop_seconds;
+    let eval_seconds = evaluated.map_or(f64::NAN, |e| (e - last).as_secs_f64());
+    Ok(TrainBench {
+        updates_per_sec,
+        env_steps_per_sec: updates_per_sec * config.env_steps_per_update as f64,
+        eval_episodes_per_sec: config.eval_episodes as f64 / eval_seconds,
+        precision: outcome.precision.name().to_owned(),
+        overlap,
+        threads,
+        updates,
+    })
 }

@@ -342,6 +342,16 @@ impl Learner {
         }
     }
 
+    /// A copy of the policy as it is now, to act with on another thread (see [`Policy`]).
+    pub fn policy(&self) -> Policy {
+        Policy { actor: self.actor.clone(), params: self.actor_params.detached_copy(), obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+    }
+
+    /// Brings `policy` (made by [`Learner::policy`]) up to the actor's current weights.
+    pub fn update_policy(&self, policy: &mut Policy) {
+        policy.params.copy_from(&self.actor_params);
+    }
+
     /// Q(s, a) of the critic, float32, no gradients.
     pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
         tch::no_grad(|| self.critic.q(&self.critic_params.weights_detached(Kind::Float), obs, act))
@@ -406,6 +416,40 @@ impl Learner {
             }
         }
         Ok(())
+    }
+}
+
+/// The actor with a float32 copy of its weights, apart from the learner: the environment
+/// acts with it on its own thread while the learner updates (and evaluations run with it).
+pub struct Policy {
+    actor: Actor,
+    params: Params,
+    obs_dim: i64,
+    act_dim: i64,
+    device: Device,
+}
+
+impl Policy {
+    pub fn act_dim(&self) -> usize {
+        self.act_dim as usize
+    }
+
+    fn rows(&self, observations: &[f32]) -> Tensor {
+        let n = (observations.len() as i64) / self.obs_dim;
+        Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device)
+    }
+
+    /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
+    pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
+        let obs = self.rows(observations);
+        Learner::to_vec(tch::no_grad(|| self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)))
+    }
+
+    /// Actions sampled from the policy with noise from `noise`.
+    pub fn act_sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
+        let obs = self.rows(observations);
+        let eps = standard_normal(noise, obs.size()[0], self.act_dim, self.device);
+        Learner::to_vec(tch::no_grad(|| self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action))
     }
 }
 

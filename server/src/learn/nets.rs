@@ -167,6 +167,11 @@ impl Params {
         self.load_into(&self.flat, prefix, saved)
     }
 
+    /// A copy with its own storage and no gradients.
+    pub fn detached_copy(&self) -> Self {
+        Self { flat: tch::no_grad(|| self.flat.detach().copy()), entries: self.entries.clone() }
+    }
+
     /// Copies `other`'s values (same layout).
     pub fn copy_from(&mut self, other: &Params) {
         tch::no_grad(|| self.flat.copy_(&other.flat));
@@ -174,7 +179,7 @@ impl Params {
 }
 
 /// A ReLU multilayer perceptron (no activation after the last layer).
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Mlp {
     layers: Vec<Layer>,
 }
@@ -210,7 +215,7 @@ impl Mlp {
 }
 
 /// The policy: mean and log standard deviation of a Gaussian, squashed by tanh into [-1, 1].
-#[derive(Debug)]
+#[derive(Debug, Clone)]
 pub struct Actor {
     net: Mlp,
     log_std_min: f64,
@@ -406,7 +411,7 @@ mod tests {
         let (q16, g16) = grad_in(Kind::BFloat16);
         assert_eq!(g16.kind(), Kind::Float);
         // bfloat16 keeps 8 significant bits: relative errors of about 1%.
-        let rel = |a: &Tensor, b: &Tensor| ((a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12));
+        let rel = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12);
         assert!(rel(&q16, &q32) < 0.02, "{}", rel(&q16, &q32));
         assert!(rel(&g16, &g32) < 0.05, "{}", rel(&g16, &g32));
     }

@@ -28,10 +28,11 @@ pub enum PrecisionSetting {
     Bf16,
 }
 
-/// What an update runs in.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
+/// What an update runs in (float32 by default: what ran before the setting existed).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Hash, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
+    #[default]
     Fp32,
     Bf16,
 }

@@ -2,6 +2,7 @@
 //! its transitions fill the agent buffer, and each update draws one expert and one agent
 //! batch. Evaluation every N updates over K episodes keeps the best checkpoint by success.
 use std::path::Path;
+use std::sync::Mutex;
 
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -11,11 +12,13 @@ use tch::Device;
 use super::buffer::{ExpertBuffer, ReplayBuffer};
 use super::checkpoint::{self, Manifest};
 use super::confidence::{self, ConfidenceParams};
-use super::learner::{Learner, LearnerConfig, UpdateMetrics};
+use super::learner::{Learner, LearnerConfig, Policy, UpdateMetrics};
 use super::objectives::Algorithm;
+use super::precision::{cpu_has_bf16, Precision, PrecisionSetting};
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::Result;
 use crate::sim::env::EnvConfig;
+use crate::sim::pool::EnvPool;
 use crate::sim::registry::CompiledEnv;
 
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
@@ -49,6 +52,18 @@ pub struct TrainConfig {
     /// constant. Default 1.
     #[serde(default = "one")]
     pub lr_end_factor: f64,
+    /// The update's matmuls: auto (bf16 where the CPU multiplies it natively), fp32 or bf16
+    /// ([`crate::learn::precision`]). Default auto.
+    #[serde(default)]
+    pub precision: PrecisionSetting,
+    /// Step the environment on its own thread while the update runs (see [`train`]): each
+    /// step's transition reaches the batches one update later. Default true.
+    #[serde(default = "yes")]
+    pub overlap: bool,
+}
+
+fn yes() -> bool {
+    true
 }
 
 fn one() -> f64 {
@@ -101,6 +116,17 @@ impl TrainConfig {
         demos + agent + networks + activations + FIXED
     }
 
+    /// The precision the updates run in on `device` (`auto` resolved on this CPU).
+    pub fn resolved_precision(&self, device: Device) -> Precision {
+        self.precision.resolve(device, cpu_has_bf16())
+    }
+
+    /// libtorch threads for the updates when the run may use `threads` cores: one fewer with
+    /// overlap, whose environment thread takes one.
+    pub fn update_threads(&self, threads: usize) -> usize {
+        if self.overlap { threads.saturating_sub(1).max(1) } else { threads.max(1) }
+    }
+
     pub fn new(algorithm: Algorithm) -> Self {
         Self {
             learner: LearnerConfig::new(algorithm),
@@ -116,6 +142,8 @@ impl TrainConfig {
             seed: 0,
             checkpoint_every: 10_000,
             lr_end_factor: 1.0,
+            precision: PrecisionSetting::Auto,
+            overlap: true,
         }
     }
 }
@@ -205,6 +233,12 @@ pub struct TrainOutcome {
     pub evaluations: Vec<(usize, Evaluation)>,
     pub best_grasp_success_rate: Option<f64>,
     pub mean_confidence: f64,
+    /// What the updates ran in (`auto` resolved).
+    #[serde(default)]
+    pub precision: Precision,
+    /// Whether the environment stepped beside the update.
+    #[serde(default)]
+    pub overlap: bool,
 }
 
 /// The learning-rate factor at update `step` of `updates` (1-based): 1 at the first, `end` at
@@ -227,42 +261,83 @@ fn to_action(a: &[f32]) -> [f64; 7] {
     std::array::from_fn(|i| f64::from(a[i]))
 }
 
-/// Evaluates `learner` on `episodes` episodes of seeds `seed_base..` with the mean action.
-pub fn evaluate(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64) -> Result<Evaluation> {
-    evaluate_until(learner, compiled, episodes, horizon, seed_base, &|| false)
+/// Episodes evaluated at once: one batched actor forward per step for all of them, their
+/// environments stepped in parallel. Fixed rather than taken from the thread count, so that an
+/// evaluation's result does not depend on the machine (a row's numbers can depend on the
+/// batch it is computed in).
+pub const EVAL_SLOTS: usize = 16;
+
+/// Evaluates `policy` on `episodes` episodes of seeds `seed_base..` with the mean action,
+/// [`EVAL_SLOTS`] episodes at a time over `threads` threads.
+pub fn evaluate(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize) -> Result<Evaluation> {
+    evaluate_until(policy, compiled, episodes, horizon, seed_base, threads, &|| false)
+}
+
+/// One episode under evaluation.
+struct Episode {
+    seed_offset: usize,
+    t: usize,
+    obs: Vec<f64>,
+    grasped_at: Option<usize>,
+    lifted: bool,
+    touches: u32,
 }
 
 /// [`evaluate`], asking `stop` every 50 steps: when it says so the evaluation ends with
 /// CANCELLED (a caller that went away must not keep a core busy).
-pub fn evaluate_until(learner: &Learner, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, stop: &dyn Fn() -> bool) -> Result<Evaluation> {
-    let mut env = compiled.instance(EnvConfig { horizon, ..EnvConfig::default() })?;
-    let (mut grasps, mut lifts, mut length, mut touches) = (0usize, 0usize, 0usize, 0u32);
-    for episode in 0..episodes {
-        let mut obs = env.reset(seed_base.wrapping_add(episode as u64));
-        let (mut grasped_at, mut lifted) = (None, false);
-        let mut last_touches = 0;
-        for t in 0..horizon {
-            if t % 50 == 0 && stop() {
-                return Err(crate::error::Error::Cancelled);
-            }
-            let action = to_action(&learner.act_mean(&to_f32(&obs)));
-            let step = env.step(&action);
+pub fn evaluate_until(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize, stop: &dyn Fn() -> bool) -> Result<Evaluation> {
+    let slots = episodes.clamp(1, EVAL_SLOTS);
+    let mut pool = EnvPool::new(compiled, slots, threads, EnvConfig { horizon, ..EnvConfig::default() })?;
+    let act = policy.act_dim();
+    let mut next = 0;
+    let mut start = |pool: &mut EnvPool, slot: usize| -> Option<Episode> {
+        (next < episodes).then(|| {
+            let seed_offset = next;
+            next += 1;
+            let obs = pool.reset_one(slot, seed_base.wrapping_add(seed_offset as u64));
+            Episode { seed_offset, t: 0, obs, grasped_at: None, lifted: false, touches: 0 }
+        })
+    };
+    let mut running: Vec<Option<Episode>> = (0..slots).map(|slot| start(&mut pool, slot)).collect();
+    let mut finished = Vec::with_capacity(episodes);
+    let mut step = 0usize;
+    loop {
+        let active: Vec<usize> = (0..slots).filter(|&i| running[i].is_some()).collect();
+        if active.is_empty() {
+            break;
+        }
+        if step % 50 == 0 && stop() {
+            return Err(crate::error::Error::Cancelled);
+        }
+        step += 1;
+        let obs: Vec<f32> = active.iter().flat_map(|&i| to_f32(&running[i].as_ref().expect("active").obs)).collect();
+        let actions = policy.act_mean(&obs);
+        let mut wanted = vec![None; slots];
+        for (k, &i) in active.iter().enumerate() {
+            wanted[i] = Some(to_action(&actions[k * act..]));
+        }
+        let steps = pool.step_some(&wanted);
+        for (i, step) in steps.into_iter().enumerate() {
+            let (Some(step), Some(episode)) = (step, running[i].as_mut()) else { continue };
+            episode.t += 1;
             // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
-            if grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
-                grasped_at = Some(t + 1);
+            if episode.grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
+                episode.grasped_at = Some(episode.t);
             }
-            lifted |= step.success;
-            last_touches = step.table_touches;
-            obs = step.observation;
-            if lifted {
-                break;
+            episode.lifted |= step.success;
+            episode.touches = step.table_touches;
+            episode.obs = step.observation;
+            if episode.lifted || episode.t >= horizon {
+                finished.push(running[i].take().expect("running"));
+                running[i] = start(&mut pool, i);
             }
         }
-        grasps += usize::from(grasped_at.is_some());
-        lifts += usize::from(lifted);
-        length += grasped_at.unwrap_or(horizon);
-        touches += last_touches;
     }
+    finished.sort_by_key(|e| e.seed_offset);
+    let grasps = finished.iter().filter(|e| e.grasped_at.is_some()).count();
+    let lifts = finished.iter().filter(|e| e.lifted).count();
+    let length: usize = finished.iter().map(|e| e.grasped_at.unwrap_or(horizon)).sum();
+    let touches: u32 = finished.iter().map(|e| e.touches).sum();
     let n = episodes.max(1) as f64;
     Ok(Evaluation {
         episodes,
@@ -284,6 +359,9 @@ struct RunState {
     obs: Vec<f64>,
     episode_seed: u64,
     outcome: TrainOutcome,
+    /// The acting policy's noise (absent in runs saved before it had its own stream).
+    #[serde(default)]
+    act_noise: Option<ChaCha8Rng>,
 }
 
 const RUN_STATE: &str = "run.json";
@@ -339,21 +417,31 @@ fn load_run(dir: &Path) -> Result<(RunState, std::collections::HashMap<String, t
     Ok((state, tensors))
 }
 
-/// The agent's side of the loop: one environment and the buffer its transitions fill.
+/// The agent's side of the loop: one environment, the buffer its transitions fill, and the
+/// policy it acts with (a copy of the learner's actor with a noise stream of its own, so
+/// that it can step on its own thread while the learner updates).
 struct Collector {
     env: crate::sim::env::Env,
     agent: ReplayBuffer,
     obs: Vec<f64>,
     episode_seed: u64,
+    policy: Policy,
+    noise: ChaCha8Rng,
 }
 
 impl Collector {
-    /// One environment step: a random action during warm-up, else a sample of the policy.
-    fn step(&mut self, learner: Option<&mut Learner>, rng: &mut ChaCha8Rng) {
-        let action: [f64; 7] = match learner {
-            None => std::array::from_fn(|_| rng.random_range(-1.0..=1.0)),
-            Some(l) => to_action(&l.act_sample(&to_f32(&self.obs))),
-        };
+    /// One environment step with the policy's sampled action.
+    fn step(&mut self) {
+        let action = to_action(&self.policy.act_sample(&to_f32(&self.obs), &mut self.noise));
+        self.push(action);
+    }
+
+    /// One environment step with a uniform-random action (warm-up).
+    fn step_random(&mut self, rng: &mut ChaCha8Rng) {
+        self.push(std::array::from_fn(|_| rng.random_range(-1.0..=1.0)));
+    }
+
+    fn push(&mut self, action: [f64; 7]) {
         let step = self.env.step(&action);
         // Episodes end by truncation only: the stored transition is not terminal.
         self.agent.push(&self.obs, &action, &step.observation, false);
@@ -366,9 +454,24 @@ impl Collector {
     }
 }
 
+/// The seed of the acting policy's noise stream, apart from the learner's.
+fn act_noise_seed(seed: u64) -> u64 {
+    seed ^ 0x5eed_ac75
+}
+
 /// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`, the
 /// whole run to `out/resume` every `checkpoint_every` updates and when cancelled. With
 /// `resume`, a run saved there continues exactly where it stopped (same settings required).
+///
+/// `threads` is the number of cores the run may use. With `overlap`, each iteration samples
+/// the batches, then runs update t on this thread while the environment takes its steps on
+/// another (with the policy after update t-1: the one it would have used anyway); the steps'
+/// transitions enter the buffer after both finish, so update t+1 is the first to see them
+/// (one update later than without overlap), and the environment thread takes one of the
+/// cores from libtorch (given one core, the steps run on this thread in the same order, so
+/// results do not depend on the core count). Every iteration ends with nothing in flight,
+/// so saves and exact resume are unchanged. Evaluations step their environments over all
+/// `threads`.
 pub fn train(
     compiled: &CompiledEnv,
     demos: &[RecordedDemo],
@@ -376,9 +479,13 @@ pub fn train(
     device: Device,
     out: &Path,
     resume: bool,
+    threads: usize,
     mut progress: impl FnMut(&Progress) -> bool,
 ) -> Result<TrainOutcome> {
     config.validate()?;
+    let threads = threads.max(1);
+    let precision = config.resolved_precision(device);
+    tch::set_num_threads(config.update_threads(threads) as i32);
     tch::manual_seed(config.seed as i64);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut weights = confidence::score_demos(demos, &compiled.spec, &config.confidence)?;
@@ -389,14 +496,25 @@ pub fn train(
         }
     }
     let expert = ExpertBuffer::new(demos, &weights, device)?;
-    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device, config.seed)?;
+    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device, config.seed)?.with_precision(precision);
     let mut collector = Collector {
         env: compiled.instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
         agent: ReplayBuffer::new(config.agent_buffer.max(1), compiled.spec.observation_size),
         obs: Vec::new(),
         episode_seed: config.seed.wrapping_mul(1_000_003),
+        policy: learner.policy(),
+        noise: ChaCha8Rng::seed_from_u64(act_noise_seed(config.seed)),
     };
-    let mut outcome = TrainOutcome { updates: 0, cancelled: false, last_metrics: UpdateMetrics::default(), evaluations: Vec::new(), best_grasp_success_rate: None, mean_confidence: expert.mean_confidence };
+    let mut outcome = TrainOutcome {
+        updates: 0,
+        cancelled: false,
+        last_metrics: UpdateMetrics::default(),
+        evaluations: Vec::new(),
+        best_grasp_success_rate: None,
+        mean_confidence: expert.mean_confidence,
+        precision,
+        overlap: config.overlap,
+    };
     let resume_dir = out.join("resume");
     let mut first_step = 1;
     if resume && resume_dir.join(RUN_STATE).exists() {
@@ -406,18 +524,21 @@ pub fn train(
         }
         learner.restore_state(&tensors)?;
         learner.noise = state.noise;
+        learner.update_policy(&mut collector.policy);
+        if let Some(noise) = state.act_noise {
+            collector.noise = noise;
+        }
         collector.agent = ReplayBuffer::from_tensors(&tensors)?;
         collector.env.restore(&state.env)?;
         collector.obs = state.obs;
         collector.episode_seed = state.episode_seed;
         rng = state.rng;
-        outcome = state.outcome;
-        outcome.cancelled = false;
+        outcome = TrainOutcome { precision, overlap: config.overlap, cancelled: false, ..state.outcome };
         first_step = state.step + 1;
     } else {
         collector.obs = collector.env.reset(collector.episode_seed);
         for _ in 0..config.warmup_steps.max(1) {
-            collector.step(None, &mut rng);
+            collector.step_random(&mut rng);
         }
     }
 
@@ -439,41 +560,93 @@ pub fn train(
             obs: collector.obs.clone(),
             episode_seed: collector.episode_seed,
             outcome: outcome.clone(),
+            act_noise: Some(collector.noise.clone()),
         };
         save_run(&resume_dir, &state, learner, &collector.agent)
     };
-    for step in first_step..=config.updates {
-        learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
-        for _ in 0..config.env_steps_per_update {
-            collector.step(Some(&mut learner), &mut rng);
+    let env_steps = config.env_steps_per_update;
+    let update_threads = config.update_threads(threads);
+    // Given one core, overlap keeps its order of work (batches sampled before the step) but
+    // takes the steps on this thread: a second thread would only contend for the core.
+    let threaded = config.overlap && threads > 1;
+    let collector = Mutex::new(collector);
+    let lock = || collector.lock().expect("the environment thread panicked");
+    std::thread::scope(|s| -> Result<()> {
+        // With overlap, one thread for the whole run steps the environment when told to (a
+        // thread of its own, so libtorch's per-thread state is set up once); `done` says
+        // the steps are taken. Dropping `go` (the end of the run, or an error) ends it.
+        let (go, steps_asked) = std::sync::mpsc::sync_channel::<usize>(1);
+        let (done_tx, done) = std::sync::mpsc::sync_channel::<()>(1);
+        if threaded {
+            let lock = &lock;
+            s.spawn(move || {
+                // One observation at a time: no libtorch thread team for it.
+                tch::set_num_threads(1);
+                for n in steps_asked {
+                    let mut c = lock();
+                    (0..n).for_each(|_| c.step());
+                    drop(c);
+                    if done_tx.send(()).is_err() {
+                        break;
+                    }
+                }
+            });
         }
-        let metrics = learner.update(&expert.sample(&mut rng, b), &collector.agent.sample(&mut rng, b, device));
-        outcome.updates = step;
-        outcome.last_metrics = metrics;
-        if !progress(&Progress::Update { step, metrics }) {
-            // Cancelled: keep the whole run so that it can resume from here.
-            save(step, &outcome, &learner, &collector, &rng)?;
-            progress(&Progress::RunSaved { step });
-            outcome.cancelled = true;
-            break;
-        }
-        let due = (config.eval_every > 0 && step % config.eval_every == 0) || step == config.updates;
-        if due && config.eval_episodes > 0 {
-            let evaluation = evaluate(&learner, compiled, config.eval_episodes, config.eval_horizon, 1_000_000)?;
-            outcome.evaluations.push((step, evaluation));
-            progress(&Progress::Evaluated { step, evaluation });
-            let best = outcome.best_grasp_success_rate.is_none_or(|b| evaluation.grasp_success_rate > b);
-            if best {
-                outcome.best_grasp_success_rate = Some(evaluation.grasp_success_rate);
-                checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
-                progress(&Progress::CheckpointSaved { step, best: true });
+        for step in first_step..=config.updates {
+            learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
+            let metrics = if threaded {
+                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, device));
+                go.send(env_steps).expect("the environment thread runs");
+                let metrics = learner.update(&expert_batch, &agent_batch);
+                done.recv().expect("the environment thread panicked");
+                metrics
+            } else if config.overlap {
+                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, device));
+                let mut c = lock();
+                (0..env_steps).for_each(|_| c.step());
+                drop(c);
+                learner.update(&expert_batch, &agent_batch)
+            } else {
+                let mut c = lock();
+                (0..env_steps).for_each(|_| c.step());
+                let agent_batch = c.agent.sample(&mut rng, b, device);
+                drop(c);
+                learner.update(&expert.sample(&mut rng, b), &agent_batch)
+            };
+            learner.update_policy(&mut lock().policy);
+            outcome.updates = step;
+            outcome.last_metrics = metrics;
+            if !progress(&Progress::Update { step, metrics }) {
+                // Cancelled: keep the whole run so that it can resume from here.
+                save(step, &outcome, &learner, &lock(), &rng)?;
+                progress(&Progress::RunSaved { step });
+                outcome.cancelled = true;
+                break;
+            }
+            let due = (config.eval_every > 0 && step % config.eval_every == 0) || step == config.updates;
+            if due && config.eval_episodes > 0 {
+                // The batched forward of at most EVAL_SLOTS rows needs no libtorch team,
+                // whose spinning threads would slow the environments stepping beside it.
+                tch::set_num_threads(1);
+                let evaluation = evaluate(&lock().policy, compiled, config.eval_episodes, config.eval_horizon, 1_000_000, threads);
+                tch::set_num_threads(update_threads as i32);
+                let evaluation = evaluation?;
+                outcome.evaluations.push((step, evaluation));
+                progress(&Progress::Evaluated { step, evaluation });
+                let best = outcome.best_grasp_success_rate.is_none_or(|b| evaluation.grasp_success_rate > b);
+                if best {
+                    outcome.best_grasp_success_rate = Some(evaluation.grasp_success_rate);
+                    checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
+                    progress(&Progress::CheckpointSaved { step, best: true });
+                }
+            }
+            if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
+                save(step, &outcome, &learner, &lock(), &rng)?;
+                progress(&Progress::RunSaved { step });
             }
         }
-        if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
-            save(step, &outcome, &learner, &collector, &rng)?;
-            progress(&Progress::RunSaved { step });
-        }
-    }
+        Ok(())
+    })?;
     let last_rate = outcome.evaluations.last().map(|(_, e)| e.grasp_success_rate);
     checkpoint::save(&learner, &manifest(outcome.updates, last_rate, &learner), &out.join("last"))?;
     progress(&Progress::CheckpointSaved { step: outcome.updates, best: false });
@@ -559,5 +732,82 @@ mod tests {
             }
         }
         assert!(TrainConfig::new(Algorithm::CiqlA).validate().is_ok());
+    }
+
+    fn lift() -> CompiledEnv {
+        CompiledEnv::build("iiwa-lift-v1", 0, &crate::sim::scene::assets_dir()).expect("the Lift scene compiles (run `make deps` for the assets)")
+    }
+
+    /// A short run's settings: small networks, a few updates, saves every 10.
+    fn short(overlap: bool, precision: PrecisionSetting) -> TrainConfig {
+        let mut c = TrainConfig::new(Algorithm::CiqlA);
+        c.learner.hidden = vec![32, 32];
+        c.learner.batch = 16;
+        c.updates = 30;
+        c.warmup_steps = 40;
+        c.eval_episodes = 0;
+        c.checkpoint_every = 10;
+        c.overlap = overlap;
+        c.precision = precision;
+        c
+    }
+
+    #[test]
+    fn a_resumed_run_ends_exactly_where_an_uninterrupted_one_does_with_and_without_overlap() {
+        let compiled = lift();
+        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(&compiled, crate::demos::scripted::Quality::Better, 2, 0).unwrap().0.into_iter().map(|d| d.obs).collect();
+        for (overlap, precision) in [(true, PrecisionSetting::Fp32), (false, PrecisionSetting::Fp32), (true, PrecisionSetting::Bf16)] {
+            let config = short(overlap, precision);
+            let dir = tempfile::tempdir().unwrap();
+            let whole = train(&compiled, &demos, &config, Device::Cpu, &dir.path().join("whole"), false, 2, |_| true).unwrap();
+            // Stopped (as a cancel or a server stop does) after update 17, then resumed.
+            let parts = dir.path().join("parts");
+            let stopped = train(&compiled, &demos, &config, Device::Cpu, &parts, false, 2, |p| !matches!(p, Progress::Update { step: 17, .. })).unwrap();
+            assert!(stopped.cancelled && stopped.updates == 17, "{stopped:?}");
+            assert_eq!(saved_run_step(&parts), Some(17));
+            let resumed = train(&compiled, &demos, &config, Device::Cpu, &parts, true, 2, |_| true).unwrap();
+            assert_eq!(resumed.updates, 30);
+            assert_eq!(resumed.last_metrics, whole.last_metrics, "overlap {overlap}, {precision:?}");
+            for file in ["actor.safetensors", "critic.safetensors", "target.safetensors"] {
+                let read = |run: &str| std::fs::read(dir.path().join(run).join("last").join(file)).unwrap();
+                assert!(read("whole") == read("parts"), "overlap {overlap}, {precision:?}: {file} differs");
+            }
+            assert_eq!((resumed.overlap, resumed.precision), (overlap, precision.resolve(Device::Cpu, false)));
+        }
+    }
+
+    #[test]
+    fn overlap_changes_which_transitions_an_update_sees_and_nothing_else() {
+        // With and without overlap the environment takes the same actions in the same order
+        // (the policy after update t-1 acts either way); only the update that first samples
+        // each transition moves, so the runs differ.
+        let compiled = lift();
+        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(&compiled, crate::demos::scripted::Quality::Better, 2, 1).unwrap().0.into_iter().map(|d| d.obs).collect();
+        let dir = tempfile::tempdir().unwrap();
+        let run = |overlap: bool| train(&compiled, &demos, &short(overlap, PrecisionSetting::Fp32), Device::Cpu, &dir.path().join(overlap.to_string()), false, 2, |_| true).unwrap();
+        let (on, off) = (run(true), run(false));
+        assert!(on.overlap && !off.overlap);
+        assert_ne!(on.last_metrics, off.last_metrics);
+        // Given one core, overlap steps on the training thread in the same order: same run.
+        let one_core = train(&compiled, &demos, &short(true, PrecisionSetting::Fp32), Device::Cpu, &dir.path().join("one"), false, 1, |_| true).unwrap();
+        assert_eq!(one_core.last_metrics, on.last_metrics);
+    }
+
+    #[test]
+    fn an_evaluation_does_not_depend_on_its_threads() {
+        let compiled = lift();
+        tch::manual_seed(11);
+        let learner = Learner::new(LearnerConfig { hidden: vec![32, 32], ..LearnerConfig::new(Algorithm::CiqlA) }, 50, 7, 0.5, Device::Cpu, 0).unwrap();
+        let policy = learner.policy();
+        // More episodes than EVAL_SLOTS, so that slots start new episodes as others end.
+        let one = evaluate(&policy, &compiled, EVAL_SLOTS + 3, 40, 5, 1).unwrap();
+        let two = evaluate(&policy, &compiled, EVAL_SLOTS + 3, 40, 5, 2).unwrap();
+        assert_eq!(one, two);
+        assert_eq!(one.episodes, EVAL_SLOTS + 3);
+        assert!(one.mean_episode_length > 0.0 && one.mean_episode_length <= 40.0);
+        match evaluate_until(&policy, &compiled, 4, 200, 5, 2, &|| true) {
+            Err(crate::error::Error::Cancelled) => {}
+            other => panic!("{other:?}"),
+        }
     }
 }

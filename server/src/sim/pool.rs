@@ -36,7 +36,23 @@ impl EnvPool {
         self.map(|env, i| env.step(&actions[i]))
     }
 
+    /// Resets environment `i` alone.
+    pub fn reset_one(&mut self, i: usize, seed: u64) -> Vec<f64> {
+        self.envs[i].reset(seed)
+    }
+
+    /// Steps the environments that have an action (`actions[i]`), in parallel; the others
+    /// stay where they are and give `None`.
+    pub fn step_some(&mut self, actions: &[Option<[f64; 7]>]) -> Vec<Option<Step>> {
+        assert_eq!(actions.len(), self.envs.len(), "one entry per environment");
+        self.map(|env, i| actions[i].map(|a| env.step(&a)))
+    }
+
     fn map<T: Send>(&mut self, f: impl Fn(&mut Env, usize) -> T + Sync) -> Vec<T> {
+        if self.threads == 1 || self.envs.len() <= 1 {
+            // No thread to start for one chunk.
+            return self.envs.iter_mut().enumerate().map(|(i, env)| f(env, i)).collect();
+        }
         let chunk = self.envs.len().div_ceil(self.threads).max(1);
         let f = &f;
         std::thread::scope(|s| {
