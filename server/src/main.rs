@@ -480,6 +480,13 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let mut metrics_log = std::io::BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(args.out.join("metrics.jsonl"))?);
     let started = Instant::now();
     let threads = if args.threads > 0 { args.threads } else { cores() };
+    eprintln!(
+        "{}: updates in {} on {} libtorch thread(s), the environment {}",
+        algorithm.name(),
+        config.resolved_precision(device).name(),
+        config.update_threads(threads),
+        if config.overlap { "stepping beside them" } else { "stepping between them" }
+    );
     let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, args.resume, threads, |progress| {
         let keep = match progress {
             learn_train::Progress::Update { step, .. } => step % 100 == 0,

@@ -206,7 +206,13 @@ impl Mlp {
     fn forward(&self, w: &Weights, x: &Tensor) -> Tensor {
         let last = self.layers.len().saturating_sub(1);
         let out = self.layers.iter().enumerate().fold(w.input(x), |h, (i, layer)| {
-            let mut h = h.linear(w.get(layer.weight), Some(w.get(layer.bias)));
+            let weight = w.get(layer.weight);
+            if i == last && weight.size()[0] == 1 {
+                // One output (Q): a matrix-vector product, whose bfloat16 kernels (and their
+                // backward) are about twice as fast as a one-column matmul's.
+                return h.mv(&weight.squeeze_dim(0)).unsqueeze(-1) + w.get(layer.bias);
+            }
+            let mut h = h.linear(weight, Some(w.get(layer.bias)));
             // In place: the layer's backward keeps its input, not its output.
             if i < last { h.relu_() } else { h }
         });
