@@ -362,26 +362,20 @@ impl Learner {
         tch::no_grad(|| self.actor.sample(&self.actor_params.weights_detached(Kind::Float), obs, eps))
     }
 
+    /// The learner's own actor and weights, to act with.
+    fn acting(&self) -> Acting<'_> {
+        Acting { actor: &self.actor, params: &self.actor_params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+    }
+
     /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
     pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
-        let obs = self.rows(observations);
-        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&self.actor_params.weights_detached(Kind::Float), &obs)))
+        self.acting().mean(observations)
     }
 
     /// Actions sampled from the policy, with the learner's noise stream.
     pub fn act_sample(&mut self, observations: &[f32]) -> Vec<f32> {
-        let obs = self.rows(observations);
-        let eps = standard_normal(&mut self.noise, obs.size()[0], self.act_dim, self.device);
-        Self::to_vec(self.policy_sample(&obs, &eps).action)
-    }
-
-    fn rows(&self, observations: &[f32]) -> Tensor {
-        let n = (observations.len() as i64) / self.obs_dim;
-        Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device)
-    }
-
-    fn to_vec(t: Tensor) -> Vec<f32> {
-        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1])).expect("float actions")
+        let acting = Acting { actor: &self.actor, params: &self.actor_params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device };
+        acting.sample(observations, &mut self.noise)
     }
 
     /// Every tensor of the learner's state (weights, optimiser moments, temperature), named.
@@ -434,22 +428,50 @@ impl Policy {
         self.act_dim as usize
     }
 
+    fn acting(&self) -> Acting<'_> {
+        Acting { actor: &self.actor, params: &self.params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+    }
+
+    /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
+    pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
+        self.acting().mean(observations)
+    }
+
+    /// Actions sampled from the policy with noise from `noise`.
+    pub fn act_sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
+        self.acting().sample(observations, noise)
+    }
+}
+
+/// An actor and the weights it acts with (a learner's own or a [`Policy`]'s copy), float32,
+/// no gradients.
+struct Acting<'a> {
+    actor: &'a Actor,
+    params: &'a Params,
+    obs_dim: i64,
+    act_dim: i64,
+    device: Device,
+}
+
+impl Acting<'_> {
     fn rows(&self, observations: &[f32]) -> Tensor {
         let n = (observations.len() as i64) / self.obs_dim;
         Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device)
     }
 
-    /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
-    pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
-        let obs = self.rows(observations);
-        Learner::to_vec(tch::no_grad(|| self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)))
+    fn to_vec(t: Tensor) -> Vec<f32> {
+        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1])).expect("float actions")
     }
 
-    /// Actions sampled from the policy with noise from `noise`.
-    pub fn act_sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
+    fn mean(&self, observations: &[f32]) -> Vec<f32> {
+        let obs = self.rows(observations);
+        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)))
+    }
+
+    fn sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
         let obs = self.rows(observations);
         let eps = standard_normal(noise, obs.size()[0], self.act_dim, self.device);
-        Learner::to_vec(tch::no_grad(|| self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action))
+        Self::to_vec(tch::no_grad(|| self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action))
     }
 }
 

@@ -594,24 +594,26 @@ pub fn train(
         }
         for step in first_step..=config.updates {
             learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
-            let metrics = if threaded {
+            let metrics = if config.overlap {
+                // The batches first: the steps' transitions are for the next update.
                 let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, device));
-                go.send(env_steps).expect("the environment thread runs");
-                let metrics = learner.update(&expert_batch, &agent_batch);
-                done.recv().expect("the environment thread panicked");
-                metrics
-            } else if config.overlap {
-                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, device));
-                let mut c = lock();
-                (0..env_steps).for_each(|_| c.step());
-                drop(c);
-                learner.update(&expert_batch, &agent_batch)
+                if threaded {
+                    go.send(env_steps).expect("the environment thread runs");
+                    let metrics = learner.update(&expert_batch, &agent_batch);
+                    done.recv().expect("the environment thread panicked");
+                    metrics
+                } else {
+                    let mut c = lock();
+                    (0..env_steps).for_each(|_| c.step());
+                    drop(c);
+                    learner.update(&expert_batch, &agent_batch)
+                }
             } else {
                 let mut c = lock();
                 (0..env_steps).for_each(|_| c.step());
-                let agent_batch = c.agent.sample(&mut rng, b, device);
+                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), c.agent.sample(&mut rng, b, device));
                 drop(c);
-                learner.update(&expert.sample(&mut rng, b), &agent_batch)
+                learner.update(&expert_batch, &agent_batch)
             };
             learner.update_policy(&mut lock().policy);
             outcome.updates = step;
