@@ -9,7 +9,15 @@
 //! the matmuls and the activations between layers are bfloat16 (AMX or AVX512-BF16 do them,
 //! accumulating in float32); every network output is cast back to float32 before anything
 //! else is computed from it, so log-probabilities, Q values, TD targets and the losses stay
-//! float32 (see [`crate::learn::precision`]).
+//! float32 (see [`crate::learn::precision`]). The network inputs (observations, the
+//! critic's actions) are not rounded to bfloat16: the observation is not normalised, and in
+//! bfloat16 a position near 1 m moves in steps of 7.8 mm (a cube height near 0.83 m in steps
+//! of 3.9 mm), coarser than a grasp, and no later layer could see below that. An input layer
+//! splits x into x_hi = bf16(x) and x_lo = bf16(x - x_hi) and multiplies [x_hi | x_lo] by
+//! [W | W], x to 16 significant bits, for a bfloat16 matmul with twice the (few) input
+//! columns. Its output units are still rounded to bfloat16, but each rounds a different
+//! projection of x, so together they keep finer differences than any one of them (a float32
+//! input layer did the same at 12% of the whole update's time, the split at 7%).
 use tch::nn;
 use tch::{Kind, Tensor};
 
@@ -98,6 +106,18 @@ impl Weights {
         &self.views[i]
     }
 
+    /// An input layer, x W^T (+ b), on float32 inputs `x` that are not rounded to this pass's
+    /// precision (see the module doc); the result is in this pass's precision.
+    fn input_linear(&self, x: &Tensor, weight: usize, bias: Option<usize>) -> Tensor {
+        let (weight, bias) = (self.get(weight), bias.map(|b| self.get(b)));
+        if x.kind() == self.kind {
+            return x.linear(weight, bias);
+        }
+        let hi = x.to_kind(self.kind);
+        let lo = (x - hi.to_kind(x.kind())).to_kind(self.kind);
+        Tensor::cat(&[hi, lo], 1).linear(&Tensor::cat(&[weight, weight], 1), bias)
+    }
+
     /// `x` in this pass's precision.
     fn input(&self, x: &Tensor) -> Tensor {
         if x.kind() == self.kind { x.shallow_clone() } else { x.to_kind(self.kind) }
@@ -108,17 +128,17 @@ impl Params {
     /// Views in `kind` that stay in the autograd graph: a loss computed from them puts its
     /// gradient (float32, through the cast) in the flat tensor's `grad`.
     pub fn weights(&self, kind: Kind) -> Weights {
-        self.split(&self.flat.to_kind(kind), kind)
+        self.split(&self.flat, kind)
     }
 
     /// Views in `kind` that no gradient reaches (acting, targets, the critic under the actor).
     pub fn weights_detached(&self, kind: Kind) -> Weights {
-        tch::no_grad(|| self.split(&self.flat.detach().to_kind(kind), kind))
+        tch::no_grad(|| self.split(&self.flat.detach(), kind))
     }
 
-    fn split(&self, src: &Tensor, kind: Kind) -> Weights {
+    fn split(&self, flat: &Tensor, kind: Kind) -> Weights {
         let sizes: Vec<i64> = self.entries.iter().map(|e| e.numel).collect();
-        let views = src.split_with_sizes(sizes.as_slice(), 0).into_iter().zip(&self.entries).map(|(p, e)| p.view(e.shape.as_slice())).collect();
+        let views = flat.to_kind(kind).split_with_sizes(sizes.as_slice(), 0).into_iter().zip(&self.entries).map(|(p, e)| p.view(e.shape.as_slice())).collect();
         Weights { views, kind }
     }
 
@@ -182,10 +202,12 @@ impl Params {
 #[derive(Debug, Clone)]
 pub struct Mlp {
     layers: Vec<Layer>,
+    /// Whether the first layer reads the network's input (then it runs in float32).
+    reads_input: bool,
 }
 
 impl Mlp {
-    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64) -> Self {
+    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64, reads_input: bool) -> Self {
         let mut sizes = vec![input];
         sizes.extend_from_slice(hidden);
         sizes.push(output);
@@ -199,14 +221,19 @@ impl Mlp {
                 reg.linear(&at, w[0], w[1], Default::default())
             })
             .collect();
-        Self { layers }
+        Self { layers, reads_input }
     }
 
     /// The output in float32, whatever the precision of `w`.
     fn forward(&self, w: &Weights, x: &Tensor) -> Tensor {
         let last = self.layers.len().saturating_sub(1);
-        let out = self.layers.iter().enumerate().fold(w.input(x), |h, (i, layer)| {
+        let start = if self.reads_input { x.shallow_clone() } else { w.input(x) };
+        let out = self.layers.iter().enumerate().fold(start, |h, (i, layer)| {
             let weight = w.get(layer.weight);
+            if i == 0 && self.reads_input {
+                let mut h = w.input_linear(&h, layer.weight, Some(layer.bias));
+                return if i < last { h.relu_() } else { h };
+            }
             if i == last && weight.size()[0] == 1 {
                 // One output (Q): a matrix-vector product, whose bfloat16 kernels (and their
                 // backward) are about twice as fast as a one-column matmul's.
@@ -239,7 +266,7 @@ pub struct Sample {
 
 impl Actor {
     pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2]) -> Self {
-        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
+        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act, true), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
     }
 
     /// Mean and log std (float32); the log std squashed smoothly into [min, max] (paper: [-5, 2]).
@@ -297,17 +324,17 @@ impl QNet {
         let init = nn::Init::Uniform { lo: -bound, up: bound };
         let state_in = reg.linear(&[name, "l0"], obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
         let action_in = reg.var(&[name], "l0_action", &[first, act], init);
-        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1) }
+        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1, false) }
     }
 
     /// Q for each action set, all at the same states: [B, 1] each, float32. The action sets
     /// go through the layers after the first as one batch (fewer, larger matmuls).
     fn at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
-        let state = w.input(obs).linear(w.get(self.state_in.weight), Some(w.get(self.state_in.bias)));
+        let state = w.input_linear(obs, self.state_in.weight, Some(self.state_in.bias));
         let (n, rows, width) = (actions.len() as i64, state.size()[0], state.size()[1]);
         let all = if actions.len() == 1 { actions[0].shallow_clone() } else { Tensor::cat(actions, 0) };
         // [n, B, H] + [B, H]: each action set's projection added to the same state projection.
-        let mut hidden = w.input(&all).matmul(&w.get(self.action_in).tr()).view([n, rows, width]) + &state;
+        let mut hidden = w.input_linear(&all, self.action_in, None).view([n, rows, width]) + &state;
         let q = self.rest.forward(w, &hidden.relu_().view([n * rows, width]));
         q.chunk(n, 0)
     }
@@ -392,6 +419,26 @@ mod tests {
         let (_, mut bias) = params.named().remove(1);
         let _ = tch::no_grad(|| bias.fill_(0.25));
         assert_eq!(flat.double_value(&[32]), 0.25);
+    }
+
+    #[test]
+    fn bfloat16_input_layers_see_millimetres_at_a_metre() {
+        tch::manual_seed(7);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut reg = Registry::new(&vs);
+        let layer = reg.linear(&["l0"], 3, 256, Default::default());
+        let params = reg.into_params(false);
+        // A position near the cube's height and one 1 mm above it: the same number in bfloat16.
+        let x = Tensor::from_slice(&[0.828f32, -0.1, 1.01, 0.829, -0.1, 1.01]).reshape([2, 3]);
+        let rounded = x.to_kind(Kind::BFloat16);
+        assert!(rounded.get(0).equal(&rounded.get(1)), "the test's inputs must collide when rounded");
+        let out = |kind: Kind| params.weights_detached(kind).input_linear(&x, layer.weight, Some(layer.bias)).to_kind(Kind::Float);
+        let (exact, bf16) = (out(Kind::Float), out(Kind::BFloat16));
+        let moved = |o: &Tensor| o.get(1).ne_tensor(&o.get(0)).sum(Kind::Int64).int64_value(&[]);
+        // Many of the 256 units change with the millimetre, as they do in float32.
+        assert!(moved(&bf16) > 32, "{} of 256 units moved", moved(&bf16));
+        let rel = (&bf16 - &exact).norm().double_value(&[]) / exact.norm().double_value(&[]);
+        assert!(rel < 0.005, "{rel}");
     }
 
     #[test]
