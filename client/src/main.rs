@@ -242,16 +242,46 @@ pub struct SettingsArgs {
     /// Both learning rates fall linearly to this fraction of theirs by the last update (1: constant).
     #[arg(long)]
     pub lr_end_factor: Option<f64>,
-    /// Random-action environment steps before the first update.
+    /// Environment steps before the first update.
     #[arg(long)]
     pub warmup: Option<u64>,
-    /// Evaluate every N updates (0: only at the end).
+    /// Who takes the warm-up steps: initial (the untrained policy; default) or random.
     #[arg(long)]
-    pub eval_every: Option<u64>,
+    pub warmup_policy: Option<String>,
+    /// Draw agent batches with replacement (default: without, as the authors' runs).
     #[arg(long)]
-    pub eval_episodes: Option<u32>,
+    pub agent_batches_with_replacement: bool,
+    /// Initial weights: orthogonal (default) or torch-default.
     #[arg(long)]
-    pub eval_horizon: Option<u32>,
+    pub init: Option<String>,
+    /// CIQL-E's chi-square term: squared (default, the authors' code) or linear (Eq. 9).
+    #[arg(long)]
+    pub ciqle_chi2: Option<String>,
+    /// IQ-Learn(filter): authors (default: lambda 1, weights 0 / 1 / actuator) or binary.
+    #[arg(long)]
+    pub filter: Option<String>,
+    /// Screen every N updates (default 1000; 0: never): a 10-episode evaluation that ranks
+    /// checkpoints for the re-test.
+    #[arg(long)]
+    pub screen_every: Option<u64>,
+    /// Screening episodes (default 10).
+    #[arg(long)]
+    pub screen_episodes: Option<u32>,
+    /// Screening episode length (default 200).
+    #[arg(long)]
+    pub screen_horizon: Option<u32>,
+    /// Screened checkpoints kept for the re-test (default 5).
+    #[arg(long)]
+    pub keep_top: Option<u32>,
+    /// Re-test episodes per test seed at the end (default 100; 0: no re-test).
+    #[arg(long)]
+    pub test_episodes: Option<u32>,
+    /// Test seeds of the re-test (default 2; the paper: 10).
+    #[arg(long)]
+    pub test_seeds: Option<u32>,
+    /// Re-test episode length (default 500).
+    #[arg(long)]
+    pub test_horizon: Option<u32>,
     /// Save the whole run every N updates (for resuming after a restart).
     #[arg(long)]
     pub checkpoint_every: Option<u64>,

@@ -95,7 +95,7 @@ pub fn job_json(j: &pb::Job) -> Value {
         "dataset_ids": j.dataset_ids, "seed": j.seed, "device": j.device,
         "config": serde_json::from_str::<Value>(&j.config_json).unwrap_or(Value::Null),
         "step": j.step, "updates": j.updates, "attempts": j.attempts, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
-        "best_grasp_success_rate": j.best_grasp_success_rate, "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
+        "best_grasp_success_rate": j.best_grasp_success_rate, "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
         "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested,
     })
 }
@@ -111,6 +111,11 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
             ("progress", json!({ "step": p.step, "updates": p.updates, "losses": losses, "updates_per_sec": p.updates_per_sec, "eta_s": p.eta_s }))
         }
         Some(Body::Evaluated(v)) => ("evaluated", json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()) })),
+        Some(Body::Screened(v)) => ("screened", json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()), "kept": v.kept })),
+        Some(Body::Tested(t)) => (
+            "tested",
+            json!({ "step": t.step, "last": t.last, "evaluation": evaluation_json(t.evaluation.as_ref()), "seeds": t.seeds.iter().map(|s| evaluation_json(Some(s))).collect::<Vec<_>>() }),
+        ),
         Some(Body::Checkpoint(c)) => ("checkpoint", json!({ "step": c.step, "kind": c.kind })),
         Some(Body::Finished(f)) => ("finished", json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id })),
         None => ("unknown", Value::Null),
@@ -122,7 +127,7 @@ pub fn policy_json(p: &pb::Policy) -> Value {
     json!({
         "id": p.id, "job_id": p.job_id, "name": p.name, "algorithm": p.algorithm, "env": p.env,
         "observation_size": p.observation_size, "action_size": p.action_size,
-        "checkpoints": p.checkpoints.iter().map(|c| json!({ "kind": c.kind, "step": c.step, "grasp_success_rate": c.grasp_success_rate, "sha256": c.sha256, "bytes": c.bytes })).collect::<Vec<_>>(),
+        "checkpoints": p.checkpoints.iter().map(|c| json!({ "kind": c.kind, "step": c.step, "grasp_success_rate": c.grasp_success_rate, "tested": evaluation_json(c.tested.as_ref()), "sha256": c.sha256, "bytes": c.bytes })).collect::<Vec<_>>(),
         "last_evaluation": evaluation_json(p.last_evaluation.as_ref()), "created_at": p.created_at,
     })
 }

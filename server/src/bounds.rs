@@ -92,11 +92,17 @@ pub mod train {
     pub const AGENT_BUFFER: Bound<usize> = Bound::closed("agent_buffer", 1, 10_000_000);
     /// Episode length while collecting, actions.
     pub const TRAIN_HORIZON: Bound<usize> = Bound::closed("train_horizon", 1, 100_000);
-    /// 0: evaluate only at the end.
-    pub const EVAL_EVERY: Bound<usize> = Bound::closed("eval_every", 0, 100_000_000);
-    /// 0: never evaluate (the policy then has only its last checkpoint).
-    pub const EVAL_EPISODES: Bound<usize> = Bound::closed("eval_episodes", 0, 1000);
-    pub const EVAL_HORIZON: Bound<usize> = Bound::closed("eval_horizon", 1, 10_000);
+    /// 0: no screening (only the last checkpoint is tested).
+    pub const SCREEN_EVERY: Bound<usize> = Bound::closed("screen_every", 0, 100_000_000);
+    /// 0: no screening.
+    pub const SCREEN_EPISODES: Bound<usize> = Bound::closed("screen_episodes", 0, 1000);
+    pub const SCREEN_HORIZON: Bound<usize> = Bound::closed("screen_horizon", 1, 10_000);
+    /// Checkpoints kept by screening score (0: none, only the last).
+    pub const KEEP_TOP: Bound<usize> = Bound::closed("keep_top", 0, 100);
+    /// Re-test episodes per test seed (0: no re-test).
+    pub const TEST_EPISODES: Bound<usize> = Bound::closed("test_episodes", 0, 10_000);
+    pub const TEST_SEEDS: Bound<usize> = Bound::closed("test_seeds", 1, 100);
+    pub const TEST_HORIZON: Bound<usize> = Bound::closed("test_horizon", 1, 10_000);
     /// 0: save the whole run only when stopped.
     pub const CHECKPOINT_EVERY: Bound<usize> = Bound::closed("checkpoint_every", 0, 100_000_000);
     pub const REPORT_EVERY: Bound<u64> = Bound::closed("report_every", 1, 100_000_000);

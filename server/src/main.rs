@@ -130,9 +130,26 @@ struct TrainArgs {
     /// (1: constant).
     #[arg(long, default_value_t = 1.0)]
     lr_end_factor: f64,
-    /// Random-action steps before the first update.
+    /// Environment steps before the first update.
     #[arg(long, default_value_t = 2000)]
     warmup: usize,
+    /// Who takes the warm-up steps: initial (the untrained policy, the authors' runs) or
+    /// random (uniform actions).
+    #[arg(long, default_value = "initial")]
+    warmup_policy: String,
+    /// Draw agent batches with replacement (default: without, the authors' runs).
+    #[arg(long)]
+    agent_batches_with_replacement: bool,
+    /// Initial weights: orthogonal (zero biases, the authors' runs) or torch-default.
+    #[arg(long, default_value = "orthogonal")]
+    init: String,
+    /// CIQL-E's (and IQ-Learn(filter)'s) chi-square term: squared (the authors' code) or
+    /// linear (Eq. 9 as printed).
+    #[arg(long, default_value = "squared")]
+    ciqle_chi2: String,
+    /// IQ-Learn(filter)'s form: authors (lambda 1, weights 0 / 1 / actuator) or binary.
+    #[arg(long, default_value = "authors")]
+    filter: String,
     /// The update's matmuls: auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16), fp32 or
     /// bf16.
     #[arg(long, default_value = "auto")]
@@ -140,12 +157,28 @@ struct TrainArgs {
     /// Step the environment after each update instead of beside it.
     #[arg(long)]
     no_overlap: bool,
-    /// Evaluate every N updates (0: only at the end).
-    #[arg(long, default_value_t = 5000)]
-    eval_every: usize,
-    /// Evaluation episodes.
+    /// Screen every N updates (0: never): a cheap evaluation (lift criterion) that ranks
+    /// checkpoints.
+    #[arg(long, default_value_t = 1000)]
+    screen_every: u64,
+    /// Screening episodes.
     #[arg(long, default_value_t = 10)]
-    eval_episodes: usize,
+    screen_episodes: u32,
+    /// Screening episode length.
+    #[arg(long, default_value_t = 200)]
+    screen_horizon: u32,
+    /// Screened checkpoints kept, by score, for the re-test.
+    #[arg(long, default_value_t = 5)]
+    keep_top: u32,
+    /// Re-test episodes per test seed at the end (0: no re-test).
+    #[arg(long, default_value_t = 100)]
+    test_episodes: u32,
+    /// Test seeds of the re-test (the paper: 10).
+    #[arg(long, default_value_t = 2)]
+    test_seeds: u32,
+    /// Re-test episode length.
+    #[arg(long, default_value_t = 500)]
+    test_horizon: u32,
     /// Cores the run may use (libtorch's threads for the updates, one fewer with the
     /// environment beside them; evaluations step over all); 0: all.
     #[arg(long, default_value_t = 0)]
@@ -450,30 +483,40 @@ fn score(args: &ScoreArgs) -> anyhow::Result<()> {
 }
 
 fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    use ciql_server::learn::{learner::LearnerConfig, objectives::Algorithm, train as learn_train};
+    use ciql_server::learn::{confidence::ConfidenceParams, objectives::Algorithm, train as learn_train};
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let algorithm = Algorithm::parse(&args.algorithm)?;
     let device = parse_device(&args.device)?;
-    let mut learner = LearnerConfig::preset(&args.preset, algorithm)?;
-    if let Some(batch) = args.batch {
-        learner.batch = batch;
-    }
-    learner.critic_lr = args.critic_lr.unwrap_or(learner.critic_lr);
-    learner.actor_lr = args.actor_lr.unwrap_or(learner.actor_lr);
-    learner.alpha_ent = args.alpha_ent.unwrap_or(learner.alpha_ent);
-    learner.twin_critic |= args.twin_critic;
-    let mut config = learn_train::TrainConfig::new(algorithm);
-    config.learner = learner;
-    config.confidence.theta_n_deg = args.theta_n;
-    config.updates = args.updates;
-    config.seed = args.seed;
-    config.warmup_steps = args.warmup;
-    config.eval_every = args.eval_every;
-    config.eval_episodes = args.eval_episodes;
-    config.checkpoint_every = args.checkpoint_every;
-    config.lr_end_factor = args.lr_end_factor;
-    config.precision = ciql_server::learn::precision::PrecisionSetting::parse(&args.precision)?;
-    config.overlap = !args.no_overlap;
+    // The flags as a job's settings: one mapping (and one set of checks) for both.
+    let settings = ciql_proto::v1::TrainSettings {
+        preset: args.preset.clone(),
+        updates: Some(args.updates as u64),
+        batch: args.batch.map(|b| u32::try_from(b).unwrap_or(u32::MAX)),
+        critic_lr: args.critic_lr,
+        actor_lr: args.actor_lr,
+        alpha_ent: args.alpha_ent,
+        twin_critic: args.twin_critic.then_some(true),
+        warmup_steps: Some(args.warmup as u64),
+        warmup_policy: args.warmup_policy.clone(),
+        distinct_agent_batches: Some(!args.agent_batches_with_replacement),
+        init: args.init.clone(),
+        ciqle_chi2: args.ciqle_chi2.clone(),
+        filter: args.filter.clone(),
+        screen_every: Some(args.screen_every),
+        screen_episodes: Some(args.screen_episodes),
+        screen_horizon: Some(args.screen_horizon),
+        keep_top: Some(args.keep_top),
+        test_episodes: Some(args.test_episodes),
+        test_seeds: Some(args.test_seeds),
+        test_horizon: Some(args.test_horizon),
+        checkpoint_every: Some(args.checkpoint_every as u64),
+        lr_end_factor: Some(args.lr_end_factor),
+        precision: args.precision.clone(),
+        overlap: Some(!args.no_overlap),
+        ..Default::default()
+    };
+    let confidence = ConfidenceParams { theta_n_deg: args.theta_n, ..ConfidenceParams::default() };
+    let (config, _) = api::convert::train_config(algorithm, &settings, confidence, args.seed)?;
     let demos = read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
@@ -496,15 +539,26 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
             let line = serde_json::json!({ "seconds": started.elapsed().as_secs_f64(), "progress": progress });
             let _ = writeln!(metrics_log, "{line}");
         }
-        if let learn_train::Progress::Evaluated { step, evaluation } = progress {
-            eprintln!(
-                "{} update {step}: grasp success {}, lift {}, mean length {:.0}, {:.0} s",
+        match progress {
+            learn_train::Progress::Screened { step, evaluation, kept } => eprintln!(
+                "{} update {step}: screening lift {}, grasp {}{}, {:.0} s",
                 algorithm.name(),
-                evaluation.describe_grasp(),
                 evaluation.describe_lift(),
-                evaluation.mean_episode_length,
+                evaluation.describe_grasp(),
+                if *kept { ", kept" } else { "" },
                 started.elapsed().as_secs_f64()
-            );
+            ),
+            learn_train::Progress::Tested(t) => eprintln!(
+                "{} re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, {:.0} s",
+                algorithm.name(),
+                t.step,
+                if t.last { " (last)" } else { "" },
+                t.evaluation.describe_grasp(),
+                t.evaluation.describe_lift(),
+                t.evaluation.mean_episode_length,
+                started.elapsed().as_secs_f64()
+            ),
+            _ => {}
         }
         true
     })?;

@@ -20,9 +20,13 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
             learner: LearnerConfig { hidden: vec![64, 64], batch: 64, ..LearnerConfig::new(algorithm) },
             updates: 300,
             warmup_steps: 200,
-            eval_every: 150,
-            eval_episodes: 1,
-            eval_horizon: 40,
+            screen_every: 150,
+            screen_episodes: 1,
+            screen_horizon: 40,
+            keep_top: 1,
+            test_episodes: 1,
+            test_seeds: 1,
+            test_horizon: 40,
             ..TrainConfig::new(algorithm)
         };
         let dir = out.path().join(algorithm.name());
@@ -38,7 +42,9 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         })
         .unwrap();
         assert_eq!((outcome.updates, updates_seen), (300, 300));
-        assert_eq!(outcome.evaluations.len(), 2);
+        assert_eq!(outcome.screenings.len(), 2);
+        // One kept screened checkpoint (or none apart from the last, when 300 ranks first) and the last re-tested.
+        assert!(!outcome.tests.is_empty() && outcome.tests.len() <= 2 && outcome.tests.last().unwrap().last, "{:?}", outcome.tests);
         assert!(outcome.mean_confidence > 0.0 && outcome.mean_confidence < 1.5);
 
         // The last checkpoint loads, twice to the same actions (save-load identity is the
@@ -70,7 +76,8 @@ fn cancelling_stops_at_the_next_update() {
         learner: LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlE) },
         updates: 1000,
         warmup_steps: 20,
-        eval_episodes: 0,
+        screen_episodes: 0,
+        test_episodes: 0,
         ..TrainConfig::new(Algorithm::CiqlE)
     };
     let out = tempfile::tempdir().unwrap();
@@ -87,9 +94,13 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         learner: LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) },
         updates: 60,
         warmup_steps: 30,
-        eval_every: 40,
-        eval_episodes: 1,
-        eval_horizon: 10,
+        screen_every: 20,
+        screen_episodes: 1,
+        screen_horizon: 10,
+        keep_top: 2,
+        test_episodes: 1,
+        test_seeds: 2,
+        test_horizon: 10,
         train_horizon: 25,
         checkpoint_every: 0,
         lr_end_factor: 0.5,
@@ -105,4 +116,28 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();
     let obs: Vec<f32> = demos[0].states[..50 * 5].iter().map(|&v| v as f32).collect();
     assert_eq!(la.act_mean(&obs), lb.act_mean(&obs));
+    // Kept at 20, 40 and 60 at most two: 2 or 3 re-tests (the last among them), 2 seeds each.
+    assert!((2..=3).contains(&a.tests.len()) && a.tests.iter().all(|t| t.seeds.len() == 2 && t.evaluation.episodes == 2), "{:?}", a.tests);
+
+    // Stopped in the middle of its re-test (at the second checkpoint's), the run is saved at
+    // its last update and resumed, it tests the rest: the same outcome and `best`.
+    let retest = tempfile::tempdir().unwrap();
+    let mut tested = 0;
+    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, retest.path(), false, 1, |p| {
+        tested += usize::from(matches!(p, Progress::Tested(_)));
+        !(tested == 1 && matches!(p, Progress::Testing))
+    })
+    .unwrap();
+    assert!(cut.cancelled && cut.updates == 60 && cut.tests.len() == 1, "{cut:?}");
+    assert_eq!(train::saved_run_step(retest.path()), Some(60));
+    let mut updates_after = 0;
+    let c = train::train(&compiled, &demos, &config, tch::Device::Cpu, retest.path(), true, 1, |p| {
+        updates_after += usize::from(matches!(p, Progress::Update { .. }));
+        true
+    })
+    .unwrap();
+    assert_eq!((&c, updates_after), (&a, 0));
+    assert!(a.best_step.is_some() && a.best_step == a.tests.iter().max_by_key(|t| (t.evaluation.grasps(), t.evaluation.lifts(), std::cmp::Reverse(t.step))).map(|t| t.step));
+    let read = |dir: &std::path::Path| std::fs::read(dir.join("best").join("actor.safetensors")).unwrap();
+    assert_eq!(read(straight.path()), read(retest.path()));
 }

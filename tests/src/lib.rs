@@ -227,9 +227,10 @@ pub mod grpc {
             batch: Some(32),
             hidden: vec![64, 64],
             warmup_steps: Some(200),
-            eval_every: Some(0),
-            eval_episodes: Some(2),
-            eval_horizon: Some(40),
+            screen_every: Some(0),
+            test_episodes: Some(2),
+            test_seeds: Some(1),
+            test_horizon: Some(40),
             train_horizon: Some(100),
             report_every: Some(50),
             ..Default::default()

@@ -47,7 +47,7 @@ fn ciql_help_describes_every_command_and_flag() {
         (&["datasets", "--help"], &["list", "show", "delete", "combine"]),
         (&["datasets", "combine", "--help"], &["--name", "--total", "--seed"]),
         (&["score", "--help"], &["--theta-n", "--mu", "--epsilon", "--actuator", "--plot", "--weights"]),
-        (&["train", "--help"], &["--algorithm", "--dataset", "--seeds", "--updates", "--preset", "--batch", "--hidden", "--eval-every", "--watch", "--device", "--precision", "--no-overlap"]),
+        (&["train", "--help"], &["--algorithm", "--dataset", "--seeds", "--updates", "--preset", "--batch", "--hidden", "--screen-every", "--keep-top", "--test-seeds", "--warmup-policy", "--watch", "--device", "--precision", "--no-overlap"]),
         (&["jobs", "--help"], &["--state", "--algorithm", "--dataset", "--limit"]),
         (&["act", "--help"], &["--obs", "--obs-file", "--checkpoint", "--sample"]),
         (&["reward", "--help"], &["--dataset", "--plot"]),
@@ -71,7 +71,7 @@ fn ciqld_trains_from_files_and_evaluates_the_checkpoint_it_wrote() {
     let out = dir.path().join("run");
     let train = run("ciqld", &[
         "train", "--algorithm", "ciql-a", "--demos", demos.to_str().unwrap(), "--updates", "60", "--warmup", "100", "--batch", "16",
-        "--eval-every", "0", "--eval-episodes", "1", "--threads", "1", "--preset", "iq-learn", "--out", out.to_str().unwrap(),
+        "--screen-every", "0", "--test-episodes", "1", "--test-seeds", "1", "--threads", "1", "--preset", "iq-learn", "--out", out.to_str().unwrap(),
     ]);
     assert!(train.status.success(), "{train:?}");
     let summary: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("summary.json")).unwrap()).unwrap();

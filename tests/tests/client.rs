@@ -20,7 +20,7 @@ fn is_png(path: &Path) -> bool {
     std::fs::read(path).is_ok_and(|b| b.len() > 1000 && b.starts_with(b"\x89PNG\r\n\x1a\n"))
 }
 
-const QUICK: [&str; 14] = ["--batch", "32", "--hidden", "64,64", "--warmup", "200", "--eval-every", "0", "--eval-episodes", "2", "--eval-horizon", "40", "--report-every", "50"];
+const QUICK: [&str; 16] = ["--batch", "32", "--hidden", "64,64", "--warmup", "200", "--screen-every", "0", "--test-episodes", "2", "--test-seeds", "1", "--test-horizon", "40", "--report-every", "50"];
 
 #[test]
 fn every_command_works_against_a_real_server() {

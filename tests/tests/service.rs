@@ -71,7 +71,14 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     // A short CIQL-A job, watched to completion.
     let job = c
         .jobs
-        .create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![mix.id], settings: Some(quick_settings(300)), ..Default::default() })
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![mix.id],
+            // The protocol at a tiny budget: screened every 100 updates, the best 2 kept, they
+            // and the last re-tested on 2 test seeds x 2 episodes.
+            settings: Some(pb::TrainSettings { screen_every: Some(100), screen_episodes: Some(2), screen_horizon: Some(30), keep_top: Some(2), test_seeds: Some(2), ..quick_settings(300) }),
+            ..Default::default()
+        })
         .await
         .unwrap()
         .into_inner()
@@ -93,7 +100,24 @@ async fn upload_score_train_watch_act_reward_evaluate() {
             assert!(l.critic_loss.is_finite() && l.actor_loss.is_finite(), "{p:?}");
         }
     }
-    assert!(events.iter().any(|e| matches!(&e.body, Some(Body::Evaluated(v)) if v.step == 300)));
+    // Screened at 100, 200 and 300, two of them kept; each kept one (the last among them or
+    // not) and the last re-tested, then `best` written: the best re-test's checkpoint.
+    let screened: Vec<(u64, bool)> = events.iter().filter_map(|e| match &e.body { Some(Body::Screened(v)) => Some((v.step, v.kept)), _ => None }).collect();
+    assert_eq!(screened.iter().map(|s| s.0).collect::<Vec<_>>(), [100, 200, 300]);
+    let tests: Vec<&pb::JobTested> = events.iter().filter_map(|e| match &e.body { Some(Body::Tested(t)) => Some(t), _ => None }).collect();
+    assert!((2..=3).contains(&tests.len()) && tests.last().unwrap().last && tests.last().unwrap().step == 300, "{tests:?}");
+    for t in &tests {
+        let e = t.evaluation.as_ref().unwrap();
+        assert_eq!((e.episodes, t.seeds.len()), (4, 2), "{t:?}");
+        assert!(e.grasp_ci95_low <= e.grasp_success_rate && e.grasp_success_rate <= e.grasp_ci95_high);
+    }
+    let rank = |t: &pb::JobTested| {
+        let e = t.evaluation.as_ref().unwrap();
+        ((e.grasp_success_rate * 4.0).round() as u32, (e.lift_success_rate * 4.0).round() as u32, std::cmp::Reverse(t.step))
+    };
+    let winner = tests.iter().max_by_key(|t| rank(t)).unwrap();
+    let best_event = events.iter().rev().find_map(|e| match &e.body { Some(Body::Checkpoint(k)) if k.kind == "best" => Some(k.step), _ => None });
+    assert_eq!(best_event, Some(winner.step));
     let end = finished(&events);
     assert_eq!(end.state(), pb::JobState::Succeeded, "{end:?}");
     let done = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
@@ -107,6 +131,12 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert_eq!((policy.id, policy.algorithm.as_str(), policy.observation_size), (end.policy_id, "ciql-a", 50));
     let kinds: Vec<&str> = policy.checkpoints.iter().map(|k| k.kind.as_str()).collect();
     assert_eq!(kinds, ["best", "last"]);
+    // The policy serves the best re-tested checkpoint and says so; the job too.
+    let best = &policy.checkpoints[0];
+    assert_eq!((best.step, best.tested.as_ref()), (winner.step, winner.evaluation.as_ref()));
+    assert_eq!(best.grasp_success_rate, winner.evaluation.as_ref().map(|e| e.grasp_success_rate));
+    assert_eq!(policy.checkpoints[1].tested.as_ref(), tests.last().unwrap().evaluation.as_ref());
+    assert_eq!((done.best_step, done.best_tested.as_ref()), (Some(winner.step), winner.evaluation.as_ref()));
     let act = |sample| pb::ActRequest { policy_id: policy.id, checkpoint: String::new(), observations: obs(150), sample };
     let a1 = c.policies.act(act(false)).await.unwrap().into_inner();
     let a2 = c.policies.act(act(false)).await.unwrap().into_inner();

@@ -38,7 +38,7 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     // 2 algorithms x 1 dataset x 2 angles x 1 seed = 4 jobs, watched to the end.
     let created = server.ciql(&[
         "sweep", "create", "--name", "small", "--algorithms", "iq-learn,ciql-a", "--datasets", &dataset, "--theta-n", "30,60", "--updates", "100",
-        "--batch", "32", "--hidden", "32,32", "--warmup", "150", "--eval-every", "0", "--eval-episodes", "2", "--eval-horizon", "30", "--watch",
+        "--batch", "32", "--hidden", "32,32", "--warmup", "150", "--screen-every", "0", "--test-episodes", "2", "--test-seeds", "1", "--test-horizon", "30", "--watch",
     ]);
     assert!(created.status.success(), "{}\n{}", stdout(&created), String::from_utf8_lossy(&created.stderr));
     assert!(stdout(&created).contains("4 succeeded"), "{}", stdout(&created));

@@ -23,9 +23,18 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         actor_lr: a.actor_lr,
         lr_end_factor: a.lr_end_factor,
         warmup_steps: a.warmup,
-        eval_every: a.eval_every,
-        eval_episodes: a.eval_episodes,
-        eval_horizon: a.eval_horizon,
+        warmup_policy: a.warmup_policy.clone().unwrap_or_default(),
+        distinct_agent_batches: a.agent_batches_with_replacement.then_some(false),
+        init: a.init.clone().unwrap_or_default(),
+        ciqle_chi2: a.ciqle_chi2.clone().unwrap_or_default(),
+        filter: a.filter.clone().unwrap_or_default(),
+        screen_every: a.screen_every,
+        screen_episodes: a.screen_episodes,
+        screen_horizon: a.screen_horizon,
+        keep_top: a.keep_top,
+        test_episodes: a.test_episodes,
+        test_seeds: a.test_seeds,
+        test_horizon: a.test_horizon,
         checkpoint_every: a.checkpoint_every,
         report_every: a.report_every,
         precision: a.precision.clone().unwrap_or_default(),
@@ -59,6 +68,15 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// The job's best: its re-test with the interval and episodes (`64% [57, 70] of 200 @ 41000`)
+/// once re-tested, else the best screening's grasp rate (`screened 80%`).
+fn best(j: &pb::Job) -> String {
+    match (&j.best_tested, j.best_step) {
+        (Some(e), Some(step)) => format!("{} @ {step}", output::grasp(e)),
+        _ => j.best_grasp_success_rate.map_or("-".to_owned(), |r| format!("screened {}", percent(r))),
+    }
+}
+
 fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
     jobs.iter()
         .map(|j| {
@@ -71,7 +89,7 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 j.seed.to_string(),
                 format!("{}/{}", j.step, j.updates),
                 j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
-                j.best_grasp_success_rate.map_or("-".to_owned(), percent),
+                best(j),
                 if j.policy_id > 0 { j.policy_id.to_string() } else { "-".to_owned() },
             ]
         })
@@ -190,7 +208,28 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                     e.mean_table_touches
                 ));
             }
-            Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("update {}: new best checkpoint", c.step)),
+            Some(Body::Screened(v)) => {
+                let e = v.evaluation.clone().unwrap_or_default();
+                last_success = format!("screened {}", percent(e.lift_success_rate));
+                if v.kept {
+                    say(&bar, conn.json, format!("update {}: screening lift {}, grasp {}: kept", v.step, output::lift(&e), output::grasp(&e)));
+                }
+            }
+            Some(Body::Tested(t)) => {
+                let e = t.evaluation.clone().unwrap_or_default();
+                let seeds: Vec<String> = t.seeds.iter().map(|s| percent(s.grasp_success_rate)).collect();
+                say(&bar, conn.json, format!(
+                    "re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, table touches {:.1} (grasp per test seed: {})",
+                    t.step,
+                    if t.last { " (last)" } else { "" },
+                    output::grasp(&e),
+                    output::lift(&e),
+                    e.mean_episode_length,
+                    e.mean_table_touches,
+                    seeds.join(", ")
+                ));
+            }
+            Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step)),
             Some(Body::Checkpoint(_)) => {}
             Some(Body::Finished(f)) => {
                 bar.finish_and_clear();

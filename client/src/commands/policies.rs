@@ -23,9 +23,10 @@ pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
         .iter()
         .map(|p| {
             let ckpt = |kind: &str| {
-                p.checkpoints.iter().find(|c| c.kind == kind).map_or("-".to_owned(), |c| match c.grasp_success_rate {
-                    Some(s) => format!("update {} ({})", c.step, percent(s)),
-                    None => format!("update {}", c.step),
+                p.checkpoints.iter().find(|c| c.kind == kind).map_or("-".to_owned(), |c| match (&c.tested, c.grasp_success_rate) {
+                    (Some(t), _) => format!("update {}: re-tested {}", c.step, output::grasp(t)),
+                    (None, Some(s)) => format!("update {} (screened {})", c.step, percent(s)),
+                    (None, None) => format!("update {}", c.step),
                 })
             };
             vec![

@@ -47,7 +47,7 @@ async fn register(store: &Store, data_dir: &Path, bench: &ServeBench) -> anyhow:
             let config = LearnerConfig { hidden: vec![bench.hidden, bench.hidden], ..LearnerConfig::new(Algorithm::CiqlA) };
             let spec = crate::sim::registry::spec("iiwa-lift-v1")?;
             let learner = Learner::new(config.clone(), spec.observation_size, spec.action_size, 0.5, tch::Device::Cpu, 0)?;
-            checkpoint::save(&learner, &Manifest { learner: config, env: spec, mean_confidence: 0.5, updates: 0, success_rate: None }, &dir)?;
+            checkpoint::save(&learner, &Manifest { learner: config, env: spec, mean_confidence: 0.5, updates: 0, success_rate: None, tested: None }, &dir)?;
             (dir, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
         }
     };
@@ -59,7 +59,7 @@ async fn register(store: &Store, data_dir: &Path, bench: &ServeBench) -> anyhow:
         env: manifest.env.id.clone(),
         observation_size: manifest.env.observation_size,
         action_size: manifest.env.action_size,
-        checkpoints: vec![CheckpointRow { kind: "last".into(), step: manifest.updates as u64, success_rate: manifest.success_rate, path: dir.to_string_lossy().into_owned(), sha256, bytes }],
+        checkpoints: vec![CheckpointRow { kind: "last".into(), step: manifest.updates as u64, success_rate: manifest.success_rate, path: dir.to_string_lossy().into_owned(), sha256, bytes, tested: None }],
     };
     Ok((store.insert_policy(&policy).await?, manifest.env.observation_size, label))
 }

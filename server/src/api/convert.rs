@@ -6,9 +6,9 @@ use ciql_proto::v1 as pb;
 use crate::error::{Error, Result};
 use crate::jobs::Event;
 use crate::learn::confidence::{ActuatorRule, ConfidenceParams, ConfidenceSummary, HISTOGRAM_BINS};
-use crate::learn::learner::{LearnerConfig, UpdateMetrics};
-use crate::learn::objectives::Algorithm;
-use crate::learn::train::{Evaluation, TrainConfig};
+use crate::learn::learner::{FilterForm, Init, LearnerConfig, UpdateMetrics};
+use crate::learn::objectives::{Algorithm, Chi2Weighting};
+use crate::learn::train::{Evaluation, TrainConfig, WarmupPolicy};
 use crate::store::{DatasetInfo, EventRow, Format, JobRow, JobState, PolicyRow};
 
 /// A name users pick: 1 to 100 of letters, digits, '.', '_', '-'.
@@ -143,6 +143,15 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     learner.learn_temperature = s.learn_temperature.unwrap_or(learner.learn_temperature);
     learner.twin_critic = s.twin_critic.unwrap_or(learner.twin_critic);
     learner.lambda_min = s.lambda_min.unwrap_or(learner.lambda_min);
+    if !s.init.is_empty() {
+        learner.init = Init::parse(&s.init).map_err(|e| e.within("settings"))?;
+    }
+    if !s.ciqle_chi2.is_empty() {
+        learner.ciqle_chi2 = Chi2Weighting::parse(&s.ciqle_chi2).map_err(|e| e.within("settings"))?;
+    }
+    if !s.filter.is_empty() {
+        learner.filter = FilterForm::parse(&s.filter).map_err(|e| e.within("settings"))?;
+    }
     let mut c = TrainConfig::new(algorithm);
     c.learner = learner;
     c.confidence = confidence;
@@ -152,9 +161,17 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.env_steps_per_update = s.env_steps_per_update.map_or(c.env_steps_per_update, |v| size(v.into()));
     c.agent_buffer = s.agent_buffer.map_or(c.agent_buffer, size);
     c.train_horizon = s.train_horizon.map_or(c.train_horizon, |v| size(v.into()));
-    c.eval_every = s.eval_every.map_or(c.eval_every, size);
-    c.eval_episodes = s.eval_episodes.map_or(c.eval_episodes, |v| size(v.into()));
-    c.eval_horizon = s.eval_horizon.map_or(c.eval_horizon, |v| size(v.into()));
+    if !s.warmup_policy.is_empty() {
+        c.warmup_policy = WarmupPolicy::parse(&s.warmup_policy).map_err(|e| e.within("settings"))?;
+    }
+    c.distinct_agent_batches = s.distinct_agent_batches.unwrap_or(c.distinct_agent_batches);
+    c.screen_every = s.screen_every.map_or(c.screen_every, size);
+    c.screen_episodes = s.screen_episodes.map_or(c.screen_episodes, |v| size(v.into()));
+    c.screen_horizon = s.screen_horizon.map_or(c.screen_horizon, |v| size(v.into()));
+    c.keep_top = s.keep_top.map_or(c.keep_top, |v| size(v.into()));
+    c.test_episodes = s.test_episodes.map_or(c.test_episodes, |v| size(v.into()));
+    c.test_seeds = s.test_seeds.map_or(c.test_seeds, |v| size(v.into()));
+    c.test_horizon = s.test_horizon.map_or(c.test_horizon, |v| size(v.into()));
     c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, size);
     c.lr_end_factor = s.lr_end_factor.unwrap_or(c.lr_end_factor);
     c.precision = PrecisionSetting::parse(&s.precision).map_err(|e| e.within("settings"))?;
@@ -227,6 +244,8 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         started_at: j.started_at.clone().unwrap_or_default(),
         finished_at: j.finished_at.clone().unwrap_or_default(),
         cancel_requested: j.cancel_requested,
+        best_tested: stored_evaluation(j.best_tested.as_deref()),
+        best_step: j.best_step,
     }
 }
 
@@ -252,6 +271,10 @@ pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
             Body::Progress(pb::JobProgress { step, updates, losses: Some(losses_to_pb(&losses)), updates_per_sec, eta_s })
         }
         Event::Evaluated { step, evaluation } => Body::Evaluated(pb::JobEvaluated { step, evaluation: Some(evaluation_to_pb(&evaluation)) }),
+        Event::Screened { step, evaluation, kept } => Body::Screened(pb::JobScreened { step, evaluation: Some(evaluation_to_pb(&evaluation)), kept }),
+        Event::Tested { step, last, evaluation, seeds } => {
+            Body::Tested(pb::JobTested { step, last, evaluation: Some(evaluation_to_pb(&evaluation)), seeds: seeds.iter().map(evaluation_to_pb).collect() })
+        }
         Event::Checkpoint { step, kind } => Body::Checkpoint(pb::CheckpointSaved { step, kind }),
         Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished { state: state_to_pb(state).into(), message, policy_id: policy_id.unwrap_or(0) }),
     };
@@ -270,7 +293,14 @@ pub fn policy_to_pb(p: &PolicyRow) -> pb::Policy {
         checkpoints: p
             .checkpoints
             .iter()
-            .map(|c| pb::Checkpoint { kind: c.kind.clone(), step: c.step, grasp_success_rate: c.success_rate, sha256: c.sha256.clone(), bytes: c.bytes })
+            .map(|c| pb::Checkpoint {
+                kind: c.kind.clone(),
+                step: c.step,
+                grasp_success_rate: c.success_rate,
+                sha256: c.sha256.clone(),
+                bytes: c.bytes,
+                tested: c.tested.as_ref().map(evaluation_to_pb),
+            })
             .collect(),
         last_evaluation: stored_evaluation(p.last_evaluation.as_deref()),
         created_at: p.created_at.clone(),

@@ -23,7 +23,12 @@ pub enum Event {
         threads: u32,
     },
     Progress { step: u64, updates: u64, losses: UpdateMetrics, updates_per_sec: f64, eta_s: f64 },
+    /// A periodic evaluation (stored by servers before screening replaced it).
     Evaluated { step: u64, evaluation: Evaluation },
+    /// A screening evaluation; `kept`: its checkpoint is among the best kept so far.
+    Screened { step: u64, evaluation: Evaluation, kept: bool },
+    /// A kept checkpoint (or the last) re-tested: pooled, and per test seed.
+    Tested { step: u64, last: bool, evaluation: Evaluation, seeds: Vec<Evaluation> },
     /// `best`, `last`, or `resume` (the whole run, for resuming).
     Checkpoint { step: u64, kind: String },
     Finished { state: JobState, message: String, policy_id: Option<i64> },

@@ -201,35 +201,47 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         std::fs::create_dir_all(&out2).map_err(|e| Error::io(format_args!("creating {}", out2.display()), e))?;
         let started = Instant::now();
         let first = resumed_from_step;
-        let mut best = job2.best_success;
+        let mut best_screened = job2.best_success;
         let outcome = train::train(&compiled, &demos, &config, device, &out2, true, threads, |progress| {
-            let (event, change) = match *progress {
+            let keep_going = || !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
+            let (event, change) = match progress {
                 train::Progress::Update { step, metrics } => {
-                    let step = step as u64;
+                    let step = *step as u64;
                     if step % job2.report_every.max(1) == 0 || step == job2.updates {
                         let rate = (step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
                         let eta_s = if rate > 0.0 { (job2.updates - step) as f64 / rate } else { 0.0 };
-                        let event = Event::Progress { step, updates: job2.updates, losses: metrics, updates_per_sec: rate, eta_s };
+                        let event = Event::Progress { step, updates: job2.updates, losses: *metrics, updates_per_sec: rate, eta_s };
                         handle.block_on(inner2.record(id, &event, &JobChange { step: Some(step), ..JobChange::default() }));
                     }
-                    return !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
+                    return keep_going();
                 }
-                train::Progress::Evaluated { step, evaluation } => {
-                    let better = best.is_none_or(|b| evaluation.grasp_success_rate > b);
+                train::Progress::Testing => return keep_going(),
+                train::Progress::Screened { step, evaluation, kept } => {
+                    // Until the re-test, the job's best is its best screening (by grasp, the
+                    // rate the job reports).
+                    let better = best_screened.is_none_or(|b| evaluation.grasp_success_rate > b);
                     if better {
-                        best = Some(evaluation.grasp_success_rate);
+                        best_screened = Some(evaluation.grasp_success_rate);
                     }
                     let change = JobChange {
-                        step: Some(step as u64),
-                        last_evaluation: Some(serde_json::to_string(&evaluation).expect("evaluation serialises")),
+                        step: Some(*step as u64),
+                        last_evaluation: Some(serde_json::to_string(evaluation).expect("evaluation serialises")),
                         best_success: better.then_some(evaluation.grasp_success_rate),
+                        ..JobChange::default()
                     };
-                    (Event::Evaluated { step: step as u64, evaluation }, change)
+                    (Event::Screened { step: *step as u64, evaluation: *evaluation, kept: *kept }, change)
+                }
+                train::Progress::Tested(test) => {
+                    let event = Event::Tested { step: test.step as u64, last: test.last, evaluation: test.evaluation, seeds: test.seeds.clone() };
+                    // The last checkpoint's re-test is the job's newest evaluation.
+                    let last_evaluation = test.last.then(|| serde_json::to_string(&test.evaluation).expect("evaluation serialises"));
+                    handle.block_on(inner2.record(id, &event, &JobChange { last_evaluation, ..JobChange::default() }));
+                    return keep_going();
                 }
                 train::Progress::CheckpointSaved { step, best } => {
-                    (Event::Checkpoint { step: step as u64, kind: if best { "best" } else { "last" }.to_owned() }, JobChange::default())
+                    (Event::Checkpoint { step: *step as u64, kind: if *best { "best" } else { "last" }.to_owned() }, JobChange::default())
                 }
-                train::Progress::RunSaved { step } => (Event::Checkpoint { step: step as u64, kind: "resume".to_owned() }, JobChange::default()),
+                train::Progress::RunSaved { step } => (Event::Checkpoint { step: *step as u64, kind: "resume".to_owned() }, JobChange::default()),
             };
             handle.block_on(inner2.record(id, &event, &change));
             true
@@ -280,6 +292,14 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         }
         return;
     }
+    if let Some(step) = outcome.best_step {
+        // The job's best is now the re-tested one (or the best screened, without a re-test).
+        let tested = outcome.tests.iter().find(|t| t.step == step).map(|t| serde_json::to_string(&t.evaluation).expect("evaluation serialises"));
+        let change = JobChange { best_success: outcome.best_grasp_success_rate, best_step: Some(step as u64), best_tested: tested, ..JobChange::default() };
+        if let Err(e) = inner.store.update_job(id, &change).await {
+            tracing::error!(job = id, error = %e, "storing the job's best checkpoint");
+        }
+    }
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
     match policy_of(&job, &out, &inner.config.data_dir) {
         Ok(policy) => inner.finish(id, state, String::new(), Some(policy)).await,
@@ -316,7 +336,7 @@ fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) ->
         let (sha256, bytes) = checkpoint::digest(&dir)?;
         sizes = Some((manifest.env.observation_size, manifest.env.action_size));
         let path = dir.strip_prefix(data_dir).unwrap_or(&dir).to_string_lossy().into_owned();
-        checkpoints.push(CheckpointRow { kind: kind.to_owned(), step: manifest.updates as u64, success_rate: manifest.success_rate, path, sha256, bytes });
+        checkpoints.push(CheckpointRow { kind: kind.to_owned(), step: manifest.updates as u64, success_rate: manifest.success_rate, path, sha256, bytes, tested: manifest.tested });
     }
     let (observation_size, action_size) = sizes.ok_or_else(|| Error::Internal(anyhow::anyhow!("job {} left no checkpoint", job.id)))?;
     Ok(NewPolicy {

@@ -53,11 +53,12 @@ pub fn run(batch: usize, hidden: i64, threads: usize, updates: usize, precision:
 #[derive(Debug, Clone, Serialize)]
 pub struct TrainBench {
     /// Updates per second of the training loop (environment steps, batches and updates;
-    /// between the first and the last update, evaluations excluded).
+    /// between the first and the last update, screening evaluations excluded).
     pub updates_per_sec: f64,
     /// Environment steps per second taken in that loop.
     pub env_steps_per_sec: f64,
-    /// Evaluation episodes per second of the run's final evaluation.
+    /// Evaluation episodes per second of the run's re-test (of the last checkpoint only,
+    /// 10 episodes, horizon 500).
     pub eval_episodes_per_sec: f64,
     pub precision: String,
     pub overlap: bool,
@@ -68,28 +69,44 @@ pub struct TrainBench {
 }
 
 /// A real training run of `updates` updates with the default settings (CIQL-A, the default
-/// preset, warm-up, the final evaluation of 10 episodes) on `demos`, in a temporary folder.
+/// preset, warm-up, screening) on `demos`, in a temporary folder; its re-test only of the
+/// last checkpoint on 10 episodes (keep_top 0), which is timed.
 pub fn train(compiled: &CompiledEnv, demos: &[RecordedDemo], updates: usize, precision: PrecisionSetting, overlap: bool, threads: usize, device: Device) -> Result<TrainBench> {
-    let config = TrainConfig { updates, precision, overlap, ..TrainConfig::new(Algorithm::CiqlA) };
+    let config = TrainConfig { updates, precision, overlap, keep_top: 0, test_seeds: 1, test_episodes: 10, ..TrainConfig::new(Algorithm::CiqlA) };
     let out = tempfile::tempdir().map_err(|e| crate::error::Error::io("a temporary folder for the run", e))?;
-    let (mut first, mut last, mut evaluated) = (None, None, None);
+    let (mut first, mut last, mut updated, mut last_saved, mut tested) = (None, None, None, None, None);
+    let mut screening = std::time::Duration::ZERO;
     let outcome = super::train::train(compiled, demos, &config, device, out.path(), false, threads, |progress| {
+        let now = Instant::now();
         match progress {
-            Progress::Update { step, .. } if *step == 1 => first = Some(Instant::now()),
-            Progress::Update { step, .. } if *step == updates => last = Some(Instant::now()),
-            Progress::Evaluated { .. } => evaluated = Some(Instant::now()),
+            Progress::Update { step, .. } => {
+                if *step == 1 {
+                    first = Some(now);
+                }
+                if *step == updates {
+                    last = Some(now);
+                }
+                updated = Some(now);
+            }
+            // A screening follows its update's report at once (the last one is outside the loop timed).
+            Progress::Screened { step, .. } if *step < updates => screening += now - updated.expect("an update before a screening"),
+            Progress::CheckpointSaved { best: false, .. } => last_saved = Some(now),
+            Progress::Tested(_) => tested = Some(now),
             _ => {}
         }
         true
     })?;
     let (first, last) = (first.expect("the first update reports"), last.expect("the last update reports"));
-    let loop_seconds = (last - first).as_secs_f64().max(1e-9);
+    let loop_seconds = ((last - first).saturating_sub(screening)).as_secs_f64().max(1e-9);
     let updates_per_sec = updates.saturating_sub(1) as f64 / loop_seconds;
-    let eval_seconds = evaluated.map_or(f64::NAN, |e| (e - last).as_secs_f64());
+    let test_seconds = match (last_saved, tested) {
+        (Some(a), Some(b)) => (b - a).as_secs_f64(),
+        _ => f64::NAN,
+    };
     Ok(TrainBench {
         updates_per_sec,
         env_steps_per_sec: updates_per_sec * config.env_steps_per_update as f64,
-        eval_episodes_per_sec: config.eval_episodes as f64 / eval_seconds,
+        eval_episodes_per_sec: (config.test_seeds * config.test_episodes) as f64 / test_seconds,
         precision: outcome.precision.name().to_owned(),
         overlap,
         threads,

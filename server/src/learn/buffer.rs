@@ -161,9 +161,15 @@ impl ReplayBuffer {
         })
     }
 
-    pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize, device: Device) -> Batch {
+    /// `b` transitions drawn uniformly; `distinct`: without replacement (the authors' runs),
+    /// where the buffer holds at least `b` (else with replacement, as a smaller buffer must).
+    pub fn sample(&self, rng: &mut ChaCha8Rng, b: usize, distinct: bool, device: Device) -> Batch {
         let o = self.obs_dim;
-        let picks: Vec<usize> = (0..b).map(|_| rng.random_range(0..self.len)).collect();
+        let picks: Vec<usize> = if distinct && self.len >= b {
+            rand::seq::index::sample(rng, self.len, b).into_vec()
+        } else {
+            (0..b).map(|_| rng.random_range(0..self.len)).collect()
+        };
         let gather = |src: &[f32], width: usize| -> Vec<f32> { picks.iter().flat_map(|&i| src[i * width..(i + 1) * width].iter().copied()).collect() };
         Batch {
             obs: rows(&gather(&self.obs, o), b, o, device),
@@ -189,10 +195,29 @@ mod tests {
         }
         assert_eq!(buffer.len(), 3);
         let mut rng = ChaCha8Rng::seed_from_u64(0);
-        let batch = buffer.sample(&mut rng, 64, Device::Cpu);
+        // 64 from 3: with replacement even when distinct draws are asked for.
+        let batch = buffer.sample(&mut rng, 64, true, Device::Cpu);
         let seen: Vec<f32> = Vec::<f32>::try_from(batch.obs.select(1, 0)).unwrap();
         assert!(seen.iter().all(|&v| (2.0..=4.0).contains(&v)), "{seen:?}");
         let next: Vec<f32> = Vec::<f32>::try_from(batch.next_obs.select(1, 0)).unwrap();
         assert!(seen.iter().zip(&next).all(|(a, b)| b - a == 1.0));
+    }
+
+    #[test]
+    fn distinct_batches_hold_no_transition_twice() {
+        let mut buffer = ReplayBuffer::new(100, 1);
+        for i in 0..100 {
+            buffer.push(&[i as f64], &[0.0; 7], &[0.0], false);
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let drawn = |rng: &mut ChaCha8Rng, distinct: bool| {
+            let mut v: Vec<f32> = Vec::<f32>::try_from(buffer.sample(rng, 90, distinct, Device::Cpu).obs.select(1, 0)).unwrap();
+            v.sort_by(f32::total_cmp);
+            v.dedup();
+            v.len()
+        };
+        assert_eq!(drawn(&mut rng, true), 90);
+        // 90 draws from 100 with replacement repeat some (all distinct has odds ~1e-19).
+        assert!(drawn(&mut rng, false) < 90);
     }
 }

@@ -19,8 +19,12 @@ pub struct Manifest {
     pub mean_confidence: f64,
     /// Updates done when saved.
     pub updates: usize,
-    /// Evaluation success rate (grasp criterion) when saved, if evaluated.
+    /// Grasp success rate: the re-test's (`tested`) where it was re-tested.
     pub success_rate: Option<f64>,
+    /// The re-test on held-out episodes, pooled over its test seeds (absent from checkpoints
+    /// saved before the protocol re-tested them, and from those not re-tested).
+    #[serde(default)]
+    pub tested: Option<crate::learn::evaluate::Evaluation>,
 }
 
 const MANIFEST: &str = "manifest.json";
@@ -46,6 +50,29 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
         std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         let _ = std::fs::remove_dir_all(dir);
         std::fs::rename(&partial, dir).map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+    })();
+    if written.is_err() {
+        let _ = std::fs::remove_dir_all(&partial);
+    }
+    written
+}
+
+/// Copies the checkpoint in `src` to `dst` (which may be `src`) with its manifest changed by
+/// `edit`, atomically as [`save`] writes.
+pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
+    let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(src.join(MANIFEST)).map_err(|e| io(e, src))?).map_err(|e| io(e, src))?;
+    edit(&mut manifest);
+    let partial = dst.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    let written = (|| {
+        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        for name in [ACTOR, CRITIC, TARGET] {
+            std::fs::copy(src.join(name), partial.join(name)).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        }
+        let json = serde_json::to_vec_pretty(&manifest).map_err(|e| io(e, &partial))?;
+        std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        let _ = std::fs::remove_dir_all(dst);
+        std::fs::rename(&partial, dst).map_err(|e| Error::io(format_args!("checkpoint {}", dst.display()), e))
     })();
     if written.is_err() {
         let _ = std::fs::remove_dir_all(&partial);
@@ -96,7 +123,7 @@ mod tests {
             learner.update(&random_batch(16, 50, 7, Device::Cpu), &random_batch(16, 50, 7, Device::Cpu));
         }
         let env = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
-        let manifest = Manifest { learner: config, env, mean_confidence: 0.6, updates: 10, success_rate: None };
+        let manifest = Manifest { learner: config, env, mean_confidence: 0.6, updates: 10, success_rate: None, tested: None };
         let dir = tempfile::tempdir().unwrap();
         save(&learner, &manifest, &dir.path().join("ckpt")).unwrap();
         let (loaded, read) = load(&dir.path().join("ckpt"), Device::Cpu).unwrap();

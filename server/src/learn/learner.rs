@@ -10,7 +10,7 @@ use tch::{Device, Kind, Tensor};
 use super::adam::Adam;
 use super::nets::{standard_normal, Actor, Critic, Params, Registry, Sample};
 use super::precision::Precision;
-use super::objectives::{actor_loss, critic_loss, Algorithm, CriticBatch};
+use super::objectives::{actor_loss, critic_loss, Algorithm, Chi2Weighting, CriticBatch};
 use crate::error::{Error, Result};
 
 /// Learner settings. Defaults: the paper's objectives and temperature with a smaller batch
@@ -42,6 +42,93 @@ pub struct LearnerConfig {
     pub log_std_bounds: [f64; 2],
     /// CIQL-A's floor on lambda = mean confidence. Default 0.1.
     pub lambda_min: f64,
+    /// How the networks' weights start. Default orthogonal with zero biases (the authors'
+    /// runs); absent from settings stored before it existed, which ran libtorch's default.
+    #[serde(default = "Init::legacy")]
+    pub init: Init,
+    /// CIQL-E's chi-square term (and IQ-Learn(filter)'s, the same code path). Default
+    /// squared (the authors' runs); absent from older settings, which ran linear.
+    #[serde(default = "Chi2Weighting::legacy")]
+    pub ciqle_chi2: Chi2Weighting,
+    /// IQ-Learn(filter)'s weights and lambda. Default authors; absent from older settings,
+    /// which ran binary.
+    #[serde(default = "FilterForm::legacy")]
+    pub filter: FilterForm,
+}
+
+/// Initial weights of every linear layer.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Init {
+    /// Orthogonal weights (gain 1), zero biases: the authors' runs. The critic's first layer,
+    /// split into state and action columns, is one orthogonal matrix over both.
+    Orthogonal,
+    /// libtorch's `nn::linear` default: Kaiming-uniform weights, uniform biases in
+    /// +-1/sqrt(fan_in).
+    TorchDefault,
+}
+
+/// IQ-Learn(filter)'s weights and prior.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum FilterForm {
+    /// The authors' runs: lambda = 1; w = 0 beyond theta_n, 1 within, and the actuator
+    /// stage's weight kept (1.5 while grasping, not clipped to 1).
+    Authors,
+    /// w = 1 wherever the confidence is above 0, else 0; lambda = mean w (ciql before the
+    /// authors' runs were read).
+    Binary,
+}
+
+impl Init {
+    fn legacy() -> Self {
+        Self::TorchDefault
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Orthogonal => "orthogonal",
+            Self::TorchDefault => "torch-default",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "orthogonal" => Ok(Self::Orthogonal),
+            "torch-default" => Ok(Self::TorchDefault),
+            other => Err(Error::invalid("init", format!("{other:?} is not one of orthogonal, torch-default"))),
+        }
+    }
+}
+
+impl FilterForm {
+    fn legacy() -> Self {
+        Self::Binary
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Authors => "authors",
+            Self::Binary => "binary",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "authors" => Ok(Self::Authors),
+            "binary" => Ok(Self::Binary),
+            other => Err(Error::invalid("filter", format!("{other:?} is not one of authors, binary"))),
+        }
+    }
+
+    /// The hard weight of a transition whose confidence is `w`.
+    pub fn hard_weight(self, w: f64) -> f64 {
+        match self {
+            Self::Authors if w > 1.0 => w,
+            _ if w > 0.0 => 1.0,
+            _ => 0.0,
+        }
+    }
 }
 
 /// The named presets, as [`LearnerConfig::preset`] takes them.
@@ -67,10 +154,14 @@ impl LearnerConfig {
             twin_critic: false,
             log_std_bounds: [-5.0, 2.0],
             lambda_min: 0.1,
+            init: Init::Orthogonal,
+            ciqle_chi2: Chi2Weighting::Squared,
+            filter: FilterForm::Authors,
         }
     }
 
-    /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3.
+    /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3, one Q
+    /// network, orthogonal initialisation, the squared CIQL-E term, the authors' filter.
     pub fn paper(algorithm: Algorithm) -> Self {
         Self { batch: 1024, critic_lr: 5e-6, actor_lr: 5e-6, alpha_ent: 1e-3, ..Self::new(algorithm) }
     }
@@ -182,9 +273,10 @@ impl Learner {
         // the variables; the networks' parameters are the flat tensors made from them.
         let (actor_vs, critic_vs, target_vs) = (nn::VarStore::new(device), nn::VarStore::new(device), nn::VarStore::new(device));
         let (mut actor_reg, mut critic_reg, mut target_reg) = (Registry::new(&actor_vs), Registry::new(&critic_vs), Registry::new(&target_vs));
-        let actor = Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds);
-        let critic = Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic);
-        let _target = Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic);
+        let orthogonal = config.init == Init::Orthogonal;
+        let actor = Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds, orthogonal);
+        let critic = Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
+        let _target = Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
         let actor_params = actor_reg.into_params(true);
         let critic_params = critic_reg.into_params(true);
         let mut target_params = target_reg.into_params(false);
@@ -204,6 +296,7 @@ impl Learner {
         let lambda = match config.algorithm {
             Algorithm::IqLearn => 1.0,
             Algorithm::CiqlA => mean_confidence.max(config.lambda_min),
+            Algorithm::IqLearnFilter if config.filter == FilterForm::Authors => 1.0,
             Algorithm::CiqlE | Algorithm::IqLearnFilter => mean_confidence.max(1e-6),
         };
         let noise = ChaCha8Rng::seed_from_u64(seed);
@@ -299,7 +392,7 @@ impl Learner {
                 y_agent: &y_agent,
                 w: &expert.w,
             };
-            let loss = critic_loss(self.config.algorithm, &batch, self.lambda);
+            let loss = critic_loss(self.config.algorithm, &batch, self.lambda, self.config.ciqle_chi2);
             total = Some(match total {
                 None => loss.loss.shallow_clone(),
                 Some(t) => t + &loss.loss,
@@ -565,6 +658,9 @@ mod tests {
         let mut bf16 = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0).unwrap().with_precision(Precision::Bf16);
         bf16.restore_state(&fp32.state_tensors().into_iter().map(|(n, t)| (n, t.copy())).collect()).unwrap();
         let (expert, agent) = (random_batch(256, 50, 7, Device::Cpu), random_batch(256, 50, 7, Device::Cpu));
+        // The actor loss, alpha log pi - Q, nearly cancels at the start (orthogonal weights,
+        // zero biases: |Q| ~ 0.1): it is held to 1% of |Q|'s scale, not of itself.
+        let q_scale = fp32.q_values(&expert.obs, &expert.act).abs().mean(Kind::Float).double_value(&[]);
         let (a, b) = (fp32.update(&expert, &agent), bf16.update(&expert, &agent));
         // bfloat16 keeps 8 significant bits (rounding 2^-9 relative per number); the layers
         // sum 50-256 products, so outputs stay within about 1%. The critic's terms partly
@@ -573,7 +669,7 @@ mod tests {
         for (name, x, y) in [("expert_term", a.expert_term, b.expert_term), ("value_term", a.value_term, b.value_term), ("chi2_term", a.chi2_term, b.chi2_term), ("noise_term", a.noise_term, b.noise_term), ("critic_loss", a.critic_loss, b.critic_loss)] {
             assert!((x - y).abs() <= 0.01 * scale, "{name}: fp32 {x} vs bf16 {y} (scale {scale})");
         }
-        assert!((a.actor_loss - b.actor_loss).abs() <= 0.01 * a.actor_loss.abs(), "actor_loss {} vs {}", a.actor_loss, b.actor_loss);
+        assert!((a.actor_loss - b.actor_loss).abs() <= 0.01 * a.actor_loss.abs().max(q_scale), "actor_loss {} vs {} (|Q| {q_scale})", a.actor_loss, b.actor_loss);
         // The gradients the update stepped with (left in the flat tensors' grad) point the
         // same way: cosine similarity above 0.99 for the critic and the actor.
         let cosine = |x: &Tensor, y: &Tensor| (x * y).sum(Kind::Double).double_value(&[]) / (x.norm().double_value(&[]) * y.norm().double_value(&[]));

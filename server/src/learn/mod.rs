@@ -13,10 +13,13 @@
 //! - [`memory`]: allocator thresholds that keep freed tensor memory for the next update.
 //! - [`buffer`]: the expert set with confidences and the agent replay ring.
 //! - [`checkpoint`]: safetensors weights plus a JSON manifest.
-//! - [`train`]: the online loop, evaluation, best and last checkpoints.
+//! - [`evaluate`]: success rates over batched episodes, with their Wilson intervals.
+//! - [`protocol`]: screening, the kept checkpoints, the re-test and the best of it.
+//! - [`train`]: the online loop, screening, the re-test, best and last checkpoints.
 //! - [`reward`]: recovered rewards, returns and the alignment report.
 
 pub mod confidence;
+pub mod evaluate;
 pub mod nets;
 pub mod adam;
 pub mod bench;
@@ -26,6 +29,7 @@ pub mod learner;
 pub mod memory;
 pub mod objectives;
 pub mod precision;
+pub mod protocol;
 pub mod reward;
 pub mod train;
 

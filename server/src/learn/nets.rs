@@ -59,6 +59,12 @@ impl<'a> Registry<'a> {
         Layer { weight, bias }
     }
 
+    /// A variable at `path`/`name` holding `t` (made by the caller).
+    fn tensor(&mut self, path: &[&str], name: &str, t: Tensor) -> usize {
+        let at = path.iter().fold(self.root.clone(), |p, c| p / *c);
+        self.add(at.path(name), t)
+    }
+
     pub(crate) fn var(&mut self, path: &[&str], name: &str, dims: &[i64], init: nn::Init) -> usize {
         let at = path.iter().fold(self.root.clone(), |p, c| p / *c);
         let t = at.var(name, dims, init);
@@ -206,8 +212,18 @@ pub struct Mlp {
     reads_input: bool,
 }
 
+/// The layer settings of [`crate::learn::learner::Init`]: orthogonal weights and zero biases,
+/// or libtorch's default.
+fn layer_init(orthogonal: bool) -> nn::LinearConfig {
+    if orthogonal {
+        nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain: 1.0 }, bs_init: Some(nn::Init::Const(0.0)), bias: true }
+    } else {
+        nn::LinearConfig::default()
+    }
+}
+
 impl Mlp {
-    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64, reads_input: bool) -> Self {
+    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64, reads_input: bool, orthogonal: bool) -> Self {
         let mut sizes = vec![input];
         sizes.extend_from_slice(hidden);
         sizes.push(output);
@@ -218,7 +234,7 @@ impl Mlp {
                 let name = format!("l{i}");
                 let mut at: Vec<&str> = path.to_vec();
                 at.push(&name);
-                reg.linear(&at, w[0], w[1], Default::default())
+                reg.linear(&at, w[0], w[1], layer_init(orthogonal))
             })
             .collect();
         Self { layers, reads_input }
@@ -265,8 +281,8 @@ pub struct Sample {
 }
 
 impl Actor {
-    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2]) -> Self {
-        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act, true), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
+    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2], orthogonal: bool) -> Self {
+        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act, true, orthogonal), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
     }
 
     /// Mean and log std (float32); the log std squashed smoothly into [min, max] (paper: [-5, 2]).
@@ -317,14 +333,22 @@ struct QNet {
 }
 
 impl QNet {
-    fn new(reg: &mut Registry<'_>, name: &str, obs: i64, act: i64, hidden: &[i64]) -> Self {
+    fn new(reg: &mut Registry<'_>, name: &str, obs: i64, act: i64, hidden: &[i64], orthogonal: bool) -> Self {
         let first = hidden[0];
         // The split layer's initialisation is that of one nn::Linear over obs + act inputs.
-        let bound = 1.0 / ((obs + act) as f64).sqrt();
-        let init = nn::Init::Uniform { lo: -bound, up: bound };
-        let state_in = reg.linear(&[name, "l0"], obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
-        let action_in = reg.var(&[name], "l0_action", &[first, act], init);
-        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1, false) }
+        let (state_in, action_in) = if orthogonal {
+            let device = reg.root.device();
+            let w = nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[first, obs + act], device);
+            let weight = reg.tensor(&[name, "l0"], "weight", w.narrow(1, 0, obs).copy());
+            let bias = reg.tensor(&[name, "l0"], "bias", Tensor::zeros([first], (Kind::Float, device)));
+            (Layer { weight, bias }, reg.tensor(&[name], "l0_action", w.narrow(1, obs, act).copy()))
+        } else {
+            let bound = 1.0 / ((obs + act) as f64).sqrt();
+            let init = nn::Init::Uniform { lo: -bound, up: bound };
+            let state_in = reg.linear(&[name, "l0"], obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
+            (state_in, reg.var(&[name], "l0_action", &[first, act], init))
+        };
+        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1, false, orthogonal) }
     }
 
     /// Q for each action set, all at the same states: [B, 1] each, float32. The action sets
@@ -347,9 +371,9 @@ pub struct Critic {
 }
 
 impl Critic {
-    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], twin: bool) -> Self {
+    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], twin: bool, orthogonal: bool) -> Self {
         let count = if twin { 2 } else { 1 };
-        Self { nets: (0..count).map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden)).collect() }
+        Self { nets: (0..count).map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden, orthogonal)).collect() }
     }
 
     /// Per Q network, Q at each of `actions` (all taken at `obs`).
@@ -384,7 +408,7 @@ mod tests {
         tch::manual_seed(0);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let mut reg = Registry::new(&vs);
-        let actor = Actor::new(&mut reg, 4, 2, &[8], [-5.0, 2.0]);
+        let actor = Actor::new(&mut reg, 4, 2, &[8], [-5.0, 2.0], false);
         let w = reg.into_params(true).weights(Kind::Float);
         let obs = Tensor::randn([3, 4], (tch::Kind::Float, tch::Device::Cpu));
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
@@ -406,7 +430,7 @@ mod tests {
         tch::manual_seed(5);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let mut reg = Registry::new(&vs);
-        let _critic = Critic::new(&mut reg, 4, 2, &[8, 8], false);
+        let _critic = Critic::new(&mut reg, 4, 2, &[8, 8], false, false);
         let params = reg.into_params(true);
         let names: Vec<String> = params.named().into_iter().map(|(n, _)| n).collect();
         assert_eq!(names, ["q1.l0.weight", "q1.l0.bias", "q1.l0_action", "q1.rest.l0.weight", "q1.rest.l0.bias", "q1.rest.l1.weight", "q1.rest.l1.bias"]);
@@ -419,6 +443,26 @@ mod tests {
         let (_, mut bias) = params.named().remove(1);
         let _ = tch::no_grad(|| bias.fill_(0.25));
         assert_eq!(flat.double_value(&[32]), 0.25);
+    }
+
+    #[test]
+    fn orthogonal_initialisation_gives_orthonormal_rows_and_zero_biases() {
+        tch::manual_seed(8);
+        let vs = nn::VarStore::new(tch::Device::Cpu);
+        let mut reg = Registry::new(&vs);
+        let _critic = Critic::new(&mut reg, 6, 3, &[16, 16], false, true);
+        let named: std::collections::HashMap<String, Tensor> = reg.into_params(false).named().into_iter().collect();
+        let eye = |n: i64| Tensor::eye(n, (Kind::Float, tch::Device::Cpu));
+        // The split first layer is one orthogonal 16 x 9 matrix: its columns are orthonormal.
+        let first = Tensor::cat(&[&named["q1.l0.weight"], &named["q1.l0_action"]], 1);
+        assert!(first.tr().matmul(&first).allclose(&eye(9), 1e-5, 1e-5, false));
+        let hidden = &named["q1.rest.l0.weight"];
+        assert!(hidden.matmul(&hidden.tr()).allclose(&eye(16), 1e-5, 1e-5, false));
+        // The 1 x 16 output layer: a unit row.
+        assert!((named["q1.rest.l1.weight"].norm().double_value(&[]) - 1.0).abs() < 1e-5);
+        for bias in ["q1.l0.bias", "q1.rest.l0.bias", "q1.rest.l1.bias"] {
+            assert_eq!(named[bias].abs().sum(Kind::Float).double_value(&[]), 0.0, "{bias}");
+        }
     }
 
     #[test]
@@ -446,7 +490,7 @@ mod tests {
         tch::manual_seed(6);
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let mut reg = Registry::new(&vs);
-        let critic = Critic::new(&mut reg, 6, 3, &[32, 32], false);
+        let critic = Critic::new(&mut reg, 6, 3, &[32, 32], false, false);
         let params = reg.into_params(true);
         let obs = Tensor::randn([16, 6], (Kind::Float, tch::Device::Cpu));
         let act = Tensor::rand([16, 3], (Kind::Float, tch::Device::Cpu)) * 2.0 - 1.0;

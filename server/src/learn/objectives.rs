@@ -50,6 +50,38 @@ impl Algorithm {
     }
 }
 
+/// How CIQL-E's chi-square regulariser weights an expert transition by v = w / lambda.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum Chi2Weighting {
+    /// 1/(4 sigma) mean_E((v (Q - y))^2): the authors' code, which produced the paper's
+    /// CIQL-E numbers.
+    Squared,
+    /// 1/(4 sigma) mean_E(v (Q - y)^2): phi weighted linearly, Eq. 9 as printed.
+    Linear,
+}
+
+impl Chi2Weighting {
+    pub(crate) fn legacy() -> Self {
+        Self::Linear
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Squared => "squared",
+            Self::Linear => "linear",
+        }
+    }
+
+    pub fn parse(s: &str) -> crate::error::Result<Self> {
+        match s {
+            "squared" => Ok(Self::Squared),
+            "linear" => Ok(Self::Linear),
+            other => Err(crate::error::Error::invalid("ciqle_chi2", format!("{other:?} is not one of squared, linear"))),
+        }
+    }
+}
+
 /// The critic loss and its named terms (metric names equal these variable names).
 pub struct CriticLoss {
     pub loss: Tensor,
@@ -80,8 +112,9 @@ fn scalar(t: &Tensor) -> f64 {
 }
 
 /// The critic loss of `algorithm`. `lambda` is the prior P(y = +1): mean w over the whole
-/// expert set, floored at lambda_min for CIQL-A.
-pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64) -> CriticLoss {
+/// expert set, floored at lambda_min for CIQL-A (1 for IQ-Learn and the authors' filter);
+/// `chi2` says how CIQL-E's (and the filter's) chi-square term weights the expert half.
+pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64, chi2: Chi2Weighting) -> CriticLoss {
     let inv_4_sigma = 1.0 / (4.0 * CHI2_SIGMA);
     // T^pi Q = Q(s, a) - gamma E[V(s')], the reward Q implies, on both batches.
     let reward_expert = b.q_expert - b.y_expert;
@@ -96,13 +129,19 @@ pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64) -> Cr
             let chi2_term = Tensor::cat(&[&reward_expert, &reward_agent], 0).square().mean(tch::Kind::Float) * inv_4_sigma;
             finish(expert_term, value_term, chi2_term, None)
         }
-        // CIQL-E (paper Eq. 9): every expert term weighted by w / lambda, so transitions of
-        // zero confidence contribute nothing. IQ-Learn(filter) is the same with hard w.
+        // CIQL-E (paper Eq. 9): every expert term weighted by v = w / lambda, so transitions
+        // of zero confidence contribute nothing. IQ-Learn(filter) is the same with hard w.
+        // The chi-square term: mean_E((v T Q)^2) (squared, the authors' code) or
+        // mean_E(v (T Q)^2) (linear, Eq. 9 as printed).
         Algorithm::CiqlE | Algorithm::IqLearnFilter => {
             let weight = b.w / lambda;
             let expert_term = -(&weight * &reward_expert).mean(tch::Kind::Float);
             let value_term = ((&weight * &value_expert + &value_agent) / 2.0).mean(tch::Kind::Float);
-            let chi2_term = Tensor::cat(&[&weight * reward_expert.square(), reward_agent.square()], 0).mean(tch::Kind::Float) * inv_4_sigma;
+            let weighted = match chi2 {
+                Chi2Weighting::Squared => (&weight * &reward_expert).square(),
+                Chi2Weighting::Linear => &weight * reward_expert.square(),
+            };
+            let chi2_term = Tensor::cat(&[weighted, reward_agent.square()], 0).mean(tch::Kind::Float) * inv_4_sigma;
             finish(expert_term, value_term, chi2_term, None)
         }
         // CIQL-A (paper Eq. 11): E_E[phi(T Q) - (1 - w) T Q] - alpha E_P[T Q]: all expert
@@ -157,7 +196,7 @@ mod tests {
     #[test]
     fn iq_learn_by_hand() {
         let d = data();
-        let l = critic_loss(Algorithm::IqLearn, &batch(&d), 1.0);
+        let l = critic_loss(Algorithm::IqLearn, &batch(&d), 1.0, Chi2Weighting::Squared);
         assert!((l.expert_term - -2.0).abs() < 1e-6); // -(1 + 3)/2
         assert!((l.value_term - 0.375).abs() < 1e-6); // mean([(0.5+0.5)/2, (1.5-1)/2])
         assert!((l.chi2_term - 1.5).abs() < 1e-6); // mean([1, 9, 1, 1]) / (4 sigma) = 3 / 2
@@ -168,22 +207,31 @@ mod tests {
     fn ciql_e_weights_every_expert_term_by_w_over_lambda() {
         let d = data();
         let lambda = 0.75;
-        let l = critic_loss(Algorithm::CiqlE, &batch(&d), lambda);
+        let l = critic_loss(Algorithm::CiqlE, &batch(&d), lambda, Chi2Weighting::Linear);
         let w = [1.0 / lambda, 0.5 / lambda];
         assert!((l.expert_term - -(w[0] * 1.0 + w[1] * 3.0) / 2.0).abs() < 1e-6);
         assert!((l.value_term - ((w[0] * 0.5 + 0.5) / 2.0 + (w[1] * 1.5 - 1.0) / 2.0) / 2.0).abs() < 1e-6);
-        assert!((l.chi2_term - (w[0] * 1.0 + w[1] * 9.0 + 1.0 + 1.0) / 4.0 * 0.5).abs() < 1e-6);
+        // Linear: mean([v1 * 1, v2 * 9, 1, 1]) / (4 sigma) with v = [4/3, 2/3]: (4/3 + 6 + 2) / 4 / 2.
+        assert!((l.chi2_term - (4.0 / 3.0 + 6.0 + 2.0) / 8.0).abs() < 1e-6, "{}", l.chi2_term);
         assert_eq!(l.noise_term, 0.0);
+        // Squared: mean([(v1 * 1)^2, (v2 * 3)^2, 1, 1]) / (4 sigma) = (16/9 + 4 + 2) / 8; the
+        // other terms do not change.
+        let s = critic_loss(Algorithm::CiqlE, &batch(&d), lambda, Chi2Weighting::Squared);
+        assert!((s.chi2_term - (16.0 / 9.0 + 4.0 + 2.0) / 8.0).abs() < 1e-6, "{}", s.chi2_term);
+        assert_eq!((s.expert_term, s.value_term), (l.expert_term, l.value_term));
         // IQ-Learn(filter) is the same objective on hard weights.
-        let f = critic_loss(Algorithm::IqLearnFilter, &batch(&d), lambda);
-        assert_eq!(f.loss.double_value(&[]), l.loss.double_value(&[]));
+        for chi2 in [Chi2Weighting::Linear, Chi2Weighting::Squared] {
+            let f = critic_loss(Algorithm::IqLearnFilter, &batch(&d), lambda, chi2);
+            let e = critic_loss(Algorithm::CiqlE, &batch(&d), lambda, chi2);
+            assert_eq!(f.loss.double_value(&[]), e.loss.double_value(&[]));
+        }
     }
 
     #[test]
     fn ciql_a_penalises_noise_and_scales_the_agent_term_by_lambda() {
         let d = data();
         let lambda = 0.75;
-        let l = critic_loss(Algorithm::CiqlA, &batch(&d), lambda);
+        let l = critic_loss(Algorithm::CiqlA, &batch(&d), lambda, Chi2Weighting::Squared);
         assert!((l.expert_term - -2.0).abs() < 1e-6);
         assert!((l.value_term - lambda * ((0.5 * 1.0 + 0.5) / 2.0 + (1.5 * 0.5 - 1.0) / 2.0) / 2.0).abs() < 1e-6);
         assert!((l.chi2_term - 1.5).abs() < 1e-6);
@@ -201,7 +249,7 @@ mod tests {
             let q = t(&[2.0, 4.0]).set_requires_grad(true);
             let d = data();
             let b = CriticBatch { q_expert: &q, q_agent: &d.1, v_expert: &d.2, v_agent: &d.3, y_expert: &d.4, y_agent: &d.5, w: &t(&[1.0, 0.0]) };
-            let l = critic_loss(algorithm, &b, 0.5);
+            let l = critic_loss(algorithm, &b, 0.5, Chi2Weighting::Squared);
             l.loss.backward();
             let g = q.grad().double_value(&[1, 0]);
             if grad_sign == 0.0 {

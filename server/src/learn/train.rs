@@ -1,6 +1,11 @@
 //! The online loop: the policy acts in the environment named by the dataset's env spec,
 //! its transitions fill the agent buffer, and each update draws one expert and one agent
-//! batch. Evaluation every N updates over K episodes keeps the best checkpoint by success.
+//! batch. Checkpoints are chosen as the authors' runs chose them (../shared/ref/CIQL.md):
+//! every `screen_every` updates a cheap screening evaluation (10 episodes of 200 steps, the
+//! lift criterion); the `keep_top` best screened checkpoints are kept, and at the end each
+//! of them and the last is re-tested on held-out episodes (`test_seeds` x `test_episodes`,
+//! horizon 500, grasp and lift); `best` is the best re-tested one. Screening scores select,
+//! so they are biased upwards; only the re-test's rates are reported as the policy's.
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -11,6 +16,9 @@ use tch::Device;
 
 use super::buffer::{ExpertBuffer, ReplayBuffer};
 use super::checkpoint::{self, Manifest};
+pub use super::evaluate::{evaluate, evaluate_until, wilson_ci95, Evaluation, EVAL_SLOTS};
+use super::protocol::{self, Test};
+use super::evaluate::{to_action, to_f32};
 use super::confidence::{self, ConfidenceParams};
 use super::learner::{Learner, LearnerConfig, Policy, UpdateMetrics};
 use super::objectives::Algorithm;
@@ -18,7 +26,6 @@ use super::precision::{cpu_has_bf16, Precision, PrecisionSetting};
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::Result;
 use crate::sim::env::EnvConfig;
-use crate::sim::pool::EnvPool;
 use crate::sim::registry::CompiledEnv;
 
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
@@ -31,18 +38,44 @@ pub struct TrainConfig {
     pub updates: usize,
     /// Environment steps per update. Default 1 (paper).
     pub env_steps_per_update: usize,
-    /// Random-action steps before the first update. Default 2000 (paper).
+    /// Environment steps before the first update. Default 2000 (paper).
     pub warmup_steps: usize,
+    /// Who takes the warm-up steps. Default the initial policy (the authors' runs: "no
+    /// seeding for imitation learning"); settings stored before it existed ran random.
+    #[serde(default = "WarmupPolicy::legacy")]
+    pub warmup_policy: WarmupPolicy,
     /// Agent buffer capacity, transitions. Default 50 000 (paper).
     pub agent_buffer: usize,
+    /// Agent batches without replacement (the authors' runs). Default true; settings stored
+    /// before it existed drew with replacement.
+    #[serde(default)]
+    pub distinct_agent_batches: bool,
     /// Episode length while collecting. Default 200 (the reference training runs).
     pub train_horizon: usize,
-    /// Evaluate every this many updates (0: only at the end). Default 5000.
-    pub eval_every: usize,
-    /// Evaluation episodes (seeds 0..K of the evaluation stream). Default 10.
-    pub eval_episodes: usize,
-    /// Evaluation episode length. Default 500 (paper).
-    pub eval_horizon: usize,
+    /// Screen every this many updates (0: never; then only the last checkpoint is tested).
+    /// Default 1000 (the authors' runs).
+    #[serde(default = "ScreenDefaults::every")]
+    pub screen_every: usize,
+    /// Screening episodes (the same seeds every time, apart from the test's). Default 10.
+    #[serde(default = "ScreenDefaults::episodes")]
+    pub screen_episodes: usize,
+    /// Screening episode length; the score is the lift criterion. Default 200.
+    #[serde(default = "ScreenDefaults::horizon")]
+    pub screen_horizon: usize,
+    /// Screened checkpoints kept, by score (then grasp, then the later). Default 5.
+    #[serde(default = "ScreenDefaults::keep_top")]
+    pub keep_top: usize,
+    /// Re-test episodes per test seed (0: no re-test; `best` is then the best screened).
+    /// Default 100.
+    #[serde(default = "ScreenDefaults::test_episodes")]
+    pub test_episodes: usize,
+    /// Test seeds: independent streams of `test_episodes` episodes each. Default 2 (the
+    /// paper: 10).
+    #[serde(default = "ScreenDefaults::test_seeds")]
+    pub test_seeds: usize,
+    /// Re-test episode length, grasp and lift criteria. Default 500 (paper).
+    #[serde(default = "ScreenDefaults::test_horizon")]
+    pub test_horizon: usize,
     /// Seed of the run: networks, sampling, environment episodes.
     pub seed: u64,
     /// Save the whole run (for exact resume) every this many updates. Default 10 000.
@@ -66,6 +99,64 @@ fn yes() -> bool {
     true
 }
 
+/// Who acts during the warm-up steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum WarmupPolicy {
+    /// The initial (untrained) policy, sampling as it will later: the authors' runs.
+    Initial,
+    /// Uniform-random actions in [-1, 1].
+    Random,
+}
+
+impl WarmupPolicy {
+    fn legacy() -> Self {
+        Self::Random
+    }
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Initial => "initial",
+            Self::Random => "random",
+        }
+    }
+
+    pub fn parse(s: &str) -> Result<Self> {
+        match s {
+            "initial" => Ok(Self::Initial),
+            "random" => Ok(Self::Random),
+            other => Err(crate::error::Error::invalid("warmup_policy", format!("{other:?} is not one of initial, random"))),
+        }
+    }
+}
+
+/// The protocol's defaults, for settings stored before it existed too.
+struct ScreenDefaults;
+
+impl ScreenDefaults {
+    fn every() -> usize {
+        1000
+    }
+    fn episodes() -> usize {
+        10
+    }
+    fn horizon() -> usize {
+        200
+    }
+    fn keep_top() -> usize {
+        5
+    }
+    fn test_episodes() -> usize {
+        100
+    }
+    fn test_seeds() -> usize {
+        2
+    }
+    fn test_horizon() -> usize {
+        500
+    }
+}
+
 fn one() -> f64 {
     1.0
 }
@@ -80,9 +171,13 @@ impl TrainConfig {
         b::WARMUP_STEPS.check(self.warmup_steps)?;
         b::AGENT_BUFFER.check(self.agent_buffer)?;
         b::TRAIN_HORIZON.check(self.train_horizon)?;
-        b::EVAL_EVERY.check(self.eval_every)?;
-        b::EVAL_EPISODES.check(self.eval_episodes)?;
-        b::EVAL_HORIZON.check(self.eval_horizon)?;
+        b::SCREEN_EVERY.check(self.screen_every)?;
+        b::SCREEN_EPISODES.check(self.screen_episodes)?;
+        b::SCREEN_HORIZON.check(self.screen_horizon)?;
+        b::KEEP_TOP.check(self.keep_top)?;
+        b::TEST_EPISODES.check(self.test_episodes)?;
+        b::TEST_SEEDS.check(self.test_seeds)?;
+        b::TEST_HORIZON.check(self.test_horizon)?;
         b::CHECKPOINT_EVERY.check(self.checkpoint_every)?;
         b::LR_END_FACTOR.check(self.lr_end_factor)?;
         self.learner.validate()?;
@@ -134,11 +229,17 @@ impl TrainConfig {
             updates: 50_000,
             env_steps_per_update: 1,
             warmup_steps: 2000,
+            warmup_policy: WarmupPolicy::Initial,
             agent_buffer: 50_000,
+            distinct_agent_batches: true,
             train_horizon: 200,
-            eval_every: 5000,
-            eval_episodes: 10,
-            eval_horizon: 500,
+            screen_every: ScreenDefaults::every(),
+            screen_episodes: ScreenDefaults::episodes(),
+            screen_horizon: ScreenDefaults::horizon(),
+            keep_top: ScreenDefaults::keep_top(),
+            test_episodes: ScreenDefaults::test_episodes(),
+            test_seeds: ScreenDefaults::test_seeds(),
+            test_horizon: ScreenDefaults::test_horizon(),
             seed: 0,
             checkpoint_every: 10_000,
             lr_end_factor: 1.0,
@@ -148,77 +249,18 @@ impl TrainConfig {
     }
 }
 
-/// Success over evaluation episodes with deterministic actions.
-#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
-pub struct Evaluation {
-    pub episodes: usize,
-    /// The paper's criterion: a grasp (shaped reward >= 0.45), which ends the episode.
-    pub grasp_success_rate: f64,
-    /// robosuite's criterion: the cube lifted 4 cm.
-    pub lift_success_rate: f64,
-    /// Mean actions per episode under the grasp criterion.
-    pub mean_episode_length: f64,
-    /// Mean robot-table touches per episode.
-    pub mean_table_touches: f64,
-}
-
-/// The 95% Wilson score interval of `successes` in `n` Bernoulli trials, (low, high):
-/// centre (p + z^2/2n) / (1 + z^2/n), half-width z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n),
-/// z = 1.959964 (the 97.5% normal quantile). Unlike the normal approximation it stays in
-/// [0, 1] and is not empty at 0 or n successes. (0, 1) for no trials.
-pub fn wilson_ci95(successes: usize, n: usize) -> (f64, f64) {
-    const Z: f64 = 1.959_963_984_540_054;
-    if n == 0 {
-        return (0.0, 1.0);
-    }
-    let (k, n) = (successes.min(n) as f64, n as f64);
-    let p = k / n;
-    let d = 1.0 + Z * Z / n;
-    let centre = (p + Z * Z / (2.0 * n)) / d;
-    let half = Z * (p * (1.0 - p) / n + Z * Z / (4.0 * n * n)).sqrt() / d;
-    ((centre - half).max(0.0), (centre + half).min(1.0))
-}
-
-impl Evaluation {
-    /// Episodes that grasped (the rate times the episodes, which it was made from).
-    pub fn grasps(&self) -> usize {
-        (self.grasp_success_rate * self.episodes as f64).round() as usize
-    }
-
-    /// Episodes that lifted.
-    pub fn lifts(&self) -> usize {
-        (self.lift_success_rate * self.episodes as f64).round() as usize
-    }
-
-    /// The grasp success rate's 95% Wilson interval.
-    pub fn grasp_ci95(&self) -> (f64, f64) {
-        wilson_ci95(self.grasps(), self.episodes)
-    }
-
-    /// The lift success rate's 95% Wilson interval.
-    pub fn lift_ci95(&self) -> (f64, f64) {
-        wilson_ci95(self.lifts(), self.episodes)
-    }
-
-    /// `52% grasp [38, 65] of 50` style text: rate, interval, episodes.
-    pub fn describe_grasp(&self) -> String {
-        let (low, high) = self.grasp_ci95();
-        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.grasp_success_rate, 100.0 * low, 100.0 * high, self.episodes)
-    }
-
-    /// The same for lifting.
-    pub fn describe_lift(&self) -> String {
-        let (low, high) = self.lift_ci95();
-        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.lift_success_rate, 100.0 * low, 100.0 * high, self.episodes)
-    }
-}
-
-/// Progress reported while training; the callback returns false to stop (cancellation).
+/// Progress reported while training; the callback returns false to stop (cancellation)
+/// after an update and while re-testing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Progress {
     Update { step: usize, metrics: UpdateMetrics },
-    Evaluated { step: usize, evaluation: Evaluation },
-    /// `out/best` (a new best evaluation) or, at the end, `out/last` was written.
+    /// A screening evaluation; `kept`: its checkpoint is among the `keep_top` so far.
+    Screened { step: usize, evaluation: Evaluation, kept: bool },
+    /// A kept checkpoint (or the last) re-tested.
+    Tested(Test),
+    /// Asked every 50 steps of a re-test (nothing to record).
+    Testing,
+    /// `out/last`, then `out/best` (the best re-tested checkpoint), were written.
     CheckpointSaved { step: usize, best: bool },
     /// The whole run was saved for resuming (`out/resume`).
     RunSaved { step: usize },
@@ -230,7 +272,19 @@ pub struct TrainOutcome {
     pub updates: usize,
     pub cancelled: bool,
     pub last_metrics: UpdateMetrics,
-    pub evaluations: Vec<(usize, Evaluation)>,
+    /// Every screening, in order.
+    #[serde(alias = "evaluations")]
+    pub screenings: Vec<(usize, Evaluation)>,
+    /// The kept checkpoints (`out/screened/STEP`) with their screening, best first.
+    #[serde(default)]
+    pub kept: Vec<(usize, Evaluation)>,
+    /// The re-tests done, in the order run.
+    #[serde(default)]
+    pub tests: Vec<Test>,
+    /// The update `out/best` was taken at, and its grasp success rate: re-tested, or the
+    /// screening's where nothing was re-tested.
+    #[serde(default)]
+    pub best_step: Option<usize>,
     pub best_grasp_success_rate: Option<f64>,
     pub mean_confidence: f64,
     /// What the updates ran in (`auto` resolved).
@@ -249,103 +303,6 @@ fn lr_scale(step: usize, updates: usize, end: f64) -> f64 {
     }
     let t = (step.saturating_sub(1)) as f64 / (updates - 1) as f64;
     1.0 + (end - 1.0) * t.min(1.0)
-}
-
-/// An observation as the networks take it.
-fn to_f32(obs: &[f64]) -> Vec<f32> {
-    obs.iter().map(|&v| v as f32).collect()
-}
-
-/// The first (only) action of a policy output, as the environment takes it.
-fn to_action(a: &[f32]) -> [f64; 7] {
-    std::array::from_fn(|i| f64::from(a[i]))
-}
-
-/// Episodes evaluated at once: one batched actor forward per step for all of them, their
-/// environments stepped in parallel. Fixed rather than taken from the thread count, so that an
-/// evaluation's result does not depend on the machine (a row's numbers can depend on the
-/// batch it is computed in).
-pub const EVAL_SLOTS: usize = 16;
-
-/// Evaluates `policy` on `episodes` episodes of seeds `seed_base..` with the mean action,
-/// [`EVAL_SLOTS`] episodes at a time over `threads` threads.
-pub fn evaluate(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize) -> Result<Evaluation> {
-    evaluate_until(policy, compiled, episodes, horizon, seed_base, threads, &|| false)
-}
-
-/// One episode under evaluation.
-struct Episode {
-    seed_offset: usize,
-    t: usize,
-    obs: Vec<f64>,
-    grasped_at: Option<usize>,
-    lifted: bool,
-    touches: u32,
-}
-
-/// [`evaluate`], asking `stop` every 50 steps: when it says so the evaluation ends with
-/// CANCELLED (a caller that went away must not keep a core busy).
-pub fn evaluate_until(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize, stop: &dyn Fn() -> bool) -> Result<Evaluation> {
-    let slots = episodes.clamp(1, EVAL_SLOTS);
-    let mut pool = EnvPool::new(compiled, slots, threads, EnvConfig { horizon, ..EnvConfig::default() })?;
-    let act = policy.act_dim();
-    let mut next = 0;
-    let mut start = |pool: &mut EnvPool, slot: usize| -> Option<Episode> {
-        (next < episodes).then(|| {
-            let seed_offset = next;
-            next += 1;
-            let obs = pool.reset_one(slot, seed_base.wrapping_add(seed_offset as u64));
-            Episode { seed_offset, t: 0, obs, grasped_at: None, lifted: false, touches: 0 }
-        })
-    };
-    let mut running: Vec<Option<Episode>> = (0..slots).map(|slot| start(&mut pool, slot)).collect();
-    let mut finished = Vec::with_capacity(episodes);
-    let mut step = 0usize;
-    loop {
-        let active: Vec<usize> = (0..slots).filter(|&i| running[i].is_some()).collect();
-        if active.is_empty() {
-            break;
-        }
-        if step % 50 == 0 && stop() {
-            return Err(crate::error::Error::Cancelled);
-        }
-        step += 1;
-        let obs: Vec<f32> = active.iter().flat_map(|&i| to_f32(&running[i].as_ref().expect("active").obs)).collect();
-        let actions = policy.act_mean(&obs);
-        let mut wanted = vec![None; slots];
-        for (k, &i) in active.iter().enumerate() {
-            wanted[i] = Some(to_action(&actions[k * act..]));
-        }
-        let steps = pool.step_some(&wanted);
-        for (i, step) in steps.into_iter().enumerate() {
-            let (Some(step), Some(episode)) = (step, running[i].as_mut()) else { continue };
-            episode.t += 1;
-            // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
-            if episode.grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
-                episode.grasped_at = Some(episode.t);
-            }
-            episode.lifted |= step.success;
-            episode.touches = step.table_touches;
-            episode.obs = step.observation;
-            if episode.lifted || episode.t >= horizon {
-                finished.push(running[i].take().expect("running"));
-                running[i] = start(&mut pool, i);
-            }
-        }
-    }
-    finished.sort_by_key(|e| e.seed_offset);
-    let grasps = finished.iter().filter(|e| e.grasped_at.is_some()).count();
-    let lifts = finished.iter().filter(|e| e.lifted).count();
-    let length: usize = finished.iter().map(|e| e.grasped_at.unwrap_or(horizon)).sum();
-    let touches: u32 = finished.iter().map(|e| e.touches).sum();
-    let n = episodes.max(1) as f64;
-    Ok(Evaluation {
-        episodes,
-        grasp_success_rate: grasps as f64 / n,
-        lift_success_rate: lifts as f64 / n,
-        mean_episode_length: length as f64 / n,
-        mean_table_touches: f64::from(touches) / n,
-    })
 }
 
 /// What, beside the learner's tensors and the replay buffer, a resumed run needs.
@@ -490,9 +447,10 @@ pub fn train(
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut weights = confidence::score_demos(demos, &compiled.spec, &config.confidence)?;
     if config.learner.algorithm == Algorithm::IqLearnFilter {
-        // The ablation's hard weights: 1 where theta <= theta_n (any w > 0), else 0.
+        // The ablation's hard weights: 1 where theta <= theta_n (any w > 0), else 0, the
+        // actuator stage's kept in the authors' form.
         for w in weights.iter_mut().flatten() {
-            *w = if *w > 0.0 { 1.0 } else { 0.0 };
+            *w = config.learner.filter.hard_weight(*w);
         }
     }
     let expert = ExpertBuffer::new(demos, &weights, device)?;
@@ -509,7 +467,10 @@ pub fn train(
         updates: 0,
         cancelled: false,
         last_metrics: UpdateMetrics::default(),
-        evaluations: Vec::new(),
+        screenings: Vec::new(),
+        kept: Vec::new(),
+        tests: Vec::new(),
+        best_step: None,
         best_grasp_success_rate: None,
         mean_confidence: expert.mean_confidence,
         precision,
@@ -538,16 +499,22 @@ pub fn train(
     } else {
         collector.obs = collector.env.reset(collector.episode_seed);
         for _ in 0..config.warmup_steps.max(1) {
-            collector.step_random(&mut rng);
+            match config.warmup_policy {
+                WarmupPolicy::Initial => collector.step(),
+                WarmupPolicy::Random => collector.step_random(&mut rng),
+            }
         }
     }
+    // Screened checkpoints that the saved run no longer keeps (or, fresh, any left over).
+    protocol::prune_screened(out, &outcome.kept);
 
-    let manifest = |updates: usize, success_rate: Option<f64>, learner: &Learner| Manifest {
+    let manifest = |updates: usize, learner: &Learner| Manifest {
         learner: learner.config.clone(),
         env: compiled.spec.clone(),
         mean_confidence: expert.mean_confidence,
         updates,
-        success_rate,
+        success_rate: None,
+        tested: None,
     };
     let b = config.learner.batch;
     let save = |step: usize, outcome: &TrainOutcome, learner: &Learner, collector: &Collector, rng: &ChaCha8Rng| {
@@ -562,9 +529,12 @@ pub fn train(
             outcome: outcome.clone(),
             act_noise: Some(collector.noise.clone()),
         };
-        save_run(&resume_dir, &state, learner, &collector.agent)
+        save_run(&resume_dir, &state, learner, &collector.agent)?;
+        protocol::prune_screened(out, &outcome.kept);
+        Ok::<(), crate::error::Error>(())
     };
     let env_steps = config.env_steps_per_update;
+    let distinct = config.distinct_agent_batches;
     let update_threads = config.update_threads(threads);
     // Given one core, overlap keeps its order of work (batches sampled before the step) but
     // takes the steps on this thread: a second thread would only contend for the core.
@@ -596,7 +566,7 @@ pub fn train(
             learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
             let metrics = if config.overlap {
                 // The batches first: the steps' transitions are for the next update.
-                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, device));
+                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, distinct, device));
                 if threaded {
                     go.send(env_steps).expect("the environment thread runs");
                     let metrics = learner.update(&expert_batch, &agent_batch);
@@ -611,7 +581,7 @@ pub fn train(
             } else {
                 let mut c = lock();
                 (0..env_steps).for_each(|_| c.step());
-                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), c.agent.sample(&mut rng, b, device));
+                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), c.agent.sample(&mut rng, b, distinct, device));
                 drop(c);
                 learner.update(&expert_batch, &agent_batch)
             };
@@ -625,22 +595,19 @@ pub fn train(
                 outcome.cancelled = true;
                 break;
             }
-            let due = (config.eval_every > 0 && step % config.eval_every == 0) || step == config.updates;
-            if due && config.eval_episodes > 0 {
+            if config.screen_every > 0 && step % config.screen_every == 0 && config.screen_episodes > 0 {
                 // The batched forward of at most EVAL_SLOTS rows needs no libtorch team,
                 // whose spinning threads would slow the environments stepping beside it.
                 tch::set_num_threads(1);
-                let evaluation = evaluate(&lock().policy, compiled, config.eval_episodes, config.eval_horizon, 1_000_000, threads);
+                let evaluation = evaluate(&lock().policy, compiled, config.screen_episodes, config.screen_horizon, protocol::SCREEN_SEED_BASE, threads);
                 tch::set_num_threads(update_threads as i32);
                 let evaluation = evaluation?;
-                outcome.evaluations.push((step, evaluation));
-                progress(&Progress::Evaluated { step, evaluation });
-                let best = outcome.best_grasp_success_rate.is_none_or(|b| evaluation.grasp_success_rate > b);
-                if best {
-                    outcome.best_grasp_success_rate = Some(evaluation.grasp_success_rate);
-                    checkpoint::save(&learner, &manifest(step, Some(evaluation.grasp_success_rate), &learner), &out.join("best"))?;
-                    progress(&Progress::CheckpointSaved { step, best: true });
+                outcome.screenings.push((step, evaluation));
+                let kept = protocol::keep(&mut outcome.kept, step, evaluation, config.keep_top);
+                if kept {
+                    checkpoint::save(&learner, &manifest(step, &learner), &protocol::screened_dir(out, step))?;
                 }
+                progress(&Progress::Screened { step, evaluation, kept });
             }
             if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
                 save(step, &outcome, &learner, &lock(), &rng)?;
@@ -649,10 +616,90 @@ pub fn train(
         }
         Ok(())
     })?;
-    let last_rate = outcome.evaluations.last().map(|(_, e)| e.grasp_success_rate);
-    checkpoint::save(&learner, &manifest(outcome.updates, last_rate, &learner), &out.join("last"))?;
+    // `last` is written when training ends or is cancelled (a cancelled job keeps it as its
+    // policy); a run resumed into its re-test writes the same again.
+    checkpoint::save(&learner, &manifest(outcome.updates, &learner), &out.join("last"))?;
     progress(&Progress::CheckpointSaved { step: outcome.updates, best: false });
+    if outcome.cancelled {
+        return Ok(outcome);
+    }
+    let progress = std::cell::RefCell::new(progress);
+    let stop = || !(progress.borrow_mut())(&Progress::Testing);
+    let finished = run_tests(compiled, config, out, &mut outcome, threads, &stop, &mut |test| (progress.borrow_mut())(&Progress::Tested(test.clone())))?;
+    if !finished {
+        // Stopped while re-testing: the whole run is saved at its last update, with the
+        // tests done so far; resumed, it tests the rest.
+        save(outcome.updates, &outcome, &learner, &lock(), &rng)?;
+        (progress.borrow_mut())(&Progress::RunSaved { step: outcome.updates });
+        outcome.cancelled = true;
+        return Ok(outcome);
+    }
+    let best = choose_best(out, &mut outcome)?;
+    (progress.borrow_mut())(&Progress::CheckpointSaved { step: best, best: true });
     Ok(outcome)
+}
+
+/// Re-tests each kept checkpoint (oldest first) and the last, skipping those `outcome`
+/// already holds; false when `stop` or `report` asked to stop.
+fn run_tests(compiled: &CompiledEnv, config: &TrainConfig, out: &Path, outcome: &mut TrainOutcome, threads: usize, stop: &dyn Fn() -> bool, report: &mut dyn FnMut(&Test) -> bool) -> Result<bool> {
+    if config.test_episodes == 0 {
+        return Ok(true);
+    }
+    let mut todo: Vec<(usize, bool)> = outcome.kept.iter().filter(|(s, _)| *s != outcome.updates).map(|(s, _)| (*s, false)).collect();
+    todo.sort_unstable();
+    todo.push((outcome.updates, true));
+    // One observation row per episode: no libtorch team (see the screening).
+    tch::set_num_threads(1);
+    for (step, last) in todo {
+        if outcome.tests.iter().any(|t| t.step == step && t.last == last) {
+            continue;
+        }
+        let dir = if last { out.join("last") } else { protocol::screened_dir(out, step) };
+        let (learner, _) = checkpoint::load(&dir, Device::Cpu)?;
+        let policy = learner.policy();
+        let mut seeds = Vec::with_capacity(config.test_seeds);
+        for s in 0..config.test_seeds {
+            match evaluate_until(&policy, compiled, config.test_episodes, config.test_horizon, protocol::test_seed_base(s), threads, stop) {
+                Ok(e) => seeds.push(e),
+                Err(crate::error::Error::Cancelled) => return Ok(false),
+                Err(e) => return Err(e),
+            }
+        }
+        let test = Test { step, last, evaluation: Evaluation::pooled(&seeds), seeds };
+        outcome.tests.push(test.clone());
+        if !report(&test) {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// Writes `out/best`: the best re-tested checkpoint, or without a re-test the best screened
+/// one (else the last); returns its update.
+fn choose_best(out: &Path, outcome: &mut TrainOutcome) -> Result<usize> {
+    let (step, last, rate, tested) = match protocol::best_test(&outcome.tests) {
+        Some(t) => (t.step, t.last, Some(t.evaluation.grasp_success_rate), Some(t.evaluation)),
+        None => match outcome.kept.first() {
+            Some((step, e)) => (*step, *step == outcome.updates, Some(e.grasp_success_rate), None),
+            None => (outcome.updates, true, None, None),
+        },
+    };
+    let source = if last { out.join("last") } else { protocol::screened_dir(out, step) };
+    checkpoint::copy_as(&source, &out.join("best"), |m| {
+        m.success_rate = rate;
+        m.tested = tested;
+    })?;
+    // The last checkpoint's manifest carries its own re-test.
+    if let Some(t) = outcome.tests.iter().find(|t| t.last) {
+        let e = t.evaluation;
+        checkpoint::copy_as(&out.join("last"), &out.join("last"), |m| {
+            m.success_rate = Some(e.grasp_success_rate);
+            m.tested = Some(e);
+        })?;
+    }
+    outcome.best_step = Some(step);
+    outcome.best_grasp_success_rate = rate;
+    Ok(step)
 }
 
 #[cfg(test)]
@@ -669,34 +716,16 @@ mod tests {
     }
 
     #[test]
-    fn the_wilson_interval_matches_hand_computed_values() {
-        // (p + z^2/2n) / (1 + z^2/n) -+ z sqrt(p(1-p)/n + z^2/4n^2) / (1 + z^2/n), z = 1.959964.
-        let cases = [
-            (32, 50, 0.501_410_168_761_127, 0.758_612_503_481_532_5),
-            (0, 10, 0.0, 0.277_532_799_862_889_2),
-            (10, 10, 0.722_467_200_137_110_7, 1.0),
-            (7, 10, 0.396_778_147_461_145_37, 0.892_208_732_593_698_9),
-            (1, 2, 0.094_531_205_734_230_74, 0.905_468_794_265_769_3),
-        ];
-        for (k, n, low, high) in cases {
-            let (l, h) = wilson_ci95(k, n);
-            assert!((l - low).abs() < 1e-12 && (h - high).abs() < 1e-12, "{k}/{n}: ({l}, {h})");
-        }
-        assert_eq!(wilson_ci95(0, 0), (0.0, 1.0));
-        let e = Evaluation { episodes: 50, grasp_success_rate: 0.64, lift_success_rate: 0.36, ..Evaluation::default() };
-        assert_eq!((e.grasps(), e.lifts()), (32, 18));
-        assert_eq!(e.describe_grasp(), "64% [50, 76] of 50");
-    }
-
-    #[test]
     fn settings_out_of_range_name_their_field() {
         let base = || TrainConfig::new(Algorithm::CiqlA);
         let cases: Vec<(TrainConfig, &str)> = vec![
             (TrainConfig { updates: 0, ..base() }, "updates"),
             (TrainConfig { env_steps_per_update: 0, ..base() }, "env_steps_per_update"),
             (TrainConfig { agent_buffer: 1_000_000_000, ..base() }, "agent_buffer"),
-            (TrainConfig { eval_horizon: usize::MAX, ..base() }, "eval_horizon"),
-            (TrainConfig { eval_episodes: 100_000, ..base() }, "eval_episodes"),
+            (TrainConfig { test_horizon: usize::MAX, ..base() }, "test_horizon"),
+            (TrainConfig { screen_episodes: 100_000, ..base() }, "screen_episodes"),
+            (TrainConfig { test_seeds: 0, ..base() }, "test_seeds"),
+            (TrainConfig { keep_top: 101, ..base() }, "keep_top"),
             (TrainConfig { learner: LearnerConfig { batch: 4_294_967_295, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "batch"),
             (TrainConfig { learner: LearnerConfig { hidden: vec![256, 1 << 20], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden[1]"),
             (TrainConfig { learner: LearnerConfig { hidden: vec![8; 9], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden"),
@@ -709,6 +738,39 @@ mod tests {
                 other => panic!("{want}: {other:?}"),
             }
         }
+    }
+
+    #[test]
+    fn settings_stored_before_the_authors_details_load_as_what_they_ran() {
+        let mut stored = serde_json::to_value(TrainConfig::new(Algorithm::CiqlE)).unwrap();
+        for key in ["warmup_policy", "distinct_agent_batches", "screen_every", "screen_episodes", "screen_horizon", "keep_top", "test_episodes", "test_seeds", "test_horizon"] {
+            stored.as_object_mut().unwrap().remove(key).unwrap();
+        }
+        for key in ["init", "ciqle_chi2", "filter"] {
+            stored["learner"].as_object_mut().unwrap().remove(key).unwrap();
+        }
+        stored["eval_every"] = 5000.into();
+        let old: TrainConfig = serde_json::from_value(stored).unwrap();
+        assert_eq!((old.warmup_policy, old.distinct_agent_batches), (WarmupPolicy::Random, false));
+        use crate::learn::learner::{FilterForm, Init};
+        use crate::learn::objectives::Chi2Weighting;
+        assert_eq!((old.learner.init, old.learner.ciqle_chi2, old.learner.filter), (Init::TorchDefault, Chi2Weighting::Linear, FilterForm::Binary));
+        // The protocol itself applies to them as to new jobs.
+        let new = TrainConfig::new(Algorithm::CiqlE);
+        assert_eq!((old.screen_every, old.keep_top, old.test_episodes, old.test_seeds), (new.screen_every, new.keep_top, new.test_episodes, new.test_seeds));
+        assert_eq!((new.warmup_policy, new.distinct_agent_batches), (WarmupPolicy::Initial, true));
+        assert_eq!((new.learner.init, new.learner.ciqle_chi2, new.learner.filter), (Init::Orthogonal, Chi2Weighting::Squared, FilterForm::Authors));
+    }
+
+    #[test]
+    fn the_filters_hard_weights_keep_the_actuator_stage_in_the_authors_form() {
+        use crate::learn::learner::FilterForm;
+        let w = [0.0, 0.0067, 0.5, 0.993, 1.0, 1.5];
+        assert_eq!(w.map(|w| FilterForm::Authors.hard_weight(w)), [0.0, 1.0, 1.0, 1.0, 1.0, 1.5]);
+        assert_eq!(w.map(|w| FilterForm::Binary.hard_weight(w)), [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
+        // lambda: 1 in the authors' form, the mean weight otherwise.
+        let lambda = |filter| Learner::new(LearnerConfig { filter, hidden: vec![8], ..LearnerConfig::new(Algorithm::IqLearnFilter) }, 50, 7, 0.4, Device::Cpu, 0).unwrap().lambda;
+        assert_eq!((lambda(FilterForm::Authors), lambda(FilterForm::Binary)), (1.0, 0.4));
     }
 
     #[test]
@@ -747,7 +809,8 @@ mod tests {
         c.learner.batch = 16;
         c.updates = 30;
         c.warmup_steps = 40;
-        c.eval_episodes = 0;
+        c.screen_episodes = 0;
+        c.test_episodes = 0;
         c.checkpoint_every = 10;
         c.overlap = overlap;
         c.precision = precision;
@@ -793,23 +856,5 @@ mod tests {
         // Given one core, overlap steps on the training thread in the same order: same run.
         let one_core = train(&compiled, &demos, &short(true, PrecisionSetting::Fp32), Device::Cpu, &dir.path().join("one"), false, 1, |_| true).unwrap();
         assert_eq!(one_core.last_metrics, on.last_metrics);
-    }
-
-    #[test]
-    fn an_evaluation_does_not_depend_on_its_threads() {
-        let compiled = lift();
-        tch::manual_seed(11);
-        let learner = Learner::new(LearnerConfig { hidden: vec![32, 32], ..LearnerConfig::new(Algorithm::CiqlA) }, 50, 7, 0.5, Device::Cpu, 0).unwrap();
-        let policy = learner.policy();
-        // More episodes than EVAL_SLOTS, so that slots start new episodes as others end.
-        let one = evaluate(&policy, &compiled, EVAL_SLOTS + 3, 40, 5, 1).unwrap();
-        let two = evaluate(&policy, &compiled, EVAL_SLOTS + 3, 40, 5, 2).unwrap();
-        assert_eq!(one, two);
-        assert_eq!(one.episodes, EVAL_SLOTS + 3);
-        assert!(one.mean_episode_length > 0.0 && one.mean_episode_length <= 40.0);
-        match evaluate_until(&policy, &compiled, 4, 200, 5, 2, &|| true) {
-            Err(crate::error::Error::Cancelled) => {}
-            other => panic!("{other:?}"),
-        }
     }
 }

@@ -58,6 +58,9 @@ pub struct JobRow {
     /// JSON of the newest evaluation.
     pub last_evaluation: Option<String>,
     pub best_success: Option<f64>,
+    /// The update of the checkpoint served as `best`, and JSON of its re-test.
+    pub best_step: Option<u64>,
+    pub best_tested: Option<String>,
     pub message: String,
     pub created_at: String,
     pub started_at: Option<String>,
@@ -97,6 +100,9 @@ pub struct JobChange {
     pub step: Option<u64>,
     pub last_evaluation: Option<String>,
     pub best_success: Option<f64>,
+    pub best_step: Option<u64>,
+    /// JSON of the best checkpoint's re-test.
+    pub best_tested: Option<String>,
 }
 
 /// Filters of [`Store::jobs`]; empty fields filter nothing.
@@ -109,12 +115,26 @@ pub struct JobFilter {
 }
 
 const JOB_COLUMNS: &str = "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.last_evaluation, j.best_success, j.message, j.created_at, j.started_at, j.finished_at,
+    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,
     (SELECT group_concat(jd.dataset_id) FROM (SELECT dataset_id FROM job_datasets WHERE job_id = j.id ORDER BY position) jd) AS dataset_ids";
 
 pub(super) type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
+
+/// The UPDATE that applies `change` to job `id` (unset fields keep their values).
+fn change_query(id: i64, change: &JobChange) -> sqlx::query::Query<'_, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+    sqlx::query(
+        "UPDATE jobs SET step = COALESCE(?, step), last_evaluation = COALESCE(?, last_evaluation), best_success = COALESCE(?, best_success),
+         best_step = COALESCE(?, best_step), best_tested = COALESCE(?, best_tested) WHERE id = ?",
+    )
+    .bind(change.step.map(|s| s as i64))
+    .bind(&change.last_evaluation)
+    .bind(change.best_success)
+    .bind(change.best_step.map(|s| s as i64))
+    .bind(&change.best_tested)
+    .bind(id)
+}
 
 async fn append(tx: &mut Tx, job_id: i64, body: &str) -> Result<EventRow> {
     let row = sqlx::query("INSERT INTO job_events (job_id, seq, body) VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = ?1), ?2) RETURNING seq, at")
@@ -245,17 +265,17 @@ impl Store {
         Ok(())
     }
 
+    /// Applies `change` to job `id`'s row.
+    pub async fn update_job(&self, id: i64, change: &JobChange) -> Result<()> {
+        change_query(id, change).execute(&self.pool).await?;
+        Ok(())
+    }
+
     /// Appends one event of job `id` and applies `change` to the row.
     pub async fn append_job_event(&self, id: i64, body: &str, change: &JobChange) -> Result<EventRow> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let event = append(&mut tx, id, body).await?;
-        sqlx::query("UPDATE jobs SET step = COALESCE(?, step), last_evaluation = COALESCE(?, last_evaluation), best_success = COALESCE(?, best_success) WHERE id = ?")
-            .bind(change.step.map(|s| s as i64))
-            .bind(&change.last_evaluation)
-            .bind(change.best_success)
-            .bind(id)
-            .execute(&mut *tx)
-            .await?;
+        change_query(id, change).execute(&mut *tx).await?;
         tx.commit().await?;
         Ok(event)
     }
@@ -333,6 +353,8 @@ fn job_row(row: &sqlx::sqlite::SqliteRow) -> Result<JobRow> {
         cancel_requested: row.get("cancel_requested"),
         last_evaluation: row.get("last_evaluation"),
         best_success: row.get("best_success"),
+        best_step: row.get::<Option<i64>, _>("best_step").map(|s| s as u64),
+        best_tested: row.get("best_tested"),
         message: row.get("message"),
         created_at: row.get("created_at"),
         started_at: row.get("started_at"),

@@ -16,6 +16,8 @@ pub struct CheckpointRow {
     pub path: String,
     pub sha256: String,
     pub bytes: u64,
+    /// The checkpoint's re-test on held-out episodes, when there was one.
+    pub tested: Option<crate::learn::evaluate::Evaluation>,
 }
 
 /// A policy to register.
@@ -55,7 +57,8 @@ pub(super) async fn insert(tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>, jo
         .fetch_one(&mut **tx)
         .await?;
     for c in &p.checkpoints {
-        sqlx::query("INSERT INTO checkpoints (policy_id, kind, step, success_rate, path, sha256, bytes) VALUES (?, ?, ?, ?, ?, ?, ?)")
+        let tested = c.tested.map(|e| serde_json::to_string(&e).expect("evaluations serialise"));
+        sqlx::query("INSERT INTO checkpoints (policy_id, kind, step, success_rate, path, sha256, bytes, tested) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(id)
             .bind(&c.kind)
             .bind(c.step as i64)
@@ -63,6 +66,7 @@ pub(super) async fn insert(tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>, jo
             .bind(&c.path)
             .bind(&c.sha256)
             .bind(c.bytes as i64)
+            .bind(tested)
             .execute(&mut **tx)
             .await?;
     }
@@ -96,7 +100,7 @@ impl Store {
         let mut out = Vec::with_capacity(rows.len());
         for row in rows {
             let id: i64 = row.get(0);
-            let checkpoints = sqlx::query("SELECT kind, step, success_rate, path, sha256, bytes FROM checkpoints WHERE policy_id = ? ORDER BY kind")
+            let checkpoints = sqlx::query("SELECT kind, step, success_rate, path, sha256, bytes, tested FROM checkpoints WHERE policy_id = ? ORDER BY kind")
                 .bind(id)
                 .fetch_all(&self.pool)
                 .await?
@@ -108,6 +112,7 @@ impl Store {
                     path: c.get(3),
                     sha256: c.get(4),
                     bytes: c.get::<i64, _>(5) as u64,
+                    tested: c.get::<Option<String>, _>(6).and_then(|j| serde_json::from_str(&j).ok()),
                 })
                 .collect();
             out.push(PolicyRow {

@@ -1,0 +1,120 @@
+//! How a run chooses the checkpoint it serves, as the authors' runs did (../shared/ref/
+//! CIQL.md, "What the authors' runs did"): screening scores rank checkpoints during
+//! training, the best few are kept on disk, and at the end each kept one and the last are
+//! re-tested on held-out episodes. A screening score is the maximum of many noisy 10-episode
+//! draws, so it overstates its checkpoint; the re-test, on other episodes, does not.
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+use super::evaluate::Evaluation;
+
+/// First episode seed of the screening evaluations (the same episodes every time), far from
+/// the training episodes' seeds (`seed * 1 000 003 + k`) and from the test's.
+pub const SCREEN_SEED_BASE: u64 = 1 << 40;
+
+/// First episode seed of test seed `s`: its episodes are `base + k`, k < test_episodes.
+pub fn test_seed_base(s: usize) -> u64 {
+    (1 << 41) + ((s as u64) << 20)
+}
+
+/// A checkpoint's re-test: pooled over the test seeds, and per seed (the spread the paper
+/// reports is over these).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct Test {
+    pub step: usize,
+    /// The last checkpoint (else a kept screened one).
+    pub last: bool,
+    pub evaluation: Evaluation,
+    pub seeds: Vec<Evaluation>,
+}
+
+/// The order of screened checkpoints: the lift criterion (the authors' score), then grasp,
+/// then the later one.
+fn screen_key(step: usize, e: &Evaluation) -> (usize, usize, usize) {
+    (e.lifts(), e.grasps(), step)
+}
+
+/// Adds a screening to the kept list (best first, at most `keep_top`); whether it stays.
+pub fn keep(kept: &mut Vec<(usize, Evaluation)>, step: usize, evaluation: Evaluation, keep_top: usize) -> bool {
+    kept.retain(|(s, _)| *s != step);
+    kept.push((step, evaluation));
+    kept.sort_by(|a, b| screen_key(b.0, &b.1).cmp(&screen_key(a.0, &a.1)));
+    kept.truncate(keep_top);
+    kept.iter().any(|(s, _)| *s == step)
+}
+
+/// The folder of the screened checkpoint at `step`.
+pub fn screened_dir(out: &Path, step: usize) -> PathBuf {
+    out.join("screened").join(step.to_string())
+}
+
+/// Removes the screened checkpoints not in `kept`. Run when the run is saved (and when a
+/// saved run resumes), not when a checkpoint drops out of the list: a run resumed from its
+/// last save must find every checkpoint that save kept.
+pub fn prune_screened(out: &Path, kept: &[(usize, Evaluation)]) {
+    let Ok(entries) = std::fs::read_dir(out.join("screened")) else { return };
+    for entry in entries.flatten() {
+        let name = entry.file_name();
+        let step = name.to_str().and_then(|n| n.parse::<usize>().ok());
+        if step.is_none_or(|s| !kept.iter().any(|(k, _)| *k == s)) {
+            let _ = std::fs::remove_dir_all(entry.path());
+        }
+    }
+}
+
+/// The re-tested checkpoint to serve: the highest grasp rate (the paper's criterion), then
+/// lift, then the earlier (less training for the same result).
+pub fn best_test(tests: &[Test]) -> Option<&Test> {
+    tests.iter().max_by(|a, b| {
+        (a.evaluation.grasps(), a.evaluation.lifts(), std::cmp::Reverse(a.step)).cmp(&(b.evaluation.grasps(), b.evaluation.lifts(), std::cmp::Reverse(b.step)))
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn e(episodes: usize, grasps: usize, lifts: usize) -> Evaluation {
+        Evaluation { episodes, grasp_success_rate: grasps as f64 / episodes as f64, lift_success_rate: lifts as f64 / episodes as f64, ..Evaluation::default() }
+    }
+
+    #[test]
+    fn the_kept_list_holds_the_top_screenings_by_lift_then_grasp_then_the_later() {
+        let mut kept = Vec::new();
+        assert!(keep(&mut kept, 1000, e(10, 2, 1), 2));
+        assert!(keep(&mut kept, 2000, e(10, 5, 3), 2));
+        // Lower than both: not kept.
+        assert!(!keep(&mut kept, 3000, e(10, 9, 0), 2));
+        // Ties 1000's lift; more grasps wins, 1000 drops out.
+        assert!(keep(&mut kept, 4000, e(10, 4, 1), 2));
+        assert_eq!(kept.iter().map(|k| k.0).collect::<Vec<_>>(), [2000, 4000]);
+        // An exact tie goes to the later checkpoint.
+        assert!(keep(&mut kept, 5000, e(10, 4, 1), 2));
+        assert_eq!(kept.iter().map(|k| k.0).collect::<Vec<_>>(), [2000, 5000]);
+        assert!(!keep(&mut kept, 6000, e(10, 0, 0), 0));
+    }
+
+    #[test]
+    fn the_best_test_has_the_most_grasps_then_lifts_then_the_fewest_updates() {
+        let t = |step, grasps, lifts| Test { step, last: false, evaluation: e(200, grasps, lifts), seeds: Vec::new() };
+        let tests = [t(1000, 120, 90), t(2000, 130, 80), t(3000, 130, 85), t(4000, 130, 85)];
+        assert_eq!(best_test(&tests).unwrap().step, 3000);
+        assert!(best_test(&[]).is_none());
+    }
+
+    #[test]
+    fn pruning_keeps_exactly_the_kept_folders() {
+        let dir = tempfile::tempdir().unwrap();
+        for step in [1000, 2000, 3000] {
+            std::fs::create_dir_all(screened_dir(dir.path(), step)).unwrap();
+        }
+        std::fs::create_dir_all(dir.path().join("screened").join("stray")).unwrap();
+        prune_screened(dir.path(), &[(2000, e(10, 1, 1))]);
+        let mut left: Vec<String> = std::fs::read_dir(dir.path().join("screened")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        left.sort();
+        assert_eq!(left, ["2000"]);
+        // Seeds of the screening and the test streams never meet.
+        assert!(SCREEN_SEED_BASE + 1000 < test_seed_base(0) && test_seed_base(0) + 10_000 < test_seed_base(1));
+    }
+}
