@@ -51,7 +51,9 @@ step "score every transition's confidence (noise angle theta_n = 60 degrees)"
 "$ciql" score "$mix" --plot "$out/plots"
 
 step "train CIQL-A and IQ-Learn on the same mix, $updates updates each, seed 0"
-common=(--dataset "$mix" --updates "$updates" --eval-every "$((updates / 2))" --eval-episodes 10 --report-every 200 --checkpoint-every 2000)
+# The authors' protocol, shrunk: screened every quarter of the run, the best 2 screened kept,
+# they and the last re-tested on 10 held-out episodes; the policy serves the best re-tested.
+common=(--dataset "$mix" --updates "$updates" --screen-every "$((updates / 4))" --keep-top 2 --test-seeds 1 --test-episodes 10 --report-every 200 --checkpoint-every 2000)
 ciql_a=$("$ciql" train --algorithm ciql-a --name demo-ciql-a "${common[@]}" --json | id_of)
 iq=$("$ciql" train --algorithm iq-learn --name demo-iq-learn "${common[@]}" --json | id_of)
 "$ciql" jobs

@@ -222,8 +222,9 @@ pub struct SettingsArgs {
     /// The environment; default: the datasets'.
     #[arg(long)]
     pub env: Option<String>,
-    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (batch 1024, lr 5e-6) or iq-learn
-    /// (IQ-Learn's MuJoCo settings: critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (all the authors' run settings: batch
+    /// 1024, lr 5e-6, 500 000 updates, re-test on 10 test seeds) or iq-learn (IQ-Learn's
+    /// MuJoCo settings: critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
     #[arg(long, default_value = "default")]
     pub preset: String,
     /// Updates (the budget).
@@ -385,7 +386,7 @@ struct EvalArgs {
     policy: i64,
     #[arg(long, default_value_t = 10)]
     episodes: u32,
-    /// First episode seed; default 1000000 (training's evaluation seeds).
+    /// First episode seed; default 2^40 (the screening episodes of training; 2000000.. are held out).
     #[arg(long)]
     seed: Option<u64>,
     /// Actions per episode; default the env's horizon.

@@ -40,8 +40,8 @@ enum Command {
         /// Episodes.
         #[arg(long, default_value_t = 50)]
         episodes: usize,
-        /// Seed of the first episode; training evaluates on 1000000.., so the default is a
-        /// held-out set.
+        /// Seed of the first episode; training screens on 2^40.. and re-tests on 2^41.., so the
+        /// default is a held-out set.
         #[arg(long, default_value_t = 2_000_000)]
         seed: u64,
         /// Episode length.
@@ -104,8 +104,9 @@ struct TrainArgs {
     /// cpu, or cuda on a GPU host.
     #[arg(long, default_value = "cpu")]
     device: String,
-    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (batch 1024, lr 5e-6, alpha 1e-3) or
-    /// iq-learn (IQ-Learn's MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    /// default (batch 256, lr 3e-5, alpha 1e-3), paper (all the authors' run settings: batch
+    /// 1024, lr 5e-6, alpha 1e-3, re-test on 10 test seeds) or iq-learn (IQ-Learn's MuJoCo
+    /// settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
     #[arg(long, default_value = "default")]
     preset: String,
     /// Noise angle theta_n, degrees.

@@ -6,7 +6,7 @@ use ciql_proto::v1 as pb;
 use crate::error::{Error, Result};
 use crate::jobs::Event;
 use crate::learn::confidence::{ActuatorRule, ConfidenceParams, ConfidenceSummary, HISTOGRAM_BINS};
-use crate::learn::learner::{FilterForm, Init, LearnerConfig, UpdateMetrics};
+use crate::learn::learner::{FilterForm, Init, UpdateMetrics};
 use crate::learn::objectives::{Algorithm, Chi2Weighting};
 use crate::learn::train::{Evaluation, TrainConfig, WarmupPolicy};
 use crate::store::{DatasetInfo, EventRow, Format, JobRow, JobState, PolicyRow};
@@ -130,7 +130,8 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     // u64 and u32 settings become usize on the 64-bit targets ciqld builds for; saturate
     // rather than wrap anywhere else, so that the bound refuses them.
     let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX);
-    let mut learner = LearnerConfig::preset(&s.preset, algorithm).map_err(|e| e.within("settings"))?;
+    let mut c = TrainConfig::preset(&s.preset, algorithm).map_err(|e| e.within("settings"))?;
+    let mut learner = c.learner.clone();
     learner.batch = s.batch.map_or(learner.batch, |v| size(v.into()));
     if !s.hidden.is_empty() {
         learner.hidden = s.hidden.iter().map(|&h| i64::from(h)).collect();
@@ -152,7 +153,6 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     if !s.filter.is_empty() {
         learner.filter = FilterForm::parse(&s.filter).map_err(|e| e.within("settings"))?;
     }
-    let mut c = TrainConfig::new(algorithm);
     c.learner = learner;
     c.confidence = confidence;
     c.seed = seed;

@@ -87,7 +87,7 @@ impl PoliciesApi {
         let episodes = b::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
         let compiled = self.compiled(&policy.env).await?;
         let horizon = if r.horizon == 0 { compiled.spec.horizon } else { b::EVAL_HORIZON.check(r.horizon)? as usize };
-        let seed = b::EVAL_SEED.check(r.seed.unwrap_or(1_000_000))?;
+        let seed = b::EVAL_SEED.check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?;
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
         let (token, _cancel_on_drop) = self.ctx.call_token();

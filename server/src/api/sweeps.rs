@@ -132,7 +132,8 @@ impl SweepsApi {
         let mut finished = Vec::new();
         let mut left_out = 0;
         for (cell, job) in &sweep.jobs {
-            let evaluation = job.last_evaluation.as_deref().and_then(|e| serde_json::from_str(e).ok());
+            // The re-tested best (jobs from before the re-test: their last evaluation).
+            let evaluation = job.best_tested.as_deref().or(job.last_evaluation.as_deref()).and_then(|e| serde_json::from_str(e).ok());
             let (Some(evaluation), Some(policy), JobState::Succeeded) = (evaluation, job.policy_id, job.state) else {
                 left_out += 1;
                 continue;

@@ -11,6 +11,7 @@ pub struct Finished {
     pub dataset: String,
     pub theta_n_deg: f64,
     pub seed: u64,
+    /// Its best checkpoint's re-test (jobs from before the re-test: their last evaluation).
     pub evaluation: Evaluation,
     /// (length, recovered discounted return) of each trajectory of its own dataset.
     pub returns: Vec<(usize, f64)>,
@@ -147,7 +148,7 @@ fn plain(s: &Stat, digits: usize) -> String {
 pub fn markdown(title: &str, r: &Report) -> String {
     let mut md = format!("# {title}\n\n{} jobs counted (succeeded), {} left out (failed, cancelled or unfinished).\n", r.counted, r.left_out);
     let header = |first: &str| format!("| {first} | {} |\n|---|{}\n", r.algorithms.join(" | "), "---|".repeat(r.algorithms.len()));
-    md += &format!("\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nMean ± standard deviation over seeds of the last evaluation; then the 95% Wilson interval of all their episodes pooled, and how many.\n\n", r.table_theta);
+    md += &format!("\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nEach job counts with its served checkpoint's re-test on held-out episodes (the best of its kept checkpoints and its last, re-tested; jobs from before the re-test count with their last evaluation). Mean ± standard deviation over training seeds; then the 95% Wilson interval of all their episodes pooled, and how many.\n\n", r.table_theta);
     md += &header("dataset");
     for (d, cells) in &r.by_dataset {
         md += &format!("| {d} | {} |\n", cells.iter().map(pct).collect::<Vec<_>>().join(" | "));

@@ -222,6 +222,17 @@ impl TrainConfig {
         if self.overlap { threads.saturating_sub(1).max(1) } else { threads.max(1) }
     }
 
+    /// A named preset ([`crate::learn::learner::PRESETS`]). `paper` is everything the
+    /// authors' runs did: their learner ([`LearnerConfig::paper`]: batch 1024, lr 5e-6, one
+    /// Q network), 500 000 updates, warm-up by the initial policy, agent batches without
+    /// replacement, screening every 1000 updates and the re-test on 10 test seeds x 100
+    /// episodes. `default` and `iq-learn` share the rest of [`TrainConfig::new`].
+    pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
+        let learner = LearnerConfig::preset(name, algorithm)?;
+        let base = Self { learner, ..Self::new(algorithm) };
+        Ok(if name == "paper" { Self { updates: 500_000, test_seeds: 10, ..base } } else { base })
+    }
+
     pub fn new(algorithm: Algorithm) -> Self {
         Self {
             learner: LearnerConfig::new(algorithm),
@@ -760,6 +771,17 @@ mod tests {
         assert_eq!((old.screen_every, old.keep_top, old.test_episodes, old.test_seeds), (new.screen_every, new.keep_top, new.test_episodes, new.test_seeds));
         assert_eq!((new.warmup_policy, new.distinct_agent_batches), (WarmupPolicy::Initial, true));
         assert_eq!((new.learner.init, new.learner.ciqle_chi2, new.learner.filter), (Init::Orthogonal, Chi2Weighting::Squared, FilterForm::Authors));
+    }
+
+    #[test]
+    fn the_paper_preset_sets_what_the_authors_runs_did() {
+        let p = TrainConfig::preset("paper", Algorithm::CiqlA).unwrap();
+        assert_eq!((p.learner.batch, p.learner.critic_lr, p.learner.actor_lr, p.learner.twin_critic), (1024, 5e-6, 5e-6, false));
+        assert_eq!((p.updates, p.test_seeds, p.test_episodes, p.screen_every, p.screen_episodes, p.screen_horizon), (500_000, 10, 100, 1000, 10, 200));
+        assert_eq!((p.warmup_steps, p.warmup_policy, p.agent_buffer, p.distinct_agent_batches), (2000, WarmupPolicy::Initial, 50_000, true));
+        let d = TrainConfig::preset("default", Algorithm::CiqlA).unwrap();
+        assert_eq!((d.learner.batch, d.updates, d.test_seeds), (256, 50_000, 2));
+        assert!(TrainConfig::preset("fast", Algorithm::CiqlA).is_err());
     }
 
     #[test]
