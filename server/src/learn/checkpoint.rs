@@ -36,20 +36,17 @@ fn io(e: impl std::fmt::Display, path: &Path) -> Error {
     Error::native(format_args!("checkpoint {}", path.display()), e)
 }
 
-/// Writes `dir` (created) atomically: into `dir.partial`, then renamed over `dir`. A write
-/// that fails (a full disk) removes the partial folder and leaves `dir` as it was.
-pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
+/// Writes the folder `dir` atomically: `fill` writes its files into `dir.partial`, which is
+/// then renamed over `dir`. A write that fails (a full disk) removes the partial folder and
+/// leaves `dir` as it was. `what` names the folder in errors.
+pub(crate) fn write_folder(dir: &Path, what: &str, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
     let partial = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
     let written = (|| {
-        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
-        for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
-            tch::Tensor::write_safetensors(&params.named(), partial.join(name)).map_err(|e| io(e, &partial))?;
-        }
-        let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, &partial))?;
-        std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("{what} {}", partial.display()), e))?;
+        fill(&partial)?;
         let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&partial, dir).map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+        std::fs::rename(&partial, dir).map_err(|e| Error::io(format_args!("{what} {}", dir.display()), e))
     })();
     if written.is_err() {
         let _ = std::fs::remove_dir_all(&partial);
@@ -57,27 +54,32 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     written
 }
 
+fn write_manifest(manifest: &Manifest, dir: &Path) -> Result<()> {
+    let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, dir))?;
+    std::fs::write(dir.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+}
+
+/// Writes the checkpoint `dir` atomically ([`write_folder`]).
+pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
+    write_folder(dir, "checkpoint", |partial| {
+        for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
+            tch::Tensor::write_safetensors(&params.named(), partial.join(name)).map_err(|e| io(e, partial))?;
+        }
+        write_manifest(manifest, partial)
+    })
+}
+
 /// Copies the checkpoint in `src` to `dst` (which may be `src`) with its manifest changed by
 /// `edit`, atomically as [`save`] writes.
 pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
     let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(src.join(MANIFEST)).map_err(|e| io(e, src))?).map_err(|e| io(e, src))?;
     edit(&mut manifest);
-    let partial = dst.with_extension("partial");
-    let _ = std::fs::remove_dir_all(&partial);
-    let written = (|| {
-        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+    write_folder(dst, "checkpoint", |partial| {
         for name in [ACTOR, CRITIC, TARGET] {
             std::fs::copy(src.join(name), partial.join(name)).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         }
-        let json = serde_json::to_vec_pretty(&manifest).map_err(|e| io(e, &partial))?;
-        std::fs::write(partial.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
-        let _ = std::fs::remove_dir_all(dst);
-        std::fs::rename(&partial, dst).map_err(|e| Error::io(format_args!("checkpoint {}", dst.display()), e))
-    })();
-    if written.is_err() {
-        let _ = std::fs::remove_dir_all(&partial);
-    }
-    written
+        write_manifest(&manifest, partial)
+    })
 }
 
 /// sha256 (hex) over a checkpoint folder's files, in a fixed order, and their total bytes.

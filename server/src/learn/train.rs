@@ -337,23 +337,13 @@ const RUN_TENSORS: &str = "tensors.safetensors";
 
 fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffer) -> Result<()> {
     let what = || format!("saving the run in {}", dir.display());
-    let partial = dir.with_extension("partial");
-    let _ = std::fs::remove_dir_all(&partial);
-    let written = (|| {
-        std::fs::create_dir_all(&partial).map_err(|e| crate::error::Error::io(what(), e))?;
+    checkpoint::write_folder(dir, "the saved run", |partial| {
         let mut tensors = learner.state_tensors();
         tensors.extend(agent.to_tensors());
         tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS)).map_err(|e| crate::error::Error::native(what(), e))?;
         let json = serde_json::to_vec(state).map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("{}: {e}", what())))?;
-        std::fs::write(partial.join(RUN_STATE), json).map_err(|e| crate::error::Error::io(what(), e))?;
-        let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&partial, dir).map_err(|e| crate::error::Error::io(what(), e))
-    })();
-    if written.is_err() {
-        // A full disk must not keep a half-written save taking its space.
-        let _ = std::fs::remove_dir_all(&partial);
-    }
-    written
+        std::fs::write(partial.join(RUN_STATE), json).map_err(|e| crate::error::Error::io(what(), e))
+    })
 }
 
 /// Removes the half-written saves (`resume.partial`, `best.partial`, ...) under each job
