@@ -176,14 +176,38 @@ impl BoxObject {
     }
 }
 
+/// Sends MuJoCo's messages to the process's tracing log (target `mujoco`) instead of the
+/// console and a `MUJOCO_LOG.TXT` in the working directory. Installed once, before this
+/// process's first model: every use of MuJoCo starts by composing or loading one here, so no
+/// other thread is using it yet (the handler must be installed while none is).
+fn route_mujoco_log() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    // SAFETY: see above; `Once` makes concurrent first callers wait until it is installed.
+    ONCE.call_once(|| unsafe { mujoco_rs::logging::set_log_handler(mujoco_message) });
+}
+
+/// One MuJoCo message as a tracing event; info and debug messages (MuJoCo's topics) are
+/// trace.
+fn mujoco_message(m: &MjLogMessage) {
+    use mujoco_rs::wrappers::mj_logging::MjtLogLevel;
+    let (subject, body) = (m.subject(), m.body().unwrap_or_default());
+    match m.level() {
+        MjtLogLevel::mjLOG_ERROR => tracing::error!(target: "mujoco", "{subject} {body}"),
+        MjtLogLevel::mjLOG_WARNING => tracing::warn!(target: "mujoco", "{subject} {body}"),
+        _ => tracing::trace!(target: "mujoco", "{subject} {body}"),
+    }
+}
+
 /// Builds the Lift scene from the installed robosuite assets.
 pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<ComposedScene> {
+    route_mujoco_log();
     let cube = BoxObject { name: "cube", half_size: config.cube_half_size, rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
     compose(assets, &config.workcell, &[cube], config.cube_density)
 }
 
 /// Builds the Stack scene (robosuite `Stack`): the 4 cm red cube A and the 5 cm green cube B.
 pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<ComposedScene> {
+    route_mujoco_log();
     let a = BoxObject { name: "cubeA", half_size: [0.02; 3], rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
     let b = BoxObject { name: "cubeB", half_size: [0.025; 3], rgba: [0.0, 0.5, 0.0, 1.0], texture: "green-wood.png", texture_name: "greenwood" };
     compose(assets, config, &[a, b], 1000.0)
@@ -321,6 +345,7 @@ pub fn remap_asset_paths(xml: &str, assets: &Path) -> Result<String> {
 
 /// Compiles a recorded robosuite scene against the installed assets.
 pub fn load_recorded(model_xml: &str, assets: &Path) -> Result<MjModel> {
+    route_mujoco_log();
     let xml = remap_asset_paths(model_xml, assets)?;
     MjModel::from_xml_string(&xml)
         .map_err(|e| Error::FailedPrecondition(format!("the recorded scene does not compile in MuJoCo {}: {e}", mujoco_rs::mujoco_version())))
@@ -329,6 +354,19 @@ pub fn load_recorded(model_xml: &str, assets: &Path) -> Result<MjModel> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn mujoco_writes_no_log_file_into_the_working_directory() {
+        // MuJoCo's own handler appends every warning to ./MUJOCO_LOG.TXT (a scene composed
+        // with empty attach prefixes did, and two such files were committed). This test
+        // process works in a folder of its own.
+        let assets = assets_dir();
+        let cwd = tempfile::tempdir().unwrap();
+        std::env::set_current_dir(cwd.path()).unwrap();
+        compose_lift(&assets, &LiftSceneConfig::sampled(0)).expect("the Lift scene compiles (run `make deps` for the assets)");
+        mujoco_rs::wrappers::mj_logging::log_warning("a warning after the first scene");
+        assert!(!cwd.path().join("MUJOCO_LOG.TXT").exists());
+    }
 
     #[test]
     fn recorded_paths_point_into_the_installed_assets_and_mounts_become_bases() {
