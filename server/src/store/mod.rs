@@ -125,6 +125,26 @@ impl Store {
 mod tests {
     use super::*;
 
+    /// A migration that has landed is never edited again (a database that applied it would
+    /// refuse to open: sqlx compares the checksums): a change is a new migration. Each landed
+    /// migration's checksum (SHA-384 of its SQL), first 24 hex digits, pinned here.
+    #[test]
+    fn landed_migrations_keep_their_checksums() {
+        let pinned = [
+            (1, "da224cd2e2a62466edfc3848"),
+            (2, "7abecd6642fd28298743005d"),
+            (3, "b6564945e33831ff2d743716"),
+            (4, "fb9ecebf1b099803e7829661"),
+            (5, "2016c3a27544437e0cf4a6be"),
+        ];
+        let compiled: Vec<(i64, String)> = MIGRATOR.iter().map(|m| (m.version, hex::encode(&m.checksum[..12]))).collect();
+        for (version, checksum) in pinned {
+            let found = compiled.iter().find(|(v, _)| *v == version).map(|(_, c)| c.as_str());
+            assert_eq!(found, Some(checksum), "migration {version:04} changed after it landed: add a new migration instead");
+        }
+        assert_eq!(compiled.len(), pinned.len(), "a new migration: pin its checksum here once it lands");
+    }
+
     #[tokio::test]
     async fn open_creates_a_wal_database_with_every_migration() {
         let dir = tempfile::tempdir().unwrap();
