@@ -1,5 +1,6 @@
 //! The environment against the real human demonstrations in ../shared (robosuite 1.2,
-//! IIWA Lift). Skips with a message where that folder is absent.
+//! IIWA Lift). Fails with a clear message where that folder is absent (CI always has it):
+//! a test that passes without running proves nothing.
 use std::path::PathBuf;
 use std::sync::Arc;
 
@@ -8,19 +9,19 @@ use ciql_server::sim::env::{Env, EnvConfig};
 use ciql_server::sim::lift::LiftTask;
 use ciql_server::sim::{parity, scene};
 
-fn shared_data() -> Option<PathBuf> {
+fn shared_data() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/robosuite-lift-iiwa-human");
-    if dir.join("better_30.sim.hdf5").exists() {
-        Some(dir)
-    } else {
-        eprintln!("skipped: {} is absent (the shared human demonstrations)", dir.display());
-        None
-    }
+    assert!(
+        dir.join("better_30.sim.hdf5").exists(),
+        "{} is absent: these tests need the shared human demonstrations (../shared beside the checkout, as CI has it)",
+        dir.display()
+    );
+    dir
 }
 
 #[test]
 fn better_demos_observations_match_and_replays_track_within_5_mm_and_lift() {
-    let Some(dir) = shared_data() else { return };
+    let dir = shared_data();
     let (report, _) = parity::check_files(&dir.join("better_30.obs.hdf5"), &dir.join("better_30.sim.hdf5"), &scene::assets_dir()).unwrap();
     assert_eq!(report.demos, 30);
     assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
@@ -31,7 +32,7 @@ fn better_demos_observations_match_and_replays_track_within_5_mm_and_lift() {
 
 #[test]
 fn worse_demos_observations_match_and_replays_track_within_5_mm() {
-    let Some(dir) = shared_data() else { return };
+    let dir = shared_data();
     let (report, _) = parity::check_files(&dir.join("worse_30.obs.hdf5"), &dir.join("worse_30.sim.hdf5"), &scene::assets_dir()).unwrap();
     assert_eq!(report.demos, 30);
     assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
@@ -46,7 +47,7 @@ fn names(model: &mujoco_rs::prelude::MjModel, kind: mujoco_rs::prelude::MjtObjBa
 #[test]
 fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
     use mujoco_rs::prelude::MjtObjBase;
-    let Some(dir) = shared_data() else { return };
+    let dir = shared_data();
     let assets = scene::assets_dir();
     let mut worst_mm = 0.0f64;
     for file in ["better_30.sim.hdf5", "worse_30.sim.hdf5"] {

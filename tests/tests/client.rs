@@ -123,8 +123,8 @@ fn ctrl_c_detaches_from_watch_and_the_job_keeps_running() {
     args.extend(QUICK);
     let job = json(&server.ciql(&args))[0]["id"].to_string();
     let mut watch = command("ciql").args(["--addr", &server.url, "watch", &job, "--json"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
-    // Once it has printed the job's snapshot it is following the stream (and listening for
-    // Ctrl-C): interrupt it then.
+    // Once it has printed the job's snapshot it is following the stream, and it listens for
+    // Ctrl-C from before its first message: interrupt it then.
     let stdout = watch.stdout.take().unwrap();
     let (tx, rx) = std::sync::mpsc::channel();
     let drain = std::thread::spawn(move || {
@@ -134,7 +134,6 @@ fn ctrl_c_detaches_from_watch_and_the_job_keeps_running() {
     });
     let first = rx.recv_timeout(Duration::from_secs(30)).expect("ciql watch printed nothing").expect("a line").unwrap();
     assert!(first.contains("\"snapshot\""), "{first}");
-    std::thread::sleep(Duration::from_millis(300));
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(watch.id() as libc::pid_t, libc::SIGINT) }, 0);
     let out = watch.wait_with_output().unwrap();

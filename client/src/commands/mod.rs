@@ -46,6 +46,9 @@ where
     Fut: std::future::Future<Output = anyhow::Result<tonic::Streaming<T>>>,
 {
     let pause = || tokio::time::sleep(std::time::Duration::from_secs(1));
+    // Listening from here on, not from the first poll: a Ctrl-C while a message is handled
+    // (or before the first arrives) is seen by the next wait, never lost.
+    let mut interrupt = tokio::signal::unix::signal(tokio::signal::unix::SignalKind::interrupt())?;
     let mut failures = 0;
     loop {
         let mut stream = match open().await {
@@ -60,7 +63,7 @@ where
         loop {
             let message = tokio::select! {
                 m = stream.message() => m,
-                _ = tokio::signal::ctrl_c() => {
+                _ = interrupt.recv() => {
                     detached();
                     return Ok(std::process::ExitCode::SUCCESS);
                 }
