@@ -27,6 +27,15 @@ pub fn grasp(e: &pb::Evaluation) -> String {
     rate(e.grasp_success_rate, e.grasp_ci95_low, e.grasp_ci95_high, e.episodes)
 }
 
+/// A job's best: its re-test with the interval and episodes (`64% [57, 70] of 200 @ 41000`)
+/// once re-tested, else the best screening's grasp rate so far (`screened 80%`).
+pub fn best(tested: Option<&pb::Evaluation>, step: Option<u64>, screened: Option<f64>) -> String {
+    match (tested, step) {
+        (Some(e), Some(step)) => format!("{} @ {step}", grasp(e)),
+        _ => screened.map_or("-".to_owned(), |r| format!("screened {}", percent(r))),
+    }
+}
+
 /// An evaluation's lift rate, as [`rate`].
 pub fn lift(e: &pb::Evaluation) -> String {
     rate(e.lift_success_rate, e.lift_ci95_low, e.lift_ci95_high, e.episodes)

@@ -46,6 +46,8 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     let id = listed[0]["id"].to_string();
     let shown = json(&server.ciql(&["sweep", "show", &id, "--json"]));
     assert_eq!(shown["jobs"].as_array().unwrap().len(), 4);
+    // Each job's served checkpoint with its re-test (here the last, 1 seed x 2 episodes).
+    assert!(shown["jobs"].as_array().unwrap().iter().all(|j| j["best_tested"]["episodes"] == 2 && j["best_step"] == 100), "{shown}");
     assert!(shown["finished"].as_bool().unwrap());
 
     let out = dir.path().join("report");

@@ -68,15 +68,6 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
-/// The job's best: its re-test with the interval and episodes (`64% [57, 70] of 200 @ 41000`)
-/// once re-tested, else the best screening's grasp rate (`screened 80%`).
-fn best(j: &pb::Job) -> String {
-    match (&j.best_tested, j.best_step) {
-        (Some(e), Some(step)) => format!("{} @ {step}", output::grasp(e)),
-        _ => j.best_grasp_success_rate.map_or("-".to_owned(), |r| format!("screened {}", percent(r))),
-    }
-}
-
 fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
     jobs.iter()
         .map(|j| {
@@ -89,7 +80,7 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 j.seed.to_string(),
                 format!("{}/{}", j.step, j.updates),
                 j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
-                best(j),
+                output::best(j.best_tested.as_ref(), j.best_step, j.best_grasp_success_rate),
                 if j.policy_id > 0 { j.policy_id.to_string() } else { "-".to_owned() },
             ]
         })

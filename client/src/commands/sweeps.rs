@@ -9,7 +9,7 @@ use serde_json::{json, Value};
 use super::datasets::confidence_params;
 use super::follow;
 use super::jobs::settings;
-use crate::output::{evaluation_json, percent, state_name, table};
+use crate::output::{self, evaluation_json, percent, state_name, table};
 use crate::{Conn, SweepArgs};
 
 fn client(conn: &Conn) -> SweepsClient<tonic::transport::Channel> {
@@ -22,7 +22,7 @@ fn sweep_json(s: &pb::Sweep) -> Value {
         "queued": s.queued, "running": s.running, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
         "jobs": s.jobs.iter().map(|j| json!({
             "job_id": j.job_id, "algorithm": j.algorithm, "dataset_id": j.dataset_id, "theta_n_deg": j.theta_n_deg, "seed": j.seed,
-            "state": state_name(j.state), "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "policy_id": j.policy_id,
+            "state": state_name(j.state), "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "policy_id": j.policy_id,
         })).collect::<Vec<_>>(),
     })
 }
@@ -50,10 +50,11 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 state_name(j.state).to_owned(),
                 format!("{}/{}", j.step, j.updates),
                 j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
+                output::best(j.best_tested.as_ref(), j.best_step, None),
             ]
         })
         .collect();
-    println!("{}", table(&["job", "algorithm", "dataset", "theta_n", "seed", "state", "step", "success"], rows));
+    println!("{}", table(&["job", "algorithm", "dataset", "theta_n", "seed", "state", "step", "last", "best (re-tested)"], rows));
 }
 
 pub async fn create(conn: &Conn, a: &SweepArgs) -> anyhow::Result<ExitCode> {

@@ -45,6 +45,8 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
                     updates: j.updates,
                     last_evaluation: job.last_evaluation,
                     policy_id: job.policy_id,
+                    best_tested: job.best_tested,
+                    best_step: job.best_step,
                 }
             })
             .collect(),
