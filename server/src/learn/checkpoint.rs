@@ -69,10 +69,28 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     })
 }
 
-/// Copies the checkpoint in `src` to `dst` (which may be `src`) with its manifest changed by
+fn read_manifest(dir: &Path) -> Result<Manifest> {
+    serde_json::from_slice(&std::fs::read(dir.join(MANIFEST)).map_err(|e| io(e, dir))?).map_err(|e| io(e, dir))
+}
+
+/// Changes the manifest of the checkpoint in `dir` by `edit`, in place: written beside it,
+/// then renamed over it (the weights are not touched).
+pub fn annotate(dir: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
+    let mut manifest = read_manifest(dir)?;
+    edit(&mut manifest);
+    let json = serde_json::to_vec_pretty(&manifest).map_err(|e| io(e, dir))?;
+    let partial = dir.join("manifest.json.partial");
+    let written = std::fs::write(&partial, json).and_then(|()| std::fs::rename(&partial, dir.join(MANIFEST)));
+    if written.is_err() {
+        let _ = std::fs::remove_file(&partial);
+    }
+    written.map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+}
+
+/// Copies the checkpoint in `src` to another folder `dst` with its manifest changed by
 /// `edit`, atomically as [`save`] writes.
 pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
-    let mut manifest: Manifest = serde_json::from_slice(&std::fs::read(src.join(MANIFEST)).map_err(|e| io(e, src))?).map_err(|e| io(e, src))?;
+    let mut manifest = read_manifest(src)?;
     edit(&mut manifest);
     write_folder(dst, "checkpoint", |partial| {
         for name in [ACTOR, CRITIC, TARGET] {

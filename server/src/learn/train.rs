@@ -693,7 +693,7 @@ fn choose_best(out: &Path, outcome: &mut TrainOutcome) -> Result<usize> {
     // The last checkpoint's manifest carries its own re-test.
     if let Some(t) = outcome.tests.iter().find(|t| t.last) {
         let e = t.evaluation;
-        checkpoint::copy_as(&out.join("last"), &out.join("last"), |m| {
+        checkpoint::annotate(&out.join("last"), |m| {
             m.success_rate = Some(e.grasp_success_rate);
             m.tested = Some(e);
         })?;
