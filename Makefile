@@ -3,7 +3,7 @@
 SHELL := bash
 CARGO ?= cargo
 
-.PHONY: deps build test demo fuzz clean-deps
+.PHONY: deps build lint test demo fuzz clean-deps
 
 deps:
 	@scripts/deps.sh
@@ -12,14 +12,19 @@ deps:
 build: deps
 	$(CARGO) build --release --locked --bins
 
-# Every crate's tests. The end-to-end tests run the real binaries, so they are built first.
-test: deps
+# Every crate's tests, after the formatting and lint checks (rustfmt.toml; clippy with every
+# warning an error). The end-to-end tests run the real binaries, so they are built first.
+test: deps lint
 	$(CARGO) build --locked --bins
 	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
 	  $(CARGO) nextest run --workspace --locked --no-fail-fast; \
 	else \
 	  $(CARGO) test --workspace --locked --no-fail-fast; \
 	fi
+
+lint: deps
+	$(CARGO) fmt --all --check
+	$(CARGO) clippy --workspace --all-targets --locked -- -D warnings
 
 demo: build
 	@scripts/demo.sh

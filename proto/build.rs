@@ -4,7 +4,13 @@ use prost::Message;
 use std::path::PathBuf;
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
-    let protos = ["ciql/v1/system.proto", "ciql/v1/datasets.proto", "ciql/v1/jobs.proto", "ciql/v1/policies.proto", "ciql/v1/sweeps.proto"];
+    let protos = [
+        "ciql/v1/system.proto",
+        "ciql/v1/datasets.proto",
+        "ciql/v1/jobs.proto",
+        "ciql/v1/policies.proto",
+        "ciql/v1/sweeps.proto",
+    ];
     for proto in protos {
         println!("cargo:rerun-if-changed={proto}");
     }

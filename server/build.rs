@@ -8,9 +8,8 @@ fn main() {
     println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     let libtorch = std::env::var("LIBTORCH").map(PathBuf::from);
     let mujoco = std::env::var("MUJOCO_DYNAMIC_LINK_DIR").map(PathBuf::from);
-    for dir in [libtorch.as_ref().map(|p| p.join("lib")), mujoco.as_ref().cloned()]
-        .into_iter()
-        .flatten()
+    for dir in
+        [libtorch.as_ref().map(|p| p.join("lib")), mujoco.as_ref().cloned()].into_iter().flatten()
     {
         println!("cargo:rustc-link-arg=-Wl,-rpath,{}", dir.display());
     }

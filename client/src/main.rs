@@ -63,7 +63,7 @@ enum Command {
     /// histogram and of the trajectories coloured by confidence.
     Score(ScoreArgs),
     /// Queue training jobs (one per seed); --watch follows the first to its end.
-    Train(TrainArgs),
+    Train(Box<TrainArgs>),
     /// List jobs, newest first.
     Jobs {
         /// Only jobs in this state: queued, running, succeeded, failed, cancelled.
@@ -80,18 +80,12 @@ enum Command {
         limit: u32,
     },
     /// Show one job.
-    Job {
-        id: i64,
-    },
+    Job { id: i64 },
     /// Follow a job: a live progress bar with the losses and the last success rate, until it
     /// ends. Ctrl-C detaches; the job keeps running.
-    Watch {
-        id: i64,
-    },
+    Watch { id: i64 },
     /// Cancel a job: a queued one at once, a running one at its next update.
-    Cancel {
-        id: i64,
-    },
+    Cancel { id: i64 },
     /// List trained policies with their checkpoints and metrics.
     Policies {
         /// Only the policy of this job.
@@ -306,7 +300,7 @@ pub struct SettingsArgs {
 #[derive(Debug, Subcommand)]
 enum SweepCommand {
     /// A grid of jobs: algorithms x datasets x noise angles x seeds.
-    Create(SweepArgs),
+    Create(Box<SweepArgs>),
     /// Every sweep, newest first.
     List,
     /// One sweep and its jobs.
@@ -454,7 +448,8 @@ async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
     if cli.addr.starts_with("https://") {
         let mut tls = ClientTlsConfig::new().with_webpki_roots();
         if let Some(ca) = &cli.ca_cert {
-            let pem = std::fs::read(ca).with_context(|| format!("reading --ca-cert {}", ca.display()))?;
+            let pem =
+                std::fs::read(ca).with_context(|| format!("reading --ca-cert {}", ca.display()))?;
             tls = tls.ca_certificate(Certificate::from_pem(pem));
         }
         endpoint = endpoint.tls_config(tls)?;
@@ -469,27 +464,67 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
     match cli.command {
         Command::Health { service } => system::health(&conn, service).await,
         Command::Info => system::info(&conn).await,
-        Command::Upload(a) => datasets::upload(&conn, &a.files, a.name, &a.env, &a.description).await,
+        Command::Upload(a) => {
+            datasets::upload(&conn, &a.files, a.name, &a.env, &a.description).await
+        }
         Command::Datasets(DatasetsCommand::List { env }) => datasets::list(&conn, env).await,
-        Command::Datasets(DatasetsCommand::Show { dataset }) => datasets::show(&conn, &dataset).await,
+        Command::Datasets(DatasetsCommand::Show { dataset }) => {
+            datasets::show(&conn, &dataset).await
+        }
         Command::Datasets(DatasetsCommand::Delete { id }) => datasets::delete(&conn, id).await,
-        Command::Datasets(DatasetsCommand::Combine { name, datasets: ids, total, seed, description }) => datasets::combine(&conn, name, ids, total, seed, description).await,
-        Command::Score(a) => datasets::score(&conn, a.dataset, a.theta_n, &a.confidence, a.plot.as_deref(), a.weights).await,
-        Command::Demos(DemosCommand::Generate { quality, count, seed, name }) => datasets::generate(&conn, quality, count, seed, name).await,
+        Command::Datasets(DatasetsCommand::Combine {
+            name,
+            datasets: ids,
+            total,
+            seed,
+            description,
+        }) => datasets::combine(&conn, name, ids, total, seed, description).await,
+        Command::Score(a) => {
+            datasets::score(
+                &conn,
+                a.dataset,
+                a.theta_n,
+                &a.confidence,
+                a.plot.as_deref(),
+                a.weights,
+            )
+            .await
+        }
+        Command::Demos(DemosCommand::Generate { quality, count, seed, name }) => {
+            datasets::generate(&conn, quality, count, seed, name).await
+        }
         Command::Train(a) => jobs::train(&conn, &a).await,
-        Command::Jobs { state, algorithm, dataset, limit } => jobs::list(&conn, &state, algorithm, dataset, limit).await,
+        Command::Jobs { state, algorithm, dataset, limit } => {
+            jobs::list(&conn, &state, algorithm, dataset, limit).await
+        }
         Command::Job { id } => jobs::show(&conn, id).await,
         Command::Watch { id } => jobs::watch(&conn, id).await,
         Command::Cancel { id } => jobs::cancel(&conn, id).await,
         Command::Policies { job } => policies::list(&conn, job).await,
-        Command::Act(a) => policies::act(&conn, a.policy, a.obs.as_deref(), a.obs_file.as_deref(), a.checkpoint, a.sample).await,
-        Command::Reward(a) => policies::reward(&conn, a.policy, a.dataset, a.checkpoint, a.plot.as_deref()).await,
+        Command::Act(a) => {
+            policies::act(
+                &conn,
+                a.policy,
+                a.obs.as_deref(),
+                a.obs_file.as_deref(),
+                a.checkpoint,
+                a.sample,
+            )
+            .await
+        }
+        Command::Reward(a) => {
+            policies::reward(&conn, a.policy, a.dataset, a.checkpoint, a.plot.as_deref()).await
+        }
         Command::Sweep(SweepCommand::Create(a)) => sweeps::create(&conn, &a).await,
         Command::Sweep(SweepCommand::List) => sweeps::list(&conn).await,
         Command::Sweep(SweepCommand::Show { id }) => sweeps::show(&conn, id).await,
         Command::Sweep(SweepCommand::Watch { id }) => sweeps::watch(&conn, id).await,
         Command::Sweep(SweepCommand::Cancel { id }) => sweeps::cancel(&conn, id).await,
-        Command::Sweep(SweepCommand::Report { id, out }) => sweeps::report(&conn, id, out.as_deref()).await,
-        Command::Eval(a) => policies::eval(&conn, a.policy, a.episodes, a.seed, a.horizon, a.checkpoint).await,
+        Command::Sweep(SweepCommand::Report { id, out }) => {
+            sweeps::report(&conn, id, out.as_deref()).await
+        }
+        Command::Eval(a) => {
+            policies::eval(&conn, a.policy, a.episodes, a.seed, a.horizon, a.checkpoint).await
+        }
     }
 }

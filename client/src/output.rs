@@ -1,7 +1,7 @@
 //! What the client prints: messages as JSON (for --json) and as tables.
 use ciql_proto::v1 as pb;
-use comfy_table::{presets::NOTHING, Table};
-use serde_json::{json, Value};
+use comfy_table::{Table, presets::NOTHING};
+use serde_json::{Value, json};
 
 pub fn table(header: &[&str], rows: Vec<Vec<String>>) -> String {
     let mut t = Table::new();
@@ -69,7 +69,9 @@ pub fn state_from_name(s: &str) -> anyhow::Result<pb::JobState> {
         "succeeded" => pb::JobState::Succeeded,
         "failed" => pb::JobState::Failed,
         "cancelled" => pb::JobState::Cancelled,
-        other => anyhow::bail!("--state {other:?}: expected queued, running, succeeded, failed or cancelled"),
+        other => anyhow::bail!(
+            "--state {other:?}: expected queued, running, succeeded, failed or cancelled"
+        ),
     })
 }
 
@@ -113,20 +115,35 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
     use pb::job_event::Body;
     let (kind, body) = match &e.body {
         Some(Body::Snapshot(j)) => ("snapshot", job_json(j)),
-        Some(Body::Started(s)) => ("started", json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step, "precision": s.precision, "overlap": s.overlap, "threads": s.threads })),
+        Some(Body::Started(s)) => (
+            "started",
+            json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step, "precision": s.precision, "overlap": s.overlap, "threads": s.threads }),
+        ),
         Some(Body::Progress(p)) => {
-            let l = p.losses.clone().unwrap_or_default();
+            let l = p.losses.unwrap_or_default();
             let losses = json!({ "critic_loss": l.critic_loss, "expert_term": l.expert_term, "value_term": l.value_term, "chi2_term": l.chi2_term, "noise_term": l.noise_term, "actor_loss": l.actor_loss, "alpha_ent": l.alpha_ent });
-            ("progress", json!({ "step": p.step, "updates": p.updates, "losses": losses, "updates_per_sec": p.updates_per_sec, "eta_s": p.eta_s }))
+            (
+                "progress",
+                json!({ "step": p.step, "updates": p.updates, "losses": losses, "updates_per_sec": p.updates_per_sec, "eta_s": p.eta_s }),
+            )
         }
-        Some(Body::Evaluated(v)) => ("evaluated", json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()) })),
-        Some(Body::Screened(v)) => ("screened", json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()), "kept": v.kept })),
+        Some(Body::Evaluated(v)) => (
+            "evaluated",
+            json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()) }),
+        ),
+        Some(Body::Screened(v)) => (
+            "screened",
+            json!({ "step": v.step, "evaluation": evaluation_json(v.evaluation.as_ref()), "kept": v.kept }),
+        ),
         Some(Body::Tested(t)) => (
             "tested",
             json!({ "step": t.step, "last": t.last, "evaluation": evaluation_json(t.evaluation.as_ref()), "seeds": t.seeds.iter().map(|s| evaluation_json(Some(s))).collect::<Vec<_>>() }),
         ),
         Some(Body::Checkpoint(c)) => ("checkpoint", json!({ "step": c.step, "kind": c.kind })),
-        Some(Body::Finished(f)) => ("finished", json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id })),
+        Some(Body::Finished(f)) => (
+            "finished",
+            json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id }),
+        ),
         None => ("unknown", Value::Null),
     };
     json!({ "job_id": e.job_id, "seq": e.seq, "at": e.at, "type": kind, "body": body })

@@ -25,8 +25,14 @@ fn fonts() -> anyhow::Result<()> {
 
 /// The range of `values` widened on both sides by `pad(max - min)`; `empty` when there are
 /// no (finite) values.
-fn padded_range(values: impl Iterator<Item = f64>, pad: impl Fn(f64) -> f64, empty: std::ops::Range<f64>) -> std::ops::Range<f64> {
-    let (lo, hi) = values.filter(|v| v.is_finite()).fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
+fn padded_range(
+    values: impl Iterator<Item = f64>,
+    pad: impl Fn(f64) -> f64,
+    empty: std::ops::Range<f64>,
+) -> std::ops::Range<f64> {
+    let (lo, hi) = values
+        .filter(|v| v.is_finite())
+        .fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), v| (lo.min(v), hi.max(v)));
     if !lo.is_finite() {
         return empty;
     }
@@ -71,11 +77,8 @@ pub fn confidence_colour(w: f64) -> RGBColor {
         return RGBColor(40, 90, 220);
     }
     let w = w.clamp(0.0, 1.0);
-    let (r, g) = if w < 0.5 {
-        (220.0, 40.0 + 360.0 * w)
-    } else {
-        (220.0 - 400.0 * (w - 0.5), 220.0)
-    };
+    let (r, g) =
+        if w < 0.5 { (220.0, 40.0 + 360.0 * w) } else { (220.0 - 400.0 * (w - 0.5), 220.0) };
     RGBColor(r as u8, g as u8, 40)
 }
 
@@ -119,15 +122,12 @@ pub fn trajectories_by_confidence(
 ) -> anyhow::Result<()> {
     render(path, (1400, 700), |root| {
         let root = root.titled(title, ("sans-serif", 26)).map_err(err)?;
-        let points: Vec<&[f64]> = trajectories
-            .iter()
-            .flat_map(|t| t.eef_positions.chunks_exact(3))
-            .collect();
+        let points: Vec<&[f64]> =
+            trajectories.iter().flat_map(|t| t.eef_positions.chunks_exact(3)).collect();
         let range = |i: usize| padded_range(points.iter().map(|p| p[i]), |_| 0.02, -1.0..1.0);
         let panels = root.split_evenly((1, 2));
-        for (panel, (axis, name)) in panels
-            .iter()
-            .zip([(1usize, "y (m), top view"), (2, "z (m), side view")])
+        for (panel, (axis, name)) in
+            panels.iter().zip([(1usize, "y (m), top view"), (2, "z (m), side view")])
         {
             let mut chart = ChartBuilder::on(panel)
                 .margin(20)
@@ -135,12 +135,7 @@ pub fn trajectories_by_confidence(
                 .y_label_area_size(70)
                 .build_cartesian_2d(range(0), range(axis))
                 .map_err(err)?;
-            chart
-                .configure_mesh()
-                .x_desc("x (m)")
-                .y_desc(name)
-                .draw()
-                .map_err(err)?;
+            chart.configure_mesh().x_desc("x (m)").y_desc(name).draw().map_err(err)?;
             for t in trajectories {
                 let p: Vec<&[f64]> = t.eef_positions.chunks_exact(3).collect();
                 chart
@@ -165,12 +160,7 @@ fn fit(x: &[f64], y: &[f64]) -> Option<(f64, f64)> {
     if sxx == 0.0 {
         return None;
     }
-    let b = x
-        .iter()
-        .zip(y)
-        .map(|(a, c)| (a - mx) * (c - my))
-        .sum::<f64>()
-        / sxx;
+    let b = x.iter().zip(y).map(|(a, c)| (a - mx) * (c - my)).sum::<f64>() / sxx;
     Some((my - b * mx, b))
 }
 
@@ -184,7 +174,8 @@ pub fn return_against_length(
     render(path, SIZE, |root| {
         let x: Vec<f64> = trajectories.iter().map(|t| f64::from(t.length)).collect();
         let y: Vec<f64> = trajectories.iter().map(|t| t.discounted_return).collect();
-        let span = |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
+        let span =
+            |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
         let r = pearson.map_or("undefined".to_owned(), |p| format!("{p:.3}"));
         let mut chart = ChartBuilder::on(&root)
             .caption(format!("{title}: Pearson r = {r}"), ("sans-serif", 26))
@@ -200,17 +191,11 @@ pub fn return_against_length(
             .draw()
             .map_err(err)?;
         chart
-            .draw_series(
-                x.iter()
-                    .zip(&y)
-                    .map(|(&a, &b)| Circle::new((a, b), 5, BLUE.filled())),
-            )
+            .draw_series(x.iter().zip(&y).map(|(&a, &b)| Circle::new((a, b), 5, BLUE.filled())))
             .map_err(err)?;
-        if let (Some((a, b)), Some(lo), Some(hi)) = (
-            fit(&x, &y),
-            x.iter().copied().reduce(f64::min),
-            x.iter().copied().reduce(f64::max),
-        ) {
+        if let (Some((a, b)), Some(lo), Some(hi)) =
+            (fit(&x, &y), x.iter().copied().reduce(f64::min), x.iter().copied().reduce(f64::max))
+        {
             chart
                 .draw_series(LineSeries::new(
                     [(lo, a + b * lo), (hi, a + b * hi)],
@@ -222,18 +207,145 @@ pub fn return_against_length(
     })
 }
 
+/// A distinct colour per algorithm, in the report's order.
+fn series_colour(i: usize) -> RGBColor {
+    [
+        RGBColor(120, 120, 120),
+        RGBColor(230, 140, 20),
+        RGBColor(40, 120, 220),
+        RGBColor(200, 30, 60),
+        RGBColor(40, 160, 80),
+    ][i % 5]
+}
+
+/// The paper's Figure 4: grasp success (mean ± std over seeds) against theta_n, one line
+/// per algorithm.
+pub fn success_against_theta(
+    path: &Path,
+    algorithms: &[String],
+    rows: &[pb::TableRow],
+    title: &str,
+) -> anyhow::Result<()> {
+    render(path, SIZE, |root| {
+        let thetas: Vec<f64> = rows.iter().filter_map(|r| r.key.parse().ok()).collect();
+        let (lo, hi) = thetas
+            .iter()
+            .fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
+        let (lo, hi) = if lo.is_finite() { (lo - 5.0, hi + 5.0) } else { (0.0, 180.0) };
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(70)
+            .build_cartesian_2d(lo..hi, 0f64..100f64)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("noise angle theta_n (degrees)")
+            .y_desc("grasp success (%)")
+            .draw()
+            .map_err(err)?;
+        for (i, a) in algorithms.iter().enumerate() {
+            let colour = series_colour(i);
+            let points: Vec<(f64, f64, f64)> = rows
+                .iter()
+                .filter_map(|r| {
+                    Some((r.key.parse::<f64>().ok()?, r.cells.get(i).filter(|c| c.n > 0)?))
+                })
+                .map(|(t, c)| (t, 100.0 * c.mean, 100.0 * c.std))
+                .collect();
+            chart
+                .draw_series(LineSeries::new(
+                    points.iter().map(|&(t, m, _)| (t, m)),
+                    colour.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label(a.as_str())
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            chart
+                .draw_series(points.iter().map(|&(t, m, s)| {
+                    ErrorBar::new_vertical(
+                        t,
+                        (m - s).max(0.0),
+                        m,
+                        (m + s).min(100.0),
+                        colour.filled(),
+                        8,
+                    )
+                }))
+                .map_err(err)?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    })
+}
+
+/// The alignment figure over a sweep: recovered return against length, one colour per
+/// algorithm, with each algorithm's mean Pearson r in the legend.
+pub fn alignment_by_algorithm(
+    path: &Path,
+    algorithms: &[String],
+    points: &[pb::AlignmentPoint],
+    summary: &[pb::AlgorithmSummary],
+    title: &str,
+) -> anyhow::Result<()> {
+    render(path, SIZE, |root| {
+        let xs: Vec<f64> = points.iter().map(|p| f64::from(p.length)).collect();
+        let ys: Vec<f64> = points.iter().map(|p| p.discounted_return).collect();
+        let span =
+            |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
+        let mut chart = ChartBuilder::on(&root)
+            .caption(title, ("sans-serif", 26))
+            .margin(20)
+            .x_label_area_size(50)
+            .y_label_area_size(90)
+            .build_cartesian_2d(span(&xs), span(&ys))
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("trajectory length (actions)")
+            .y_desc("recovered discounted return")
+            .draw()
+            .map_err(err)?;
+        for (i, a) in algorithms.iter().enumerate() {
+            let colour = series_colour(i);
+            let r = summary
+                .iter()
+                .find(|s| &s.algorithm == a)
+                .and_then(|s| s.pearson_return_length)
+                .map_or("undefined".to_owned(), |p| format!("{p:.3}"));
+            chart
+                .draw_series(points.iter().filter(|p| &p.algorithm == a).map(|p| {
+                    Circle::new((f64::from(p.length), p.discounted_return), 4, colour.filled())
+                }))
+                .map_err(err)?
+                .label(format!("{a} (Pearson r {r})"))
+                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
 
     fn png_size(path: &Path) -> (u32, u32) {
         let bytes = std::fs::read(path).unwrap();
-        assert_eq!(
-            &bytes[..8],
-            b"\x89PNG\r\n\x1a\n",
-            "{} is a PNG",
-            path.display()
-        );
+        assert_eq!(&bytes[..8], b"\x89PNG\r\n\x1a\n", "{} is a PNG", path.display());
         (
             u32::from_be_bytes(bytes[16..20].try_into().unwrap()),
             u32::from_be_bytes(bytes[20..24].try_into().unwrap()),
@@ -269,11 +381,21 @@ mod tests {
         assert_eq!(png_size(&dir.path().join("r.png")), SIZE);
         let algorithms = vec!["iq-learn".to_owned(), "ciql-a".to_owned()];
         let stat = |m: f64| pb::Stat { mean: m, std: 0.1, n: 3, ..Default::default() };
-        let rows: Vec<pb::TableRow> = [30.0, 60.0, 90.0].iter().map(|&t| pb::TableRow { key: format!("{t}"), cells: vec![stat(0.2), stat(t / 100.0)] }).collect();
+        let rows: Vec<pb::TableRow> = [30.0, 60.0, 90.0]
+            .iter()
+            .map(|&t| pb::TableRow { key: format!("{t}"), cells: vec![stat(0.2), stat(t / 100.0)] })
+            .collect();
         success_against_theta(&dir.path().join("f4.png"), &algorithms, &rows, "figure 4").unwrap();
         assert_eq!(png_size(&dir.path().join("f4.png")), SIZE);
-        let points: Vec<pb::AlignmentPoint> = (0..6).map(|i| pb::AlignmentPoint { algorithm: algorithms[i % 2].clone(), length: 100 + 10 * i as u32, discounted_return: i as f64 }).collect();
-        alignment_by_algorithm(&dir.path().join("a.png"), &algorithms, &points, &[], "alignment").unwrap();
+        let points: Vec<pb::AlignmentPoint> = (0..6)
+            .map(|i| pb::AlignmentPoint {
+                algorithm: algorithms[i % 2].clone(),
+                length: 100 + 10 * i as u32,
+                discounted_return: i as f64,
+            })
+            .collect();
+        alignment_by_algorithm(&dir.path().join("a.png"), &algorithms, &points, &[], "alignment")
+            .unwrap();
         assert_eq!(png_size(&dir.path().join("a.png")), SIZE);
     }
 
@@ -284,66 +406,4 @@ mod tests {
         assert_eq!(confidence_colour(1.5), RGBColor(40, 90, 220));
         assert_eq!(fit(&[0.0, 1.0, 2.0], &[1.0, 3.0, 5.0]), Some((1.0, 2.0)));
     }
-}
-
-/// A distinct colour per algorithm, in the report's order.
-fn series_colour(i: usize) -> RGBColor {
-    [RGBColor(120, 120, 120), RGBColor(230, 140, 20), RGBColor(40, 120, 220), RGBColor(200, 30, 60), RGBColor(40, 160, 80)][i % 5]
-}
-
-/// The paper's Figure 4: grasp success (mean ± std over seeds) against theta_n, one line
-/// per algorithm.
-pub fn success_against_theta(path: &Path, algorithms: &[String], rows: &[pb::TableRow], title: &str) -> anyhow::Result<()> {
-    render(path, SIZE, |root| {
-        let thetas: Vec<f64> = rows.iter().filter_map(|r| r.key.parse().ok()).collect();
-        let (lo, hi) = thetas.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &t| (a.min(t), b.max(t)));
-        let (lo, hi) = if lo.is_finite() { (lo - 5.0, hi + 5.0) } else { (0.0, 180.0) };
-        let mut chart = ChartBuilder::on(&root)
-            .caption(title, ("sans-serif", 26))
-            .margin(20)
-            .x_label_area_size(50)
-            .y_label_area_size(70)
-            .build_cartesian_2d(lo..hi, 0f64..100f64)
-            .map_err(err)?;
-        chart.configure_mesh().x_desc("noise angle theta_n (degrees)").y_desc("grasp success (%)").draw().map_err(err)?;
-        for (i, a) in algorithms.iter().enumerate() {
-            let colour = series_colour(i);
-            let points: Vec<(f64, f64, f64)> = rows
-                .iter()
-                .filter_map(|r| Some((r.key.parse::<f64>().ok()?, r.cells.get(i).filter(|c| c.n > 0)?)))
-                .map(|(t, c)| (t, 100.0 * c.mean, 100.0 * c.std))
-                .collect();
-            chart
-                .draw_series(LineSeries::new(points.iter().map(|&(t, m, _)| (t, m)), colour.stroke_width(2)))
-                .map_err(err)?
-                .label(a.as_str())
-                .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2)));
-            chart.draw_series(points.iter().map(|&(t, m, s)| ErrorBar::new_vertical(t, (m - s).max(0.0), m, (m + s).min(100.0), colour.filled(), 8))).map_err(err)?;
-        }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
-        Ok(())
-    })
-}
-
-/// The alignment figure over a sweep: recovered return against length, one colour per
-/// algorithm, with each algorithm's mean Pearson r in the legend.
-pub fn alignment_by_algorithm(path: &Path, algorithms: &[String], points: &[pb::AlignmentPoint], summary: &[pb::AlgorithmSummary], title: &str) -> anyhow::Result<()> {
-    render(path, SIZE, |root| {
-        let xs: Vec<f64> = points.iter().map(|p| f64::from(p.length)).collect();
-        let ys: Vec<f64> = points.iter().map(|p| p.discounted_return).collect();
-        let span = |v: &[f64]| padded_range(v.iter().copied(), |width| (width * 0.08).max(1e-6), 0.0..1.0);
-        let mut chart = ChartBuilder::on(&root).caption(title, ("sans-serif", 26)).margin(20).x_label_area_size(50).y_label_area_size(90).build_cartesian_2d(span(&xs), span(&ys)).map_err(err)?;
-        chart.configure_mesh().x_desc("trajectory length (actions)").y_desc("recovered discounted return").draw().map_err(err)?;
-        for (i, a) in algorithms.iter().enumerate() {
-            let colour = series_colour(i);
-            let r = summary.iter().find(|s| &s.algorithm == a).and_then(|s| s.pearson_return_length).map_or("undefined".to_owned(), |p| format!("{p:.3}"));
-            chart
-                .draw_series(points.iter().filter(|p| &p.algorithm == a).map(|p| Circle::new((f64::from(p.length), p.discounted_return), 4, colour.filled())))
-                .map_err(err)?
-                .label(format!("{a} (Pearson r {r})"))
-                .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
-        }
-        chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).draw().map_err(err)?;
-        Ok(())
-    })
 }

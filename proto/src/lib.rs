@@ -2,6 +2,9 @@
 //! the encoded file descriptor set for the reflection service. Shared by the server and the
 //! thin client; it must stay free of libtorch, MuJoCo and storage dependencies.
 
+// Generated code: prost keeps a message oneof's variants inline (a job snapshot beside small
+// events), which is what its users match on.
+#[allow(clippy::large_enum_variant)]
 pub mod v1 {
     tonic::include_proto!("ciql.v1");
 

@@ -53,13 +53,18 @@ impl<T: Copy + PartialOrd + fmt::Display> Bound<T> {
 
     /// The same check with another field path (an element, `hidden[2]`).
     pub fn check_as(&self, field: &str, v: T) -> Result<T> {
-        if self.contains(v) { Ok(v) } else { Err(Error::invalid(field, format!("{v} is outside {self}"))) }
+        if self.contains(v) {
+            Ok(v)
+        } else {
+            Err(Error::invalid(field, format!("{v} is outside {self}")))
+        }
     }
 }
 
 impl<T: fmt::Display> fmt::Display for Bound<T> {
     fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
-        let (open, close) = (if self.min_open { '(' } else { '[' }, if self.max_open { ')' } else { ']' });
+        let (open, close) =
+            (if self.min_open { '(' } else { '[' }, if self.max_open { ')' } else { ']' });
         write!(f, "{open}{}, {}{close}", self.min, self.max)
     }
 }
@@ -120,7 +125,8 @@ pub mod confidence {
     /// The sigmoid's sharpness mu.
     pub const MU: Bound<f64> = Bound::above("mu", 0.0, 1000.0);
     /// The sigmoid's value at half the noise angle (another way to give mu).
-    pub const EPSILON: Bound<f64> = Bound { field: "epsilon", min: 0.5, max: 1.0, min_open: true, max_open: true };
+    pub const EPSILON: Bound<f64> =
+        Bound { field: "epsilon", min: 0.5, max: 1.0, min_open: true, max_open: true };
     /// The actuator stage's weights.
     pub const ACTUATOR_WEIGHT: Bound<f64> = Bound::closed("actuator_weight", 1.0, 2.0);
     /// The distance rule's radius, metres.
@@ -167,7 +173,9 @@ mod tests {
     #[test]
     fn ends_are_open_or_closed_and_nan_is_outside() {
         let b = Bound::above("x", 0.0, 1.0);
-        assert!(!b.contains(0.0) && b.contains(1e-12) && b.contains(1.0) && !b.contains(1.0 + 1e-12));
+        assert!(
+            !b.contains(0.0) && b.contains(1e-12) && b.contains(1.0) && !b.contains(1.0 + 1e-12)
+        );
         assert!(!b.contains(f64::NAN) && !b.contains(f64::INFINITY));
         let g = Bound::below("gamma", 0.0, 1.0);
         assert!(g.contains(0.0) && !g.contains(1.0));
@@ -185,12 +193,16 @@ mod tests {
             other => panic!("{other:?}"),
         }
         assert_eq!(train::BATCH.check(256).unwrap(), 256);
-        assert!(matches!(train::HIDDEN_WIDTH.check_as("hidden[1]", 0), Err(Error::InvalidArgument { field, .. }) if field == "hidden[1]"));
+        assert!(
+            matches!(train::HIDDEN_WIDTH.check_as("hidden[1]", 0), Err(Error::InvalidArgument { field, .. }) if field == "hidden[1]")
+        );
     }
 
     #[test]
     fn seed_bounds_leave_room_for_the_episodes_after_them() {
-        assert!(policies::EVAL_SEED.max.checked_add(u64::from(policies::EVAL_EPISODES.max)).is_some());
+        assert!(
+            policies::EVAL_SEED.max.checked_add(u64::from(policies::EVAL_EPISODES.max)).is_some()
+        );
         let draws = 20 * u64::from(datasets::GENERATE_COUNT.max) + 100;
         assert!(datasets::GENERATE_SEED.max.checked_add(draws).is_some());
     }

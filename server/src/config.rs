@@ -80,7 +80,12 @@ impl ServeConfig {
         use anyhow::Context as _;
         let token = match (&self.token, &self.token_file) {
             (Some(t), _) => Some(t.clone()),
-            (None, Some(path)) => Some(std::fs::read_to_string(path).with_context(|| format!("reading --token-file {}", path.display()))?.trim_end().to_owned()),
+            (None, Some(path)) => Some(
+                std::fs::read_to_string(path)
+                    .with_context(|| format!("reading --token-file {}", path.display()))?
+                    .trim_end()
+                    .to_owned(),
+            ),
             (None, None) => None,
         };
         if token.as_deref() == Some("") {
@@ -95,13 +100,16 @@ impl ServeConfig {
     }
 
     pub fn concurrent_jobs(&self) -> usize {
-        self.max_concurrent_jobs.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() / 2).max(1))
+        self.max_concurrent_jobs.unwrap_or_else(|| {
+            std::thread::available_parallelism().map_or(1, |n| n.get() / 2).max(1)
+        })
     }
 }
 
 /// The machine's physical memory, bytes (4 GiB where the system does not say).
 pub fn physical_memory() -> u64 {
     // SAFETY: sysconf only reads system configuration values.
-    let (pages, page) = unsafe { (libc::sysconf(libc::_SC_PHYS_PAGES), libc::sysconf(libc::_SC_PAGESIZE)) };
+    let (pages, page) =
+        unsafe { (libc::sysconf(libc::_SC_PHYS_PAGES), libc::sysconf(libc::_SC_PAGESIZE)) };
     if pages > 0 && page > 0 { pages as u64 * page as u64 } else { 4 << 30 }
 }

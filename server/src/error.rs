@@ -50,8 +50,12 @@ impl Storage {
     /// What the caller can act on; no server paths.
     pub fn message(self) -> &'static str {
         match self {
-            Self::Full => "the server's disk is full: nothing was stored; free space in its data folder, then retry",
-            Self::ReadOnly => "the server cannot write its data folder (read-only or not permitted): nothing was stored; its operator must make the folder writable",
+            Self::Full => {
+                "the server's disk is full: nothing was stored; free space in its data folder, then retry"
+            }
+            Self::ReadOnly => {
+                "the server cannot write its data folder (read-only or not permitted): nothing was stored; its operator must make the folder writable"
+            }
         }
     }
 
@@ -59,7 +63,9 @@ impl Storage {
     pub fn of_io(e: &std::io::Error) -> Option<Self> {
         use std::io::ErrorKind;
         match e.kind() {
-            ErrorKind::StorageFull | ErrorKind::QuotaExceeded | ErrorKind::FileTooLarge => Some(Self::Full),
+            ErrorKind::StorageFull | ErrorKind::QuotaExceeded | ErrorKind::FileTooLarge => {
+                Some(Self::Full)
+            }
             ErrorKind::ReadOnlyFilesystem | ErrorKind::PermissionDenied => Some(Self::ReadOnly),
             _ => None,
         }
@@ -68,9 +74,15 @@ impl Storage {
     /// The same for a native library's error, which carries only the OS message
     /// (libtorch's safetensors writer, for one).
     pub fn of_message(message: &str) -> Option<Self> {
-        if message.contains("No space left on device") || message.contains("os error 28") || message.contains("Disk quota exceeded") {
+        if message.contains("No space left on device")
+            || message.contains("os error 28")
+            || message.contains("Disk quota exceeded")
+        {
             Some(Self::Full)
-        } else if message.contains("Read-only file system") || message.contains("os error 30") || message.contains("Permission denied") {
+        } else if message.contains("Read-only file system")
+            || message.contains("os error 30")
+            || message.contains("Permission denied")
+        {
             Some(Self::ReadOnly)
         } else {
             None
@@ -111,7 +123,9 @@ impl Error {
     /// The same error with its field placed inside `prefix` (`params` + `mu` = `params.mu`).
     pub fn within(self, prefix: &str) -> Self {
         match self {
-            Self::InvalidArgument { field, reason } => Self::InvalidArgument { field: format!("{prefix}.{field}"), reason },
+            Self::InvalidArgument { field, reason } => {
+                Self::InvalidArgument { field: format!("{prefix}.{field}"), reason }
+            }
             other => other,
         }
     }

@@ -6,7 +6,7 @@ use std::time::Instant;
 use anyhow::Context as _;
 use clap::{Parser, Subcommand};
 use tokio::net::TcpListener;
-use tokio::signal::unix::{signal, SignalKind};
+use tokio::signal::unix::{SignalKind, signal};
 
 use ciql_server::api::{self, Context};
 use ciql_server::config::ServeConfig;
@@ -382,52 +382,128 @@ fn main() -> anyhow::Result<()> {
             // The episodes' environments step over `threads` threads; the batched actor
             // forward is small enough for one libtorch thread.
             tch::set_num_threads(1);
-            eval(&checkpoint, episodes, seed, horizon, &device, if threads > 0 { threads } else { cores() }, json)
+            eval(
+                &checkpoint,
+                episodes,
+                seed,
+                horizon,
+                &device,
+                if threads > 0 { threads } else { cores() },
+                json,
+            )
         }
         Command::Demos(DemosCommand::Score(args)) => score(&args),
         Command::Demos(DemosCommand::Inspect { demos, demo, step }) => inspect(&demos, demo, step),
-        Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => demos_generate(&quality, count, seed, &out, json),
-        Command::Bench(BenchCommand::Update { batch, hidden, threads, updates, precision, device, json }) => {
+        Command::Demos(DemosCommand::Generate { quality, count, seed, out, json }) => {
+            demos_generate(&quality, count, seed, &out, json)
+        }
+        Command::Bench(BenchCommand::Update {
+            batch,
+            hidden,
+            threads,
+            updates,
+            precision,
+            device,
+            json,
+        }) => {
             let precision = ciql_server::learn::precision::PrecisionSetting::parse(&precision)?;
-            let report = ciql_server::learn::bench::run(batch, hidden, threads, updates, precision, parse_device(&device)?)?;
+            let report = ciql_server::learn::bench::run(
+                batch,
+                hidden,
+                threads,
+                updates,
+                precision,
+                parse_device(&device)?,
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
-                println!("CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads, {}: {:.1} updates/s", report.threads, report.precision, report.updates_per_sec);
+                println!(
+                    "CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads, {}: {:.1} updates/s",
+                    report.threads, report.precision, report.updates_per_sec
+                );
             }
             Ok(())
         }
-        Command::Bench(BenchCommand::Train { demos, env, updates, precision, no_overlap, threads, device, json }) => {
+        Command::Bench(BenchCommand::Train {
+            demos,
+            env,
+            updates,
+            precision,
+            no_overlap,
+            threads,
+            device,
+            json,
+        }) => {
             let precision = ciql_server::learn::precision::PrecisionSetting::parse(&precision)?;
             let demos = read_demos(&demos)?;
-            let compiled = ciql_server::sim::registry::CompiledEnv::build(&env, 0, &ciql_server::sim::scene::assets_dir())?;
+            let compiled = ciql_server::sim::registry::CompiledEnv::build(
+                &env,
+                0,
+                &ciql_server::sim::scene::assets_dir(),
+            )?;
             let threads = if threads > 0 { threads } else { cores() };
-            let report = ciql_server::learn::bench::train(&compiled, &demos, updates, precision, !no_overlap, threads, parse_device(&device)?)?;
+            let report = ciql_server::learn::bench::train(
+                &compiled,
+                &demos,
+                updates,
+                precision,
+                !no_overlap,
+                threads,
+                parse_device(&device)?,
+            )?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
                     "training loop, {updates} updates, {}, overlap {}, {} cores: {:.1} updates/s, {:.1} env steps/s, {:.2} evaluation episodes/s",
-                    report.precision, report.overlap, report.threads, report.updates_per_sec, report.env_steps_per_sec, report.eval_episodes_per_sec
+                    report.precision,
+                    report.overlap,
+                    report.threads,
+                    report.updates_per_sec,
+                    report.env_steps_per_sec,
+                    report.eval_episodes_per_sec
                 );
             }
             Ok(())
         }
-        Command::Bench(BenchCommand::Serve { callers, connections, latency_calls, seconds, hidden, checkpoint, json }) => {
+        Command::Bench(BenchCommand::Serve {
+            callers,
+            connections,
+            latency_calls,
+            seconds,
+            hidden,
+            checkpoint,
+            json,
+        }) => {
             let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
-            let bench = ciql_server::api::bench::ServeBench { callers, connections, latency_calls, seconds, hidden, checkpoint };
+            let bench = ciql_server::api::bench::ServeBench {
+                callers,
+                connections,
+                latency_calls,
+                seconds,
+                hidden,
+                checkpoint,
+            };
             let report = runtime.block_on(ciql_server::api::bench::run(bench))?;
             if json {
                 println!("{}", serde_json::to_string(&report)?);
             } else {
                 println!(
                     "act at batch 1: p50 {:.0} us, p99 {:.0} us; {} callers on {} connections: {:.0} actions/s ({})",
-                    report.p50_us, report.p99_us, report.callers, report.connections, report.throughput_per_sec, report.policy
+                    report.p50_us,
+                    report.p99_us,
+                    report.callers,
+                    report.connections,
+                    report.throughput_per_sec,
+                    report.policy
                 );
             }
             Ok(())
         }
-        Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => bench_env(&env, scene_from.as_deref(), steps, threads, json),
+        Command::Bench(BenchCommand::Env { env, scene_from, steps, threads, json }) => {
+            bench_env(&env, scene_from.as_deref(), steps, threads, json)
+        }
     }
 }
 
@@ -437,7 +513,9 @@ fn cores() -> usize {
     std::thread::available_parallelism().map_or(1, |n| n.get())
 }
 
-fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<ciql_server::demos::robosuite_hdf5::RecordedDemo>> {
+fn read_demos(
+    paths: &[PathBuf],
+) -> anyhow::Result<Vec<ciql_server::demos::robosuite_hdf5::RecordedDemo>> {
     let mut demos = Vec::new();
     for path in paths {
         demos.extend(ciql_server::demos::robosuite_hdf5::read(path)?.demos);
@@ -448,7 +526,10 @@ fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<ciql_server::demos::robos
 fn inspect(path: &std::path::Path, demo: usize, step: usize) -> anyhow::Result<()> {
     let file = ciql_server::demos::robosuite_hdf5::read(path)?;
     let n = file.demos.len();
-    let d = file.demos.get(demo).with_context(|| format!("--demo {demo}: {} holds {n} demonstrations", path.display()))?;
+    let d = file
+        .demos
+        .get(demo)
+        .with_context(|| format!("--demo {demo}: {} holds {n} demonstrations", path.display()))?;
     anyhow::ensure!(step < d.len(), "--step {step}: {} has {} transitions", d.name, d.len());
     let row = |v: &[f64]| v[step * d.state_dim..(step + 1) * d.state_dim].to_vec();
     let json = serde_json::json!({
@@ -477,14 +558,17 @@ fn score(args: &ScoreArgs) -> anyhow::Result<()> {
     let demos = read_demos(&args.demos)?;
     let weights = confidence::score_demos(&demos, &spec, &params)?;
     let flat: Vec<f64> = weights.iter().flatten().copied().collect();
-    let labels: Option<Vec<bool>> = demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
+    let labels: Option<Vec<bool>> =
+        demos.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
     let summary = confidence::summarise(&flat, labels.as_deref());
     println!("{}", serde_json::to_string(&summary)?);
     Ok(())
 }
 
 fn train(args: &TrainArgs) -> anyhow::Result<()> {
-    use ciql_server::learn::{confidence::ConfidenceParams, objectives::Algorithm, train as learn_train};
+    use ciql_server::learn::{
+        confidence::ConfidenceParams, objectives::Algorithm, train as learn_train,
+    };
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let algorithm = Algorithm::parse(&args.algorithm)?;
     let device = parse_device(&args.device)?;
@@ -520,8 +604,14 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     let (config, _) = api::convert::train_config(algorithm, &settings, confidence, args.seed)?;
     let demos = read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
-    std::fs::create_dir_all(&args.out).with_context(|| format!("creating {}", args.out.display()))?;
-    let mut metrics_log = std::io::BufWriter::new(std::fs::OpenOptions::new().create(true).append(true).open(args.out.join("metrics.jsonl"))?);
+    std::fs::create_dir_all(&args.out)
+        .with_context(|| format!("creating {}", args.out.display()))?;
+    let mut metrics_log = std::io::BufWriter::new(
+        std::fs::OpenOptions::new()
+            .create(true)
+            .append(true)
+            .open(args.out.join("metrics.jsonl"))?,
+    );
     let started = Instant::now();
     let threads = if args.threads > 0 { args.threads } else { cores() };
     eprintln!(
@@ -531,38 +621,46 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
         config.update_threads(threads),
         if config.overlap { "stepping beside them" } else { "stepping between them" }
     );
-    let outcome = learn_train::train(&compiled, &demos, &config, device, &args.out, args.resume, threads, |progress| {
-        let keep = match progress {
-            learn_train::Progress::Update { step, .. } => step % 100 == 0,
-            _ => true,
-        };
-        if keep {
-            let line = serde_json::json!({ "seconds": started.elapsed().as_secs_f64(), "progress": progress });
-            let _ = writeln!(metrics_log, "{line}");
-        }
-        match progress {
-            learn_train::Progress::Screened { step, evaluation, kept } => eprintln!(
-                "{} update {step}: screening lift {}, grasp {}{}, {:.0} s",
-                algorithm.name(),
-                evaluation.describe_lift(),
-                evaluation.describe_grasp(),
-                if *kept { ", kept" } else { "" },
-                started.elapsed().as_secs_f64()
-            ),
-            learn_train::Progress::Tested(t) => eprintln!(
-                "{} re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, {:.0} s",
-                algorithm.name(),
-                t.step,
-                if t.last { " (last)" } else { "" },
-                t.evaluation.describe_grasp(),
-                t.evaluation.describe_lift(),
-                t.evaluation.mean_episode_length,
-                started.elapsed().as_secs_f64()
-            ),
-            _ => {}
-        }
-        true
-    })?;
+    let outcome = learn_train::train(
+        &compiled,
+        &demos,
+        &config,
+        learn_train::Compute { device, threads },
+        &args.out,
+        args.resume,
+        |progress| {
+            let keep = match progress {
+                learn_train::Progress::Update { step, .. } => step % 100 == 0,
+                _ => true,
+            };
+            if keep {
+                let line = serde_json::json!({ "seconds": started.elapsed().as_secs_f64(), "progress": progress });
+                let _ = writeln!(metrics_log, "{line}");
+            }
+            match progress {
+                learn_train::Progress::Screened { step, evaluation, kept } => eprintln!(
+                    "{} update {step}: screening lift {}, grasp {}{}, {:.0} s",
+                    algorithm.name(),
+                    evaluation.describe_lift(),
+                    evaluation.describe_grasp(),
+                    if *kept { ", kept" } else { "" },
+                    started.elapsed().as_secs_f64()
+                ),
+                learn_train::Progress::Tested(t) => eprintln!(
+                    "{} re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, {:.0} s",
+                    algorithm.name(),
+                    t.step,
+                    if t.last { " (last)" } else { "" },
+                    t.evaluation.describe_grasp(),
+                    t.evaluation.describe_lift(),
+                    t.evaluation.mean_episode_length,
+                    started.elapsed().as_secs_f64()
+                ),
+                _ => {}
+            }
+            true
+        },
+    )?;
     metrics_log.flush()?;
     // The alignment report of the last policy on its own training data.
     let (last, _) = ciql_server::learn::checkpoint::load(&args.out.join("last"), device)?;
@@ -580,7 +678,15 @@ fn train(args: &TrainArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
-fn eval(checkpoint: &std::path::Path, episodes: usize, seed: u64, horizon: usize, device: &str, threads: usize, json: bool) -> anyhow::Result<()> {
+fn eval(
+    checkpoint: &std::path::Path,
+    episodes: usize,
+    seed: u64,
+    horizon: usize,
+    device: &str,
+    threads: usize,
+    json: bool,
+) -> anyhow::Result<()> {
     use ciql_server::learn::{checkpoint as ckpt, train as learn_train};
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let (learner, manifest) = ckpt::load(checkpoint, parse_device(device)?)?;
@@ -617,7 +723,13 @@ fn parse_device(name: &str) -> anyhow::Result<tch::Device> {
     Ok(ciql_server::learn::parse_device(name)?)
 }
 
-fn demos_generate(quality: &str, count: usize, seed: u64, out: &std::path::Path, json: bool) -> anyhow::Result<()> {
+fn demos_generate(
+    quality: &str,
+    count: usize,
+    seed: u64,
+    out: &std::path::Path,
+    json: bool,
+) -> anyhow::Result<()> {
     use ciql_server::demos::{robosuite_hdf5, scripted};
     use ciql_server::sim::{registry::CompiledEnv, scene};
     let quality = scripted::Quality::parse(quality)?;
@@ -627,17 +739,23 @@ fn demos_generate(quality: &str, count: usize, seed: u64, out: &std::path::Path,
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let name = format!("{}_{count}", serde_json::to_value(quality)?.as_str().unwrap_or("demos"));
     let env_args = serde_json::json!({ "env_name": "Lift", "ciql_env": compiled.spec.id, "robots": ["IIWA"], "controller": "OSC_POSE", "control_freq": compiled.spec.control_hz, "generator": "ciql scripted demonstrator", "quality": quality, "seed": seed });
-    let (obs_path, sim_path) = (out.join(format!("{name}.obs.hdf5")), out.join(format!("{name}.sim.hdf5")));
-    let file = |pick: fn(&scripted::ScriptedDemo) -> &robosuite_hdf5::RecordedDemo| robosuite_hdf5::RecordedFile {
-        env: "Lift".to_owned(),
-        env_args: env_args.clone(),
-        demos: demos.iter().map(|d| pick(d).clone()).collect(),
+    let (obs_path, sim_path) =
+        (out.join(format!("{name}.obs.hdf5")), out.join(format!("{name}.sim.hdf5")));
+    let file = |pick: fn(&scripted::ScriptedDemo) -> &robosuite_hdf5::RecordedDemo| {
+        robosuite_hdf5::RecordedFile {
+            env: "Lift".to_owned(),
+            env_args: env_args.clone(),
+            demos: demos.iter().map(|d| pick(d).clone()).collect(),
+        }
     };
     robosuite_hdf5::write(&obs_path, &file(|d| &d.obs))?;
     robosuite_hdf5::write(&sim_path, &file(|d| &d.sim))?;
     let lengths: Vec<usize> = demos.iter().map(|d| d.obs.len()).collect();
     let successes = demos.iter().filter(|d| d.success).count();
-    let noise: usize = demos.iter().map(|d| d.obs.labels.as_ref().map_or(0, |l| l.iter().filter(|p| !**p).count())).sum();
+    let noise: usize = demos
+        .iter()
+        .map(|d| d.obs.labels.as_ref().map_or(0, |l| l.iter().filter(|p| !**p).count()))
+        .sum();
     let transitions: usize = lengths.iter().sum();
     let summary = serde_json::json!({
         "quality": quality,
@@ -660,41 +778,74 @@ fn demos_generate(quality: &str, count: usize, seed: u64, out: &std::path::Path,
     Ok(())
 }
 
-fn bench_env(id: &str, scene_from: Option<&std::path::Path>, steps: usize, threads: Option<usize>, json: bool) -> anyhow::Result<()> {
+fn bench_env(
+    id: &str,
+    scene_from: Option<&std::path::Path>,
+    steps: usize,
+    threads: Option<usize>,
+    json: bool,
+) -> anyhow::Result<()> {
     use ciql_server::sim::{bench, registry::CompiledEnv, scene};
     let assets = scene::assets_dir();
     let (compiled, scene_name) = match scene_from {
-        None => (CompiledEnv::build(id, 0, &assets)?, "composed from the installed assets".to_owned()),
+        None => {
+            (CompiledEnv::build(id, 0, &assets)?, "composed from the installed assets".to_owned())
+        }
         Some(path) => {
             let file = ciql_server::demos::robosuite_hdf5::read(path)?;
-            let xml = file
-                .demos
-                .first()
-                .and_then(|d| d.model_file.as_deref())
-                .with_context(|| format!("{} holds no demo with a model_file", path.display()))?;
+            let xml =
+                file.demos.first().and_then(|d| d.model_file.as_deref()).with_context(|| {
+                    format!("{} holds no demo with a model_file", path.display())
+                })?;
             (CompiledEnv::recorded(id, xml, &assets)?, format!("recorded in {}", path.display()))
         }
     };
-    let threads = threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
+    let threads =
+        threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let report = bench::run(&compiled, &scene_name, steps, threads)?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
-        println!("{}: {:.0} env steps/s on one thread, {:.0} on {} threads (scene {})", report.task, report.steps_per_sec_single, report.steps_per_sec_parallel, report.threads, report.scene);
+        println!(
+            "{}: {:.0} env steps/s on one thread, {:.0} on {} threads (scene {})",
+            report.task,
+            report.steps_per_sec_single,
+            report.steps_per_sec_parallel,
+            report.threads,
+            report.scene
+        );
     }
     Ok(())
 }
 
 fn env_parity(obs: &std::path::Path, sim: &std::path::Path, json: bool) -> anyhow::Result<()> {
-    let (report, demos) = ciql_server::sim::parity::check_files(obs, sim, &ciql_server::sim::scene::assets_dir())?;
+    let (report, demos) =
+        ciql_server::sim::parity::check_files(obs, sim, &ciql_server::sim::scene::assets_dir())?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());
     }
-    println!("{:<10} {:>12} {:>12} {:>9} {:>9} {:>9} {:>7}", "demo", "obs joint", "obs pose", "eef@5 mm", "eef@20", "eef@50", "lifted");
+    println!(
+        "{:<10} {:>12} {:>12} {:>9} {:>9} {:>9} {:>7}",
+        "demo", "obs joint", "obs pose", "eef@5 mm", "eef@20", "eef@50", "lifted"
+    );
     for d in &demos {
-        let at = |h: usize| d.replay_eef_err_mm.iter().find(|(k, _)| *k == h).map_or("-".to_owned(), |(_, e)| format!("{e:.2}"));
-        println!("{:<10} {:>12.2e} {:>12.2e} {:>9} {:>9} {:>9} {:>7}", d.name, d.obs_max_err_joint, d.obs_max_err_pose, at(5), at(20), at(50), d.replay_lifted);
+        let at = |h: usize| {
+            d.replay_eef_err_mm
+                .iter()
+                .find(|(k, _)| *k == h)
+                .map_or("-".to_owned(), |(_, e)| format!("{e:.2}"))
+        };
+        println!(
+            "{:<10} {:>12.2e} {:>12.2e} {:>9} {:>9} {:>9} {:>7}",
+            d.name,
+            d.obs_max_err_joint,
+            d.obs_max_err_pose,
+            at(5),
+            at(20),
+            at(50),
+            d.replay_lifted
+        );
     }
     println!("{}", serde_json::to_string_pretty(&report)?);
     Ok(())
@@ -705,8 +856,10 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     let token = config.token()?;
     let tls = match (&config.tls_cert, &config.tls_key) {
         (Some(cert), Some(key)) => Some(api::Tls {
-            cert: std::fs::read(cert).with_context(|| format!("reading --tls-cert {}", cert.display()))?,
-            key: std::fs::read(key).with_context(|| format!("reading --tls-key {}", key.display()))?,
+            cert: std::fs::read(cert)
+                .with_context(|| format!("reading --tls-cert {}", cert.display()))?,
+            key: std::fs::read(key)
+                .with_context(|| format!("reading --tls-key {}", key.display()))?,
         }),
         _ => None,
     };
@@ -718,9 +871,8 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
     // so are half-written saves of runs (the last whole save beside them stays).
     let _ = std::fs::remove_dir_all(config.data_dir.join("tmp"));
     ciql_server::learn::train::remove_partial_saves(&config.data_dir.join("jobs"));
-    let listener = TcpListener::bind(config.addr)
-        .await
-        .with_context(|| format!("binding {}", config.addr))?;
+    let listener =
+        TcpListener::bind(config.addr).await.with_context(|| format!("binding {}", config.addr))?;
     let addr = listener.local_addr()?;
     if token.is_none() && !addr.ip().is_loopback() {
         tracing::warn!(%addr, "serving without a token on a non-loopback address: anyone who reaches it can call every RPC (set CIQL_TOKEN)");
@@ -748,7 +900,13 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
             ..Default::default()
         },
     };
-    let ctx = Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), ciql_server::sim::scene::assets_dir(), limits);
+    let ctx = Context::new(
+        store.clone(),
+        scheduler.clone(),
+        config.data_dir.clone(),
+        ciql_server::sim::scene::assets_dir(),
+        limits,
+    );
     tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
     // The first line on stdout is the contract with scripts and tests that pass port 0.
     println!("ciqld: listening on {addr}");
@@ -761,9 +919,10 @@ async fn serve(config: ServeConfig) -> anyhow::Result<()> {
         let _ = stop.send(true);
     });
     let mut on_stop = stopping.clone();
-    let mut server = tokio::spawn(api::run(listener, ctx, api::Auth::new(token), tls, async move {
-        let _ = on_stop.wait_for(|s| *s).await;
-    }));
+    let mut server =
+        tokio::spawn(api::run(listener, ctx, api::Auth::new(token), tls, async move {
+            let _ = on_stop.wait_for(|s| *s).await;
+        }));
     let mut stopped = stopping.clone();
     tokio::select! {
         served = &mut server => served??,

@@ -4,7 +4,7 @@ use ciql_server::demos::scripted::{self, Quality};
 use ciql_server::learn::checkpoint;
 use ciql_server::learn::learner::LearnerConfig;
 use ciql_server::learn::objectives::Algorithm;
-use ciql_server::learn::train::{self, Progress, TrainConfig};
+use ciql_server::learn::train::{self, Compute, Progress, TrainConfig};
 use ciql_server::sim::registry::CompiledEnv;
 use ciql_server::sim::scene;
 
@@ -12,12 +12,27 @@ use ciql_server::sim::scene;
 fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions() {
     tch::set_num_threads(2);
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let mut demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 2, 0).unwrap().0.into_iter().map(|d| d.obs).collect();
-    demos.extend(scripted::generate_set(&compiled, Quality::Worse, 1, 0).unwrap().0.into_iter().map(|d| d.obs));
+    let mut demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 2, 0)
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
+    demos.extend(
+        scripted::generate_set(&compiled, Quality::Worse, 1, 0)
+            .unwrap()
+            .0
+            .into_iter()
+            .map(|d| d.obs),
+    );
     let out = tempfile::tempdir().unwrap();
     for algorithm in [Algorithm::CiqlA, Algorithm::IqLearn] {
         let config = TrainConfig {
-            learner: LearnerConfig { hidden: vec![64, 64], batch: 64, ..LearnerConfig::new(algorithm) },
+            learner: LearnerConfig {
+                hidden: vec![64, 64],
+                batch: 64,
+                ..LearnerConfig::new(algorithm)
+            },
             updates: 300,
             warmup_steps: 200,
             screen_every: 150,
@@ -31,20 +46,40 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         };
         let dir = out.path().join(algorithm.name());
         let mut updates_seen = 0;
-        let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, &dir, false, 1, |p| {
-            if let Progress::Update { metrics, .. } = p {
-                updates_seen += 1;
-                for v in [metrics.critic_loss, metrics.actor_loss, metrics.expert_term, metrics.value_term, metrics.chi2_term] {
-                    assert!(v.is_finite(), "{algorithm:?}: {metrics:?}");
+        let outcome = train::train(
+            &compiled,
+            &demos,
+            &config,
+            Compute { device: tch::Device::Cpu, threads: 1 },
+            &dir,
+            false,
+            |p| {
+                if let Progress::Update { metrics, .. } = p {
+                    updates_seen += 1;
+                    for v in [
+                        metrics.critic_loss,
+                        metrics.actor_loss,
+                        metrics.expert_term,
+                        metrics.value_term,
+                        metrics.chi2_term,
+                    ] {
+                        assert!(v.is_finite(), "{algorithm:?}: {metrics:?}");
+                    }
                 }
-            }
-            true
-        })
+                true
+            },
+        )
         .unwrap();
         assert_eq!((outcome.updates, updates_seen), (300, 300));
         assert_eq!(outcome.screenings.len(), 2);
         // One kept screened checkpoint (or none apart from the last, when 300 ranks first) and the last re-tested.
-        assert!(!outcome.tests.is_empty() && outcome.tests.len() <= 2 && outcome.tests.last().unwrap().last, "{:?}", outcome.tests);
+        assert!(
+            !outcome.tests.is_empty()
+                && outcome.tests.len() <= 2
+                && outcome.tests.last().unwrap().last,
+            "{:?}",
+            outcome.tests
+        );
         assert!(outcome.mean_confidence > 0.0 && outcome.mean_confidence < 1.5);
 
         // The last checkpoint loads, twice to the same actions (save-load identity is the
@@ -71,9 +106,18 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
 #[test]
 fn cancelling_stops_at_the_next_update() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 3).unwrap().0.into_iter().map(|d| d.obs).collect();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 3)
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
     let config = TrainConfig {
-        learner: LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlE) },
+        learner: LearnerConfig {
+            hidden: vec![16],
+            batch: 8,
+            ..LearnerConfig::new(Algorithm::CiqlE)
+        },
         updates: 1000,
         warmup_steps: 20,
         screen_episodes: 0,
@@ -81,7 +125,16 @@ fn cancelling_stops_at_the_next_update() {
         ..TrainConfig::new(Algorithm::CiqlE)
     };
     let out = tempfile::tempdir().unwrap();
-    let outcome = train::train(&compiled, &demos, &config, tch::Device::Cpu, out.path(), false, 1, |p| !matches!(p, Progress::Update { step: 25, .. })).unwrap();
+    let outcome = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        out.path(),
+        false,
+        |p| !matches!(p, Progress::Update { step: 25, .. }),
+    )
+    .unwrap();
     assert!(outcome.cancelled);
     assert_eq!(outcome.updates, 25);
 }
@@ -89,9 +142,18 @@ fn cancelling_stops_at_the_next_update() {
 #[test]
 fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Worse, 1, 7).unwrap().0.into_iter().map(|d| d.obs).collect();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Worse, 1, 7)
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
     let config = TrainConfig {
-        learner: LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) },
+        learner: LearnerConfig {
+            hidden: vec![32, 32],
+            batch: 16,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        },
         updates: 60,
         warmup_steps: 30,
         screen_every: 20,
@@ -107,37 +169,97 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         ..TrainConfig::new(Algorithm::CiqlA)
     };
     let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
-    let a = train::train(&compiled, &demos, &config, tch::Device::Cpu, straight.path(), false, 1, |_| true).unwrap();
-    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), false, 1, |p| !matches!(p, Progress::Update { step: 33, .. })).unwrap();
+    let a = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        straight.path(),
+        false,
+        |_| true,
+    )
+    .unwrap();
+    let cut = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        stopped.path(),
+        false,
+        |p| !matches!(p, Progress::Update { step: 33, .. }),
+    )
+    .unwrap();
     assert!(cut.cancelled && cut.updates == 33);
-    let b = train::train(&compiled, &demos, &config, tch::Device::Cpu, stopped.path(), true, 1, |_| true).unwrap();
+    let b = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        stopped.path(),
+        true,
+        |_| true,
+    )
+    .unwrap();
     assert_eq!(a, b);
     let (la, _) = checkpoint::load(&straight.path().join("last"), tch::Device::Cpu).unwrap();
     let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();
     let obs: Vec<f32> = demos[0].states[..50 * 5].iter().map(|&v| v as f32).collect();
     assert_eq!(la.act_mean(&obs), lb.act_mean(&obs));
     // Kept at 20, 40 and 60 at most two: 2 or 3 re-tests (the last among them), 2 seeds each.
-    assert!((2..=3).contains(&a.tests.len()) && a.tests.iter().all(|t| t.seeds.len() == 2 && t.evaluation.episodes == 2), "{:?}", a.tests);
+    assert!(
+        (2..=3).contains(&a.tests.len())
+            && a.tests.iter().all(|t| t.seeds.len() == 2 && t.evaluation.episodes == 2),
+        "{:?}",
+        a.tests
+    );
 
     // Stopped in the middle of its re-test (at the second checkpoint's), the run is saved at
     // its last update and resumed, it tests the rest: the same outcome and `best`.
     let retest = tempfile::tempdir().unwrap();
     let mut tested = 0;
-    let cut = train::train(&compiled, &demos, &config, tch::Device::Cpu, retest.path(), false, 1, |p| {
-        tested += usize::from(matches!(p, Progress::Tested(_)));
-        !(tested == 1 && matches!(p, Progress::Testing))
-    })
+    let cut = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        retest.path(),
+        false,
+        |p| {
+            tested += usize::from(matches!(p, Progress::Tested(_)));
+            !(tested == 1 && matches!(p, Progress::Testing))
+        },
+    )
     .unwrap();
     assert!(cut.cancelled && cut.updates == 60 && cut.tests.len() == 1, "{cut:?}");
     assert_eq!(train::saved_run_step(retest.path()), Some(60));
     let mut updates_after = 0;
-    let c = train::train(&compiled, &demos, &config, tch::Device::Cpu, retest.path(), true, 1, |p| {
-        updates_after += usize::from(matches!(p, Progress::Update { .. }));
-        true
-    })
+    let c = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        retest.path(),
+        true,
+        |p| {
+            updates_after += usize::from(matches!(p, Progress::Update { .. }));
+            true
+        },
+    )
     .unwrap();
     assert_eq!((&c, updates_after), (&a, 0));
-    assert!(a.best_step.is_some() && a.best_step == a.tests.iter().max_by_key(|t| (t.evaluation.grasps(), t.evaluation.lifts(), std::cmp::Reverse(t.step))).map(|t| t.step));
-    let read = |dir: &std::path::Path| std::fs::read(dir.join("best").join("actor.safetensors")).unwrap();
+    assert!(
+        a.best_step.is_some()
+            && a.best_step
+                == a.tests
+                    .iter()
+                    .max_by_key(|t| (
+                        t.evaluation.grasps(),
+                        t.evaluation.lifts(),
+                        std::cmp::Reverse(t.step)
+                    ))
+                    .map(|t| t.step)
+    );
+    let read =
+        |dir: &std::path::Path| std::fs::read(dir.join("best").join("actor.safetensors")).unwrap();
     assert_eq!(read(straight.path()), read(retest.path()));
 }

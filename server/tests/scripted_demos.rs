@@ -5,7 +5,11 @@ use ciql_server::demos::scripted::{self, Quality};
 use ciql_server::sim::registry::CompiledEnv;
 use ciql_server::sim::{parity, scene};
 
-fn write_pair(dir: &std::path::Path, name: &str, demos: &[scripted::ScriptedDemo]) -> (std::path::PathBuf, std::path::PathBuf) {
+fn write_pair(
+    dir: &std::path::Path,
+    name: &str,
+    demos: &[scripted::ScriptedDemo],
+) -> (std::path::PathBuf, std::path::PathBuf) {
     let file = |obs: bool| RecordedFile {
         env: "Lift".into(),
         env_args: serde_json::json!({"env_name": "Lift"}),
@@ -35,19 +39,27 @@ fn each_kind_has_its_lengths_better_succeeds_and_failed_never_lifts() {
             let noise = labels.iter().filter(|l| !**l).count();
             match quality {
                 Quality::Better => assert_eq!(noise, 0),
-                Quality::Worse => assert!(noise > demo.len() / 10, "worse with {noise} noisy of {}", demo.len()),
+                Quality::Worse => {
+                    assert!(noise > demo.len() / 10, "worse with {noise} noisy of {}", demo.len())
+                }
                 Quality::Failed => assert_eq!(noise, demo.len()),
             }
         }
         let successes = demos.iter().filter(|d| d.success).count();
         match quality {
-            Quality::Better => assert!(successes * 100 >= 95 * count, "{successes} of {count} Better demos succeed"),
+            Quality::Better => assert!(
+                successes * 100 >= 95 * count,
+                "{successes} of {count} Better demos succeed"
+            ),
             Quality::Failed => assert_eq!(successes, 0),
             Quality::Worse => {}
         }
         // The files carry their scene and replay in it like the human data do.
         let (report, _) = parity::check_files(&obs_path, &sim_path, &scene::assets_dir()).unwrap();
-        assert!(report.obs_max_err_joint < 1e-12 && report.obs_max_err_pose < 1e-9, "{quality:?}: {report:?}");
+        assert!(
+            report.obs_max_err_joint < 1e-12 && report.obs_max_err_pose < 1e-9,
+            "{quality:?}: {report:?}"
+        );
         if quality == Quality::Better {
             assert!(report.replay_lift_fraction >= 0.9, "{report:?}");
         }

@@ -57,9 +57,22 @@ fn observations_have_the_spec_size_and_reward_terms_add_up() {
                 // 0.25 / 2.25 while grasping; the terms add up to it.
                 let d = s.observation[7..10].iter().map(|v| v * v).sum::<f64>().sqrt();
                 let reach = (1.0 - (10.0 * d).tanh()) / 2.25;
-                assert!((s.reward.get("reach") - reach).abs() < 1e-9, "{id}: reach {} vs {reach} at d = {d}", s.reward.get("reach"));
-                assert!([0.0, 0.25 / 2.25].iter().any(|g| (s.reward.get("grasp") - g).abs() < 1e-12), "{:?}", s.reward);
-                assert!((s.reward.total() - (s.reward.get("reach") + s.reward.get("grasp") + s.reward.get("lift"))).abs() < 1e-12);
+                assert!(
+                    (s.reward.get("reach") - reach).abs() < 1e-9,
+                    "{id}: reach {} vs {reach} at d = {d}",
+                    s.reward.get("reach")
+                );
+                assert!(
+                    [0.0, 0.25 / 2.25].iter().any(|g| (s.reward.get("grasp") - g).abs() < 1e-12),
+                    "{:?}",
+                    s.reward
+                );
+                assert!(
+                    (s.reward.total()
+                        - (s.reward.get("reach") + s.reward.get("grasp") + s.reward.get("lift")))
+                    .abs()
+                        < 1e-12
+                );
             }
         }
         assert_eq!(steps.last().unwrap().steps, 25);
@@ -132,14 +145,26 @@ fn a_pool_steps_its_environments_in_parallel_exactly_as_one_by_one() {
 fn the_composed_scene_travels_as_portable_mjcf_and_compiles_back_to_the_same_dynamics() {
     for id in ENV_IDS {
         let c = compiled(id);
-        assert!(c.model_xml.contains("file=\"robosuite/models/assets/robots/iiwa/meshes/"), "{id}: asset paths are not portable");
+        assert!(
+            c.model_xml.contains("file=\"robosuite/models/assets/robots/iiwa/meshes/"),
+            "{id}: asset paths are not portable"
+        );
         let reloaded = CompiledEnv::recorded(id, &c.model_xml, &scene::assets_dir()).unwrap();
         let (a, b) = (c.model.ffi(), reloaded.model.ffi());
-        assert_eq!((a.nq, a.nv, a.nu, a.nbody, a.ngeom), (b.nq, b.nv, b.nu, b.nbody, b.ngeom), "{id}");
+        assert_eq!(
+            (a.nq, a.nv, a.nu, a.nbody, a.ngeom),
+            (b.nq, b.nv, b.nu, b.nbody, b.ngeom),
+            "{id}"
+        );
         // MJCF prints numbers to a finite precision, so the reloaded scene agrees closely,
         // not to the bit.
         let (a, b) = (rollout(&c, 5, 20), rollout(&reloaded, 5, 20));
-        let worst = a.1.iter().zip(&b.1).flat_map(|(x, y)| x.observation.iter().zip(&y.observation).map(|(p, q)| (p - q).abs())).fold(0.0, f64::max);
+        let worst = a
+            .1
+            .iter()
+            .zip(&b.1)
+            .flat_map(|(x, y)| x.observation.iter().zip(&y.observation).map(|(p, q)| (p - q).abs()))
+            .fold(0.0, f64::max);
         assert!(worst < 1e-5, "{id}: observations differ by {worst}");
     }
 }
@@ -149,7 +174,9 @@ fn pressing_the_gripper_into_the_table_counts_one_touch_per_contact() {
     let c = compiled("iiwa-lift-v1");
     let mut env = c.instance(EnvConfig::default()).unwrap();
     env.reset(0);
-    let press = |env: &mut ciql_server::sim::env::Env, dz: f64, n: usize| (0..n).map(|_| env.step(&[0.0, 0.3, dz, 0.0, 0.0, 0.0, -1.0])).last().unwrap();
+    let press = |env: &mut ciql_server::sim::env::Env, dz: f64, n: usize| {
+        (0..n).map(|_| env.step(&[0.0, 0.3, dz, 0.0, 0.0, 0.0, -1.0])).last().unwrap()
+    };
     // Sideways and down, away from the cube, until the fingers meet the table top.
     let down = press(&mut env, -1.0, 40);
     assert_eq!(down.table_touches, 1, "{down:?}");

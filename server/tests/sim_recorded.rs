@@ -10,7 +10,8 @@ use ciql_server::sim::lift::LiftTask;
 use ciql_server::sim::{parity, scene};
 
 fn shared_data() -> PathBuf {
-    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../shared/data/robosuite-lift-iiwa-human");
+    let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../../shared/data/robosuite-lift-iiwa-human");
     assert!(
         dir.join("better_30.sim.hdf5").exists(),
         "{} is absent: these tests need the shared human demonstrations (../shared beside the checkout, as CI has it)",
@@ -22,7 +23,12 @@ fn shared_data() -> PathBuf {
 #[test]
 fn better_demos_observations_match_and_replays_track_within_5_mm_and_lift() {
     let dir = shared_data();
-    let (report, _) = parity::check_files(&dir.join("better_30.obs.hdf5"), &dir.join("better_30.sim.hdf5"), &scene::assets_dir()).unwrap();
+    let (report, _) = parity::check_files(
+        &dir.join("better_30.obs.hdf5"),
+        &dir.join("better_30.sim.hdf5"),
+        &scene::assets_dir(),
+    )
+    .unwrap();
     assert_eq!(report.demos, 30);
     assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
     assert!(report.obs_max_err_pose < 1e-6, "{report:?}");
@@ -33,14 +39,23 @@ fn better_demos_observations_match_and_replays_track_within_5_mm_and_lift() {
 #[test]
 fn worse_demos_observations_match_and_replays_track_within_5_mm() {
     let dir = shared_data();
-    let (report, _) = parity::check_files(&dir.join("worse_30.obs.hdf5"), &dir.join("worse_30.sim.hdf5"), &scene::assets_dir()).unwrap();
+    let (report, _) = parity::check_files(
+        &dir.join("worse_30.obs.hdf5"),
+        &dir.join("worse_30.sim.hdf5"),
+        &scene::assets_dir(),
+    )
+    .unwrap();
     assert_eq!(report.demos, 30);
     assert!(report.obs_max_err_joint < 1e-9, "{report:?}");
     assert!(report.obs_max_err_pose < 1e-6, "{report:?}");
     assert!(report.replay_eef_err_mm["20"].median < 5.0, "{report:?}");
 }
 
-fn names(model: &mujoco_rs::prelude::MjModel, kind: mujoco_rs::prelude::MjtObjBase, count: usize) -> Vec<String> {
+fn names(
+    model: &mujoco_rs::prelude::MjModel,
+    kind: mujoco_rs::prelude::MjtObjBase,
+    count: usize,
+) -> Vec<String> {
     (0..count).filter_map(|i| model.id_to_name(kind, i).map(str::to_owned)).collect()
 }
 
@@ -53,9 +68,14 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
     for file in ["better_30.sim.hdf5", "worse_30.sim.hdf5"] {
         let recorded_file = robosuite_hdf5::read(&dir.join(file)).unwrap();
         for demo in recorded_file.demos.iter().step_by(6) {
-            let recorded = Arc::new(scene::load_recorded(demo.model_file.as_deref().unwrap(), &assets).unwrap());
+            let recorded = Arc::new(
+                scene::load_recorded(demo.model_file.as_deref().unwrap(), &assets).unwrap(),
+            );
             let cube = recorded.name_to_id(MjtObjBase::mjOBJ_GEOM, "cube_g0").unwrap();
-            let config = scene::LiftSceneConfig { cube_half_size: recorded.geom_size()[cube], ..Default::default() };
+            let config = scene::LiftSceneConfig {
+                cube_half_size: recorded.geom_size()[cube],
+                ..Default::default()
+            };
             let composed = Arc::new(scene::compose_lift(&assets, &config).unwrap().model);
             let (r, c) = (recorded.ffi(), composed.ffi());
             assert_eq!((r.nq, r.nv, r.nu), (c.nq, c.nv, c.nu));
@@ -66,17 +86,36 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
             ] {
                 let ours = names(&composed, kind, nc as usize);
                 for name in names(&recorded, kind, nr as usize) {
-                    assert!(ours.contains(&name), "{kind:?} {name} missing from the composed scene");
+                    assert!(
+                        ours.contains(&name),
+                        "{kind:?} {name} missing from the composed scene"
+                    );
                 }
             }
             // The same joints in the same order: the recorded state vector means the same.
-            assert_eq!(names(&recorded, MjtObjBase::mjOBJ_JOINT, r.njnt as usize), names(&composed, MjtObjBase::mjOBJ_JOINT, c.njnt as usize));
+            assert_eq!(
+                names(&recorded, MjtObjBase::mjOBJ_JOINT, r.njnt as usize),
+                names(&composed, MjtObjBase::mjOBJ_JOINT, c.njnt as usize)
+            );
 
-            let mut env_r = Env::new(recorded.clone(), Box::new(LiftTask::new(&recorded).unwrap()), EnvConfig::default()).unwrap();
-            let mut env_c = Env::new(composed.clone(), Box::new(LiftTask::new(&composed).unwrap()), EnvConfig::default()).unwrap();
+            let mut env_r = Env::new(
+                recorded.clone(),
+                Box::new(LiftTask::new(&recorded).unwrap()),
+                EnvConfig::default(),
+            )
+            .unwrap();
+            let mut env_c = Env::new(
+                composed.clone(),
+                Box::new(LiftTask::new(&composed).unwrap()),
+                EnvConfig::default(),
+            )
+            .unwrap();
             // Kinematics: every recorded state seen the same in both scenes (all 50 numbers).
             for t in (0..demo.len()).step_by(10) {
-                let (a, b) = (env_r.observe_recorded_state(demo.state(t)).unwrap(), env_c.observe_recorded_state(demo.state(t)).unwrap());
+                let (a, b) = (
+                    env_r.observe_recorded_state(demo.state(t)).unwrap(),
+                    env_c.observe_recorded_state(demo.state(t)).unwrap(),
+                );
                 let worst = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
                 assert!(worst < 1e-9, "{} state {t}: observations differ by {worst}", demo.name);
             }
@@ -89,13 +128,22 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
                 lifted_r |= a.success;
                 lifted_c |= b.success;
                 if k < 50 {
-                    let err = (31..34).map(|i| (a.observation[i] - b.observation[i]).powi(2)).sum::<f64>().sqrt();
+                    let err = (31..34)
+                        .map(|i| (a.observation[i] - b.observation[i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
                     worst_mm = worst_mm.max(err * 1e3);
                 }
             }
-            assert_eq!(lifted_r, lifted_c, "{}: lifted in the recorded scene {lifted_r}, in the composed one {lifted_c}", demo.name);
+            assert_eq!(
+                lifted_r, lifted_c,
+                "{}: lifted in the recorded scene {lifted_r}, in the composed one {lifted_c}",
+                demo.name
+            );
         }
     }
-    eprintln!("composed vs recorded scene, worst end-effector gap over 50 actions: {worst_mm:.4} mm");
+    eprintln!(
+        "composed vs recorded scene, worst end-effector gap over 50 actions: {worst_mm:.4} mm"
+    );
     assert!(worst_mm < 1.0, "{worst_mm} mm");
 }

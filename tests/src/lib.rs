@@ -74,7 +74,9 @@ impl Server {
             .recv_timeout(Duration::from_secs(60))
             .expect("ciqld printed no address within 60 s")
             .expect("ciqld exited before listening");
-        let addr = line.strip_prefix("ciqld: listening on ").unwrap_or_else(|| panic!("unexpected first line {line:?}"));
+        let addr = line
+            .strip_prefix("ciqld: listening on ")
+            .unwrap_or_else(|| panic!("unexpected first line {line:?}"));
         Server { child, url: format!("http://{addr}"), data_dir: data_dir.to_path_buf() }
     }
 
@@ -109,12 +111,7 @@ impl Server {
 
     /// Runs the `ciql` client against this server.
     pub fn ciql(&self, args: &[&str]) -> Output {
-        command("ciql")
-            .arg("--addr")
-            .arg(&self.url)
-            .args(args)
-            .output()
-            .expect("running ciql")
+        command("ciql").arg("--addr").arg(&self.url).args(args).output().expect("running ciql")
     }
 }
 
@@ -134,7 +131,18 @@ pub fn stdout(output: &Output) -> String {
 /// observation file it wrote.
 pub fn generate(out: &Path, quality: &str, count: usize, seed: u64) -> PathBuf {
     let output = command("ciqld")
-        .args(["demos", "generate", "--quality", quality, "--count", &count.to_string(), "--seed", &seed.to_string(), "--json", "--out"])
+        .args([
+            "demos",
+            "generate",
+            "--quality",
+            quality,
+            "--count",
+            &count.to_string(),
+            "--seed",
+            &seed.to_string(),
+            "--json",
+            "--out",
+        ])
         .arg(out)
         .output()
         .expect("running ciqld demos generate");
@@ -155,9 +163,14 @@ pub mod grpc {
     pub struct Token(pub Option<String>);
 
     impl tonic::service::Interceptor for Token {
-        fn call(&mut self, mut request: tonic::Request<()>) -> Result<tonic::Request<()>, tonic::Status> {
+        fn call(
+            &mut self,
+            mut request: tonic::Request<()>,
+        ) -> Result<tonic::Request<()>, tonic::Status> {
             if let Some(t) = &self.0 {
-                request.metadata_mut().insert("authorization", format!("Bearer {t}").parse().expect("ascii token"));
+                request
+                    .metadata_mut()
+                    .insert("authorization", format!("Bearer {t}").parse().expect("ascii token"));
             }
             Ok(request)
         }
@@ -182,23 +195,48 @@ pub mod grpc {
         }
 
         /// Uploads an HDF5 file in 64 KiB chunks.
-        pub async fn upload_file(&mut self, name: &str, env: &str, path: &std::path::Path) -> Result<pb::UploadResponse, tonic::Status> {
+        pub async fn upload_file(
+            &mut self,
+            name: &str,
+            env: &str,
+            path: &std::path::Path,
+        ) -> Result<pb::UploadResponse, tonic::Status> {
             let bytes = std::fs::read(path).expect("reading the file to upload");
             let mut messages = vec![header(name, env, pb::DatasetFormat::Hdf5)];
-            messages.extend(bytes.chunks(64 << 10).map(|c| pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(c.to_vec())) }));
-            self.datasets.upload(tokio_stream::iter(messages)).await.map(tonic::Response::into_inner)
+            messages.extend(bytes.chunks(64 << 10).map(|c| pb::UploadRequest {
+                item: Some(pb::upload_request::Item::Chunk(c.to_vec())),
+            }));
+            self.datasets
+                .upload(tokio_stream::iter(messages))
+                .await
+                .map(tonic::Response::into_inner)
         }
 
         /// Uploads structured trajectories, one per message.
-        pub async fn upload_trajectories(&mut self, name: &str, env: &str, trajectories: Vec<pb::Trajectory>) -> Result<pb::UploadResponse, tonic::Status> {
+        pub async fn upload_trajectories(
+            &mut self,
+            name: &str,
+            env: &str,
+            trajectories: Vec<pb::Trajectory>,
+        ) -> Result<pb::UploadResponse, tonic::Status> {
             let mut messages = vec![header(name, env, pb::DatasetFormat::Trajectories)];
-            messages.extend(trajectories.into_iter().map(|t| pb::UploadRequest { item: Some(pb::upload_request::Item::Trajectory(t)) }));
-            self.datasets.upload(tokio_stream::iter(messages)).await.map(tonic::Response::into_inner)
+            messages.extend(trajectories.into_iter().map(|t| pb::UploadRequest {
+                item: Some(pb::upload_request::Item::Trajectory(t)),
+            }));
+            self.datasets
+                .upload(tokio_stream::iter(messages))
+                .await
+                .map(tonic::Response::into_inner)
         }
 
         /// Every event of job `id` after `after_seq` until it finishes (the snapshot first).
         pub async fn watch_to_end(&mut self, id: i64, after_seq: i64) -> Vec<pb::JobEvent> {
-            let mut stream = self.jobs.watch(pb::WatchJobRequest { id, after_seq }).await.expect("watch").into_inner();
+            let mut stream = self
+                .jobs
+                .watch(pb::WatchJobRequest { id, after_seq })
+                .await
+                .expect("watch")
+                .into_inner();
             let mut events = Vec::new();
             while let Some(event) = stream.message().await.expect("watch stream") {
                 events.push(event);
@@ -209,15 +247,33 @@ pub mod grpc {
 
     pub fn header(name: &str, env: &str, format: pb::DatasetFormat) -> pb::UploadRequest {
         pb::UploadRequest {
-            item: Some(pb::upload_request::Item::Header(pb::UploadHeader { name: name.into(), env: env.into(), format: format.into(), description: String::new() })),
+            item: Some(pb::upload_request::Item::Header(pb::UploadHeader {
+                name: name.into(),
+                env: env.into(),
+                format: format.into(),
+                description: String::new(),
+            })),
         }
     }
 
     /// A smooth synthetic Lift trajectory of `len` actions (50-number observations).
     pub fn trajectory(len: usize, seed: u64) -> pb::Trajectory {
-        let observations = (0..=len).flat_map(|t| (0..50).map(move |i| ((t as f64) * 0.01 + (i as f64) * 0.1 + seed as f64).sin() * 0.3)).collect();
-        let actions = (0..len).flat_map(|t| (0..7).map(move |i| ((t + i) as f64 * 0.05 + seed as f64).cos() * 0.5)).collect();
-        pb::Trajectory { name: format!("synthetic_{seed}"), observations, actions, rewards: vec![0.0; len], labels: vec![] }
+        let observations = (0..=len)
+            .flat_map(|t| {
+                (0..50)
+                    .map(move |i| ((t as f64) * 0.01 + (i as f64) * 0.1 + seed as f64).sin() * 0.3)
+            })
+            .collect();
+        let actions = (0..len)
+            .flat_map(|t| (0..7).map(move |i| ((t + i) as f64 * 0.05 + seed as f64).cos() * 0.5))
+            .collect();
+        pb::Trajectory {
+            name: format!("synthetic_{seed}"),
+            observations,
+            actions,
+            rewards: vec![0.0; len],
+            labels: vec![],
+        }
     }
 
     /// Small, fast training settings for tests.

@@ -3,12 +3,18 @@ use std::path::Path;
 use std::process::{Output, Stdio};
 use std::time::Duration;
 
-use ciql_tests::{command, generate, stdout, Server};
+use ciql_tests::{Server, command, generate, stdout};
 use serde_json::Value;
 
 fn json(out: &Output) -> Value {
-    assert!(out.status.success(), "ciql failed: {}\n{}", String::from_utf8_lossy(&out.stderr), stdout(out));
-    serde_json::from_str(stdout(out).trim()).unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
+    assert!(
+        out.status.success(),
+        "ciql failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        stdout(out)
+    );
+    serde_json::from_str(stdout(out).trim())
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
 }
 
 fn last_json_line(out: &Output) -> Value {
@@ -20,7 +26,24 @@ fn is_png(path: &Path) -> bool {
     std::fs::read(path).is_ok_and(|b| b.len() > 1000 && b.starts_with(b"\x89PNG\r\n\x1a\n"))
 }
 
-const QUICK: [&str; 16] = ["--batch", "32", "--hidden", "64,64", "--warmup", "200", "--screen-every", "0", "--test-episodes", "2", "--test-seeds", "1", "--test-horizon", "40", "--report-every", "50"];
+const QUICK: [&str; 16] = [
+    "--batch",
+    "32",
+    "--hidden",
+    "64,64",
+    "--warmup",
+    "200",
+    "--screen-every",
+    "0",
+    "--test-episodes",
+    "2",
+    "--test-seeds",
+    "1",
+    "--test-horizon",
+    "40",
+    "--report-every",
+    "50",
+];
 
 #[test]
 fn every_command_works_against_a_real_server() {
@@ -30,9 +53,23 @@ fn every_command_works_against_a_real_server() {
     let ciql = |args: &[&str]| server.ciql(args);
 
     // Demonstrations generated on the server, and a file uploaded.
-    let better = json(&ciql(&["demos", "generate", "--quality", "better", "--count", "2", "--json"]));
-    assert_eq!((better["trajectories"].as_u64(), better["format"].as_str(), better["labelled"].as_bool()), (Some(2), Some("generated"), Some(true)));
-    let worse = json(&ciql(&["demos", "generate", "--quality", "worse", "--count", "1", "--seed", "4", "--json"]));
+    let better =
+        json(&ciql(&["demos", "generate", "--quality", "better", "--count", "2", "--json"]));
+    assert_eq!(
+        (better["trajectories"].as_u64(), better["format"].as_str(), better["labelled"].as_bool()),
+        (Some(2), Some("generated"), Some(true))
+    );
+    let worse = json(&ciql(&[
+        "demos",
+        "generate",
+        "--quality",
+        "worse",
+        "--count",
+        "1",
+        "--seed",
+        "4",
+        "--json",
+    ]));
     let uploaded = json(&ciql(&["upload", file.to_str().unwrap(), "--json"]));
     assert_eq!(uploaded[0]["dataset"]["name"], "better_2");
     assert_eq!(uploaded[0]["existing"], false);
@@ -41,10 +78,17 @@ fn every_command_works_against_a_real_server() {
     let not_hdf5 = dir.path().join("notes.txt");
     std::fs::write(&not_hdf5, "hello").unwrap();
     let refused = ciql(&["upload", not_hdf5.to_str().unwrap()]);
-    assert!(!refused.status.success() && String::from_utf8_lossy(&refused.stderr).contains("is not an HDF5 file"));
+    assert!(
+        !refused.status.success()
+            && String::from_utf8_lossy(&refused.stderr).contains("is not an HDF5 file")
+    );
 
     // Datasets.
-    let (b, w, u) = (better["id"].to_string(), worse["id"].to_string(), uploaded[0]["dataset"]["id"].to_string());
+    let (b, w, u) = (
+        better["id"].to_string(),
+        worse["id"].to_string(),
+        uploaded[0]["dataset"]["id"].to_string(),
+    );
     let list = json(&ciql(&["datasets", "list", "--json"]));
     assert_eq!(list.as_array().unwrap().len(), 3);
     let table = stdout(&ciql(&["datasets", "list"]));
@@ -59,20 +103,41 @@ fn every_command_works_against_a_real_server() {
     let plots = dir.path().join("plots");
     let score = json(&ciql(&["score", &m, "--plot", plots.to_str().unwrap(), "--json"]));
     assert!(score["roc_auc"].as_f64().is_some_and(|a| a > 0.5), "{score}");
-    assert!(is_png(&plots.join("confidence_histogram.png")) && is_png(&plots.join("confidence_trajectories.png")));
+    assert!(
+        is_png(&plots.join("confidence_histogram.png"))
+            && is_png(&plots.join("confidence_trajectories.png"))
+    );
     let text = stdout(&ciql(&["score", &m, "--theta-n", "45"]));
     assert!(text.contains("alpha (mean confidence)") && text.contains("theta_n 45"), "{text}");
     let bad = ciql(&["score", &m, "--theta-n", "0"]);
     assert!(!bad.status.success());
-    assert!(String::from_utf8_lossy(&bad.stderr).contains("InvalidArgument: params.theta_n_deg"), "{}", String::from_utf8_lossy(&bad.stderr));
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("InvalidArgument: params.theta_n_deg"),
+        "{}",
+        String::from_utf8_lossy(&bad.stderr)
+    );
 
     // Train and watch to the end.
-    let mut args = vec!["train", "--algorithm", "ciql-a", "--dataset", &m, "--updates", "200", "--watch", "--json"];
+    let mut args = vec![
+        "train",
+        "--algorithm",
+        "ciql-a",
+        "--dataset",
+        &m,
+        "--updates",
+        "200",
+        "--watch",
+        "--json",
+    ];
     args.extend(QUICK);
     let trained = ciql(&args);
     assert!(trained.status.success(), "{}", String::from_utf8_lossy(&trained.stderr));
     let end = last_json_line(&trained);
-    assert_eq!((end["type"].as_str(), end["body"]["state"].as_str()), (Some("finished"), Some("succeeded")), "{end}");
+    assert_eq!(
+        (end["type"].as_str(), end["body"]["state"].as_str()),
+        (Some("finished"), Some("succeeded")),
+        "{end}"
+    );
     let policy = end["body"]["policy_id"].to_string();
     let job = end["job_id"].to_string();
     let jobs = json(&ciql(&["jobs", "--json"]));
@@ -84,7 +149,8 @@ fn every_command_works_against_a_real_server() {
     let policies = json(&ciql(&["policies", "--json"]));
     assert_eq!(policies[0]["id"].to_string(), policy);
     assert!(stdout(&ciql(&["policies"])).contains("ciql-a"));
-    let obs: Vec<String> = (0..50).map(|i| format!("{:.3}", (f64::from(i) * 0.37).sin() * 0.3)).collect();
+    let obs: Vec<String> =
+        (0..50).map(|i| format!("{:.3}", (f64::from(i) * 0.37).sin() * 0.3)).collect();
     let act = json(&ciql(&["act", &policy, "--obs", &obs.join(","), "--json"]));
     assert_eq!(act["actions"][0].as_array().unwrap().len(), 7);
     let rows = dir.path().join("obs.txt");
@@ -92,19 +158,31 @@ fn every_command_works_against_a_real_server() {
     let two = stdout(&ciql(&["act", &policy, "--obs-file", rows.to_str().unwrap()]));
     assert_eq!(two.lines().count(), 2, "{two}");
     let figure = dir.path().join("alignment.png");
-    let reward = json(&ciql(&["reward", &policy, "--dataset", &m, "--plot", figure.to_str().unwrap(), "--json"]));
+    let reward = json(&ciql(&[
+        "reward",
+        &policy,
+        "--dataset",
+        &m,
+        "--plot",
+        figure.to_str().unwrap(),
+        "--json",
+    ]));
     assert_eq!(reward["trajectories"].as_array().unwrap().len(), 3);
     assert!(is_png(&figure));
     let eval = json(&ciql(&["eval", &policy, "--episodes", "2", "--horizon", "30", "--json"]));
     assert_eq!(eval["evaluation"]["episodes"], 2);
 
     // A long job cancelled, then watched to its end.
-    let mut args = vec!["train", "--algorithm", "iq-learn", "--dataset", &u, "--updates", "1000000", "--json"];
+    let mut args =
+        vec!["train", "--algorithm", "iq-learn", "--dataset", &u, "--updates", "1000000", "--json"];
     args.extend(QUICK);
     let queued = json(&ciql(&args));
     let long = queued[0]["id"].to_string();
     let cancelled = json(&ciql(&["cancel", &long, "--json"]));
-    assert!(cancelled["cancel_requested"].as_bool().unwrap() || cancelled["state"] == "cancelled", "{cancelled}");
+    assert!(
+        cancelled["cancel_requested"].as_bool().unwrap() || cancelled["state"] == "cancelled",
+        "{cancelled}"
+    );
     let watched = ciql(&["watch", &long, "--json"]);
     assert!(!watched.status.success(), "a cancelled job's watch exits non-zero");
     assert_eq!(last_json_line(&watched)["body"]["state"], "cancelled");
@@ -117,12 +195,27 @@ fn every_command_works_against_a_real_server() {
 fn ctrl_c_detaches_from_watch_and_the_job_keeps_running() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);
-    let d = json(&server.ciql(&["demos", "generate", "--quality", "better", "--count", "1", "--json"]));
+    let d =
+        json(&server.ciql(&["demos", "generate", "--quality", "better", "--count", "1", "--json"]));
     let dataset = d["id"].to_string();
-    let mut args = vec!["train", "--algorithm", "ciql-a", "--dataset", &dataset, "--updates", "1000000", "--json"];
+    let mut args = vec![
+        "train",
+        "--algorithm",
+        "ciql-a",
+        "--dataset",
+        &dataset,
+        "--updates",
+        "1000000",
+        "--json",
+    ];
     args.extend(QUICK);
     let job = json(&server.ciql(&args))[0]["id"].to_string();
-    let mut watch = command("ciql").args(["--addr", &server.url, "watch", &job, "--json"]).stdout(Stdio::piped()).stderr(Stdio::piped()).spawn().unwrap();
+    let mut watch = command("ciql")
+        .args(["--addr", &server.url, "watch", &job, "--json"])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
     // Once it has printed the job's snapshot it is following the stream, and it listens for
     // Ctrl-C from before its first message: interrupt it then.
     let stdout = watch.stdout.take().unwrap();
@@ -132,14 +225,22 @@ fn ctrl_c_detaches_from_watch_and_the_job_keeps_running() {
         let _ = tx.send(lines.next());
         lines.count()
     });
-    let first = rx.recv_timeout(Duration::from_secs(30)).expect("ciql watch printed nothing").expect("a line").unwrap();
+    let first = rx
+        .recv_timeout(Duration::from_secs(30))
+        .expect("ciql watch printed nothing")
+        .expect("a line")
+        .unwrap();
     assert!(first.contains("\"snapshot\""), "{first}");
     // SAFETY: kill(2) on our own child's pid.
     assert_eq!(unsafe { libc::kill(watch.id() as libc::pid_t, libc::SIGINT) }, 0);
     let out = watch.wait_with_output().unwrap();
     drain.join().unwrap();
     assert!(out.status.success(), "{out:?}");
-    assert!(String::from_utf8_lossy(&out.stderr).contains("detached"), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("detached"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
     let state = json(&server.ciql(&["job", &job, "--json"]))["state"].clone();
     assert!(state == "running" || state == "queued", "{state}");
     assert!(server.ciql(&["cancel", &job]).status.success());

@@ -27,22 +27,49 @@ fn env_of(instructions: &[(String, String)]) -> HashMap<String, String> {
     instructions
         .iter()
         .filter(|(op, _)| op == "ENV")
-        .flat_map(|(_, rest)| rest.split_whitespace().filter_map(|kv| kv.split_once('=')).map(|(k, v)| (k.to_owned(), v.to_owned())).collect::<Vec<_>>())
+        .flat_map(|(_, rest)| {
+            rest.split_whitespace()
+                .filter_map(|kv| kv.split_once('='))
+                .map(|(k, v)| (k.to_owned(), v.to_owned()))
+                .collect::<Vec<_>>()
+        })
         .collect()
 }
 
 fn make_targets() -> Vec<String> {
-    read("Makefile").lines().filter_map(|l| l.split_once(':').filter(|(t, _)| !t.contains(' ') && !t.starts_with('.') && !t.starts_with('\t') && !t.contains('=')).map(|(t, _)| t.to_owned())).collect()
+    read("Makefile")
+        .lines()
+        .filter_map(|l| {
+            l.split_once(':')
+                .filter(|(t, _)| {
+                    !t.contains(' ')
+                        && !t.starts_with('.')
+                        && !t.starts_with('\t')
+                        && !t.contains('=')
+                })
+                .map(|(t, _)| t.to_owned())
+        })
+        .collect()
 }
 
 #[test]
 fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
     let ins = instructions();
-    let stages: Vec<String> = ins.iter().filter(|(op, _)| op == "FROM").filter_map(|(_, r)| r.split_whitespace().skip_while(|w| !w.eq_ignore_ascii_case("as")).nth(1)).map(str::to_owned).collect();
+    let stages: Vec<String> = ins
+        .iter()
+        .filter(|(op, _)| op == "FROM")
+        .filter_map(|(_, r)| {
+            r.split_whitespace().skip_while(|w| !w.eq_ignore_ascii_case("as")).nth(1)
+        })
+        .map(str::to_owned)
+        .collect();
     assert_eq!(stages, ["build", "runtime"]);
     for (_, rest) in ins.iter().filter(|(op, _)| op == "COPY") {
         if let Some(from) = rest.split_whitespace().find_map(|w| w.strip_prefix("--from=")) {
-            assert!(stages.iter().any(|s| s == from), "COPY --from={from}: no such stage in {stages:?}");
+            assert!(
+                stages.iter().any(|s| s == from),
+                "COPY --from={from}: no such stage in {stages:?}"
+            );
         }
     }
     // Every `make X` it runs is a Makefile target; every checkout path it copies exists.
@@ -56,7 +83,10 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
             let starts = i == 0 || matches!(words[i - 1], "&&" | ";" | "||");
             if *w == "make" && starts {
                 let target = words.get(i + 1).copied().unwrap_or_default();
-                assert!(targets.iter().any(|t| t == target), "make {target}: not a target of the Makefile ({targets:?})");
+                assert!(
+                    targets.iter().any(|t| t == target),
+                    "make {target}: not a target of the Makefile ({targets:?})"
+                );
                 made.push(target.to_owned());
             }
         }
@@ -64,25 +94,41 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
             let path = path.trim_end_matches("/.");
             let exists = if let Some(bin) = path.strip_prefix("target/release/") {
                 // Built by `make build`: a [[bin]] of the workspace.
-                read("server/Cargo.toml").contains(&format!("name = \"{bin}\"")) || read("client/Cargo.toml").contains(&format!("name = \"{bin}\""))
+                read("server/Cargo.toml").contains(&format!("name = \"{bin}\""))
+                    || read("client/Cargo.toml").contains(&format!("name = \"{bin}\""))
             } else {
                 checkout().join(path).exists()
             };
             assert!(exists, "the Dockerfile copies {path}, which this checkout does not make");
         }
     }
-    assert!(made.contains(&"deps".to_owned()) && made.contains(&"build".to_owned()), "the build stage runs make deps and make build");
+    assert!(
+        made.contains(&"deps".to_owned()) && made.contains(&"build".to_owned()),
+        "the build stage runs make deps and make build"
+    );
 
     // The runtime's port, data folder, entrypoint and health check agree.
     let env = env_of(&ins);
     let port = env["CIQL_LISTEN"].rsplit(':').next().unwrap().to_owned();
-    let get = |op: &str| ins.iter().find(|(o, _)| o == op).map(|(_, r)| r.clone()).unwrap_or_else(|| panic!("no {op}"));
+    let get = |op: &str| {
+        ins.iter()
+            .find(|(o, _)| o == op)
+            .map(|(_, r)| r.clone())
+            .unwrap_or_else(|| panic!("no {op}"))
+    };
     assert_eq!(get("EXPOSE"), port);
-    assert!(get("HEALTHCHECK").contains(&format!("http://127.0.0.1:{port}")) && get("HEALTHCHECK").contains("/opt/ciql/bin/ciql"), "{}", get("HEALTHCHECK"));
+    assert!(
+        get("HEALTHCHECK").contains(&format!("http://127.0.0.1:{port}"))
+            && get("HEALTHCHECK").contains("/opt/ciql/bin/ciql"),
+        "{}",
+        get("HEALTHCHECK")
+    );
     assert!(get("HEALTHCHECK").contains("\"health\""));
     assert!(get("VOLUME").contains(&env["CIQL_DATA_DIR"]));
     assert!(get("ENTRYPOINT").contains("/opt/ciql/bin/ciqld"));
-    assert!(runs.iter().any(|r| r.contains("/opt/ciql/bin/") && r.contains("target/release/ciqld") && r.contains("target/release/ciql")));
+    assert!(runs.iter().any(|r| r.contains("/opt/ciql/bin/")
+        && r.contains("target/release/ciqld")
+        && r.contains("target/release/ciql")));
     assert!(get("USER") != "root" && runs.iter().any(|r| r.contains("useradd")), "a non-root user");
     // ciqld reads these variables; `serve` is its subcommand.
     let serve = stdout(&run("ciqld", &["serve", "--help"]));
@@ -90,11 +136,18 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
         assert!(serve.contains(var), "ciqld serve does not read {var}");
     }
     assert!(get("CMD").contains("serve"));
-    assert!(checkout().join(&env["CIQL_ASSETS"].replace("/opt/ciql/assets", ".deps/robosuite/assets")).exists());
+    assert!(
+        checkout()
+            .join(env["CIQL_ASSETS"].replace("/opt/ciql/assets", ".deps/robosuite/assets"))
+            .exists()
+    );
     // The build context keeps what the build needs.
     let ignored = read(".dockerignore");
     for needed in ["Makefile", "scripts", "Cargo.lock", "proto", "server", "client", "migrations"] {
-        assert!(!ignored.lines().any(|l| l.trim().trim_end_matches('/') == needed), ".dockerignore drops {needed}");
+        assert!(
+            !ignored.lines().any(|l| l.trim().trim_end_matches('/') == needed),
+            ".dockerignore drops {needed}"
+        );
     }
 }
 
@@ -107,11 +160,18 @@ fn the_compose_file_builds_an_existing_stage_and_configures_the_token_port_and_v
     let ins = instructions();
     let env = env_of(&ins);
     let target = service["build"]["target"].as_str().unwrap();
-    assert!(ins.iter().any(|(op, r)| op == "FROM" && r.ends_with(&format!("AS {target}"))), "build.target {target} is no stage");
+    assert!(
+        ins.iter().any(|(op, r)| op == "FROM" && r.ends_with(&format!("AS {target}"))),
+        "build.target {target} is no stage"
+    );
     assert_eq!(service["build"]["context"].as_str(), Some("."));
     let port = env["CIQL_LISTEN"].rsplit(':').next().unwrap();
-    let ports: Vec<&str> = service["ports"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
-    assert!(ports.iter().all(|p| p.rsplit(':').next() == Some(port)), "{ports:?} map container port {port}");
+    let ports: Vec<&str> =
+        service["ports"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+    assert!(
+        ports.iter().all(|p| p.rsplit(':').next() == Some(port)),
+        "{ports:?} map container port {port}"
+    );
     let vars = service["environment"].as_hash().unwrap();
     let serve = stdout(&run("ciqld", &["serve", "--help"]));
     for (k, _) in vars {
@@ -123,6 +183,7 @@ fn the_compose_file_builds_an_existing_stage_and_configures_the_token_port_and_v
     let (name, mount) = volume.split_once(':').unwrap();
     assert_eq!(mount, env["CIQL_DATA_DIR"]);
     assert!(!compose["volumes"][name].is_badvalue(), "volume {name} is declared");
-    let command: Vec<&str> = service["command"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+    let command: Vec<&str> =
+        service["command"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
     assert_eq!(command, ["serve"]);
 }

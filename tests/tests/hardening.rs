@@ -6,20 +6,26 @@ use std::path::Path;
 use std::time::{Duration, Instant};
 
 use ciql_proto::v1 as pb;
-use ciql_tests::grpc::{quick_settings, trajectory, Clients};
 use ciql_tests::Server;
+use ciql_tests::grpc::{Clients, quick_settings, trajectory};
 use hdf5_pure::FileBuilder;
 use pb::job_event::Body;
 use tonic::Code;
 
 /// The server's peak resident memory (VmHWM), bytes.
 fn peak_rss(server: &Server) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).expect("reading /proc/PID/status");
+    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id()))
+        .expect("reading /proc/PID/status");
     let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM in /proc/PID/status");
-    line.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()).expect("VmHWM in kB") * 1024
+    line.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()).expect("VmHWM in kB")
+        * 1024
 }
 
-fn expect<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Code, field: &str) -> tonic::Status {
+fn expect<T: std::fmt::Debug>(
+    result: Result<T, tonic::Status>,
+    code: Code,
+    field: &str,
+) -> tonic::Status {
     let status = result.expect_err("the call should fail");
     assert_eq!(status.code(), code, "{field}: {status:?}");
     assert!(status.message().contains(field), "{field:?} not named in {:?}", status.message());
@@ -28,9 +34,21 @@ fn expect<T: std::fmt::Debug>(result: Result<T, tonic::Status>, code: Code, fiel
 
 /// The server answers and holds exactly `datasets` datasets and `jobs` jobs.
 async fn alive_with(c: &mut Clients, datasets: usize, jobs: usize) {
-    let d = c.datasets.list(pb::ListDatasetsRequest::default()).await.expect("the server is alive").into_inner().datasets;
+    let d = c
+        .datasets
+        .list(pb::ListDatasetsRequest::default())
+        .await
+        .expect("the server is alive")
+        .into_inner()
+        .datasets;
     assert_eq!(d.len(), datasets, "{d:?}");
-    let j = c.jobs.list(pb::ListJobsRequest::default()).await.expect("the server is alive").into_inner().jobs;
+    let j = c
+        .jobs
+        .list(pb::ListJobsRequest::default())
+        .await
+        .expect("the server is alive")
+        .into_inner()
+        .jobs;
     assert_eq!(j.len(), jobs, "{j:?}");
 }
 
@@ -39,11 +57,24 @@ async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_serv
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &["--max-job-memory", "2000000000"]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
-    let job = |settings: pb::TrainSettings| pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() };
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let job = |settings: pb::TrainSettings| pb::CreateJobRequest {
+        algorithm: "ciql-a".into(),
+        dataset_ids: vec![d.id],
+        settings: Some(settings),
+        ..Default::default()
+    };
     let q = || quick_settings(10);
     let cases: Vec<(pb::TrainSettings, &str)> = vec![
-        (pb::TrainSettings { batch: Some(u32::MAX), ..q() }, "settings.batch: 4294967295 is outside [1, 8192]"),
+        (
+            pb::TrainSettings { batch: Some(u32::MAX), ..q() },
+            "settings.batch: 4294967295 is outside [1, 8192]",
+        ),
         (pb::TrainSettings { agent_buffer: Some(1_000_000_000), ..q() }, "settings.agent_buffer"),
         (pb::TrainSettings { hidden: vec![256, 1 << 20], ..q() }, "settings.hidden[1]"),
         (pb::TrainSettings { hidden: vec![16; 9], ..q() }, "settings.hidden"),
@@ -57,7 +88,10 @@ async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_serv
         (pb::TrainSettings { ciqle_chi2: "cubed".into(), ..q() }, "settings.ciqle_chi2"),
         (pb::TrainSettings { init: "xavier".into(), ..q() }, "settings.init"),
         (pb::TrainSettings { filter: "soft".into(), ..q() }, "settings.filter"),
-        (pb::TrainSettings { env_steps_per_update: Some(0), ..q() }, "settings.env_steps_per_update"),
+        (
+            pb::TrainSettings { env_steps_per_update: Some(0), ..q() },
+            "settings.env_steps_per_update",
+        ),
         (pb::TrainSettings { train_horizon: Some(0), ..q() }, "settings.train_horizon"),
         (pb::TrainSettings { lambda_min: Some(f64::NAN), ..q() }, "settings.lambda_min"),
         (pb::TrainSettings { gamma: Some(1.0), ..q() }, "settings.gamma"),
@@ -69,7 +103,11 @@ async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_serv
         expect(c.jobs.create(job(settings)).await, Code::InvalidArgument, field);
     }
     // Inside every bound, but 10 M transitions of buffer would need about 8.6 GB.
-    let big = expect(c.jobs.create(job(pb::TrainSettings { agent_buffer: Some(10_000_000), ..q() })).await, Code::ResourceExhausted, "--max-job-memory");
+    let big = expect(
+        c.jobs.create(job(pb::TrainSettings { agent_buffer: Some(10_000_000), ..q() })).await,
+        Code::ResourceExhausted,
+        "--max-job-memory",
+    );
     assert!(big.message().contains("agent_buffer 10000000"), "{big:?}");
     let seeds = pb::CreateJobRequest { seeds: (0..1001).collect(), ..job(q()) };
     expect(c.jobs.create(seeds).await, Code::InvalidArgument, "seeds");
@@ -88,7 +126,8 @@ async fn wait_for_progress(server: &Server, id: i64) {
         assert!(j.state() == pb::JobState::Queued && Instant::now() < deadline, "{j:?}");
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id, after_seq: 0 }).await.unwrap().into_inner();
     let mut started = false;
     loop {
         match stream.message().await.unwrap().expect("the job ended").body {
@@ -105,25 +144,57 @@ async fn a_job_running_each_time_the_server_dies_fails_at_the_limit_instead_of_r
     let args = ["--max-job-crashes", "2"];
     let mut server = Server::start(dir.path(), &args);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)]).await.unwrap().dataset.unwrap();
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
     let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
-    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![d.id],
+            settings: Some(settings),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
     for crash in 1..=2 {
         wait_for_progress(&server, job.id).await;
         server.signal(libc::SIGKILL);
         server.wait_exit(Duration::from_secs(30));
         server = Server::start(dir.path(), &args);
-        let j = Clients::new(server.channel().await, None).jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
+        let j = Clients::new(server.channel().await, None)
+            .jobs
+            .get(pb::GetJobRequest { id: job.id })
+            .await
+            .unwrap()
+            .into_inner();
         if crash == 1 {
-            assert!(matches!(j.state(), pb::JobState::Queued | pb::JobState::Running), "one death resumes: {j:?}");
+            assert!(
+                matches!(j.state(), pb::JobState::Queued | pb::JobState::Running),
+                "one death resumes: {j:?}"
+            );
         } else {
             assert_eq!(j.state(), pb::JobState::Failed, "{j:?}");
-            assert!(j.message.contains("died 2 times") && j.message.contains("--max-job-crashes 2"), "{}", j.message);
+            assert!(
+                j.message.contains("died 2 times") && j.message.contains("--max-job-crashes 2"),
+                "{}",
+                j.message
+            );
         }
     }
     let mut c = Clients::new(server.channel().await, None);
     let events = c.watch_to_end(job.id, 0).await;
-    assert!(matches!(&events.last().unwrap().body, Some(Body::Finished(f)) if f.state() == pb::JobState::Failed), "{events:?}");
+    assert!(
+        matches!(&events.last().unwrap().body, Some(Body::Finished(f)) if f.state() == pb::JobState::Failed),
+        "{events:?}"
+    );
     // A clean stop does not count: the server itself is fine.
     alive_with(&mut c, 1, 1).await;
 }
@@ -133,11 +204,19 @@ async fn a_second_server_on_a_held_data_folder_exits_at_once_naming_the_folder_a
     let dir = tempfile::tempdir().unwrap();
     let first = Server::start(dir.path(), &[]);
     let started = Instant::now();
-    let second = ciql_tests::command("ciqld").args(["serve", "--addr", "127.0.0.1:0", "--data-dir"]).arg(dir.path()).output().unwrap();
+    let second = ciql_tests::command("ciqld")
+        .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
+        .arg(dir.path())
+        .output()
+        .unwrap();
     let took = started.elapsed();
     assert!(!second.status.success(), "{second:?}");
     let stderr = String::from_utf8_lossy(&second.stderr);
-    assert!(stderr.contains(&dir.path().display().to_string()) && stderr.contains(&format!("pid {}", first.child.id())), "{stderr}");
+    assert!(
+        stderr.contains(&dir.path().display().to_string())
+            && stderr.contains(&format!("pid {}", first.child.id())),
+        "{stderr}"
+    );
     assert!(second.stdout.is_empty(), "the second server never listened");
     // Not a timing test: a second server that went on to open the database, resume jobs
     // and listen would print its address and keep running; this bounds a hang.
@@ -188,24 +267,70 @@ async fn hostile_hdf5_files_are_refused_by_their_declared_shapes_before_they_are
     );
     let bytes = std::fs::metadata(&huge).unwrap().len();
     assert!(bytes < 4 << 20, "the hostile file is small: {bytes} bytes");
-    expect(c.upload_file("huge", "iiwa-lift-v1", &huge).await, Code::ResourceExhausted, "data/demo_1/actions: 1000000 rows");
+    expect(
+        c.upload_file("huge", "iiwa-lift-v1", &huge).await,
+        Code::ResourceExhausted,
+        "data/demo_1/actions: 1000000 rows",
+    );
 
     // Wrong ranks and widths name the key.
     let rank = dir.path().join("rank.hdf5");
-    robosuite_file(&rank, &[("actions", vec![0.0; 70], vec![70], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 500], vec![10, 50], None)]);
-    expect(c.upload_file("rank", "iiwa-lift-v1", &rank).await, Code::InvalidArgument, "data/demo_1/actions: an array of shape [70]");
+    robosuite_file(
+        &rank,
+        &[
+            ("actions", vec![0.0; 70], vec![70], None),
+            ("states", vec![0.0; 500], vec![10, 50], None),
+            ("next_states", vec![0.0; 500], vec![10, 50], None),
+        ],
+    );
+    expect(
+        c.upload_file("rank", "iiwa-lift-v1", &rank).await,
+        Code::InvalidArgument,
+        "data/demo_1/actions: an array of shape [70]",
+    );
     let cube = dir.path().join("cube.hdf5");
-    robosuite_file(&cube, &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 1000], vec![10, 50, 2], None), ("next_states", vec![0.0; 500], vec![10, 50], None)]);
-    expect(c.upload_file("cube", "iiwa-lift-v1", &cube).await, Code::InvalidArgument, "data/demo_1/states");
+    robosuite_file(
+        &cube,
+        &[
+            ("actions", vec![0.0; 70], vec![10, 7], None),
+            ("states", vec![0.0; 1000], vec![10, 50, 2], None),
+            ("next_states", vec![0.0; 500], vec![10, 50], None),
+        ],
+    );
+    expect(
+        c.upload_file("cube", "iiwa-lift-v1", &cube).await,
+        Code::InvalidArgument,
+        "data/demo_1/states",
+    );
     let narrow = dir.path().join("narrow.hdf5");
-    robosuite_file(&narrow, &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 490], vec![10, 49], None)]);
-    expect(c.upload_file("narrow", "iiwa-lift-v1", &narrow).await, Code::InvalidArgument, "data/demo_1/next_states: 49 numbers per row, expected 50");
+    robosuite_file(
+        &narrow,
+        &[
+            ("actions", vec![0.0; 70], vec![10, 7], None),
+            ("states", vec![0.0; 500], vec![10, 50], None),
+            ("next_states", vec![0.0; 490], vec![10, 49], None),
+        ],
+    );
+    expect(
+        c.upload_file("narrow", "iiwa-lift-v1", &narrow).await,
+        Code::InvalidArgument,
+        "data/demo_1/next_states: 49 numbers per row, expected 50",
+    );
     let short = dir.path().join("short.hdf5");
     robosuite_file(
         &short,
-        &[("actions", vec![0.0; 70], vec![10, 7], None), ("states", vec![0.0; 500], vec![10, 50], None), ("next_states", vec![0.0; 500], vec![10, 50], None), ("rewards", vec![0.0; 9], vec![9], None)],
+        &[
+            ("actions", vec![0.0; 70], vec![10, 7], None),
+            ("states", vec![0.0; 500], vec![10, 50], None),
+            ("next_states", vec![0.0; 500], vec![10, 50], None),
+            ("rewards", vec![0.0; 9], vec![9], None),
+        ],
     );
-    expect(c.upload_file("short", "iiwa-lift-v1", &short).await, Code::InvalidArgument, "data/demo_1/rewards: 9 rows");
+    expect(
+        c.upload_file("short", "iiwa-lift-v1", &short).await,
+        Code::InvalidArgument,
+        "data/demo_1/rewards: 9 rows",
+    );
 
     // robomimic: next_obs narrower than obs (this panicked the reader).
     let robomimic = dir.path().join("robomimic.hdf5");
@@ -216,9 +341,21 @@ async fn hostile_hdf5_files_are_refused_by_their_declared_shapes_before_they_are
         demo.create_dataset("actions").with_f64_data(&[0.0; 14]).with_shape(&[2, 7]);
         for (group, object) in [("obs", 10u64), ("next_obs", 4)] {
             let mut g = demo.create_group(group);
-            g.create_dataset("object").with_f64_data(&vec![0.0; 2 * object as usize]).with_shape(&[2, object]);
-            for (key, width) in [("robot0_joint_pos_cos", 7u64), ("robot0_joint_pos_sin", 7), ("robot0_joint_vel", 7), ("robot0_eef_pos", 3), ("robot0_eef_quat", 4), ("robot0_gripper_qpos", 6), ("robot0_gripper_qvel", 6)] {
-                g.create_dataset(key).with_f64_data(&vec![0.0; 2 * width as usize]).with_shape(&[2, width]);
+            g.create_dataset("object")
+                .with_f64_data(&vec![0.0; 2 * object as usize])
+                .with_shape(&[2, object]);
+            for (key, width) in [
+                ("robot0_joint_pos_cos", 7u64),
+                ("robot0_joint_pos_sin", 7),
+                ("robot0_joint_vel", 7),
+                ("robot0_eef_pos", 3),
+                ("robot0_eef_quat", 4),
+                ("robot0_gripper_qpos", 6),
+                ("robot0_gripper_qvel", 6),
+            ] {
+                g.create_dataset(key)
+                    .with_f64_data(&vec![0.0; 2 * width as usize])
+                    .with_shape(&[2, width]);
             }
             demo.add_group(g.finish());
         }
@@ -226,7 +363,11 @@ async fn hostile_hdf5_files_are_refused_by_their_declared_shapes_before_they_are
         builder.add_group(data.finish());
         std::fs::write(&robomimic, builder.finish().unwrap()).unwrap();
     }
-    expect(c.upload_file("robomimic", "iiwa-lift-v1", &robomimic).await, Code::InvalidArgument, "data/demo_1/next_obs/object: 4 numbers per row, expected 10");
+    expect(
+        c.upload_file("robomimic", "iiwa-lift-v1", &robomimic).await,
+        Code::InvalidArgument,
+        "data/demo_1/next_obs/object: 4 numbers per row, expected 10",
+    );
 
     alive_with(&mut c, 0, 0).await;
     let peak = peak_rss(&server);
@@ -241,20 +382,34 @@ async fn uploads_share_one_in_flight_budget() {
     let mut c = Clients::new(server.channel().await, None);
     // An upload that sends 90 kB and then waits, holding its share.
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(ciql_tests::grpc::header("slow", "iiwa-lift-v1", pb::DatasetFormat::Hdf5)).await.unwrap();
-    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![0; 90_000])) }).await.unwrap();
+    tx.send(ciql_tests::grpc::header("slow", "iiwa-lift-v1", pb::DatasetFormat::Hdf5))
+        .await
+        .unwrap();
+    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![0; 90_000])) })
+        .await
+        .unwrap();
     let mut slow_client = c.datasets.clone();
-    let slow = tokio::spawn(async move { slow_client.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await });
+    let slow = tokio::spawn(async move {
+        slow_client.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await
+    });
     // The chunk is in the server's spool once its share is held.
     let spooled = || {
-        std::fs::read_dir(dir.path().join("tmp")).into_iter().flatten().flatten().any(|e| e.metadata().is_ok_and(|m| m.len() == 90_000))
+        std::fs::read_dir(dir.path().join("tmp"))
+            .into_iter()
+            .flatten()
+            .flatten()
+            .any(|e| e.metadata().is_ok_and(|m| m.len() == 90_000))
     };
     let deadline = Instant::now() + Duration::from_secs(30);
     while !spooled() {
         assert!(Instant::now() < deadline, "the slow upload's chunk never reached the spool");
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
-    let refused = expect(c.upload_trajectories("second", "iiwa-lift-v1", vec![trajectory(20, 1)]).await, Code::ResourceExhausted, "upload budget");
+    let refused = expect(
+        c.upload_trajectories("second", "iiwa-lift-v1", vec![trajectory(20, 1)]).await,
+        Code::ResourceExhausted,
+        "upload budget",
+    );
     assert!(refused.message().contains("--max-inflight-upload-bytes"), "{refused:?}");
     drop(tx);
     let slow = slow.await.unwrap();
@@ -268,13 +423,44 @@ async fn combine_refuses_duplicates_and_results_over_the_transition_limit() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &["--max-dataset-transitions", "50"]);
     let mut c = Clients::new(server.channel().await, None);
-    let a = c.upload_trajectories("a", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
-    let b = c.upload_trajectories("b", "iiwa-lift-v1", vec![trajectory(30, 1)]).await.unwrap().dataset.unwrap();
-    let combine = |ids: Vec<i64>| pb::CombineRequest { name: "mix".into(), dataset_ids: ids, ..Default::default() };
-    expect(c.datasets.combine(combine(vec![a.id; 10_000])).await, Code::InvalidArgument, "dataset_ids");
-    expect(c.datasets.combine(combine(vec![a.id, b.id, a.id])).await, Code::InvalidArgument, "dataset_ids[2]");
-    expect(c.datasets.combine(combine(vec![a.id, b.id])).await, Code::ResourceExhausted, "60 transitions");
-    expect(c.upload_trajectories("c", "iiwa-lift-v1", vec![trajectory(30, 2), trajectory(30, 3)]).await, Code::ResourceExhausted, "--max-dataset-transitions");
+    let a = c
+        .upload_trajectories("a", "iiwa-lift-v1", vec![trajectory(30, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let b = c
+        .upload_trajectories("b", "iiwa-lift-v1", vec![trajectory(30, 1)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let combine = |ids: Vec<i64>| pb::CombineRequest {
+        name: "mix".into(),
+        dataset_ids: ids,
+        ..Default::default()
+    };
+    expect(
+        c.datasets.combine(combine(vec![a.id; 10_000])).await,
+        Code::InvalidArgument,
+        "dataset_ids",
+    );
+    expect(
+        c.datasets.combine(combine(vec![a.id, b.id, a.id])).await,
+        Code::InvalidArgument,
+        "dataset_ids[2]",
+    );
+    expect(
+        c.datasets.combine(combine(vec![a.id, b.id])).await,
+        Code::ResourceExhausted,
+        "60 transitions",
+    );
+    expect(
+        c.upload_trajectories("c", "iiwa-lift-v1", vec![trajectory(30, 2), trajectory(30, 3)])
+            .await,
+        Code::ResourceExhausted,
+        "--max-dataset-transitions",
+    );
     alive_with(&mut c, 2, 0).await;
 }
 
@@ -283,31 +469,79 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)]).await.unwrap().dataset.unwrap();
-    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(10)), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![d.id],
+            settings: Some(quick_settings(10)),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
     let policy = match &c.watch_to_end(job.id, 0).await.last().unwrap().body {
         Some(Body::Finished(f)) => f.policy_id,
         other => panic!("{other:?}"),
     };
 
     // Huge finite observations: refused by their bound; large ones inside it act in [-1, 1].
-    let act = |observations: Vec<f32>| pb::ActRequest { policy_id: policy, observations, ..Default::default() };
+    let act = |observations: Vec<f32>| pb::ActRequest {
+        policy_id: policy,
+        observations,
+        ..Default::default()
+    };
     let mut huge = vec![0.1f32; 50];
     huge[7] = 3.0e38;
-    expect(c.policies.act(act(huge)).await, Code::InvalidArgument, "observations[7]: 300000000000000000000000000000000000000 is outside [-1000000, 1000000]");
+    expect(
+        c.policies.act(act(huge)).await,
+        Code::InvalidArgument,
+        "observations[7]: 300000000000000000000000000000000000000 is outside [-1000000, 1000000]",
+    );
     let large: Vec<f32> = (0..100).map(|i| if i % 2 == 0 { 1.0e6 } else { -1.0e6 }).collect();
     let actions = c.policies.act(act(large)).await.unwrap().into_inner().actions;
     assert!(actions.iter().all(|a| a.is_finite() && (-1.0..=1.0).contains(a)), "{actions:?}");
 
     // Evaluate: bounds, then a long evaluation abandoned by its caller's deadline.
-    let eval = |episodes: u32, horizon: u32, seed: Option<u64>| pb::EvaluateRequest { policy_id: policy, checkpoint: String::new(), episodes, seed, horizon };
+    let eval = |episodes: u32, horizon: u32, seed: Option<u64>| pb::EvaluateRequest {
+        policy_id: policy,
+        checkpoint: String::new(),
+        episodes,
+        seed,
+        horizon,
+    };
     expect(c.policies.evaluate(eval(1, u32::MAX, None)).await, Code::InvalidArgument, "horizon");
     expect(c.policies.evaluate(eval(1001, 10, None)).await, Code::InvalidArgument, "episodes");
-    expect(c.policies.evaluate(eval(2, 10, Some(u64::MAX - 1))).await, Code::InvalidArgument, "seed");
-    expect(c.datasets.generate(pb::GenerateRequest { name: "g".into(), quality: "better".into(), count: 2, seed: u64::MAX - 5, ..Default::default() }).await, Code::InvalidArgument, "seed");
+    expect(
+        c.policies.evaluate(eval(2, 10, Some(u64::MAX - 1))).await,
+        Code::InvalidArgument,
+        "seed",
+    );
+    expect(
+        c.datasets
+            .generate(pb::GenerateRequest {
+                name: "g".into(),
+                quality: "better".into(),
+                count: 2,
+                seed: u64::MAX - 5,
+                ..Default::default()
+            })
+            .await,
+        Code::InvalidArgument,
+        "seed",
+    );
     let mut long = tonic::Request::new(eval(1000, 10_000, None));
     long.set_timeout(Duration::from_millis(1500));
-    let status = c.policies.evaluate(long).await.expect_err("a million steps take longer than 1.5 s");
+    let status =
+        c.policies.evaluate(long).await.expect_err("a million steps take longer than 1.5 s");
     assert!(matches!(status.code(), Code::DeadlineExceeded | Code::Cancelled), "{status:?}");
     alive_with(&mut c, 1, 1).await;
     // Abandoned, it stops: the server's CPU time stands still (an evaluation left running
@@ -338,16 +572,29 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
 struct Mount(std::path::PathBuf);
 
 fn mount(args: &[&str], dir: &Path) {
-    let out = std::process::Command::new("mount").args(args).arg(dir).output().expect("running mount");
-    assert!(out.status.success(), "mount {args:?} needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+    let out =
+        std::process::Command::new("mount").args(args).arg(dir).output().expect("running mount");
+    assert!(
+        out.status.success(),
+        "mount {args:?} needs root (as CI runs): {}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }
 
 impl Mount {
     fn tmpfs(dir: &Path, size: &str) -> Self {
         std::fs::create_dir_all(dir).unwrap();
         let options = format!("size={size}");
-        let out = std::process::Command::new("mount").args(["-t", "tmpfs", "-o", &options, "tmpfs"]).arg(dir).output().expect("running mount");
-        assert!(out.status.success(), "mounting a tmpfs needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+        let out = std::process::Command::new("mount")
+            .args(["-t", "tmpfs", "-o", &options, "tmpfs"])
+            .arg(dir)
+            .output()
+            .expect("running mount");
+        assert!(
+            out.status.success(),
+            "mounting a tmpfs needs root (as CI runs): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         Self(dir.to_owned())
     }
 
@@ -355,8 +602,17 @@ impl Mount {
     fn read_only(dir: &Path) -> Self {
         std::fs::create_dir_all(dir).unwrap();
         let src = dir.to_owned();
-        let out = std::process::Command::new("mount").arg("--bind").arg(&src).arg(dir).output().expect("running mount");
-        assert!(out.status.success(), "a bind mount needs root (as CI runs): {}", String::from_utf8_lossy(&out.stderr));
+        let out = std::process::Command::new("mount")
+            .arg("--bind")
+            .arg(&src)
+            .arg(dir)
+            .output()
+            .expect("running mount");
+        assert!(
+            out.status.success(),
+            "a bind mount needs root (as CI runs): {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
         mount(&["-o", "remount,ro,bind"], dir);
         Self(dir.to_owned())
     }
@@ -379,7 +635,12 @@ fn fill(dir: &Path, leave: u64) -> std::path::PathBuf {
         written += block.len() as u64;
     }
     drop(f);
-    std::fs::OpenOptions::new().write(true).open(&path).unwrap().set_len(written.saturating_sub(leave)).unwrap();
+    std::fs::OpenOptions::new()
+        .write(true)
+        .open(&path)
+        .unwrap()
+        .set_len(written.saturating_sub(leave))
+        .unwrap();
     path
 }
 
@@ -394,7 +655,11 @@ async fn a_full_or_read_only_disk_refuses_uploads_with_a_message_to_act_on_and_s
     std::fs::write(&junk, vec![7u8; 2 << 20]).unwrap();
 
     let filler = fill(&disk.0, 512 << 10);
-    let full = expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::ResourceExhausted, "disk is full");
+    let full = expect(
+        c.upload_file("big", "iiwa-lift-v1", &junk).await,
+        Code::ResourceExhausted,
+        "disk is full",
+    );
     assert!(!full.message().contains("/tmp"), "no server paths: {full:?}");
     alive_with(&mut c, 1, 0).await;
     std::fs::remove_file(filler).unwrap();
@@ -402,7 +667,11 @@ async fn a_full_or_read_only_disk_refuses_uploads_with_a_message_to_act_on_and_s
     expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::InvalidArgument, "chunk");
 
     let spools = Mount::read_only(&disk.0.join("tmp"));
-    let read_only = expect(c.upload_file("big", "iiwa-lift-v1", &junk).await, Code::FailedPrecondition, "cannot write its data folder");
+    let read_only = expect(
+        c.upload_file("big", "iiwa-lift-v1", &junk).await,
+        Code::FailedPrecondition,
+        "cannot write its data folder",
+    );
     assert!(!read_only.message().contains("/tmp"), "{read_only:?}");
     alive_with(&mut c, 1, 0).await;
     drop(spools);
@@ -414,10 +683,32 @@ async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_w
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)]).await.unwrap().dataset.unwrap();
-    let settings = pb::TrainSettings { checkpoint_every: Some(100), report_every: Some(10), ..quick_settings(1_000_000) };
-    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings {
+        checkpoint_every: Some(100),
+        report_every: Some(10),
+        ..quick_settings(1_000_000)
+    };
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![d.id],
+            settings: Some(settings),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Checkpoint(_))) {}
     let folder = dir.path().join("jobs").join(job.id.to_string());
     let read_only = Mount::read_only(&folder);
@@ -427,7 +718,9 @@ async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_w
         let j = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
         match j.state() {
             pb::JobState::Queued => break,
-            pb::JobState::Running if Instant::now() < deadline => tokio::time::sleep(Duration::from_millis(100)).await,
+            pb::JobState::Running if Instant::now() < deadline => {
+                tokio::time::sleep(Duration::from_millis(100)).await
+            }
             _ => panic!("back in the queue: {j:?}"),
         }
     }
@@ -452,10 +745,19 @@ async fn score_streams_a_large_dataset_in_bounded_memory_and_an_idle_server_give
     let mut c = Clients::new(server.channel().await, None);
     // 200 000 transitions (171 MB as stored float64 arrays).
     let trajectories: Vec<pb::Trajectory> = (0..40).map(|i| trajectory(5000, i)).collect();
-    let d = c.upload_trajectories("large", "iiwa-lift-v1", trajectories).await.unwrap().dataset.unwrap();
+    let d = c
+        .upload_trajectories("large", "iiwa-lift-v1", trajectories)
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
     assert_eq!(d.transitions, 200_000);
     let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id())).unwrap();
-    let rss: u64 = status.lines().find(|l| l.starts_with("VmRSS:")).and_then(|l| l.split_whitespace().nth(1)?.parse().ok()).unwrap();
+    let rss: u64 = status
+        .lines()
+        .find(|l| l.starts_with("VmRSS:"))
+        .and_then(|l| l.split_whitespace().nth(1)?.parse().ok())
+        .unwrap();
     println!("ciqld RSS after the upload: {} MB (peak {} MB)", rss >> 10, peak_rss(&server) >> 20);
     assert!(rss << 10 < 400 << 20, "freed upload memory is given back: RSS {} MB", rss >> 10);
     drop(c);
@@ -465,7 +767,12 @@ async fn score_streams_a_large_dataset_in_bounded_memory_and_an_idle_server_give
     // A fresh process, so that its peak is the Score call's alone.
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let mut scored = c.datasets.score(pb::ScoreRequest { dataset_id: d.id, params: None, include_weights: true }).await.unwrap().into_inner();
+    let mut scored = c
+        .datasets
+        .score(pb::ScoreRequest { dataset_id: d.id, params: None, include_weights: true })
+        .await
+        .unwrap()
+        .into_inner();
     let mut weights = 0;
     while let Some(m) = scored.message().await.unwrap() {
         if let Some(pb::score_response::Item::Weights(t)) = m.item {

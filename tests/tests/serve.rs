@@ -2,11 +2,13 @@
 //! temporary data folder, health, reflection, graceful shutdown on SIGINT and SIGTERM.
 use std::time::Duration;
 
-use ciql_tests::{run, stdout, Server};
-use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+use ciql_tests::{Server, run, stdout};
+use tonic_health::pb::{
+    HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
+};
 use tonic_reflection::pb::v1::{
-    server_reflection_client::ServerReflectionClient, server_reflection_request::MessageRequest,
-    server_reflection_response::MessageResponse, ServerReflectionRequest,
+    ServerReflectionRequest, server_reflection_client::ServerReflectionClient,
+    server_reflection_request::MessageRequest, server_reflection_response::MessageResponse,
 };
 
 #[tokio::test]
@@ -58,7 +60,10 @@ fn ciql_info_reports_the_native_libraries_and_schema() {
 fn ciql_health_fails_clearly_when_no_server_listens() {
     // Bind then drop a listener to get a port that nothing listens on.
     let port = std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
-    let out = run("ciql", &["--addr", &format!("http://127.0.0.1:{port}"), "--connect-timeout", "2", "health"]);
+    let out = run(
+        "ciql",
+        &["--addr", &format!("http://127.0.0.1:{port}"), "--connect-timeout", "2", "health"],
+    );
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("cannot connect to ciqld at"), "{err}");
@@ -73,7 +78,8 @@ async fn reflection_lists_every_service() {
         host: String::new(),
         message_request: Some(MessageRequest::ListServices(String::new())),
     };
-    let mut responses = client.server_reflection_info(tokio_stream::once(request)).await.unwrap().into_inner();
+    let mut responses =
+        client.server_reflection_info(tokio_stream::once(request)).await.unwrap().into_inner();
     let response = responses.message().await.unwrap().expect("one response");
     let Some(MessageResponse::ListServicesResponse(list)) = response.message_response else {
         panic!("unexpected reflection response {response:?}");
@@ -98,7 +104,8 @@ fn sigterm_and_sigint_shut_down_cleanly_and_the_database_reopens() {
         assert!(!dir.path().join("ciql.db-wal").exists(), "WAL left behind after signal {signal}");
     }
     let server = Server::start(dir.path(), &[]);
-    let info: serde_json::Value = serde_json::from_str(&stdout(&server.ciql(&["info", "--json"]))).unwrap();
+    let info: serde_json::Value =
+        serde_json::from_str(&stdout(&server.ciql(&["info", "--json"]))).unwrap();
     assert!(info["schema_version"].as_i64().unwrap() >= 1);
 }
 

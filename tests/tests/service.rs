@@ -5,8 +5,8 @@
 use std::time::Duration;
 
 use ciql_proto::v1 as pb;
-use ciql_tests::grpc::{quick_settings, trajectory, Clients};
-use ciql_tests::{generate, Server};
+use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+use ciql_tests::{Server, generate};
 use pb::job_event::Body;
 use tonic::Code;
 
@@ -33,29 +33,65 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     let b = c.upload_file("better-2", "iiwa-lift-v1", &better).await.unwrap();
     assert!(!b.existing);
     let b = b.dataset.unwrap();
-    assert_eq!((b.trajectories, b.env.as_str(), b.format()), (2, "iiwa-lift-v1", pb::DatasetFormat::Hdf5));
+    assert_eq!(
+        (b.trajectories, b.env.as_str(), b.format()),
+        (2, "iiwa-lift-v1", pb::DatasetFormat::Hdf5)
+    );
     assert!(b.labelled);
     assert_eq!(b.length_histogram.as_ref().unwrap().counts.iter().sum::<u64>(), 2);
     let w = c.upload_file("worse-1", "iiwa-lift-v1", &worse).await.unwrap().dataset.unwrap();
-    let s = c.upload_trajectories("live", "iiwa-lift-v1", vec![trajectory(30, 1), trajectory(45, 2)]).await.unwrap().dataset.unwrap();
+    let s = c
+        .upload_trajectories("live", "iiwa-lift-v1", vec![trajectory(30, 1), trajectory(45, 2)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
     assert_eq!((s.trajectories, s.transitions, s.min_length, s.max_length), (2, 75, 30, 45));
     let again = c.upload_file("better-2-again", "iiwa-lift-v1", &better).await.unwrap();
     assert!(again.existing, "the same content twice is the same dataset");
     assert_eq!(again.dataset.unwrap().id, b.id);
 
     // Combine, list, get.
-    let mix = c.datasets.combine(pb::CombineRequest { name: "bw".into(), dataset_ids: vec![b.id, w.id], total: 3, ..Default::default() }).await.unwrap().into_inner();
+    let mix = c
+        .datasets
+        .combine(pb::CombineRequest {
+            name: "bw".into(),
+            dataset_ids: vec![b.id, w.id],
+            total: 3,
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(mix.format(), pb::DatasetFormat::Combination);
     assert_eq!(mix.parts.iter().map(|p| p.trajectories).collect::<Vec<_>>(), vec![2, 1]);
     assert_eq!(mix.transitions, b.transitions + w.transitions);
-    let listed = c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
-    assert_eq!(listed.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(), ["better-2", "worse-1", "live", "bw"]);
-    let by_name = c.datasets.get(pb::GetDatasetRequest { id: 0, name: "worse-1".into() }).await.unwrap().into_inner();
+    let listed =
+        c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
+    assert_eq!(
+        listed.iter().map(|d| d.name.as_str()).collect::<Vec<_>>(),
+        ["better-2", "worse-1", "live", "bw"]
+    );
+    let by_name = c
+        .datasets
+        .get(pb::GetDatasetRequest { id: 0, name: "worse-1".into() })
+        .await
+        .unwrap()
+        .into_inner();
     assert_eq!(by_name.id, w.id);
 
     // Score: the summary first, then weights per trajectory.
-    let mut scored = c.datasets.score(pb::ScoreRequest { dataset_id: mix.id, params: None, include_weights: true }).await.unwrap().into_inner();
-    let Some(pb::score_response::Item::Summary(summary)) = scored.message().await.unwrap().unwrap().item else { panic!("summary first") };
+    let mut scored = c
+        .datasets
+        .score(pb::ScoreRequest { dataset_id: mix.id, params: None, include_weights: true })
+        .await
+        .unwrap()
+        .into_inner();
+    let Some(pb::score_response::Item::Summary(summary)) =
+        scored.message().await.unwrap().unwrap().item
+    else {
+        panic!("summary first")
+    };
     assert_eq!(summary.transitions, mix.transitions);
     assert!(summary.alpha > 0.0 && summary.alpha < 1.5, "{summary:?}");
     let auc = summary.roc_auc.expect("labelled data have an AUC");
@@ -63,7 +99,9 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert_eq!(summary.params.unwrap().theta_n_deg, Some(60.0));
     let mut weights = 0;
     while let Some(m) = scored.message().await.unwrap() {
-        let Some(pb::score_response::Item::Weights(t)) = m.item else { panic!("weights after the summary") };
+        let Some(pb::score_response::Item::Weights(t)) = m.item else {
+            panic!("weights after the summary")
+        };
         weights += t.weights.len();
     }
     assert_eq!(weights as u64, mix.transitions);
@@ -76,7 +114,14 @@ async fn upload_score_train_watch_act_reward_evaluate() {
             dataset_ids: vec![mix.id],
             // The protocol at a tiny budget: screened every 100 updates, the best 2 kept, they
             // and the last re-tested on 2 test seeds x 2 episodes.
-            settings: Some(pb::TrainSettings { screen_every: Some(100), screen_episodes: Some(2), screen_horizon: Some(30), keep_top: Some(2), test_seeds: Some(2), ..quick_settings(300) }),
+            settings: Some(pb::TrainSettings {
+                screen_every: Some(100),
+                screen_episodes: Some(2),
+                screen_horizon: Some(30),
+                keep_top: Some(2),
+                test_seeds: Some(2),
+                ..quick_settings(300)
+            }),
             ..Default::default()
         })
         .await
@@ -89,11 +134,24 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert!(matches!(events[0].body, Some(Body::Snapshot(_))) && events[0].seq == 0);
     let seqs: Vec<i64> = events[1..].iter().map(|e| e.seq).collect();
     assert_eq!(seqs, (1..=seqs.len() as i64).collect::<Vec<_>>(), "events numbered with no gap");
-    let steps: Vec<u64> = events.iter().filter_map(|e| match &e.body { Some(Body::Progress(p)) => Some(p.step), _ => None }).collect();
+    let steps: Vec<u64> = events
+        .iter()
+        .filter_map(|e| match &e.body {
+            Some(Body::Progress(p)) => Some(p.step),
+            _ => None,
+        })
+        .collect();
     assert_eq!(steps, [50, 100, 150, 200, 250, 300]);
     // The started event says how the updates run: `auto` resolved, the environment beside them.
-    let Some(Body::Started(started)) = &events[1].body else { panic!("the first event after the snapshot is started: {:?}", events[1]) };
-    assert!(["fp32", "bf16"].contains(&started.precision.as_str()) && started.overlap && started.threads >= 1, "{started:?}");
+    let Some(Body::Started(started)) = &events[1].body else {
+        panic!("the first event after the snapshot is started: {:?}", events[1])
+    };
+    assert!(
+        ["fp32", "bf16"].contains(&started.precision.as_str())
+            && started.overlap
+            && started.threads >= 1,
+        "{started:?}"
+    );
     for e in &events {
         if let Some(Body::Progress(p)) = &e.body {
             let l = p.losses.as_ref().unwrap();
@@ -102,33 +160,71 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     }
     // Screened at 100, 200 and 300, two of them kept; each kept one (the last among them or
     // not) and the last re-tested, then `best` written: the best re-test's checkpoint.
-    let screened: Vec<(u64, bool)> = events.iter().filter_map(|e| match &e.body { Some(Body::Screened(v)) => Some((v.step, v.kept)), _ => None }).collect();
+    let screened: Vec<(u64, bool)> = events
+        .iter()
+        .filter_map(|e| match &e.body {
+            Some(Body::Screened(v)) => Some((v.step, v.kept)),
+            _ => None,
+        })
+        .collect();
     assert_eq!(screened.iter().map(|s| s.0).collect::<Vec<_>>(), [100, 200, 300]);
-    let tests: Vec<&pb::JobTested> = events.iter().filter_map(|e| match &e.body { Some(Body::Tested(t)) => Some(t), _ => None }).collect();
-    assert!((2..=3).contains(&tests.len()) && tests.last().unwrap().last && tests.last().unwrap().step == 300, "{tests:?}");
+    let tests: Vec<&pb::JobTested> = events
+        .iter()
+        .filter_map(|e| match &e.body {
+            Some(Body::Tested(t)) => Some(t),
+            _ => None,
+        })
+        .collect();
+    assert!(
+        (2..=3).contains(&tests.len())
+            && tests.last().unwrap().last
+            && tests.last().unwrap().step == 300,
+        "{tests:?}"
+    );
     for t in &tests {
         let e = t.evaluation.as_ref().unwrap();
         assert_eq!((e.episodes, t.seeds.len()), (4, 2), "{t:?}");
-        assert!(e.grasp_ci95_low <= e.grasp_success_rate && e.grasp_success_rate <= e.grasp_ci95_high);
+        assert!(
+            e.grasp_ci95_low <= e.grasp_success_rate && e.grasp_success_rate <= e.grasp_ci95_high
+        );
     }
     let rank = |t: &pb::JobTested| {
         let e = t.evaluation.as_ref().unwrap();
-        ((e.grasp_success_rate * 4.0).round() as u32, (e.lift_success_rate * 4.0).round() as u32, std::cmp::Reverse(t.step))
+        (
+            (e.grasp_success_rate * 4.0).round() as u32,
+            (e.lift_success_rate * 4.0).round() as u32,
+            std::cmp::Reverse(t.step),
+        )
     };
     let winner = tests.iter().max_by_key(|t| rank(t)).unwrap();
-    let best_event = events.iter().rev().find_map(|e| match &e.body { Some(Body::Checkpoint(k)) if k.kind == "best" => Some(k.step), _ => None });
+    let best_event = events.iter().rev().find_map(|e| match &e.body {
+        Some(Body::Checkpoint(k)) if k.kind == "best" => Some(k.step),
+        _ => None,
+    });
     assert_eq!(best_event, Some(winner.step));
     let end = finished(&events);
     assert_eq!(end.state(), pb::JobState::Succeeded, "{end:?}");
     let done = c.jobs.get(pb::GetJobRequest { id: job.id }).await.unwrap().into_inner();
-    assert_eq!((done.state(), done.step, done.policy_id, done.attempts), (pb::JobState::Succeeded, 300, end.policy_id, 1));
+    assert_eq!(
+        (done.state(), done.step, done.policy_id, done.attempts),
+        (pb::JobState::Succeeded, 300, end.policy_id, 1)
+    );
     assert_eq!(done.last_seq, *seqs.last().unwrap());
 
     // The policy: listed with its checkpoints, acting deterministically in [-1, 1].
-    let policies = c.policies.list(pb::ListPoliciesRequest { job_id: job.id, env: String::new() }).await.unwrap().into_inner().policies;
+    let policies = c
+        .policies
+        .list(pb::ListPoliciesRequest { job_id: job.id, env: String::new() })
+        .await
+        .unwrap()
+        .into_inner()
+        .policies;
     assert_eq!(policies.len(), 1);
     let policy = &policies[0];
-    assert_eq!((policy.id, policy.algorithm.as_str(), policy.observation_size), (end.policy_id, "ciql-a", 50));
+    assert_eq!(
+        (policy.id, policy.algorithm.as_str(), policy.observation_size),
+        (end.policy_id, "ciql-a", 50)
+    );
     let kinds: Vec<&str> = policy.checkpoints.iter().map(|k| k.kind.as_str()).collect();
     assert_eq!(kinds, ["best", "last"]);
     // The policy serves the best re-tested checkpoint and says so; the job too.
@@ -136,8 +232,16 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert_eq!((best.step, best.tested.as_ref()), (winner.step, winner.evaluation.as_ref()));
     assert_eq!(best.grasp_success_rate, winner.evaluation.as_ref().map(|e| e.grasp_success_rate));
     assert_eq!(policy.checkpoints[1].tested.as_ref(), tests.last().unwrap().evaluation.as_ref());
-    assert_eq!((done.best_step, done.best_tested.as_ref()), (Some(winner.step), winner.evaluation.as_ref()));
-    let act = |sample| pb::ActRequest { policy_id: policy.id, checkpoint: String::new(), observations: obs(150), sample };
+    assert_eq!(
+        (done.best_step, done.best_tested.as_ref()),
+        (Some(winner.step), winner.evaluation.as_ref())
+    );
+    let act = |sample| pb::ActRequest {
+        policy_id: policy.id,
+        checkpoint: String::new(),
+        observations: obs(150),
+        sample,
+    };
     let a1 = c.policies.act(act(false)).await.unwrap().into_inner();
     let a2 = c.policies.act(act(false)).await.unwrap().into_inner();
     assert_eq!((a1.batch, a1.actions.len()), (3, 21));
@@ -147,10 +251,18 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert_ne!(sampled.actions, a1.actions);
 
     // Rewards: per transition, and per trajectory with the alignment report.
-    let t = pb::Transitions { observations: obs(100), actions: vec![0.1; 14], next_observations: obs(100) };
+    let t = pb::Transitions {
+        observations: obs(100),
+        actions: vec![0.1; 14],
+        next_observations: obs(100),
+    };
     let r = c
         .policies
-        .recover_reward(pb::RecoverRewardRequest { policy_id: policy.id, checkpoint: "last".into(), input: Some(pb::recover_reward_request::Input::Transitions(t)) })
+        .recover_reward(pb::RecoverRewardRequest {
+            policy_id: policy.id,
+            checkpoint: "last".into(),
+            input: Some(pb::recover_reward_request::Input::Transitions(t)),
+        })
         .await
         .unwrap()
         .into_inner();
@@ -158,7 +270,11 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert!(r.rewards.iter().all(|x| x.is_finite()));
     let r = c
         .policies
-        .recover_reward(pb::RecoverRewardRequest { policy_id: policy.id, checkpoint: String::new(), input: Some(pb::recover_reward_request::Input::DatasetId(mix.id)) })
+        .recover_reward(pb::RecoverRewardRequest {
+            policy_id: policy.id,
+            checkpoint: String::new(),
+            input: Some(pb::recover_reward_request::Input::DatasetId(mix.id)),
+        })
         .await
         .unwrap()
         .into_inner();
@@ -166,7 +282,18 @@ async fn upload_score_train_watch_act_reward_evaluate() {
     assert!(r.pearson_return_length.is_some_and(|p| (-1.0..=1.0).contains(&p)));
 
     // Evaluation in the simulation.
-    let e = c.policies.evaluate(pb::EvaluateRequest { policy_id: policy.id, checkpoint: String::new(), episodes: 2, seed: Some(5), horizon: 30 }).await.unwrap().into_inner();
+    let e = c
+        .policies
+        .evaluate(pb::EvaluateRequest {
+            policy_id: policy.id,
+            checkpoint: String::new(),
+            episodes: 2,
+            seed: Some(5),
+            horizon: 30,
+        })
+        .await
+        .unwrap()
+        .into_inner();
     let ev = e.evaluation.unwrap();
     assert_eq!(ev.episodes, 2);
     assert!((0.0..=1.0).contains(&ev.grasp_success_rate));
@@ -174,23 +301,58 @@ async fn upload_score_train_watch_act_reward_evaluate() {
 
     // A closed loop on one stream: one action per observation, in order.
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    tx.send(pb::ControlRequest { item: Some(pb::control_request::Item::Open(pb::ControlOpen { policy_id: policy.id, checkpoint: String::new(), sample: false })) }).await.unwrap();
-    let mut replies = c.policies.control(tokio_stream::wrappers::ReceiverStream::new(rx)).await.unwrap().into_inner();
+    tx.send(pb::ControlRequest {
+        item: Some(pb::control_request::Item::Open(pb::ControlOpen {
+            policy_id: policy.id,
+            checkpoint: String::new(),
+            sample: false,
+        })),
+    })
+    .await
+    .unwrap();
+    let mut replies = c
+        .policies
+        .control(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .unwrap()
+        .into_inner();
     for tick in 0..5u64 {
-        tx.send(pb::ControlRequest { item: Some(pb::control_request::Item::Observation(pb::ControlObservation { tick, values: obs(50) })) }).await.unwrap();
+        tx.send(pb::ControlRequest {
+            item: Some(pb::control_request::Item::Observation(pb::ControlObservation {
+                tick,
+                values: obs(50),
+            })),
+        })
+        .await
+        .unwrap();
         let reply = replies.message().await.unwrap().unwrap();
         assert_eq!(reply.tick, tick);
         // Batches of other sizes round differently in float32: equal to 1e-5, not bit for bit.
-        assert!(reply.action.iter().zip(&a1.actions[..7]).all(|(x, y)| (x - y).abs() < 1e-5), "{:?} vs {:?}", reply.action, &a1.actions[..7]);
+        assert!(
+            reply.action.iter().zip(&a1.actions[..7]).all(|(x, y)| (x - y).abs() < 1e-5),
+            "{:?} vs {:?}",
+            reply.action,
+            &a1.actions[..7]
+        );
     }
     drop(tx);
     assert!(replies.message().await.unwrap().is_none());
 
     // Datasets used by no running job can be deleted; shared trajectories stay for the mix.
-    let removed = c.datasets.delete(pb::DeleteDatasetRequest { id: w.id }).await.unwrap().into_inner();
+    let removed =
+        c.datasets.delete(pb::DeleteDatasetRequest { id: w.id }).await.unwrap().into_inner();
     assert_eq!(removed.trajectories_removed, 0, "the mix still holds worse-1's trajectory");
-    assert_eq!(c.datasets.get(pb::GetDatasetRequest { id: mix.id, name: String::new() }).await.unwrap().into_inner().trajectories, 3);
-    let removed = c.datasets.delete(pb::DeleteDatasetRequest { id: s.id }).await.unwrap().into_inner();
+    assert_eq!(
+        c.datasets
+            .get(pb::GetDatasetRequest { id: mix.id, name: String::new() })
+            .await
+            .unwrap()
+            .into_inner()
+            .trajectories,
+        3
+    );
+    let removed =
+        c.datasets.delete(pb::DeleteDatasetRequest { id: s.id }).await.unwrap().into_inner();
     assert_eq!(removed.trajectories_removed, 2);
 }
 
@@ -199,15 +361,42 @@ async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", (0..4).map(|i| trajectory(60, i)).collect()).await.unwrap().dataset.unwrap();
-    let settings = pb::TrainSettings { checkpoint_every: Some(300), report_every: Some(100), ..quick_settings(2000) };
-    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(settings), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let d = c
+        .upload_trajectories(
+            "synthetic",
+            "iiwa-lift-v1",
+            (0..4).map(|i| trajectory(60, i)).collect(),
+        )
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings {
+        checkpoint_every: Some(300),
+        report_every: Some(100),
+        ..quick_settings(2000)
+    };
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![d.id],
+            settings: Some(settings),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
 
     // Follow the job until its whole run is saved once, then kill the server outright.
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
     let mut seen = Vec::new();
     loop {
-        let event = stream.message().await.unwrap().expect("the job ended before its run was saved");
+        let event =
+            stream.message().await.unwrap().expect("the job ended before its run was saved");
         let saved = matches!(&event.body, Some(Body::Checkpoint(k)) if k.kind == "resume");
         seen.push(event);
         if saved {
@@ -250,15 +439,37 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &["--max-concurrent-jobs", "1"]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)]).await.unwrap().dataset.unwrap();
-    let create = pb::CreateJobRequest { algorithm: "iq-learn".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(1_000_000)), seeds: vec![0, 1], ..Default::default() };
+    let d = c
+        .upload_trajectories(
+            "synthetic",
+            "iiwa-lift-v1",
+            vec![trajectory(40, 0), trajectory(50, 1)],
+        )
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let create = pb::CreateJobRequest {
+        algorithm: "iq-learn".into(),
+        dataset_ids: vec![d.id],
+        settings: Some(quick_settings(1_000_000)),
+        seeds: vec![0, 1],
+        ..Default::default()
+    };
     let jobs = c.jobs.create(create).await.unwrap().into_inner().jobs;
-    assert_eq!(jobs.iter().map(|j| j.name.as_str()).collect::<Vec<_>>(), ["iq-learn-s0", "iq-learn-s1"]);
+    assert_eq!(
+        jobs.iter().map(|j| j.name.as_str()).collect::<Vec<_>>(),
+        ["iq-learn-s0", "iq-learn-s1"]
+    );
     let (running, queued) = (jobs[0].id, jobs[1].id);
     // Wait for the first to run.
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: running, after_seq: 0 }).await.unwrap().into_inner();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: running, after_seq: 0 }).await.unwrap().into_inner();
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
-    assert_eq!(c.jobs.get(pb::GetJobRequest { id: queued }).await.unwrap().into_inner().state(), pb::JobState::Queued);
+    assert_eq!(
+        c.jobs.get(pb::GetJobRequest { id: queued }).await.unwrap().into_inner().state(),
+        pb::JobState::Queued
+    );
     // A dataset in use by an unfinished job cannot be deleted.
     let refused = c.datasets.delete(pb::DeleteDatasetRequest { id: d.id }).await.unwrap_err();
     assert_eq!(refused.code(), Code::FailedPrecondition, "{refused:?}");
@@ -271,20 +482,49 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
     let end = finished(&rest);
     assert_eq!(end.state(), pb::JobState::Cancelled);
     assert!(end.policy_id > 0, "a cancelled job keeps its last checkpoint as a policy");
-    assert!(rest.iter().any(|e| matches!(&e.body, Some(Body::Checkpoint(k)) if k.kind == "resume")));
+    assert!(
+        rest.iter().any(|e| matches!(&e.body, Some(Body::Checkpoint(k)) if k.kind == "resume"))
+    );
     let again = c.jobs.cancel(pb::CancelJobRequest { id: running }).await.unwrap_err();
     assert_eq!(again.code(), Code::FailedPrecondition);
-    let cancelled = c.jobs.list(pb::ListJobsRequest { states: vec![pb::JobState::Cancelled.into()], ..Default::default() }).await.unwrap().into_inner().jobs;
+    let cancelled = c
+        .jobs
+        .list(pb::ListJobsRequest {
+            states: vec![pb::JobState::Cancelled.into()],
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs;
     assert_eq!(cancelled.len(), 2);
-    assert!(c.jobs.list(pb::ListJobsRequest { states: vec![pb::JobState::Running.into()], ..Default::default() }).await.unwrap().into_inner().jobs.is_empty());
+    assert!(
+        c.jobs
+            .list(pb::ListJobsRequest {
+                states: vec![pb::JobState::Running.into()],
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .jobs
+            .is_empty()
+    );
 }
 
-async fn hold_open_upload(c: &mut Clients, name: &str) -> tokio::sync::mpsc::Sender<pb::UploadRequest> {
+async fn hold_open_upload(
+    c: &mut Clients,
+    name: &str,
+) -> tokio::sync::mpsc::Sender<pb::UploadRequest> {
     let (tx, rx) = tokio::sync::mpsc::channel(4);
     tx.send(ciql_tests::grpc::header(name, "iiwa-lift-v1", pb::DatasetFormat::Hdf5)).await.unwrap();
-    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![7u8; 100_000])) }).await.unwrap();
+    tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![7u8; 100_000])) })
+        .await
+        .unwrap();
     let mut datasets = c.datasets.clone();
-    tokio::spawn(async move { datasets.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await });
+    tokio::spawn(
+        async move { datasets.upload(tokio_stream::wrappers::ReceiverStream::new(rx)).await },
+    );
     tx
 }
 
@@ -314,7 +554,15 @@ async fn an_upload_cut_midway_or_by_a_killed_server_stores_nothing() {
         tokio::time::sleep(Duration::from_millis(20)).await;
     }
     let mut c = Clients::new(server.channel().await, None);
-    assert!(c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets.is_empty());
+    assert!(
+        c.datasets
+            .list(pb::ListDatasetsRequest::default())
+            .await
+            .unwrap()
+            .into_inner()
+            .datasets
+            .is_empty()
+    );
 
     // The server is killed mid-upload.
     let _tx = hold_open_upload(&mut c, "killed").await;
@@ -327,14 +575,26 @@ async fn an_upload_cut_midway_or_by_a_killed_server_stores_nothing() {
     server.wait_exit(Duration::from_secs(10));
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    assert!(c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets.is_empty());
+    assert!(
+        c.datasets
+            .list(pb::ListDatasetsRequest::default())
+            .await
+            .unwrap()
+            .into_inner()
+            .datasets
+            .is_empty()
+    );
     assert_eq!(spooled_files(dir.path()), 0, "a restart clears spools of a killed server");
 }
 
 fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, field: &str) {
     let status = result.expect_err("the call should fail");
     assert_eq!(status.code(), code, "{status:?}");
-    assert!(status.message().starts_with(field) || status.message().contains(field), "{field:?} not named in {:?}", status.message());
+    assert!(
+        status.message().starts_with(field) || status.message().contains(field),
+        "{field:?} not named in {:?}",
+        status.message()
+    );
 }
 
 #[tokio::test]
@@ -342,86 +602,208 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
     let dir = tempfile::tempdir().unwrap();
     let demos = dir.path().join("demos");
     generate(&demos, "better", 1, 3);
-    let server = Server::start(&dir.path().join("data"), &["--max-trajectory-length", "200", "--max-upload-bytes", "2000000"]);
+    let server = Server::start(
+        &dir.path().join("data"),
+        &["--max-trajectory-length", "200", "--max-upload-bytes", "2000000"],
+    );
     let mut c = Clients::new(server.channel().await, None);
-    let good = c.upload_trajectories("good", "iiwa-lift-v1", vec![trajectory(20, 0)]).await.unwrap().dataset.unwrap();
+    let good = c
+        .upload_trajectories("good", "iiwa-lift-v1", vec![trajectory(20, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
 
     // Uploads.
-    expect(c.upload_trajectories("x", "iiwa-fly-v9", vec![trajectory(5, 0)]).await, Code::InvalidArgument, "header.env");
-    expect(c.upload_trajectories("bad name!", "iiwa-lift-v1", vec![trajectory(5, 0)]).await, Code::InvalidArgument, "header.name");
+    expect(
+        c.upload_trajectories("x", "iiwa-fly-v9", vec![trajectory(5, 0)]).await,
+        Code::InvalidArgument,
+        "header.env",
+    );
+    expect(
+        c.upload_trajectories("bad name!", "iiwa-lift-v1", vec![trajectory(5, 0)]).await,
+        Code::InvalidArgument,
+        "header.name",
+    );
     let mut ragged = trajectory(5, 1);
     ragged.observations.truncate(5 * 50);
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(5, 0), ragged]).await, Code::InvalidArgument, "trajectories[1].observations");
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(5, 0), ragged]).await,
+        Code::InvalidArgument,
+        "trajectories[1].observations",
+    );
     let mut nan = trajectory(5, 1);
     nan.observations[61] = f64::NAN;
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![nan]).await, Code::InvalidArgument, "trajectories[0].observations[61]");
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![nan]).await,
+        Code::InvalidArgument,
+        "trajectories[0].observations[61]",
+    );
     let mut wide = trajectory(5, 1);
     wide.observations.push(0.0);
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![wide]).await, Code::InvalidArgument, "trajectories[0].observations");
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![wide]).await,
+        Code::InvalidArgument,
+        "trajectories[0].observations",
+    );
     let empty = pb::Trajectory { observations: vec![0.0; 50], ..Default::default() };
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![empty]).await, Code::InvalidArgument, "trajectories[0].actions");
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![]).await, Code::InvalidArgument, "trajectories");
-    expect(c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(201, 0)]).await, Code::ResourceExhausted, "trajectories[0].actions");
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![empty]).await,
+        Code::InvalidArgument,
+        "trajectories[0].actions",
+    );
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![]).await,
+        Code::InvalidArgument,
+        "trajectories",
+    );
+    expect(
+        c.upload_trajectories("x", "iiwa-lift-v1", vec![trajectory(201, 0)]).await,
+        Code::ResourceExhausted,
+        "trajectories[0].actions",
+    );
     let junk = dir.path().join("junk.hdf5");
     std::fs::write(&junk, b"not an hdf5 file at all").unwrap();
     expect(c.upload_file("x", "iiwa-lift-v1", &junk).await, Code::InvalidArgument, "chunk");
-    expect(c.upload_file("x", "iiwa-lift-v1", &demos.join("better_1.sim.hdf5")).await, Code::FailedPrecondition, "dataset and env disagree");
+    expect(
+        c.upload_file("x", "iiwa-lift-v1", &demos.join("better_1.sim.hdf5")).await,
+        Code::FailedPrecondition,
+        "dataset and env disagree",
+    );
     let big = dir.path().join("big.hdf5");
     std::fs::write(&big, vec![0u8; 2_100_000]).unwrap();
-    expect(c.upload_file("x", "iiwa-lift-v1", &big).await, Code::ResourceExhausted, "upload over the limit");
+    expect(
+        c.upload_file("x", "iiwa-lift-v1", &big).await,
+        Code::ResourceExhausted,
+        "upload over the limit",
+    );
     let other = c.upload_trajectories("good", "iiwa-lift-v1", vec![trajectory(21, 0)]).await;
     expect(other, Code::AlreadyExists, "dataset name \"good\"");
-    let no_header = c.datasets.upload(tokio_stream::iter(vec![pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(vec![1, 2])) }])).await;
+    let no_header = c
+        .datasets
+        .upload(tokio_stream::iter(vec![pb::UploadRequest {
+            item: Some(pb::upload_request::Item::Chunk(vec![1, 2])),
+        }]))
+        .await;
     expect(no_header, Code::InvalidArgument, "header");
 
     // Scoring.
-    let theta = |t: f64| pb::ScoreRequest { dataset_id: good.id, params: Some(pb::ConfidenceParams { theta_n_deg: Some(t), ..Default::default() }), include_weights: false };
+    let theta = |t: f64| pb::ScoreRequest {
+        dataset_id: good.id,
+        params: Some(pb::ConfidenceParams { theta_n_deg: Some(t), ..Default::default() }),
+        include_weights: false,
+    };
     expect(c.datasets.score(theta(0.0)).await, Code::InvalidArgument, "params.theta_n_deg");
     expect(c.datasets.score(theta(180.5)).await, Code::InvalidArgument, "params.theta_n_deg");
     assert!(c.datasets.score(theta(180.0)).await.is_ok());
-    let both = pb::ScoreRequest { dataset_id: good.id, params: Some(pb::ConfidenceParams { mu: Some(5.0), epsilon: Some(0.9), ..Default::default() }), include_weights: false };
+    let both = pb::ScoreRequest {
+        dataset_id: good.id,
+        params: Some(pb::ConfidenceParams {
+            mu: Some(5.0),
+            epsilon: Some(0.9),
+            ..Default::default()
+        }),
+        include_weights: false,
+    };
     expect(c.datasets.score(both).await, Code::InvalidArgument, "params.epsilon");
-    expect(c.datasets.score(pb::ScoreRequest { dataset_id: 999, ..Default::default() }).await, Code::NotFound, "dataset 999");
+    expect(
+        c.datasets.score(pb::ScoreRequest { dataset_id: 999, ..Default::default() }).await,
+        Code::NotFound,
+        "dataset 999",
+    );
 
     // Jobs.
-    let job = |algorithm: &str, env: &str, datasets: Vec<i64>| pb::CreateJobRequest { algorithm: algorithm.into(), env: env.into(), dataset_ids: datasets, settings: Some(quick_settings(10)), ..Default::default() };
+    let job = |algorithm: &str, env: &str, datasets: Vec<i64>| pb::CreateJobRequest {
+        algorithm: algorithm.into(),
+        env: env.into(),
+        dataset_ids: datasets,
+        settings: Some(quick_settings(10)),
+        ..Default::default()
+    };
     expect(c.jobs.create(job("gail", "", vec![good.id])).await, Code::InvalidArgument, "algorithm");
     expect(c.jobs.create(job("ciql-a", "", vec![])).await, Code::InvalidArgument, "dataset_ids");
     expect(c.jobs.create(job("ciql-a", "", vec![999])).await, Code::NotFound, "dataset 999");
-    expect(c.jobs.create(job("ciql-a", "iiwa-fly-v9", vec![good.id])).await, Code::InvalidArgument, "env");
-    expect(c.jobs.create(job("ciql-a", "iiwa-stack-v1", vec![good.id])).await, Code::FailedPrecondition, "dataset and env disagree");
-    let bad_lr = pb::CreateJobRequest { settings: Some(pb::TrainSettings { critic_lr: Some(-1.0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    expect(
+        c.jobs.create(job("ciql-a", "iiwa-fly-v9", vec![good.id])).await,
+        Code::InvalidArgument,
+        "env",
+    );
+    expect(
+        c.jobs.create(job("ciql-a", "iiwa-stack-v1", vec![good.id])).await,
+        Code::FailedPrecondition,
+        "dataset and env disagree",
+    );
+    let bad_lr = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings { critic_lr: Some(-1.0), ..quick_settings(10) }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(bad_lr).await, Code::InvalidArgument, "settings.critic_lr");
-    let bad_decay = pb::CreateJobRequest { settings: Some(pb::TrainSettings { lr_end_factor: Some(1.5), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    let bad_decay = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings { lr_end_factor: Some(1.5), ..quick_settings(10) }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(bad_decay).await, Code::InvalidArgument, "settings.lr_end_factor");
-    let zero = pb::CreateJobRequest { settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    let zero = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(zero).await, Code::InvalidArgument, "settings.updates");
-    let preset = pb::CreateJobRequest { settings: Some(pb::TrainSettings { preset: "fastest".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    let preset = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings { preset: "fastest".into(), ..quick_settings(10) }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(preset).await, Code::InvalidArgument, "settings.preset");
-    let precision = pb::CreateJobRequest { settings: Some(pb::TrainSettings { precision: "fp16".into(), ..quick_settings(10) }), ..job("ciql-a", "", vec![good.id]) };
+    let precision = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings { precision: "fp16".into(), ..quick_settings(10) }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(precision).await, Code::InvalidArgument, "settings.precision");
-    let theta = pb::CreateJobRequest { confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(-3.0), ..Default::default() }), ..job("ciql-a", "", vec![good.id]) };
+    let theta = pb::CreateJobRequest {
+        confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(-3.0), ..Default::default() }),
+        ..job("ciql-a", "", vec![good.id])
+    };
     expect(c.jobs.create(theta).await, Code::InvalidArgument, "confidence.theta_n_deg");
     expect(c.jobs.get(pb::GetJobRequest { id: 42 }).await, Code::NotFound, "job 42");
 
     // Policies.
-    expect(c.policies.act(pb::ActRequest { policy_id: 7, observations: obs(50), ..Default::default() }).await, Code::NotFound, "policy 7");
-    let trained = c.jobs.create(job("ciql-a", "", vec![good.id])).await.unwrap().into_inner().jobs.remove(0);
+    expect(
+        c.policies
+            .act(pb::ActRequest { policy_id: 7, observations: obs(50), ..Default::default() })
+            .await,
+        Code::NotFound,
+        "policy 7",
+    );
+    let trained =
+        c.jobs.create(job("ciql-a", "", vec![good.id])).await.unwrap().into_inner().jobs.remove(0);
     let end = c.watch_to_end(trained.id, 0).await;
     let policy = finished(&end).policy_id;
-    let act = |o: Vec<f32>| pb::ActRequest { policy_id: policy, observations: o, ..Default::default() };
+    let act =
+        |o: Vec<f32>| pb::ActRequest { policy_id: policy, observations: o, ..Default::default() };
     expect(c.policies.act(act(obs(49))).await, Code::InvalidArgument, "observations");
     expect(c.policies.act(act(vec![])).await, Code::InvalidArgument, "observations");
     let mut o = obs(100);
     o[53] = f32::INFINITY;
     expect(c.policies.act(act(o)).await, Code::InvalidArgument, "observations[53]");
-    expect(c.policies.act(pb::ActRequest { checkpoint: "middle".into(), ..act(obs(50)) }).await, Code::InvalidArgument, "checkpoint");
-    let t = pb::Transitions { observations: obs(100), actions: vec![0.0; 7], next_observations: obs(100) };
-    let r = pb::RecoverRewardRequest { policy_id: policy, checkpoint: String::new(), input: Some(pb::recover_reward_request::Input::Transitions(t)) };
+    expect(
+        c.policies.act(pb::ActRequest { checkpoint: "middle".into(), ..act(obs(50)) }).await,
+        Code::InvalidArgument,
+        "checkpoint",
+    );
+    let t = pb::Transitions {
+        observations: obs(100),
+        actions: vec![0.0; 7],
+        next_observations: obs(100),
+    };
+    let r = pb::RecoverRewardRequest {
+        policy_id: policy,
+        checkpoint: String::new(),
+        input: Some(pb::recover_reward_request::Input::Transitions(t)),
+    };
     expect(c.policies.recover_reward(r).await, Code::InvalidArgument, "transitions.actions");
 
     // Nothing stored was lost along the way.
-    let datasets = c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
+    let datasets =
+        c.datasets.list(pb::ListDatasetsRequest::default()).await.unwrap().into_inner().datasets;
     assert_eq!(datasets.len(), 1);
     assert_eq!(datasets[0], good);
 }
@@ -431,10 +813,32 @@ async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c.upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)]).await.unwrap().dataset.unwrap();
-    let job = c.jobs.create(pb::CreateJobRequest { algorithm: "ciql-a".into(), dataset_ids: vec![d.id], settings: Some(quick_settings(1_000_000)), ..Default::default() }).await.unwrap().into_inner().jobs.remove(0);
+    let d = c
+        .upload_trajectories(
+            "synthetic",
+            "iiwa-lift-v1",
+            vec![trajectory(40, 0), trajectory(50, 1)],
+        )
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let job = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "ciql-a".into(),
+            dataset_ids: vec![d.id],
+            settings: Some(quick_settings(1_000_000)),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
     // A watcher that stays connected.
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
     server.signal(libc::SIGTERM);
     let status = server.wait_exit(Duration::from_secs(30));
@@ -443,7 +847,8 @@ async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a
 
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let mut stream = c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
     let resumed = loop {
         match stream.message().await.unwrap().expect("the job ended").body {
             Some(Body::Started(s)) if s.attempt == 2 => break s,

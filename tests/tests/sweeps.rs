@@ -1,21 +1,37 @@
 //! A small sweep end to end: created and watched with `ciql sweep`, every job run by the
 //! scheduler, reported as the paper's tables with figures; bad grids refused by field.
 use ciql_proto::v1 as pb;
-use ciql_tests::grpc::{quick_settings, Clients};
-use ciql_tests::{stdout, Server};
+use ciql_tests::grpc::{Clients, quick_settings};
+use ciql_tests::{Server, stdout};
 use serde_json::Value;
 use tonic::Code;
 
 fn json(out: &std::process::Output) -> Value {
-    assert!(out.status.success(), "ciql failed: {}\n{}", String::from_utf8_lossy(&out.stderr), stdout(out));
-    serde_json::from_str(stdout(out).lines().last().unwrap_or_default()).unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
+    assert!(
+        out.status.success(),
+        "ciql failed: {}\n{}",
+        String::from_utf8_lossy(&out.stderr),
+        stdout(out)
+    );
+    serde_json::from_str(stdout(out).lines().last().unwrap_or_default())
+        .unwrap_or_else(|e| panic!("not JSON ({e}): {}", stdout(out)))
 }
 
 #[tokio::test]
 async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(&dir.path().join("data"), &[]);
-    let d = json(&server.ciql(&["demos", "generate", "--quality", "worse", "--count", "2", "--seed", "3", "--json"]));
+    let d = json(&server.ciql(&[
+        "demos",
+        "generate",
+        "--quality",
+        "worse",
+        "--count",
+        "2",
+        "--seed",
+        "3",
+        "--json",
+    ]));
     let dataset = d["id"].to_string();
 
     // Refused grids name their field.
@@ -30,32 +46,87 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         ..Default::default()
     };
     let e = sweeps.create(bad(vec!["ciql-a", "bc"], vec![])).await.unwrap_err();
-    assert_eq!((e.code(), e.message().starts_with("algorithms[1]")), (Code::InvalidArgument, true), "{e:?}");
+    assert_eq!(
+        (e.code(), e.message().starts_with("algorithms[1]")),
+        (Code::InvalidArgument, true),
+        "{e:?}"
+    );
     let e = sweeps.create(bad(vec!["ciql-a"], vec![45.0, 0.0])).await.unwrap_err();
-    assert_eq!((e.code(), e.message().starts_with("theta_n_deg[1]")), (Code::InvalidArgument, true), "{e:?}");
-    assert!(c.jobs.list(pb::ListJobsRequest::default()).await.unwrap().into_inner().jobs.is_empty(), "a refused sweep queues nothing");
+    assert_eq!(
+        (e.code(), e.message().starts_with("theta_n_deg[1]")),
+        (Code::InvalidArgument, true),
+        "{e:?}"
+    );
+    assert!(
+        c.jobs.list(pb::ListJobsRequest::default()).await.unwrap().into_inner().jobs.is_empty(),
+        "a refused sweep queues nothing"
+    );
 
     // 2 algorithms x 1 dataset x 2 angles x 1 seed = 4 jobs, watched to the end.
     let created = server.ciql(&[
-        "sweep", "create", "--name", "small", "--algorithms", "iq-learn,ciql-a", "--datasets", &dataset, "--theta-n", "30,60", "--updates", "100",
-        "--batch", "32", "--hidden", "32,32", "--warmup", "150", "--screen-every", "0", "--test-episodes", "2", "--test-seeds", "1", "--test-horizon", "30", "--watch",
+        "sweep",
+        "create",
+        "--name",
+        "small",
+        "--algorithms",
+        "iq-learn,ciql-a",
+        "--datasets",
+        &dataset,
+        "--theta-n",
+        "30,60",
+        "--updates",
+        "100",
+        "--batch",
+        "32",
+        "--hidden",
+        "32,32",
+        "--warmup",
+        "150",
+        "--screen-every",
+        "0",
+        "--test-episodes",
+        "2",
+        "--test-seeds",
+        "1",
+        "--test-horizon",
+        "30",
+        "--watch",
     ]);
-    assert!(created.status.success(), "{}\n{}", stdout(&created), String::from_utf8_lossy(&created.stderr));
+    assert!(
+        created.status.success(),
+        "{}\n{}",
+        stdout(&created),
+        String::from_utf8_lossy(&created.stderr)
+    );
     assert!(stdout(&created).contains("4 succeeded"), "{}", stdout(&created));
     let listed = json(&server.ciql(&["sweep", "list", "--json"]));
     let id = listed[0]["id"].to_string();
     let shown = json(&server.ciql(&["sweep", "show", &id, "--json"]));
     assert_eq!(shown["jobs"].as_array().unwrap().len(), 4);
     // Each job's served checkpoint with its re-test (here the last, 1 seed x 2 episodes).
-    assert!(shown["jobs"].as_array().unwrap().iter().all(|j| j["best_tested"]["episodes"] == 2 && j["best_step"] == 100), "{shown}");
+    assert!(
+        shown["jobs"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .all(|j| j["best_tested"]["episodes"] == 2 && j["best_step"] == 100),
+        "{shown}"
+    );
     assert!(shown["finished"].as_bool().unwrap());
 
     let out = dir.path().join("report");
-    let report = json(&server.ciql(&["sweep", "report", &id, "--out", out.to_str().unwrap(), "--json"]));
+    let report =
+        json(&server.ciql(&["sweep", "report", &id, "--out", out.to_str().unwrap(), "--json"]));
     assert_eq!(report["algorithms"], serde_json::json!(["iq-learn", "ciql-a"]));
-    assert_eq!((report["jobs_counted"].as_u64(), report["jobs_left_out"].as_u64()), (Some(4), Some(0)));
+    assert_eq!(
+        (report["jobs_counted"].as_u64(), report["jobs_left_out"].as_u64()),
+        (Some(4), Some(0))
+    );
     let by_theta = report["success_by_theta"].as_array().unwrap();
-    assert_eq!(by_theta.iter().map(|r| r["key"].as_str().unwrap()).collect::<Vec<_>>(), ["30", "60"]);
+    assert_eq!(
+        by_theta.iter().map(|r| r["key"].as_str().unwrap()).collect::<Vec<_>>(),
+        ["30", "60"]
+    );
     assert!(by_theta.iter().all(|r| r["cells"].as_array().unwrap().iter().all(|c| c["n"] == 1)));
     assert_eq!(report["success_by_dataset"][0]["key"], d["name"]);
     for s in report["algorithms_summary"].as_array().unwrap() {
@@ -70,7 +141,21 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     }
 
     // A second sweep cancelled as a whole.
-    let long = json(&server.ciql(&["sweep", "create", "--name", "long", "--algorithms", "ciql-a", "--datasets", &dataset, "--seeds", "0,1", "--updates", "1000000", "--json"]));
+    let long = json(&server.ciql(&[
+        "sweep",
+        "create",
+        "--name",
+        "long",
+        "--algorithms",
+        "ciql-a",
+        "--datasets",
+        &dataset,
+        "--seeds",
+        "0,1",
+        "--updates",
+        "1000000",
+        "--json",
+    ]));
     let long_id = long["id"].to_string();
     let cancelled = json(&server.ciql(&["sweep", "cancel", &long_id, "--json"]));
     assert_eq!(cancelled["jobs"].as_array().unwrap().len(), 2);

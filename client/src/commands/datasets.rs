@@ -22,21 +22,48 @@ fn client(conn: &Conn) -> DatasetsClient<tonic::transport::Channel> {
 fn name_of(path: &Path) -> String {
     let file = path.file_name().map(|f| f.to_string_lossy().into_owned()).unwrap_or_default();
     let stem = file.trim_end_matches(".hdf5").trim_end_matches(".h5").trim_end_matches(".obs");
-    stem.chars().map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-') { c } else { '_' }).collect()
+    stem.chars()
+        .map(|c| if c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-') { c } else { '_' })
+        .collect()
 }
 
-async fn upload_one(conn: &Conn, path: &Path, name: String, env: &str, description: &str) -> anyhow::Result<pb::UploadResponse> {
-    let mut file = tokio::fs::File::open(path).await.with_context(|| format!("opening {}", path.display()))?;
+async fn upload_one(
+    conn: &Conn,
+    path: &Path,
+    name: String,
+    env: &str,
+    description: &str,
+) -> anyhow::Result<pb::UploadResponse> {
+    let mut file =
+        tokio::fs::File::open(path).await.with_context(|| format!("opening {}", path.display()))?;
     let size = file.metadata().await?.len();
     let mut magic = [0u8; 8];
     if file.read_exact(&mut magic).await.is_err() || &magic != HDF5_MAGIC {
-        anyhow::bail!("{} is not an HDF5 file (ciql uploads robosuite or robomimic HDF5 files)", path.display());
+        anyhow::bail!(
+            "{} is not an HDF5 file (ciql uploads robosuite or robomimic HDF5 files)",
+            path.display()
+        );
     }
-    let progress = if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(size) };
-    progress.set_style(indicatif::ProgressStyle::with_template("{msg} [{bar:30}] {bytes}/{total_bytes} {bytes_per_sec}").expect("template").progress_chars("=> "));
+    let progress = if conn.json {
+        indicatif::ProgressBar::hidden()
+    } else {
+        indicatif::ProgressBar::new(size)
+    };
+    progress.set_style(
+        indicatif::ProgressStyle::with_template(
+            "{msg} [{bar:30}] {bytes}/{total_bytes} {bytes_per_sec}",
+        )
+        .expect("template")
+        .progress_chars("=> "),
+    );
     progress.set_message(name.clone());
     let (tx, rx) = tokio::sync::mpsc::channel(4);
-    let header = pb::UploadHeader { name, env: env.to_owned(), format: pb::DatasetFormat::Hdf5.into(), description: description.to_owned() };
+    let header = pb::UploadHeader {
+        name,
+        env: env.to_owned(),
+        format: pb::DatasetFormat::Hdf5.into(),
+        description: description.to_owned(),
+    };
     tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Header(header)) }).await?;
     let bar = progress.clone();
     let reader = tokio::spawn(async move {
@@ -51,31 +78,54 @@ async fn upload_one(conn: &Conn, path: &Path, name: String, env: &str, descripti
                 return Ok::<_, std::io::Error>(());
             }
             bar.inc(chunk.len() as u64);
-            if tx.send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(chunk)) }).await.is_err() {
+            if tx
+                .send(pb::UploadRequest { item: Some(pb::upload_request::Item::Chunk(chunk)) })
+                .await
+                .is_err()
+            {
                 return Ok(());
             }
         }
     });
-    let response = client(conn).upload(conn.request(tokio_stream::wrappers::ReceiverStream::new(rx))?).await;
+    let response =
+        client(conn).upload(conn.request(tokio_stream::wrappers::ReceiverStream::new(rx))?).await;
     reader.await??;
     progress.finish_and_clear();
     Ok(response?.into_inner())
 }
 
-pub async fn upload(conn: &Conn, files: &[PathBuf], name: Option<String>, env: &str, description: &str) -> anyhow::Result<ExitCode> {
+pub async fn upload(
+    conn: &Conn,
+    files: &[PathBuf],
+    name: Option<String>,
+    env: &str,
+    description: &str,
+) -> anyhow::Result<ExitCode> {
     if name.is_some() && files.len() > 1 {
-        anyhow::bail!("--name names one dataset; give one file, or leave --name out to name each after its file");
+        anyhow::bail!(
+            "--name names one dataset; give one file, or leave --name out to name each after its file"
+        );
     }
     let mut out = Vec::new();
     for path in files {
         let n = name.clone().unwrap_or_else(|| name_of(path));
-        let r = upload_one(conn, path, n, env, description).await.with_context(|| format!("uploading {}", path.display()))?;
+        let r = upload_one(conn, path, n, env, description)
+            .await
+            .with_context(|| format!("uploading {}", path.display()))?;
         let d = r.dataset.unwrap_or_default();
         if conn.json {
             out.push(json!({ "file": path, "existing": r.existing, "dataset": dataset_json(&d) }));
         } else {
             let what = if r.existing { "already stored as" } else { "stored as" };
-            println!("{}: {what} dataset {} {:?} ({} trajectories, {} transitions, {})", path.display(), d.id, d.name, d.trajectories, d.transitions, d.env);
+            println!(
+                "{}: {what} dataset {} {:?} ({} trajectories, {} transitions, {})",
+                path.display(),
+                d.id,
+                d.name,
+                d.trajectories,
+                d.transitions,
+                d.env
+            );
         }
     }
     if conn.json {
@@ -85,7 +135,11 @@ pub async fn upload(conn: &Conn, files: &[PathBuf], name: Option<String>, env: &
 }
 
 pub async fn list(conn: &Conn, env: Option<String>) -> anyhow::Result<ExitCode> {
-    let datasets = client(conn).list(conn.request(pb::ListDatasetsRequest { env: env.unwrap_or_default() })?).await?.into_inner().datasets;
+    let datasets = client(conn)
+        .list(conn.request(pb::ListDatasetsRequest { env: env.unwrap_or_default() })?)
+        .await?
+        .into_inner()
+        .datasets;
     if conn.json {
         println!("{}", serde_json::Value::Array(datasets.iter().map(dataset_json).collect()));
         return Ok(ExitCode::SUCCESS);
@@ -106,7 +160,23 @@ pub async fn list(conn: &Conn, env: Option<String>) -> anyhow::Result<ExitCode> 
             ]
         })
         .collect();
-    println!("{}", table(&["id", "name", "env", "format", "trajectories", "transitions", "lengths", "labels", "created"], rows));
+    println!(
+        "{}",
+        table(
+            &[
+                "id",
+                "name",
+                "env",
+                "format",
+                "trajectories",
+                "transitions",
+                "lengths",
+                "labels",
+                "created"
+            ],
+            rows
+        )
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -121,12 +191,18 @@ pub async fn show(conn: &Conn, dataset: &str) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     println!("dataset      {} {:?}", d.id, d.name);
-    println!("env          {} ({} observations, {} actions)", d.env, d.observation_size, d.action_size);
+    println!(
+        "env          {} ({} observations, {} actions)",
+        d.env, d.observation_size, d.action_size
+    );
     println!("format       {}", format_name(d.format));
     if !d.description.is_empty() {
         println!("description  {}", d.description);
     }
-    println!("trajectories {} ({} transitions; lengths {} to {}, mean {:.1})", d.trajectories, d.transitions, d.min_length, d.max_length, d.mean_length);
+    println!(
+        "trajectories {} ({} transitions; lengths {} to {}, mean {:.1})",
+        d.trajectories, d.transitions, d.min_length, d.max_length, d.mean_length
+    );
     println!("labels       {}", if d.labelled { "every transition" } else { "none" });
     for p in &d.parts {
         println!("part         {} trajectories of dataset {}", p.trajectories, p.dataset_id);
@@ -145,30 +221,75 @@ pub async fn delete(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     if conn.json {
         println!("{}", json!({ "deleted": id, "trajectories_removed": r.trajectories_removed }));
     } else {
-        println!("deleted dataset {id} ({} trajectories no other dataset held were removed)", r.trajectories_removed);
+        println!(
+            "deleted dataset {id} ({} trajectories no other dataset held were removed)",
+            r.trajectories_removed
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn combine(conn: &Conn, name: String, datasets: Vec<i64>, total: u32, seed: Option<u64>, description: String) -> anyhow::Result<ExitCode> {
-    let d = client(conn).combine(conn.request(pb::CombineRequest { name, dataset_ids: datasets, total, seed, description })?).await?.into_inner();
+pub async fn combine(
+    conn: &Conn,
+    name: String,
+    datasets: Vec<i64>,
+    total: u32,
+    seed: Option<u64>,
+    description: String,
+) -> anyhow::Result<ExitCode> {
+    let d = client(conn)
+        .combine(conn.request(pb::CombineRequest {
+            name,
+            dataset_ids: datasets,
+            total,
+            seed,
+            description,
+        })?)
+        .await?
+        .into_inner();
     if conn.json {
         println!("{}", dataset_json(&d));
     } else {
-        let parts: Vec<String> = d.parts.iter().map(|p| format!("{} of dataset {}", p.trajectories, p.dataset_id)).collect();
-        println!("dataset {} {:?}: {} trajectories ({})", d.id, d.name, d.trajectories, parts.join(", "));
+        let parts: Vec<String> = d
+            .parts
+            .iter()
+            .map(|p| format!("{} of dataset {}", p.trajectories, p.dataset_id))
+            .collect();
+        println!(
+            "dataset {} {:?}: {} trajectories ({})",
+            d.id,
+            d.name,
+            d.trajectories,
+            parts.join(", ")
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn generate(conn: &Conn, quality: String, count: u32, seed: u64, name: Option<String>) -> anyhow::Result<ExitCode> {
+pub async fn generate(
+    conn: &Conn,
+    quality: String,
+    count: u32,
+    seed: u64,
+    name: Option<String>,
+) -> anyhow::Result<ExitCode> {
     let name = name.unwrap_or_else(|| format!("{quality}-{count}-s{seed}"));
-    let request = pb::GenerateRequest { name, env: String::new(), quality, count, seed, description: String::new() };
+    let request = pb::GenerateRequest {
+        name,
+        env: String::new(),
+        quality,
+        count,
+        seed,
+        description: String::new(),
+    };
     let d = client(conn).generate(conn.request(request)?).await?.into_inner();
     if conn.json {
         println!("{}", dataset_json(&d));
     } else {
-        println!("dataset {} {:?}: {} trajectories, {} transitions, lengths {} to {}", d.id, d.name, d.trajectories, d.transitions, d.min_length, d.max_length);
+        println!(
+            "dataset {} {:?}: {} trajectories, {} transitions, lengths {} to {}",
+            d.id, d.name, d.trajectories, d.transitions, d.min_length, d.max_length
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -184,8 +305,19 @@ pub fn confidence_params(theta_n: Option<f64>, a: &ConfidenceArgs) -> pb::Confid
     }
 }
 
-pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: &ConfidenceArgs, plot: Option<&Path>, weights: bool) -> anyhow::Result<ExitCode> {
-    let request = pb::ScoreRequest { dataset_id: dataset, params: Some(confidence_params(theta_n, confidence)), include_weights: weights || plot.is_some() };
+pub async fn score(
+    conn: &Conn,
+    dataset: i64,
+    theta_n: Option<f64>,
+    confidence: &ConfidenceArgs,
+    plot: Option<&Path>,
+    weights: bool,
+) -> anyhow::Result<ExitCode> {
+    let request = pb::ScoreRequest {
+        dataset_id: dataset,
+        params: Some(confidence_params(theta_n, confidence)),
+        include_weights: weights || plot.is_some(),
+    };
     let mut stream = client(conn).score(conn.request(request)?).await?.into_inner();
     let mut summary = None;
     let mut trajectories = Vec::new();
@@ -202,9 +334,21 @@ pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: 
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let h = s.histogram.clone().unwrap_or_default();
         let histogram = dir.join("confidence_histogram.png");
-        crate::plot::confidence_histogram(&histogram, &h, &format!("dataset {dataset}: alpha {:.2}, noise {:.0}%", s.alpha, 100.0 * s.noise_fraction))?;
+        crate::plot::confidence_histogram(
+            &histogram,
+            &h,
+            &format!(
+                "dataset {dataset}: alpha {:.2}, noise {:.0}%",
+                s.alpha,
+                100.0 * s.noise_fraction
+            ),
+        )?;
         let paths = dir.join("confidence_trajectories.png");
-        crate::plot::trajectories_by_confidence(&paths, &trajectories, &format!("dataset {dataset}: end-effector paths coloured by confidence"))?;
+        crate::plot::trajectories_by_confidence(
+            &paths,
+            &trajectories,
+            &format!("dataset {dataset}: end-effector paths coloured by confidence"),
+        )?;
         written = vec![histogram, paths];
     }
     let p = s.params.clone().unwrap_or_default();
@@ -216,12 +360,22 @@ pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: 
             "plots": written,
         });
         if weights {
-            out["weights"] = trajectories.iter().map(|t| json!({ "index": t.index, "name": t.name, "weights": t.weights })).collect();
+            out["weights"] = trajectories
+                .iter()
+                .map(|t| json!({ "index": t.index, "name": t.name, "weights": t.weights }))
+                .collect();
         }
         println!("{out}");
         return Ok(ExitCode::SUCCESS);
     }
-    println!("dataset {dataset}: {} transitions scored (run {}), theta_n {} deg, mu {:.2}, actuator rule {}", s.transitions, s.run_id, p.theta_n_deg.unwrap_or_default(), p.mu.unwrap_or_default(), p.actuator_rule);
+    println!(
+        "dataset {dataset}: {} transitions scored (run {}), theta_n {} deg, mu {:.2}, actuator rule {}",
+        s.transitions,
+        s.run_id,
+        p.theta_n_deg.unwrap_or_default(),
+        p.mu.unwrap_or_default(),
+        p.actuator_rule
+    );
     println!("alpha (mean confidence)  {:.3}", s.alpha);
     println!("scored as noise (w = 0)  {:.1}%", 100.0 * s.noise_fraction);
     if let Some(auc) = s.roc_auc {
@@ -247,7 +401,11 @@ pub async fn score(conn: &Conn, dataset: i64, theta_n: Option<f64>, confidence: 
 fn print_histogram(h: &pb::Histogram, label: impl Fn(f64, f64) -> String, count_width: usize) {
     let most = h.counts.iter().copied().max().unwrap_or(1).max(1);
     for (i, c) in h.counts.iter().enumerate() {
-        println!("  {}{c:>count_width$} {}", label(h.edges[i], h.edges[i + 1]), "#".repeat((40 * c / most) as usize));
+        println!(
+            "  {}{c:>count_width$} {}",
+            label(h.edges[i], h.edges[i + 1]),
+            "#".repeat((40 * c / most) as usize)
+        );
     }
 }
 

@@ -59,7 +59,10 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
         println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
     } else if !conn.json {
         for j in &jobs {
-            println!("job {} {:?} queued: {} on datasets {:?}, seed {}, {} updates", j.id, j.name, j.algorithm, j.dataset_ids, j.seed, j.updates);
+            println!(
+                "job {} {:?} queued: {} on datasets {:?}, seed {}, {} updates",
+                j.id, j.name, j.algorithm, j.dataset_ids, j.seed, j.updates
+            );
         }
     }
     match (a.watch, jobs.first()) {
@@ -79,7 +82,9 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 format!("{:?}", j.dataset_ids),
                 j.seed.to_string(),
                 format!("{}/{}", j.step, j.updates),
-                j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
+                j.last_evaluation
+                    .as_ref()
+                    .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
                 output::best(j.best_tested.as_ref(), j.best_step, j.best_grasp_success_rate),
                 if j.policy_id > 0 { j.policy_id.to_string() } else { "-".to_owned() },
             ]
@@ -87,14 +92,45 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
         .collect()
 }
 
-pub async fn list(conn: &Conn, states: &[String], algorithm: Option<String>, dataset: Option<i64>, limit: u32) -> anyhow::Result<ExitCode> {
-    let states = states.iter().map(|s| state_from_name(s).map(i32::from)).collect::<anyhow::Result<Vec<_>>>()?;
-    let request = pb::ListJobsRequest { states, algorithm: algorithm.unwrap_or_default(), dataset_id: dataset.unwrap_or(0), limit };
+pub async fn list(
+    conn: &Conn,
+    states: &[String],
+    algorithm: Option<String>,
+    dataset: Option<i64>,
+    limit: u32,
+) -> anyhow::Result<ExitCode> {
+    let states = states
+        .iter()
+        .map(|s| state_from_name(s).map(i32::from))
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let request = pb::ListJobsRequest {
+        states,
+        algorithm: algorithm.unwrap_or_default(),
+        dataset_id: dataset.unwrap_or(0),
+        limit,
+    };
     let jobs = client(conn).list(conn.request(request)?).await?.into_inner().jobs;
     if conn.json {
         println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
     } else {
-        println!("{}", table(&["id", "name", "state", "algorithm", "datasets", "seed", "step", "success", "best", "policy"], job_rows(&jobs)));
+        println!(
+            "{}",
+            table(
+                &[
+                    "id",
+                    "name",
+                    "state",
+                    "algorithm",
+                    "datasets",
+                    "seed",
+                    "step",
+                    "success",
+                    "best",
+                    "policy"
+                ],
+                job_rows(&jobs)
+            )
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -104,7 +140,24 @@ pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     if conn.json {
         println!("{}", job_json(&j));
     } else {
-        println!("{}", table(&["id", "name", "state", "algorithm", "datasets", "seed", "step", "success", "best", "policy"], job_rows(std::slice::from_ref(&j))));
+        println!(
+            "{}",
+            table(
+                &[
+                    "id",
+                    "name",
+                    "state",
+                    "algorithm",
+                    "datasets",
+                    "seed",
+                    "step",
+                    "success",
+                    "best",
+                    "policy"
+                ],
+                job_rows(std::slice::from_ref(&j))
+            )
+        );
         if !j.message.is_empty() {
             println!("message: {}", j.message);
         }
@@ -140,9 +193,14 @@ fn say(bar: &indicatif::ProgressBar, json: bool, line: String) {
 /// Follows job `id` until it ends, reconnecting (from the last event seen) if the server
 /// goes away for a while. Ctrl-C detaches.
 pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
-    let bar = if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
+    let bar =
+        if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
     let mut reported_tenth = None;
-    bar.set_style(indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}").expect("template").progress_chars("=> "));
+    bar.set_style(
+        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}")
+            .expect("template")
+            .progress_chars("=> "),
+    );
     bar.set_prefix(format!("job {id}"));
     let last_seq = std::cell::Cell::new(0i64);
     let mut last_success = String::from("-");
@@ -167,9 +225,25 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_message(state_name(j.state));
             }
             Some(Body::Started(s)) => {
-                let how = if s.precision.is_empty() { String::new() } else { format!(" ({}, {} libtorch threads{})", s.precision, s.threads, if s.overlap { ", env beside the update" } else { "" }) };
+                let how = if s.precision.is_empty() {
+                    String::new()
+                } else {
+                    format!(
+                        " ({}, {} libtorch threads{})",
+                        s.precision,
+                        s.threads,
+                        if s.overlap { ", env beside the update" } else { "" }
+                    )
+                };
                 if s.resumed_from_step > 0 {
-                    say(&bar, conn.json, format!("attempt {}: resumed from update {}{how}", s.attempt, s.resumed_from_step));
+                    say(
+                        &bar,
+                        conn.json,
+                        format!(
+                            "attempt {}: resumed from update {}{how}",
+                            s.attempt, s.resumed_from_step
+                        ),
+                    );
                 } else if !how.is_empty() {
                     say(&bar, conn.json, format!("attempt {}: started{how}", s.attempt));
                 }
@@ -177,66 +251,115 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
             Some(Body::Progress(p)) => {
                 bar.set_length(p.updates);
                 bar.set_position(p.step);
-                let l = p.losses.clone().unwrap_or_default();
-                let line = format!("critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}", l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s);
+                let l = p.losses.unwrap_or_default();
+                let line = format!(
+                    "critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}",
+                    l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s
+                );
                 // Without a terminal, one line per tenth of the budget.
                 let tenth = 10 * p.step / p.updates.max(1);
                 if bar.is_hidden() && reported_tenth != Some(tenth) {
                     reported_tenth = Some(tenth);
-                    say(&bar, conn.json, format!("job {id} update {}/{}: {line}", p.step, p.updates));
+                    say(
+                        &bar,
+                        conn.json,
+                        format!("job {id} update {}/{}: {line}", p.step, p.updates),
+                    );
                 }
                 bar.set_message(line);
             }
             Some(Body::Evaluated(v)) => {
-                let e = v.evaluation.clone().unwrap_or_default();
+                let e = v.evaluation.unwrap_or_default();
                 last_success = percent(e.grasp_success_rate);
-                say(&bar, conn.json, format!(
-                    "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1}",
-                    v.step,
-                    output::grasp(&e),
-                    output::lift(&e),
-                    e.mean_episode_length,
-                    e.mean_table_touches
-                ));
+                say(
+                    &bar,
+                    conn.json,
+                    format!(
+                        "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1}",
+                        v.step,
+                        output::grasp(&e),
+                        output::lift(&e),
+                        e.mean_episode_length,
+                        e.mean_table_touches
+                    ),
+                );
             }
             Some(Body::Screened(v)) => {
-                let e = v.evaluation.clone().unwrap_or_default();
+                let e = v.evaluation.unwrap_or_default();
                 last_success = format!("screened {}", percent(e.lift_success_rate));
                 if v.kept {
-                    say(&bar, conn.json, format!("update {}: screening lift {}, grasp {}: kept", v.step, output::lift(&e), output::grasp(&e)));
+                    say(
+                        &bar,
+                        conn.json,
+                        format!(
+                            "update {}: screening lift {}, grasp {}: kept",
+                            v.step,
+                            output::lift(&e),
+                            output::grasp(&e)
+                        ),
+                    );
                 }
             }
             Some(Body::Tested(t)) => {
-                let e = t.evaluation.clone().unwrap_or_default();
-                let seeds: Vec<String> = t.seeds.iter().map(|s| percent(s.grasp_success_rate)).collect();
-                say(&bar, conn.json, format!(
-                    "re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, table touches {:.1} (grasp per test seed: {})",
-                    t.step,
-                    if t.last { " (last)" } else { "" },
-                    output::grasp(&e),
-                    output::lift(&e),
-                    e.mean_episode_length,
-                    e.mean_table_touches,
-                    seeds.join(", ")
-                ));
+                let e = t.evaluation.unwrap_or_default();
+                let seeds: Vec<String> =
+                    t.seeds.iter().map(|s| percent(s.grasp_success_rate)).collect();
+                say(
+                    &bar,
+                    conn.json,
+                    format!(
+                        "re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, table touches {:.1} (grasp per test seed: {})",
+                        t.step,
+                        if t.last { " (last)" } else { "" },
+                        output::grasp(&e),
+                        output::lift(&e),
+                        e.mean_episode_length,
+                        e.mean_table_touches,
+                        seeds.join(", ")
+                    ),
+                );
             }
-            Some(Body::Checkpoint(c)) if c.kind == "best" => say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step)),
+            Some(Body::Checkpoint(c)) if c.kind == "best" => {
+                say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step))
+            }
             Some(Body::Checkpoint(_)) => {}
             Some(Body::Finished(f)) => {
                 bar.finish_and_clear();
                 let state = state_name(f.state);
                 if !conn.json {
-                    let policy = if f.policy_id > 0 { format!("; policy {}", f.policy_id) } else { String::new() };
-                    let why = if f.message.is_empty() { String::new() } else { format!(": {}", f.message) };
+                    let policy = if f.policy_id > 0 {
+                        format!("; policy {}", f.policy_id)
+                    } else {
+                        String::new()
+                    };
+                    let why = if f.message.is_empty() {
+                        String::new()
+                    } else {
+                        format!(": {}", f.message)
+                    };
                     println!("job {id} {state}{why}{policy}");
                 }
-                return Some(if f.state == i32::from(pb::JobState::Succeeded) { ExitCode::SUCCESS } else { ExitCode::FAILURE });
+                return Some(if f.state == i32::from(pb::JobState::Succeeded) {
+                    ExitCode::SUCCESS
+                } else {
+                    ExitCode::FAILURE
+                });
             }
             None => {}
         }
         None
     };
-    let lost = |s: &tonic::Status| say(&bar, conn.json, format!("connection to ciqld lost ({}); reconnecting from event {}", s.message(), last_seq.get()));
+    let lost = |s: &tonic::Status| {
+        say(
+            &bar,
+            conn.json,
+            format!(
+                "connection to ciqld lost ({}); reconnecting from event {}",
+                s.message(),
+                last_seq.get()
+            ),
+        )
+    };
     let detached = || {
         bar.abandon();
         eprintln!("detached from job {id}; it keeps running (ciql watch {id} follows it again)");

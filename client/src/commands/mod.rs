@@ -1,7 +1,7 @@
 //! One function per `ciql` command, grouped by service: build the request, call, print
 //! (a table, or JSON with --json).
-use tonic::metadata::MetadataValue;
 use tonic::Request;
+use tonic::metadata::MetadataValue;
 
 use crate::Conn;
 
@@ -29,7 +29,13 @@ const RECONNECT_TRIES: u32 = 60;
 
 /// Whether a stream error means the connection (not the request) failed.
 fn connection_lost(s: &tonic::Status) -> bool {
-    matches!(s.code(), tonic::Code::Unavailable | tonic::Code::Unknown | tonic::Code::Internal | tonic::Code::Cancelled)
+    matches!(
+        s.code(),
+        tonic::Code::Unavailable
+            | tonic::Code::Unknown
+            | tonic::Code::Internal
+            | tonic::Code::Cancelled
+    )
 }
 
 /// Follows a server stream until it ends or `handle` returns an exit code, reopening it with
@@ -53,7 +59,11 @@ where
     loop {
         let mut stream = match open().await {
             Ok(stream) => stream,
-            Err(e) if failures < RECONNECT_TRIES && e.downcast_ref::<tonic::Status>().is_some_and(|s| s.code() == tonic::Code::Unavailable) => {
+            Err(e)
+                if failures < RECONNECT_TRIES
+                    && e.downcast_ref::<tonic::Status>()
+                        .is_some_and(|s| s.code() == tonic::Code::Unavailable) =>
+            {
                 failures += 1;
                 pause().await;
                 continue;

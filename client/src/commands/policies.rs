@@ -6,15 +6,21 @@ use anyhow::Context as _;
 use ciql_proto::v1::{self as pb, policies_client::PoliciesClient};
 use serde_json::json;
 
-use crate::output::{self, evaluation_json, percent, policy_json, table};
 use crate::Conn;
+use crate::output::{self, evaluation_json, percent, policy_json, table};
 
 fn client(conn: &Conn) -> PoliciesClient<tonic::transport::Channel> {
     PoliciesClient::new(conn.channel.clone())
 }
 
 pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
-    let policies = client(conn).list(conn.request(pb::ListPoliciesRequest { job_id: job.unwrap_or(0), env: String::new() })?).await?.into_inner().policies;
+    let policies = client(conn)
+        .list(
+            conn.request(pb::ListPoliciesRequest { job_id: job.unwrap_or(0), env: String::new() })?,
+        )
+        .await?
+        .into_inner()
+        .policies;
     if conn.json {
         println!("{}", serde_json::Value::Array(policies.iter().map(policy_json).collect()));
         return Ok(ExitCode::SUCCESS);
@@ -23,10 +29,14 @@ pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
         .iter()
         .map(|p| {
             let ckpt = |kind: &str| {
-                p.checkpoints.iter().find(|c| c.kind == kind).map_or("-".to_owned(), |c| match (&c.tested, c.grasp_success_rate) {
-                    (Some(t), _) => format!("update {}: re-tested {}", c.step, output::grasp(t)),
-                    (None, Some(s)) => format!("update {} (screened {})", c.step, percent(s)),
-                    (None, None) => format!("update {}", c.step),
+                p.checkpoints.iter().find(|c| c.kind == kind).map_or("-".to_owned(), |c| {
+                    match (&c.tested, c.grasp_success_rate) {
+                        (Some(t), _) => {
+                            format!("update {}: re-tested {}", c.step, output::grasp(t))
+                        }
+                        (None, Some(s)) => format!("update {} (screened {})", c.step, percent(s)),
+                        (None, None) => format!("update {}", c.step),
+                    }
                 })
             };
             vec![
@@ -37,11 +47,16 @@ pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
                 if p.job_id > 0 { p.job_id.to_string() } else { "-".to_owned() },
                 ckpt("best"),
                 ckpt("last"),
-                p.last_evaluation.as_ref().map_or("-".to_owned(), |e| format!("{} grasp, {} lift", output::grasp(e), output::lift(e))),
+                p.last_evaluation.as_ref().map_or("-".to_owned(), |e| {
+                    format!("{} grasp, {} lift", output::grasp(e), output::lift(e))
+                }),
             ]
         })
         .collect();
-    println!("{}", table(&["id", "name", "algorithm", "env", "job", "best", "last", "last evaluation"], rows));
+    println!(
+        "{}",
+        table(&["id", "name", "algorithm", "env", "job", "best", "last", "last evaluation"], rows)
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -50,11 +65,14 @@ pub async fn list(conn: &Conn, job: Option<i64>) -> anyhow::Result<ExitCode> {
 fn parse_observations(obs: Option<&str>, file: Option<&Path>) -> anyhow::Result<Vec<f32>> {
     let text = match (obs, file) {
         (Some(s), _) => s.to_owned(),
-        (None, Some(path)) => std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?,
+        (None, Some(path)) => {
+            std::fs::read_to_string(path).with_context(|| format!("reading {}", path.display()))?
+        }
         (None, None) => anyhow::bail!("give --obs or --obs-file"),
     };
     if text.trim_start().starts_with('[') {
-        let value: serde_json::Value = serde_json::from_str(&text).context("the observations are not valid JSON")?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).context("the observations are not valid JSON")?;
         let mut out = Vec::new();
         let mut push = |v: &serde_json::Value| -> anyhow::Result<()> {
             out.push(v.as_f64().with_context(|| format!("{v} is not a number"))? as f32);
@@ -74,9 +92,24 @@ fn parse_observations(obs: Option<&str>, file: Option<&Path>) -> anyhow::Result<
         .collect()
 }
 
-pub async fn act(conn: &Conn, policy: i64, obs: Option<&str>, file: Option<&Path>, checkpoint: String, sample: bool) -> anyhow::Result<ExitCode> {
+pub async fn act(
+    conn: &Conn,
+    policy: i64,
+    obs: Option<&str>,
+    file: Option<&Path>,
+    checkpoint: String,
+    sample: bool,
+) -> anyhow::Result<ExitCode> {
     let observations = parse_observations(obs, file)?;
-    let r = client(conn).act(conn.request(pb::ActRequest { policy_id: policy, checkpoint, observations, sample })?).await?.into_inner();
+    let r = client(conn)
+        .act(conn.request(pb::ActRequest {
+            policy_id: policy,
+            checkpoint,
+            observations,
+            sample,
+        })?)
+        .await?
+        .into_inner();
     let width = r.actions.len() / (r.batch.max(1) as usize);
     let rows: Vec<&[f32]> = r.actions.chunks(width.max(1)).collect();
     if conn.json {
@@ -89,21 +122,52 @@ pub async fn act(conn: &Conn, policy: i64, obs: Option<&str>, file: Option<&Path
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn reward(conn: &Conn, policy: i64, dataset: i64, checkpoint: String, plot: Option<&Path>) -> anyhow::Result<ExitCode> {
-    let request = pb::RecoverRewardRequest { policy_id: policy, checkpoint, input: Some(pb::recover_reward_request::Input::DatasetId(dataset)) };
+pub async fn reward(
+    conn: &Conn,
+    policy: i64,
+    dataset: i64,
+    checkpoint: String,
+    plot: Option<&Path>,
+) -> anyhow::Result<ExitCode> {
+    let request = pb::RecoverRewardRequest {
+        policy_id: policy,
+        checkpoint,
+        input: Some(pb::recover_reward_request::Input::DatasetId(dataset)),
+    };
     let r = client(conn).recover_reward(conn.request(request)?).await?.into_inner();
     if let Some(path) = plot {
-        crate::plot::return_against_length(path, &r.trajectories, r.pearson_return_length, &format!("policy {policy} on dataset {dataset}"))?;
+        crate::plot::return_against_length(
+            path,
+            &r.trajectories,
+            r.pearson_return_length,
+            &format!("policy {policy} on dataset {dataset}"),
+        )?;
     }
     if conn.json {
         let t: Vec<_> = r.trajectories.iter().map(|t| json!({ "index": t.index, "name": t.name, "length": t.length, "return": t.discounted_return })).collect();
-        println!("{}", json!({ "policy_id": policy, "dataset_id": dataset, "pearson_return_length": r.pearson_return_length, "trajectories": t, "plot": plot }));
+        println!(
+            "{}",
+            json!({ "policy_id": policy, "dataset_id": dataset, "pearson_return_length": r.pearson_return_length, "trajectories": t, "plot": plot })
+        );
         return Ok(ExitCode::SUCCESS);
     }
-    let rows = r.trajectories.iter().map(|t| vec![t.index.to_string(), t.name.clone(), t.length.to_string(), format!("{:.3}", t.discounted_return)]).collect();
+    let rows = r
+        .trajectories
+        .iter()
+        .map(|t| {
+            vec![
+                t.index.to_string(),
+                t.name.clone(),
+                t.length.to_string(),
+                format!("{:.3}", t.discounted_return),
+            ]
+        })
+        .collect();
     println!("{}", table(&["#", "trajectory", "length", "return"], rows));
     match r.pearson_return_length {
-        Some(p) => println!("Pearson r of return with length: {p:.3} (negative: shorter demonstrations earn more)"),
+        Some(p) => println!(
+            "Pearson r of return with length: {p:.3} (negative: shorter demonstrations earn more)"
+        ),
         None => println!("Pearson r of return with length: undefined (fewer than two lengths)"),
     }
     if let Some(path) = plot {
@@ -112,11 +176,30 @@ pub async fn reward(conn: &Conn, policy: i64, dataset: i64, checkpoint: String, 
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn eval(conn: &Conn, policy: i64, episodes: u32, seed: Option<u64>, horizon: u32, checkpoint: String) -> anyhow::Result<ExitCode> {
-    let r = client(conn).evaluate(conn.request(pb::EvaluateRequest { policy_id: policy, checkpoint, episodes, seed, horizon })?).await?.into_inner();
-    let e = r.evaluation.clone().unwrap_or_default();
+pub async fn eval(
+    conn: &Conn,
+    policy: i64,
+    episodes: u32,
+    seed: Option<u64>,
+    horizon: u32,
+    checkpoint: String,
+) -> anyhow::Result<ExitCode> {
+    let r = client(conn)
+        .evaluate(conn.request(pb::EvaluateRequest {
+            policy_id: policy,
+            checkpoint,
+            episodes,
+            seed,
+            horizon,
+        })?)
+        .await?
+        .into_inner();
+    let e = r.evaluation.unwrap_or_default();
     if conn.json {
-        println!("{}", json!({ "policy_id": policy, "evaluation": evaluation_json(r.evaluation.as_ref()), "seconds": r.seconds }));
+        println!(
+            "{}",
+            json!({ "policy_id": policy, "evaluation": evaluation_json(r.evaluation.as_ref()), "seconds": r.seconds })
+        );
     } else {
         println!(
             "policy {policy}: grasp success {}, lift success {} (95% Wilson intervals), mean length {:.1}, table touches {:.2} per episode ({:.1} s)",
@@ -137,7 +220,10 @@ mod tests {
     #[test]
     fn observations_parse_from_text_and_json() {
         assert_eq!(parse_observations(Some("1, 2 3"), None).unwrap(), [1.0, 2.0, 3.0]);
-        assert_eq!(parse_observations(Some("[[1, 2], [3, 4]]"), None).unwrap(), [1.0, 2.0, 3.0, 4.0]);
+        assert_eq!(
+            parse_observations(Some("[[1, 2], [3, 4]]"), None).unwrap(),
+            [1.0, 2.0, 3.0, 4.0]
+        );
         assert_eq!(parse_observations(Some("[5, 6]"), None).unwrap(), [5.0, 6.0]);
         assert!(parse_observations(Some("1, x"), None).is_err());
     }

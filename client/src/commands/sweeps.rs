@@ -4,7 +4,7 @@ use std::process::ExitCode;
 
 use anyhow::Context as _;
 use ciql_proto::v1::{self as pb, sweeps_client::SweepsClient};
-use serde_json::{json, Value};
+use serde_json::{Value, json};
 
 use super::datasets::confidence_params;
 use super::follow;
@@ -28,7 +28,17 @@ fn sweep_json(s: &pb::Sweep) -> Value {
 }
 
 fn summary_line(s: &pb::Sweep) -> String {
-    format!("sweep {} {:?}: {} jobs: {} queued, {} running, {} succeeded, {} failed, {} cancelled", s.id, s.name, s.jobs.len(), s.queued, s.running, s.succeeded, s.failed, s.cancelled)
+    format!(
+        "sweep {} {:?}: {} jobs: {} queued, {} running, {} succeeded, {} failed, {} cancelled",
+        s.id,
+        s.name,
+        s.jobs.len(),
+        s.queued,
+        s.running,
+        s.succeeded,
+        s.failed,
+        s.cancelled
+    )
 }
 
 fn print(conn: &Conn, s: &pb::Sweep) {
@@ -49,12 +59,30 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 j.seed.to_string(),
                 state_name(j.state).to_owned(),
                 format!("{}/{}", j.step, j.updates),
-                j.last_evaluation.as_ref().map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
+                j.last_evaluation
+                    .as_ref()
+                    .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
                 output::best(j.best_tested.as_ref(), j.best_step, None),
             ]
         })
         .collect();
-    println!("{}", table(&["job", "algorithm", "dataset", "theta_n", "seed", "state", "step", "last", "best (re-tested)"], rows));
+    println!(
+        "{}",
+        table(
+            &[
+                "job",
+                "algorithm",
+                "dataset",
+                "theta_n",
+                "seed",
+                "state",
+                "step",
+                "last",
+                "best (re-tested)"
+            ],
+            rows
+        )
+    );
 }
 
 pub async fn create(conn: &Conn, a: &SweepArgs) -> anyhow::Result<ExitCode> {
@@ -75,12 +103,32 @@ pub async fn create(conn: &Conn, a: &SweepArgs) -> anyhow::Result<ExitCode> {
 }
 
 pub async fn list(conn: &Conn) -> anyhow::Result<ExitCode> {
-    let sweeps = client(conn).list(conn.request(pb::ListSweepsRequest {})?).await?.into_inner().sweeps;
+    let sweeps =
+        client(conn).list(conn.request(pb::ListSweepsRequest {})?).await?.into_inner().sweeps;
     if conn.json {
         println!("{}", Value::Array(sweeps.iter().map(sweep_json).collect()));
     } else {
-        let rows = sweeps.iter().map(|s| vec![s.id.to_string(), s.name.clone(), s.jobs.len().to_string(), s.running.to_string(), s.succeeded.to_string(), (s.failed + s.cancelled).to_string(), s.created_at.clone()]).collect();
-        println!("{}", table(&["id", "name", "jobs", "running", "succeeded", "failed or cancelled", "created"], rows));
+        let rows = sweeps
+            .iter()
+            .map(|s| {
+                vec![
+                    s.id.to_string(),
+                    s.name.clone(),
+                    s.jobs.len().to_string(),
+                    s.running.to_string(),
+                    s.succeeded.to_string(),
+                    (s.failed + s.cancelled).to_string(),
+                    s.created_at.clone(),
+                ]
+            })
+            .collect();
+        println!(
+            "{}",
+            table(
+                &["id", "name", "jobs", "running", "succeeded", "failed or cancelled", "created"],
+                rows
+            )
+        );
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -91,7 +139,10 @@ pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
 }
 
 pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
-    print(conn, &client(conn).cancel(conn.request(pb::GetSweepRequest { id })?).await?.into_inner());
+    print(
+        conn,
+        &client(conn).cancel(conn.request(pb::GetSweepRequest { id })?).await?.into_inner(),
+    );
     Ok(ExitCode::SUCCESS)
 }
 
@@ -110,9 +161,17 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
             println!("{line}");
         }
         last = line;
-        s.finished.then_some(if s.failed == 0 && s.cancelled == 0 { ExitCode::SUCCESS } else { ExitCode::FAILURE })
+        s.finished.then_some(if s.failed == 0 && s.cancelled == 0 {
+            ExitCode::SUCCESS
+        } else {
+            ExitCode::FAILURE
+        })
     };
-    let detached = || eprintln!("detached from sweep {id}; its jobs keep running (ciql sweep watch {id} follows it again)");
+    let detached = || {
+        eprintln!(
+            "detached from sweep {id}; its jobs keep running (ciql sweep watch {id} follows it again)"
+        )
+    };
     follow(open, handle, |_| {}, detached).await
 }
 
@@ -124,9 +183,20 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
         let md = dir.join("report.md");
         std::fs::write(&md, &r.markdown).with_context(|| format!("writing {}", md.display()))?;
         let theta = dir.join("success_vs_theta.png");
-        crate::plot::success_against_theta(&theta, &r.algorithms, &r.success_by_theta, &format!("sweep {id}: grasp success against theta_n"))?;
+        crate::plot::success_against_theta(
+            &theta,
+            &r.algorithms,
+            &r.success_by_theta,
+            &format!("sweep {id}: grasp success against theta_n"),
+        )?;
         let alignment = dir.join("alignment.png");
-        crate::plot::alignment_by_algorithm(&alignment, &r.algorithms, &r.alignment, &r.algorithms_summary, &format!("sweep {id}: recovered return against length"))?;
+        crate::plot::alignment_by_algorithm(
+            &alignment,
+            &r.algorithms,
+            &r.alignment,
+            &r.algorithms_summary,
+            &format!("sweep {id}: recovered return against length"),
+        )?;
         written = vec![md, theta, alignment];
     }
     if conn.json {
@@ -139,7 +209,9 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
             })
         };
         let stat = |s: &Option<pb::Stat>| s.as_ref().map_or(Value::Null, cell);
-        let rows = |t: &[pb::TableRow]| t.iter().map(|row| json!({ "key": row.key, "cells": row.cells.iter().map(cell).collect::<Vec<_>>() })).collect::<Vec<_>>();
+        let rows = |t: &[pb::TableRow]| {
+            t.iter().map(|row| json!({ "key": row.key, "cells": row.cells.iter().map(cell).collect::<Vec<_>>() })).collect::<Vec<_>>()
+        };
         println!(
             "{}",
             json!({

@@ -1,14 +1,17 @@
 //! health, info.
 use std::process::ExitCode;
 
-use ciql_proto::v1::{system_client::SystemClient, GetInfoRequest};
-use tonic_health::pb::{health_check_response::ServingStatus, health_client::HealthClient, HealthCheckRequest};
+use ciql_proto::v1::{GetInfoRequest, system_client::SystemClient};
+use tonic_health::pb::{
+    HealthCheckRequest, health_check_response::ServingStatus, health_client::HealthClient,
+};
 
 use crate::Conn;
 
 pub async fn health(conn: &Conn, service: String) -> anyhow::Result<ExitCode> {
     let mut client = HealthClient::new(conn.channel.clone());
-    let status = client.check(HealthCheckRequest { service: service.clone() }).await?.into_inner().status();
+    let status =
+        client.check(HealthCheckRequest { service: service.clone() }).await?.into_inner().status();
     let name = status.as_str_name();
     if conn.json {
         println!("{}", serde_json::json!({ "service": service, "status": name }));

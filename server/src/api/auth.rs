@@ -21,15 +21,15 @@ impl Auth {
 impl tonic::service::Interceptor for Auth {
     fn call(&mut self, request: Request<()>) -> Result<Request<()>, Status> {
         let Some(token) = &self.token else { return Ok(request) };
-        let header = request
-            .metadata()
-            .get("authorization")
-            .ok_or_else(|| Error::Unauthenticated("missing token: send the metadata `authorization: Bearer TOKEN`".into()))?;
-        let presented = header
-            .to_str()
-            .ok()
-            .and_then(|v| v.strip_prefix("Bearer "))
-            .ok_or_else(|| Error::Unauthenticated("the authorization metadata is not `Bearer TOKEN`".into()))?;
+        let header = request.metadata().get("authorization").ok_or_else(|| {
+            Error::Unauthenticated(
+                "missing token: send the metadata `authorization: Bearer TOKEN`".into(),
+            )
+        })?;
+        let presented =
+            header.to_str().ok().and_then(|v| v.strip_prefix("Bearer ")).ok_or_else(|| {
+                Error::Unauthenticated("the authorization metadata is not `Bearer TOKEN`".into())
+            })?;
         if bool::from(presented.as_bytes().ct_eq(token)) {
             Ok(request)
         } else {

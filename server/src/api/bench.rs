@@ -4,7 +4,7 @@
 use std::path::Path;
 use std::time::{Duration, Instant};
 
-use ciql_proto::v1::{policies_client::PoliciesClient, ActRequest};
+use ciql_proto::v1::{ActRequest, policies_client::PoliciesClient};
 use serde::Serialize;
 use tokio::net::TcpListener;
 use tonic::transport::Channel;
@@ -39,15 +39,44 @@ pub struct ServeBench {
     pub checkpoint: Option<std::path::PathBuf>,
 }
 
-async fn register(store: &Store, data_dir: &Path, bench: &ServeBench) -> anyhow::Result<(i64, usize, String)> {
+async fn register(
+    store: &Store,
+    data_dir: &Path,
+    bench: &ServeBench,
+) -> anyhow::Result<(i64, usize, String)> {
     let (dir, label) = match &bench.checkpoint {
-        Some(dir) => (std::fs::canonicalize(dir).map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", dir.display()))?, dir.display().to_string()),
+        Some(dir) => (
+            std::fs::canonicalize(dir)
+                .map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", dir.display()))?,
+            dir.display().to_string(),
+        ),
         None => {
             let dir = data_dir.join("bench").join("last");
-            let config = LearnerConfig { hidden: vec![bench.hidden, bench.hidden], ..LearnerConfig::new(Algorithm::CiqlA) };
+            let config = LearnerConfig {
+                hidden: vec![bench.hidden, bench.hidden],
+                ..LearnerConfig::new(Algorithm::CiqlA)
+            };
             let spec = crate::sim::registry::spec("iiwa-lift-v1")?;
-            let learner = Learner::new(config.clone(), spec.observation_size, spec.action_size, 0.5, tch::Device::Cpu, 0)?;
-            checkpoint::save(&learner, &Manifest { learner: config, env: spec, mean_confidence: 0.5, updates: 0, success_rate: None, tested: None }, &dir)?;
+            let learner = Learner::new(
+                config.clone(),
+                spec.observation_size,
+                spec.action_size,
+                0.5,
+                tch::Device::Cpu,
+                0,
+            )?;
+            checkpoint::save(
+                &learner,
+                &Manifest {
+                    learner: config,
+                    env: spec,
+                    mean_confidence: 0.5,
+                    updates: 0,
+                    success_rate: None,
+                    tested: None,
+                },
+                &dir,
+            )?;
             (dir, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
         }
     };
@@ -59,7 +88,15 @@ async fn register(store: &Store, data_dir: &Path, bench: &ServeBench) -> anyhow:
         env: manifest.env.id.clone(),
         observation_size: manifest.env.observation_size,
         action_size: manifest.env.action_size,
-        checkpoints: vec![CheckpointRow { kind: "last".into(), step: manifest.updates as u64, success_rate: manifest.success_rate, path: dir.to_string_lossy().into_owned(), sha256, bytes, tested: None }],
+        checkpoints: vec![CheckpointRow {
+            kind: "last".into(),
+            step: manifest.updates as u64,
+            success_rate: manifest.success_rate,
+            path: dir.to_string_lossy().into_owned(),
+            sha256,
+            bytes,
+            tested: None,
+        }],
     };
     Ok((store.insert_policy(&policy).await?, manifest.env.observation_size, label))
 }
@@ -74,21 +111,48 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
     let store = Store::open(&data_dir).await?;
     let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
     let (policy_id, obs_dim, label) = register(&store, &data_dir, &bench).await?;
-    let scheduler = Scheduler::start(store.clone(), SchedulerConfig { max_concurrent: 1, max_queued: 1, data_dir: data_dir.clone(), assets: crate::sim::scene::assets_dir(), max_crashes: 3 }, start_id).await?;
+    let scheduler = Scheduler::start(
+        store.clone(),
+        SchedulerConfig {
+            max_concurrent: 1,
+            max_queued: 1,
+            data_dir: data_dir.clone(),
+            assets: crate::sim::scene::assets_dir(),
+            max_crashes: 3,
+        },
+        start_id,
+    )
+    .await?;
     let limits = Limits::default();
-    let ctx = Context::new(store.clone(), scheduler, data_dir.clone(), crate::sim::scene::assets_dir(), limits);
+    let ctx = Context::new(
+        store.clone(),
+        scheduler,
+        data_dir.clone(),
+        crate::sim::scene::assets_dir(),
+        limits,
+    );
     let listener = TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
     let server = tokio::spawn(super::run(listener, ctx, Auth::new(None), None, async move {
         let _ = stopped.await;
     }));
-    let bench_params = Params { callers: bench.callers, connections: bench.connections, latency_calls: bench.latency_calls, seconds: bench.seconds };
+    let bench_params = Params {
+        callers: bench.callers,
+        connections: bench.connections,
+        latency_calls: bench.latency_calls,
+        seconds: bench.seconds,
+    };
 
     // The callers run on a runtime of their own, as a separate client program would.
     let clients = tokio::runtime::Builder::new_current_thread().enable_all().build()?;
-    let measured = std::thread::spawn(move || clients.block_on(measure(addr, policy_id, obs_dim, bench_params)));
-    let (micros, total, elapsed) = tokio::task::spawn_blocking(move || measured.join()).await?.map_err(|_| anyhow::anyhow!("the benchmark's callers panicked"))??;
+    let measured = std::thread::spawn(move || {
+        clients.block_on(measure(addr, policy_id, obs_dim, bench_params))
+    });
+    let (micros, total, elapsed) =
+        tokio::task::spawn_blocking(move || measured.join())
+            .await?
+            .map_err(|_| anyhow::anyhow!("the benchmark's callers panicked"))??;
     let _ = stop.send(());
     server.await??;
     store.close().await;
@@ -114,13 +178,23 @@ struct Params {
 }
 
 /// Latency (sorted, microseconds), calls completed and seconds of the throughput run.
-async fn measure(addr: std::net::SocketAddr, policy_id: i64, obs_dim: usize, bench: Params) -> anyhow::Result<(Vec<f64>, u64, f64)> {
+async fn measure(
+    addr: std::net::SocketAddr,
+    policy_id: i64,
+    obs_dim: usize,
+    bench: Params,
+) -> anyhow::Result<(Vec<f64>, u64, f64)> {
     let mut channels = Vec::new();
     for _ in 0..bench.connections.max(1) {
         channels.push(Channel::from_shared(format!("http://{addr}"))?.connect().await?);
     }
     let observation: Vec<f32> = (0..obs_dim).map(|i| (i as f32 * 0.37).sin() * 0.5).collect();
-    let request = move || ActRequest { policy_id, checkpoint: String::new(), observations: observation.clone(), sample: false };
+    let request = move || ActRequest {
+        policy_id,
+        checkpoint: String::new(),
+        observations: observation.clone(),
+        sample: false,
+    };
 
     // Latency: one caller, one observation per call, after a warm-up (loads the policy).
     let mut client = PoliciesClient::new(channels[0].clone());

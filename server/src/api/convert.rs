@@ -16,23 +16,44 @@ pub fn name(field: &str, value: &str) -> Result<()> {
     if value.is_empty() || value.len() > 100 {
         return Err(Error::invalid(field, format!("{value:?}: a name has 1 to 100 characters")));
     }
-    if let Some(c) = value.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-'))) {
-        return Err(Error::invalid(field, format!("{value:?}: {c:?} is not a letter, digit, '.', '_' or '-'")));
+    if let Some(c) =
+        value.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-')))
+    {
+        return Err(Error::invalid(
+            field,
+            format!("{value:?}: {c:?} is not a letter, digit, '.', '_' or '-'"),
+        ));
     }
     Ok(())
 }
 
 /// A row-major batch of `width`-number rows: its row count, refusing empty or ragged input
 /// and numbers outside `bound` (non-finite ones included).
-pub fn rows(field: &str, values: &[f32], width: usize, what: &str, bound: crate::bounds::Bound<f32>) -> Result<usize> {
+pub fn rows(
+    field: &str,
+    values: &[f32],
+    width: usize,
+    what: &str,
+    bound: crate::bounds::Bound<f32>,
+) -> Result<usize> {
     if values.is_empty() {
-        return Err(Error::invalid(field, format!("empty: send at least one {what} of {width} numbers")));
+        return Err(Error::invalid(
+            field,
+            format!("empty: send at least one {what} of {width} numbers"),
+        ));
     }
-    if values.len() % width != 0 {
-        return Err(Error::invalid(field, format!("{} numbers is not a whole number of {width}-number {what}s", values.len())));
+    if !values.len().is_multiple_of(width) {
+        return Err(Error::invalid(
+            field,
+            format!("{} numbers is not a whole number of {width}-number {what}s", values.len()),
+        ));
     }
     if let Some(i) = values.iter().position(|&v| !bound.contains(v)) {
-        let reason = if values[i].is_finite() { format!("{} is outside {bound}", values[i]) } else { format!("{} is not a finite number", values[i]) };
+        let reason = if values[i].is_finite() {
+            format!("{} is outside {bound}", values[i])
+        } else {
+            format!("{} is not a finite number", values[i])
+        };
         return Err(Error::invalid(format!("{field}[{i}]"), reason));
     }
     Ok(values.len() / width)
@@ -64,7 +85,11 @@ pub fn dataset_to_pb(d: &DatasetInfo) -> pb::Dataset {
         labelled: d.labelled,
         sha256: d.content_sha256.clone(),
         created_at: d.created_at.clone(),
-        parts: d.parts().into_iter().map(|(dataset_id, trajectories)| pb::DatasetPart { dataset_id, trajectories }).collect(),
+        parts: d
+            .parts()
+            .into_iter()
+            .map(|(dataset_id, trajectories)| pb::DatasetPart { dataset_id, trajectories })
+            .collect(),
         observation_size: d.observation_size as u32,
         action_size: d.action_size as u32,
     }
@@ -72,27 +97,44 @@ pub fn dataset_to_pb(d: &DatasetInfo) -> pb::Dataset {
 
 /// Confidence parameters from a request (unset fields take the defaults); errors name
 /// fields inside `prefix`.
-pub fn confidence_from_pb(p: Option<&pb::ConfidenceParams>, prefix: &str) -> Result<ConfidenceParams> {
+pub fn confidence_from_pb(
+    p: Option<&pb::ConfidenceParams>,
+    prefix: &str,
+) -> Result<ConfidenceParams> {
     let p = p.cloned().unwrap_or_default();
     let mut c = ConfidenceParams::default();
     if let Some(t) = p.theta_n_deg {
         c.theta_n_deg = t;
     }
     match (p.mu, p.epsilon) {
-        (Some(_), Some(_)) => return Err(Error::invalid(format!("{prefix}.epsilon"), "give mu or epsilon, not both")),
+        (Some(_), Some(_)) => {
+            return Err(Error::invalid(
+                format!("{prefix}.epsilon"),
+                "give mu or epsilon, not both",
+            ));
+        }
         (Some(mu), None) => c.mu = mu,
-        (None, Some(e)) => c.mu = ConfidenceParams::mu_from_epsilon(e).map_err(|e| e.within(prefix))?,
+        (None, Some(e)) => {
+            c.mu = ConfidenceParams::mu_from_epsilon(e).map_err(|e| e.within(prefix))?
+        }
         (None, None) => {}
     }
     let weight = p.actuator_weight.unwrap_or(1.5);
     c.actuator = match p.actuator_rule.as_str() {
         "" | "paper" => match ActuatorRule::PAPER_LIFT {
-            ActuatorRule::Reward { grasp_reward, near_reward, near_weight, .. } => ActuatorRule::Reward { grasp_reward, near_reward, weight, near_weight },
+            ActuatorRule::Reward { grasp_reward, near_reward, near_weight, .. } => {
+                ActuatorRule::Reward { grasp_reward, near_reward, weight, near_weight }
+            }
             other => other,
         },
         "none" => ActuatorRule::None,
         "distance" => ActuatorRule::Distance { radius: p.actuator_radius.unwrap_or(0.02), weight },
-        other => return Err(Error::invalid(format!("{prefix}.actuator_rule"), format!("{other:?} is not paper, distance or none"))),
+        other => {
+            return Err(Error::invalid(
+                format!("{prefix}.actuator_rule"),
+                format!("{other:?} is not paper, distance or none"),
+            ));
+        }
     };
     c.validate().map_err(|e| e.within(prefix))?;
     Ok(c)
@@ -104,12 +146,24 @@ pub fn confidence_to_pb(c: &ConfidenceParams) -> pb::ConfidenceParams {
         ActuatorRule::Reward { weight, .. } => ("paper", Some(weight), None),
         ActuatorRule::Distance { radius, weight } => ("distance", Some(weight), Some(radius)),
     };
-    pb::ConfidenceParams { theta_n_deg: Some(c.theta_n_deg), mu: Some(c.mu), epsilon: None, actuator_rule: rule.to_owned(), actuator_weight: weight, actuator_radius: radius }
+    pb::ConfidenceParams {
+        theta_n_deg: Some(c.theta_n_deg),
+        mu: Some(c.mu),
+        epsilon: None,
+        actuator_rule: rule.to_owned(),
+        actuator_weight: weight,
+        actuator_radius: radius,
+    }
 }
 
-pub fn score_summary_to_pb(run_id: i64, s: &ConfidenceSummary, params: &ConfidenceParams) -> pb::ScoreSummary {
+pub fn score_summary_to_pb(
+    run_id: i64,
+    s: &ConfidenceSummary,
+    params: &ConfidenceParams,
+) -> pb::ScoreSummary {
     // Bins of width 0.1 over [0, 1], then one for the actuator stage's weights above 1.
-    let mut edges: Vec<f64> = (0..=HISTOGRAM_BINS).map(|i| i as f64 / HISTOGRAM_BINS as f64).collect();
+    let mut edges: Vec<f64> =
+        (0..=HISTOGRAM_BINS).map(|i| i as f64 / HISTOGRAM_BINS as f64).collect();
     edges.push(2.0);
     pb::ScoreSummary {
         run_id,
@@ -126,7 +180,12 @@ pub fn score_summary_to_pb(run_id: i64, s: &ConfidenceSummary, params: &Confiden
 /// Every value is checked against its bound ([`crate::bounds::train`]) by
 /// `TrainConfig::validate`; widths are converted with checks, never truncated. Returns it
 /// with the progress-report interval.
-pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: ConfidenceParams, seed: u64) -> Result<(TrainConfig, u64)> {
+pub fn train_config(
+    algorithm: Algorithm,
+    s: &pb::TrainSettings,
+    confidence: ConfidenceParams,
+    seed: u64,
+) -> Result<(TrainConfig, u64)> {
     // u64 and u32 settings become usize on the 64-bit targets ciqld builds for; saturate
     // rather than wrap anywhere else, so that the bound refuses them.
     let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX);
@@ -148,7 +207,8 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
         learner.init = Init::parse(&s.init).map_err(|e| e.within("settings"))?;
     }
     if !s.ciqle_chi2.is_empty() {
-        learner.ciqle_chi2 = Chi2Weighting::parse(&s.ciqle_chi2).map_err(|e| e.within("settings"))?;
+        learner.ciqle_chi2 =
+            Chi2Weighting::parse(&s.ciqle_chi2).map_err(|e| e.within("settings"))?;
     }
     if !s.filter.is_empty() {
         learner.filter = FilterForm::parse(&s.filter).map_err(|e| e.within("settings"))?;
@@ -158,11 +218,13 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.seed = seed;
     c.updates = s.updates.map_or(c.updates, size);
     c.warmup_steps = s.warmup_steps.map_or(c.warmup_steps, size);
-    c.env_steps_per_update = s.env_steps_per_update.map_or(c.env_steps_per_update, |v| size(v.into()));
+    c.env_steps_per_update =
+        s.env_steps_per_update.map_or(c.env_steps_per_update, |v| size(v.into()));
     c.agent_buffer = s.agent_buffer.map_or(c.agent_buffer, size);
     c.train_horizon = s.train_horizon.map_or(c.train_horizon, |v| size(v.into()));
     if !s.warmup_policy.is_empty() {
-        c.warmup_policy = WarmupPolicy::parse(&s.warmup_policy).map_err(|e| e.within("settings"))?;
+        c.warmup_policy =
+            WarmupPolicy::parse(&s.warmup_policy).map_err(|e| e.within("settings"))?;
     }
     c.distinct_agent_batches = s.distinct_agent_batches.unwrap_or(c.distinct_agent_batches);
     c.screen_every = s.screen_every.map_or(c.screen_every, size);
@@ -177,12 +239,15 @@ pub fn train_config(algorithm: Algorithm, s: &pb::TrainSettings, confidence: Con
     c.precision = PrecisionSetting::parse(&s.precision).map_err(|e| e.within("settings"))?;
     c.overlap = s.overlap.unwrap_or(c.overlap);
     c.validate().map_err(|e| e.within("settings"))?;
-    let report_every = crate::bounds::train::REPORT_EVERY.check(s.report_every.unwrap_or(100)).map_err(|e| e.within("settings"))?;
+    let report_every = crate::bounds::train::REPORT_EVERY
+        .check(s.report_every.unwrap_or(100))
+        .map_err(|e| e.within("settings"))?;
     Ok((c, report_every))
 }
 
 pub fn evaluation_to_pb(e: &Evaluation) -> pb::Evaluation {
-    let ((grasp_ci95_low, grasp_ci95_high), (lift_ci95_low, lift_ci95_high)) = (e.grasp_ci95(), e.lift_ci95());
+    let ((grasp_ci95_low, grasp_ci95_high), (lift_ci95_low, lift_ci95_high)) =
+        (e.grasp_ci95(), e.lift_ci95());
     pb::Evaluation {
         episodes: e.episodes as u32,
         grasp_success_rate: e.grasp_success_rate,
@@ -265,18 +330,44 @@ pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
     use pb::job_event::Body;
     let body = match Event::from_json(&e.body)? {
         Event::Started { attempt, resumed_from_step, precision, overlap, threads } => {
-            Body::Started(pb::JobStarted { attempt, resumed_from_step, precision: precision.map(|p| p.name().to_owned()).unwrap_or_default(), overlap, threads })
+            Body::Started(pb::JobStarted {
+                attempt,
+                resumed_from_step,
+                precision: precision.map(|p| p.name().to_owned()).unwrap_or_default(),
+                overlap,
+                threads,
+            })
         }
         Event::Progress { step, updates, losses, updates_per_sec, eta_s } => {
-            Body::Progress(pb::JobProgress { step, updates, losses: Some(losses_to_pb(&losses)), updates_per_sec, eta_s })
+            Body::Progress(pb::JobProgress {
+                step,
+                updates,
+                losses: Some(losses_to_pb(&losses)),
+                updates_per_sec,
+                eta_s,
+            })
         }
-        Event::Evaluated { step, evaluation } => Body::Evaluated(pb::JobEvaluated { step, evaluation: Some(evaluation_to_pb(&evaluation)) }),
-        Event::Screened { step, evaluation, kept } => Body::Screened(pb::JobScreened { step, evaluation: Some(evaluation_to_pb(&evaluation)), kept }),
-        Event::Tested { step, last, evaluation, seeds } => {
-            Body::Tested(pb::JobTested { step, last, evaluation: Some(evaluation_to_pb(&evaluation)), seeds: seeds.iter().map(evaluation_to_pb).collect() })
-        }
+        Event::Evaluated { step, evaluation } => Body::Evaluated(pb::JobEvaluated {
+            step,
+            evaluation: Some(evaluation_to_pb(&evaluation)),
+        }),
+        Event::Screened { step, evaluation, kept } => Body::Screened(pb::JobScreened {
+            step,
+            evaluation: Some(evaluation_to_pb(&evaluation)),
+            kept,
+        }),
+        Event::Tested { step, last, evaluation, seeds } => Body::Tested(pb::JobTested {
+            step,
+            last,
+            evaluation: Some(evaluation_to_pb(&evaluation)),
+            seeds: seeds.iter().map(evaluation_to_pb).collect(),
+        }),
         Event::Checkpoint { step, kind } => Body::Checkpoint(pb::CheckpointSaved { step, kind }),
-        Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished { state: state_to_pb(state).into(), message, policy_id: policy_id.unwrap_or(0) }),
+        Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished {
+            state: state_to_pb(state).into(),
+            message,
+            policy_id: policy_id.unwrap_or(0),
+        }),
     };
     Ok(pb::JobEvent { job_id: e.job_id, seq: e.seq, at: e.at.clone(), body: Some(body) })
 }

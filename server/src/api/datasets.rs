@@ -9,8 +9,8 @@ use tokio::io::AsyncWriteExt as _;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert;
 use super::Context;
+use super::convert;
 use crate::demos::{dataset, robomimic_hdf5, robosuite_hdf5};
 use crate::error::{Error, Result};
 use crate::learn::confidence;
@@ -29,13 +29,20 @@ impl DatasetsApi {
 
     /// Takes `bytes` more of the in-flight upload budget for this call (merged into
     /// `held`), or answers RESOURCE_EXHAUSTED when other uploads hold it.
-    fn reserve(&self, held: &mut Option<tokio::sync::OwnedSemaphorePermit>, bytes: u64) -> Result<()> {
-        let over = || Error::ResourceExhausted(format!(
-            "uploads in progress hold the server's upload budget of {} bytes (--max-inflight-upload-bytes); retry when they finish",
-            self.ctx.limits.max_inflight_upload_bytes
-        ));
+    fn reserve(
+        &self,
+        held: &mut Option<tokio::sync::OwnedSemaphorePermit>,
+        bytes: u64,
+    ) -> Result<()> {
+        let over = || {
+            Error::ResourceExhausted(format!(
+                "uploads in progress hold the server's upload budget of {} bytes (--max-inflight-upload-bytes); retry when they finish",
+                self.ctx.limits.max_inflight_upload_bytes
+            ))
+        };
         let n = u32::try_from(bytes).map_err(|_| over())?;
-        let permit = self.ctx.upload_budget.clone().try_acquire_many_owned(n).map_err(|_| over())?;
+        let permit =
+            self.ctx.upload_budget.clone().try_acquire_many_owned(n).map_err(|_| over())?;
         match held {
             Some(h) => h.merge(permit),
             None => *held = Some(permit),
@@ -46,24 +53,49 @@ impl DatasetsApi {
     /// Spools HDF5 chunks to a temporary file in the data folder (removed however the call
     /// ends), then parses it off the executor, checking every array's declared shape
     /// before reading it. The parse stops when the call is dropped or the server stops.
-    async fn receive_hdf5(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec, held: &mut Option<tokio::sync::OwnedSemaphorePermit>) -> Result<robosuite_hdf5::RecordedFile> {
+    async fn receive_hdf5(
+        &self,
+        stream: &mut Streaming<pb::UploadRequest>,
+        spec: &registry::EnvSpec,
+        held: &mut Option<tokio::sync::OwnedSemaphorePermit>,
+    ) -> Result<robosuite_hdf5::RecordedFile> {
         let tmp = self.ctx.data_dir.join("tmp");
-        tokio::fs::create_dir_all(&tmp).await.map_err(|e| Error::io("creating the upload spool folder", e))?;
-        let spool = tempfile::Builder::new().prefix("upload-").suffix(".hdf5").tempfile_in(&tmp).map_err(|e| Error::io("creating an upload spool", e))?;
-        let mut file = tokio::fs::File::from_std(spool.reopen().map_err(|e| Error::io("opening an upload spool", e))?);
+        tokio::fs::create_dir_all(&tmp)
+            .await
+            .map_err(|e| Error::io("creating the upload spool folder", e))?;
+        let spool = tempfile::Builder::new()
+            .prefix("upload-")
+            .suffix(".hdf5")
+            .tempfile_in(&tmp)
+            .map_err(|e| Error::io("creating an upload spool", e))?;
+        let mut file = tokio::fs::File::from_std(
+            spool.reopen().map_err(|e| Error::io("opening an upload spool", e))?,
+        );
         let mut total = 0u64;
         while let Some(message) = stream.message().await.map_err(broken)? {
             match message.item {
                 Some(Item::Chunk(bytes)) => {
                     total += bytes.len() as u64;
                     if total > self.ctx.limits.max_upload_bytes {
-                        return Err(Error::ResourceExhausted(format!("upload over the limit of {} bytes", self.ctx.limits.max_upload_bytes)));
+                        return Err(Error::ResourceExhausted(format!(
+                            "upload over the limit of {} bytes",
+                            self.ctx.limits.max_upload_bytes
+                        )));
                     }
                     self.reserve(held, bytes.len() as u64)?;
-                    file.write_all(&bytes).await.map_err(|e| Error::io("writing an upload spool", e))?;
+                    file.write_all(&bytes)
+                        .await
+                        .map_err(|e| Error::io("writing an upload spool", e))?;
                 }
-                Some(Item::Header(_)) => return Err(Error::invalid("header", "a second header; send it once, first")),
-                Some(Item::Trajectory(_)) => return Err(Error::invalid("trajectory", "format HDF5 takes file chunks, not trajectories")),
+                Some(Item::Header(_)) => {
+                    return Err(Error::invalid("header", "a second header; send it once, first"));
+                }
+                Some(Item::Trajectory(_)) => {
+                    return Err(Error::invalid(
+                        "trajectory",
+                        "format HDF5 takes file chunks, not trajectories",
+                    ));
+                }
                 None => return Err(Error::invalid("item", "an empty message")),
             }
         }
@@ -77,7 +109,11 @@ impl DatasetsApi {
         tokio::task::spawn_blocking(move || {
             let path = spool.path().to_owned();
             let stop = || token.is_cancelled();
-            let read = if robomimic_hdf5::is_robomimic(&path) { robomimic_hdf5::read(&path, &spec, &limits, &stop) } else { robosuite_hdf5::read_with(&path, &limits, None, &stop) };
+            let read = if robomimic_hdf5::is_robomimic(&path) {
+                robomimic_hdf5::read(&path, &spec, &limits, &stop)
+            } else {
+                robosuite_hdf5::read_with(&path, &limits, None, &stop)
+            };
             // The file's problems are the chunks' problems, as the caller sent them.
             read.map_err(|e| match e {
                 Error::InvalidArgument { reason, .. } => Error::invalid("chunk", reason),
@@ -90,7 +126,12 @@ impl DatasetsApi {
 
     /// Converts each trajectory as it arrives. The budget holds what the call keeps: a
     /// converted trajectory (states and next states, float64) is about twice its message.
-    async fn receive_trajectories(&self, stream: &mut Streaming<pb::UploadRequest>, spec: &registry::EnvSpec, held: &mut Option<tokio::sync::OwnedSemaphorePermit>) -> Result<Vec<robosuite_hdf5::RecordedDemo>> {
+    async fn receive_trajectories(
+        &self,
+        stream: &mut Streaming<pb::UploadRequest>,
+        spec: &registry::EnvSpec,
+        held: &mut Option<tokio::sync::OwnedSemaphorePermit>,
+    ) -> Result<Vec<robosuite_hdf5::RecordedDemo>> {
         let limits = self.ctx.limits.dataset;
         let mut demos = Vec::new();
         let (mut total, mut transitions) = (0u64, 0usize);
@@ -100,17 +141,33 @@ impl DatasetsApi {
                     let size = t.encoded_len() as u64;
                     total += size;
                     if total > self.ctx.limits.max_upload_bytes {
-                        return Err(Error::ResourceExhausted(format!("upload over the limit of {} bytes", self.ctx.limits.max_upload_bytes)));
+                        return Err(Error::ResourceExhausted(format!(
+                            "upload over the limit of {} bytes",
+                            self.ctx.limits.max_upload_bytes
+                        )));
                     }
                     self.reserve(held, 2 * size)?;
-                    let structured = dataset::Structured { name: t.name, observations: t.observations, actions: t.actions, rewards: t.rewards, labels: t.labels };
+                    let structured = dataset::Structured {
+                        name: t.name,
+                        observations: t.observations,
+                        actions: t.actions,
+                        rewards: t.rewards,
+                        labels: t.labels,
+                    };
                     let demo = dataset::from_structured(demos.len(), structured, spec, &limits)?;
                     transitions += demo.len();
                     limits.check_size(demos.len() + 1, transitions)?;
                     demos.push(demo);
                 }
-                Some(Item::Header(_)) => return Err(Error::invalid("header", "a second header; send it once, first")),
-                Some(Item::Chunk(_)) => return Err(Error::invalid("chunk", "format TRAJECTORIES takes trajectories, not file chunks")),
+                Some(Item::Header(_)) => {
+                    return Err(Error::invalid("header", "a second header; send it once, first"));
+                }
+                Some(Item::Chunk(_)) => {
+                    return Err(Error::invalid(
+                        "chunk",
+                        "format TRAJECTORIES takes trajectories, not file chunks",
+                    ));
+                }
                 None => return Err(Error::invalid("item", "an empty message")),
             }
         }
@@ -133,10 +190,23 @@ impl DatasetsApi {
             Ok(pb::DatasetFormat::Hdf5) => {
                 let file = self.receive_hdf5(&mut stream, &spec, &mut held).await?;
                 dataset::check_recorded(&file.demos, &spec, &self.ctx.limits.dataset)?;
-                (Format::Hdf5, file.demos, serde_json::json!({ "file_env": file.env, "env_args": file.env_args }))
+                (
+                    Format::Hdf5,
+                    file.demos,
+                    serde_json::json!({ "file_env": file.env, "env_args": file.env_args }),
+                )
             }
-            Ok(pb::DatasetFormat::Trajectories) => (Format::Trajectories, self.receive_trajectories(&mut stream, &spec, &mut held).await?, serde_json::json!({})),
-            _ => return Err(Error::invalid("header.format", format!("{} is not HDF5 or TRAJECTORIES", header.format))),
+            Ok(pb::DatasetFormat::Trajectories) => (
+                Format::Trajectories,
+                self.receive_trajectories(&mut stream, &spec, &mut held).await?,
+                serde_json::json!({}),
+            ),
+            _ => {
+                return Err(Error::invalid(
+                    "header.format",
+                    format!("{} is not HDF5 or TRAJECTORIES", header.format),
+                ));
+            }
         };
         let new = NewDataset {
             name: header.name,
@@ -165,13 +235,21 @@ impl DatasetsApi {
         let mut parts = Vec::new();
         for (i, &id) in r.dataset_ids.iter().enumerate() {
             if let Some(first) = r.dataset_ids[..i].iter().position(|&d| d == id) {
-                return Err(Error::invalid(format!("dataset_ids[{i}]"), format!("dataset {id} is named twice (also at dataset_ids[{first}]); name each part once")));
+                return Err(Error::invalid(
+                    format!("dataset_ids[{i}]"),
+                    format!(
+                        "dataset {id} is named twice (also at dataset_ids[{first}]); name each part once"
+                    ),
+                ));
             }
             parts.push(self.ctx.store.dataset(id).await?);
         }
         let env = parts[0].env.clone();
         if let Some(other) = parts.iter().find(|p| p.env != env) {
-            return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {} is {}, dataset {} is {}", parts[0].id, env, other.id, other.env)));
+            return Err(Error::FailedPrecondition(format!(
+                "dataset and env disagree: dataset {} is {}, dataset {} is {}",
+                parts[0].id, env, other.id, other.env
+            )));
         }
         let k = parts.len();
         let mut rng = r.seed.map(rand_chacha::ChaCha8Rng::seed_from_u64);
@@ -179,9 +257,16 @@ impl DatasetsApi {
         let mut transitions = 0usize;
         for (i, part) in parts.iter().enumerate() {
             let have = part.lengths.len();
-            let want = if r.total == 0 { have } else { r.total as usize / k + usize::from(i < r.total as usize % k) };
+            let want = if r.total == 0 {
+                have
+            } else {
+                r.total as usize / k + usize::from(i < r.total as usize % k)
+            };
             if want > have {
-                return Err(Error::FailedPrecondition(format!("dataset {} has {have} trajectories; the combination needs {want} of it", part.id)));
+                return Err(Error::FailedPrecondition(format!(
+                    "dataset {} has {have} trajectories; the combination needs {want} of it",
+                    part.id
+                )));
             }
             let positions: Vec<usize> = match rng.as_mut() {
                 Some(rng) => {
@@ -194,8 +279,12 @@ impl DatasetsApi {
             transitions += positions.iter().map(|&p| part.lengths[p]).sum::<usize>();
             picks.push((part.id, positions));
         }
-        self.ctx.limits.dataset.check_size(picks.iter().map(|(_, p)| p.len()).sum(), transitions)?;
-        let (info, _) = self.ctx.store.insert_combination(&r.name, &env, &r.description, &picks).await?;
+        self.ctx
+            .limits
+            .dataset
+            .check_size(picks.iter().map(|(_, p)| p.len()).sum(), transitions)?;
+        let (info, _) =
+            self.ctx.store.insert_combination(&r.name, &env, &r.description, &picks).await?;
         Ok(convert::dataset_to_pb(&info))
     }
 
@@ -205,7 +294,10 @@ impl DatasetsApi {
         let env = if r.env.is_empty() { "iiwa-lift-v1" } else { r.env.as_str() };
         let spec = registry::spec(env)?;
         if spec.id != "iiwa-lift-v1" {
-            return Err(Error::invalid("env", format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only")));
+            return Err(Error::invalid(
+                "env",
+                format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only"),
+            ));
         }
         let quality = scripted::Quality::parse(&r.quality)?;
         let count = crate::bounds::datasets::GENERATE_COUNT.check(r.count)? as usize;
@@ -250,7 +342,11 @@ impl DatasetsApi {
             }
             let (spec, params) = (spec.clone(), params);
             let (page_weights, page_labels) = tokio::task::spawn_blocking(move || -> Result<_> {
-                let labels: Option<Vec<bool>> = page.iter().map(|d| d.labels.clone()).collect::<Option<Vec<_>>>().map(|l| l.concat());
+                let labels: Option<Vec<bool>> = page
+                    .iter()
+                    .map(|d| d.labels.clone())
+                    .collect::<Option<Vec<_>>>()
+                    .map(|l| l.concat());
                 Ok((confidence::score_demos(&page, &spec, &params)?, labels))
             })
             .await
@@ -264,10 +360,23 @@ impl DatasetsApi {
         let flat: Vec<f64> = weights.iter().flatten().copied().collect();
         let summary = confidence::summarise(&flat, labels.as_deref());
         drop((flat, labels));
-        let run_id = self.ctx.store.insert_confidence_run(r.dataset_id, &serde_json::to_value(params).expect("params"), &serde_json::to_value(&summary).expect("summary")).await?;
-        let first = pb::ScoreResponse { item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(run_id, &summary, &params))) };
+        let run_id = self
+            .ctx
+            .store
+            .insert_confidence_run(
+                r.dataset_id,
+                &serde_json::to_value(params).expect("params"),
+                &serde_json::to_value(&summary).expect("summary"),
+            )
+            .await?;
+        let first = pb::ScoreResponse {
+            item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(
+                run_id, &summary, &params,
+            ))),
+        };
         let (tx, rx) = tokio::sync::mpsc::channel(4);
-        let (store, id, include_weights) = (self.ctx.store.clone(), r.dataset_id, r.include_weights);
+        let (store, id, include_weights) =
+            (self.ctx.store.clone(), r.dataset_id, r.include_weights);
         tokio::spawn(async move {
             // Dropped with the producer: the call's token stays alive while it streams.
             let _cancel_on_drop = cancel_on_drop;
@@ -283,10 +392,25 @@ impl DatasetsApi {
                     Err(e) => return drop(tx.send(Err(e.into())).await),
                 };
                 for d in page {
-                    let eef_positions = d.states.chunks_exact(d.state_dim).flat_map(|row| row[eef.clone()].to_vec()).collect();
-                    let item = pb::TrajectoryWeights { index: index as u32, name: d.name, weights: weights.next().unwrap_or_default(), eef_positions };
+                    let eef_positions = d
+                        .states
+                        .chunks_exact(d.state_dim)
+                        .flat_map(|row| row[eef.clone()].to_vec())
+                        .collect();
+                    let item = pb::TrajectoryWeights {
+                        index: index as u32,
+                        name: d.name,
+                        weights: weights.next().unwrap_or_default(),
+                        eef_positions,
+                    };
                     index += 1;
-                    if tx.send(Ok(pb::ScoreResponse { item: Some(pb::score_response::Item::Weights(item)) })).await.is_err() {
+                    if tx
+                        .send(Ok(pb::ScoreResponse {
+                            item: Some(pb::score_response::Item::Weights(item)),
+                        }))
+                        .await
+                        .is_err()
+                    {
                         break 'pages;
                     }
                 }
@@ -319,24 +443,38 @@ fn pages(lengths: &[usize]) -> Vec<(usize, usize)> {
 
 /// A stream that broke before its end (the caller went away or sent garbage).
 fn broken(status: Status) -> Error {
-    Error::invalid("stream", format!("the upload broke off ({}); nothing was stored", status.message()))
+    Error::invalid(
+        "stream",
+        format!("the upload broke off ({}); nothing was stored", status.message()),
+    )
 }
 
 type ScoreStream = Pin<Box<dyn Stream<Item = Result<pb::ScoreResponse, Status>> + Send>>;
 
 #[tonic::async_trait]
 impl Datasets for DatasetsApi {
-    async fn upload(&self, request: Request<Streaming<pb::UploadRequest>>) -> Result<Response<pb::UploadResponse>, Status> {
+    async fn upload(
+        &self,
+        request: Request<Streaming<pb::UploadRequest>>,
+    ) -> Result<Response<pb::UploadResponse>, Status> {
         Ok(Response::new(self.upload(request.into_inner()).await?))
     }
 
-    async fn list(&self, request: Request<pb::ListDatasetsRequest>) -> Result<Response<pb::ListDatasetsResponse>, Status> {
+    async fn list(
+        &self,
+        request: Request<pb::ListDatasetsRequest>,
+    ) -> Result<Response<pb::ListDatasetsResponse>, Status> {
         let env = request.into_inner().env;
         let datasets = self.ctx.store.datasets((!env.is_empty()).then_some(env.as_str())).await?;
-        Ok(Response::new(pb::ListDatasetsResponse { datasets: datasets.iter().map(convert::dataset_to_pb).collect() }))
+        Ok(Response::new(pb::ListDatasetsResponse {
+            datasets: datasets.iter().map(convert::dataset_to_pb).collect(),
+        }))
     }
 
-    async fn get(&self, request: Request<pb::GetDatasetRequest>) -> Result<Response<pb::Dataset>, Status> {
+    async fn get(
+        &self,
+        request: Request<pb::GetDatasetRequest>,
+    ) -> Result<Response<pb::Dataset>, Status> {
         let r = request.into_inner();
         let info = match (r.id, r.name.as_str()) {
             (0, "") => return Err(Error::invalid("id", "give the dataset's id or its name").into()),
@@ -346,22 +484,34 @@ impl Datasets for DatasetsApi {
         Ok(Response::new(convert::dataset_to_pb(&info)))
     }
 
-    async fn delete(&self, request: Request<pb::DeleteDatasetRequest>) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
+    async fn delete(
+        &self,
+        request: Request<pb::DeleteDatasetRequest>,
+    ) -> Result<Response<pb::DeleteDatasetResponse>, Status> {
         let removed = self.ctx.store.delete_dataset(request.into_inner().id).await?;
         Ok(Response::new(pb::DeleteDatasetResponse { trajectories_removed: removed }))
     }
 
     type ScoreStream = ScoreStream;
 
-    async fn score(&self, request: Request<pb::ScoreRequest>) -> Result<Response<ScoreStream>, Status> {
+    async fn score(
+        &self,
+        request: Request<pb::ScoreRequest>,
+    ) -> Result<Response<ScoreStream>, Status> {
         Ok(Response::new(self.score(request.into_inner()).await?))
     }
 
-    async fn combine(&self, request: Request<pb::CombineRequest>) -> Result<Response<pb::Dataset>, Status> {
+    async fn combine(
+        &self,
+        request: Request<pb::CombineRequest>,
+    ) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.combine(request.into_inner()).await?))
     }
 
-    async fn generate(&self, request: Request<pb::GenerateRequest>) -> Result<Response<pb::Dataset>, Status> {
+    async fn generate(
+        &self,
+        request: Request<pb::GenerateRequest>,
+    ) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.generate(request.into_inner()).await?))
     }
 }

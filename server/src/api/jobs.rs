@@ -6,8 +6,8 @@ use ciql_proto::v1::{self as pb, jobs_server::Jobs};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use super::convert;
 use super::Context;
+use super::convert;
 use crate::error::{Error, Result};
 use crate::learn::objectives::Algorithm;
 use crate::learn::parse_device;
@@ -54,7 +54,10 @@ pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<V
     }
     let env = if r.env.is_empty() { datasets[0].env.clone() } else { registry::spec(&r.env)?.id };
     if let Some(d) = datasets.iter().find(|d| d.env != env) {
-        return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {} was recorded in {}, the job trains in {env}", d.id, d.env)));
+        return Err(Error::FailedPrecondition(format!(
+            "dataset and env disagree: dataset {} was recorded in {}, the job trains in {env}",
+            d.id, d.env
+        )));
     }
     let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
     parse_device(&device)?;
@@ -67,7 +70,11 @@ pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<V
     for &seed in &seeds {
         let (config, report_every) = convert::train_config(algorithm, &settings, confidence, seed)?;
         let (spec, limit) = (registry::spec(&env)?, ctx.limits.max_job_memory_bytes);
-        let need = config.estimated_memory_bytes(spec.observation_size, spec.action_size, expert_transitions);
+        let need = config.estimated_memory_bytes(
+            spec.observation_size,
+            spec.action_size,
+            expert_transitions,
+        );
         if need > limit {
             return Err(Error::ResourceExhausted(format!(
                 "settings: the job would need about {} MiB (agent_buffer {}, batch {}, hidden {:?}, {expert_transitions} demonstration transitions), over the server's limit of {} MiB per job (--max-job-memory)",
@@ -98,7 +105,10 @@ type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Sen
 
 #[tonic::async_trait]
 impl Jobs for JobsApi {
-    async fn create(&self, request: Request<pb::CreateJobRequest>) -> Result<Response<pb::CreateJobResponse>, Status> {
+    async fn create(
+        &self,
+        request: Request<pb::CreateJobRequest>,
+    ) -> Result<Response<pb::CreateJobResponse>, Status> {
         Ok(Response::new(self.create(request.into_inner()).await?))
     }
 
@@ -106,20 +116,38 @@ impl Jobs for JobsApi {
         Ok(Response::new(convert::job_to_pb(&self.ctx.store.job(request.into_inner().id).await?)))
     }
 
-    async fn list(&self, request: Request<pb::ListJobsRequest>) -> Result<Response<pb::ListJobsResponse>, Status> {
+    async fn list(
+        &self,
+        request: Request<pb::ListJobsRequest>,
+    ) -> Result<Response<pb::ListJobsResponse>, Status> {
         let r = request.into_inner();
-        let states = r.states.iter().enumerate().map(|(i, &s)| convert::state_from_pb(&format!("states[{i}]"), s)).collect::<Result<Vec<_>>>()?;
+        let states = r
+            .states
+            .iter()
+            .enumerate()
+            .map(|(i, &s)| convert::state_from_pb(&format!("states[{i}]"), s))
+            .collect::<Result<Vec<_>>>()?;
         if !r.algorithm.is_empty() {
             Algorithm::parse(&r.algorithm)?;
         }
-        let filter = JobFilter { states, algorithm: (!r.algorithm.is_empty()).then_some(r.algorithm), dataset_id: (r.dataset_id != 0).then_some(r.dataset_id), limit: r.limit };
+        let filter = JobFilter {
+            states,
+            algorithm: (!r.algorithm.is_empty()).then_some(r.algorithm),
+            dataset_id: (r.dataset_id != 0).then_some(r.dataset_id),
+            limit: r.limit,
+        };
         let jobs = self.ctx.store.jobs(&filter).await?;
-        Ok(Response::new(pb::ListJobsResponse { jobs: jobs.iter().map(convert::job_to_pb).collect() }))
+        Ok(Response::new(pb::ListJobsResponse {
+            jobs: jobs.iter().map(convert::job_to_pb).collect(),
+        }))
     }
 
     type WatchStream = WatchStream;
 
-    async fn watch(&self, request: Request<pb::WatchJobRequest>) -> Result<Response<WatchStream>, Status> {
+    async fn watch(
+        &self,
+        request: Request<pb::WatchJobRequest>,
+    ) -> Result<Response<WatchStream>, Status> {
         let r = request.into_inner();
         if r.after_seq < 0 {
             return Err(Error::invalid("after_seq", "must not be negative").into());
@@ -129,7 +157,12 @@ impl Jobs for JobsApi {
         let mut changes = self.ctx.scheduler.subscribe();
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         tokio::spawn(async move {
-            let snapshot = pb::JobEvent { job_id: job.id, seq: 0, at: String::new(), body: Some(pb::job_event::Body::Snapshot(convert::job_to_pb(&job))) };
+            let snapshot = pb::JobEvent {
+                job_id: job.id,
+                seq: 0,
+                at: String::new(),
+                body: Some(pb::job_event::Body::Snapshot(convert::job_to_pb(&job))),
+            };
             if tx.send(Ok(snapshot)).await.is_err() {
                 return;
             }
@@ -144,7 +177,10 @@ impl Jobs for JobsApi {
                 for row in &page {
                     last = row.seq;
                     let event = convert::event_to_pb(row).map_err(Status::from);
-                    let finished = matches!(&event, Ok(pb::JobEvent { body: Some(pb::job_event::Body::Finished(_)), .. }));
+                    let finished = matches!(
+                        &event,
+                        Ok(pb::JobEvent { body: Some(pb::job_event::Body::Finished(_)), .. })
+                    );
                     if tx.send(event).await.is_err() || finished {
                         return;
                     }
@@ -167,7 +203,12 @@ impl Jobs for JobsApi {
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
     }
 
-    async fn cancel(&self, request: Request<pb::CancelJobRequest>) -> Result<Response<pb::Job>, Status> {
-        Ok(Response::new(convert::job_to_pb(&self.ctx.scheduler.cancel(request.into_inner().id).await?)))
+    async fn cancel(
+        &self,
+        request: Request<pb::CancelJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(convert::job_to_pb(
+            &self.ctx.scheduler.cancel(request.into_inner().id).await?,
+        )))
     }
 }

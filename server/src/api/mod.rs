@@ -8,12 +8,13 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ciql_proto::v1::{
-    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer, sweeps_server::SweepsServer, system_server::SystemServer,
+    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer,
+    sweeps_server::SweepsServer, system_server::SystemServer,
 };
 use tokio::net::TcpListener;
+use tokio_util::sync::CancellationToken;
 use tonic::service::interceptor::InterceptedService;
 use tonic_health::ServingStatus;
-use tokio_util::sync::CancellationToken;
 
 use crate::demos::dataset::Limits as DatasetLimits;
 use crate::jobs::Scheduler;
@@ -50,7 +51,13 @@ pub struct Limits {
 impl Default for Limits {
     /// `ciqld serve`'s defaults.
     fn default() -> Self {
-        Self { max_message_bytes: 16 << 20, max_upload_bytes: 1 << 30, max_inflight_upload_bytes: 1 << 30, max_job_memory_bytes: crate::config::physical_memory() / 2, dataset: DatasetLimits::default() }
+        Self {
+            max_message_bytes: 16 << 20,
+            max_upload_bytes: 1 << 30,
+            max_inflight_upload_bytes: 1 << 30,
+            max_job_memory_bytes: crate::config::physical_memory() / 2,
+            dataset: DatasetLimits::default(),
+        }
     }
 }
 
@@ -75,12 +82,21 @@ pub struct Context {
 
 impl std::fmt::Debug for Context {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Context").field("data_dir", &self.data_dir).field("limits", &self.limits).finish_non_exhaustive()
+        f.debug_struct("Context")
+            .field("data_dir", &self.data_dir)
+            .field("limits", &self.limits)
+            .finish_non_exhaustive()
     }
 }
 
 impl Context {
-    pub fn new(store: Store, scheduler: Scheduler, data_dir: PathBuf, assets: PathBuf, limits: Limits) -> Self {
+    pub fn new(
+        store: Store,
+        scheduler: Scheduler,
+        data_dir: PathBuf,
+        assets: PathBuf,
+        limits: Limits,
+    ) -> Self {
         Self {
             policies: Arc::new(PolicyCache::new(store.clone(), data_dir.clone())),
             store,
@@ -90,7 +106,11 @@ impl Context {
             data_dir,
             assets,
             envs: Mutex::new(HashMap::new()),
-            upload_budget: Arc::new(tokio::sync::Semaphore::new(usize::try_from(limits.max_inflight_upload_bytes).unwrap_or(usize::MAX).min(tokio::sync::Semaphore::MAX_PERMITS))),
+            upload_budget: Arc::new(tokio::sync::Semaphore::new(
+                usize::try_from(limits.max_inflight_upload_bytes)
+                    .unwrap_or(usize::MAX)
+                    .min(tokio::sync::Semaphore::MAX_PERMITS),
+            )),
             stopping: CancellationToken::new(),
         }
     }
@@ -156,7 +176,8 @@ pub async fn run(
     let mut builder = tonic::transport::Server::builder();
     if let Some(tls) = tls {
         let identity = tonic::transport::Identity::from_pem(tls.cert, tls.key);
-        builder = builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
+        builder =
+            builder.tls_config(tonic::transport::ServerTlsConfig::new().identity(identity))?;
     }
     // Small messages (one observation, one action) must not wait for Nagle's algorithm.
     let incoming = tonic::transport::server::TcpIncoming::from(listener).with_nodelay(Some(true));
@@ -164,11 +185,28 @@ pub async fn run(
         .add_service(health_service)
         .add_service(InterceptedService::new(reflection_v1, auth.clone()))
         .add_service(InterceptedService::new(reflection_v1alpha, auth.clone()))
-        .add_service(InterceptedService::new(SystemServer::new(system::SystemApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
-        .add_service(InterceptedService::new(DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
-        .add_service(InterceptedService::new(JobsServer::new(jobs::JobsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
-        .add_service(InterceptedService::new(PoliciesServer::new(policies::PoliciesApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
-        .add_service(InterceptedService::new(SweepsServer::new(sweeps::SweepsApi::new(ctx.clone())).max_decoding_message_size(limit), auth.clone()))
+        .add_service(InterceptedService::new(
+            SystemServer::new(system::SystemApi::new(ctx.clone())).max_decoding_message_size(limit),
+            auth.clone(),
+        ))
+        .add_service(InterceptedService::new(
+            DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone()))
+                .max_decoding_message_size(limit),
+            auth.clone(),
+        ))
+        .add_service(InterceptedService::new(
+            JobsServer::new(jobs::JobsApi::new(ctx.clone())).max_decoding_message_size(limit),
+            auth.clone(),
+        ))
+        .add_service(InterceptedService::new(
+            PoliciesServer::new(policies::PoliciesApi::new(ctx.clone()))
+                .max_decoding_message_size(limit),
+            auth.clone(),
+        ))
+        .add_service(InterceptedService::new(
+            SweepsServer::new(sweeps::SweepsApi::new(ctx.clone())).max_decoding_message_size(limit),
+            auth.clone(),
+        ))
         .serve_with_incoming_shutdown(incoming, draining)
         .await?;
     Ok(())

@@ -7,8 +7,8 @@ use ciql_proto::v1::{self as pb, policies_server::Policies};
 use tokio_stream::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
-use super::convert;
 use super::Context;
+use super::convert;
 use crate::error::{Error, Result};
 use crate::learn::{reward, train};
 use crate::sim::registry::CompiledEnv;
@@ -20,8 +20,8 @@ pub struct PoliciesApi {
     ctx: Arc<Context>,
 }
 
-fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> impl std::future::Future<Output = Result<T>> {
-    async move { tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))? }
+async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))?
 }
 
 impl PoliciesApi {
@@ -31,7 +31,13 @@ impl PoliciesApi {
 
     async fn act(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
         let loaded = self.ctx.policies.get(r.policy_id, &r.checkpoint).await?;
-        let rows = convert::rows("observations", &r.observations, loaded.policy.observation_size, "observation", OBSERVATION)?;
+        let rows = convert::rows(
+            "observations",
+            &r.observations,
+            loaded.policy.observation_size,
+            "observation",
+            OBSERVATION,
+        )?;
         let actions = loaded.act(r.observations, rows, r.sample).await?;
         Ok(pb::ActResponse { actions, batch: rows as u32 })
     }
@@ -41,36 +47,74 @@ impl PoliciesApi {
         let (o, a) = (policy.observation_size, policy.action_size);
         match r.input {
             Some(pb::recover_reward_request::Input::Transitions(t)) => {
-                let n = convert::rows("transitions.observations", &t.observations, o, "observation", OBSERVATION)?;
-                for (field, values, width, what, bound) in [("transitions.actions", &t.actions, a, "action", ACTION), ("transitions.next_observations", &t.next_observations, o, "observation", OBSERVATION)] {
+                let n = convert::rows(
+                    "transitions.observations",
+                    &t.observations,
+                    o,
+                    "observation",
+                    OBSERVATION,
+                )?;
+                for (field, values, width, what, bound) in [
+                    ("transitions.actions", &t.actions, a, "action", ACTION),
+                    (
+                        "transitions.next_observations",
+                        &t.next_observations,
+                        o,
+                        "observation",
+                        OBSERVATION,
+                    ),
+                ] {
                     let m = convert::rows(field, values, width, what, bound)?;
                     if m != n {
-                        return Err(Error::invalid(field, format!("{m} rows for {n} observations")));
+                        return Err(Error::invalid(
+                            field,
+                            format!("{m} rows for {n} observations"),
+                        ));
                     }
                 }
                 let cache = self.ctx.policies.clone();
                 let rewards = blocking(move || {
                     let learner = cache.load_learner(&policy, &checkpoint)?;
-                    Ok(reward::recover_transitions(&learner, &t.observations, &t.actions, &t.next_observations))
+                    Ok(reward::recover_transitions(
+                        &learner,
+                        &t.observations,
+                        &t.actions,
+                        &t.next_observations,
+                    ))
                 })
                 .await?;
-                Ok(pb::RecoverRewardResponse { rewards, trajectories: vec![], pearson_return_length: None })
+                Ok(pb::RecoverRewardResponse {
+                    rewards,
+                    trajectories: vec![],
+                    pearson_return_length: None,
+                })
             }
             Some(pb::recover_reward_request::Input::DatasetId(id)) => {
                 let info = self.ctx.store.dataset(id).await?;
                 if info.env != policy.env {
-                    return Err(Error::FailedPrecondition(format!("dataset and env disagree: dataset {id} was recorded in {}, policy {} acts in {}", info.env, policy.id, policy.env)));
+                    return Err(Error::FailedPrecondition(format!(
+                        "dataset and env disagree: dataset {id} was recorded in {}, policy {} acts in {}",
+                        info.env, policy.id, policy.env
+                    )));
                 }
                 let demos = self.ctx.store.dataset_demos(id).await?;
                 let cache = self.ctx.policies.clone();
-                let alignment = blocking(move || Ok(reward::alignment(&cache.load_learner(&policy, &checkpoint)?, &demos))).await?;
+                let alignment = blocking(move || {
+                    Ok(reward::alignment(&cache.load_learner(&policy, &checkpoint)?, &demos))
+                })
+                .await?;
                 Ok(pb::RecoverRewardResponse {
                     rewards: vec![],
                     trajectories: alignment
                         .trajectories
                         .iter()
                         .enumerate()
-                        .map(|(i, t)| pb::TrajectoryReturn { index: i as u32, name: t.name.clone(), length: t.length as u32, discounted_return: t.discounted_return })
+                        .map(|(i, t)| pb::TrajectoryReturn {
+                            index: i as u32,
+                            name: t.name.clone(),
+                            length: t.length as u32,
+                            discounted_return: t.discounted_return,
+                        })
                         .collect(),
                     pearson_return_length: alignment.pearson_return_length,
                 })
@@ -86,8 +130,13 @@ impl PoliciesApi {
         let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
         let episodes = b::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
         let compiled = self.compiled(&policy.env).await?;
-        let horizon = if r.horizon == 0 { compiled.spec.horizon } else { b::EVAL_HORIZON.check(r.horizon)? as usize };
-        let seed = b::EVAL_SEED.check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?;
+        let horizon = if r.horizon == 0 {
+            compiled.spec.horizon
+        } else {
+            b::EVAL_HORIZON.check(r.horizon)? as usize
+        };
+        let seed =
+            b::EVAL_SEED.check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?;
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
         let (token, _cancel_on_drop) = self.ctx.call_token();
@@ -96,10 +145,21 @@ impl PoliciesApi {
             // The episodes' environments step on every core (no spin-waiting threads: a
             // training job beside it only shares the cores).
             let threads = std::thread::available_parallelism().map_or(1, |n| n.get());
-            train::evaluate_until(&learner.policy(), &compiled, episodes as usize, horizon, seed, threads, &|| token.is_cancelled())
+            train::evaluate_until(
+                &learner.policy(),
+                &compiled,
+                episodes as usize,
+                horizon,
+                seed,
+                threads,
+                &|| token.is_cancelled(),
+            )
         })
         .await?;
-        Ok(pb::EvaluateResponse { evaluation: Some(convert::evaluation_to_pb(&evaluation)), seconds: started.elapsed().as_secs_f64() })
+        Ok(pb::EvaluateResponse {
+            evaluation: Some(convert::evaluation_to_pb(&evaluation)),
+            seconds: started.elapsed().as_secs_f64(),
+        })
     }
 
     /// The compiled scene of `env`, built once per server.
@@ -118,27 +178,57 @@ type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Statu
 
 #[tonic::async_trait]
 impl Policies for PoliciesApi {
-    async fn list(&self, request: Request<pb::ListPoliciesRequest>) -> Result<Response<pb::ListPoliciesResponse>, Status> {
+    async fn list(
+        &self,
+        request: Request<pb::ListPoliciesRequest>,
+    ) -> Result<Response<pb::ListPoliciesResponse>, Status> {
         let r = request.into_inner();
-        let policies = self.ctx.store.policies((r.job_id != 0).then_some(r.job_id), (!r.env.is_empty()).then_some(r.env.as_str()), None).await?;
-        Ok(Response::new(pb::ListPoliciesResponse { policies: policies.iter().map(convert::policy_to_pb).collect() }))
+        let policies = self
+            .ctx
+            .store
+            .policies(
+                (r.job_id != 0).then_some(r.job_id),
+                (!r.env.is_empty()).then_some(r.env.as_str()),
+                None,
+            )
+            .await?;
+        Ok(Response::new(pb::ListPoliciesResponse {
+            policies: policies.iter().map(convert::policy_to_pb).collect(),
+        }))
     }
 
-    async fn get(&self, request: Request<pb::GetPolicyRequest>) -> Result<Response<pb::Policy>, Status> {
-        Ok(Response::new(convert::policy_to_pb(&self.ctx.store.policy(request.into_inner().id).await?)))
+    async fn get(
+        &self,
+        request: Request<pb::GetPolicyRequest>,
+    ) -> Result<Response<pb::Policy>, Status> {
+        Ok(Response::new(convert::policy_to_pb(
+            &self.ctx.store.policy(request.into_inner().id).await?,
+        )))
     }
 
-    async fn act(&self, request: Request<pb::ActRequest>) -> Result<Response<pb::ActResponse>, Status> {
+    async fn act(
+        &self,
+        request: Request<pb::ActRequest>,
+    ) -> Result<Response<pb::ActResponse>, Status> {
         Ok(Response::new(self.act(request.into_inner()).await?))
     }
 
     type ControlStream = ControlStream;
 
-    async fn control(&self, request: Request<Streaming<pb::ControlRequest>>) -> Result<Response<ControlStream>, Status> {
+    async fn control(
+        &self,
+        request: Request<Streaming<pb::ControlRequest>>,
+    ) -> Result<Response<ControlStream>, Status> {
         let mut inbound = request.into_inner();
         let open = match inbound.message().await? {
             Some(pb::ControlRequest { item: Some(pb::control_request::Item::Open(open)) }) => open,
-            _ => return Err(Error::invalid("open", "the first message must open the session (policy_id, checkpoint)").into()),
+            _ => {
+                return Err(Error::invalid(
+                    "open",
+                    "the first message must open the session (policy_id, checkpoint)",
+                )
+                .into());
+            }
         };
         let loaded = self.ctx.policies.get(open.policy_id, &open.checkpoint).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
@@ -147,13 +237,30 @@ impl Policies for PoliciesApi {
                 let reply = async {
                     match message?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
-                            convert::rows("observation.values", &o.values, loaded.policy.observation_size, "observation", OBSERVATION).and_then(|rows| {
-                                if rows == 1 { Ok(()) } else { Err(Error::invalid("observation.values", format!("{rows} observations; a control step takes one"))) }
+                            convert::rows(
+                                "observation.values",
+                                &o.values,
+                                loaded.policy.observation_size,
+                                "observation",
+                                OBSERVATION,
+                            )
+                            .and_then(|rows| {
+                                if rows == 1 {
+                                    Ok(())
+                                } else {
+                                    Err(Error::invalid(
+                                        "observation.values",
+                                        format!("{rows} observations; a control step takes one"),
+                                    ))
+                                }
                             })?;
                             let action = loaded.act(o.values, 1, open.sample).await?;
                             Ok(pb::ControlResponse { tick: o.tick, action })
                         }
-                        _ => Err(Status::from(Error::invalid("observation", "after the open message, send observations"))),
+                        _ => Err(Status::from(Error::invalid(
+                            "observation",
+                            "after the open message, send observations",
+                        ))),
                     }
                 };
                 let reply: Result<pb::ControlResponse, Status> = reply.await;
@@ -166,11 +273,17 @@ impl Policies for PoliciesApi {
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
     }
 
-    async fn recover_reward(&self, request: Request<pb::RecoverRewardRequest>) -> Result<Response<pb::RecoverRewardResponse>, Status> {
+    async fn recover_reward(
+        &self,
+        request: Request<pb::RecoverRewardRequest>,
+    ) -> Result<Response<pb::RecoverRewardResponse>, Status> {
         Ok(Response::new(self.recover(request.into_inner()).await?))
     }
 
-    async fn evaluate(&self, request: Request<pb::EvaluateRequest>) -> Result<Response<pb::EvaluateResponse>, Status> {
+    async fn evaluate(
+        &self,
+        request: Request<pb::EvaluateRequest>,
+    ) -> Result<Response<pb::EvaluateResponse>, Status> {
         Ok(Response::new(self.evaluate(request.into_inner()).await?))
     }
 }

@@ -48,8 +48,15 @@ mod tests {
         let e = Error::io("writing /data/jobs/3/best", std::io::Error::from_raw_os_error(28));
         let s = Status::from(e);
         assert_eq!(s.code(), Code::ResourceExhausted);
-        assert!(s.message().contains("disk is full") && !s.message().contains("/data"), "{}", s.message());
-        let e = Error::native("saving a checkpoint", "Internal torch error: No space left on device (os error 28)");
+        assert!(
+            s.message().contains("disk is full") && !s.message().contains("/data"),
+            "{}",
+            s.message()
+        );
+        let e = Error::native(
+            "saving a checkpoint",
+            "Internal torch error: No space left on device (os error 28)",
+        );
         assert!(matches!(e, Error::Storage(crate::error::Storage::Full)));
         let e = Error::io("opening", std::io::Error::from_raw_os_error(30));
         assert_eq!(Status::from(e).code(), Code::FailedPrecondition);
@@ -59,12 +66,36 @@ mod tests {
     fn each_kind_has_its_code() {
         let cases = [
             (Error::NotFound("dataset 7".into()), Code::NotFound, "dataset 7 not found"),
-            (Error::FailedPrecondition("env differs".into()), Code::FailedPrecondition, "env differs"),
-            (Error::AlreadyExists("dataset 3".into()), Code::AlreadyExists, "dataset 3 already exists"),
-            (Error::Unauthenticated("missing token".into()), Code::Unauthenticated, "missing token"),
-            (Error::ResourceExhausted("upload over 1 GiB".into()), Code::ResourceExhausted, "upload over 1 GiB"),
-            (Error::Storage(crate::error::Storage::Full), Code::ResourceExhausted, crate::error::Storage::Full.message()),
-            (Error::Storage(crate::error::Storage::ReadOnly), Code::FailedPrecondition, crate::error::Storage::ReadOnly.message()),
+            (
+                Error::FailedPrecondition("env differs".into()),
+                Code::FailedPrecondition,
+                "env differs",
+            ),
+            (
+                Error::AlreadyExists("dataset 3".into()),
+                Code::AlreadyExists,
+                "dataset 3 already exists",
+            ),
+            (
+                Error::Unauthenticated("missing token".into()),
+                Code::Unauthenticated,
+                "missing token",
+            ),
+            (
+                Error::ResourceExhausted("upload over 1 GiB".into()),
+                Code::ResourceExhausted,
+                "upload over 1 GiB",
+            ),
+            (
+                Error::Storage(crate::error::Storage::Full),
+                Code::ResourceExhausted,
+                crate::error::Storage::Full.message(),
+            ),
+            (
+                Error::Storage(crate::error::Storage::ReadOnly),
+                Code::FailedPrecondition,
+                crate::error::Storage::ReadOnly.message(),
+            ),
         ];
         for (e, code, message) in cases {
             let s = Status::from(e);

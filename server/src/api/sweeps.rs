@@ -8,7 +8,7 @@ use ciql_proto::v1::{self as pb, sweeps_server::Sweeps};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use super::{convert, jobs, Context};
+use super::{Context, convert, jobs};
 use crate::error::{Error, Result};
 use crate::jobs::report;
 use crate::learn::objectives::Algorithm;
@@ -61,7 +61,15 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
 
 fn stat_to_pb(s: &report::Stat) -> pb::Stat {
     let (ci95_low, ci95_high) = s.ci95();
-    pb::Stat { mean: s.mean, std: s.std, n: s.n as u32, successes: s.successes as u32, episodes: s.episodes as u32, ci95_low, ci95_high }
+    pb::Stat {
+        mean: s.mean,
+        std: s.std,
+        n: s.n as u32,
+        successes: s.successes as u32,
+        episodes: s.episodes as u32,
+        ci95_low,
+        ci95_high,
+    }
 }
 
 impl SweepsApi {
@@ -75,21 +83,37 @@ impl SweepsApi {
             return Err(Error::invalid("algorithms", "name at least one algorithm"));
         }
         for (i, a) in r.algorithms.iter().enumerate() {
-            Algorithm::parse(a).map_err(|_| Error::invalid(format!("algorithms[{i}]"), format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a")))?;
+            Algorithm::parse(a).map_err(|_| {
+                Error::invalid(
+                    format!("algorithms[{i}]"),
+                    format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
+                )
+            })?;
         }
         if r.dataset_ids.is_empty() {
-            return Err(Error::invalid("dataset_ids", "name at least one dataset (or combination)"));
+            return Err(Error::invalid(
+                "dataset_ids",
+                "name at least one dataset (or combination)",
+            ));
         }
         let base = r.confidence.clone().unwrap_or_default();
-        let thetas: Vec<f64> = if r.theta_n_deg.is_empty() { vec![convert::confidence_from_pb(Some(&base), "confidence")?.theta_n_deg] } else { r.theta_n_deg.clone() };
+        let thetas: Vec<f64> = if r.theta_n_deg.is_empty() {
+            vec![convert::confidence_from_pb(Some(&base), "confidence")?.theta_n_deg]
+        } else {
+            r.theta_n_deg.clone()
+        };
         for (i, &t) in thetas.iter().enumerate() {
             crate::bounds::confidence::THETA_N_DEG.check_as(&format!("theta_n_deg[{i}]"), t)?;
         }
         let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
         // Each list is bounded only by the message size: their product may not fit a usize.
-        let size = [r.algorithms.len(), r.dataset_ids.len(), thetas.len(), seeds.len()].into_iter().fold(1usize, usize::saturating_mul);
+        let size = [r.algorithms.len(), r.dataset_ids.len(), thetas.len(), seeds.len()]
+            .into_iter()
+            .fold(1usize, usize::saturating_mul);
         if size > MAX_SWEEP_JOBS {
-            return Err(Error::ResourceExhausted(format!("the grid has {size} jobs; a sweep makes at most {MAX_SWEEP_JOBS}")));
+            return Err(Error::ResourceExhausted(format!(
+                "the grid has {size} jobs; a sweep makes at most {MAX_SWEEP_JOBS}"
+            )));
         }
         let mut jobs = Vec::with_capacity(size);
         for algorithm in &r.algorithms {
@@ -101,18 +125,35 @@ impl SweepsApi {
                         dataset_ids: vec![dataset],
                         env: r.env.clone(),
                         settings: r.settings.clone(),
-                        confidence: Some(pb::ConfidenceParams { theta_n_deg: Some(theta), ..base.clone() }),
+                        confidence: Some(pb::ConfidenceParams {
+                            theta_n_deg: Some(theta),
+                            ..base.clone()
+                        }),
                         seeds: seeds.clone(),
                         device: r.device.clone(),
                     };
-                    for (job, &seed) in jobs::prepare(&self.ctx, &request).await?.into_iter().zip(&seeds) {
-                        jobs.push((SweepCell { algorithm: algorithm.clone(), dataset_id: dataset, theta_n_deg: theta, seed }, job));
+                    for (job, &seed) in
+                        jobs::prepare(&self.ctx, &request).await?.into_iter().zip(&seeds)
+                    {
+                        jobs.push((
+                            SweepCell {
+                                algorithm: algorithm.clone(),
+                                dataset_id: dataset,
+                                theta_n_deg: theta,
+                                seed,
+                            },
+                            job,
+                        ));
                     }
                 }
             }
         }
         let spec = serde_json::json!({ "algorithms": r.algorithms, "dataset_ids": r.dataset_ids, "theta_n_deg": thetas, "seeds": seeds, "env": r.env, "device": r.device });
-        let id = self.ctx.store.insert_sweep(&r.name, &spec.to_string(), &jobs, self.ctx.scheduler.config().max_queued).await?;
+        let id = self
+            .ctx
+            .store
+            .insert_sweep(&r.name, &spec.to_string(), &jobs, self.ctx.scheduler.config().max_queued)
+            .await?;
         self.ctx.scheduler.wake();
         Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
     }
@@ -135,29 +176,61 @@ impl SweepsApi {
         let mut left_out = 0;
         for (cell, job) in &sweep.jobs {
             // The re-tested best (jobs from before the re-test: their last evaluation).
-            let evaluation = job.best_tested.as_deref().or(job.last_evaluation.as_deref()).and_then(|e| serde_json::from_str(e).ok());
-            let (Some(evaluation), Some(policy), JobState::Succeeded) = (evaluation, job.policy_id, job.state) else {
+            let evaluation = job
+                .best_tested
+                .as_deref()
+                .or(job.last_evaluation.as_deref())
+                .and_then(|e| serde_json::from_str(e).ok());
+            let (Some(evaluation), Some(policy), JobState::Succeeded) =
+                (evaluation, job.policy_id, job.state)
+            else {
                 left_out += 1;
                 continue;
             };
-            let dataset = self.ctx.store.dataset(cell.dataset_id).await.map(|d| d.name).unwrap_or_else(|_| format!("dataset {} (deleted)", cell.dataset_id));
+            let dataset = self
+                .ctx
+                .store
+                .dataset(cell.dataset_id)
+                .await
+                .map(|d| d.name)
+                .unwrap_or_else(|_| format!("dataset {} (deleted)", cell.dataset_id));
             // The returns the job's policy recovers over its own demonstrations.
             let (returns, pearson) = match self.ctx.store.dataset_demos(cell.dataset_id).await {
                 Ok(demos) => {
                     let (p, c) = self.ctx.policies.checkpoint(policy, "").await?;
                     let cache = self.ctx.policies.clone();
-                    let alignment = tokio::task::spawn_blocking(move || cache.load_learner(&p, &c).map(|l| reward::alignment(&l, &demos)))
-                        .await
-                        .map_err(|e| Error::Internal(e.into()))??;
-                    (alignment.trajectories.iter().map(|t| (t.length, t.discounted_return)).collect(), alignment.pearson_return_length)
+                    let alignment = tokio::task::spawn_blocking(move || {
+                        cache.load_learner(&p, &c).map(|l| reward::alignment(&l, &demos))
+                    })
+                    .await
+                    .map_err(|e| Error::Internal(e.into()))??;
+                    (
+                        alignment
+                            .trajectories
+                            .iter()
+                            .map(|t| (t.length, t.discounted_return))
+                            .collect(),
+                        alignment.pearson_return_length,
+                    )
                 }
                 Err(_) => (Vec::new(), None),
             };
-            finished.push(report::Finished { algorithm: cell.algorithm.clone(), dataset, theta_n_deg: cell.theta_n_deg, seed: cell.seed, evaluation, returns, pearson_return_length: pearson });
+            finished.push(report::Finished {
+                algorithm: cell.algorithm.clone(),
+                dataset,
+                theta_n_deg: cell.theta_n_deg,
+                seed: cell.seed,
+                evaluation,
+                returns,
+                pearson_return_length: pearson,
+            });
         }
         let r = report::build(&finished, left_out);
         let markdown = report::markdown(&format!("Sweep {} ({})", sweep.id, sweep.name), &r);
-        let row = |key: String, cells: &[report::Stat]| pb::TableRow { key, cells: cells.iter().map(stat_to_pb).collect() };
+        let row = |key: String, cells: &[report::Stat]| pb::TableRow {
+            key,
+            cells: cells.iter().map(stat_to_pb).collect(),
+        };
         Ok(pb::SweepReport {
             sweep_id: sweep.id,
             algorithms: r.algorithms.clone(),
@@ -177,7 +250,13 @@ impl SweepsApi {
                 .collect(),
             alignment: finished
                 .iter()
-                .flat_map(|f| f.returns.iter().map(|&(length, ret)| pb::AlignmentPoint { algorithm: f.algorithm.clone(), length: length as u32, discounted_return: ret }))
+                .flat_map(|f| {
+                    f.returns.iter().map(|&(length, ret)| pb::AlignmentPoint {
+                        algorithm: f.algorithm.clone(),
+                        length: length as u32,
+                        discounted_return: ret,
+                    })
+                })
                 .collect(),
             markdown,
             jobs_counted: r.counted as u32,
@@ -190,22 +269,36 @@ type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::Sweep, Status>> + Send>>
 
 #[tonic::async_trait]
 impl Sweeps for SweepsApi {
-    async fn create(&self, request: Request<pb::CreateSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+    async fn create(
+        &self,
+        request: Request<pb::CreateSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
         Ok(Response::new(self.create(request.into_inner()).await?))
     }
 
-    async fn get(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+    async fn get(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
         Ok(Response::new(sweep_to_pb(&self.ctx.store.sweep(request.into_inner().id).await?)))
     }
 
-    async fn list(&self, _: Request<pb::ListSweepsRequest>) -> Result<Response<pb::ListSweepsResponse>, Status> {
+    async fn list(
+        &self,
+        _: Request<pb::ListSweepsRequest>,
+    ) -> Result<Response<pb::ListSweepsResponse>, Status> {
         let sweeps = self.ctx.store.sweeps().await?;
-        Ok(Response::new(pb::ListSweepsResponse { sweeps: sweeps.iter().map(sweep_to_pb).collect() }))
+        Ok(Response::new(pb::ListSweepsResponse {
+            sweeps: sweeps.iter().map(sweep_to_pb).collect(),
+        }))
     }
 
     type WatchStream = WatchStream;
 
-    async fn watch(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<WatchStream>, Status> {
+    async fn watch(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<WatchStream>, Status> {
         let id = request.into_inner().id;
         let store = self.ctx.store.clone();
         let first = store.sweep(id).await?;
@@ -235,11 +328,17 @@ impl Sweeps for SweepsApi {
         Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
     }
 
-    async fn cancel(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::Sweep>, Status> {
+    async fn cancel(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
         Ok(Response::new(self.cancel(request.into_inner().id).await?))
     }
 
-    async fn report(&self, request: Request<pb::GetSweepRequest>) -> Result<Response<pb::SweepReport>, Status> {
+    async fn report(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::SweepReport>, Status> {
         Ok(Response::new(self.report(request.into_inner().id).await?))
     }
 }

@@ -1,7 +1,7 @@
 //! `ciql.v1.System`: what this ciqld is (versions, devices, schema).
 use std::sync::Arc;
 
-use ciql_proto::v1::{system_server::System, GetInfoRequest, ServerInfo};
+use ciql_proto::v1::{GetInfoRequest, ServerInfo, system_server::System};
 use tonic::{Request, Response, Status};
 
 use super::Context;

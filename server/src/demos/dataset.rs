@@ -20,7 +20,11 @@ pub struct Limits {
 
 impl Default for Limits {
     fn default() -> Self {
-        Self { max_trajectory_length: 10_000, max_trajectories: 100_000, max_transitions: 1_000_000 }
+        Self {
+            max_trajectory_length: 10_000,
+            max_trajectories: 100_000,
+            max_transitions: 1_000_000,
+        }
     }
 }
 
@@ -29,10 +33,16 @@ impl Limits {
     /// counted so far, `transitions` over all of them.
     pub fn check_size(&self, trajectories: usize, transitions: usize) -> Result<()> {
         if trajectories > self.max_trajectories {
-            return Err(Error::ResourceExhausted(format!("{trajectories} trajectories, over the limit of {}", self.max_trajectories)));
+            return Err(Error::ResourceExhausted(format!(
+                "{trajectories} trajectories, over the limit of {}",
+                self.max_trajectories
+            )));
         }
         if transitions > self.max_transitions {
-            return Err(Error::ResourceExhausted(format!("{transitions} transitions, over the limit of {} per dataset (--max-dataset-transitions)", self.max_transitions)));
+            return Err(Error::ResourceExhausted(format!(
+                "{transitions} transitions, over the limit of {} per dataset (--max-dataset-transitions)",
+                self.max_transitions
+            )));
         }
         Ok(())
     }
@@ -55,37 +65,76 @@ fn first_non_finite(values: &[f64]) -> Option<(usize, f64)> {
 
 fn finite(field: &str, values: &[f64]) -> Result<()> {
     match first_non_finite(values) {
-        Some((i, v)) => Err(Error::invalid(format!("{field}[{i}]"), format!("{v} is not a finite number"))),
+        Some((i, v)) => {
+            Err(Error::invalid(format!("{field}[{i}]"), format!("{v} is not a finite number")))
+        }
         None => Ok(()),
     }
 }
 
 /// Checks trajectory `index` of a structured upload and converts it.
-pub fn from_structured(index: usize, t: Structured, spec: &EnvSpec, limits: &Limits) -> Result<RecordedDemo> {
+pub fn from_structured(
+    index: usize,
+    t: Structured,
+    spec: &EnvSpec,
+    limits: &Limits,
+) -> Result<RecordedDemo> {
     let field = |name: &str| format!("trajectories[{index}].{name}");
     let (o, a) = (spec.observation_size, spec.action_size);
     if t.actions.is_empty() {
-        return Err(Error::invalid(field("actions"), "empty trajectory: at least one action is needed"));
+        return Err(Error::invalid(
+            field("actions"),
+            "empty trajectory: at least one action is needed",
+        ));
     }
-    if t.actions.len() % a != 0 {
-        return Err(Error::invalid(field("actions"), format!("{} numbers is not a whole number of {a}-number actions ({})", t.actions.len(), spec.id)));
+    if !t.actions.len().is_multiple_of(a) {
+        return Err(Error::invalid(
+            field("actions"),
+            format!(
+                "{} numbers is not a whole number of {a}-number actions ({})",
+                t.actions.len(),
+                spec.id
+            ),
+        ));
     }
     let len = t.actions.len() / a;
     if len > limits.max_trajectory_length {
-        return Err(Error::ResourceExhausted(format!("{}: {len} actions, over the limit of {}", field("actions"), limits.max_trajectory_length)));
+        return Err(Error::ResourceExhausted(format!(
+            "{}: {len} actions, over the limit of {}",
+            field("actions"),
+            limits.max_trajectory_length
+        )));
     }
-    if t.observations.len() % o != 0 {
-        return Err(Error::invalid(field("observations"), format!("{} numbers is not a whole number of {o}-number observations ({})", t.observations.len(), spec.id)));
+    if !t.observations.len().is_multiple_of(o) {
+        return Err(Error::invalid(
+            field("observations"),
+            format!(
+                "{} numbers is not a whole number of {o}-number observations ({})",
+                t.observations.len(),
+                spec.id
+            ),
+        ));
     }
     let rows = t.observations.len() / o;
     if rows != len + 1 {
-        return Err(Error::invalid(field("observations"), format!("ragged trajectory: {rows} observations for {len} actions (T actions need T + 1 observations)")));
+        return Err(Error::invalid(
+            field("observations"),
+            format!(
+                "ragged trajectory: {rows} observations for {len} actions (T actions need T + 1 observations)"
+            ),
+        ));
     }
     if !t.rewards.is_empty() && t.rewards.len() != len {
-        return Err(Error::invalid(field("rewards"), format!("ragged trajectory: {} rewards for {len} actions", t.rewards.len())));
+        return Err(Error::invalid(
+            field("rewards"),
+            format!("ragged trajectory: {} rewards for {len} actions", t.rewards.len()),
+        ));
     }
     if !t.labels.is_empty() && t.labels.len() != len {
-        return Err(Error::invalid(field("labels"), format!("ragged trajectory: {} labels for {len} actions", t.labels.len())));
+        return Err(Error::invalid(
+            field("labels"),
+            format!("ragged trajectory: {} labels for {len} actions", t.labels.len()),
+        ));
     }
     finite(&field("observations"), &t.observations)?;
     finite(&field("actions"), &t.actions)?;
@@ -108,12 +157,19 @@ pub fn from_structured(index: usize, t: Structured, spec: &EnvSpec, limits: &Lim
 /// finite, lengths within the limits.
 pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -> Result<()> {
     if demos.is_empty() {
-        return Err(Error::invalid("chunk", "the file holds no demonstrations (no data/demo_N groups)"));
+        return Err(Error::invalid(
+            "chunk",
+            "the file holds no demonstrations (no data/demo_N groups)",
+        ));
     }
     limits.check_size(demos.len(), demos.iter().map(RecordedDemo::len).sum())?;
     for d in demos {
         if d.state_dim != spec.observation_size {
-            let hint = if d.state_dim == 40 { " (this looks like a file of MuJoCo states, .sim.hdf5; upload the observations, .obs.hdf5)" } else { "" };
+            let hint = if d.state_dim == 40 {
+                " (this looks like a file of MuJoCo states, .sim.hdf5; upload the observations, .obs.hdf5)"
+            } else {
+                ""
+            };
             return Err(Error::FailedPrecondition(format!(
                 "dataset and env disagree: {} has states of {} numbers, {} observations have {}{hint}",
                 d.name, d.state_dim, spec.id, spec.observation_size
@@ -123,15 +179,36 @@ pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -
             return Err(Error::invalid("chunk", format!("{}: empty trajectory", d.name)));
         }
         if d.len() > limits.max_trajectory_length {
-            return Err(Error::ResourceExhausted(format!("{}: {} actions, over the limit of {}", d.name, d.len(), limits.max_trajectory_length)));
+            return Err(Error::ResourceExhausted(format!(
+                "{}: {} actions, over the limit of {}",
+                d.name,
+                d.len(),
+                limits.max_trajectory_length
+            )));
         }
         if !d.rewards.is_empty() && d.rewards.len() != d.len() {
-            return Err(Error::invalid("chunk", format!("{}: ragged trajectory: {} rewards for {} actions", d.name, d.rewards.len(), d.len())));
+            return Err(Error::invalid(
+                "chunk",
+                format!(
+                    "{}: ragged trajectory: {} rewards for {} actions",
+                    d.name,
+                    d.rewards.len(),
+                    d.len()
+                ),
+            ));
         }
         let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
-        for (what, values) in [("states", &d.states), ("next_states", &d.next_states), ("actions", &actions), ("rewards", &d.rewards)] {
+        for (what, values) in [
+            ("states", &d.states),
+            ("next_states", &d.next_states),
+            ("actions", &actions),
+            ("rewards", &d.rewards),
+        ] {
             if let Some((i, v)) = first_non_finite(values) {
-                return Err(Error::invalid("chunk", format!("{}/{what}[{i}]: {v} is not a finite number", d.name)));
+                return Err(Error::invalid(
+                    "chunk",
+                    format!("{}/{what}[{i}]: {v} is not a finite number", d.name),
+                ));
             }
         }
     }
@@ -157,7 +234,8 @@ pub const LENGTH_BINS: usize = 10;
 pub fn length_stats(lengths: &[usize]) -> LengthStats {
     let n = lengths.len();
     let transitions: usize = lengths.iter().sum();
-    let (min, max) = (lengths.iter().copied().min().unwrap_or(0), lengths.iter().copied().max().unwrap_or(0));
+    let (min, max) =
+        (lengths.iter().copied().min().unwrap_or(0), lengths.iter().copied().max().unwrap_or(0));
     // Integer-friendly bins: at least one action wide.
     let width = ((max - min) as f64 / LENGTH_BINS as f64).max(1.0);
     let edges: Vec<f64> = (0..=LENGTH_BINS).map(|i| min as f64 + width * i as f64).collect();
@@ -166,7 +244,15 @@ pub fn length_stats(lengths: &[usize]) -> LengthStats {
         let bin = (((l - min) as f64 / width) as usize).min(LENGTH_BINS - 1);
         counts[bin] += 1;
     }
-    LengthStats { trajectories: n, transitions, min, max, mean: if n == 0 { 0.0 } else { transitions as f64 / n as f64 }, edges, counts }
+    LengthStats {
+        trajectories: n,
+        transitions,
+        min,
+        max,
+        mean: if n == 0 { 0.0 } else { transitions as f64 / n as f64 },
+        edges,
+        counts,
+    }
 }
 
 #[cfg(test)]
@@ -178,7 +264,13 @@ mod tests {
     }
 
     fn structured(len: usize) -> Structured {
-        Structured { name: String::new(), observations: vec![0.1; (len + 1) * 50], actions: vec![0.0; len * 7], rewards: vec![0.0; len], labels: vec![] }
+        Structured {
+            name: String::new(),
+            observations: vec![0.1; (len + 1) * 50],
+            actions: vec![0.0; len * 7],
+            rewards: vec![0.0; len],
+            labels: vec![],
+        }
     }
 
     #[test]
@@ -198,15 +290,31 @@ mod tests {
         let cases: Vec<(Structured, &str)> = vec![
             (Structured { actions: vec![], ..structured(1) }, "trajectories[0].actions"),
             (Structured { actions: vec![0.0; 8], ..structured(1) }, "trajectories[0].actions"),
-            (Structured { observations: vec![0.0; 49], ..structured(1) }, "trajectories[0].observations"),
-            (Structured { observations: vec![0.0; 150], ..structured(1) }, "trajectories[0].observations"),
+            (
+                Structured { observations: vec![0.0; 49], ..structured(1) },
+                "trajectories[0].observations",
+            ),
+            (
+                Structured { observations: vec![0.0; 150], ..structured(1) },
+                "trajectories[0].observations",
+            ),
             (Structured { rewards: vec![0.0; 2], ..structured(1) }, "trajectories[0].rewards"),
             (Structured { labels: vec![true; 3], ..structured(1) }, "trajectories[0].labels"),
             (
-                Structured { observations: { let mut o = vec![0.0; 100]; o[57] = f64::NAN; o }, ..structured(1) },
+                Structured {
+                    observations: {
+                        let mut o = vec![0.0; 100];
+                        o[57] = f64::NAN;
+                        o
+                    },
+                    ..structured(1)
+                },
                 "trajectories[0].observations[57]",
             ),
-            (Structured { actions: vec![f64::INFINITY; 7], ..structured(1) }, "trajectories[0].actions[0]"),
+            (
+                Structured { actions: vec![f64::INFINITY; 7], ..structured(1) },
+                "trajectories[0].actions[0]",
+            ),
         ];
         for (t, want) in cases {
             match from_structured(0, t, &spec(), &limits) {
@@ -214,7 +322,10 @@ mod tests {
                 other => panic!("{want}: {other:?}"),
             }
         }
-        assert!(matches!(from_structured(0, structured(6), &spec(), &limits), Err(Error::ResourceExhausted(_))));
+        assert!(matches!(
+            from_structured(0, structured(6), &spec(), &limits),
+            Err(Error::ResourceExhausted(_))
+        ));
     }
 
     #[test]

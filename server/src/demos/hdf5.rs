@@ -63,8 +63,21 @@ pub fn check(ds: &Dataset, key: &str, shape: Shape) -> Result<(usize, usize)> {
         }
     };
     match ds.dtype() {
-        Ok(DType::F32 | DType::F64 | DType::I8 | DType::I16 | DType::I32 | DType::I64 | DType::U8 | DType::U16 | DType::U32 | DType::U64) => {}
-        Ok(other) => return Err(invalid(format!("{key}: elements of type {other}, expected numbers"))),
+        Ok(
+            DType::F32
+            | DType::F64
+            | DType::I8
+            | DType::I16
+            | DType::I32
+            | DType::I64
+            | DType::U8
+            | DType::U16
+            | DType::U32
+            | DType::U64,
+        ) => {}
+        Ok(other) => {
+            return Err(invalid(format!("{key}: elements of type {other}, expected numbers")));
+        }
         Err(e) => return Err(invalid(format!("{key}: unreadable type ({e})"))),
     }
     let rows_ok = match shape.rows {
@@ -77,7 +90,9 @@ pub fn check(ds: &Dataset, key: &str, shape: Shape) -> Result<(usize, usize)> {
             Rows::AtMost(n) => format!("at most {n} (the longest trajectory accepted)"),
         };
         return Err(match shape.rows {
-            Rows::AtMost(_) => Error::ResourceExhausted(format!("{key}: {rows} rows, expected {want}")),
+            Rows::AtMost(_) => {
+                Error::ResourceExhausted(format!("{key}: {rows} rows, expected {want}"))
+            }
             Rows::Exactly(_) => invalid(format!("{key}: {rows} rows, expected {want}")),
         });
     }
@@ -96,7 +111,10 @@ pub fn check(ds: &Dataset, key: &str, shape: Shape) -> Result<(usize, usize)> {
         let element = ds.element_size().unwrap_or(8).max(1);
         let bytes = chunk.iter().try_fold(element, |acc, &d| acc.checked_mul(d.max(1)));
         if bytes.is_none_or(|b| b > MAX_CHUNK_BYTES) {
-            return Err(invalid(format!("{key}: chunks of shape {chunk:?}, over {} MiB each", MAX_CHUNK_BYTES >> 20)));
+            return Err(invalid(format!(
+                "{key}: chunks of shape {chunk:?}, over {} MiB each",
+                MAX_CHUNK_BYTES >> 20
+            )));
         }
     }
     Ok((rows as usize, width as usize))
@@ -104,18 +122,31 @@ pub fn check(ds: &Dataset, key: &str, shape: Shape) -> Result<(usize, usize)> {
 
 /// Checks dataset `name` of `group` against `shape`, then reads it as float64; errors call
 /// it `key` (its path in the file). Returns (values, rows, width).
-pub fn read(group: &Group, name: &str, key: &str, shape: Shape) -> Result<(Vec<f64>, usize, usize)> {
+pub fn read(
+    group: &Group,
+    name: &str,
+    key: &str,
+    shape: Shape,
+) -> Result<(Vec<f64>, usize, usize)> {
     let ds = group.dataset(name).map_err(|_| invalid(format!("{key} is missing")))?;
     let (rows, width) = check(&ds, key, shape)?;
     let values = ds.read_f64().map_err(|e| invalid(format!("{key}: unreadable ({e})")))?;
     if values.len() != rows * width {
-        return Err(invalid(format!("{key}: {} numbers read for a [{rows}, {width}] array", values.len())));
+        return Err(invalid(format!(
+            "{key}: {} numbers read for a [{rows}, {width}] array",
+            values.len()
+        )));
     }
     Ok((values, rows, width))
 }
 
 /// Like [`read`], but `None` when the group has no dataset `name`.
-pub fn read_optional(group: &Group, name: &str, key: &str, shape: Shape) -> Result<Option<Vec<f64>>> {
+pub fn read_optional(
+    group: &Group,
+    name: &str,
+    key: &str,
+    shape: Shape,
+) -> Result<Option<Vec<f64>>> {
     match group.dataset(name) {
         Ok(_) => read(group, name, key, shape).map(|(v, _, _)| Some(v)),
         Err(_) => Ok(None),
@@ -126,10 +157,18 @@ pub fn read_optional(group: &Group, name: &str, key: &str, shape: Shape) -> Resu
 /// The groups are listed once, with their handles, so that a file of many demos reads in
 /// time linear in their number (a path lookup per demo searches `data` each time).
 pub fn demos(file: &File) -> Result<(Group, Vec<(String, Group)>)> {
-    let data = file.root().group("data").map_err(|_| invalid("no group `data` (not robosuite's or robomimic's layout)"))?;
-    let mut groups: Vec<(String, Group)> =
-        data.iter_groups().map_err(|e| invalid(format!("data: unreadable ({e})")))?.filter(|(n, _)| n.starts_with("demo_")).collect();
-    groups.sort_by_cached_key(|(n, _)| (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone()));
+    let data = file
+        .root()
+        .group("data")
+        .map_err(|_| invalid("no group `data` (not robosuite's or robomimic's layout)"))?;
+    let mut groups: Vec<(String, Group)> = data
+        .iter_groups()
+        .map_err(|e| invalid(format!("data: unreadable ({e})")))?
+        .filter(|(n, _)| n.starts_with("demo_"))
+        .collect();
+    groups.sort_by_cached_key(|(n, _)| {
+        (n.trim_start_matches("demo_").parse::<u64>().unwrap_or(u64::MAX), n.clone())
+    });
     Ok((data, groups))
 }
 
@@ -156,11 +195,24 @@ impl<'a> Tally<'a> {
             return Err(Error::Cancelled);
         }
         let ds = group.dataset("actions").map_err(|_| invalid(format!("{key} is missing")))?;
-        let (t, _) = check(&ds, key, Shape { rows: Rows::AtMost(self.limits.max_trajectory_length), width: Width::Exactly(width), vector: false })?;
+        let (t, _) = check(
+            &ds,
+            key,
+            Shape {
+                rows: Rows::AtMost(self.limits.max_trajectory_length),
+                width: Width::Exactly(width),
+                vector: false,
+            },
+        )?;
         self.demos += 1;
         self.transitions = self.transitions.saturating_add(t);
         self.limits.check_size(self.demos, self.transitions)?;
-        let (values, _, _) = read(group, "actions", key, Shape { rows: Rows::Exactly(t), width: Width::Exactly(width), vector: false })?;
+        let (values, _, _) = read(
+            group,
+            "actions",
+            key,
+            Shape { rows: Rows::Exactly(t), width: Width::Exactly(width), vector: false },
+        )?;
         Ok((values, t))
     }
 }

@@ -5,7 +5,6 @@
 //! name); slices no key names, taken together, from `object` (robosuite's object state).
 use std::path::Path;
 
-
 use super::dataset::Limits;
 use super::hdf5::{self, Rows, Shape, Width};
 use super::robosuite_hdf5::{RecordedDemo, RecordedFile};
@@ -29,7 +28,10 @@ fn layout(keys: &[(String, usize)], spec: &EnvSpec, demo: &str) -> Result<Vec<(S
     let mut out = Vec::new();
     let mut missing: Vec<&str> = Vec::new();
     let mut missing_len = 0;
-    let flush = |missing: &mut Vec<&str>, missing_len: &mut usize, out: &mut Vec<(String, usize)>| -> Result<()> {
+    let flush = |missing: &mut Vec<&str>,
+                 missing_len: &mut usize,
+                 out: &mut Vec<(String, usize)>|
+     -> Result<()> {
         if missing.is_empty() {
             return Ok(());
         }
@@ -39,8 +41,9 @@ fn layout(keys: &[(String, usize)], spec: &EnvSpec, demo: &str) -> Result<Vec<(S
                 return Err(bad(format!(
                     "{demo}: obs has no key for {} (looked for each name, robot0_ and the name, and `object` of {missing_len} numbers; {})",
                     missing.join(", "),
-                    found.map_or("there is no `object`".to_owned(), |w| format!("`object` has {w}"))
-                )))
+                    found
+                        .map_or("there is no `object`".to_owned(), |w| format!("`object` has {w}"))
+                )));
             }
         }
         missing.clear();
@@ -48,13 +51,18 @@ fn layout(keys: &[(String, usize)], spec: &EnvSpec, demo: &str) -> Result<Vec<(S
         Ok(())
     };
     for slice in &spec.observation_slices {
-        let key = [slice.name.clone(), format!("robot0_{}", slice.name)].into_iter().find(|k| width(k).is_some());
+        let key = [slice.name.clone(), format!("robot0_{}", slice.name)]
+            .into_iter()
+            .find(|k| width(k).is_some());
         match key {
             Some(k) => {
                 flush(&mut missing, &mut missing_len, &mut out)?;
                 let w = width(&k).expect("found");
                 if w != slice.len {
-                    return Err(Error::FailedPrecondition(format!("dataset and env disagree: {demo}: obs/{k} has {w} numbers, {} slice {} has {}", spec.id, slice.name, slice.len)));
+                    return Err(Error::FailedPrecondition(format!(
+                        "dataset and env disagree: {demo}: obs/{k} has {w} numbers, {} slice {} has {}",
+                        spec.id, slice.name, slice.len
+                    )));
                 }
                 out.push((k, w));
             }
@@ -72,7 +80,12 @@ fn layout(keys: &[(String, usize)], spec: &EnvSpec, demo: &str) -> Result<Vec<(S
 /// Every array's shape is checked against `limits` before it is read (see [`hdf5`]);
 /// `next_obs` must have the keys and widths of `obs`. `stop` is asked before each demo.
 /// Errors name the key (`data/demo_3/next_obs/object`).
-pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> bool) -> Result<RecordedFile> {
+pub fn read(
+    path: &Path,
+    spec: &EnvSpec,
+    limits: &Limits,
+    stop: &dyn Fn() -> bool,
+) -> Result<RecordedFile> {
     let file = hdf5::open(path)?;
     let (data, groups) = hdf5::demos(&file)?;
     let env_args = data
@@ -85,18 +98,28 @@ pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> boo
     let mut demos = Vec::with_capacity(groups.len());
     for (name, group) in groups {
         let key = |field: &str| format!("data/{name}/{field}");
-        let (actions, t) = tally.actions(&group, &key("actions"), spec.action_size).map_err(|e| match e {
-            Error::InvalidArgument { reason, .. } if reason.contains("numbers per row") => {
-                Error::FailedPrecondition(format!("dataset and env disagree: {reason} ({} actions have {})", spec.id, spec.action_size))
-            }
-            other => other,
-        })?;
+        let (actions, t) =
+            tally.actions(&group, &key("actions"), spec.action_size).map_err(|e| match e {
+                Error::InvalidArgument { reason, .. } if reason.contains("numbers per row") => {
+                    Error::FailedPrecondition(format!(
+                        "dataset and env disagree: {reason} ({} actions have {})",
+                        spec.id, spec.action_size
+                    ))
+                }
+                other => other,
+            })?;
         let rows = Rows::Exactly(t);
         let obs = group.group("obs").map_err(|_| bad(format!("{} is missing", key("obs"))))?;
         let mut keys = Vec::new();
         for k in obs.datasets().map_err(|e| bad(format!("{}: unreadable ({e})", key("obs"))))? {
-            let ds = obs.dataset(&k).map_err(|e| bad(format!("{}: unreadable ({e})", key(&format!("obs/{k}")))))?;
-            let (_, width) = hdf5::check(&ds, &key(&format!("obs/{k}")), Shape { rows, width: Width::AtMost(hdf5::MAX_WIDTH), vector: true })?;
+            let ds = obs
+                .dataset(&k)
+                .map_err(|e| bad(format!("{}: unreadable ({e})", key(&format!("obs/{k}")))))?;
+            let (_, width) = hdf5::check(
+                &ds,
+                &key(&format!("obs/{k}")),
+                Shape { rows, width: Width::AtMost(hdf5::MAX_WIDTH), vector: true },
+            )?;
             keys.push((k, width));
         }
         let parts = layout(&keys, spec, &name)?;
@@ -105,7 +128,12 @@ pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> boo
             let mut columns = Vec::with_capacity(parts.len());
             for (k, w) in &parts {
                 // The width obs has: next_obs must agree with it, key by key.
-                let (v, _, _) = hdf5::read(&g, k, &key(&format!("{which}/{k}")), Shape { rows, width: Width::Exactly(*w), vector: true })?;
+                let (v, _, _) = hdf5::read(
+                    &g,
+                    k,
+                    &key(&format!("{which}/{k}")),
+                    Shape { rows, width: Width::Exactly(*w), vector: true },
+                )?;
                 columns.push((v, *w));
             }
             let mut out = Vec::with_capacity(t * spec.observation_size);
@@ -119,11 +147,16 @@ pub fn read(path: &Path, spec: &EnvSpec, limits: &Limits, stop: &dyn Fn() -> boo
         let states = join("obs")?;
         let next_states = join("next_obs")?;
         let vector = Shape { rows, width: Width::Exactly(1), vector: true };
-        let rewards = hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
-        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?.map(|v| v.into_iter().map(|x| x != 0.0).collect::<Vec<bool>>());
+        let rewards =
+            hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
+        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?
+            .map(|v| v.into_iter().map(|x| x != 0.0).collect::<Vec<bool>>());
         demos.push(RecordedDemo {
             name,
-            actions: actions.chunks_exact(spec.action_size).map(|c| std::array::from_fn(|i| c[i])).collect(),
+            actions: actions
+                .chunks_exact(spec.action_size)
+                .map(|c| std::array::from_fn(|i| c[i]))
+                .collect(),
             states,
             next_states,
             state_dim: spec.observation_size,
@@ -150,7 +183,8 @@ mod tests {
         demo.create_dataset("actions").with_f64_data(&actions).with_shape(&[t as u64, 7]);
         demo.create_dataset("rewards").with_f64_data(&vec![0.0; t]);
         // Observation value = 1000 * row + column, so the joined order can be checked.
-        let expected: Vec<f64> = (0..t).flat_map(|r| (0..50).map(move |c| (1000 * r + c) as f64)).collect();
+        let expected: Vec<f64> =
+            (0..t).flat_map(|r| (0..50).map(move |c| (1000 * r + c) as f64)).collect();
         for group in ["obs", "next_obs"] {
             let mut g = demo.create_group(group);
             let mut keys: Vec<(String, usize, usize)> = vec![("object".into(), 0, 10)];
@@ -160,7 +194,9 @@ mod tests {
             keys.push(("robot0_eef_vel_lin".into(), 99, 3));
             keys.reverse();
             for (k, start, len) in keys {
-                let values: Vec<f64> = (0..t).flat_map(|r| (0..len).map(move |c| (1000 * r + start + c) as f64)).collect();
+                let values: Vec<f64> = (0..t)
+                    .flat_map(|r| (0..len).map(move |c| (1000 * r + start + c) as f64))
+                    .collect();
                 g.create_dataset(&k).with_f64_data(&values).with_shape(&[t as u64, len as u64]);
             }
             demo.add_group(g.finish());

@@ -68,13 +68,18 @@ pub struct RecordedFile {
 }
 
 fn string_attr(value: &AttrValue) -> Option<String> {
-    value.as_str().map(str::to_owned).or_else(|| value.as_strings().and_then(|s| s.first().cloned()))
+    value
+        .as_str()
+        .map(str::to_owned)
+        .or_else(|| value.as_strings().and_then(|s| s.first().cloned()))
 }
 
 /// Reads a robosuite HDF5 file within the default [`Limits`] (for local files: the CLI).
 pub fn read(path: &Path) -> Result<RecordedFile> {
     read_with(path, &Limits::default(), None, &|| false).map_err(|e| match e {
-        Error::InvalidArgument { field, reason } => Error::InvalidArgument { field, reason: format!("{}: {reason}", path.display()) },
+        Error::InvalidArgument { field, reason } => {
+            Error::InvalidArgument { field, reason: format!("{}: {reason}", path.display()) }
+        }
         other => other,
     })
 }
@@ -83,16 +88,25 @@ pub fn read(path: &Path) -> Result<RecordedFile> {
 /// `limits` before it is read (see [`hdf5`]); with `state_dim`, states must have exactly
 /// that many numbers. `stop` is asked before each demo; when it says so the read ends with
 /// CANCELLED. Errors name the key (`data/demo_3/states`) and not the file's path.
-pub fn read_with(path: &Path, limits: &Limits, state_dim: Option<usize>, stop: &dyn Fn() -> bool) -> Result<RecordedFile> {
+pub fn read_with(
+    path: &Path,
+    limits: &Limits,
+    state_dim: Option<usize>,
+    stop: &dyn Fn() -> bool,
+) -> Result<RecordedFile> {
     let file = hdf5::open(path)?;
     let (data, groups) = hdf5::demos(&file)?;
-    let attrs = data.attrs().map_err(|e| hdf5::invalid(format!("data: unreadable attributes ({e})")))?;
+    let attrs =
+        data.attrs().map_err(|e| hdf5::invalid(format!("data: unreadable attributes ({e})")))?;
     let env = attrs.get("env").and_then(string_attr).unwrap_or_default();
     let env_args = attrs
         .get("env_args")
         .or_else(|| attrs.get("env_info"))
         .and_then(string_attr)
-        .map(|s| serde_json::from_str(&s).map_err(|e| hdf5::invalid(format!("data: env_args is not JSON ({e})"))))
+        .map(|s| {
+            serde_json::from_str(&s)
+                .map_err(|e| hdf5::invalid(format!("data: env_args is not JSON ({e})")))
+        })
         .transpose()?
         .unwrap_or(serde_json::Value::Null);
     let mut tally = hdf5::Tally::new(limits, stop, groups.len())?;
@@ -102,11 +116,19 @@ pub fn read_with(path: &Path, limits: &Limits, state_dim: Option<usize>, stop: &
         let key = |field: &str| format!("data/{name}/{field}");
         let (actions, t) = tally.actions(&group, &key("actions"), 7)?;
         let rows = Rows::Exactly(t);
-        let (states, _, state_dim) = hdf5::read(&group, "states", &key("states"), Shape { rows, width, vector: false })?;
-        let (next_states, _, _) = hdf5::read(&group, "next_states", &key("next_states"), Shape { rows, width: Width::Exactly(state_dim), vector: false })?;
+        let (states, _, state_dim) =
+            hdf5::read(&group, "states", &key("states"), Shape { rows, width, vector: false })?;
+        let (next_states, _, _) = hdf5::read(
+            &group,
+            "next_states",
+            &key("next_states"),
+            Shape { rows, width: Width::Exactly(state_dim), vector: false },
+        )?;
         let vector = Shape { rows, width: Width::Exactly(1), vector: true };
-        let rewards = hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
-        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?.map(|v| v.into_iter().map(|x| x != 0.0).collect());
+        let rewards =
+            hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
+        let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?
+            .map(|v| v.into_iter().map(|x| x != 0.0).collect());
         let model_file = group.attrs().ok().and_then(|a| a.get("model_file").and_then(string_attr));
         demos.push(RecordedDemo {
             name,
@@ -158,9 +180,13 @@ pub fn write(path: &Path, file: &RecordedFile) -> Result<()> {
     }
     data.set_attr("total", AttrValue::I64(total as i64));
     builder.add_group(data.finish());
-    let bytes = builder.finish().map_err(|e| Error::Internal(anyhow::anyhow!("encoding {}: {e}", path.display())))?;
+    let bytes = builder
+        .finish()
+        .map_err(|e| Error::Internal(anyhow::anyhow!("encoding {}: {e}", path.display())))?;
     let tmp = path.with_extension("hdf5.partial");
-    std::fs::write(&tmp, bytes).map_err(|e| Error::Internal(anyhow::anyhow!("writing {}: {e}", tmp.display())))?;
-    std::fs::rename(&tmp, path).map_err(|e| Error::Internal(anyhow::anyhow!("renaming {}: {e}", tmp.display())))?;
+    std::fs::write(&tmp, bytes)
+        .map_err(|e| Error::Internal(anyhow::anyhow!("writing {}: {e}", tmp.display())))?;
+    std::fs::rename(&tmp, path)
+        .map_err(|e| Error::Internal(anyhow::anyhow!("renaming {}: {e}", tmp.display())))?;
     Ok(())
 }

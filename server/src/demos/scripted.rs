@@ -35,7 +35,10 @@ impl Quality {
             "better" => Ok(Self::Better),
             "worse" => Ok(Self::Worse),
             "failed" => Ok(Self::Failed),
-            other => Err(Error::invalid("quality", format!("{other:?} is not one of better, worse, failed"))),
+            other => Err(Error::invalid(
+                "quality",
+                format!("{other:?} is not one of better, worse, failed"),
+            )),
         }
     }
 
@@ -138,10 +141,24 @@ struct Recorder {
 
 impl Recorder {
     fn new(env: &Env, first: Vec<f64>) -> Self {
-        Self { obs: vec![first], sim: vec![env.state()], actions: Vec::new(), rewards: Vec::new(), labels: Vec::new(), success: false }
+        Self {
+            obs: vec![first],
+            sim: vec![env.state()],
+            actions: Vec::new(),
+            rewards: Vec::new(),
+            labels: Vec::new(),
+            success: false,
+        }
     }
 
-    fn step(&mut self, env: &mut Env, xyz: [f64; 3], yaw: f64, grip: f64, purposeful: bool) -> bool {
+    fn step(
+        &mut self,
+        env: &mut Env,
+        xyz: [f64; 3],
+        yaw: f64,
+        grip: f64,
+        purposeful: bool,
+    ) -> bool {
         let action = [xyz[0], xyz[1], xyz[2], 0.0, 0.0, yaw, grip];
         let step = env.step(&action);
         self.success |= step.success;
@@ -217,7 +234,8 @@ fn run_plan(
         if matches!(phase, Phase::Close(_)) {
             grip = 1.0;
         }
-        let yaw = if matches!(phase, Phase::Approach | Phase::Descend) { align_yaw(&obs) } else { 0.0 };
+        let yaw =
+            if matches!(phase, Phase::Approach | Phase::Descend) { align_yaw(&obs) } else { 0.0 };
         let succeeded = rec.step(env, xyz, yaw, grip, true);
         phase = match phase {
             Phase::Approach if distance(eef, target) < 0.012 => Phase::Descend,
@@ -235,13 +253,22 @@ fn run_plan(
     }
 }
 
-fn run_noise(rec: &mut Recorder, env: &mut Env, rng: &mut ChaCha8Rng, noise: Noise, grip: f64, budget: usize) {
+fn run_noise(
+    rec: &mut Recorder,
+    env: &mut Env,
+    rng: &mut ChaCha8Rng,
+    noise: Noise,
+    grip: f64,
+    budget: usize,
+) {
     let tremor = Normal::new(0.0, 0.02).expect("finite");
     let start_eef = vec3(&rec.last_obs()[EEF]);
     let (target, steps, speed) = match noise {
         Noise::Detour { target, steps } => (Some(target), steps, 0.6),
         Noise::Hesitate { steps } => (None, steps, 0.0),
-        Noise::Overshoot { offset, steps } => (Some(std::array::from_fn(|i| start_eef[i] + offset[i])), steps, 0.8),
+        Noise::Overshoot { offset, steps } => {
+            (Some(std::array::from_fn(|i| start_eef[i] + offset[i])), steps, 0.8)
+        }
     };
     for _ in 0..steps {
         if rec.len() >= budget {
@@ -260,13 +287,25 @@ fn run_noise(rec: &mut Recorder, env: &mut Env, rng: &mut ChaCha8Rng, noise: Noi
 fn detour_target(rng: &mut ChaCha8Rng, cube: [f64; 3]) -> [f64; 3] {
     let angle = rng.random_range(0.0..std::f64::consts::TAU);
     let radius = rng.random_range(0.10..0.22);
-    [cube[0] + radius * angle.cos(), cube[1] + radius * angle.sin(), cube[2] + rng.random_range(0.08..0.25)]
+    [
+        cube[0] + radius * angle.cos(),
+        cube[1] + radius * angle.sin(),
+        cube[2] + rng.random_range(0.08..0.25),
+    ]
 }
 
 /// Generates one trajectory of `quality` from episode seed `seed`.
-pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: String) -> Result<ScriptedDemo> {
+pub fn generate(
+    compiled: &CompiledEnv,
+    quality: Quality,
+    seed: u64,
+    name: String,
+) -> Result<ScriptedDemo> {
     if compiled.spec.id != "iiwa-lift-v1" {
-        return Err(Error::invalid("env", format!("the scripted demonstrator drives iiwa-lift-v1, not {}", compiled.spec.id)));
+        return Err(Error::invalid(
+            "env",
+            format!("the scripted demonstrator drives iiwa-lift-v1, not {}", compiled.spec.id),
+        ));
     }
     let mut env = compiled.instance(EnvConfig::default())?;
     let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x5eed_de30);
@@ -287,10 +326,17 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
                 .map(|_| {
                     let at = rng.random_range(0..120);
                     let noise = match rng.random_range(0..3) {
-                        0 => Noise::Detour { target: detour_target(&mut rng, cube), steps: rng.random_range(20..40) },
+                        0 => Noise::Detour {
+                            target: detour_target(&mut rng, cube),
+                            steps: rng.random_range(20..40),
+                        },
                         1 => Noise::Hesitate { steps: rng.random_range(12..30) },
                         _ => Noise::Overshoot {
-                            offset: [rng.random_range(-0.08..0.08), rng.random_range(-0.08..0.08), rng.random_range(0.0..0.06)],
+                            offset: [
+                                rng.random_range(-0.08..0.08),
+                                rng.random_range(-0.08..0.08),
+                                rng.random_range(0.0..0.06),
+                            ],
                             steps: rng.random_range(8..16),
                         },
                     };
@@ -307,7 +353,9 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
                 *lengths.end(),
                 // Whatever noise is still due happens before the grasp (during the descent).
                 |_, phase, t| match due.last() {
-                    Some(&(at, noise)) if (at <= t && phase == Phase::Approach) || phase == Phase::Descend => {
+                    Some(&(at, noise))
+                        if (at <= t && phase == Phase::Approach) || phase == Phase::Descend =>
+                    {
                         due.pop();
                         Some(noise)
                     }
@@ -322,9 +370,16 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
                 let cube = vec3(&rec.last_obs()[CUBE]);
                 let angle = rng.random_range(0.0..std::f64::consts::TAU);
                 let miss = rng.random_range(0.05..0.09);
-                let wrong = [cube[0] + miss * angle.cos(), cube[1] + miss * angle.sin(), cube[2] + rng.random_range(0.0..0.03)];
+                let wrong = [
+                    cube[0] + miss * angle.cos(),
+                    cube[1] + miss * angle.sin(),
+                    cube[2] + rng.random_range(0.0..0.03),
+                ];
                 for noise in [
-                    Noise::Detour { target: [wrong[0], wrong[1], wrong[2] + PREGRASP_HEIGHT], steps: rng.random_range(20..40) },
+                    Noise::Detour {
+                        target: [wrong[0], wrong[1], wrong[2] + PREGRASP_HEIGHT],
+                        steps: rng.random_range(20..40),
+                    },
                     Noise::Detour { target: wrong, steps: rng.random_range(10..25) },
                 ] {
                     run_noise(&mut rec, &mut env, &mut rng, noise, -1.0, *lengths.end());
@@ -335,7 +390,10 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
                     }
                     rec.step(&mut env, [0.0; 3], 0.0, 1.0, false);
                 }
-                let wander = Noise::Detour { target: detour_target(&mut rng, cube), steps: rng.random_range(20..50) };
+                let wander = Noise::Detour {
+                    target: detour_target(&mut rng, cube),
+                    steps: rng.random_range(20..50),
+                };
                 run_noise(&mut rec, &mut env, &mut rng, wander, -1.0, *lengths.end());
                 let pause = Noise::Hesitate { steps: rng.random_range(5..20) };
                 run_noise(&mut rec, &mut env, &mut rng, pause, -1.0, *lengths.end());
@@ -351,12 +409,23 @@ pub fn generate(compiled: &CompiledEnv, quality: Quality, seed: u64, name: Strin
 /// success never decides what is kept otherwise.
 ///
 /// Returns the trajectories and how many episodes were drawn in all.
-pub fn generate_set(compiled: &CompiledEnv, quality: Quality, count: usize, seed: u64) -> Result<(Vec<ScriptedDemo>, usize)> {
+pub fn generate_set(
+    compiled: &CompiledEnv,
+    quality: Quality,
+    count: usize,
+    seed: u64,
+) -> Result<(Vec<ScriptedDemo>, usize)> {
     generate_set_until(compiled, quality, count, seed, &|| false)
 }
 
 /// [`generate_set`], asking `stop` before each episode (CANCELLED when it says so).
-pub fn generate_set_until(compiled: &CompiledEnv, quality: Quality, count: usize, seed: u64, stop: &dyn Fn() -> bool) -> Result<(Vec<ScriptedDemo>, usize)> {
+pub fn generate_set_until(
+    compiled: &CompiledEnv,
+    quality: Quality,
+    count: usize,
+    seed: u64,
+    stop: &dyn Fn() -> bool,
+) -> Result<(Vec<ScriptedDemo>, usize)> {
     let mut demos = Vec::with_capacity(count);
     let mut next = seed;
     // Bounded: a demonstrator that cannot produce its kind is a bug to report, not a hang.
@@ -368,11 +437,17 @@ pub fn generate_set_until(compiled: &CompiledEnv, quality: Quality, count: usize
             return Err(Error::Cancelled);
         }
         if next >= limit {
-            return Err(Error::Internal(anyhow::anyhow!("the {quality:?} demonstrator kept {} of {} episodes", demos.len(), next - seed)));
+            return Err(Error::Internal(anyhow::anyhow!(
+                "the {quality:?} demonstrator kept {} of {} episodes",
+                demos.len(),
+                next - seed
+            )));
         }
         let demo = generate(compiled, quality, next, format!("demo_{}", demos.len() + 1))?;
         next += 1;
-        if !quality.lengths().contains(&demo.obs.len()) || (quality == Quality::Failed && demo.success) {
+        if !quality.lengths().contains(&demo.obs.len())
+            || (quality == Quality::Failed && demo.success)
+        {
             continue;
         }
         demos.push(demo);

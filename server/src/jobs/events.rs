@@ -22,16 +22,41 @@ pub enum Event {
         #[serde(default)]
         threads: u32,
     },
-    Progress { step: u64, updates: u64, losses: UpdateMetrics, updates_per_sec: f64, eta_s: f64 },
+    Progress {
+        step: u64,
+        updates: u64,
+        losses: UpdateMetrics,
+        updates_per_sec: f64,
+        eta_s: f64,
+    },
     /// A periodic evaluation (stored by servers before screening replaced it).
-    Evaluated { step: u64, evaluation: Evaluation },
+    Evaluated {
+        step: u64,
+        evaluation: Evaluation,
+    },
     /// A screening evaluation; `kept`: its checkpoint is among the best kept so far.
-    Screened { step: u64, evaluation: Evaluation, kept: bool },
+    Screened {
+        step: u64,
+        evaluation: Evaluation,
+        kept: bool,
+    },
     /// A kept checkpoint (or the last) re-tested: pooled, and per test seed.
-    Tested { step: u64, last: bool, evaluation: Evaluation, seeds: Vec<Evaluation> },
+    Tested {
+        step: u64,
+        last: bool,
+        evaluation: Evaluation,
+        seeds: Vec<Evaluation>,
+    },
     /// `best`, `last`, or `resume` (the whole run, for resuming).
-    Checkpoint { step: u64, kind: String },
-    Finished { state: JobState, message: String, policy_id: Option<i64> },
+    Checkpoint {
+        step: u64,
+        kind: String,
+    },
+    Finished {
+        state: JobState,
+        message: String,
+        policy_id: Option<i64>,
+    },
 }
 
 impl Event {
@@ -40,10 +65,16 @@ impl Event {
     }
 
     pub fn from_json(body: &str) -> crate::error::Result<Self> {
-        serde_json::from_str(body).map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("stored job event {body:?}: {e}")))
+        serde_json::from_str(body).map_err(|e| {
+            crate::error::Error::Internal(anyhow::anyhow!("stored job event {body:?}: {e}"))
+        })
     }
 
     pub fn cancelled_while_queued() -> Self {
-        Self::Finished { state: JobState::Cancelled, message: "cancelled before it started".to_owned(), policy_id: None }
+        Self::Finished {
+            state: JobState::Cancelled,
+            message: "cancelled before it started".to_owned(),
+            policy_id: None,
+        }
     }
 }

@@ -38,15 +38,24 @@ impl Stat {
             return Self::default();
         }
         let mean = v.iter().sum::<f64>() / n as f64;
-        let std = if n > 1 { (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt() } else { 0.0 };
+        let std = if n > 1 {
+            (v.iter().map(|x| (x - mean).powi(2)).sum::<f64>() / (n - 1) as f64).sqrt()
+        } else {
+            0.0
+        };
         Self { mean, std, n, successes: 0, episodes: 0 }
     }
 
     /// Success rates of evaluations, each given as (successes, episodes).
     pub fn of_rates(counts: impl IntoIterator<Item = (usize, usize)>) -> Self {
         let counts: Vec<(usize, usize)> = counts.into_iter().collect();
-        let stat = Self::of(counts.iter().map(|&(k, n)| if n == 0 { 0.0 } else { k as f64 / n as f64 }));
-        Self { successes: counts.iter().map(|c| c.0).sum(), episodes: counts.iter().map(|c| c.1).sum(), ..stat }
+        let stat =
+            Self::of(counts.iter().map(|&(k, n)| if n == 0 { 0.0 } else { k as f64 / n as f64 }));
+        Self {
+            successes: counts.iter().map(|c| c.0).sum(),
+            episodes: counts.iter().map(|c| c.1).sum(),
+            ..stat
+        }
     }
 
     /// The pooled rate's 95% Wilson interval.
@@ -92,7 +101,11 @@ fn ordered_unique<T: PartialEq + Clone>(items: impl IntoIterator<Item = T>) -> V
 
 pub fn build(jobs: &[Finished], left_out: usize) -> Report {
     let present = ordered_unique(jobs.iter().map(|j| j.algorithm.clone()));
-    let mut algorithms: Vec<String> = Algorithm::ALL.iter().map(|a| a.name().to_owned()).filter(|a| present.contains(a)).collect();
+    let mut algorithms: Vec<String> = Algorithm::ALL
+        .iter()
+        .map(|a| a.name().to_owned())
+        .filter(|a| present.contains(a))
+        .collect();
     algorithms.extend(present.into_iter().filter(|a| Algorithm::parse(a).is_err()));
     let thetas = {
         let mut t = ordered_unique(jobs.iter().map(|j| j.theta_n_deg));
@@ -100,18 +113,35 @@ pub fn build(jobs: &[Finished], left_out: usize) -> Report {
         t
     };
     // Table I is at the paper's 60 degrees where the sweep has it, else its first angle.
-    let table_theta = thetas.iter().copied().find(|t| (*t - 60.0).abs() < 1e-9).or_else(|| thetas.first().copied()).unwrap_or(60.0);
+    let table_theta = thetas
+        .iter()
+        .copied()
+        .find(|t| (*t - 60.0).abs() < 1e-9)
+        .or_else(|| thetas.first().copied())
+        .unwrap_or(60.0);
     let cell = |keep: &dyn Fn(&Finished) -> bool, algorithm: &str| {
-        Stat::of_rates(jobs.iter().filter(|j| j.algorithm == algorithm && keep(j)).map(|j| (j.evaluation.grasps(), j.evaluation.episodes)))
+        Stat::of_rates(
+            jobs.iter()
+                .filter(|j| j.algorithm == algorithm && keep(j))
+                .map(|j| (j.evaluation.grasps(), j.evaluation.episodes)),
+        )
     };
     let by_dataset = ordered_unique(jobs.iter().map(|j| j.dataset.clone()))
         .into_iter()
         .map(|d| {
-            let cells = algorithms.iter().map(|a| cell(&|j: &Finished| j.dataset == d && j.theta_n_deg == table_theta, a)).collect();
+            let cells = algorithms
+                .iter()
+                .map(|a| cell(&|j: &Finished| j.dataset == d && j.theta_n_deg == table_theta, a))
+                .collect();
             (d, cells)
         })
         .collect();
-    let by_theta = thetas.iter().map(|&t| (t, algorithms.iter().map(|a| cell(&|j: &Finished| j.theta_n_deg == t, a)).collect())).collect();
+    let by_theta = thetas
+        .iter()
+        .map(|&t| {
+            (t, algorithms.iter().map(|a| cell(&|j: &Finished| j.theta_n_deg == t, a)).collect())
+        })
+        .collect();
     let summaries = algorithms
         .iter()
         .map(|a| {
@@ -119,15 +149,28 @@ pub fn build(jobs: &[Finished], left_out: usize) -> Report {
             let rs: Vec<f64> = mine.iter().filter_map(|j| j.pearson_return_length).collect();
             AlgorithmSummary {
                 algorithm: a.clone(),
-                pearson_return_length: (!rs.is_empty()).then(|| rs.iter().sum::<f64>() / rs.len() as f64),
+                pearson_return_length: (!rs.is_empty())
+                    .then(|| rs.iter().sum::<f64>() / rs.len() as f64),
                 completion_steps: Stat::of(mine.iter().map(|j| j.evaluation.mean_episode_length)),
                 table_touches: Stat::of(mine.iter().map(|j| j.evaluation.mean_table_touches)),
-                grasp_success: Stat::of_rates(mine.iter().map(|j| (j.evaluation.grasps(), j.evaluation.episodes))),
-                lift_success: Stat::of_rates(mine.iter().map(|j| (j.evaluation.lifts(), j.evaluation.episodes))),
+                grasp_success: Stat::of_rates(
+                    mine.iter().map(|j| (j.evaluation.grasps(), j.evaluation.episodes)),
+                ),
+                lift_success: Stat::of_rates(
+                    mine.iter().map(|j| (j.evaluation.lifts(), j.evaluation.episodes)),
+                ),
             }
         })
         .collect();
-    Report { algorithms, table_theta, by_dataset, by_theta, summaries, counted: jobs.len(), left_out }
+    Report {
+        algorithms,
+        table_theta,
+        by_dataset,
+        by_theta,
+        summaries,
+        counted: jobs.len(),
+        left_out,
+    }
 }
 
 /// A rate cell: mean ± sd over the n jobs, then the pooled rate's 95% Wilson interval and
@@ -137,7 +180,15 @@ fn pct(s: &Stat) -> String {
         return "-".to_owned();
     }
     let (low, high) = s.ci95();
-    format!("{:.1} ± {:.1} (n={}); [{:.0}, {:.0}] of {}", 100.0 * s.mean, 100.0 * s.std, s.n, 100.0 * low, 100.0 * high, s.episodes)
+    format!(
+        "{:.1} ± {:.1} (n={}); [{:.0}, {:.0}] of {}",
+        100.0 * s.mean,
+        100.0 * s.std,
+        s.n,
+        100.0 * low,
+        100.0 * high,
+        s.episodes
+    )
 }
 
 fn plain(s: &Stat, digits: usize) -> String {
@@ -146,9 +197,21 @@ fn plain(s: &Stat, digits: usize) -> String {
 
 /// The report as markdown: the tables (figures are drawn by the client from the data).
 pub fn markdown(title: &str, r: &Report) -> String {
-    let mut md = format!("# {title}\n\n{} jobs counted (succeeded), {} left out (failed, cancelled or unfinished).\n", r.counted, r.left_out);
-    let header = |first: &str| format!("| {first} | {} |\n|---|{}\n", r.algorithms.join(" | "), "---|".repeat(r.algorithms.len()));
-    md += &format!("\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nEach job counts with its served checkpoint's re-test on held-out episodes (the best of its kept checkpoints and its last, re-tested; jobs from before the re-test count with their last evaluation). Mean ± standard deviation over training seeds; then the 95% Wilson interval of all their episodes pooled, and how many.\n\n", r.table_theta);
+    let mut md = format!(
+        "# {title}\n\n{} jobs counted (succeeded), {} left out (failed, cancelled or unfinished).\n",
+        r.counted, r.left_out
+    );
+    let header = |first: &str| {
+        format!(
+            "| {first} | {} |\n|---|{}\n",
+            r.algorithms.join(" | "),
+            "---|".repeat(r.algorithms.len())
+        )
+    };
+    md += &format!(
+        "\n## Table I: grasp success (%) by dataset, theta_n = {} degrees\n\nEach job counts with its served checkpoint's re-test on held-out episodes (the best of its kept checkpoints and its last, re-tested; jobs from before the re-test count with their last evaluation). Mean ± standard deviation over training seeds; then the 95% Wilson interval of all their episodes pooled, and how many.\n\n",
+        r.table_theta
+    );
     md += &header("dataset");
     for (d, cells) in &r.by_dataset {
         md += &format!("| {d} | {} |\n", cells.iter().map(pct).collect::<Vec<_>>().join(" | "));
@@ -161,7 +224,14 @@ pub fn markdown(title: &str, r: &Report) -> String {
     md += "\n## Per algorithm\n\n| algorithm | grasp success (%) | lift success (%) | completion (actions) | table touches per episode | Pearson r of return with length |\n|---|---|---|---|---|---|\n";
     for s in &r.summaries {
         let r = s.pearson_return_length.map_or("-".to_owned(), |p| format!("{p:.3}"));
-        md += &format!("| {} | {} | {} | {} | {} | {r} |\n", s.algorithm, pct(&s.grasp_success), pct(&s.lift_success), plain(&s.completion_steps, 1), plain(&s.table_touches, 2));
+        md += &format!(
+            "| {} | {} | {} | {} | {} | {r} |\n",
+            s.algorithm,
+            pct(&s.grasp_success),
+            pct(&s.lift_success),
+            plain(&s.completion_steps, 1),
+            plain(&s.table_touches, 2)
+        );
     }
     md
 }
@@ -176,7 +246,13 @@ mod tests {
             dataset: dataset.into(),
             theta_n_deg: theta,
             seed,
-            evaluation: Evaluation { episodes: 10, grasp_success_rate: success, lift_success_rate: success / 2.0, mean_episode_length: 200.0, mean_table_touches: 1.0 },
+            evaluation: Evaluation {
+                episodes: 10,
+                grasp_success_rate: success,
+                lift_success_rate: success / 2.0,
+                mean_episode_length: 200.0,
+                mean_table_touches: 1.0,
+            },
             returns: vec![(100, 2.0), (200, 1.0)],
             pearson_return_length: Some(-1.0),
         }
@@ -196,15 +272,28 @@ mod tests {
         let (d, cells) = &r.by_dataset[0];
         assert_eq!(d, "bwf");
         assert_eq!((cells[0].mean, cells[0].n), (0.2, 1));
-        assert!((cells[1].mean - 0.7).abs() < 1e-12 && (cells[1].std - 0.1414213562).abs() < 1e-9 && cells[1].n == 2);
+        assert!(
+            (cells[1].mean - 0.7).abs() < 1e-12
+                && (cells[1].std - 0.1414213562).abs() < 1e-9
+                && cells[1].n == 2
+        );
         assert_eq!(r.by_theta.iter().map(|(t, _)| *t).collect::<Vec<_>>(), [30.0, 60.0]);
         assert_eq!(r.by_theta[0].1[0].n, 0, "no IQ-Learn job at 30 degrees");
         let md = markdown("Sweep 1", &r);
         // Pooled: 2 of 10 episodes (Wilson [5.7%, 51.0%]) and 6 + 8 of 20 ([48.1%, 85.5%]).
         assert_eq!((cells[1].successes, cells[1].episodes), (14, 20));
         let (low, high) = cells[1].ci95();
-        assert!((low - 0.481_027_181_646_476_5).abs() < 1e-12 && (high - 0.854_522_755_132_395_6).abs() < 1e-12, "({low}, {high})");
-        assert!(md.contains("| bwf | 20.0 ± 0.0 (n=1); [6, 51] of 10 | 70.0 ± 14.1 (n=2); [48, 85] of 20 |"), "{md}");
+        assert!(
+            (low - 0.481_027_181_646_476_5).abs() < 1e-12
+                && (high - 0.854_522_755_132_395_6).abs() < 1e-12,
+            "({low}, {high})"
+        );
+        assert!(
+            md.contains(
+                "| bwf | 20.0 ± 0.0 (n=1); [6, 51] of 10 | 70.0 ± 14.1 (n=2); [48, 85] of 20 |"
+            ),
+            "{md}"
+        );
         assert!(md.contains("| 30 | - | 40.0 ± 0.0 (n=1); [17, 69] of 10 |"), "{md}");
         assert!(md.contains("4 jobs counted") && md.contains("2 left out"));
         assert_eq!(r.summaries[1].pearson_return_length, Some(-1.0));

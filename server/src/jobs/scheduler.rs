@@ -7,7 +7,7 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{watch, Notify};
+use tokio::sync::{Notify, watch};
 
 use super::Event;
 use crate::demos::robosuite_hdf5::RecordedDemo;
@@ -64,13 +64,41 @@ impl std::fmt::Debug for Scheduler {
 impl Scheduler {
     /// Requeues the jobs a previous process left running, then starts scheduling.
     pub async fn start(store: Store, config: SchedulerConfig, start_id: i64) -> Result<Self> {
-        let cancelled = Event::Finished { state: JobState::Cancelled, message: "cancelled (the server stopped before the job saw the request)".into(), policy_id: None }.to_json();
-        let failed = |message: &str| Event::Finished { state: JobState::Failed, message: message.to_owned(), policy_id: None }.to_json();
-        for (id, state) in store.requeue_interrupted_jobs(&cancelled, config.max_crashes, failed).await? {
-            tracing::info!(job = id, state = state.as_str(), "job interrupted by the last shutdown");
+        let cancelled = Event::Finished {
+            state: JobState::Cancelled,
+            message: "cancelled (the server stopped before the job saw the request)".into(),
+            policy_id: None,
+        }
+        .to_json();
+        let failed = |message: &str| {
+            Event::Finished {
+                state: JobState::Failed,
+                message: message.to_owned(),
+                policy_id: None,
+            }
+            .to_json()
+        };
+        for (id, state) in
+            store.requeue_interrupted_jobs(&cancelled, config.max_crashes, failed).await?
+        {
+            tracing::info!(
+                job = id,
+                state = state.as_str(),
+                "job interrupted by the last shutdown"
+            );
         }
         let (events, _) = watch::channel(0);
-        let inner = Arc::new(Inner { store, config, start_id, wake: Notify::new(), running: Mutex::new(HashMap::new()), stopping: AtomicBool::new(false), events, idle: Notify::new(), paused_until: Mutex::new(None) });
+        let inner = Arc::new(Inner {
+            store,
+            config,
+            start_id,
+            wake: Notify::new(),
+            running: Mutex::new(HashMap::new()),
+            stopping: AtomicBool::new(false),
+            events,
+            idle: Notify::new(),
+            paused_until: Mutex::new(None),
+        });
         tokio::spawn(schedule(inner.clone()));
         inner.wake.notify_one();
         Ok(Self { inner })
@@ -92,11 +120,12 @@ impl Scheduler {
 
     /// Cancels job `id`: at once when queued, at its next update when running.
     pub async fn cancel(&self, id: i64) -> Result<JobRow> {
-        let state = self.inner.store.request_cancel(id, &Event::cancelled_while_queued().to_json()).await?;
-        if state == JobState::Running {
-            if let Some(flag) = self.inner.running.lock().expect("running jobs").get(&id) {
-                flag.store(true, Ordering::SeqCst);
-            }
+        let state =
+            self.inner.store.request_cancel(id, &Event::cancelled_while_queued().to_json()).await?;
+        if state == JobState::Running
+            && let Some(flag) = self.inner.running.lock().expect("running jobs").get(&id)
+        {
+            flag.store(true, Ordering::SeqCst);
         }
         self.inner.events.send_modify(|v| *v += 1);
         self.inner.store.job(id).await
@@ -111,10 +140,16 @@ impl Scheduler {
         while !self.inner.running.lock().expect("running jobs").is_empty() {
             let left = deadline.saturating_duration_since(Instant::now());
             if left.is_zero() {
-                tracing::warn!("jobs still running at shutdown; they resume from their last saved run");
+                tracing::warn!(
+                    "jobs still running at shutdown; they resume from their last saved run"
+                );
                 return;
             }
-            let _ = tokio::time::timeout(left.min(Duration::from_millis(200)), self.inner.idle.notified()).await;
+            let _ = tokio::time::timeout(
+                left.min(Duration::from_millis(200)),
+                self.inner.idle.notified(),
+            )
+            .await;
         }
     }
 }
@@ -128,7 +163,8 @@ async fn schedule(inner: Arc<Inner>) {
         if inner.paused_until.lock().expect("pause").is_some_and(|until| Instant::now() < until) {
             continue;
         }
-        while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent.max(1) {
+        while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent.max(1)
+        {
             match inner.store.claim_next_job(inner.start_id).await {
                 Ok(Some(job)) => {
                     let flag = Arc::new(AtomicBool::new(job.cancel_requested));
@@ -161,9 +197,12 @@ impl Inner {
     }
 
     async fn finish(&self, id: i64, state: JobState, message: String, policy: Option<NewPolicy>) {
-        let body = |policy_id| Event::Finished { state, message: message.clone(), policy_id }.to_json();
+        let body =
+            |policy_id| Event::Finished { state, message: message.clone(), policy_id }.to_json();
         match self.store.finish_job(id, state, &message, body, policy.as_ref()).await {
-            Ok(policy_id) => tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished"),
+            Ok(policy_id) => {
+                tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished")
+            }
             Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
         }
         self.events.send_modify(|v| *v += 1);
@@ -188,64 +227,129 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
     // them (OpenMP threads spin-waiting on each other cut updates/s tenfold on this
     // project's 2-core machine); `train` sets libtorch's thread count (per thread) from it,
     // one fewer when the environment steps on its own thread.
-    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get()) / inner.config.max_concurrent.max(1)).max(1);
+    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get())
+        / inner.config.max_concurrent.max(1))
+    .max(1);
     let (precision, overlap) = (config.resolved_precision(device), config.overlap);
-    let started = Event::Started { attempt: job.attempts, resumed_from_step, precision: Some(precision), overlap, threads: config.update_threads(threads) as u32 };
+    let started = Event::Started {
+        attempt: job.attempts,
+        resumed_from_step,
+        precision: Some(precision),
+        overlap,
+        threads: config.update_threads(threads) as u32,
+    };
     inner.record(id, &started, &JobChange::default()).await;
-    tracing::info!(job = id, attempt = job.attempts, resumed_from_step, precision = precision.name(), overlap, "job started");
+    tracing::info!(
+        job = id,
+        attempt = job.attempts,
+        resumed_from_step,
+        precision = precision.name(),
+        overlap,
+        "job started"
+    );
 
     let handle = tokio::runtime::Handle::current();
     let (inner2, job2, out2, cancel2) = (inner.clone(), job.clone(), out.clone(), cancel.clone());
     let trained = tokio::task::spawn_blocking(move || {
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
-        std::fs::create_dir_all(&out2).map_err(|e| Error::io(format_args!("creating {}", out2.display()), e))?;
+        std::fs::create_dir_all(&out2)
+            .map_err(|e| Error::io(format_args!("creating {}", out2.display()), e))?;
         let started = Instant::now();
         let first = resumed_from_step;
         let mut best_screened = job2.best_success;
-        let outcome = train::train(&compiled, &demos, &config, device, &out2, true, threads, |progress| {
-            let keep_going = || !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
-            let (event, change) = match progress {
-                train::Progress::Update { step, metrics } => {
-                    let step = *step as u64;
-                    if step % job2.report_every.max(1) == 0 || step == job2.updates {
-                        let rate = (step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                        let eta_s = if rate > 0.0 { (job2.updates - step) as f64 / rate } else { 0.0 };
-                        let event = Event::Progress { step, updates: job2.updates, losses: *metrics, updates_per_sec: rate, eta_s };
-                        handle.block_on(inner2.record(id, &event, &JobChange { step: Some(step), ..JobChange::default() }));
+        let outcome = train::train(
+            &compiled,
+            &demos,
+            &config,
+            train::Compute { device, threads },
+            &out2,
+            true,
+            |progress| {
+                let keep_going =
+                    || !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
+                let (event, change) = match progress {
+                    train::Progress::Update { step, metrics } => {
+                        let step = *step as u64;
+                        if step.is_multiple_of(job2.report_every.max(1)) || step == job2.updates {
+                            let rate =
+                                (step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
+                            let eta_s =
+                                if rate > 0.0 { (job2.updates - step) as f64 / rate } else { 0.0 };
+                            let event = Event::Progress {
+                                step,
+                                updates: job2.updates,
+                                losses: *metrics,
+                                updates_per_sec: rate,
+                                eta_s,
+                            };
+                            handle.block_on(inner2.record(
+                                id,
+                                &event,
+                                &JobChange { step: Some(step), ..JobChange::default() },
+                            ));
+                        }
+                        return keep_going();
                     }
-                    return keep_going();
-                }
-                train::Progress::Testing => return keep_going(),
-                train::Progress::Screened { step, evaluation, kept } => {
-                    // Until the re-test, the job's best is its best screening (by grasp, the
-                    // rate the job reports).
-                    let better = best_screened.is_none_or(|b| evaluation.grasp_success_rate > b);
-                    if better {
-                        best_screened = Some(evaluation.grasp_success_rate);
+                    train::Progress::Testing => return keep_going(),
+                    train::Progress::Screened { step, evaluation, kept } => {
+                        // Until the re-test, the job's best is its best screening (by grasp, the
+                        // rate the job reports).
+                        let better =
+                            best_screened.is_none_or(|b| evaluation.grasp_success_rate > b);
+                        if better {
+                            best_screened = Some(evaluation.grasp_success_rate);
+                        }
+                        let change = JobChange {
+                            step: Some(*step as u64),
+                            last_evaluation: Some(
+                                serde_json::to_string(evaluation).expect("evaluation serialises"),
+                            ),
+                            best_success: better.then_some(evaluation.grasp_success_rate),
+                            ..JobChange::default()
+                        };
+                        (
+                            Event::Screened {
+                                step: *step as u64,
+                                evaluation: *evaluation,
+                                kept: *kept,
+                            },
+                            change,
+                        )
                     }
-                    let change = JobChange {
-                        step: Some(*step as u64),
-                        last_evaluation: Some(serde_json::to_string(evaluation).expect("evaluation serialises")),
-                        best_success: better.then_some(evaluation.grasp_success_rate),
-                        ..JobChange::default()
-                    };
-                    (Event::Screened { step: *step as u64, evaluation: *evaluation, kept: *kept }, change)
-                }
-                train::Progress::Tested(test) => {
-                    let event = Event::Tested { step: test.step as u64, last: test.last, evaluation: test.evaluation, seeds: test.seeds.clone() };
-                    // The last checkpoint's re-test is the job's newest evaluation.
-                    let last_evaluation = test.last.then(|| serde_json::to_string(&test.evaluation).expect("evaluation serialises"));
-                    handle.block_on(inner2.record(id, &event, &JobChange { last_evaluation, ..JobChange::default() }));
-                    return keep_going();
-                }
-                train::Progress::CheckpointSaved { step, best } => {
-                    (Event::Checkpoint { step: *step as u64, kind: if *best { "best" } else { "last" }.to_owned() }, JobChange::default())
-                }
-                train::Progress::RunSaved { step } => (Event::Checkpoint { step: *step as u64, kind: "resume".to_owned() }, JobChange::default()),
-            };
-            handle.block_on(inner2.record(id, &event, &change));
-            true
-        })?;
+                    train::Progress::Tested(test) => {
+                        let event = Event::Tested {
+                            step: test.step as u64,
+                            last: test.last,
+                            evaluation: test.evaluation,
+                            seeds: test.seeds.clone(),
+                        };
+                        // The last checkpoint's re-test is the job's newest evaluation.
+                        let last_evaluation = test.last.then(|| {
+                            serde_json::to_string(&test.evaluation).expect("evaluation serialises")
+                        });
+                        handle.block_on(inner2.record(
+                            id,
+                            &event,
+                            &JobChange { last_evaluation, ..JobChange::default() },
+                        ));
+                        return keep_going();
+                    }
+                    train::Progress::CheckpointSaved { step, best } => (
+                        Event::Checkpoint {
+                            step: *step as u64,
+                            kind: if *best { "best" } else { "last" }.to_owned(),
+                        },
+                        JobChange::default(),
+                    ),
+                    train::Progress::RunSaved { step } => (
+                        Event::Checkpoint { step: *step as u64, kind: "resume".to_owned() },
+                        JobChange::default(),
+                    ),
+                };
+                handle.block_on(inner2.record(id, &event, &change));
+                true
+            },
+        )?;
         Ok::<_, Error>(outcome)
     })
     .await;
@@ -255,7 +359,11 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         Ok(Err(Error::Storage(storage))) => {
             // Not the job's fault: it goes back to the queue (from its last whole save) and
             // the scheduler waits before it claims anything again.
-            tracing::warn!(job = id, problem = storage.message(), "job returned to the queue: its save could not be written");
+            tracing::warn!(
+                job = id,
+                problem = storage.message(),
+                "job returned to the queue: its save could not be written"
+            );
             *inner.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
             // The database may refuse the write too while the disk is full or read-only:
             // keep trying, so that the job does not stay `running` with nothing running it.
@@ -283,7 +391,16 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
             };
             return inner.finish(id, JobState::Failed, message, None).await;
         }
-        Err(panic) => return inner.finish(id, JobState::Failed, format!("training stopped unexpectedly: {panic}"), None).await,
+        Err(panic) => {
+            return inner
+                .finish(
+                    id,
+                    JobState::Failed,
+                    format!("training stopped unexpectedly: {panic}"),
+                    None,
+                )
+                .await;
+        }
     };
     if outcome.cancelled && !cancel.load(Ordering::SeqCst) {
         // The server is stopping: the run is saved; the job resumes at the next start.
@@ -294,8 +411,17 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
     }
     if let Some(step) = outcome.best_step {
         // The job's best is now the re-tested one (or the best screened, without a re-test).
-        let tested = outcome.tests.iter().find(|t| t.step == step).map(|t| serde_json::to_string(&t.evaluation).expect("evaluation serialises"));
-        let change = JobChange { best_success: outcome.best_grasp_success_rate, best_step: Some(step as u64), best_tested: tested, ..JobChange::default() };
+        let tested = outcome
+            .tests
+            .iter()
+            .find(|t| t.step == step)
+            .map(|t| serde_json::to_string(&t.evaluation).expect("evaluation serialises"));
+        let change = JobChange {
+            best_success: outcome.best_grasp_success_rate,
+            best_step: Some(step as u64),
+            best_tested: tested,
+            ..JobChange::default()
+        };
         if let Err(e) = inner.store.update_job(id, &change).await {
             tracing::error!(job = id, error = %e, "storing the job's best checkpoint");
         }
@@ -303,15 +429,20 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
     match policy_of(&job, &out, &inner.config.data_dir) {
         Ok(policy) => inner.finish(id, state, String::new(), Some(policy)).await,
-        Err(e) => inner.finish(id, JobState::Failed, format!("registering the policy: {e}"), None).await,
+        Err(e) => {
+            inner.finish(id, JobState::Failed, format!("registering the policy: {e}"), None).await
+        }
     }
 }
 
 /// The job's settings and its demonstrations, concatenated in the job's dataset order.
 async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<RecordedDemo>)> {
-    let config: train::TrainConfig = serde_json::from_str(&job.config).map_err(|e| Error::Internal(anyhow::anyhow!("stored job settings: {e}")))?;
+    let config: train::TrainConfig = serde_json::from_str(&job.config)
+        .map_err(|e| Error::Internal(anyhow::anyhow!("stored job settings: {e}")))?;
     // Jobs stored by an older ciqld were not checked against today's bounds.
-    config.validate().map_err(|e| Error::FailedPrecondition(format!("the job's stored settings are out of range: {e}")))?;
+    config.validate().map_err(|e| {
+        Error::FailedPrecondition(format!("the job's stored settings are out of range: {e}"))
+    })?;
     let mut demos = Vec::new();
     for &dataset in &job.dataset_ids {
         demos.extend(inner.store.dataset_demos(dataset).await.map_err(|e| match e {
@@ -331,14 +462,25 @@ fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) ->
         if !dir.exists() {
             continue;
         }
-        let manifest: checkpoint::Manifest = serde_json::from_slice(&std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?)
-            .map_err(|e| Error::Internal(e.into()))?;
+        let manifest: checkpoint::Manifest = serde_json::from_slice(
+            &std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?,
+        )
+        .map_err(|e| Error::Internal(e.into()))?;
         let (sha256, bytes) = checkpoint::digest(&dir)?;
         sizes = Some((manifest.env.observation_size, manifest.env.action_size));
         let path = dir.strip_prefix(data_dir).unwrap_or(&dir).to_string_lossy().into_owned();
-        checkpoints.push(CheckpointRow { kind: kind.to_owned(), step: manifest.updates as u64, success_rate: manifest.success_rate, path, sha256, bytes, tested: manifest.tested });
+        checkpoints.push(CheckpointRow {
+            kind: kind.to_owned(),
+            step: manifest.updates as u64,
+            success_rate: manifest.success_rate,
+            path,
+            sha256,
+            bytes,
+            tested: manifest.tested,
+        });
     }
-    let (observation_size, action_size) = sizes.ok_or_else(|| Error::Internal(anyhow::anyhow!("job {} left no checkpoint", job.id)))?;
+    let (observation_size, action_size) = sizes
+        .ok_or_else(|| Error::Internal(anyhow::anyhow!("job {} left no checkpoint", job.id)))?;
     Ok(NewPolicy {
         name: if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() },
         algorithm: job.algorithm.clone(),

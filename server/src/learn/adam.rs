@@ -24,7 +24,16 @@ impl Adam {
     /// PyTorch's defaults: betas (0.9, 0.999), eps 1e-8, no weight decay.
     pub fn new(params: &Params, lr: f64) -> Self {
         let zeros = || tch::no_grad(|| params.flat().zeros_like());
-        Self { params: params.shallow_clone(), m: zeros(), v: zeros(), step: 0, lr, beta1: 0.9, beta2: 0.999, eps: 1e-8 }
+        Self {
+            params: params.shallow_clone(),
+            m: zeros(),
+            v: zeros(),
+            step: 0,
+            lr,
+            beta1: 0.9,
+            beta2: 0.999,
+            eps: 1e-8,
+        }
     }
 
     /// Clears the gradient, back-propagates `loss`, and takes one step.
@@ -59,7 +68,9 @@ impl Adam {
     /// parameter: `{prefix}.m.{name}`, `{prefix}.v.{name}`).
     pub fn state(&self, prefix: &str) -> Vec<(String, Tensor)> {
         let mut out = vec![(format!("{prefix}.step"), Tensor::from_slice(&[self.step]))];
-        for ((name, m), (_, v)) in self.params.named_in(&self.m).into_iter().zip(self.params.named_in(&self.v)) {
+        for ((name, m), (_, v)) in
+            self.params.named_in(&self.m).into_iter().zip(self.params.named_in(&self.v))
+        {
             out.push((format!("{prefix}.m.{name}"), m));
             out.push((format!("{prefix}.v.{name}"), v));
         }
@@ -67,10 +78,15 @@ impl Adam {
     }
 
     /// Restores what [`Adam::state`] saved; false when an entry is missing.
-    pub fn restore(&mut self, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> bool {
+    pub fn restore(
+        &mut self,
+        prefix: &str,
+        saved: &std::collections::HashMap<String, Tensor>,
+    ) -> bool {
         let Some(step) = saved.get(&format!("{prefix}.step")) else { return false };
         self.step = step.int64_value(&[0]);
-        self.params.load_into(&self.m, &format!("{prefix}.m."), saved).is_ok() && self.params.load_into(&self.v, &format!("{prefix}.v."), saved).is_ok()
+        self.params.load_into(&self.m, &format!("{prefix}.m."), saved).is_ok()
+            && self.params.load_into(&self.v, &format!("{prefix}.v."), saved).is_ok()
     }
 }
 
@@ -100,9 +116,12 @@ mod tests {
         let mut ours = Adam::new(&params, 1e-2);
         let mut theirs = nn::Adam::default().build(&vs_b, 1e-2).unwrap();
         for i in 0..25 {
-            let x = Tensor::randn([8, 5], (tch::Kind::Float, tch::Device::Cpu)) * (1.0 + i as f64 / 10.0);
+            let x = Tensor::randn([8, 5], (tch::Kind::Float, tch::Device::Cpu))
+                * (1.0 + i as f64 / 10.0);
             ours.backward_step(&lin_a(&x).square().mean(tch::Kind::Float));
-            theirs.backward_step(&tch::nn::Module::forward(&lin_b, &x).square().mean(tch::Kind::Float));
+            theirs.backward_step(
+                &tch::nn::Module::forward(&lin_b, &x).square().mean(tch::Kind::Float),
+            );
         }
         for (name, a) in params.named() {
             let b = &vs_b.variables()[&name];

@@ -7,13 +7,13 @@ use std::time::Instant;
 use serde::Serialize;
 use tch::Device;
 
-use super::learner::{random_batch, Learner, LearnerConfig};
+use super::learner::{Learner, LearnerConfig, random_batch};
 use super::objectives::Algorithm;
-use super::precision::{cpu_has_bf16, PrecisionSetting};
-use super::train::{Progress, TrainConfig};
+use super::precision::{PrecisionSetting, cpu_has_bf16};
+use super::train::{Compute, Progress, TrainConfig};
 use crate::demos::robosuite_hdf5::RecordedDemo;
-use crate::sim::registry::CompiledEnv;
 use crate::error::Result;
+use crate::sim::registry::CompiledEnv;
 
 /// The `ciqld bench update --json` object.
 #[derive(Debug, Clone, Serialize)]
@@ -28,12 +28,23 @@ pub struct UpdateBench {
 }
 
 /// Times `updates` updates after 20 of warm-up (the peer script's protocol).
-pub fn run(batch: usize, hidden: i64, threads: usize, updates: usize, precision: PrecisionSetting, device: Device) -> Result<UpdateBench> {
+pub fn run(
+    batch: usize,
+    hidden: i64,
+    threads: usize,
+    updates: usize,
+    precision: PrecisionSetting,
+    device: Device,
+) -> Result<UpdateBench> {
     if threads > 0 {
         tch::set_num_threads(threads as i32);
     }
     tch::manual_seed(0);
-    let config = LearnerConfig { hidden: vec![hidden, hidden], batch, ..LearnerConfig::new(Algorithm::CiqlA) };
+    let config = LearnerConfig {
+        hidden: vec![hidden, hidden],
+        batch,
+        ..LearnerConfig::new(Algorithm::CiqlA)
+    };
     // 50 observations and 7 actions: iiwa-lift-v1.
     let precision = precision.resolve(device, cpu_has_bf16());
     let mut learner = Learner::new(config, 50, 7, 0.5, device, 0)?.with_precision(precision);
@@ -46,7 +57,13 @@ pub fn run(batch: usize, hidden: i64, threads: usize, updates: usize, precision:
         learner.update(&expert, &agent);
     }
     let updates_per_sec = updates as f64 / start.elapsed().as_secs_f64();
-    Ok(UpdateBench { updates_per_sec, batch, hidden, threads: if threads > 0 { threads } else { tch::get_num_threads() as usize }, precision: precision.name().to_owned() })
+    Ok(UpdateBench {
+        updates_per_sec,
+        batch,
+        hidden,
+        threads: if threads > 0 { threads } else { tch::get_num_threads() as usize },
+        precision: precision.name().to_owned(),
+    })
 }
 
 /// The `ciqld bench train --json` object.
@@ -71,32 +88,61 @@ pub struct TrainBench {
 /// A real training run of `updates` updates with the default settings (CIQL-A, the default
 /// preset, warm-up, screening) on `demos`, in a temporary folder; its re-test only of the
 /// last checkpoint on 10 episodes (keep_top 0), which is timed.
-pub fn train(compiled: &CompiledEnv, demos: &[RecordedDemo], updates: usize, precision: PrecisionSetting, overlap: bool, threads: usize, device: Device) -> Result<TrainBench> {
-    let config = TrainConfig { updates, precision, overlap, keep_top: 0, test_seeds: 1, test_episodes: 10, ..TrainConfig::new(Algorithm::CiqlA) };
-    let out = tempfile::tempdir().map_err(|e| crate::error::Error::io("a temporary folder for the run", e))?;
-    let (mut first, mut last, mut updated, mut last_saved, mut tested) = (None, None, None, None, None);
+pub fn train(
+    compiled: &CompiledEnv,
+    demos: &[RecordedDemo],
+    updates: usize,
+    precision: PrecisionSetting,
+    overlap: bool,
+    threads: usize,
+    device: Device,
+) -> Result<TrainBench> {
+    let config = TrainConfig {
+        updates,
+        precision,
+        overlap,
+        keep_top: 0,
+        test_seeds: 1,
+        test_episodes: 10,
+        ..TrainConfig::new(Algorithm::CiqlA)
+    };
+    let out = tempfile::tempdir()
+        .map_err(|e| crate::error::Error::io("a temporary folder for the run", e))?;
+    let (mut first, mut last, mut updated, mut last_saved, mut tested) =
+        (None, None, None, None, None);
     let mut screening = std::time::Duration::ZERO;
-    let outcome = super::train::train(compiled, demos, &config, device, out.path(), false, threads, |progress| {
-        let now = Instant::now();
-        match progress {
-            Progress::Update { step, .. } => {
-                if *step == 1 {
-                    first = Some(now);
+    let outcome = super::train::train(
+        compiled,
+        demos,
+        &config,
+        Compute { device, threads },
+        out.path(),
+        false,
+        |progress| {
+            let now = Instant::now();
+            match progress {
+                Progress::Update { step, .. } => {
+                    if *step == 1 {
+                        first = Some(now);
+                    }
+                    if *step == updates {
+                        last = Some(now);
+                    }
+                    updated = Some(now);
                 }
-                if *step == updates {
-                    last = Some(now);
+                // A screening follows its update's report at once (the last one is outside the loop timed).
+                Progress::Screened { step, .. } if *step < updates => {
+                    screening += now - updated.expect("an update before a screening")
                 }
-                updated = Some(now);
+                Progress::CheckpointSaved { best: false, .. } => last_saved = Some(now),
+                Progress::Tested(_) => tested = Some(now),
+                _ => {}
             }
-            // A screening follows its update's report at once (the last one is outside the loop timed).
-            Progress::Screened { step, .. } if *step < updates => screening += now - updated.expect("an update before a screening"),
-            Progress::CheckpointSaved { best: false, .. } => last_saved = Some(now),
-            Progress::Tested(_) => tested = Some(now),
-            _ => {}
-        }
-        true
-    })?;
-    let (first, last) = (first.expect("the first update reports"), last.expect("the last update reports"));
+            true
+        },
+    )?;
+    let (first, last) =
+        (first.expect("the first update reports"), last.expect("the last update reports"));
     let loop_seconds = ((last - first).saturating_sub(screening)).as_secs_f64().max(1e-9);
     let updates_per_sec = updates.saturating_sub(1) as f64 / loop_seconds;
     let test_seconds = match (last_saved, tested) {

@@ -33,7 +33,10 @@ pub struct ExpertBuffer {
 impl ExpertBuffer {
     /// From observation trajectories and their weights (one per transition).
     pub fn new(demos: &[RecordedDemo], weights: &[Vec<f64>], device: Device) -> Result<Self> {
-        let obs_dim = demos.first().map(|d| d.state_dim).ok_or_else(|| Error::invalid("datasets", "no demonstrations"))?;
+        let obs_dim = demos
+            .first()
+            .map(|d| d.state_dim)
+            .ok_or_else(|| Error::invalid("datasets", "no demonstrations"))?;
         let (mut obs, mut next, mut act, mut w) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (d, dw) in demos.iter().zip(weights) {
             if d.state_dim != obs_dim || dw.len() != d.len() {
@@ -145,10 +148,18 @@ impl ReplayBuffer {
 
     /// A buffer as [`ReplayBuffer::to_tensors`] saved it.
     pub fn from_tensors(saved: &std::collections::HashMap<String, Tensor>) -> Result<Self> {
-        let get = |name: &str| saved.get(name).ok_or_else(|| Error::FailedPrecondition(format!("the saved run has no {name}")));
-        let floats = |name: &str| -> Result<Vec<f32>> { Vec::<f32>::try_from(get(name)?).map_err(|e| Error::Internal(e.into())) };
-        let meta = Vec::<i64>::try_from(get("replay.meta")?).map_err(|e| Error::Internal(e.into()))?;
-        let [capacity, obs_dim, len, head] = <[i64; 4]>::try_from(meta).map_err(|_| Error::FailedPrecondition("replay.meta has the wrong size".into()))?;
+        let get = |name: &str| {
+            saved
+                .get(name)
+                .ok_or_else(|| Error::FailedPrecondition(format!("the saved run has no {name}")))
+        };
+        let floats = |name: &str| -> Result<Vec<f32>> {
+            Vec::<f32>::try_from(get(name)?).map_err(|e| Error::Internal(e.into()))
+        };
+        let meta =
+            Vec::<i64>::try_from(get("replay.meta")?).map_err(|e| Error::Internal(e.into()))?;
+        let [capacity, obs_dim, len, head] = <[i64; 4]>::try_from(meta)
+            .map_err(|_| Error::FailedPrecondition("replay.meta has the wrong size".into()))?;
         Ok(Self {
             capacity: capacity as usize,
             obs_dim: obs_dim as usize,
@@ -170,7 +181,9 @@ impl ReplayBuffer {
         } else {
             (0..b).map(|_| rng.random_range(0..self.len)).collect()
         };
-        let gather = |src: &[f32], width: usize| -> Vec<f32> { picks.iter().flat_map(|&i| src[i * width..(i + 1) * width].iter().copied()).collect() };
+        let gather = |src: &[f32], width: usize| -> Vec<f32> {
+            picks.iter().flat_map(|&i| src[i * width..(i + 1) * width].iter().copied()).collect()
+        };
         Batch {
             obs: rows(&gather(&self.obs, o), b, o, device),
             act: rows(&gather(&self.act, 7), b, 7, device),
@@ -211,7 +224,10 @@ mod tests {
         }
         let mut rng = ChaCha8Rng::seed_from_u64(3);
         let drawn = |rng: &mut ChaCha8Rng, distinct: bool| {
-            let mut v: Vec<f32> = Vec::<f32>::try_from(buffer.sample(rng, 90, distinct, Device::Cpu).obs.select(1, 0)).unwrap();
+            let mut v: Vec<f32> = Vec::<f32>::try_from(
+                buffer.sample(rng, 90, distinct, Device::Cpu).obs.select(1, 0),
+            )
+            .unwrap();
             v.sort_by(f32::total_cmp);
             v.dedup();
             v.len()

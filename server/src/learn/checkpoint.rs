@@ -39,14 +39,20 @@ fn io(e: impl std::fmt::Display, path: &Path) -> Error {
 /// Writes the folder `dir` atomically: `fill` writes its files into `dir.partial`, which is
 /// then renamed over `dir`. A write that fails (a full disk) removes the partial folder and
 /// leaves `dir` as it was. `what` names the folder in errors.
-pub(crate) fn write_folder(dir: &Path, what: &str, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
+pub(crate) fn write_folder(
+    dir: &Path,
+    what: &str,
+    fill: impl FnOnce(&Path) -> Result<()>,
+) -> Result<()> {
     let partial = dir.with_extension("partial");
     let _ = std::fs::remove_dir_all(&partial);
     let written = (|| {
-        std::fs::create_dir_all(&partial).map_err(|e| Error::io(format_args!("{what} {}", partial.display()), e))?;
+        std::fs::create_dir_all(&partial)
+            .map_err(|e| Error::io(format_args!("{what} {}", partial.display()), e))?;
         fill(&partial)?;
         let _ = std::fs::remove_dir_all(dir);
-        std::fs::rename(&partial, dir).map_err(|e| Error::io(format_args!("{what} {}", dir.display()), e))
+        std::fs::rename(&partial, dir)
+            .map_err(|e| Error::io(format_args!("{what} {}", dir.display()), e))
     })();
     if written.is_err() {
         let _ = std::fs::remove_dir_all(&partial);
@@ -56,21 +62,28 @@ pub(crate) fn write_folder(dir: &Path, what: &str, fill: impl FnOnce(&Path) -> R
 
 fn write_manifest(manifest: &Manifest, dir: &Path) -> Result<()> {
     let json = serde_json::to_vec_pretty(manifest).map_err(|e| io(e, dir))?;
-    std::fs::write(dir.join(MANIFEST), json).map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+    std::fs::write(dir.join(MANIFEST), json)
+        .map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
 }
 
 /// Writes the checkpoint `dir` atomically ([`write_folder`]).
 pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
     write_folder(dir, "checkpoint", |partial| {
-        for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
-            tch::Tensor::write_safetensors(&params.named(), partial.join(name)).map_err(|e| io(e, partial))?;
+        for (params, name) in [
+            (&learner.actor_params, ACTOR),
+            (&learner.critic_params, CRITIC),
+            (&learner.target_params, TARGET),
+        ] {
+            tch::Tensor::write_safetensors(&params.named(), partial.join(name))
+                .map_err(|e| io(e, partial))?;
         }
         write_manifest(manifest, partial)
     })
 }
 
 fn read_manifest(dir: &Path) -> Result<Manifest> {
-    serde_json::from_slice(&std::fs::read(dir.join(MANIFEST)).map_err(|e| io(e, dir))?).map_err(|e| io(e, dir))
+    serde_json::from_slice(&std::fs::read(dir.join(MANIFEST)).map_err(|e| io(e, dir))?)
+        .map_err(|e| io(e, dir))
 }
 
 /// Changes the manifest of the checkpoint in `dir` by `edit`, in place: written beside it,
@@ -80,7 +93,8 @@ pub fn annotate(dir: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
     edit(&mut manifest);
     let json = serde_json::to_vec_pretty(&manifest).map_err(|e| io(e, dir))?;
     let partial = dir.join("manifest.json.partial");
-    let written = std::fs::write(&partial, json).and_then(|()| std::fs::rename(&partial, dir.join(MANIFEST)));
+    let written =
+        std::fs::write(&partial, json).and_then(|()| std::fs::rename(&partial, dir.join(MANIFEST)));
     if written.is_err() {
         let _ = std::fs::remove_file(&partial);
     }
@@ -94,7 +108,8 @@ pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Resu
     edit(&mut manifest);
     write_folder(dst, "checkpoint", |partial| {
         for name in [ACTOR, CRITIC, TARGET] {
-            std::fs::copy(src.join(name), partial.join(name)).map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
+            std::fs::copy(src.join(name), partial.join(name))
+                .map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         }
         write_manifest(&manifest, partial)
     })
@@ -118,11 +133,27 @@ pub fn digest(dir: &Path) -> Result<(String, u64)> {
 
 /// Reads a checkpoint back into a learner on `device`.
 pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
-    let bytes = std::fs::read(dir.join(MANIFEST)).map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
+    let bytes = std::fs::read(dir.join(MANIFEST))
+        .map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| io(e, dir))?;
-    let learner = Learner::new(manifest.learner.clone(), manifest.env.observation_size, manifest.env.action_size, manifest.mean_confidence, device, 0)?;
-    for (params, name) in [(&learner.actor_params, ACTOR), (&learner.critic_params, CRITIC), (&learner.target_params, TARGET)] {
-        let saved: std::collections::HashMap<String, tch::Tensor> = tch::Tensor::read_safetensors(dir.join(name)).map_err(|e| io(e, dir))?.into_iter().collect();
+    let learner = Learner::new(
+        manifest.learner.clone(),
+        manifest.env.observation_size,
+        manifest.env.action_size,
+        manifest.mean_confidence,
+        device,
+        0,
+    )?;
+    for (params, name) in [
+        (&learner.actor_params, ACTOR),
+        (&learner.critic_params, CRITIC),
+        (&learner.target_params, TARGET),
+    ] {
+        let saved: std::collections::HashMap<String, tch::Tensor> =
+            tch::Tensor::read_safetensors(dir.join(name))
+                .map_err(|e| io(e, dir))?
+                .into_iter()
+                .collect();
         params.load("", &saved).map_err(|e| io(format_args!("{name}: {e}"), dir))?;
     }
     Ok((learner, manifest))
@@ -137,13 +168,27 @@ mod tests {
     #[test]
     fn a_saved_learner_loads_back_to_bit_identical_actions_and_values() {
         tch::manual_seed(3);
-        let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let config = LearnerConfig {
+            hidden: vec![32, 32],
+            batch: 16,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        };
         let mut learner = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu, 0).unwrap();
         for _ in 0..10 {
-            learner.update(&random_batch(16, 50, 7, Device::Cpu), &random_batch(16, 50, 7, Device::Cpu));
+            learner.update(
+                &random_batch(16, 50, 7, Device::Cpu),
+                &random_batch(16, 50, 7, Device::Cpu),
+            );
         }
         let env = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
-        let manifest = Manifest { learner: config, env, mean_confidence: 0.6, updates: 10, success_rate: None, tested: None };
+        let manifest = Manifest {
+            learner: config,
+            env,
+            mean_confidence: 0.6,
+            updates: 10,
+            success_rate: None,
+            tested: None,
+        };
         let dir = tempfile::tempdir().unwrap();
         save(&learner, &manifest, &dir.path().join("ckpt")).unwrap();
         let (loaded, read) = load(&dir.path().join("ckpt"), Device::Cpu).unwrap();

@@ -32,7 +32,8 @@ pub enum ActuatorRule {
 
 impl ActuatorRule {
     /// The rule of the paper's Lift runs.
-    pub const PAPER_LIFT: Self = Self::Reward { grasp_reward: 0.45, near_reward: 0.40, weight: 1.5, near_weight: 1.0 };
+    pub const PAPER_LIFT: Self =
+        Self::Reward { grasp_reward: 0.45, near_reward: 0.40, weight: 1.5, near_weight: 1.0 };
 }
 
 /// Parameters of the scoring. Defaults: the paper's Table I runs.
@@ -69,7 +70,10 @@ impl ConfidenceParams {
                 b::ACTUATOR_WEIGHT.check(weight)?;
                 b::ACTUATOR_WEIGHT.check_as("actuator_near_weight", near_weight)?;
                 if near_reward > grasp_reward {
-                    return Err(Error::invalid("actuator_near_reward", "must not exceed grasp_reward"));
+                    return Err(Error::invalid(
+                        "actuator_near_reward",
+                        "must not exceed grasp_reward",
+                    ));
                 }
                 Ok(())
             }
@@ -131,13 +135,18 @@ pub fn score_trajectory(input: &ScoredInput<'_>, params: &ConfidenceParams) -> V
                     }
                 }
                 ActuatorRule::Distance { radius, weight } => {
-                    let d = (0..3).map(|i| (input.eef[t][i] - input.target[t][i]).powi(2)).sum::<f64>().sqrt();
+                    let d = (0..3)
+                        .map(|i| (input.eef[t][i] - input.target[t][i]).powi(2))
+                        .sum::<f64>()
+                        .sqrt();
                     (d <= radius).then_some(weight)
                 }
             };
-            stage.unwrap_or_else(|| match noise_angle(input.eef[t], input.eef_next[t], input.target[t]) {
-                Some(theta) => angle_confidence(theta, theta_n, params.mu),
-                None => 0.0,
+            stage.unwrap_or_else(|| {
+                match noise_angle(input.eef[t], input.eef_next[t], input.target[t]) {
+                    Some(theta) => angle_confidence(theta, theta_n, params.mu),
+                    None => 0.0,
+                }
             })
         })
         .collect()
@@ -145,22 +154,41 @@ pub fn score_trajectory(input: &ScoredInput<'_>, params: &ConfidenceParams) -> V
 
 /// Scores every transition of a dataset of observation trajectories (robosuite `.obs`
 /// layout) with the end-effector and target slices the env spec names.
-pub fn score_demos(demos: &[RecordedDemo], spec: &EnvSpec, params: &ConfidenceParams) -> Result<Vec<Vec<f64>>> {
+pub fn score_demos(
+    demos: &[RecordedDemo],
+    spec: &EnvSpec,
+    params: &ConfidenceParams,
+) -> Result<Vec<Vec<f64>>> {
     params.validate()?;
-    let eef = spec.slice(&spec.confidence_eef).ok_or_else(|| Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_eef)))?;
-    let target = spec.slice(&spec.confidence_target).ok_or_else(|| Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_target)))?;
-    let point = |row: &[f64], r: &std::ops::Range<usize>| [row[r.start], row[r.start + 1], row[r.start + 2]];
+    let eef = spec.slice(&spec.confidence_eef).ok_or_else(|| {
+        Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_eef))
+    })?;
+    let target = spec.slice(&spec.confidence_target).ok_or_else(|| {
+        Error::FailedPrecondition(format!("{} has no slice {}", spec.id, spec.confidence_target))
+    })?;
+    let point = |row: &[f64], r: &std::ops::Range<usize>| {
+        [row[r.start], row[r.start + 1], row[r.start + 2]]
+    };
     demos
         .iter()
         .map(|d| {
             if d.state_dim != spec.observation_size {
-                return Err(Error::FailedPrecondition(format!("{}: observations of {} numbers, {} has {}", d.name, d.state_dim, spec.id, spec.observation_size)));
+                return Err(Error::FailedPrecondition(format!(
+                    "{}: observations of {} numbers, {} has {}",
+                    d.name, d.state_dim, spec.id, spec.observation_size
+                )));
             }
-            let rows = |v: &[f64]| -> Vec<[f64; 3]> { v.chunks_exact(d.state_dim).map(|row| point(row, &eef)).collect() };
+            let rows = |v: &[f64]| -> Vec<[f64; 3]> {
+                v.chunks_exact(d.state_dim).map(|row| point(row, &eef)).collect()
+            };
             let p = rows(&d.states);
             let p_next = rows(&d.next_states);
-            let o: Vec<[f64; 3]> = d.states.chunks_exact(d.state_dim).map(|row| point(row, &target)).collect();
-            Ok(score_trajectory(&ScoredInput { eef: &p, eef_next: &p_next, target: &o, rewards: &d.rewards }, params))
+            let o: Vec<[f64; 3]> =
+                d.states.chunks_exact(d.state_dim).map(|row| point(row, &target)).collect();
+            Ok(score_trajectory(
+                &ScoredInput { eef: &p, eef_next: &p_next, target: &o, rewards: &d.rewards },
+                params,
+            ))
         })
         .collect()
 }
@@ -187,13 +215,21 @@ pub fn summarise(weights: &[f64], labels: Option<&[bool]>) -> ConfidenceSummary 
     let n = weights.len();
     let mut histogram = vec![0u64; HISTOGRAM_BINS + 1];
     for &w in weights {
-        let bin = if w > 1.0 { HISTOGRAM_BINS } else { ((w * HISTOGRAM_BINS as f64) as usize).min(HISTOGRAM_BINS - 1) };
+        let bin = if w > 1.0 {
+            HISTOGRAM_BINS
+        } else {
+            ((w * HISTOGRAM_BINS as f64) as usize).min(HISTOGRAM_BINS - 1)
+        };
         histogram[bin] += 1;
     }
     ConfidenceSummary {
         transitions: n,
         alpha: if n == 0 { 0.0 } else { weights.iter().sum::<f64>() / n as f64 },
-        noise_fraction: if n == 0 { 0.0 } else { weights.iter().filter(|&&w| w == 0.0).count() as f64 / n as f64 },
+        noise_fraction: if n == 0 {
+            0.0
+        } else {
+            weights.iter().filter(|&&w| w == 0.0).count() as f64 / n as f64
+        },
         histogram,
         roc_auc: labels.and_then(|l| roc_auc(weights, l)),
     }
@@ -235,7 +271,9 @@ mod tests {
     #[test]
     fn confidence_at_zero_half_and_full_noise_angle_and_beyond() {
         // The paper's figures for mu = 10: w(0) = 0.993, w(theta_n/2) = 0.5, w(theta_n) = 0.0067.
-        assert!((angle_confidence(0.0, THETA_N, 10.0) - 1.0 / (1.0 + (-5.0f64).exp())).abs() < 1e-15);
+        assert!(
+            (angle_confidence(0.0, THETA_N, 10.0) - 1.0 / (1.0 + (-5.0f64).exp())).abs() < 1e-15
+        );
         assert!((angle_confidence(0.0, THETA_N, 10.0) - 0.993).abs() < 5e-4);
         assert_eq!(angle_confidence(THETA_N / 2.0, THETA_N, 10.0), 0.5);
         assert!((angle_confidence(THETA_N, THETA_N, 10.0) - 0.0067).abs() < 5e-5);
@@ -256,10 +294,14 @@ mod tests {
         let eef = [[0.0; 3], [0.0; 3], [0.0; 3]];
         let next = [[0.0; 3], [0.01, 0.0, 0.0], [0.0, 0.01, 0.0]];
         let target = [[1.0, 0.0, 0.0]; 3];
-        let input = ScoredInput { eef: &eef, eef_next: &next, target: &target, rewards: &[0.1, 0.1, 0.47] };
+        let input =
+            ScoredInput { eef: &eef, eef_next: &next, target: &target, rewards: &[0.1, 0.1, 0.47] };
         let w = score_trajectory(&input, &ConfidenceParams::default());
         assert_eq!(w[0], 0.0, "no motion");
-        assert!((w[1] - angle_confidence(0.0, THETA_N, 10.0)).abs() < 1e-15, "straight at the target");
+        assert!(
+            (w[1] - angle_confidence(0.0, THETA_N, 10.0)).abs() < 1e-15,
+            "straight at the target"
+        );
         assert_eq!(w[2], 1.5, "grasping: the actuator weight overrides the 90-degree angle");
         let near = ScoredInput { rewards: &[0.1, 0.1, 0.42], ..input };
         assert_eq!(score_trajectory(&near, &ConfidenceParams::default())[2], 1.0);
@@ -275,7 +317,8 @@ mod tests {
     #[test]
     fn theta_n_outside_0_180_is_refused_naming_the_field() {
         for bad in [0.0, -5.0, 180.5, f64::NAN] {
-            let err = ConfidenceParams { theta_n_deg: bad, ..Default::default() }.validate().unwrap_err();
+            let err =
+                ConfidenceParams { theta_n_deg: bad, ..Default::default() }.validate().unwrap_err();
             assert!(err.to_string().starts_with("theta_n_deg:"), "{err}");
         }
         assert!(ConfidenceParams { theta_n_deg: 180.0, ..Default::default() }.validate().is_ok());

@@ -66,7 +66,9 @@ impl Evaluation {
     pub fn pooled(parts: &[Evaluation]) -> Evaluation {
         let episodes: usize = parts.iter().map(|e| e.episodes).sum();
         let n = episodes.max(1) as f64;
-        let mean = |f: fn(&Evaluation) -> f64| parts.iter().map(|e| f(e) * e.episodes as f64).sum::<f64>() / n;
+        let mean = |f: fn(&Evaluation) -> f64| {
+            parts.iter().map(|e| f(e) * e.episodes as f64).sum::<f64>() / n
+        };
         Evaluation {
             episodes,
             grasp_success_rate: parts.iter().map(|e| e.grasps()).sum::<usize>() as f64 / n,
@@ -79,13 +81,25 @@ impl Evaluation {
     /// `52% grasp [38, 65] of 50` style text: rate, interval, episodes.
     pub fn describe_grasp(&self) -> String {
         let (low, high) = self.grasp_ci95();
-        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.grasp_success_rate, 100.0 * low, 100.0 * high, self.episodes)
+        format!(
+            "{:.0}% [{:.0}, {:.0}] of {}",
+            100.0 * self.grasp_success_rate,
+            100.0 * low,
+            100.0 * high,
+            self.episodes
+        )
     }
 
     /// The same for lifting.
     pub fn describe_lift(&self) -> String {
         let (low, high) = self.lift_ci95();
-        format!("{:.0}% [{:.0}, {:.0}] of {}", 100.0 * self.lift_success_rate, 100.0 * low, 100.0 * high, self.episodes)
+        format!(
+            "{:.0}% [{:.0}, {:.0}] of {}",
+            100.0 * self.lift_success_rate,
+            100.0 * low,
+            100.0 * high,
+            self.episodes
+        )
     }
 }
 
@@ -107,7 +121,14 @@ pub const EVAL_SLOTS: usize = 16;
 
 /// Evaluates `policy` on `episodes` episodes of seeds `seed_base..` with the mean action,
 /// [`EVAL_SLOTS`] episodes at a time over `threads` threads.
-pub fn evaluate(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize) -> Result<Evaluation> {
+pub fn evaluate(
+    policy: &Policy,
+    compiled: &CompiledEnv,
+    episodes: usize,
+    horizon: usize,
+    seed_base: u64,
+    threads: usize,
+) -> Result<Evaluation> {
     evaluate_until(policy, compiled, episodes, horizon, seed_base, threads, &|| false)
 }
 
@@ -123,9 +144,18 @@ struct Episode {
 
 /// [`evaluate`], asking `stop` every 50 steps: when it says so the evaluation ends with
 /// CANCELLED (a caller that went away must not keep a core busy).
-pub fn evaluate_until(policy: &Policy, compiled: &CompiledEnv, episodes: usize, horizon: usize, seed_base: u64, threads: usize, stop: &dyn Fn() -> bool) -> Result<Evaluation> {
+pub fn evaluate_until(
+    policy: &Policy,
+    compiled: &CompiledEnv,
+    episodes: usize,
+    horizon: usize,
+    seed_base: u64,
+    threads: usize,
+    stop: &dyn Fn() -> bool,
+) -> Result<Evaluation> {
     let slots = episodes.clamp(1, EVAL_SLOTS);
-    let mut pool = EnvPool::new(compiled, slots, threads, EnvConfig { horizon, ..EnvConfig::default() })?;
+    let mut pool =
+        EnvPool::new(compiled, slots, threads, EnvConfig { horizon, ..EnvConfig::default() })?;
     let act = policy.act_dim();
     let mut next = 0;
     let mut start = |pool: &mut EnvPool, slot: usize| -> Option<Episode> {
@@ -144,11 +174,14 @@ pub fn evaluate_until(policy: &Policy, compiled: &CompiledEnv, episodes: usize, 
         if active.is_empty() {
             break;
         }
-        if step % 50 == 0 && stop() {
+        if step.is_multiple_of(50) && stop() {
             return Err(crate::error::Error::Cancelled);
         }
         step += 1;
-        let obs: Vec<f32> = active.iter().flat_map(|&i| to_f32(&running[i].as_ref().expect("active").obs)).collect();
+        let obs: Vec<f32> = active
+            .iter()
+            .flat_map(|&i| to_f32(&running[i].as_ref().expect("active").obs))
+            .collect();
         let actions = policy.act_mean(&obs);
         let mut wanted = vec![None; slots];
         for (k, &i) in active.iter().enumerate() {
@@ -186,7 +219,6 @@ pub fn evaluate_until(policy: &Policy, compiled: &CompiledEnv, episodes: usize, 
     })
 }
 
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -209,30 +241,59 @@ mod tests {
             assert!((l - low).abs() < 1e-12 && (h - high).abs() < 1e-12, "{k}/{n}: ({l}, {h})");
         }
         assert_eq!(wilson_ci95(0, 0), (0.0, 1.0));
-        let e = Evaluation { episodes: 50, grasp_success_rate: 0.64, lift_success_rate: 0.36, ..Evaluation::default() };
+        let e = Evaluation {
+            episodes: 50,
+            grasp_success_rate: 0.64,
+            lift_success_rate: 0.36,
+            ..Evaluation::default()
+        };
         assert_eq!((e.grasps(), e.lifts()), (32, 18));
         assert_eq!(e.describe_grasp(), "64% [50, 76] of 50");
     }
 
     #[test]
     fn pooled_evaluations_add_their_episodes() {
-        let a = Evaluation { episodes: 100, grasp_success_rate: 0.61, lift_success_rate: 0.5, mean_episode_length: 200.0, mean_table_touches: 2.0 };
-        let b = Evaluation { episodes: 50, grasp_success_rate: 0.7, lift_success_rate: 0.2, mean_episode_length: 100.0, mean_table_touches: 5.0 };
+        let a = Evaluation {
+            episodes: 100,
+            grasp_success_rate: 0.61,
+            lift_success_rate: 0.5,
+            mean_episode_length: 200.0,
+            mean_table_touches: 2.0,
+        };
+        let b = Evaluation {
+            episodes: 50,
+            grasp_success_rate: 0.7,
+            lift_success_rate: 0.2,
+            mean_episode_length: 100.0,
+            mean_table_touches: 5.0,
+        };
         let p = Evaluation::pooled(&[a, b]);
         assert_eq!((p.episodes, p.grasps(), p.lifts()), (150, 96, 60));
-        assert!((p.mean_episode_length - 500.0 / 3.0).abs() < 1e-9 && (p.mean_table_touches - 3.0).abs() < 1e-9);
+        assert!(
+            (p.mean_episode_length - 500.0 / 3.0).abs() < 1e-9
+                && (p.mean_table_touches - 3.0).abs() < 1e-9
+        );
         assert_eq!(p.describe_grasp(), "64% [56, 71] of 150");
     }
 
     fn lift() -> CompiledEnv {
-        CompiledEnv::build("iiwa-lift-v1", 0, &crate::sim::scene::assets_dir()).expect("the Lift scene compiles (run `make deps` for the assets)")
+        CompiledEnv::build("iiwa-lift-v1", 0, &crate::sim::scene::assets_dir())
+            .expect("the Lift scene compiles (run `make deps` for the assets)")
     }
 
     #[test]
     fn an_evaluation_does_not_depend_on_its_threads() {
         let compiled = lift();
         tch::manual_seed(11);
-        let learner = Learner::new(LearnerConfig { hidden: vec![32, 32], ..LearnerConfig::new(Algorithm::CiqlA) }, 50, 7, 0.5, Device::Cpu, 0).unwrap();
+        let learner = Learner::new(
+            LearnerConfig { hidden: vec![32, 32], ..LearnerConfig::new(Algorithm::CiqlA) },
+            50,
+            7,
+            0.5,
+            Device::Cpu,
+            0,
+        )
+        .unwrap();
         let policy = learner.policy();
         // More episodes than EVAL_SLOTS, so that slots start new episodes as others end.
         let one = evaluate(&policy, &compiled, EVAL_SLOTS + 3, 40, 5, 1).unwrap();

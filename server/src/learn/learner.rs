@@ -8,9 +8,9 @@ use tch::nn;
 use tch::{Device, Kind, Tensor};
 
 use super::adam::Adam;
-use super::nets::{standard_normal, Actor, Critic, Params, Registry, Sample};
+use super::nets::{Actor, Critic, Params, Registry, Sample, standard_normal};
+use super::objectives::{Algorithm, Chi2Weighting, CriticBatch, actor_loss, critic_loss};
 use super::precision::Precision;
-use super::objectives::{actor_loss, critic_loss, Algorithm, Chi2Weighting, CriticBatch};
 use crate::error::{Error, Result};
 
 /// Learner settings. Defaults: the paper's objectives and temperature with a smaller batch
@@ -96,7 +96,10 @@ impl Init {
         match s {
             "orthogonal" => Ok(Self::Orthogonal),
             "torch-default" => Ok(Self::TorchDefault),
-            other => Err(Error::invalid("init", format!("{other:?} is not one of orthogonal, torch-default"))),
+            other => Err(Error::invalid(
+                "init",
+                format!("{other:?} is not one of orthogonal, torch-default"),
+            )),
         }
     }
 }
@@ -117,7 +120,9 @@ impl FilterForm {
         match s {
             "authors" => Ok(Self::Authors),
             "binary" => Ok(Self::Binary),
-            other => Err(Error::invalid("filter", format!("{other:?} is not one of authors, binary"))),
+            other => {
+                Err(Error::invalid("filter", format!("{other:?} is not one of authors, binary")))
+            }
         }
     }
 
@@ -163,12 +168,24 @@ impl LearnerConfig {
     /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3, one Q
     /// network, orthogonal initialisation, the squared CIQL-E term, the authors' filter.
     pub fn paper(algorithm: Algorithm) -> Self {
-        Self { batch: 1024, critic_lr: 5e-6, actor_lr: 5e-6, alpha_ent: 1e-3, ..Self::new(algorithm) }
+        Self {
+            batch: 1024,
+            critic_lr: 5e-6,
+            actor_lr: 5e-6,
+            alpha_ent: 1e-3,
+            ..Self::new(algorithm)
+        }
     }
 
     /// IQ-Learn's own MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha_ent 1e-2.
     pub fn iq_learn(algorithm: Algorithm) -> Self {
-        Self { batch: 256, critic_lr: 3e-4, actor_lr: 3e-5, alpha_ent: 1e-2, ..Self::new(algorithm) }
+        Self {
+            batch: 256,
+            critic_lr: 3e-4,
+            actor_lr: 3e-5,
+            alpha_ent: 1e-2,
+            ..Self::new(algorithm)
+        }
     }
 
     /// A preset by name (one of [`PRESETS`]; empty means `default`).
@@ -177,7 +194,10 @@ impl LearnerConfig {
             "" | "default" => Ok(Self::new(algorithm)),
             "paper" => Ok(Self::paper(algorithm)),
             "iq-learn" => Ok(Self::iq_learn(algorithm)),
-            other => Err(Error::invalid("preset", format!("{other:?} is not one of {}", PRESETS.join(", ")))),
+            other => Err(Error::invalid(
+                "preset",
+                format!("{other:?} is not one of {}", PRESETS.join(", ")),
+            )),
         }
     }
 
@@ -199,7 +219,10 @@ impl LearnerConfig {
         b::LOG_STD.check_as("log_std_bounds[0]", low)?;
         b::LOG_STD.check_as("log_std_bounds[1]", high)?;
         if low >= high {
-            return Err(Error::invalid("log_std_bounds", format!("[{low}, {high}]: the lower end must be below the upper")));
+            return Err(Error::invalid(
+                "log_std_bounds",
+                format!("[{low}, {high}]: the lower end must be below the upper"),
+            ));
         }
         Ok(())
     }
@@ -266,17 +289,29 @@ impl Learner {
     /// A fresh learner (float32 updates; see [`Learner::with_precision`]). `mean_confidence`
     /// is mean w over the whole expert set. Weights are drawn from libtorch's generator (seed
     /// it with `tch::manual_seed`), sampling noise from a stream seeded with `seed`.
-    pub fn new(config: LearnerConfig, obs_dim: usize, act_dim: usize, mean_confidence: f64, device: Device, seed: u64) -> Result<Self> {
+    pub fn new(
+        config: LearnerConfig,
+        obs_dim: usize,
+        act_dim: usize,
+        mean_confidence: f64,
+        device: Device,
+        seed: u64,
+    ) -> Result<Self> {
         config.validate()?;
         let (o, a) = (obs_dim as i64, act_dim as i64);
         // The var stores only initialise (libtorch's generator, in a fixed order) and name
         // the variables; the networks' parameters are the flat tensors made from them.
-        let (actor_vs, critic_vs, target_vs) = (nn::VarStore::new(device), nn::VarStore::new(device), nn::VarStore::new(device));
-        let (mut actor_reg, mut critic_reg, mut target_reg) = (Registry::new(&actor_vs), Registry::new(&critic_vs), Registry::new(&target_vs));
+        let (actor_vs, critic_vs, target_vs) =
+            (nn::VarStore::new(device), nn::VarStore::new(device), nn::VarStore::new(device));
+        let (mut actor_reg, mut critic_reg, mut target_reg) =
+            (Registry::new(&actor_vs), Registry::new(&critic_vs), Registry::new(&target_vs));
         let orthogonal = config.init == Init::Orthogonal;
-        let actor = Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds, orthogonal);
-        let critic = Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
-        let _target = Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
+        let actor =
+            Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds, orthogonal);
+        let critic =
+            Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
+        let _target =
+            Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
         let actor_params = actor_reg.into_params(true);
         let critic_params = critic_reg.into_params(true);
         let mut target_params = target_reg.into_params(false);
@@ -365,7 +400,8 @@ impl Learner {
         let actor_w = self.actor_params.weights(kind);
         let eps = standard_normal(&mut self.noise, 4 * b, self.act_dim, self.device);
         let current = self.actor.sample(&actor_w, &obs, &eps.narrow(0, 0, 2 * b));
-        let (current_action, current_log_prob) = (current.action.detach(), current.log_prob.detach());
+        let (current_action, current_log_prob) =
+            (current.action.detach(), current.log_prob.detach());
         // y = (1 - done) gamma V_target(s'), under no-grad.
         let y = tch::no_grad(|| {
             let next = self.actor.sample(&actor_w, &next_obs, &eps.narrow(0, 2 * b, 2 * b));
@@ -392,7 +428,8 @@ impl Learner {
                 y_agent: &y_agent,
                 w: &expert.w,
             };
-            let loss = critic_loss(self.config.algorithm, &batch, self.lambda, self.config.ciqle_chi2);
+            let loss =
+                critic_loss(self.config.algorithm, &batch, self.lambda, self.config.ciqle_chi2);
             total = Some(match total {
                 None => loss.loss.shallow_clone(),
                 Some(t) => t + &loss.loss,
@@ -408,12 +445,20 @@ impl Learner {
         let critic_w = self.critic_params.weights_detached(kind);
         let sample = current;
         let inside = &sample.log_prob * alpha - self.critic.q(&critic_w, &obs, &sample.action);
-        let actor_objective = actor_loss(self.config.algorithm, &inside.narrow(0, 0, b), &inside.narrow(0, b, b), &expert.w, self.lambda);
+        let actor_objective = actor_loss(
+            self.config.algorithm,
+            &inside.narrow(0, 0, b),
+            &inside.narrow(0, b, b),
+            &expert.w,
+            self.lambda,
+        );
         self.actor_opt.backward_step(&actor_objective);
 
         if let Some((log_alpha, opt)) = &mut self.temperature {
             let target_entropy = -(self.act_dim as f64);
-            let alpha_loss = -(log_alpha.flat().shallow_clone() * (sample.log_prob.detach() + target_entropy)).mean(Kind::Float);
+            let alpha_loss = -(log_alpha.flat().shallow_clone()
+                * (sample.log_prob.detach() + target_entropy))
+                .mean(Kind::Float);
             opt.backward_step(&alpha_loss);
         }
 
@@ -437,7 +482,13 @@ impl Learner {
 
     /// A copy of the policy as it is now, to act with on another thread (see [`Policy`]).
     pub fn policy(&self) -> Policy {
-        Policy { actor: self.actor.clone(), params: self.actor_params.detached_copy(), obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+        Policy {
+            actor: self.actor.clone(),
+            params: self.actor_params.detached_copy(),
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            device: self.device,
+        }
     }
 
     /// Brings `policy` (made by [`Learner::policy`]) up to the actor's current weights.
@@ -452,12 +503,20 @@ impl Learner {
 
     /// Actions sampled from the policy for given noise, float32, no gradients.
     pub fn policy_sample(&self, obs: &Tensor, eps: &Tensor) -> Sample {
-        tch::no_grad(|| self.actor.sample(&self.actor_params.weights_detached(Kind::Float), obs, eps))
+        tch::no_grad(|| {
+            self.actor.sample(&self.actor_params.weights_detached(Kind::Float), obs, eps)
+        })
     }
 
     /// The learner's own actor and weights, to act with.
     fn acting(&self) -> Acting<'_> {
-        Acting { actor: &self.actor, params: &self.actor_params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+        Acting {
+            actor: &self.actor,
+            params: &self.actor_params,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            device: self.device,
+        }
     }
 
     /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
@@ -467,14 +526,24 @@ impl Learner {
 
     /// Actions sampled from the policy, with the learner's noise stream.
     pub fn act_sample(&mut self, observations: &[f32]) -> Vec<f32> {
-        let acting = Acting { actor: &self.actor, params: &self.actor_params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device };
+        let acting = Acting {
+            actor: &self.actor,
+            params: &self.actor_params,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            device: self.device,
+        };
         acting.sample(observations, &mut self.noise)
     }
 
     /// Every tensor of the learner's state (weights, optimiser moments, temperature), named.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
-        for (prefix, params) in [("actor", &self.actor_params), ("critic", &self.critic_params), ("target", &self.target_params)] {
+        for (prefix, params) in [
+            ("actor", &self.actor_params),
+            ("critic", &self.critic_params),
+            ("target", &self.target_params),
+        ] {
             out.extend(params.named().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
         }
         out.extend(self.actor_opt.state("actor_opt"));
@@ -487,12 +556,25 @@ impl Learner {
     }
 
     /// Restores [`Learner::state_tensors`]; an error names what is missing.
-    pub fn restore_state(&mut self, saved: &std::collections::HashMap<String, Tensor>) -> Result<()> {
-        let missing = |what: &str| Error::FailedPrecondition(format!("the saved learner state has no {what}"));
-        for (prefix, params) in [("actor.", &self.actor_params), ("critic.", &self.critic_params), ("target.", &self.target_params)] {
-            params.load(prefix, saved).map_err(|e| Error::FailedPrecondition(format!("the saved learner state does not fit: {e}")))?;
+    pub fn restore_state(
+        &mut self,
+        saved: &std::collections::HashMap<String, Tensor>,
+    ) -> Result<()> {
+        let missing = |what: &str| {
+            Error::FailedPrecondition(format!("the saved learner state has no {what}"))
+        };
+        for (prefix, params) in [
+            ("actor.", &self.actor_params),
+            ("critic.", &self.critic_params),
+            ("target.", &self.target_params),
+        ] {
+            params.load(prefix, saved).map_err(|e| {
+                Error::FailedPrecondition(format!("the saved learner state does not fit: {e}"))
+            })?;
         }
-        if !self.actor_opt.restore("actor_opt", saved) || !self.critic_opt.restore("critic_opt", saved) {
+        if !self.actor_opt.restore("actor_opt", saved)
+            || !self.critic_opt.restore("critic_opt", saved)
+        {
             return Err(missing("optimiser state"));
         }
         if let Some((log_alpha, opt)) = &mut self.temperature {
@@ -522,7 +604,13 @@ impl Policy {
     }
 
     fn acting(&self) -> Acting<'_> {
-        Acting { actor: &self.actor, params: &self.params, obs_dim: self.obs_dim, act_dim: self.act_dim, device: self.device }
+        Acting {
+            actor: &self.actor,
+            params: &self.params,
+            obs_dim: self.obs_dim,
+            act_dim: self.act_dim,
+            device: self.device,
+        }
     }
 
     /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
@@ -553,18 +641,23 @@ impl Acting<'_> {
     }
 
     fn to_vec(t: Tensor) -> Vec<f32> {
-        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1])).expect("float actions")
+        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1]))
+            .expect("float actions")
     }
 
     fn mean(&self, observations: &[f32]) -> Vec<f32> {
         let obs = self.rows(observations);
-        Self::to_vec(tch::no_grad(|| self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)))
+        Self::to_vec(tch::no_grad(|| {
+            self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)
+        }))
     }
 
     fn sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
         let obs = self.rows(observations);
         let eps = standard_normal(noise, obs.size()[0], self.act_dim, self.device);
-        Self::to_vec(tch::no_grad(|| self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action))
+        Self::to_vec(tch::no_grad(|| {
+            self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action
+        }))
     }
 }
 
@@ -589,18 +682,30 @@ mod tests {
     fn updates_keep_every_loss_finite_and_move_the_target_toward_the_critic() {
         tch::manual_seed(1);
         for algorithm in Algorithm::ALL {
-            let config = LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(algorithm) };
+            let config =
+                LearnerConfig { hidden: vec![32, 32], batch: 16, ..LearnerConfig::new(algorithm) };
             let mut learner = Learner::new(config, 10, 3, 0.6, Device::Cpu, 0).unwrap();
             let before = learner.target_params.flat().copy();
             for _ in 0..20 {
-                let m = learner.update(&random_batch(16, 10, 3, Device::Cpu), &random_batch(16, 10, 3, Device::Cpu));
-                for v in [m.critic_loss, m.actor_loss, m.expert_term, m.value_term, m.chi2_term, m.noise_term] {
+                let m = learner.update(
+                    &random_batch(16, 10, 3, Device::Cpu),
+                    &random_batch(16, 10, 3, Device::Cpu),
+                );
+                for v in [
+                    m.critic_loss,
+                    m.actor_loss,
+                    m.expert_term,
+                    m.value_term,
+                    m.chi2_term,
+                    m.noise_term,
+                ] {
                     assert!(v.is_finite(), "{algorithm:?}: {m:?}");
                 }
             }
-            let moved = (learner.target_params.flat() - &before).abs().max().double_value(&[]) > 0.0;
+            let moved =
+                (learner.target_params.flat() - &before).abs().max().double_value(&[]) > 0.0;
             assert!(moved, "{algorithm:?}: target did not move");
-            let actions = learner.act_mean(&vec![0.1; 20]);
+            let actions = learner.act_mean(&[0.1; 20]);
             assert_eq!(actions.len(), 6);
             assert!(actions.iter().all(|a| a.abs() <= 1.0));
         }
@@ -612,11 +717,16 @@ mod tests {
         assert_eq!(LearnerConfig::preset("", a).unwrap(), LearnerConfig::new(a));
         assert_eq!(LearnerConfig::preset("default", a).unwrap(), LearnerConfig::new(a));
         let paper = LearnerConfig::preset("paper", a).unwrap();
-        assert_eq!((paper.batch, paper.critic_lr, paper.actor_lr, paper.alpha_ent), (1024, 5e-6, 5e-6, 1e-3));
+        assert_eq!(
+            (paper.batch, paper.critic_lr, paper.actor_lr, paper.alpha_ent),
+            (1024, 5e-6, 5e-6, 1e-3)
+        );
         let iq = LearnerConfig::preset("iq-learn", a).unwrap();
         assert_eq!((iq.batch, iq.critic_lr, iq.actor_lr, iq.alpha_ent), (256, 3e-4, 3e-5, 1e-2));
         match LearnerConfig::preset("fastest", a) {
-            Err(Error::InvalidArgument { field, reason }) => assert!(field == "preset" && reason.contains("iq-learn"), "{field}: {reason}"),
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert!(field == "preset" && reason.contains("iq-learn"), "{field}: {reason}")
+            }
             other => panic!("{other:?}"),
         }
     }
@@ -624,9 +734,11 @@ mod tests {
     #[test]
     fn a_learning_rate_scaled_to_zero_leaves_the_actor_and_critic_where_they_are() {
         tch::manual_seed(3);
-        let config = LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let config =
+            LearnerConfig { hidden: vec![16], batch: 8, ..LearnerConfig::new(Algorithm::CiqlA) };
         let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu, 0).unwrap();
-        let weights = |l: &Learner| vec![l.actor_params.flat().copy(), l.critic_params.flat().copy()];
+        let weights =
+            |l: &Learner| vec![l.actor_params.flat().copy(), l.critic_params.flat().copy()];
         let before = weights(&learner);
         learner.set_lr_scale(0.0);
         learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
@@ -639,11 +751,18 @@ mod tests {
     #[test]
     fn a_learned_temperature_moves() {
         tch::manual_seed(2);
-        let config = LearnerConfig { hidden: vec![16], batch: 8, learn_temperature: true, twin_critic: true, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let config = LearnerConfig {
+            hidden: vec![16],
+            batch: 8,
+            learn_temperature: true,
+            twin_critic: true,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        };
         let mut learner = Learner::new(config, 4, 2, 0.5, Device::Cpu, 0).unwrap();
         let start = learner.alpha_ent();
         for _ in 0..50 {
-            learner.update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+            learner
+                .update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
         }
         assert_ne!(learner.alpha_ent(), start);
     }
@@ -653,26 +772,52 @@ mod tests {
         // The same learner (same weights and noise stream: the second is restored from the
         // first, not re-seeded, since tests share libtorch's generator) updated once in each
         // precision on one batch of the Lift sizes.
-        let config = LearnerConfig { hidden: vec![256, 256], batch: 256, ..LearnerConfig::new(Algorithm::CiqlA) };
+        let config = LearnerConfig {
+            hidden: vec![256, 256],
+            batch: 256,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        };
         let mut fp32 = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu, 0).unwrap();
-        let mut bf16 = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0).unwrap().with_precision(Precision::Bf16);
-        bf16.restore_state(&fp32.state_tensors().into_iter().map(|(n, t)| (n, t.copy())).collect()).unwrap();
-        let (expert, agent) = (random_batch(256, 50, 7, Device::Cpu), random_batch(256, 50, 7, Device::Cpu));
+        let mut bf16 = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0)
+            .unwrap()
+            .with_precision(Precision::Bf16);
+        bf16.restore_state(&fp32.state_tensors().into_iter().map(|(n, t)| (n, t.copy())).collect())
+            .unwrap();
+        let (expert, agent) =
+            (random_batch(256, 50, 7, Device::Cpu), random_batch(256, 50, 7, Device::Cpu));
         // The actor loss, alpha log pi - Q, nearly cancels at the start (orthogonal weights,
         // zero biases: |Q| ~ 0.1): it is held to 1% of |Q|'s scale, not of itself.
-        let q_scale = fp32.q_values(&expert.obs, &expert.act).abs().mean(Kind::Float).double_value(&[]);
+        let q_scale =
+            fp32.q_values(&expert.obs, &expert.act).abs().mean(Kind::Float).double_value(&[]);
         let (a, b) = (fp32.update(&expert, &agent), bf16.update(&expert, &agent));
         // bfloat16 keeps 8 significant bits (rounding 2^-9 relative per number); the layers
         // sum 50-256 products, so outputs stay within about 1%. The critic's terms partly
         // cancel, so each is held to 1% of their summed magnitudes, not of itself.
-        let scale = [a.expert_term, a.value_term, a.chi2_term, a.noise_term].iter().map(|t| t.abs()).sum::<f64>();
-        for (name, x, y) in [("expert_term", a.expert_term, b.expert_term), ("value_term", a.value_term, b.value_term), ("chi2_term", a.chi2_term, b.chi2_term), ("noise_term", a.noise_term, b.noise_term), ("critic_loss", a.critic_loss, b.critic_loss)] {
+        let scale = [a.expert_term, a.value_term, a.chi2_term, a.noise_term]
+            .iter()
+            .map(|t| t.abs())
+            .sum::<f64>();
+        for (name, x, y) in [
+            ("expert_term", a.expert_term, b.expert_term),
+            ("value_term", a.value_term, b.value_term),
+            ("chi2_term", a.chi2_term, b.chi2_term),
+            ("noise_term", a.noise_term, b.noise_term),
+            ("critic_loss", a.critic_loss, b.critic_loss),
+        ] {
             assert!((x - y).abs() <= 0.01 * scale, "{name}: fp32 {x} vs bf16 {y} (scale {scale})");
         }
-        assert!((a.actor_loss - b.actor_loss).abs() <= 0.01 * a.actor_loss.abs().max(q_scale), "actor_loss {} vs {} (|Q| {q_scale})", a.actor_loss, b.actor_loss);
+        assert!(
+            (a.actor_loss - b.actor_loss).abs() <= 0.01 * a.actor_loss.abs().max(q_scale),
+            "actor_loss {} vs {} (|Q| {q_scale})",
+            a.actor_loss,
+            b.actor_loss
+        );
         // The gradients the update stepped with (left in the flat tensors' grad) point the
         // same way: cosine similarity above 0.99 for the critic and the actor.
-        let cosine = |x: &Tensor, y: &Tensor| (x * y).sum(Kind::Double).double_value(&[]) / (x.norm().double_value(&[]) * y.norm().double_value(&[]));
+        let cosine = |x: &Tensor, y: &Tensor| {
+            (x * y).sum(Kind::Double).double_value(&[])
+                / (x.norm().double_value(&[]) * y.norm().double_value(&[]))
+        };
         let critic = cosine(&fp32.critic_params.flat().grad(), &bf16.critic_params.flat().grad());
         let actor = cosine(&fp32.actor_params.flat().grad(), &bf16.actor_params.flat().grad());
         assert!(critic > 0.99 && actor > 0.99, "cosine: critic {critic}, actor {actor}");

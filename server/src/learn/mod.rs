@@ -18,15 +18,15 @@
 //! - [`train`]: the online loop, screening, the re-test, best and last checkpoints.
 //! - [`reward`]: recovered rewards, returns and the alignment report.
 
-pub mod confidence;
-pub mod evaluate;
-pub mod nets;
 pub mod adam;
 pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
+pub mod confidence;
+pub mod evaluate;
 pub mod learner;
 pub mod memory;
+pub mod nets;
 pub mod objectives;
 pub mod precision;
 pub mod protocol;
@@ -40,12 +40,16 @@ pub fn parse_device(name: &str) -> crate::error::Result<tch::Device> {
         "" | "cpu" => Ok(tch::Device::Cpu),
         cuda if cuda.starts_with("cuda") => {
             if !tch::Cuda::is_available() {
-                return Err(Error::FailedPrecondition(format!("device {name:?}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)")));
+                return Err(Error::FailedPrecondition(format!(
+                    "device {name:?}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)"
+                )));
             }
             match cuda.strip_prefix("cuda:").map(str::parse::<usize>) {
                 None => Ok(tch::Device::Cuda(0)),
                 Some(Ok(i)) => Ok(tch::Device::Cuda(i)),
-                Some(Err(_)) => Err(Error::invalid("device", format!("{name:?}: cuda:N needs a number"))),
+                Some(Err(_)) => {
+                    Err(Error::invalid("device", format!("{name:?}: cuda:N needs a number")))
+                }
             }
         }
         other => Err(Error::invalid("device", format!("{other:?} is not cpu, cuda or cuda:N"))),

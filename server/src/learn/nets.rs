@@ -51,7 +51,13 @@ impl<'a> Registry<'a> {
     }
 
     /// An `nn::linear` layer (its initialisation) at `path`.
-    pub(crate) fn linear(&mut self, path: &[&str], input: i64, output: i64, config: nn::LinearConfig) -> Layer {
+    pub(crate) fn linear(
+        &mut self,
+        path: &[&str],
+        input: i64,
+        output: i64,
+        config: nn::LinearConfig,
+    ) -> Layer {
         let at = path.iter().fold(self.root.clone(), |p, c| p / *c);
         let lin = nn::linear(&at, input, output, config);
         let weight = self.add(at.path("weight"), lin.ws);
@@ -144,7 +150,13 @@ impl Params {
 
     fn split(&self, flat: &Tensor, kind: Kind) -> Weights {
         let sizes: Vec<i64> = self.entries.iter().map(|e| e.numel).collect();
-        let views = flat.to_kind(kind).split_with_sizes(sizes.as_slice(), 0).into_iter().zip(&self.entries).map(|(p, e)| p.view(e.shape.as_slice())).collect();
+        let views = flat
+            .to_kind(kind)
+            .split_with_sizes(sizes.as_slice(), 0)
+            .into_iter()
+            .zip(&self.entries)
+            .map(|(p, e)| p.view(e.shape.as_slice()))
+            .collect();
         Weights { views, kind }
     }
 
@@ -166,7 +178,10 @@ impl Params {
     /// moments), named and shaped, sharing its storage.
     pub fn named_in(&self, flat: &Tensor) -> Vec<(String, Tensor)> {
         let flat = flat.detach();
-        self.entries.iter().map(|e| (e.name.clone(), flat.narrow(0, e.offset, e.numel).view(e.shape.as_slice()))).collect()
+        self.entries
+            .iter()
+            .map(|e| (e.name.clone(), flat.narrow(0, e.offset, e.numel).view(e.shape.as_slice())))
+            .collect()
     }
 
     /// The parameters, named as a `tch::nn::VarStore` names them (what checkpoints store).
@@ -176,12 +191,21 @@ impl Params {
 
     /// Copies every variable of `flat`'s layout from `saved[prefix + name]`; the error names
     /// the first variable missing or of another shape.
-    pub fn load_into(&self, flat: &Tensor, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> std::result::Result<(), String> {
+    pub fn load_into(
+        &self,
+        flat: &Tensor,
+        prefix: &str,
+        saved: &std::collections::HashMap<String, Tensor>,
+    ) -> std::result::Result<(), String> {
         for (name, mut view) in self.named_in(flat) {
             let key = format!("{prefix}{name}");
             let src = saved.get(&key).ok_or_else(|| format!("no {key}"))?;
             if src.size() != view.size() {
-                return Err(format!("{key} has shape {:?}, expected {:?}", src.size(), view.size()));
+                return Err(format!(
+                    "{key} has shape {:?}, expected {:?}",
+                    src.size(),
+                    view.size()
+                ));
             }
             tch::no_grad(|| view.copy_(src));
         }
@@ -189,7 +213,11 @@ impl Params {
     }
 
     /// [`Params::load_into`] for the parameters themselves.
-    pub fn load(&self, prefix: &str, saved: &std::collections::HashMap<String, Tensor>) -> std::result::Result<(), String> {
+    pub fn load(
+        &self,
+        prefix: &str,
+        saved: &std::collections::HashMap<String, Tensor>,
+    ) -> std::result::Result<(), String> {
         self.load_into(&self.flat, prefix, saved)
     }
 
@@ -216,14 +244,26 @@ pub struct Mlp {
 /// or libtorch's default.
 fn layer_init(orthogonal: bool) -> nn::LinearConfig {
     if orthogonal {
-        nn::LinearConfig { ws_init: nn::Init::Orthogonal { gain: 1.0 }, bs_init: Some(nn::Init::Const(0.0)), bias: true }
+        nn::LinearConfig {
+            ws_init: nn::Init::Orthogonal { gain: 1.0 },
+            bs_init: Some(nn::Init::Const(0.0)),
+            bias: true,
+        }
     } else {
         nn::LinearConfig::default()
     }
 }
 
 impl Mlp {
-    fn new(reg: &mut Registry<'_>, path: &[&str], input: i64, hidden: &[i64], output: i64, reads_input: bool, orthogonal: bool) -> Self {
+    fn new(
+        reg: &mut Registry<'_>,
+        path: &[&str],
+        input: i64,
+        hidden: &[i64],
+        output: i64,
+        reads_input: bool,
+        orthogonal: bool,
+    ) -> Self {
         let mut sizes = vec![input];
         sizes.extend_from_slice(hidden);
         sizes.push(output);
@@ -281,15 +321,27 @@ pub struct Sample {
 }
 
 impl Actor {
-    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], log_std_bounds: [f64; 2], orthogonal: bool) -> Self {
-        Self { net: Mlp::new(reg, &[], obs, hidden, 2 * act, true, orthogonal), log_std_min: log_std_bounds[0], log_std_max: log_std_bounds[1] }
+    pub fn new(
+        reg: &mut Registry<'_>,
+        obs: i64,
+        act: i64,
+        hidden: &[i64],
+        log_std_bounds: [f64; 2],
+        orthogonal: bool,
+    ) -> Self {
+        Self {
+            net: Mlp::new(reg, &[], obs, hidden, 2 * act, true, orthogonal),
+            log_std_min: log_std_bounds[0],
+            log_std_max: log_std_bounds[1],
+        }
     }
 
     /// Mean and log std (float32); the log std squashed smoothly into [min, max] (paper: [-5, 2]).
     fn gaussian(&self, w: &Weights, obs: &Tensor) -> (Tensor, Tensor) {
         let out = self.net.forward(w, obs).chunk(2, -1);
         let (mean, raw) = (&out[0], &out[1]);
-        let log_std = raw.tanh() * (0.5 * (self.log_std_max - self.log_std_min)) + 0.5 * (self.log_std_max + self.log_std_min);
+        let log_std = raw.tanh() * (0.5 * (self.log_std_max - self.log_std_min))
+            + 0.5 * (self.log_std_max + self.log_std_min);
         (mean.shallow_clone(), log_std)
     }
 
@@ -299,7 +351,8 @@ impl Actor {
     pub fn sample(&self, w: &Weights, obs: &Tensor, eps: &Tensor) -> Sample {
         let (mean, log_std) = self.gaussian(w, obs);
         let u = &mean + log_std.exp() * eps;
-        let log_prob_u = (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, Kind::Float);
+        let log_prob_u =
+            (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, Kind::Float);
         Sample { action: u.tanh(), log_prob: log_prob_u - tanh_log_det(&u), pre_tanh: u }
     }
 
@@ -310,16 +363,26 @@ impl Actor {
 }
 
 /// Standard normal noise [rows, cols] from `rng`, on `device`.
-pub fn standard_normal(rng: &mut rand_chacha::ChaCha8Rng, rows: i64, cols: i64, device: tch::Device) -> Tensor {
+pub fn standard_normal(
+    rng: &mut rand_chacha::ChaCha8Rng,
+    rows: i64,
+    cols: i64,
+    device: tch::Device,
+) -> Tensor {
     use rand_distr::Distribution;
-    let values: Vec<f32> = (0..rows * cols).map(|_| rand_distr::StandardNormal.sample(rng)).collect();
+    let values: Vec<f32> =
+        (0..rows * cols).map(|_| rand_distr::StandardNormal.sample(rng)).collect();
     Tensor::from_slice(&values).reshape([rows, cols]).to_device(device)
 }
 
 /// log |d tanh(u) / du| summed over action dimensions, in the numerically stable form
 /// 2 (log 2 - u - softplus(-2u)); [B, 1].
 pub fn tanh_log_det(u: &Tensor) -> Tensor {
-    ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(-1, true, Kind::Float)
+    ((-u - (u * -2.0).softplus() + std::f64::consts::LN_2) * 2.0).sum_dim_intlist(
+        -1,
+        true,
+        Kind::Float,
+    )
 }
 
 /// One Q network. Its first layer is split into the state and the action columns, so that
@@ -333,22 +396,39 @@ struct QNet {
 }
 
 impl QNet {
-    fn new(reg: &mut Registry<'_>, name: &str, obs: i64, act: i64, hidden: &[i64], orthogonal: bool) -> Self {
+    fn new(
+        reg: &mut Registry<'_>,
+        name: &str,
+        obs: i64,
+        act: i64,
+        hidden: &[i64],
+        orthogonal: bool,
+    ) -> Self {
         let first = hidden[0];
         // The split layer's initialisation is that of one nn::Linear over obs + act inputs.
         let (state_in, action_in) = if orthogonal {
             let device = reg.root.device();
             let w = nn::init(nn::Init::Orthogonal { gain: 1.0 }, &[first, obs + act], device);
             let weight = reg.tensor(&[name, "l0"], "weight", w.narrow(1, 0, obs).copy());
-            let bias = reg.tensor(&[name, "l0"], "bias", Tensor::zeros([first], (Kind::Float, device)));
+            let bias =
+                reg.tensor(&[name, "l0"], "bias", Tensor::zeros([first], (Kind::Float, device)));
             (Layer { weight, bias }, reg.tensor(&[name], "l0_action", w.narrow(1, obs, act).copy()))
         } else {
             let bound = 1.0 / ((obs + act) as f64).sqrt();
             let init = nn::Init::Uniform { lo: -bound, up: bound };
-            let state_in = reg.linear(&[name, "l0"], obs, first, nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true });
+            let state_in = reg.linear(
+                &[name, "l0"],
+                obs,
+                first,
+                nn::LinearConfig { ws_init: init, bs_init: Some(init), bias: true },
+            );
             (state_in, reg.var(&[name], "l0_action", &[first, act], init))
         };
-        Self { state_in, action_in, rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1, false, orthogonal) }
+        Self {
+            state_in,
+            action_in,
+            rest: Mlp::new(reg, &[name, "rest"], first, &hidden[1..], 1, false, orthogonal),
+        }
     }
 
     /// Q for each action set, all at the same states: [B, 1] each, float32. The action sets
@@ -356,7 +436,8 @@ impl QNet {
     fn at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
         let state = w.input_linear(obs, self.state_in.weight, Some(self.state_in.bias));
         let (n, rows, width) = (actions.len() as i64, state.size()[0], state.size()[1]);
-        let all = if actions.len() == 1 { actions[0].shallow_clone() } else { Tensor::cat(actions, 0) };
+        let all =
+            if actions.len() == 1 { actions[0].shallow_clone() } else { Tensor::cat(actions, 0) };
         // [n, B, H] + [B, H]: each action set's projection added to the same state projection.
         let mut hidden = w.input_linear(&all, self.action_in, None).view([n, rows, width]) + &state;
         let q = self.rest.forward(w, &hidden.relu_().view([n * rows, width]));
@@ -371,9 +452,20 @@ pub struct Critic {
 }
 
 impl Critic {
-    pub fn new(reg: &mut Registry<'_>, obs: i64, act: i64, hidden: &[i64], twin: bool, orthogonal: bool) -> Self {
+    pub fn new(
+        reg: &mut Registry<'_>,
+        obs: i64,
+        act: i64,
+        hidden: &[i64],
+        twin: bool,
+        orthogonal: bool,
+    ) -> Self {
         let count = if twin { 2 } else { 1 };
-        Self { nets: (0..count).map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden, orthogonal)).collect() }
+        Self {
+            nets: (0..count)
+                .map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden, orthogonal))
+                .collect(),
+        }
     }
 
     /// Per Q network, Q at each of `actions` (all taken at `obs`).
@@ -396,11 +488,17 @@ mod tests {
     #[test]
     fn the_tanh_correction_matches_log_of_one_minus_tanh_squared() {
         let u = Tensor::from_slice(&[-3.0f32, -0.5, 0.0, 0.7, 2.5]).reshape([1, 5]);
-        let direct = (u.ones_like() - u.tanh().square()).log().sum(tch::Kind::Float).double_value(&[]);
+        let direct =
+            (u.ones_like() - u.tanh().square()).log().sum(tch::Kind::Float).double_value(&[]);
         let stable = tanh_log_det(&u).double_value(&[0, 0]);
         assert!((direct - stable).abs() < 1e-4, "{direct} vs {stable}");
         // At u = 0 the correction is log 1 = 0 per dimension.
-        assert!(tanh_log_det(&Tensor::zeros([1, 3], (tch::Kind::Float, tch::Device::Cpu))).double_value(&[0, 0]).abs() < 1e-6);
+        assert!(
+            tanh_log_det(&Tensor::zeros([1, 3], (tch::Kind::Float, tch::Device::Cpu)))
+                .double_value(&[0, 0])
+                .abs()
+                < 1e-6
+        );
     }
 
     #[test]
@@ -416,7 +514,11 @@ mod tests {
         let (mean, log_std) = actor.gaussian(&w, &obs);
         let u = &s.pre_tanh;
         let z = (u - &mean) / log_std.exp();
-        let gaussian = (z.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, tch::Kind::Float);
+        let gaussian = (z.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(
+            -1,
+            true,
+            tch::Kind::Float,
+        );
         let expected = gaussian - tanh_log_det(u);
         assert!(s.action.allclose(&u.tanh(), 1e-6, 1e-6, false));
         let diff = (s.log_prob - expected).abs().max().double_value(&[]);
@@ -433,7 +535,18 @@ mod tests {
         let _critic = Critic::new(&mut reg, 4, 2, &[8, 8], false, false);
         let params = reg.into_params(true);
         let names: Vec<String> = params.named().into_iter().map(|(n, _)| n).collect();
-        assert_eq!(names, ["q1.l0.weight", "q1.l0.bias", "q1.l0_action", "q1.rest.l0.weight", "q1.rest.l0.bias", "q1.rest.l1.weight", "q1.rest.l1.bias"]);
+        assert_eq!(
+            names,
+            [
+                "q1.l0.weight",
+                "q1.l0.bias",
+                "q1.l0_action",
+                "q1.rest.l0.weight",
+                "q1.rest.l0.bias",
+                "q1.rest.l1.weight",
+                "q1.rest.l1.bias"
+            ]
+        );
         // The flat tensor holds what the var store initialised, variable after variable.
         let vars = vs.variables();
         let flat = params.flat();
@@ -451,7 +564,8 @@ mod tests {
         let vs = nn::VarStore::new(tch::Device::Cpu);
         let mut reg = Registry::new(&vs);
         let _critic = Critic::new(&mut reg, 6, 3, &[16, 16], false, true);
-        let named: std::collections::HashMap<String, Tensor> = reg.into_params(false).named().into_iter().collect();
+        let named: std::collections::HashMap<String, Tensor> =
+            reg.into_params(false).named().into_iter().collect();
         let eye = |n: i64| Tensor::eye(n, (Kind::Float, tch::Device::Cpu));
         // The split first layer is one orthogonal 16 x 9 matrix: its columns are orthonormal.
         let first = Tensor::cat(&[&named["q1.l0.weight"], &named["q1.l0_action"]], 1);
@@ -475,8 +589,16 @@ mod tests {
         // A position near the cube's height and one 1 mm above it: the same number in bfloat16.
         let x = Tensor::from_slice(&[0.828f32, -0.1, 1.01, 0.829, -0.1, 1.01]).reshape([2, 3]);
         let rounded = x.to_kind(Kind::BFloat16);
-        assert!(rounded.get(0).equal(&rounded.get(1)), "the test's inputs must collide when rounded");
-        let out = |kind: Kind| params.weights_detached(kind).input_linear(&x, layer.weight, Some(layer.bias)).to_kind(Kind::Float);
+        assert!(
+            rounded.get(0).equal(&rounded.get(1)),
+            "the test's inputs must collide when rounded"
+        );
+        let out = |kind: Kind| {
+            params
+                .weights_detached(kind)
+                .input_linear(&x, layer.weight, Some(layer.bias))
+                .to_kind(Kind::Float)
+        };
         let (exact, bf16) = (out(Kind::Float), out(Kind::BFloat16));
         let moved = |o: &Tensor| o.get(1).ne_tensor(&o.get(0)).sum(Kind::Int64).int64_value(&[]);
         // Many of the 256 units change with the millimetre, as they do in float32.
@@ -508,7 +630,9 @@ mod tests {
         let (q16, g16) = grad_in(Kind::BFloat16);
         assert_eq!(g16.kind(), Kind::Float);
         // bfloat16 keeps 8 significant bits: relative errors of about 1%.
-        let rel = |a: &Tensor, b: &Tensor| (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12);
+        let rel = |a: &Tensor, b: &Tensor| {
+            (a - b).norm().double_value(&[]) / b.norm().double_value(&[]).max(1e-12)
+        };
         assert!(rel(&q16, &q32) < 0.02, "{}", rel(&q16, &q32));
         assert!(rel(&g16, &g32) < 0.05, "{}", rel(&g16, &g32));
     }

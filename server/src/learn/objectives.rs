@@ -45,7 +45,10 @@ impl Algorithm {
 
     pub fn parse(s: &str) -> crate::error::Result<Self> {
         Self::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| {
-            crate::error::Error::invalid("algorithm", format!("{s:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"))
+            crate::error::Error::invalid(
+                "algorithm",
+                format!("{s:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
+            )
         })
     }
 }
@@ -77,7 +80,10 @@ impl Chi2Weighting {
         match s {
             "squared" => Ok(Self::Squared),
             "linear" => Ok(Self::Linear),
-            other => Err(crate::error::Error::invalid("ciqle_chi2", format!("{other:?} is not one of squared, linear"))),
+            other => Err(crate::error::Error::invalid(
+                "ciqle_chi2",
+                format!("{other:?} is not one of squared, linear"),
+            )),
         }
     }
 }
@@ -114,7 +120,12 @@ fn scalar(t: &Tensor) -> f64 {
 /// The critic loss of `algorithm`. `lambda` is the prior P(y = +1): mean w over the whole
 /// expert set, floored at lambda_min for CIQL-A (1 for IQ-Learn and the authors' filter);
 /// `chi2` says how CIQL-E's (and the filter's) chi-square term weights the expert half.
-pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64, chi2: Chi2Weighting) -> CriticLoss {
+pub fn critic_loss(
+    algorithm: Algorithm,
+    b: &CriticBatch<'_>,
+    lambda: f64,
+    chi2: Chi2Weighting,
+) -> CriticLoss {
     let inv_4_sigma = 1.0 / (4.0 * CHI2_SIGMA);
     // T^pi Q = Q(s, a) - gamma E[V(s')], the reward Q implies, on both batches.
     let reward_expert = b.q_expert - b.y_expert;
@@ -126,7 +137,9 @@ pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64, chi2:
         Algorithm::IqLearn => {
             let expert_term = -reward_expert.mean(tch::Kind::Float);
             let value_term = ((&value_expert + &value_agent) / 2.0).mean(tch::Kind::Float);
-            let chi2_term = Tensor::cat(&[&reward_expert, &reward_agent], 0).square().mean(tch::Kind::Float) * inv_4_sigma;
+            let chi2_term =
+                Tensor::cat(&[&reward_expert, &reward_agent], 0).square().mean(tch::Kind::Float)
+                    * inv_4_sigma;
             finish(expert_term, value_term, chi2_term, None)
         }
         // CIQL-E (paper Eq. 9): every expert term weighted by v = w / lambda, so transitions
@@ -136,37 +149,62 @@ pub fn critic_loss(algorithm: Algorithm, b: &CriticBatch<'_>, lambda: f64, chi2:
         Algorithm::CiqlE | Algorithm::IqLearnFilter => {
             let weight = b.w / lambda;
             let expert_term = -(&weight * &reward_expert).mean(tch::Kind::Float);
-            let value_term = ((&weight * &value_expert + &value_agent) / 2.0).mean(tch::Kind::Float);
+            let value_term =
+                ((&weight * &value_expert + &value_agent) / 2.0).mean(tch::Kind::Float);
             let weighted = match chi2 {
                 Chi2Weighting::Squared => (&weight * &reward_expert).square(),
                 Chi2Weighting::Linear => &weight * reward_expert.square(),
             };
-            let chi2_term = Tensor::cat(&[weighted, reward_agent.square()], 0).mean(tch::Kind::Float) * inv_4_sigma;
+            let chi2_term = Tensor::cat(&[weighted, reward_agent.square()], 0)
+                .mean(tch::Kind::Float)
+                * inv_4_sigma;
             finish(expert_term, value_term, chi2_term, None)
         }
         // CIQL-A (paper Eq. 11): E_E[phi(T Q) - (1 - w) T Q] - alpha E_P[T Q]: all expert
         // data count, noise earns a negative reward, the agent term is scaled by lambda.
         Algorithm::CiqlA => {
             let expert_term = -reward_expert.mean(tch::Kind::Float);
-            let value_term = ((&value_expert * b.w + &value_agent) / 2.0).mean(tch::Kind::Float) * lambda;
-            let chi2_term = Tensor::cat(&[&reward_expert, &reward_agent], 0).square().mean(tch::Kind::Float) * inv_4_sigma;
+            let value_term =
+                ((&value_expert * b.w + &value_agent) / 2.0).mean(tch::Kind::Float) * lambda;
+            let chi2_term =
+                Tensor::cat(&[&reward_expert, &reward_agent], 0).square().mean(tch::Kind::Float)
+                    * inv_4_sigma;
             // (1 - lambda) / (1 - mean_batch w) rescales the batch's noise share to the set's.
             let batch_noise = (1.0 - scalar(&b.w.mean(tch::Kind::Float))).max(1e-3);
-            let noise_term = ((b.w.ones_like() - b.w) * &reward_expert).mean(tch::Kind::Float) * ((1.0 - lambda) / batch_noise);
+            let noise_term = ((b.w.ones_like() - b.w) * &reward_expert).mean(tch::Kind::Float)
+                * ((1.0 - lambda) / batch_noise);
             finish(expert_term, value_term, chi2_term, Some(noise_term))
         }
     }
 }
 
-fn finish(expert_term: Tensor, value_term: Tensor, chi2_term: Tensor, noise_term: Option<Tensor>) -> CriticLoss {
-    let noise = noise_term.unwrap_or_else(|| Tensor::zeros([], (tch::Kind::Float, expert_term.device())));
+fn finish(
+    expert_term: Tensor,
+    value_term: Tensor,
+    chi2_term: Tensor,
+    noise_term: Option<Tensor>,
+) -> CriticLoss {
+    let noise =
+        noise_term.unwrap_or_else(|| Tensor::zeros([], (tch::Kind::Float, expert_term.device())));
     let loss = &expert_term + &value_term + &chi2_term + &noise;
-    CriticLoss { expert_term: scalar(&expert_term), value_term: scalar(&value_term), chi2_term: scalar(&chi2_term), noise_term: scalar(&noise), loss }
+    CriticLoss {
+        expert_term: scalar(&expert_term),
+        value_term: scalar(&value_term),
+        chi2_term: scalar(&chi2_term),
+        noise_term: scalar(&noise),
+        loss,
+    }
 }
 
 /// The SAC actor objective on both batches, E[alpha_ent log pi(a|s) - Q(s, a)], a ~ pi,
 /// with the expert half weighted by w / lambda for the confidence-based learners.
-pub fn actor_loss(algorithm: Algorithm, inside_expert: &Tensor, inside_agent: &Tensor, w: &Tensor, lambda: f64) -> Tensor {
+pub fn actor_loss(
+    algorithm: Algorithm,
+    inside_expert: &Tensor,
+    inside_agent: &Tensor,
+    w: &Tensor,
+    lambda: f64,
+) -> Tensor {
     match algorithm {
         Algorithm::IqLearn => ((inside_expert + inside_agent) / 2.0).mean(tch::Kind::Float),
         _ => ((inside_expert * (w / lambda) + inside_agent) / 2.0).mean(tch::Kind::Float),
@@ -181,14 +219,32 @@ mod tests {
         Tensor::from_slice(v).reshape([v.len() as i64, 1])
     }
 
-    fn batch<'a>(q: &'a (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor)) -> CriticBatch<'a> {
-        CriticBatch { q_expert: &q.0, q_agent: &q.1, v_expert: &q.2, v_agent: &q.3, y_expert: &q.4, y_agent: &q.5, w: &q.6 }
+    fn batch<'a>(
+        q: &'a (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor),
+    ) -> CriticBatch<'a> {
+        CriticBatch {
+            q_expert: &q.0,
+            q_agent: &q.1,
+            v_expert: &q.2,
+            v_agent: &q.3,
+            y_expert: &q.4,
+            y_agent: &q.5,
+            w: &q.6,
+        }
     }
 
     /// Q_E = [2, 4], Q_P = [1, 3], V_E = [1.5, 2.5], V_P = [0.5, 1], y_E = [1, 1], y_P = [0, 2],
     /// w = [1, 0.5].
     fn data() -> (Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor) {
-        (t(&[2.0, 4.0]), t(&[1.0, 3.0]), t(&[1.5, 2.5]), t(&[0.5, 1.0]), t(&[1.0, 1.0]), t(&[0.0, 2.0]), t(&[1.0, 0.5]))
+        (
+            t(&[2.0, 4.0]),
+            t(&[1.0, 3.0]),
+            t(&[1.5, 2.5]),
+            t(&[0.5, 1.0]),
+            t(&[1.0, 1.0]),
+            t(&[0.0, 2.0]),
+            t(&[1.0, 0.5]),
+        )
     }
 
     // By hand: T Q_E = [1, 3], T Q_P = [1, 1]; V - y: E [0.5, 1.5], P [0.5, -1].
@@ -210,7 +266,10 @@ mod tests {
         let l = critic_loss(Algorithm::CiqlE, &batch(&d), lambda, Chi2Weighting::Linear);
         let w = [1.0 / lambda, 0.5 / lambda];
         assert!((l.expert_term - -(w[0] * 1.0 + w[1] * 3.0) / 2.0).abs() < 1e-6);
-        assert!((l.value_term - ((w[0] * 0.5 + 0.5) / 2.0 + (w[1] * 1.5 - 1.0) / 2.0) / 2.0).abs() < 1e-6);
+        assert!(
+            (l.value_term - ((w[0] * 0.5 + 0.5) / 2.0 + (w[1] * 1.5 - 1.0) / 2.0) / 2.0).abs()
+                < 1e-6
+        );
         // Linear: mean([v1 * 1, v2 * 9, 1, 1]) / (4 sigma) with v = [4/3, 2/3]: (4/3 + 6 + 2) / 4 / 2.
         assert!((l.chi2_term - (4.0 / 3.0 + 6.0 + 2.0) / 8.0).abs() < 1e-6, "{}", l.chi2_term);
         assert_eq!(l.noise_term, 0.0);
@@ -233,7 +292,11 @@ mod tests {
         let lambda = 0.75;
         let l = critic_loss(Algorithm::CiqlA, &batch(&d), lambda, Chi2Weighting::Squared);
         assert!((l.expert_term - -2.0).abs() < 1e-6);
-        assert!((l.value_term - lambda * ((0.5 * 1.0 + 0.5) / 2.0 + (1.5 * 0.5 - 1.0) / 2.0) / 2.0).abs() < 1e-6);
+        assert!(
+            (l.value_term - lambda * ((0.5 * 1.0 + 0.5) / 2.0 + (1.5 * 0.5 - 1.0) / 2.0) / 2.0)
+                .abs()
+                < 1e-6
+        );
         assert!((l.chi2_term - 1.5).abs() < 1e-6);
         // mean_batch w = 0.75: (1 - 0.75) / (1 - 0.75) * mean([(0) * 1, 0.5 * 3]) = 0.75.
         assert!((l.noise_term - 0.75).abs() < 1e-6);
@@ -248,7 +311,15 @@ mod tests {
         for (algorithm, grad_sign) in [(Algorithm::CiqlE, 0.0), (Algorithm::CiqlA, 1.0)] {
             let q = t(&[2.0, 4.0]).set_requires_grad(true);
             let d = data();
-            let b = CriticBatch { q_expert: &q, q_agent: &d.1, v_expert: &d.2, v_agent: &d.3, y_expert: &d.4, y_agent: &d.5, w: &t(&[1.0, 0.0]) };
+            let b = CriticBatch {
+                q_expert: &q,
+                q_agent: &d.1,
+                v_expert: &d.2,
+                v_agent: &d.3,
+                y_expert: &d.4,
+                y_agent: &d.5,
+                w: &t(&[1.0, 0.0]),
+            };
             let l = critic_loss(algorithm, &b, 0.5, Chi2Weighting::Squared);
             l.loss.backward();
             let g = q.grad().double_value(&[1, 0]);
@@ -263,8 +334,12 @@ mod tests {
     #[test]
     fn the_actor_objective_weights_the_expert_half_by_confidence() {
         let (e, p, w) = (t(&[1.0, 3.0]), t(&[2.0, 2.0]), t(&[1.0, 0.0]));
-        assert!((actor_loss(Algorithm::IqLearn, &e, &p, &w, 1.0).double_value(&[]) - 2.0).abs() < 1e-6);
+        assert!(
+            (actor_loss(Algorithm::IqLearn, &e, &p, &w, 1.0).double_value(&[]) - 2.0).abs() < 1e-6
+        );
         // ((1 * 2 + 2) / 2 + (0 + 2) / 2) / 2 = 1.5 with lambda 0.5.
-        assert!((actor_loss(Algorithm::CiqlA, &e, &p, &w, 0.5).double_value(&[]) - 1.5).abs() < 1e-6);
+        assert!(
+            (actor_loss(Algorithm::CiqlA, &e, &p, &w, 0.5).double_value(&[]) - 1.5).abs() < 1e-6
+        );
     }
 }

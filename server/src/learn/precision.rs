@@ -71,7 +71,10 @@ impl PrecisionSetting {
             "" | "auto" => Ok(Self::Auto),
             "fp32" => Ok(Self::Fp32),
             "bf16" => Ok(Self::Bf16),
-            other => Err(Error::invalid("precision", format!("{other:?} is not one of auto, fp32, bf16"))),
+            other => Err(Error::invalid(
+                "precision",
+                format!("{other:?} is not one of auto, fp32, bf16"),
+            )),
         }
     }
 
@@ -133,7 +136,9 @@ mod tests {
         }
         assert_eq!(PrecisionSetting::parse("").unwrap(), PrecisionSetting::Auto);
         match PrecisionSetting::parse("fp16") {
-            Err(Error::InvalidArgument { field, reason }) => assert!(field == "precision" && reason.contains("bf16"), "{reason}"),
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert!(field == "precision" && reason.contains("bf16"), "{reason}")
+            }
             other => panic!("{other:?}"),
         }
         assert_eq!(serde_json::to_string(&PrecisionSetting::Bf16).unwrap(), "\"bf16\"");

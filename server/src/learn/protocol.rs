@@ -36,10 +36,15 @@ fn screen_key(step: usize, e: &Evaluation) -> (usize, usize, usize) {
 }
 
 /// Adds a screening to the kept list (best first, at most `keep_top`); whether it stays.
-pub fn keep(kept: &mut Vec<(usize, Evaluation)>, step: usize, evaluation: Evaluation, keep_top: usize) -> bool {
+pub fn keep(
+    kept: &mut Vec<(usize, Evaluation)>,
+    step: usize,
+    evaluation: Evaluation,
+    keep_top: usize,
+) -> bool {
     kept.retain(|(s, _)| *s != step);
     kept.push((step, evaluation));
-    kept.sort_by(|a, b| screen_key(b.0, &b.1).cmp(&screen_key(a.0, &a.1)));
+    kept.sort_by_key(|(s, e)| std::cmp::Reverse(screen_key(*s, e)));
     kept.truncate(keep_top);
     kept.iter().any(|(s, _)| *s == step)
 }
@@ -67,7 +72,11 @@ pub fn prune_screened(out: &Path, kept: &[(usize, Evaluation)]) {
 /// lift, then the earlier (less training for the same result).
 pub fn best_test(tests: &[Test]) -> Option<&Test> {
     tests.iter().max_by(|a, b| {
-        (a.evaluation.grasps(), a.evaluation.lifts(), std::cmp::Reverse(a.step)).cmp(&(b.evaluation.grasps(), b.evaluation.lifts(), std::cmp::Reverse(b.step)))
+        (a.evaluation.grasps(), a.evaluation.lifts(), std::cmp::Reverse(a.step)).cmp(&(
+            b.evaluation.grasps(),
+            b.evaluation.lifts(),
+            std::cmp::Reverse(b.step),
+        ))
     })
 }
 
@@ -76,7 +85,12 @@ mod tests {
     use super::*;
 
     fn e(episodes: usize, grasps: usize, lifts: usize) -> Evaluation {
-        Evaluation { episodes, grasp_success_rate: grasps as f64 / episodes as f64, lift_success_rate: lifts as f64 / episodes as f64, ..Evaluation::default() }
+        Evaluation {
+            episodes,
+            grasp_success_rate: grasps as f64 / episodes as f64,
+            lift_success_rate: lifts as f64 / episodes as f64,
+            ..Evaluation::default()
+        }
     }
 
     #[test]
@@ -97,7 +111,12 @@ mod tests {
 
     #[test]
     fn the_best_test_has_the_most_grasps_then_lifts_then_the_fewest_updates() {
-        let t = |step, grasps, lifts| Test { step, last: false, evaluation: e(200, grasps, lifts), seeds: Vec::new() };
+        let t = |step, grasps, lifts| Test {
+            step,
+            last: false,
+            evaluation: e(200, grasps, lifts),
+            seeds: Vec::new(),
+        };
         let tests = [t(1000, 120, 90), t(2000, 130, 80), t(3000, 130, 85), t(4000, 130, 85)];
         assert_eq!(best_test(&tests).unwrap().step, 3000);
         assert!(best_test(&[]).is_none());
@@ -111,10 +130,16 @@ mod tests {
         }
         std::fs::create_dir_all(dir.path().join("screened").join("stray")).unwrap();
         prune_screened(dir.path(), &[(2000, e(10, 1, 1))]);
-        let mut left: Vec<String> = std::fs::read_dir(dir.path().join("screened")).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        let mut left: Vec<String> = std::fs::read_dir(dir.path().join("screened"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().into_string().unwrap())
+            .collect();
         left.sort();
         assert_eq!(left, ["2000"]);
         // Seeds of the screening and the test streams never meet.
-        assert!(SCREEN_SEED_BASE + 1000 < test_seed_base(0) && test_seed_base(0) + 10_000 < test_seed_base(1));
+        assert!(
+            SCREEN_SEED_BASE + 1000 < test_seed_base(0)
+                && test_seed_base(0) + 10_000 < test_seed_base(1)
+        );
     }
 }

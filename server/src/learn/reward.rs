@@ -58,7 +58,12 @@ pub struct Alignment {
 /// next observations N x obs_dim, actions N x act_dim. V(s') is averaged over
 /// [`VALUE_SAMPLES`] policy samples drawn from a fixed stream, so the same learner recovers
 /// the same rewards every time.
-pub fn recover_transitions(learner: &Learner, obs: &[f32], actions: &[f32], next_obs: &[f32]) -> Vec<f64> {
+pub fn recover_transitions(
+    learner: &Learner,
+    obs: &[f32],
+    actions: &[f32],
+    next_obs: &[f32],
+) -> Vec<f64> {
     let (o, a) = (learner.obs_dim() as i64, learner.act_dim() as i64);
     let n = obs.len() as i64 / o;
     let rows = |v: &[f32], w: i64| Tensor::from_slice(v).reshape([n, w]).to_device(learner.device);
@@ -69,10 +74,18 @@ pub fn recover_transitions(learner: &Learner, obs: &[f32], actions: &[f32], next
         let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(0);
         let eps = super::nets::standard_normal(&mut rng, VALUE_SAMPLES * n, a, learner.device);
         let s = learner.policy_sample(&repeated, &eps);
-        let v = (learner.q_values(&repeated, &s.action) - s.log_prob * learner.alpha_ent()).view([VALUE_SAMPLES, n]).mean_dim(0, false, Kind::Float);
+        let v = (learner.q_values(&repeated, &s.action) - s.log_prob * learner.alpha_ent())
+            .view([VALUE_SAMPLES, n])
+            .mean_dim(0, false, Kind::Float);
         (q.view([-1]), v)
     });
-    let to_vec = |x: Tensor| Vec::<f32>::try_from(x.to_device(tch::Device::Cpu)).expect("floats").into_iter().map(f64::from).collect::<Vec<_>>();
+    let to_vec = |x: Tensor| {
+        Vec::<f32>::try_from(x.to_device(tch::Device::Cpu))
+            .expect("floats")
+            .into_iter()
+            .map(f64::from)
+            .collect::<Vec<_>>()
+    };
     recover(&to_vec(q), &to_vec(v_next), learner.config.gamma)
 }
 
@@ -84,8 +97,18 @@ pub fn alignment(learner: &Learner, demos: &[RecordedDemo]) -> Alignment {
         .iter()
         .map(|d| {
             let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
-            let rewards = recover_transitions(learner, &f32s(&d.states), &f32s(&actions), &f32s(&d.next_states));
-            TrajectoryReward { name: d.name.clone(), length: d.len(), discounted_return: discounted_return(&rewards, gamma), rewards }
+            let rewards = recover_transitions(
+                learner,
+                &f32s(&d.states),
+                &f32s(&actions),
+                &f32s(&d.next_states),
+            );
+            TrajectoryReward {
+                name: d.name.clone(),
+                length: d.len(),
+                discounted_return: discounted_return(&rewards, gamma),
+                rewards,
+            }
         })
         .collect();
     let lengths: Vec<f64> = trajectories.iter().map(|t| t.length as f64).collect();

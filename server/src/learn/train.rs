@@ -16,13 +16,13 @@ use tch::Device;
 
 use super::buffer::{ExpertBuffer, ReplayBuffer};
 use super::checkpoint::{self, Manifest};
-pub use super::evaluate::{evaluate, evaluate_until, wilson_ci95, Evaluation, EVAL_SLOTS};
-use super::protocol::{self, Test};
-use super::evaluate::{to_action, to_f32};
 use super::confidence::{self, ConfidenceParams};
+pub use super::evaluate::{EVAL_SLOTS, Evaluation, evaluate, evaluate_until, wilson_ci95};
+use super::evaluate::{to_action, to_f32};
 use super::learner::{Learner, LearnerConfig, Policy, UpdateMetrics};
 use super::objectives::Algorithm;
-use super::precision::{cpu_has_bf16, Precision, PrecisionSetting};
+use super::precision::{Precision, PrecisionSetting, cpu_has_bf16};
+use super::protocol::{self, Test};
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::Result;
 use crate::sim::env::EnvConfig;
@@ -125,7 +125,10 @@ impl WarmupPolicy {
         match s {
             "initial" => Ok(Self::Initial),
             "random" => Ok(Self::Random),
-            other => Err(crate::error::Error::invalid("warmup_policy", format!("{other:?} is not one of initial, random"))),
+            other => Err(crate::error::Error::invalid(
+                "warmup_policy",
+                format!("{other:?} is not one of initial, random"),
+            )),
         }
     }
 }
@@ -264,17 +267,29 @@ impl TrainConfig {
 /// after an update and while re-testing.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub enum Progress {
-    Update { step: usize, metrics: UpdateMetrics },
+    Update {
+        step: usize,
+        metrics: UpdateMetrics,
+    },
     /// A screening evaluation; `kept`: its checkpoint is among the `keep_top` so far.
-    Screened { step: usize, evaluation: Evaluation, kept: bool },
+    Screened {
+        step: usize,
+        evaluation: Evaluation,
+        kept: bool,
+    },
     /// A kept checkpoint (or the last) re-tested.
     Tested(Test),
     /// Asked every 50 steps of a re-test (nothing to record).
     Testing,
     /// `out/last`, then `out/best` (the best re-tested checkpoint), were written.
-    CheckpointSaved { step: usize, best: bool },
+    CheckpointSaved {
+        step: usize,
+        best: bool,
+    },
     /// The whole run was saved for resuming (`out/resume`).
-    RunSaved { step: usize },
+    RunSaved {
+        step: usize,
+    },
 }
 
 /// How a run ended.
@@ -340,9 +355,12 @@ fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffe
     checkpoint::write_folder(dir, "the saved run", |partial| {
         let mut tensors = learner.state_tensors();
         tensors.extend(agent.to_tensors());
-        tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS)).map_err(|e| crate::error::Error::native(what(), e))?;
-        let json = serde_json::to_vec(state).map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("{}: {e}", what())))?;
-        std::fs::write(partial.join(RUN_STATE), json).map_err(|e| crate::error::Error::io(what(), e))
+        tch::Tensor::write_safetensors(&tensors, partial.join(RUN_TENSORS))
+            .map_err(|e| crate::error::Error::native(what(), e))?;
+        let json = serde_json::to_vec(state)
+            .map_err(|e| crate::error::Error::Internal(anyhow::anyhow!("{}: {e}", what())))?;
+        std::fs::write(partial.join(RUN_STATE), json)
+            .map_err(|e| crate::error::Error::io(what(), e))
     })
 }
 
@@ -369,9 +387,19 @@ pub fn saved_run_step(out: &Path) -> Option<usize> {
 }
 
 fn load_run(dir: &Path) -> Result<(RunState, std::collections::HashMap<String, tch::Tensor>)> {
-    let err = |e: &dyn std::fmt::Display| crate::error::Error::FailedPrecondition(format!("the saved run in {} does not load: {e}", dir.display()));
-    let state: RunState = serde_json::from_slice(&std::fs::read(dir.join(RUN_STATE)).map_err(|e| err(&e))?).map_err(|e| err(&e))?;
-    let tensors = tch::Tensor::read_safetensors(dir.join(RUN_TENSORS)).map_err(|e| err(&e))?.into_iter().collect();
+    let err = |e: &dyn std::fmt::Display| {
+        crate::error::Error::FailedPrecondition(format!(
+            "the saved run in {} does not load: {e}",
+            dir.display()
+        ))
+    };
+    let state: RunState =
+        serde_json::from_slice(&std::fs::read(dir.join(RUN_STATE)).map_err(|e| err(&e))?)
+            .map_err(|e| err(&e))?;
+    let tensors = tch::Tensor::read_safetensors(dir.join(RUN_TENSORS))
+        .map_err(|e| err(&e))?
+        .into_iter()
+        .collect();
     Ok((state, tensors))
 }
 
@@ -417,11 +445,19 @@ fn act_noise_seed(seed: u64) -> u64 {
     seed ^ 0x5eed_ac75
 }
 
+/// Where a run computes: the device its networks live on and the CPU cores it may use.
+#[derive(Debug, Clone, Copy)]
+pub struct Compute {
+    pub device: Device,
+    /// Cores for libtorch and the environments (at least 1).
+    pub threads: usize,
+}
+
 /// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`, the
 /// whole run to `out/resume` every `checkpoint_every` updates and when cancelled. With
 /// `resume`, a run saved there continues exactly where it stopped (same settings required).
 ///
-/// `threads` is the number of cores the run may use. With `overlap`, each iteration samples
+/// `compute.threads` is the number of cores the run may use. With `overlap`, each iteration samples
 /// the batches, then runs update t on this thread while the environment takes its steps on
 /// another (with the policy after update t-1: the one it would have used anyway); the steps'
 /// transitions enter the buffer after both finish, so update t+1 is the first to see them
@@ -434,13 +470,13 @@ pub fn train(
     compiled: &CompiledEnv,
     demos: &[RecordedDemo],
     config: &TrainConfig,
-    device: Device,
+    compute: Compute,
     out: &Path,
     resume: bool,
-    threads: usize,
     mut progress: impl FnMut(&Progress) -> bool,
 ) -> Result<TrainOutcome> {
     config.validate()?;
+    let Compute { device, threads } = compute;
     let threads = threads.max(1);
     let precision = config.resolved_precision(device);
     tch::set_num_threads(config.update_threads(threads) as i32);
@@ -455,9 +491,18 @@ pub fn train(
         }
     }
     let expert = ExpertBuffer::new(demos, &weights, device)?;
-    let mut learner = Learner::new(config.learner.clone(), compiled.spec.observation_size, compiled.spec.action_size, expert.mean_confidence, device, config.seed)?.with_precision(precision);
+    let mut learner = Learner::new(
+        config.learner.clone(),
+        compiled.spec.observation_size,
+        compiled.spec.action_size,
+        expert.mean_confidence,
+        device,
+        config.seed,
+    )?
+    .with_precision(precision);
     let mut collector = Collector {
-        env: compiled.instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
+        env: compiled
+            .instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
         agent: ReplayBuffer::new(config.agent_buffer.max(1), compiled.spec.observation_size),
         obs: Vec::new(),
         episode_seed: config.seed.wrapping_mul(1_000_003),
@@ -482,7 +527,10 @@ pub fn train(
     if resume && resume_dir.join(RUN_STATE).exists() {
         let (state, tensors) = load_run(&resume_dir)?;
         if &state.config != config {
-            return Err(crate::error::Error::FailedPrecondition(format!("the run saved in {} has other settings", resume_dir.display())));
+            return Err(crate::error::Error::FailedPrecondition(format!(
+                "the run saved in {} has other settings",
+                resume_dir.display()
+            )));
         }
         learner.restore_state(&tensors)?;
         learner.noise = state.noise;
@@ -495,7 +543,8 @@ pub fn train(
         collector.obs = state.obs;
         collector.episode_seed = state.episode_seed;
         rng = state.rng;
-        outcome = TrainOutcome { precision, overlap: config.overlap, cancelled: false, ..state.outcome };
+        outcome =
+            TrainOutcome { precision, overlap: config.overlap, cancelled: false, ..state.outcome };
         first_step = state.step + 1;
     } else {
         collector.obs = collector.env.reset(collector.episode_seed);
@@ -518,7 +567,11 @@ pub fn train(
         tested: None,
     };
     let b = config.learner.batch;
-    let save = |step: usize, outcome: &TrainOutcome, learner: &Learner, collector: &Collector, rng: &ChaCha8Rng| {
+    let save = |step: usize,
+                outcome: &TrainOutcome,
+                learner: &Learner,
+                collector: &Collector,
+                rng: &ChaCha8Rng| {
         let state = RunState {
             config: config.clone(),
             step,
@@ -567,7 +620,10 @@ pub fn train(
             learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
             let metrics = if config.overlap {
                 // The batches first: the steps' transitions are for the next update.
-                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), lock().agent.sample(&mut rng, b, distinct, device));
+                let (expert_batch, agent_batch) = (
+                    expert.sample(&mut rng, b),
+                    lock().agent.sample(&mut rng, b, distinct, device),
+                );
                 if threaded {
                     go.send(env_steps).expect("the environment thread runs");
                     let metrics = learner.update(&expert_batch, &agent_batch);
@@ -582,7 +638,8 @@ pub fn train(
             } else {
                 let mut c = lock();
                 (0..env_steps).for_each(|_| c.step());
-                let (expert_batch, agent_batch) = (expert.sample(&mut rng, b), c.agent.sample(&mut rng, b, distinct, device));
+                let (expert_batch, agent_batch) =
+                    (expert.sample(&mut rng, b), c.agent.sample(&mut rng, b, distinct, device));
                 drop(c);
                 learner.update(&expert_batch, &agent_batch)
             };
@@ -596,21 +653,38 @@ pub fn train(
                 outcome.cancelled = true;
                 break;
             }
-            if config.screen_every > 0 && step % config.screen_every == 0 && config.screen_episodes > 0 {
+            if config.screen_every > 0
+                && step % config.screen_every == 0
+                && config.screen_episodes > 0
+            {
                 // The batched forward of at most EVAL_SLOTS rows needs no libtorch team,
                 // whose spinning threads would slow the environments stepping beside it.
                 tch::set_num_threads(1);
-                let evaluation = evaluate(&lock().policy, compiled, config.screen_episodes, config.screen_horizon, protocol::SCREEN_SEED_BASE, threads);
+                let evaluation = evaluate(
+                    &lock().policy,
+                    compiled,
+                    config.screen_episodes,
+                    config.screen_horizon,
+                    protocol::SCREEN_SEED_BASE,
+                    threads,
+                );
                 tch::set_num_threads(update_threads as i32);
                 let evaluation = evaluation?;
                 outcome.screenings.push((step, evaluation));
                 let kept = protocol::keep(&mut outcome.kept, step, evaluation, config.keep_top);
                 if kept {
-                    checkpoint::save(&learner, &manifest(step, &learner), &protocol::screened_dir(out, step))?;
+                    checkpoint::save(
+                        &learner,
+                        &manifest(step, &learner),
+                        &protocol::screened_dir(out, step),
+                    )?;
                 }
                 progress(&Progress::Screened { step, evaluation, kept });
             }
-            if config.checkpoint_every > 0 && step % config.checkpoint_every == 0 && step < config.updates {
+            if config.checkpoint_every > 0
+                && step % config.checkpoint_every == 0
+                && step < config.updates
+            {
                 save(step, &outcome, &learner, &lock(), &rng)?;
                 progress(&Progress::RunSaved { step });
             }
@@ -626,7 +700,9 @@ pub fn train(
     }
     let progress = std::cell::RefCell::new(progress);
     let stop = || !(progress.borrow_mut())(&Progress::Testing);
-    let finished = run_tests(compiled, config, out, &mut outcome, threads, &stop, &mut |test| (progress.borrow_mut())(&Progress::Tested(test.clone())))?;
+    let finished = run_tests(compiled, config, out, &mut outcome, threads, &stop, &mut |test| {
+        (progress.borrow_mut())(&Progress::Tested(test.clone()))
+    })?;
     if !finished {
         // Stopped while re-testing: the whole run is saved at its last update, with the
         // tests done so far; resumed, it tests the rest.
@@ -642,11 +718,24 @@ pub fn train(
 
 /// Re-tests each kept checkpoint (oldest first) and the last, skipping those `outcome`
 /// already holds; false when `stop` or `report` asked to stop.
-fn run_tests(compiled: &CompiledEnv, config: &TrainConfig, out: &Path, outcome: &mut TrainOutcome, threads: usize, stop: &dyn Fn() -> bool, report: &mut dyn FnMut(&Test) -> bool) -> Result<bool> {
+fn run_tests(
+    compiled: &CompiledEnv,
+    config: &TrainConfig,
+    out: &Path,
+    outcome: &mut TrainOutcome,
+    threads: usize,
+    stop: &dyn Fn() -> bool,
+    report: &mut dyn FnMut(&Test) -> bool,
+) -> Result<bool> {
     if config.test_episodes == 0 {
         return Ok(true);
     }
-    let mut todo: Vec<(usize, bool)> = outcome.kept.iter().filter(|(s, _)| *s != outcome.updates).map(|(s, _)| (*s, false)).collect();
+    let mut todo: Vec<(usize, bool)> = outcome
+        .kept
+        .iter()
+        .filter(|(s, _)| *s != outcome.updates)
+        .map(|(s, _)| (*s, false))
+        .collect();
     todo.sort_unstable();
     todo.push((outcome.updates, true));
     // One observation row per episode: no libtorch team (see the screening).
@@ -660,7 +749,15 @@ fn run_tests(compiled: &CompiledEnv, config: &TrainConfig, out: &Path, outcome: 
         let policy = learner.policy();
         let mut seeds = Vec::with_capacity(config.test_seeds);
         for s in 0..config.test_seeds {
-            match evaluate_until(&policy, compiled, config.test_episodes, config.test_horizon, protocol::test_seed_base(s), threads, stop) {
+            match evaluate_until(
+                &policy,
+                compiled,
+                config.test_episodes,
+                config.test_horizon,
+                protocol::test_seed_base(s),
+                threads,
+                stop,
+            ) {
                 Ok(e) => seeds.push(e),
                 Err(crate::error::Error::Cancelled) => return Ok(false),
                 Err(e) => return Err(e),
@@ -727,11 +824,56 @@ mod tests {
             (TrainConfig { screen_episodes: 100_000, ..base() }, "screen_episodes"),
             (TrainConfig { test_seeds: 0, ..base() }, "test_seeds"),
             (TrainConfig { keep_top: 101, ..base() }, "keep_top"),
-            (TrainConfig { learner: LearnerConfig { batch: 4_294_967_295, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "batch"),
-            (TrainConfig { learner: LearnerConfig { hidden: vec![256, 1 << 20], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden[1]"),
-            (TrainConfig { learner: LearnerConfig { hidden: vec![8; 9], ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "hidden"),
-            (TrainConfig { learner: LearnerConfig { lambda_min: f64::NAN, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "lambda_min"),
-            (TrainConfig { learner: LearnerConfig { critic_lr: f64::INFINITY, ..LearnerConfig::new(Algorithm::CiqlA) }, ..base() }, "critic_lr"),
+            (
+                TrainConfig {
+                    learner: LearnerConfig {
+                        batch: 4_294_967_295,
+                        ..LearnerConfig::new(Algorithm::CiqlA)
+                    },
+                    ..base()
+                },
+                "batch",
+            ),
+            (
+                TrainConfig {
+                    learner: LearnerConfig {
+                        hidden: vec![256, 1 << 20],
+                        ..LearnerConfig::new(Algorithm::CiqlA)
+                    },
+                    ..base()
+                },
+                "hidden[1]",
+            ),
+            (
+                TrainConfig {
+                    learner: LearnerConfig {
+                        hidden: vec![8; 9],
+                        ..LearnerConfig::new(Algorithm::CiqlA)
+                    },
+                    ..base()
+                },
+                "hidden",
+            ),
+            (
+                TrainConfig {
+                    learner: LearnerConfig {
+                        lambda_min: f64::NAN,
+                        ..LearnerConfig::new(Algorithm::CiqlA)
+                    },
+                    ..base()
+                },
+                "lambda_min",
+            ),
+            (
+                TrainConfig {
+                    learner: LearnerConfig {
+                        critic_lr: f64::INFINITY,
+                        ..LearnerConfig::new(Algorithm::CiqlA)
+                    },
+                    ..base()
+                },
+                "critic_lr",
+            ),
         ];
         for (config, want) in cases {
             match config.validate() {
@@ -744,7 +886,17 @@ mod tests {
     #[test]
     fn settings_stored_before_the_authors_details_load_as_what_they_ran() {
         let mut stored = serde_json::to_value(TrainConfig::new(Algorithm::CiqlE)).unwrap();
-        for key in ["warmup_policy", "distinct_agent_batches", "screen_every", "screen_episodes", "screen_horizon", "keep_top", "test_episodes", "test_seeds", "test_horizon"] {
+        for key in [
+            "warmup_policy",
+            "distinct_agent_batches",
+            "screen_every",
+            "screen_episodes",
+            "screen_horizon",
+            "keep_top",
+            "test_episodes",
+            "test_seeds",
+            "test_horizon",
+        ] {
             stored.as_object_mut().unwrap().remove(key).unwrap();
         }
         for key in ["init", "ciqle_chi2", "filter"] {
@@ -755,20 +907,45 @@ mod tests {
         assert_eq!((old.warmup_policy, old.distinct_agent_batches), (WarmupPolicy::Random, false));
         use crate::learn::learner::{FilterForm, Init};
         use crate::learn::objectives::Chi2Weighting;
-        assert_eq!((old.learner.init, old.learner.ciqle_chi2, old.learner.filter), (Init::TorchDefault, Chi2Weighting::Linear, FilterForm::Binary));
+        assert_eq!(
+            (old.learner.init, old.learner.ciqle_chi2, old.learner.filter),
+            (Init::TorchDefault, Chi2Weighting::Linear, FilterForm::Binary)
+        );
         // The protocol itself applies to them as to new jobs.
         let new = TrainConfig::new(Algorithm::CiqlE);
-        assert_eq!((old.screen_every, old.keep_top, old.test_episodes, old.test_seeds), (new.screen_every, new.keep_top, new.test_episodes, new.test_seeds));
+        assert_eq!(
+            (old.screen_every, old.keep_top, old.test_episodes, old.test_seeds),
+            (new.screen_every, new.keep_top, new.test_episodes, new.test_seeds)
+        );
         assert_eq!((new.warmup_policy, new.distinct_agent_batches), (WarmupPolicy::Initial, true));
-        assert_eq!((new.learner.init, new.learner.ciqle_chi2, new.learner.filter), (Init::Orthogonal, Chi2Weighting::Squared, FilterForm::Authors));
+        assert_eq!(
+            (new.learner.init, new.learner.ciqle_chi2, new.learner.filter),
+            (Init::Orthogonal, Chi2Weighting::Squared, FilterForm::Authors)
+        );
     }
 
     #[test]
     fn the_paper_preset_sets_what_the_authors_runs_did() {
         let p = TrainConfig::preset("paper", Algorithm::CiqlA).unwrap();
-        assert_eq!((p.learner.batch, p.learner.critic_lr, p.learner.actor_lr, p.learner.twin_critic), (1024, 5e-6, 5e-6, false));
-        assert_eq!((p.updates, p.test_seeds, p.test_episodes, p.screen_every, p.screen_episodes, p.screen_horizon), (500_000, 10, 100, 1000, 10, 200));
-        assert_eq!((p.warmup_steps, p.warmup_policy, p.agent_buffer, p.distinct_agent_batches), (2000, WarmupPolicy::Initial, 50_000, true));
+        assert_eq!(
+            (p.learner.batch, p.learner.critic_lr, p.learner.actor_lr, p.learner.twin_critic),
+            (1024, 5e-6, 5e-6, false)
+        );
+        assert_eq!(
+            (
+                p.updates,
+                p.test_seeds,
+                p.test_episodes,
+                p.screen_every,
+                p.screen_episodes,
+                p.screen_horizon
+            ),
+            (500_000, 10, 100, 1000, 10, 200)
+        );
+        assert_eq!(
+            (p.warmup_steps, p.warmup_policy, p.agent_buffer, p.distinct_agent_batches),
+            (2000, WarmupPolicy::Initial, 50_000, true)
+        );
         let d = TrainConfig::preset("default", Algorithm::CiqlA).unwrap();
         assert_eq!((d.learner.batch, d.updates, d.test_seeds), (256, 50_000, 2));
         assert!(TrainConfig::preset("fast", Algorithm::CiqlA).is_err());
@@ -781,7 +958,22 @@ mod tests {
         assert_eq!(w.map(|w| FilterForm::Authors.hard_weight(w)), [0.0, 1.0, 1.0, 1.0, 1.0, 1.5]);
         assert_eq!(w.map(|w| FilterForm::Binary.hard_weight(w)), [0.0, 1.0, 1.0, 1.0, 1.0, 1.0]);
         // lambda: 1 in the authors' form, the mean weight otherwise.
-        let lambda = |filter| Learner::new(LearnerConfig { filter, hidden: vec![8], ..LearnerConfig::new(Algorithm::IqLearnFilter) }, 50, 7, 0.4, Device::Cpu, 0).unwrap().lambda;
+        let lambda = |filter| {
+            Learner::new(
+                LearnerConfig {
+                    filter,
+                    hidden: vec![8],
+                    ..LearnerConfig::new(Algorithm::IqLearnFilter)
+                },
+                50,
+                7,
+                0.4,
+                Device::Cpu,
+                0,
+            )
+            .unwrap()
+            .lambda
+        };
         assert_eq!((lambda(FilterForm::Authors), lambda(FilterForm::Binary)), (1.0, 0.4));
     }
 
@@ -791,10 +983,15 @@ mod tests {
         let small = base.estimated_memory_bytes(50, 7, 20_000);
         // The default job on the human data: well under a gigabyte.
         assert!(small > 96 << 20 && small < 1 << 30, "{small}");
-        let buffer = TrainConfig { agent_buffer: 10_000_000, ..base.clone() }.estimated_memory_bytes(50, 7, 20_000);
+        let buffer = TrainConfig { agent_buffer: 10_000_000, ..base.clone() }
+            .estimated_memory_bytes(50, 7, 20_000);
         // Two copies of 10 M rows of 108 float32s.
         assert!(buffer > 8_000_000_000, "{buffer}");
-        let batch = TrainConfig { learner: LearnerConfig { batch: 8192, ..base.learner.clone() }, ..base.clone() }.estimated_memory_bytes(50, 7, 20_000);
+        let batch = TrainConfig {
+            learner: LearnerConfig { batch: 8192, ..base.learner.clone() },
+            ..base.clone()
+        }
+        .estimated_memory_bytes(50, 7, 20_000);
         assert!(batch > small);
     }
 
@@ -803,7 +1000,9 @@ mod tests {
         for bad in [0.0, -0.5, 1.5, f64::NAN] {
             let config = TrainConfig { lr_end_factor: bad, ..TrainConfig::new(Algorithm::CiqlA) };
             match config.validate() {
-                Err(crate::error::Error::InvalidArgument { field, .. }) => assert_eq!(field, "lr_end_factor"),
+                Err(crate::error::Error::InvalidArgument { field, .. }) => {
+                    assert_eq!(field, "lr_end_factor")
+                }
                 other => panic!("{bad}: {other:?}"),
             }
         }
@@ -811,7 +1010,8 @@ mod tests {
     }
 
     fn lift() -> CompiledEnv {
-        CompiledEnv::build("iiwa-lift-v1", 0, &crate::sim::scene::assets_dir()).expect("the Lift scene compiles (run `make deps` for the assets)")
+        CompiledEnv::build("iiwa-lift-v1", 0, &crate::sim::scene::assets_dir())
+            .expect("the Lift scene compiles (run `make deps` for the assets)")
     }
 
     /// A short run's settings: small networks, a few updates, saves every 10.
@@ -832,24 +1032,76 @@ mod tests {
     #[test]
     fn a_resumed_run_ends_exactly_where_an_uninterrupted_one_does_with_and_without_overlap() {
         let compiled = lift();
-        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(&compiled, crate::demos::scripted::Quality::Better, 2, 0).unwrap().0.into_iter().map(|d| d.obs).collect();
-        for (overlap, precision) in [(true, PrecisionSetting::Fp32), (false, PrecisionSetting::Fp32), (true, PrecisionSetting::Bf16)] {
+        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(
+            &compiled,
+            crate::demos::scripted::Quality::Better,
+            2,
+            0,
+        )
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
+        for (overlap, precision) in [
+            (true, PrecisionSetting::Fp32),
+            (false, PrecisionSetting::Fp32),
+            (true, PrecisionSetting::Bf16),
+        ] {
             let config = short(overlap, precision);
             let dir = tempfile::tempdir().unwrap();
-            let whole = train(&compiled, &demos, &config, Device::Cpu, &dir.path().join("whole"), false, 2, |_| true).unwrap();
+            let whole = train(
+                &compiled,
+                &demos,
+                &config,
+                Compute { device: Device::Cpu, threads: 2 },
+                &dir.path().join("whole"),
+                false,
+                |_| true,
+            )
+            .unwrap();
             // Stopped (as a cancel or a server stop does) after update 17, then resumed.
             let parts = dir.path().join("parts");
-            let stopped = train(&compiled, &demos, &config, Device::Cpu, &parts, false, 2, |p| !matches!(p, Progress::Update { step: 17, .. })).unwrap();
+            let stopped = train(
+                &compiled,
+                &demos,
+                &config,
+                Compute { device: Device::Cpu, threads: 2 },
+                &parts,
+                false,
+                |p| !matches!(p, Progress::Update { step: 17, .. }),
+            )
+            .unwrap();
             assert!(stopped.cancelled && stopped.updates == 17, "{stopped:?}");
             assert_eq!(saved_run_step(&parts), Some(17));
-            let resumed = train(&compiled, &demos, &config, Device::Cpu, &parts, true, 2, |_| true).unwrap();
+            let resumed = train(
+                &compiled,
+                &demos,
+                &config,
+                Compute { device: Device::Cpu, threads: 2 },
+                &parts,
+                true,
+                |_| true,
+            )
+            .unwrap();
             assert_eq!(resumed.updates, 30);
-            assert_eq!(resumed.last_metrics, whole.last_metrics, "overlap {overlap}, {precision:?}");
+            assert_eq!(
+                resumed.last_metrics, whole.last_metrics,
+                "overlap {overlap}, {precision:?}"
+            );
             for file in ["actor.safetensors", "critic.safetensors", "target.safetensors"] {
-                let read = |run: &str| std::fs::read(dir.path().join(run).join("last").join(file)).unwrap();
-                assert!(read("whole") == read("parts"), "overlap {overlap}, {precision:?}: {file} differs");
+                let read = |run: &str| {
+                    std::fs::read(dir.path().join(run).join("last").join(file)).unwrap()
+                };
+                assert!(
+                    read("whole") == read("parts"),
+                    "overlap {overlap}, {precision:?}: {file} differs"
+                );
             }
-            assert_eq!((resumed.overlap, resumed.precision), (overlap, precision.resolve(Device::Cpu, false)));
+            assert_eq!(
+                (resumed.overlap, resumed.precision),
+                (overlap, precision.resolve(Device::Cpu, false))
+            );
         }
     }
 
@@ -859,14 +1111,44 @@ mod tests {
         // (the policy after update t-1 acts either way); only the update that first samples
         // each transition moves, so the runs differ.
         let compiled = lift();
-        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(&compiled, crate::demos::scripted::Quality::Better, 2, 1).unwrap().0.into_iter().map(|d| d.obs).collect();
+        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(
+            &compiled,
+            crate::demos::scripted::Quality::Better,
+            2,
+            1,
+        )
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
         let dir = tempfile::tempdir().unwrap();
-        let run = |overlap: bool| train(&compiled, &demos, &short(overlap, PrecisionSetting::Fp32), Device::Cpu, &dir.path().join(overlap.to_string()), false, 2, |_| true).unwrap();
+        let run = |overlap: bool| {
+            train(
+                &compiled,
+                &demos,
+                &short(overlap, PrecisionSetting::Fp32),
+                Compute { device: Device::Cpu, threads: 2 },
+                &dir.path().join(overlap.to_string()),
+                false,
+                |_| true,
+            )
+            .unwrap()
+        };
         let (on, off) = (run(true), run(false));
         assert!(on.overlap && !off.overlap);
         assert_ne!(on.last_metrics, off.last_metrics);
         // Given one core, overlap steps on the training thread in the same order: same run.
-        let one_core = train(&compiled, &demos, &short(true, PrecisionSetting::Fp32), Device::Cpu, &dir.path().join("one"), false, 1, |_| true).unwrap();
+        let one_core = train(
+            &compiled,
+            &demos,
+            &short(true, PrecisionSetting::Fp32),
+            Compute { device: Device::Cpu, threads: 1 },
+            &dir.path().join("one"),
+            false,
+            |_| true,
+        )
+        .unwrap();
         assert_eq!(one_core.last_metrics, on.last_metrics);
     }
 }

@@ -4,7 +4,7 @@
 //! concurrent callers cost one forward pass each round instead of one each.
 use std::collections::HashMap;
 use std::path::PathBuf;
-use std::sync::{mpsc, Arc, Mutex};
+use std::sync::{Arc, Mutex, mpsc};
 
 use tokio::sync::oneshot;
 
@@ -36,8 +36,18 @@ impl Loaded {
     /// Actions for `rows` observations (row-major), the mean of the policy or a sample.
     pub async fn act(&self, observations: Vec<f32>, rows: usize, sample: bool) -> Result<Vec<f32>> {
         let (reply, answer) = oneshot::channel();
-        self.requests.send(Request { observations, rows, sample, reply }).map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} stopped", self.policy.id)))?;
-        let mut actions = answer.await.map_err(|_| Error::Internal(anyhow::anyhow!("the inference thread of policy {} dropped a request", self.policy.id)))?;
+        self.requests.send(Request { observations, rows, sample, reply }).map_err(|_| {
+            Error::Internal(anyhow::anyhow!(
+                "the inference thread of policy {} stopped",
+                self.policy.id
+            ))
+        })?;
+        let mut actions = answer.await.map_err(|_| {
+            Error::Internal(anyhow::anyhow!(
+                "the inference thread of policy {} dropped a request",
+                self.policy.id
+            ))
+        })?;
         // The actor squashes with tanh, so a finite output is already in [-1, 1]; float32
         // rounding can leave it a hair outside, and a diverged network can give NaN. The
         // controller is never sent either.
@@ -99,8 +109,16 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
             if group.is_empty() {
                 continue;
             }
-            let observations: Vec<f32> = if group.len() == 1 { group[0].observations.clone() } else { group.iter().flat_map(|r| r.observations.iter().copied()).collect() };
-            let actions = if sample { learner.act_sample(&observations) } else { learner.act_mean(&observations) };
+            let observations: Vec<f32> = if group.len() == 1 {
+                group[0].observations.clone()
+            } else {
+                group.iter().flat_map(|r| r.observations.iter().copied()).collect()
+            };
+            let actions = if sample {
+                learner.act_sample(&observations)
+            } else {
+                learner.act_mean(&observations)
+            };
             let mut at = 0;
             for r in group {
                 let n = r.rows * act_dim;
@@ -111,11 +129,14 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
     }
 }
 
+/// Loaded checkpoints by (policy, kind), each with the tick of its last use.
+type LoadedByKey = HashMap<(i64, String), (u64, Arc<Loaded>)>;
+
 /// The loaded checkpoints, by (policy, kind).
 pub struct PolicyCache {
     store: Store,
     data_dir: PathBuf,
-    loaded: Mutex<(HashMap<(i64, String), (u64, Arc<Loaded>)>, u64)>,
+    loaded: Mutex<(LoadedByKey, u64)>,
 }
 
 impl std::fmt::Debug for PolicyCache {
@@ -131,13 +152,19 @@ impl PolicyCache {
 
     /// The policy and its checkpoint `kind` ("best", "last", or "" for best where there is
     /// one, else last).
-    pub async fn checkpoint(&self, policy_id: i64, kind: &str) -> Result<(PolicyRow, CheckpointRow)> {
+    pub async fn checkpoint(
+        &self,
+        policy_id: i64,
+        kind: &str,
+    ) -> Result<(PolicyRow, CheckpointRow)> {
         let policy = self.store.policy(policy_id).await?;
         let pick = |k: &str| policy.checkpoints.iter().find(|c| c.kind == k).cloned();
         let checkpoint = match kind {
             "" => pick("best").or_else(|| pick("last")),
             "best" | "last" => pick(kind),
-            other => return Err(Error::invalid("checkpoint", format!("{other:?} is not best or last"))),
+            other => {
+                return Err(Error::invalid("checkpoint", format!("{other:?} is not best or last")));
+            }
         }
         .ok_or_else(|| Error::NotFound(format!("checkpoint {kind:?} of policy {policy_id}")))?;
         Ok((policy, checkpoint))
@@ -174,7 +201,11 @@ impl PolicyCache {
         let (map, clock) = &mut *guard;
         while map.len() + keys.len() > CACHE_CAPACITY {
             // Evict the least recently used; its thread ends with its last request.
-            let Some(oldest) = map.iter().min_by_key(|(_, (used, _))| *used).map(|(k, _)| k.clone()) else { break };
+            let Some(oldest) =
+                map.iter().min_by_key(|(_, (used, _))| *used).map(|(k, _)| k.clone())
+            else {
+                break;
+            };
             map.remove(&oldest);
         }
         for key in keys {
@@ -197,7 +228,9 @@ impl PolicyCache {
         }
         let this = self.clone();
         let (p, c) = (policy.clone(), checkpoint.clone());
-        let learner = tokio::task::spawn_blocking(move || this.load_learner(&p, &c)).await.map_err(|e| Error::Internal(e.into()))??;
+        let learner = tokio::task::spawn_blocking(move || this.load_learner(&p, &c))
+            .await
+            .map_err(|e| Error::Internal(e.into()))??;
         let (requests, receiver) = mpsc::channel();
         std::thread::Builder::new()
             .name(format!("policy-{policy_id}-{}", checkpoint.kind))

@@ -43,9 +43,17 @@ pub fn run(compiled: &CompiledEnv, scene: &str, steps: usize, threads: usize) ->
     steps_per_sec(compiled, steps.min(50), 0)?; // warm caches and page in the model
     let single = steps_per_sec(compiled, steps, 1)?;
     let rates: Vec<Result<f64>> = std::thread::scope(|s| {
-        let handles: Vec<_> = (0..threads).map(|i| s.spawn(move || steps_per_sec(compiled, steps, 100 + i as u64))).collect();
+        let handles: Vec<_> = (0..threads)
+            .map(|i| s.spawn(move || steps_per_sec(compiled, steps, 100 + i as u64)))
+            .collect();
         handles.into_iter().map(|h| h.join().expect("bench thread panicked")).collect()
     });
     let parallel = rates.into_iter().collect::<Result<Vec<_>>>()?.into_iter().sum();
-    Ok(EnvBench { task: compiled.spec.id.clone(), steps_per_sec_single: single, steps_per_sec_parallel: parallel, threads, scene: scene.to_owned() })
+    Ok(EnvBench {
+        task: compiled.spec.id.clone(),
+        steps_per_sec_single: single,
+        steps_per_sec_parallel: parallel,
+        threads,
+        scene: scene.to_owned(),
+    })
 }

@@ -17,7 +17,7 @@ use rand_distr::{Distribution, Normal};
 
 use super::gripper::{Gripper, SPEED_ROBOSUITE_1_2};
 use super::osc::{ArmJacobian, ArmMatrix, ArmState, ArmVector, Osc, OscConfig};
-use super::robot::{RobotIndex, ARM_DOF};
+use super::robot::{ARM_DOF, RobotIndex};
 use crate::error::{Error, Result};
 
 /// IIWA joint positions at reset, radians (robosuite's `init_qpos` for IIWA).
@@ -42,7 +42,13 @@ pub struct EnvConfig {
 
 impl Default for EnvConfig {
     fn default() -> Self {
-        Self { control_hz: 20.0, horizon: 500, init_noise: 0.02, gripper_speed: SPEED_ROBOSUITE_1_2, osc: OscConfig::default() }
+        Self {
+            control_hz: 20.0,
+            horizon: 500,
+            init_noise: 0.02,
+            gripper_speed: SPEED_ROBOSUITE_1_2,
+            osc: OscConfig::default(),
+        }
     }
 }
 
@@ -130,7 +136,12 @@ impl TableObject {
         let body = super::robot::id(model, MjtObjBase::mjOBJ_BODY, &format!("{name}_main"))?;
         let joint = super::robot::id(model, MjtObjBase::mjOBJ_JOINT, &format!("{name}_joint0"))?;
         let geom = super::robot::id(model, MjtObjBase::mjOBJ_GEOM, &format!("{name}_g0"))?;
-        Ok(Self { body, qpos: model.jnt_qposadr()[joint] as usize, geoms: collision_geoms(model, body), half_size: model.geom_size()[geom] })
+        Ok(Self {
+            body,
+            qpos: model.jnt_qposadr()[joint] as usize,
+            geoms: collision_geoms(model, body),
+            half_size: model.geom_size()[geom],
+        })
     }
 
     pub fn pos(&self, data: &MjData<Arc<MjModel>>) -> [f64; 3] {
@@ -145,7 +156,15 @@ impl TableObject {
     /// Puts it at (x, y) resting 1 cm above the table (robosuite's z_offset), turned by `yaw`.
     pub fn place(&self, data: &mut MjData<Arc<MjModel>>, table: &Table, x: f64, y: f64, yaw: f64) {
         let z = table.top_z + self.half_size[2] + 0.01;
-        data.qpos_mut()[self.qpos..self.qpos + 7].copy_from_slice(&[x, y, z, (yaw / 2.0).cos(), 0.0, 0.0, (yaw / 2.0).sin()]);
+        data.qpos_mut()[self.qpos..self.qpos + 7].copy_from_slice(&[
+            x,
+            y,
+            z,
+            (yaw / 2.0).cos(),
+            0.0,
+            0.0,
+            (yaw / 2.0).sin(),
+        ]);
     }
 }
 
@@ -159,7 +178,8 @@ pub fn in_contact(data: &MjData<Arc<MjModel>>, a: &[usize], b: &[usize]) -> bool
 
 /// robosuite's grasp check: both finger pads touch one of the object's geoms.
 pub fn is_grasped(data: &MjData<Arc<MjModel>>, robot: &RobotIndex, object_geoms: &[usize]) -> bool {
-    in_contact(data, &robot.finger_pads[..1], object_geoms) && in_contact(data, &robot.finger_pads[1..], object_geoms)
+    in_contact(data, &robot.finger_pads[..1], object_geoms)
+        && in_contact(data, &robot.finger_pads[1..], object_geoms)
 }
 
 /// The collision geoms of a body (contype non-zero).
@@ -227,7 +247,13 @@ impl Env {
         let ratio = 1.0 / (config.control_hz * timestep);
         let physics_steps_per_action = ratio.round() as usize;
         if physics_steps_per_action == 0 || (ratio - ratio.round()).abs() > 1e-6 {
-            return Err(Error::invalid("control_hz", format!("{} Hz is not a whole number of {timestep} s physics steps", config.control_hz)));
+            return Err(Error::invalid(
+                "control_hz",
+                format!(
+                    "{} Hz is not a whole number of {timestep} s physics steps",
+                    config.control_hz
+                ),
+            ));
         }
         let table_geom = model.name_to_id(MjtObjBase::mjOBJ_GEOM, "table_collision");
         let nv = model.ffi().nv as usize;
@@ -273,16 +299,19 @@ impl Env {
 
     /// Continues from a snapshot of an environment of the same compiled model.
     pub fn restore(&mut self, snapshot: &EnvSnapshot) -> Result<()> {
-        self.data
-            .set_state(&snapshot.mujoco, INTEGRATION_STATE)
-            .map_err(|e| Error::FailedPrecondition(format!("the environment snapshot does not fit this scene: {e}")))?;
+        self.data.set_state(&snapshot.mujoco, INTEGRATION_STATE).map_err(|e| {
+            Error::FailedPrecondition(format!(
+                "the environment snapshot does not fit this scene: {e}"
+            ))
+        })?;
         self.osc = snapshot.osc.map(|(pos, ori, posture)| Osc {
             config: self.config.osc,
             goal_pos: Vector3::from(pos),
             goal_ori: Matrix3::from_row_slice(&ori),
             posture: ArmVector::from(posture),
         });
-        self.gripper = Gripper { speed: self.config.gripper_speed, target: snapshot.gripper_target };
+        self.gripper =
+            Gripper { speed: self.config.gripper_speed, target: snapshot.gripper_target };
         self.steps = snapshot.steps;
         self.touching_table = snapshot.touching_table;
         self.table_touches = snapshot.table_touches;
@@ -308,7 +337,8 @@ impl Env {
     pub fn reset(&mut self, seed: u64) -> Vec<f64> {
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
         self.data.reset();
-        let noise = Normal::new(0.0, self.config.init_noise.max(0.0)).expect("finite standard deviation");
+        let noise =
+            Normal::new(0.0, self.config.init_noise.max(0.0)).expect("finite standard deviation");
         let robot = self.robot.clone();
         let qpos = self.data.qpos_mut();
         for i in 0..ARM_DOF {
@@ -335,7 +365,11 @@ impl Env {
         self.data.qvel_mut().copy_from_slice(qvel);
         self.data.forward();
         let finger = self.data.qpos()[self.robot.gripper_qpos[0]];
-        self.start_episode(Gripper::holding(self.config.gripper_speed, finger, self.robot.gripper_ctrl_range[0]));
+        self.start_episode(Gripper::holding(
+            self.config.gripper_speed,
+            finger,
+            self.robot.gripper_ctrl_range[0],
+        ));
         Ok(self.observe())
     }
 
@@ -359,7 +393,14 @@ impl Env {
     fn split_state<'a>(&self, state: &'a [f64]) -> Result<(&'a [f64], &'a [f64])> {
         let (nq, nv) = (self.data.qpos().len(), self.data.qvel().len());
         if state.len() != 1 + nq + nv {
-            return Err(Error::invalid("state", format!("expected {} numbers [time, qpos({nq}), qvel({nv})], got {}", 1 + nq + nv, state.len())));
+            return Err(Error::invalid(
+                "state",
+                format!(
+                    "expected {} numbers [time, qpos({nq}), qvel({nv})], got {}",
+                    1 + nq + nv,
+                    state.len()
+                ),
+            ));
         }
         Ok((&state[1..1 + nq], &state[1 + nq..]))
     }

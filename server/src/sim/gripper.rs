@@ -35,7 +35,13 @@ impl Gripper {
     /// Advances the target by one physics step for `command` (> 0 closes, < 0 opens, 0
     /// holds) and returns the two actuator controls for the given control ranges.
     pub fn step(&mut self, command: f64, ranges: &[[f64; 2]; 2]) -> [f64; 2] {
-        let sign = if command > 0.0 { 1.0 } else if command < 0.0 { -1.0 } else { 0.0 };
+        let sign = if command > 0.0 {
+            1.0
+        } else if command < 0.0 {
+            -1.0
+        } else {
+            0.0
+        };
         self.target[0] = (self.target[0] + self.speed * sign).clamp(-1.0, 1.0);
         self.target[1] = (self.target[1] - self.speed * sign).clamp(-1.0, 1.0);
         std::array::from_fn(|i| {

@@ -6,7 +6,7 @@ use mujoco_rs::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::env::{is_grasped, write_proprio, RewardTerms, Table, TableObject, Task};
+use super::env::{RewardTerms, Table, TableObject, Task, is_grasped, write_proprio};
 use super::robot::RobotIndex;
 use crate::error::Result;
 
@@ -65,7 +65,11 @@ impl Task for LiftTask {
         let eef = data.site_xpos()[robot.grip_site];
         let distance = (0..3).map(|i| (eef[i] - cube[i]).powi(2)).sum::<f64>().sqrt();
         let grasp = if self.is_grasping(data, robot) { GRASP_REWARD } else { 0.0 };
-        RewardTerms(vec![("reach", (1.0 - (10.0 * distance).tanh()) / SUCCESS_REWARD), ("grasp", grasp / SUCCESS_REWARD), ("lift", 0.0)])
+        RewardTerms(vec![
+            ("reach", (1.0 - (10.0 * distance).tanh()) / SUCCESS_REWARD),
+            ("grasp", grasp / SUCCESS_REWARD),
+            ("lift", 0.0),
+        ])
     }
 
     fn is_success(&self, data: &MjData<Arc<MjModel>>, _robot: &RobotIndex) -> bool {

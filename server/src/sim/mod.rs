@@ -20,7 +20,7 @@ pub mod lift;
 pub mod osc;
 pub mod parity;
 pub mod pool;
-pub mod robot;
 pub mod registry;
+pub mod robot;
 pub mod scene;
 pub mod stack;

@@ -30,7 +30,13 @@ pub struct OscConfig {
 
 impl Default for OscConfig {
     fn default() -> Self {
-        Self { max_delta_pos: 0.05, max_delta_rot: 0.5, kp: [150.0; 6], damping_ratio: 1.0, nullspace_kp: 10.0 }
+        Self {
+            max_delta_pos: 0.05,
+            max_delta_rot: 0.5,
+            kp: [150.0; 6],
+            damping_ratio: 1.0,
+            nullspace_kp: 10.0,
+        }
     }
 }
 
@@ -72,7 +78,8 @@ impl Osc {
     /// delta from the current pose. As in robosuite, the orientation goal is only replaced
     /// when some rotation delta is non-zero; otherwise the previous goal orientation stays.
     pub fn set_goal(&mut self, action: &[f64; 6], state: &ArmState) {
-        let scale = |i: usize| if i < 3 { self.config.max_delta_pos } else { self.config.max_delta_rot };
+        let scale =
+            |i: usize| if i < 3 { self.config.max_delta_pos } else { self.config.max_delta_rot };
         let delta: [f64; 6] = std::array::from_fn(|i| action[i].clamp(-1.0, 1.0) * scale(i));
         let rotation = Vector3::new(delta[3], delta[4], delta[5]);
         if rotation.iter().any(|&r| r != 0.0) {
@@ -91,11 +98,15 @@ impl Osc {
         let position_error = self.goal_pos - state.ee_pos;
         let orientation_error = orientation_error(&self.goal_ori, &state.ee_ori);
         let desired_force = kp.component_mul(&position_error) - kd.component_mul(&state.ee_lin_vel);
-        let desired_torque = kp_ori.component_mul(&orientation_error) - kd_ori.component_mul(&state.ee_ang_vel);
+        let desired_torque =
+            kp_ori.component_mul(&orientation_error) - kd_ori.component_mul(&state.ee_ang_vel);
 
         // Task-space inertia: Lambda = (J M^-1 J^T)^-1, per block (uncoupled position and
         // orientation), with a pseudo-inverse as robosuite uses.
-        let mass_inv = state.mass.try_inverse().unwrap_or_else(|| state.mass.pseudo_inverse(1e-12).unwrap_or(ArmMatrix::identity()));
+        let mass_inv = state
+            .mass
+            .try_inverse()
+            .unwrap_or_else(|| state.mass.pseudo_inverse(1e-12).unwrap_or(ArmMatrix::identity()));
         let lambda = |j: &ArmJacobian| pinv3(&(j * mass_inv * j.transpose()));
         let lambda_pos = lambda(&state.j_pos);
         let lambda_ori = lambda(&state.j_ori);
@@ -105,8 +116,12 @@ impl Osc {
 
         // Null space of the full Jacobian, with the dynamically consistent inverse.
         let j_full: SMatrix<f64, 6, ARM_DOF> = SMatrix::from_rows(&[
-            state.j_pos.row(0), state.j_pos.row(1), state.j_pos.row(2),
-            state.j_ori.row(0), state.j_ori.row(1), state.j_ori.row(2),
+            state.j_pos.row(0),
+            state.j_pos.row(1),
+            state.j_pos.row(2),
+            state.j_ori.row(0),
+            state.j_ori.row(1),
+            state.j_ori.row(2),
         ]);
         let lambda_full = (j_full * mass_inv * j_full.transpose())
             .pseudo_inverse(1e-15)
@@ -114,7 +129,8 @@ impl Osc {
         let j_bar = mass_inv * j_full.transpose() * lambda_full;
         let nullspace = ArmMatrix::identity() - j_bar * j_full;
         let kv_null = 2.0 * self.config.nullspace_kp.sqrt();
-        let posture_torques = state.mass * (self.config.nullspace_kp * (self.posture - state.q) - kv_null * state.qd);
+        let posture_torques =
+            state.mass * (self.config.nullspace_kp * (self.posture - state.q) - kv_null * state.qd);
 
         task_torques + state.bias + nullspace.transpose() * posture_torques
     }
@@ -123,7 +139,9 @@ impl Osc {
 /// Rotation error as a 3-vector: half the sum of the column cross products, current x
 /// desired (robosuite `orientation_error`); for small errors, the axis-angle between them.
 pub fn orientation_error(desired: &Matrix3<f64>, current: &Matrix3<f64>) -> Vector3<f64> {
-    0.5 * (0..3).map(|i| current.column(i).cross(&desired.column(i))).fold(Vector3::zeros(), |a, b| a + b)
+    0.5 * (0..3)
+        .map(|i| current.column(i).cross(&desired.column(i)))
+        .fold(Vector3::zeros(), |a, b| a + b)
 }
 
 /// Pseudo-inverse of a 3x3 matrix (singular values below 1e-15 of the largest dropped, as numpy's pinv).

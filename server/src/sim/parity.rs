@@ -56,10 +56,19 @@ pub struct DemoParity {
 /// Checks one demo given in both files (`obs`: 50-number observations, `sim`: MuJoCo states).
 pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Result<DemoParity> {
     if obs.state_dim != OBSERVATION_SIZE {
-        return Err(Error::invalid("obs", format!("{}: states have {} numbers, expected {OBSERVATION_SIZE}", obs.name, obs.state_dim)));
+        return Err(Error::invalid(
+            "obs",
+            format!(
+                "{}: states have {} numbers, expected {OBSERVATION_SIZE}",
+                obs.name, obs.state_dim
+            ),
+        ));
     }
     if obs.len() != sim.len() || obs.is_empty() {
-        return Err(Error::invalid("sim", format!("{}: {} observations but {} MuJoCo states", obs.name, obs.len(), sim.len())));
+        return Err(Error::invalid(
+            "sim",
+            format!("{}: {} observations but {} MuJoCo states", obs.name, obs.len(), sim.len()),
+        ));
     }
     let xml = sim
         .model_file
@@ -76,7 +85,11 @@ pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Resu
         let ours = env.observe_recorded_state(sim.state_after(t))?;
         let recorded = obs.state_after(t);
         let err = |slices: &[std::ops::Range<usize>]| {
-            slices.iter().flat_map(|r| r.clone()).map(|i| (ours[i] - recorded[i]).abs()).fold(0.0, f64::max)
+            slices
+                .iter()
+                .flat_map(|r| r.clone())
+                .map(|i| (ours[i] - recorded[i]).abs())
+                .fold(0.0, f64::max)
         };
         obs_max_err_joint = obs_max_err_joint.max(err(&JOINT_SLICES));
         obs_max_err_pose = obs_max_err_pose.max(err(&POSE_SLICES));
@@ -91,27 +104,50 @@ pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Resu
         let taken = k + 1;
         if REPLAY_HORIZONS.contains(&taken) {
             let recorded = obs.state_after(taken);
-            let err = (0..3).map(|i| (step.observation[31 + i] - recorded[31 + i]).powi(2)).sum::<f64>().sqrt();
+            let err = (0..3)
+                .map(|i| (step.observation[31 + i] - recorded[31 + i]).powi(2))
+                .sum::<f64>()
+                .sqrt();
             replay_eef_err_mm.push((taken, err * 1e3));
         }
     }
-    Ok(DemoParity { name: obs.name.clone(), obs_max_err_joint, obs_max_err_pose, replay_eef_err_mm, replay_lifted })
+    Ok(DemoParity {
+        name: obs.name.clone(),
+        obs_max_err_joint,
+        obs_max_err_pose,
+        replay_eef_err_mm,
+        replay_lifted,
+    })
 }
 
 /// Checks every demo of a pair of robosuite files, on all cores.
-pub fn check_files(obs_path: &Path, sim_path: &Path, assets: &Path) -> Result<(ParityReport, Vec<DemoParity>)> {
+pub fn check_files(
+    obs_path: &Path,
+    sim_path: &Path,
+    assets: &Path,
+) -> Result<(ParityReport, Vec<DemoParity>)> {
     let obs = robosuite_hdf5::read(obs_path)?;
     let sim = robosuite_hdf5::read(sim_path)?;
-    if obs.demos.len() != sim.demos.len() || obs.demos.iter().zip(&sim.demos).any(|(o, s)| o.name != s.name) {
-        return Err(Error::invalid("sim", "the two files do not hold the same demos in the same order"));
+    if obs.demos.len() != sim.demos.len()
+        || obs.demos.iter().zip(&sim.demos).any(|(o, s)| o.name != s.name)
+    {
+        return Err(Error::invalid(
+            "sim",
+            "the two files do not hold the same demos in the same order",
+        ));
     }
     let pairs: Vec<_> = obs.demos.iter().zip(&sim.demos).collect();
-    let threads = std::thread::available_parallelism().map_or(1, |n| n.get()).min(pairs.len().max(1));
+    let threads =
+        std::thread::available_parallelism().map_or(1, |n| n.get()).min(pairs.len().max(1));
     let chunk = pairs.len().div_ceil(threads).max(1);
     let results: Vec<Result<DemoParity>> = std::thread::scope(|s| {
         let handles: Vec<_> = pairs
             .chunks(chunk)
-            .map(|part| s.spawn(move || part.iter().map(|(o, si)| check_demo(o, si, assets)).collect::<Vec<_>>()))
+            .map(|part| {
+                s.spawn(move || {
+                    part.iter().map(|(o, si)| check_demo(o, si, assets)).collect::<Vec<_>>()
+                })
+            })
             .collect();
         handles.into_iter().flat_map(|h| h.join().expect("parity worker panicked")).collect()
     });
@@ -125,20 +161,29 @@ pub fn summarise(demos: &[DemoParity]) -> ParityReport {
     for horizon in REPLAY_HORIZONS {
         let mut errs: Vec<f64> = demos
             .iter()
-            .flat_map(|d| d.replay_eef_err_mm.iter().filter(|(h, _)| *h == horizon).map(|(_, e)| *e))
+            .flat_map(|d| {
+                d.replay_eef_err_mm.iter().filter(|(h, _)| *h == horizon).map(|(_, e)| *e)
+            })
             .collect();
         if errs.is_empty() {
             continue;
         }
         errs.sort_by(f64::total_cmp);
-        replay_eef_err_mm.insert(horizon.to_string(), ErrorStats { median: median(&errs), max: errs[errs.len() - 1] });
+        replay_eef_err_mm.insert(
+            horizon.to_string(),
+            ErrorStats { median: median(&errs), max: errs[errs.len() - 1] },
+        );
     }
     ParityReport {
         demos: demos.len(),
         obs_max_err_joint: demos.iter().map(|d| d.obs_max_err_joint).fold(0.0, f64::max),
         obs_max_err_pose: demos.iter().map(|d| d.obs_max_err_pose).fold(0.0, f64::max),
         replay_eef_err_mm,
-        replay_lift_fraction: if demos.is_empty() { 0.0 } else { demos.iter().filter(|d| d.replay_lifted).count() as f64 / demos.len() as f64 },
+        replay_lift_fraction: if demos.is_empty() {
+            0.0
+        } else {
+            demos.iter().filter(|d| d.replay_lifted).count() as f64 / demos.len() as f64
+        },
     }
 }
 
@@ -161,7 +206,11 @@ mod tests {
             replay_eef_err_mm: std::iter::once((5, e5)).chain(e20.map(|e| (20, e))).collect(),
             replay_lifted: lifted,
         };
-        let r = summarise(&[demo(1.0, Some(4.0), true), demo(3.0, None, false), demo(2.0, Some(6.0), true)]);
+        let r = summarise(&[
+            demo(1.0, Some(4.0), true),
+            demo(3.0, None, false),
+            demo(2.0, Some(6.0), true),
+        ]);
         assert_eq!(r.demos, 3);
         assert_eq!(r.replay_eef_err_mm["5"], ErrorStats { median: 2.0, max: 3.0 });
         assert_eq!(r.replay_eef_err_mm["20"], ErrorStats { median: 5.0, max: 6.0 });

@@ -12,7 +12,12 @@ pub struct EnvPool {
 
 impl EnvPool {
     /// `n` environments of `compiled`, stepped on at most `threads` threads.
-    pub fn new(compiled: &CompiledEnv, n: usize, threads: usize, config: EnvConfig) -> Result<Self> {
+    pub fn new(
+        compiled: &CompiledEnv,
+        n: usize,
+        threads: usize,
+        config: EnvConfig,
+    ) -> Result<Self> {
         let envs = (0..n).map(|_| compiled.instance(config)).collect::<Result<Vec<_>>>()?;
         Ok(Self { envs, threads: threads.max(1) })
     }
@@ -60,9 +65,19 @@ impl EnvPool {
                 .envs
                 .chunks_mut(chunk)
                 .enumerate()
-                .map(|(c, envs)| s.spawn(move || envs.iter_mut().enumerate().map(|(j, env)| f(env, c * chunk + j)).collect::<Vec<T>>()))
+                .map(|(c, envs)| {
+                    s.spawn(move || {
+                        envs.iter_mut()
+                            .enumerate()
+                            .map(|(j, env)| f(env, c * chunk + j))
+                            .collect::<Vec<T>>()
+                    })
+                })
                 .collect();
-            handles.into_iter().flat_map(|h| h.join().expect("environment thread panicked")).collect()
+            handles
+                .into_iter()
+                .flat_map(|h| h.join().expect("environment thread panicked"))
+                .collect()
         })
     }
 }

@@ -67,8 +67,15 @@ const ACTION_MEANING: [&str; 7] = [
     "grip: > 0 closes, < 0 opens the gripper",
 ];
 
-const PROPRIO: [(&str, usize); 7] =
-    [("joint_pos_cos", 7), ("joint_pos_sin", 7), ("joint_vel", 7), ("eef_pos", 3), ("eef_quat", 4), ("gripper_qpos", 6), ("gripper_qvel", 6)];
+const PROPRIO: [(&str, usize); 7] = [
+    ("joint_pos_cos", 7),
+    ("joint_pos_sin", 7),
+    ("joint_vel", 7),
+    ("eef_pos", 3),
+    ("eef_quat", 4),
+    ("gripper_qpos", 6),
+    ("gripper_qvel", 6),
+];
 
 fn slices(parts: &[(&str, usize)]) -> Vec<ObservationSlice> {
     let mut start = 0;
@@ -92,11 +99,24 @@ pub fn spec(id: &str) -> Result<EnvSpec> {
             "the cube's centre more than 4 cm above the table top",
         ),
         "iiwa-stack-v1" => (
-            &[("cubeA_pos", 3), ("cubeA_quat", 4), ("cubeB_pos", 3), ("cubeB_quat", 4), ("gripper_to_cubeA", 3), ("gripper_to_cubeB", 3), ("cubeA_to_cubeB", 3)],
+            &[
+                ("cubeA_pos", 3),
+                ("cubeA_quat", 4),
+                ("cubeB_pos", 3),
+                ("cubeB_quat", 4),
+                ("gripper_to_cubeA", 3),
+                ("gripper_to_cubeB", 3),
+                ("cubeA_to_cubeB", 3),
+            ],
             "cubeA_pos",
             "cube A lifted, resting on cube B and released",
         ),
-        other => return Err(Error::invalid("env", format!("unknown env {other:?}; known: {}", ENV_IDS.join(", ")))),
+        other => {
+            return Err(Error::invalid(
+                "env",
+                format!("unknown env {other:?}; known: {}", ENV_IDS.join(", ")),
+            ));
+        }
     };
     let observation_slices = slices(object_parts);
     let defaults = EnvConfig::default();
@@ -138,7 +158,11 @@ impl CompiledEnv {
     /// A scene recorded in a dataset, run as environment `id` (for replaying data in the
     /// exact scene they were recorded in).
     pub fn recorded(id: &str, model_xml: &str, assets: &Path) -> Result<Self> {
-        Ok(Self { spec: spec(id)?, model: Arc::new(scene::load_recorded(model_xml, assets)?), model_xml: model_xml.to_owned() })
+        Ok(Self {
+            spec: spec(id)?,
+            model: Arc::new(scene::load_recorded(model_xml, assets)?),
+            model_xml: model_xml.to_owned(),
+        })
     }
 
     fn task(&self) -> Result<Box<dyn Task>> {

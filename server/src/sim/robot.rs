@@ -10,18 +10,32 @@ pub const ARM_DOF: usize = 7;
 
 /// Arm joint names, base to flange.
 pub const ARM_JOINTS: [&str; ARM_DOF] = [
-    "robot0_joint_1", "robot0_joint_2", "robot0_joint_3", "robot0_joint_4",
-    "robot0_joint_5", "robot0_joint_6", "robot0_joint_7",
+    "robot0_joint_1",
+    "robot0_joint_2",
+    "robot0_joint_3",
+    "robot0_joint_4",
+    "robot0_joint_5",
+    "robot0_joint_6",
+    "robot0_joint_7",
 ];
 /// Arm torque motors, in joint order.
 pub const ARM_ACTUATORS: [&str; ARM_DOF] = [
-    "robot0_torq_j1", "robot0_torq_j2", "robot0_torq_j3", "robot0_torq_j4",
-    "robot0_torq_j5", "robot0_torq_j6", "robot0_torq_j7",
+    "robot0_torq_j1",
+    "robot0_torq_j2",
+    "robot0_torq_j3",
+    "robot0_torq_j4",
+    "robot0_torq_j5",
+    "robot0_torq_j6",
+    "robot0_torq_j7",
 ];
 /// The six Robotiq 140 joints, in the order robosuite reports gripper_qpos.
 pub const GRIPPER_JOINTS: [&str; 6] = [
-    "gripper0_finger_joint", "gripper0_left_inner_finger_joint", "gripper0_left_inner_knuckle_joint",
-    "gripper0_right_outer_knuckle_joint", "gripper0_right_inner_finger_joint", "gripper0_right_inner_knuckle_joint",
+    "gripper0_finger_joint",
+    "gripper0_left_inner_finger_joint",
+    "gripper0_left_inner_knuckle_joint",
+    "gripper0_right_outer_knuckle_joint",
+    "gripper0_right_inner_finger_joint",
+    "gripper0_right_inner_knuckle_joint",
 ];
 /// The gripper's two position-style actuators.
 pub const GRIPPER_ACTUATORS: [&str; 2] = ["gripper0_finger_1", "gripper0_finger_2"];
@@ -30,7 +44,8 @@ pub const GRIP_SITE: &str = "gripper0_grip_site";
 /// Body whose orientation is the observation's eef_quat.
 pub const HAND_BODY: &str = "robot0_right_hand";
 /// Finger-pad collision geoms: a grasp is both of them touching the object.
-pub const FINGER_PADS: [&str; 2] = ["gripper0_left_fingerpad_collision", "gripper0_right_fingerpad_collision"];
+pub const FINGER_PADS: [&str; 2] =
+    ["gripper0_left_fingerpad_collision", "gripper0_right_fingerpad_collision"];
 
 /// Indices of the robot's parts in one compiled model.
 #[derive(Debug, Clone)]
@@ -52,9 +67,9 @@ pub struct RobotIndex {
 }
 
 pub(crate) fn id(model: &MjModel, kind: MjtObjBase, name: &str) -> Result<usize> {
-    model
-        .name_to_id(kind, name)
-        .ok_or_else(|| Error::FailedPrecondition(format!("the scene has no {kind:?} named {name:?}")))
+    model.name_to_id(kind, name).ok_or_else(|| {
+        Error::FailedPrecondition(format!("the scene has no {kind:?} named {name:?}"))
+    })
 }
 
 impl RobotIndex {

@@ -32,7 +32,12 @@ pub struct WorkcellConfig {
 
 impl Default for WorkcellConfig {
     fn default() -> Self {
-        Self { table_full_size: [0.8, 0.8, 0.05], table_top_z: 0.8, table_friction: [1.0, 0.005, 0.0001], robot_base: [-0.56, 0.0, 0.912] }
+        Self {
+            table_full_size: [0.8, 0.8, 0.05],
+            table_top_z: 0.8,
+            table_friction: [1.0, 0.005, 0.0001],
+            robot_base: [-0.56, 0.0, 0.912],
+        }
     }
 }
 
@@ -49,7 +54,11 @@ pub struct LiftSceneConfig {
 
 impl Default for LiftSceneConfig {
     fn default() -> Self {
-        Self { workcell: WorkcellConfig::default(), cube_half_size: [0.021; 3], cube_density: 1000.0 }
+        Self {
+            workcell: WorkcellConfig::default(),
+            cube_half_size: [0.021; 3],
+            cube_density: 1000.0,
+        }
     }
 }
 
@@ -59,7 +68,10 @@ impl LiftSceneConfig {
     pub fn sampled(seed: u64) -> Self {
         use rand::{Rng, SeedableRng};
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
-        Self { cube_half_size: std::array::from_fn(|_| rng.random_range(0.020..=0.022)), ..Self::default() }
+        Self {
+            cube_half_size: std::array::from_fn(|_| rng.random_range(0.020..=0.022)),
+            ..Self::default()
+        }
     }
 }
 
@@ -91,7 +103,10 @@ fn edit_error(what: &str) -> impl FnOnce(MjEditError) -> Error + '_ {
 fn spec_from(assets: &Path, relative: &str) -> Result<MjSpec> {
     let path = assets.join(relative);
     if !path.exists() {
-        return Err(Error::FailedPrecondition(format!("{} is missing (run `make deps`)", path.display())));
+        return Err(Error::FailedPrecondition(format!(
+            "{} is missing (run `make deps`)",
+            path.display()
+        )));
     }
     let mut spec = MjSpec::from_xml(&path).map_err(edit_error(relative))?;
     // robosuite merges every part into one model compiled with angle="radian"; a part file
@@ -101,7 +116,8 @@ fn spec_from(assets: &Path, relative: &str) -> Result<MjSpec> {
     let base = path.parent().unwrap_or(assets).to_path_buf();
     let mesh_dir = base.join(spec.compiler().meshdir());
     let texture_dir = base.join(spec.compiler().texturedir());
-    let absolute = |dir: &Path, file: &str| normalize(&dir.join(file)).to_string_lossy().into_owned();
+    let absolute =
+        |dir: &Path, file: &str| normalize(&dir.join(file)).to_string_lossy().into_owned();
     for mesh in spec.mesh_iter_mut() {
         if !mesh.file().is_empty() {
             let file = absolute(&mesh_dir, mesh.file());
@@ -201,21 +217,44 @@ fn mujoco_message(m: &MjLogMessage) {
 /// Builds the Lift scene from the installed robosuite assets.
 pub fn compose_lift(assets: &Path, config: &LiftSceneConfig) -> Result<ComposedScene> {
     route_mujoco_log();
-    let cube = BoxObject { name: "cube", half_size: config.cube_half_size, rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
+    let cube = BoxObject {
+        name: "cube",
+        half_size: config.cube_half_size,
+        rgba: [0.5, 0.0, 0.0, 1.0],
+        texture: "red-wood.png",
+        texture_name: "redwood",
+    };
     compose(assets, &config.workcell, &[cube], config.cube_density)
 }
 
 /// Builds the Stack scene (robosuite `Stack`): the 4 cm red cube A and the 5 cm green cube B.
 pub fn compose_stack(assets: &Path, config: &WorkcellConfig) -> Result<ComposedScene> {
     route_mujoco_log();
-    let a = BoxObject { name: "cubeA", half_size: [0.02; 3], rgba: [0.5, 0.0, 0.0, 1.0], texture: "red-wood.png", texture_name: "redwood" };
-    let b = BoxObject { name: "cubeB", half_size: [0.025; 3], rgba: [0.0, 0.5, 0.0, 1.0], texture: "green-wood.png", texture_name: "greenwood" };
+    let a = BoxObject {
+        name: "cubeA",
+        half_size: [0.02; 3],
+        rgba: [0.5, 0.0, 0.0, 1.0],
+        texture: "red-wood.png",
+        texture_name: "redwood",
+    };
+    let b = BoxObject {
+        name: "cubeB",
+        half_size: [0.025; 3],
+        rgba: [0.0, 0.5, 0.0, 1.0],
+        texture: "green-wood.png",
+        texture_name: "greenwood",
+    };
     compose(assets, config, &[a, b], 1000.0)
 }
 
 /// The workcell (table arena, IIWA on its mount, Robotiq 140), then the objects, last so the
 /// state vector is [arm, gripper, objects] as in the recordings.
-fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], density: f64) -> Result<ComposedScene> {
+fn compose(
+    assets: &Path,
+    config: &WorkcellConfig,
+    objects: &[BoxObject],
+    density: f64,
+) -> Result<ComposedScene> {
     let mut world = spec_from(assets, "arenas/table_arena.xml")?;
     {
         // Physics options of the recording (robosuite 1.2's defaults for every task).
@@ -230,36 +269,49 @@ fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], densit
     // table_top_z; the four legs reach from the top to the floor.
     let [sx, sy, sz] = config.table_full_size;
     let half = [sx / 2.0, sy / 2.0, sz / 2.0];
-    *world.body_mut("table").ok_or_else(|| missing("table body"))?.pos_mut() = [0.0, 0.0, config.table_top_z - half[2]];
+    *world.body_mut("table").ok_or_else(|| missing("table body"))?.pos_mut() =
+        [0.0, 0.0, config.table_top_z - half[2]];
     for name in ["table_collision", "table_visual"] {
         *world.geom_mut(name).ok_or_else(|| missing(name))?.size_mut() = half;
     }
-    *world.geom_mut("table_collision").ok_or_else(|| missing("table_collision"))?.friction_mut() = config.table_friction;
-    *world.site_mut("table_top").ok_or_else(|| missing("table_top site"))?.pos_mut() = [0.0, 0.0, half[2]];
+    *world.geom_mut("table_collision").ok_or_else(|| missing("table_collision"))?.friction_mut() =
+        config.table_friction;
+    *world.site_mut("table_top").ok_or_else(|| missing("table_top site"))?.pos_mut() =
+        [0.0, 0.0, half[2]];
     let leg_half_length = (config.table_top_z - half[2]) / 2.0;
-    for (i, (x, y)) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)].into_iter().enumerate() {
-        let leg = world.geom_mut(&format!("table_leg{}_visual", i + 1)).ok_or_else(|| missing("table legs"))?;
+    for (i, (x, y)) in [(1.0, 1.0), (-1.0, 1.0), (-1.0, -1.0), (1.0, -1.0)].into_iter().enumerate()
+    {
+        let leg = world
+            .geom_mut(&format!("table_leg{}_visual", i + 1))
+            .ok_or_else(|| missing("table legs"))?;
         *leg.pos_mut() = [x * (half[0] - 0.1), y * (half[1] - 0.1), -leg_half_length];
         *leg.size_mut() = [0.025, leg_half_length, 0.0];
     }
 
     let mut robot = spec_from(assets, "robots/iiwa/robot.xml")?;
     for (i, armature) in IIWA_ARMATURE.iter().enumerate() {
-        let joint = robot.joint_mut(&format!("joint_{}", i + 1)).ok_or_else(|| missing("IIWA joint"))?;
+        let joint =
+            robot.joint_mut(&format!("joint_{}", i + 1)).ok_or_else(|| missing("IIWA joint"))?;
         joint.set_armature(*armature);
         joint.set_frictionloss(IIWA_FRICTIONLOSS);
         joint.damping_mut()[0] = IIWA_DAMPING;
     }
     let base = world.world_body_mut().add_frame();
     *base.pos_mut() = config.robot_base;
-    base.attach_by_deep_copy(&mut robot, "robot0_", "").map_err(edit_error("attaching the IIWA"))?;
+    base.attach_by_deep_copy(&mut robot, "robot0_", "")
+        .map_err(edit_error("attaching the IIWA"))?;
 
     // robosuite 1.2's hand frame: 1.5.2's robot.xml turns `right_hand` half a turn about z,
     // which would turn the gripper with it and change the observed eef_quat.
-    let hand = world.body_mut("robot0_right_hand").ok_or_else(|| missing("IIWA right_hand body"))?;
+    let hand =
+        world.body_mut("robot0_right_hand").ok_or_else(|| missing("IIWA right_hand body"))?;
     *hand.quat_mut() = [1.0, 0.0, 0.0, 0.0];
     // robosuite 1.2's end-effector marker sites on the hand.
-    for (name, quat) in [("ee_x", [0.707105, 0.707108, 0.0, 0.0]), ("ee_z", [0.707105, 0.0, 0.0, 0.707108]), ("ee_y", [0.707105, 0.0, 0.707108, 0.0])] {
+    for (name, quat) in [
+        ("ee_x", [0.707105, 0.707108, 0.0, 0.0]),
+        ("ee_z", [0.707105, 0.0, 0.0, 0.707108]),
+        ("ee_y", [0.707105, 0.0, 0.707108, 0.0]),
+    ] {
         let site = hand.add_site();
         site.set_name(&format!("robot0_{name}")).map_err(edit_error("naming a site"))?;
         *site.quat_mut() = quat;
@@ -273,8 +325,12 @@ fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], densit
     *ee.size_mut() = [0.01, 0.0, 0.0];
     ee.set_group(1);
     let mut gripper = spec_from(assets, "grippers/robotiq_gripper_140.xml")?;
-    hand.add_frame().attach_by_deep_copy(&mut gripper, "gripper0_", "").map_err(edit_error("attaching the gripper"))?;
-    let gripper_base = world.body_mut("gripper0_right_gripper").ok_or_else(|| missing("gripper right_gripper body"))?;
+    hand.add_frame()
+        .attach_by_deep_copy(&mut gripper, "gripper0_", "")
+        .map_err(edit_error("attaching the gripper"))?;
+    let gripper_base = world
+        .body_mut("gripper0_right_gripper")
+        .ok_or_else(|| missing("gripper right_gripper body"))?;
     gripper_base.set_explicitinertial(true);
     gripper_base.set_mass(GRIPPER_BASE_MASS);
     *gripper_base.ipos_mut() = GRIPPER_BASE_IPOS;
@@ -282,14 +338,21 @@ fn compose(assets: &Path, config: &WorkcellConfig, objects: &[BoxObject], densit
     *gripper_base.inertia_mut() = GRIPPER_BASE_INERTIA;
 
     let mut mount = spec_from(assets, "bases/rethink_mount.xml")?;
-    let mount_frame = world.body_mut("robot0_base").ok_or_else(|| missing("IIWA base body"))?.add_frame();
+    let mount_frame =
+        world.body_mut("robot0_base").ok_or_else(|| missing("IIWA base body"))?.add_frame();
     *mount_frame.pos_mut() = [0.0, 0.0, MOUNT_OFFSET_Z - MOUNT_FILE_BASE_Z];
-    mount_frame.attach_by_deep_copy(&mut mount, "mount0_", "").map_err(edit_error("attaching the mount"))?;
+    mount_frame
+        .attach_by_deep_copy(&mut mount, "mount0_", "")
+        .map_err(edit_error("attaching the mount"))?;
 
     for object in objects {
         let mut spec = object.spec(assets, config, density)?;
         let prefix = format!("{}_", object.name);
-        world.world_body_mut().add_frame().attach_by_deep_copy(&mut spec, &prefix, "").map_err(edit_error(object.name))?;
+        world
+            .world_body_mut()
+            .add_frame()
+            .attach_by_deep_copy(&mut spec, &prefix, "")
+            .map_err(edit_error(object.name))?;
     }
     let model = world.compile().map_err(edit_error("compiling"))?;
     let xml = world.save_xml_string(1 << 22).map_err(edit_error("writing the MJCF"))?;
@@ -323,7 +386,12 @@ pub fn remap_asset_paths(xml: &str, assets: &Path) -> Result<String> {
         let relative = original
             .find(ROBOSUITE_ASSETS_MARKER)
             .map(|i| &original[i + ROBOSUITE_ASSETS_MARKER.len()..])
-            .ok_or_else(|| Error::invalid("model_file", format!("asset {original:?} is not inside a robosuite install")))?;
+            .ok_or_else(|| {
+                Error::invalid(
+                    "model_file",
+                    format!("asset {original:?} is not inside a robosuite install"),
+                )
+            })?;
         let relative = match relative.strip_prefix("mounts/") {
             Some(tail) => format!("bases/{tail}"),
             None => relative.to_owned(),
@@ -347,8 +415,12 @@ pub fn remap_asset_paths(xml: &str, assets: &Path) -> Result<String> {
 pub fn load_recorded(model_xml: &str, assets: &Path) -> Result<MjModel> {
     route_mujoco_log();
     let xml = remap_asset_paths(model_xml, assets)?;
-    MjModel::from_xml_string(&xml)
-        .map_err(|e| Error::FailedPrecondition(format!("the recorded scene does not compile in MuJoCo {}: {e}", mujoco_rs::mujoco_version())))
+    MjModel::from_xml_string(&xml).map_err(|e| {
+        Error::FailedPrecondition(format!(
+            "the recorded scene does not compile in MuJoCo {}: {e}",
+            mujoco_rs::mujoco_version()
+        ))
+    })
 }
 
 #[cfg(test)]
@@ -363,7 +435,8 @@ mod tests {
         let assets = assets_dir();
         let cwd = tempfile::tempdir().unwrap();
         std::env::set_current_dir(cwd.path()).unwrap();
-        compose_lift(&assets, &LiftSceneConfig::sampled(0)).expect("the Lift scene compiles (run `make deps` for the assets)");
+        compose_lift(&assets, &LiftSceneConfig::sampled(0))
+            .expect("the Lift scene compiles (run `make deps` for the assets)");
         mujoco_rs::wrappers::mj_logging::log_warning("a warning after the first scene");
         assert!(!cwd.path().join("MUJOCO_LOG.TXT").exists());
     }
@@ -378,7 +451,12 @@ mod tests {
         let xml = r#"<mesh file="/home/x/robosuite/models/assets/mounts/meshes/pedestal.stl"/><texture file="/opt/robosuite/models/assets/textures/wood.png"/>"#;
         let out = remap_asset_paths(xml, assets.path()).unwrap();
         let base = assets.path().display();
-        assert_eq!(out, format!(r#"<mesh file="{base}/bases/meshes/pedestal.stl"/><texture file="{base}/textures/wood.png"/>"#));
+        assert_eq!(
+            out,
+            format!(
+                r#"<mesh file="{base}/bases/meshes/pedestal.stl"/><texture file="{base}/textures/wood.png"/>"#
+            )
+        );
     }
 
     #[test]

@@ -6,7 +6,7 @@ use mujoco_rs::prelude::*;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
-use super::env::{in_contact, is_grasped, write_proprio, RewardTerms, Table, TableObject, Task};
+use super::env::{RewardTerms, Table, TableObject, Task, in_contact, is_grasped, write_proprio};
 use super::robot::RobotIndex;
 use crate::error::Result;
 
@@ -30,7 +30,11 @@ pub struct StackTask {
 
 impl StackTask {
     pub fn new(model: &MjModel) -> Result<Self> {
-        Ok(Self { table: Table::new(model)?, cube_a: TableObject::new(model, "cubeA")?, cube_b: TableObject::new(model, "cubeB")? })
+        Ok(Self {
+            table: Table::new(model)?,
+            cube_a: TableObject::new(model, "cubeA")?,
+            cube_b: TableObject::new(model, "cubeB")?,
+        })
     }
 
     /// robosuite's staged rewards (reach, lift, stack), before scaling; `reach` includes
@@ -44,8 +48,14 @@ impl StackTask {
         let grasping = is_grasped(data, robot, &self.cube_a.geoms);
         let grasp = if grasping { 0.25 } else { 0.0 };
         let lifted = a[2] > self.table.top_z + LIFT_HEIGHT;
-        let lift = if lifted { 1.0 + 0.5 * (1.0 - (a[0] - b[0]).hypot(a[1] - b[1]).tanh()) } else { 0.0 };
-        let stack = if !grasping && lifted && in_contact(data, &self.cube_a.geoms, &self.cube_b.geoms) { STACK_REWARD } else { 0.0 };
+        let lift =
+            if lifted { 1.0 + 0.5 * (1.0 - (a[0] - b[0]).hypot(a[1] - b[1]).tanh()) } else { 0.0 };
+        let stack =
+            if !grasping && lifted && in_contact(data, &self.cube_a.geoms, &self.cube_b.geoms) {
+                STACK_REWARD
+            } else {
+                0.0
+            };
         (reach, grasp, lift, stack)
     }
 }
@@ -88,7 +98,12 @@ impl Task for StackTask {
         } else {
             [reach / s, grasp / s, 0.0, 0.0]
         };
-        RewardTerms(vec![("reach", terms[0]), ("grasp", terms[1]), ("lift", terms[2]), ("stack", terms[3])])
+        RewardTerms(vec![
+            ("reach", terms[0]),
+            ("grasp", terms[1]),
+            ("lift", terms[2]),
+            ("stack", terms[3]),
+        ])
     }
 
     /// Stacked: cube A lifted, touching cube B, and released (robosuite's `_check_success`).
@@ -104,7 +119,12 @@ impl Task for StackTask {
     /// their footprints do not overlap (robosuite's `ensure_valid_placement`).
     fn place_objects(&self, data: &mut MjData<Arc<MjModel>>, rng: &mut ChaCha8Rng) {
         let [cx, cy] = self.table.center;
-        let draw = |rng: &mut ChaCha8Rng| (cx + rng.random_range(-PLACEMENT_RANGE..=PLACEMENT_RANGE), cy + rng.random_range(-PLACEMENT_RANGE..=PLACEMENT_RANGE));
+        let draw = |rng: &mut ChaCha8Rng| {
+            (
+                cx + rng.random_range(-PLACEMENT_RANGE..=PLACEMENT_RANGE),
+                cy + rng.random_range(-PLACEMENT_RANGE..=PLACEMENT_RANGE),
+            )
+        };
         let a = draw(rng);
         let min_gap = self.cube_a.horizontal_radius() + self.cube_b.horizontal_radius();
         let mut b = draw(rng);
@@ -114,7 +134,19 @@ impl Task for StackTask {
             }
             b = draw(rng);
         }
-        self.cube_a.place(data, &self.table, a.0, a.1, rng.random_range(0.0..std::f64::consts::TAU));
-        self.cube_b.place(data, &self.table, b.0, b.1, rng.random_range(0.0..std::f64::consts::TAU));
+        self.cube_a.place(
+            data,
+            &self.table,
+            a.0,
+            a.1,
+            rng.random_range(0.0..std::f64::consts::TAU),
+        );
+        self.cube_b.place(
+            data,
+            &self.table,
+            b.0,
+            b.1,
+            rng.random_range(0.0..std::f64::consts::TAU),
+        );
     }
 }

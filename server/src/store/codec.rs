@@ -10,8 +10,11 @@ pub fn f64s_to_blob(values: &[f64]) -> Vec<u8> {
 }
 
 pub fn blob_to_f64s(blob: &[u8], what: &str) -> Result<Vec<f64>> {
-    if blob.len() % 8 != 0 {
-        return Err(Error::Internal(anyhow::anyhow!("stored {what} is {} bytes, not whole float64s", blob.len())));
+    if !blob.len().is_multiple_of(8) {
+        return Err(Error::Internal(anyhow::anyhow!(
+            "stored {what} is {} bytes, not whole float64s",
+            blob.len()
+        )));
     }
     Ok(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
 }
@@ -36,7 +39,9 @@ pub fn encode(d: &RecordedDemo) -> Encoded {
     let mut h = Sha256::new();
     h.update((d.len() as u64).to_le_bytes());
     h.update((d.state_dim as u64).to_le_bytes());
-    for part in [Some(&states), Some(&next_states), Some(&actions), rewards.as_ref(), labels.as_ref()] {
+    for part in
+        [Some(&states), Some(&next_states), Some(&actions), rewards.as_ref(), labels.as_ref()]
+    {
         // A present-but-empty part and an absent one must hash differently.
         match part {
             Some(bytes) => {
@@ -81,9 +86,13 @@ mod tests {
             labels: None,
         };
         let base = encode(&d).sha256;
-        assert_eq!(base, encode(&RecordedDemo { name: "other".into(), ..d.clone() }).sha256, "the name is not content");
+        assert_eq!(
+            base,
+            encode(&RecordedDemo { name: "other".into(), ..d.clone() }).sha256,
+            "the name is not content"
+        );
         assert_ne!(base, encode(&RecordedDemo { labels: Some(vec![true]), ..d.clone() }).sha256);
         assert_ne!(base, encode(&RecordedDemo { rewards: vec![0.0], ..d.clone() }).sha256);
-        assert_ne!(content_sha256("a", &[base.clone()]), content_sha256("b", &[base]));
+        assert_ne!(content_sha256("a", std::slice::from_ref(&base)), content_sha256("b", &[base]));
     }
 }

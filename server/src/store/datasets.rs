@@ -3,8 +3,8 @@
 use serde::{Deserialize, Serialize};
 use sqlx::Row;
 
-use super::codec;
 use super::Store;
+use super::codec;
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::{Error, Result};
 
@@ -63,7 +63,14 @@ impl DatasetInfo {
     pub fn parts(&self) -> Vec<(i64, u32)> {
         self.source["parts"]
             .as_array()
-            .map(|parts| parts.iter().filter_map(|p| Some((p["dataset_id"].as_i64()?, p["trajectories"].as_u64()? as u32))).collect())
+            .map(|parts| {
+                parts
+                    .iter()
+                    .filter_map(|p| {
+                        Some((p["dataset_id"].as_i64()?, p["trajectories"].as_u64()? as u32))
+                    })
+                    .collect()
+            })
             .unwrap_or_default()
     }
 }
@@ -91,13 +98,24 @@ impl Store {
         let shas: Vec<String> = new.demos.iter().map(|d| codec::encode(d).sha256).collect();
         let content = codec::content_sha256(&new.env, &shas);
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?").bind(&content).fetch_optional(&mut *tx).await? {
+        if let Some(id) =
+            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?")
+                .bind(&content)
+                .fetch_optional(&mut *tx)
+                .await?
+        {
             drop(tx);
             return Ok((self.dataset(id).await?, true));
         }
-        let taken: Option<i64> = sqlx::query_scalar("SELECT id FROM datasets WHERE name = ?").bind(&new.name).fetch_optional(&mut *tx).await?;
+        let taken: Option<i64> = sqlx::query_scalar("SELECT id FROM datasets WHERE name = ?")
+            .bind(&new.name)
+            .fetch_optional(&mut *tx)
+            .await?;
         if let Some(id) = taken {
-            return Err(Error::AlreadyExists(format!("dataset name {:?} (dataset {id}, other content)", new.name)));
+            return Err(Error::AlreadyExists(format!(
+                "dataset name {:?} (dataset {id}, other content)",
+                new.name
+            )));
         }
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
@@ -143,7 +161,13 @@ impl Store {
 
     /// A combination: `picks` are (dataset id, positions) in order; the new dataset lists
     /// those trajectories (shared, not copied).
-    pub async fn insert_combination(&self, name: &str, env: &str, description: &str, picks: &[(i64, Vec<usize>)]) -> Result<(DatasetInfo, bool)> {
+    pub async fn insert_combination(
+        &self,
+        name: &str,
+        env: &str,
+        description: &str,
+        picks: &[(i64, Vec<usize>)],
+    ) -> Result<(DatasetInfo, bool)> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let mut members: Vec<(i64, String, String)> = Vec::new();
         let (mut obs, mut act) = (0i64, 0i64);
@@ -156,7 +180,9 @@ impl Store {
             .fetch_all(&mut *tx)
             .await?;
             for &p in positions {
-                let row = rows.get(p).ok_or_else(|| Error::FailedPrecondition(format!("dataset {dataset} has no trajectory {p}")))?;
+                let row = rows.get(p).ok_or_else(|| {
+                    Error::FailedPrecondition(format!("dataset {dataset} has no trajectory {p}"))
+                })?;
                 obs = row.get(4);
                 act = row.get(5);
                 members.push((row.get(1), row.get(2), row.get(3)));
@@ -164,14 +190,28 @@ impl Store {
         }
         let shas: Vec<String> = members.iter().map(|m| m.2.clone()).collect();
         let content = codec::content_sha256(env, &shas);
-        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?").bind(&content).fetch_optional(&mut *tx).await? {
+        if let Some(id) =
+            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?")
+                .bind(&content)
+                .fetch_optional(&mut *tx)
+                .await?
+        {
             drop(tx);
             return Ok((self.dataset(id).await?, true));
         }
-        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = ?").bind(name).fetch_optional(&mut *tx).await? {
-            return Err(Error::AlreadyExists(format!("dataset name {name:?} (dataset {id}, other content)")));
+        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = ?")
+            .bind(name)
+            .fetch_optional(&mut *tx)
+            .await?
+        {
+            return Err(Error::AlreadyExists(format!(
+                "dataset name {name:?} (dataset {id}, other content)"
+            )));
         }
-        let parts: Vec<serde_json::Value> = picks.iter().map(|(d, p)| serde_json::json!({ "dataset_id": d, "trajectories": p.len() })).collect();
+        let parts: Vec<serde_json::Value> = picks
+            .iter()
+            .map(|(d, p)| serde_json::json!({ "dataset_id": d, "trajectories": p.len() }))
+            .collect();
         let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES (?, ?, 'combination', ?, ?, ?, ?, ?) RETURNING id",
         )
@@ -199,11 +239,13 @@ impl Store {
 
     /// Dataset `id` without its arrays.
     pub async fn dataset(&self, id: i64) -> Result<DatasetInfo> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {INFO_COLUMNS} FROM datasets WHERE id = ?")))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {INFO_COLUMNS} FROM datasets WHERE id = ?"
+        )))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
         self.info(row).await
     }
 
@@ -218,12 +260,15 @@ impl Store {
 
     /// Every dataset (of `env`, when given), oldest first.
     pub async fn datasets(&self, env: Option<&str>) -> Result<Vec<DatasetInfo>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {INFO_COLUMNS} FROM datasets WHERE (?1 IS NULL OR env = ?1) ORDER BY id")))
-            .bind(env)
-            .fetch_all(&self.pool)
-            .await?;
+        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {INFO_COLUMNS} FROM datasets WHERE (?1 IS NULL OR env = ?1) ORDER BY id"
+        )))
+        .bind(env)
+        .fetch_all(&self.pool)
+        .await?;
         // Every listed dataset's members in one query, not one query per dataset.
-        let mut members: std::collections::HashMap<i64, Vec<Member>> = std::collections::HashMap::new();
+        let mut members: std::collections::HashMap<i64, Vec<Member>> =
+            std::collections::HashMap::new();
         let all = sqlx::query(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE (?1 IS NULL OR env = ?1)) ORDER BY dt.dataset_id, dt.position")))
             .bind(env)
             .fetch_all(&self.pool)
@@ -231,18 +276,22 @@ impl Store {
         for m in &all {
             members.entry(m.get("dataset_id")).or_default().push(Member::of(m));
         }
-        rows.into_iter().map(|row| {
-            let id: i64 = row.get("id");
-            info(row, members.remove(&id).unwrap_or_default())
-        }).collect()
+        rows.into_iter()
+            .map(|row| {
+                let id: i64 = row.get("id");
+                info(row, members.remove(&id).unwrap_or_default())
+            })
+            .collect()
     }
 
     /// Dataset `id`'s row as [`DatasetInfo`].
     async fn info(&self, row: sqlx::sqlite::SqliteRow) -> Result<DatasetInfo> {
-        let members = sqlx::query(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position")))
-            .bind(row.get::<i64, _>("id"))
-            .fetch_all(&self.pool)
-            .await?;
+        let members = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position"
+        )))
+        .bind(row.get::<i64, _>("id"))
+        .fetch_all(&self.pool)
+        .await?;
         info(row, members.iter().map(Member::of).collect())
     }
 
@@ -254,7 +303,12 @@ impl Store {
 
     /// At most `limit` trajectories of dataset `id` from position `first` on, in order: for
     /// reading a large dataset a page at a time. Past the end: none.
-    pub async fn dataset_demos_page(&self, id: i64, first: usize, limit: usize) -> Result<Vec<RecordedDemo>> {
+    pub async fn dataset_demos_page(
+        &self,
+        id: i64,
+        first: usize,
+        limit: usize,
+    ) -> Result<Vec<RecordedDemo>> {
         let rows = sqlx::query(
             "SELECT dt.name, t.observation_size, t.action_size, t.states, t.next_states, t.actions, t.rewards, t.labels FROM dataset_trajectories dt
              JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
@@ -268,7 +322,9 @@ impl Store {
             .map(|row| {
                 let action_size = row.get::<i64, _>(2) as usize;
                 if action_size != 7 {
-                    return Err(Error::Internal(anyhow::anyhow!("stored actions of {action_size} numbers")));
+                    return Err(Error::Internal(anyhow::anyhow!(
+                        "stored actions of {action_size} numbers"
+                    )));
                 }
                 let actions = codec::blob_to_f64s(row.get(5), "actions")?;
                 let rewards: Option<Vec<u8>> = row.get(6);
@@ -278,8 +334,14 @@ impl Store {
                     state_dim: row.get::<i64, _>(1) as usize,
                     states: codec::blob_to_f64s(row.get(3), "states")?,
                     next_states: codec::blob_to_f64s(row.get(4), "next_states")?,
-                    actions: actions.chunks_exact(7).map(|c| std::array::from_fn(|i| c[i])).collect(),
-                    rewards: rewards.map(|r| codec::blob_to_f64s(&r, "rewards")).transpose()?.unwrap_or_default(),
+                    actions: actions
+                        .chunks_exact(7)
+                        .map(|c| std::array::from_fn(|i| c[i]))
+                        .collect(),
+                    rewards: rewards
+                        .map(|r| codec::blob_to_f64s(&r, "rewards"))
+                        .transpose()?
+                        .unwrap_or_default(),
                     model_file: None,
                     labels: labels.map(|l| l.into_iter().map(|b| b != 0).collect()),
                 })
@@ -301,7 +363,9 @@ impl Store {
             .fetch_optional(&mut *tx)
             .await?;
         if let Some(job) = active {
-            return Err(Error::FailedPrecondition(format!("dataset {id} is used by job {job}, which has not finished (cancel it first)")));
+            return Err(Error::FailedPrecondition(format!(
+                "dataset {id} is used by job {job}, which has not finished (cancel it first)"
+            )));
         }
         sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id).execute(&mut *tx).await?;
         let removed = sqlx::query("DELETE FROM trajectories WHERE NOT EXISTS (SELECT 1 FROM dataset_trajectories dt WHERE dt.trajectory_id = trajectories.id)")
@@ -313,7 +377,12 @@ impl Store {
     }
 
     /// Records a confidence run and returns its id.
-    pub async fn insert_confidence_run(&self, dataset_id: i64, params: &serde_json::Value, summary: &serde_json::Value) -> Result<i64> {
+    pub async fn insert_confidence_run(
+        &self,
+        dataset_id: i64,
+        params: &serde_json::Value,
+        summary: &serde_json::Value,
+    ) -> Result<i64> {
         Ok(sqlx::query_scalar("INSERT INTO confidence_runs (dataset_id, params, summary) VALUES (?, ?, ?) RETURNING id")
             .bind(dataset_id)
             .bind(params.to_string())

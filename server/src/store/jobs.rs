@@ -17,7 +17,8 @@ pub enum JobState {
 }
 
 impl JobState {
-    pub const ALL: [Self; 5] = [Self::Queued, Self::Running, Self::Succeeded, Self::Failed, Self::Cancelled];
+    pub const ALL: [Self; 5] =
+        [Self::Queued, Self::Running, Self::Succeeded, Self::Failed, Self::Cancelled];
 
     pub fn as_str(self) -> &'static str {
         match self {
@@ -34,7 +35,10 @@ impl JobState {
     }
 
     fn parse(s: &str) -> Result<Self> {
-        Self::ALL.into_iter().find(|v| v.as_str() == s).ok_or_else(|| Error::Internal(anyhow::anyhow!("stored job state {s:?}")))
+        Self::ALL
+            .into_iter()
+            .find(|v| v.as_str() == s)
+            .ok_or_else(|| Error::Internal(anyhow::anyhow!("stored job state {s:?}")))
     }
 }
 
@@ -123,7 +127,10 @@ const JOB_COLUMNS: &str = "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.
 pub(super) type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
 
 /// The UPDATE that applies `change` to job `id` (unset fields keep their values).
-fn change_query(id: i64, change: &JobChange) -> sqlx::query::Query<'_, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
+fn change_query(
+    id: i64,
+    change: &JobChange,
+) -> sqlx::query::Query<'_, sqlx::Sqlite, sqlx::sqlite::SqliteArguments> {
     sqlx::query(
         "UPDATE jobs SET step = COALESCE(?, step), last_evaluation = COALESCE(?, last_evaluation), best_success = COALESCE(?, best_success),
          best_step = COALESCE(?, best_step), best_tested = COALESCE(?, best_tested) WHERE id = ?",
@@ -146,10 +153,19 @@ async fn append(tx: &mut Tx, job_id: i64, body: &str) -> Result<EventRow> {
 }
 
 /// Inserts queued jobs inside `tx`.
-pub(super) async fn insert_jobs(tx: &mut Tx, jobs: &[NewJob], max_queued: usize) -> Result<Vec<i64>> {
-    let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'").fetch_one(&mut **tx).await?;
+pub(super) async fn insert_jobs(
+    tx: &mut Tx,
+    jobs: &[NewJob],
+    max_queued: usize,
+) -> Result<Vec<i64>> {
+    let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
+        .fetch_one(&mut **tx)
+        .await?;
     if queued as usize + jobs.len() > max_queued {
-        return Err(Error::ResourceExhausted(format!("{queued} jobs queued; {} more would pass the limit of {max_queued}", jobs.len())));
+        return Err(Error::ResourceExhausted(format!(
+            "{queued} jobs queued; {} more would pass the limit of {max_queued}",
+            jobs.len()
+        )));
     }
     let mut ids = Vec::with_capacity(jobs.len());
     for job in jobs {
@@ -167,7 +183,12 @@ pub(super) async fn insert_jobs(tx: &mut Tx, jobs: &[NewJob], max_queued: usize)
         .fetch_one(&mut **tx)
         .await?;
         for (position, dataset) in job.dataset_ids.iter().enumerate() {
-            sqlx::query("INSERT INTO job_datasets (job_id, position, dataset_id) VALUES (?, ?, ?)").bind(id).bind(position as i64).bind(dataset).execute(&mut **tx).await?;
+            sqlx::query("INSERT INTO job_datasets (job_id, position, dataset_id) VALUES (?, ?, ?)")
+                .bind(id)
+                .bind(position as i64)
+                .bind(dataset)
+                .execute(&mut **tx)
+                .await?;
         }
         ids.push(id);
     }
@@ -184,11 +205,13 @@ impl Store {
     }
 
     pub async fn job(&self, id: i64) -> Result<JobRow> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!("SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = ?")))
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
+        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+            "SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = ?"
+        )))
+        .bind(id)
+        .fetch_optional(&self.pool)
+        .await?
+        .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
         job_row(&row)
     }
 
@@ -228,7 +251,12 @@ impl Store {
     /// `max_crashes`-th time the process died while they ran. Returns (id, new state) of
     /// each; the cancelled ones get the event `cancelled_body`, the failed ones
     /// `failed_body(message)`.
-    pub async fn requeue_interrupted_jobs(&self, cancelled_body: &str, max_crashes: u32, failed_body: impl Fn(&str) -> String) -> Result<Vec<(i64, JobState)>> {
+    pub async fn requeue_interrupted_jobs(
+        &self,
+        cancelled_body: &str,
+        max_crashes: u32,
+        failed_body: impl Fn(&str) -> String,
+    ) -> Result<Vec<(i64, JobState)>> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let rows = sqlx::query(
             "UPDATE jobs SET crashes = crashes + 1,
@@ -241,14 +269,19 @@ impl Store {
         .await?;
         let mut out = Vec::new();
         for row in rows {
-            let (id, state, crashes): (i64, JobState, i64) = (row.get(0), JobState::parse(row.get(1))?, row.get(2));
+            let (id, state, crashes): (i64, JobState, i64) =
+                (row.get(0), JobState::parse(row.get(1))?, row.get(2));
             match state {
                 JobState::Cancelled => drop(append(&mut tx, id, cancelled_body).await?),
                 JobState::Failed => {
                     let message = format!(
                         "failed: the server process died {crashes} times while this job ran (killed, out of memory, or a crash); it is not resumed again (--max-job-crashes {max_crashes})"
                     );
-                    sqlx::query("UPDATE jobs SET message = ? WHERE id = ?").bind(&message).bind(id).execute(&mut *tx).await?;
+                    sqlx::query("UPDATE jobs SET message = ? WHERE id = ?")
+                        .bind(&message)
+                        .bind(id)
+                        .execute(&mut *tx)
+                        .await?;
                     append(&mut tx, id, &failed_body(&message)).await?;
                 }
                 _ => {}
@@ -261,7 +294,10 @@ impl Store {
 
     /// A running job goes back to the queue (the server is stopping; its run is saved).
     pub async fn requeue_job(&self, id: i64) -> Result<()> {
-        sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'").bind(id).execute(&self.pool).await?;
+        sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = ? AND state = 'running'")
+            .bind(id)
+            .execute(&self.pool)
+            .await?;
         Ok(())
     }
 
@@ -272,7 +308,12 @@ impl Store {
     }
 
     /// Appends one event of job `id` and applies `change` to the row.
-    pub async fn append_job_event(&self, id: i64, body: &str, change: &JobChange) -> Result<EventRow> {
+    pub async fn append_job_event(
+        &self,
+        id: i64,
+        body: &str,
+        change: &JobChange,
+    ) -> Result<EventRow> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let event = append(&mut tx, id, body).await?;
         change_query(id, change).execute(&mut *tx).await?;
@@ -282,7 +323,14 @@ impl Store {
 
     /// Ends job `id` in `state` with its final event, registering `policy` (if any) in the
     /// same transaction. Returns the policy's id.
-    pub async fn finish_job(&self, id: i64, state: JobState, message: &str, body: impl Fn(Option<i64>) -> String, policy: Option<&super::NewPolicy>) -> Result<Option<i64>> {
+    pub async fn finish_job(
+        &self,
+        id: i64,
+        state: JobState,
+        message: &str,
+        body: impl Fn(Option<i64>) -> String,
+        policy: Option<&super::NewPolicy>,
+    ) -> Result<Option<i64>> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let policy_id = match policy {
             Some(p) => Some(super::policies::insert(&mut tx, Some(id), p).await?),
@@ -303,7 +351,11 @@ impl Store {
     /// flagged for its next update. Finished jobs are FAILED_PRECONDITION.
     pub async fn request_cancel(&self, id: i64, cancelled_body: &str) -> Result<JobState> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let state: String = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?").bind(id).fetch_optional(&mut *tx).await?.ok_or_else(|| Error::NotFound(format!("job {id}")))?;
+        let state: String = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
         let state = JobState::parse(&state)?;
         match state {
             JobState::Queued => {
@@ -311,13 +363,21 @@ impl Store {
                 append(&mut tx, id, cancelled_body).await?;
             }
             JobState::Running => {
-                sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?").bind(id).execute(&mut *tx).await?;
+                sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
             }
-            finished => return Err(Error::FailedPrecondition(format!("job {id} has already {}", match finished {
-                JobState::Succeeded => "succeeded",
-                JobState::Failed => "failed",
-                _ => "been cancelled",
-            }))),
+            finished => {
+                return Err(Error::FailedPrecondition(format!(
+                    "job {id} has already {}",
+                    match finished {
+                        JobState::Succeeded => "succeeded",
+                        JobState::Failed => "failed",
+                        _ => "been cancelled",
+                    }
+                )));
+            }
         }
         tx.commit().await?;
         Ok(state)
@@ -331,7 +391,10 @@ impl Store {
             .bind(i64::from(limit))
             .fetch_all(&self.pool)
             .await?;
-        Ok(rows.into_iter().map(|r| EventRow { job_id: id, seq: r.get(0), at: r.get(1), body: r.get(2) }).collect())
+        Ok(rows
+            .into_iter()
+            .map(|r| EventRow { job_id: id, seq: r.get(0), at: r.get(1), body: r.get(2) })
+            .collect())
     }
 }
 
@@ -359,7 +422,11 @@ fn job_row(row: &sqlx::sqlite::SqliteRow) -> Result<JobRow> {
         created_at: row.get("created_at"),
         started_at: row.get("started_at"),
         finished_at: row.get("finished_at"),
-        dataset_ids: datasets.unwrap_or_default().split(',').filter_map(|s| s.parse().ok()).collect(),
+        dataset_ids: datasets
+            .unwrap_or_default()
+            .split(',')
+            .filter_map(|s| s.parse().ok())
+            .collect(),
         policy_id: row.get("policy_id"),
         last_seq: row.get("last_seq"),
     })

@@ -6,8 +6,8 @@ use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::Context as _;
-use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 use sqlx::SqlitePool;
+use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 use crate::error::{Error, Result};
 
@@ -36,12 +36,14 @@ impl From<sqlx::Error> for Error {
         const SQLITE_IOERR: i64 = 10;
         const SQLITE_FULL: i64 = 13;
         let storage = match &e {
-            sqlx::Error::Database(db) => match db.code().and_then(|c| c.parse::<i64>().ok()).map(|c| c & 0xff) {
-                Some(SQLITE_FULL) => Some(crate::error::Storage::Full),
-                Some(SQLITE_READONLY) => Some(crate::error::Storage::ReadOnly),
-                Some(SQLITE_IOERR) => crate::error::Storage::of_message(db.message()),
-                _ => None,
-            },
+            sqlx::Error::Database(db) => {
+                match db.code().and_then(|c| c.parse::<i64>().ok()).map(|c| c & 0xff) {
+                    Some(SQLITE_FULL) => Some(crate::error::Storage::Full),
+                    Some(SQLITE_READONLY) => Some(crate::error::Storage::ReadOnly),
+                    Some(SQLITE_IOERR) => crate::error::Storage::of_message(db.message()),
+                    _ => None,
+                }
+            }
             sqlx::Error::Io(io) => crate::error::Storage::of_io(io),
             _ => None,
         };
@@ -93,11 +95,13 @@ impl Store {
 
     /// Records one server start and returns its id.
     pub async fn record_start(&self, version: &str, pid: u32) -> Result<i64> {
-        let id = sqlx::query_scalar("INSERT INTO server_starts (version, pid) VALUES (?, ?) RETURNING id")
-            .bind(version)
-            .bind(i64::from(pid))
-            .fetch_one(&self.pool)
-            .await?;
+        let id = sqlx::query_scalar(
+            "INSERT INTO server_starts (version, pid) VALUES (?, ?) RETURNING id",
+        )
+        .bind(version)
+        .bind(i64::from(pid))
+        .fetch_one(&self.pool)
+        .await?;
         Ok(id)
     }
 
@@ -137,12 +141,21 @@ mod tests {
             (4, "fb9ecebf1b099803e7829661"),
             (5, "2016c3a27544437e0cf4a6be"),
         ];
-        let compiled: Vec<(i64, String)> = MIGRATOR.iter().map(|m| (m.version, hex::encode(&m.checksum[..12]))).collect();
+        let compiled: Vec<(i64, String)> =
+            MIGRATOR.iter().map(|m| (m.version, hex::encode(&m.checksum[..12]))).collect();
         for (version, checksum) in pinned {
             let found = compiled.iter().find(|(v, _)| *v == version).map(|(_, c)| c.as_str());
-            assert_eq!(found, Some(checksum), "migration {version:04} changed after it landed: add a new migration instead");
+            assert_eq!(
+                found,
+                Some(checksum),
+                "migration {version:04} changed after it landed: add a new migration instead"
+            );
         }
-        assert_eq!(compiled.len(), pinned.len(), "a new migration: pin its checksum here once it lands");
+        assert_eq!(
+            compiled.len(),
+            pinned.len(),
+            "a new migration: pin its checksum here once it lands"
+        );
     }
 
     #[tokio::test]

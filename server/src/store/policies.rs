@@ -46,7 +46,11 @@ pub struct PolicyRow {
     pub last_evaluation: Option<String>,
 }
 
-pub(super) async fn insert(tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>, job_id: Option<i64>, p: &NewPolicy) -> Result<i64> {
+pub(super) async fn insert(
+    tx: &mut sqlx::Transaction<'static, sqlx::Sqlite>,
+    job_id: Option<i64>,
+    p: &NewPolicy,
+) -> Result<i64> {
     let id: i64 = sqlx::query_scalar("INSERT INTO policies (job_id, name, algorithm, env, observation_size, action_size) VALUES (?, ?, ?, ?, ?, ?) RETURNING id")
         .bind(job_id)
         .bind(&p.name)
@@ -83,11 +87,19 @@ impl Store {
     }
 
     pub async fn policy(&self, id: i64) -> Result<PolicyRow> {
-        self.policies(None, None, Some(id)).await?.pop().ok_or_else(|| Error::NotFound(format!("policy {id}")))
+        self.policies(None, None, Some(id))
+            .await?
+            .pop()
+            .ok_or_else(|| Error::NotFound(format!("policy {id}")))
     }
 
     /// Policies (of job `job`, of env `env`, or just `id`), oldest first.
-    pub async fn policies(&self, job: Option<i64>, env: Option<&str>, id: Option<i64>) -> Result<Vec<PolicyRow>> {
+    pub async fn policies(
+        &self,
+        job: Option<i64>,
+        env: Option<&str>,
+        id: Option<i64>,
+    ) -> Result<Vec<PolicyRow>> {
         let rows = sqlx::query(
             "SELECT p.id, p.job_id, p.name, p.algorithm, p.env, p.observation_size, p.action_size, p.created_at, j.last_evaluation FROM policies p
              LEFT JOIN jobs j ON j.id = p.job_id WHERE (?1 IS NULL OR p.job_id = ?1) AND (?2 IS NULL OR p.env = ?2) AND (?3 IS NULL OR p.id = ?3) ORDER BY p.id",

@@ -1,7 +1,7 @@
 //! Sweeps: a grid of ordinary jobs made by one request, and where each job sits in it.
 use sqlx::Row;
 
-use super::jobs::{insert_jobs, JobRow};
+use super::jobs::{JobRow, insert_jobs};
 use super::{NewJob, Store};
 use crate::error::{Error, Result};
 
@@ -26,9 +26,20 @@ pub struct SweepRow {
 
 impl Store {
     /// The sweep and all its jobs, queued in one transaction.
-    pub async fn insert_sweep(&self, name: &str, spec: &str, jobs: &[(SweepCell, NewJob)], max_queued: usize) -> Result<i64> {
+    pub async fn insert_sweep(
+        &self,
+        name: &str,
+        spec: &str,
+        jobs: &[(SweepCell, NewJob)],
+        max_queued: usize,
+    ) -> Result<i64> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let id: i64 = sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES (?, ?) RETURNING id").bind(name).bind(spec).fetch_one(&mut *tx).await?;
+        let id: i64 =
+            sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES (?, ?) RETURNING id")
+                .bind(name)
+                .bind(spec)
+                .fetch_one(&mut *tx)
+                .await?;
         let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
         let ids = insert_jobs(&mut tx, &new, max_queued).await?;
         for ((cell, _), job) in jobs.iter().zip(ids) {
@@ -47,11 +58,20 @@ impl Store {
     }
 
     pub async fn sweep(&self, id: i64) -> Result<SweepRow> {
-        let row = sqlx::query("SELECT id, name, spec, created_at FROM sweeps WHERE id = ?").bind(id).fetch_optional(&self.pool).await?.ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
+        let row = sqlx::query("SELECT id, name, spec, created_at FROM sweeps WHERE id = ?")
+            .bind(id)
+            .fetch_optional(&self.pool)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
         let cells = sqlx::query("SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = ? ORDER BY job_id").bind(id).fetch_all(&self.pool).await?;
         let mut jobs = Vec::with_capacity(cells.len());
         for c in cells {
-            let cell = SweepCell { algorithm: c.get(1), dataset_id: c.get(2), theta_n_deg: c.get(3), seed: c.get::<i64, _>(4) as u64 };
+            let cell = SweepCell {
+                algorithm: c.get(1),
+                dataset_id: c.get(2),
+                theta_n_deg: c.get(3),
+                seed: c.get::<i64, _>(4) as u64,
+            };
             jobs.push((cell, self.job(c.get(0)).await?));
         }
         Ok(SweepRow { id, name: row.get(1), spec: row.get(2), created_at: row.get(3), jobs })
@@ -59,7 +79,9 @@ impl Store {
 
     /// Every sweep, newest first.
     pub async fn sweeps(&self) -> Result<Vec<SweepRow>> {
-        let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id DESC").fetch_all(&self.pool).await?;
+        let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id DESC")
+            .fetch_all(&self.pool)
+            .await?;
         let mut out = Vec::with_capacity(ids.len());
         for id in ids {
             out.push(self.sweep(id).await?);
