@@ -12,12 +12,18 @@
 //!   and parity checks against recorded robosuite data.
 //! - [`demos`] (domain): demonstrations and the file formats they arrive in.
 //! - [`learn`] (domain): confidence scoring and the learners (IQ-Learn, CIQL).
+//! - [`daemon`]: the server process as a library: [`Server::bind`] (folder lock, database,
+//!   port) then [`Server::run`] until a shutdown future completes; [`serve`] does both.
+//! - [`cli`]: ciqld's command line (`serve`, and the offline train, eval, env, demos and
+//!   bench commands, one module each); `main.rs` only parses and calls it.
 //! - [`api`]: the gRPC adapter: assembles the tonic server (health, reflection, ciql.v1
 //!   services) and keeps each handler to validate, convert, call, map.
 
 pub mod api;
 pub mod bounds;
+pub mod cli;
 pub mod config;
+pub mod daemon;
 pub mod demos;
 pub mod error;
 pub mod jobs;
@@ -25,6 +31,8 @@ pub mod learn;
 pub mod serving;
 pub mod sim;
 pub mod store;
+
+pub use daemon::{Server, serve};
 
 /// ciqld's own version, reported by `ciql.v1.System/GetInfo`.
 pub const VERSION: &str = env!("CARGO_PKG_VERSION");

@@ -1,0 +1,63 @@
+//! `ciqld env`: checks of the simulation against recorded robosuite data.
+use std::path::{Path, PathBuf};
+
+use clap::Subcommand;
+
+#[derive(Debug, Subcommand)]
+pub enum EnvCommand {
+    /// Compares the environment with recorded robosuite demonstrations: observations
+    /// recomputed from each recorded MuJoCo state, and the end effector when the recorded
+    /// actions are replayed open loop from the first state (error after 5, 20, 50 actions).
+    Parity {
+        /// The demonstrations' observations (robosuite HDF5, 50-number states).
+        #[arg(long)]
+        obs: PathBuf,
+        /// The same demonstrations' MuJoCo states (robosuite HDF5, [time, qpos, qvel]).
+        #[arg(long)]
+        sim: PathBuf,
+        /// Print one JSON object instead of a table.
+        #[arg(long)]
+        json: bool,
+    },
+}
+
+impl EnvCommand {
+    pub fn run(self) -> anyhow::Result<()> {
+        match self {
+            EnvCommand::Parity { obs, sim, json } => parity(&obs, &sim, json),
+        }
+    }
+}
+
+fn parity(obs: &Path, sim: &Path, json: bool) -> anyhow::Result<()> {
+    let (report, demos) =
+        crate::sim::parity::check_files(obs, sim, &crate::sim::scene::assets_dir())?;
+    if json {
+        println!("{}", serde_json::to_string(&report)?);
+        return Ok(());
+    }
+    println!(
+        "{:<10} {:>12} {:>12} {:>9} {:>9} {:>9} {:>7}",
+        "demo", "obs joint", "obs pose", "eef@5 mm", "eef@20", "eef@50", "lifted"
+    );
+    for d in &demos {
+        let at = |h: usize| {
+            d.replay_eef_err_mm
+                .iter()
+                .find(|(k, _)| *k == h)
+                .map_or("-".to_owned(), |(_, e)| format!("{e:.2}"))
+        };
+        println!(
+            "{:<10} {:>12.2e} {:>12.2e} {:>9} {:>9} {:>9} {:>7}",
+            d.name,
+            d.obs_max_err_joint,
+            d.obs_max_err_pose,
+            at(5),
+            at(20),
+            at(50),
+            d.replay_lifted
+        );
+    }
+    println!("{}", serde_json::to_string_pretty(&report)?);
+    Ok(())
+}

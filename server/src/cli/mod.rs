@@ -1,0 +1,104 @@
+//! `ciqld`'s command line: `serve` runs the server ([`crate::daemon`]); the other commands
+//! work offline on files (train, eval, env, demos, bench), one module each.
+use std::io::Write as _;
+use std::path::PathBuf;
+
+use anyhow::Context as _;
+use clap::{Parser, Subcommand};
+use tokio::signal::unix::{SignalKind, signal};
+
+use crate::config::ServeConfig;
+use crate::daemon::Server;
+
+mod bench;
+mod demos;
+mod env;
+mod eval;
+mod train;
+
+/// ciqld stores demonstrations, trains policies with Confidence-based Inverse soft-Q
+/// Learning against a MuJoCo simulation of a KUKA IIWA arm, and serves them over gRPC.
+#[derive(Debug, Parser)]
+#[command(name = "ciqld", version, propagate_version = true)]
+pub struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Open (or create) the database in the data folder, apply migrations, and serve gRPC
+    /// (ciql.v1, grpc.health.v1, reflection) until SIGINT or SIGTERM.
+    Serve(ServeConfig),
+    /// Checks and measures the simulation environments.
+    #[command(subcommand)]
+    Env(env::EnvCommand),
+    /// Trains one policy offline from files (no server): for experiments and benchmarks.
+    Train(train::TrainArgs),
+    /// Evaluates a saved checkpoint offline (a training's DIR/best or DIR/last): grasp and
+    /// lift success over episodes with deterministic actions, mean length, table touches.
+    Eval(eval::EvalArgs),
+    /// Demonstrations: the scripted demonstrator.
+    #[command(subcommand)]
+    Demos(demos::DemosCommand),
+    /// Benchmarks that print figures (speed targets are measured here, not in tests).
+    #[command(subcommand)]
+    Bench(bench::BenchCommand),
+}
+
+impl Cli {
+    /// Runs the command.
+    pub fn run(self) -> anyhow::Result<()> {
+        match self.command {
+            Command::Serve(config) => {
+                let runtime =
+                    tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                let served = runtime.block_on(async {
+                    let server = Server::bind(config).await?;
+                    // The first line on stdout is the contract with scripts and tests that
+                    // pass port 0.
+                    println!("ciqld: listening on {}", server.local_addr());
+                    std::io::stdout().flush()?;
+                    server.run(shutdown_signal()?).await
+                });
+                // Blocking work still running now (a parse or an evaluation that has not yet
+                // seen its cancellation) must not hold the process: jobs have saved by now.
+                runtime.shutdown_timeout(std::time::Duration::from_secs(2));
+                served
+            }
+            Command::Env(command) => command.run(),
+            Command::Train(args) => train::run(&args),
+            Command::Eval(args) => args.run(),
+            Command::Demos(command) => command.run(),
+            Command::Bench(command) => command.run(),
+        }
+    }
+}
+
+/// The cores this process may use.
+fn cores() -> usize {
+    std::thread::available_parallelism().map_or(1, |n| n.get())
+}
+
+/// Every demonstration of the given robosuite HDF5 files, in order.
+fn read_demos(
+    paths: &[PathBuf],
+) -> anyhow::Result<Vec<crate::demos::robosuite_hdf5::RecordedDemo>> {
+    let mut demos = Vec::new();
+    for path in paths {
+        demos.extend(crate::demos::robosuite_hdf5::read(path)?.demos);
+    }
+    Ok(demos)
+}
+
+/// Completes on the first SIGINT or SIGTERM.
+fn shutdown_signal() -> anyhow::Result<impl std::future::Future<Output = ()>> {
+    let mut interrupt = signal(SignalKind::interrupt())?;
+    let mut terminate = signal(SignalKind::terminate())?;
+    Ok(async move {
+        tokio::select! {
+            _ = interrupt.recv() => tracing::info!("SIGINT received"),
+            _ = terminate.recv() => tracing::info!("SIGTERM received"),
+        }
+    })
+}

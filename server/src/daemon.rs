@@ -1,0 +1,158 @@
+//! The ciqld process: opens the data folder, starts the job scheduler, serves gRPC until
+//! told to stop, then drains calls and lets running jobs save. [`Server::bind`] does all
+//! that can fail at start-up (the folder lock, the database, the port) before anything is
+//! served; [`Server::run`] serves until the shutdown future completes.
+use std::future::Future;
+use std::net::SocketAddr;
+use std::time::Duration;
+
+use anyhow::Context as _;
+use tokio::net::TcpListener;
+
+use crate::api::{self, Context};
+use crate::config::ServeConfig;
+use crate::jobs::{Scheduler, SchedulerConfig};
+use crate::store::{Store, lock::FolderLock};
+
+/// How long calls in flight may run on after the shutdown future completes.
+pub const DRAIN: Duration = Duration::from_secs(10);
+
+/// How long running jobs get to save their whole run at shutdown.
+pub const JOBS_SAVE: Duration = Duration::from_secs(60);
+
+/// A bound, not yet serving ciqld: the data folder is locked, the database open and
+/// migrated, the port bound.
+pub struct Server {
+    config: ServeConfig,
+    token: Option<String>,
+    tls: Option<api::Tls>,
+    _lock: FolderLock,
+    store: Store,
+    start_id: i64,
+    listener: TcpListener,
+}
+
+impl std::fmt::Debug for Server {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Server")
+            .field("addr", &self.listener.local_addr().ok())
+            .field("data_dir", &self.config.data_dir)
+            .finish_non_exhaustive()
+    }
+}
+
+/// Binds and serves until `shutdown` completes: [`Server::bind`] then [`Server::run`].
+pub async fn serve(
+    config: ServeConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    Server::bind(config).await?.run(shutdown).await
+}
+
+impl Server {
+    /// Takes the data folder (a second server on it fails here, before touching anything),
+    /// opens and migrates the database, records this start, clears what a killed server
+    /// left half-written, and binds the address (port 0: a free one, see [`Self::local_addr`]).
+    pub async fn bind(config: ServeConfig) -> anyhow::Result<Server> {
+        let token = config.token()?;
+        let tls = match (&config.tls_cert, &config.tls_key) {
+            (Some(cert), Some(key)) => Some(api::Tls {
+                cert: std::fs::read(cert)
+                    .with_context(|| format!("reading --tls-cert {}", cert.display()))?,
+                key: std::fs::read(key)
+                    .with_context(|| format!("reading --tls-key {}", key.display()))?,
+            }),
+            _ => None,
+        };
+        let lock = FolderLock::acquire(&config.data_dir)?;
+        let store = Store::open(&config.data_dir).await?;
+        let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
+        // Spools of uploads a killed server left behind were never stored: remove them, and
+        // so are half-written saves of runs (the last whole save beside them stays).
+        let _ = std::fs::remove_dir_all(config.data_dir.join("tmp"));
+        crate::learn::train::remove_partial_saves(&config.data_dir.join("jobs"));
+        let listener = TcpListener::bind(config.addr)
+            .await
+            .with_context(|| format!("binding {}", config.addr))?;
+        Ok(Server { config, token, tls, _lock: lock, store, start_id, listener })
+    }
+
+    /// The address it listens on.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.listener.local_addr().expect("a bound listener has an address")
+    }
+
+    /// Starts the scheduler (queued and interrupted jobs resume) and serves gRPC (ciql.v1,
+    /// health, reflection) until `shutdown` completes; then calls in flight get [`DRAIN`],
+    /// running jobs save their whole run and go back to the queue, and the database closes.
+    pub async fn run(
+        self,
+        shutdown: impl Future<Output = ()> + Send + 'static,
+    ) -> anyhow::Result<()> {
+        let Server { config, token, tls, _lock, store, start_id, listener } = self;
+        let addr = listener.local_addr()?;
+        if token.is_none() && !addr.ip().is_loopback() {
+            tracing::warn!(%addr, "serving without a token on a non-loopback address: anyone who reaches it can call every RPC (set CIQL_TOKEN)");
+        }
+        let assets = crate::sim::scene::assets_dir();
+        let scheduler = Scheduler::start(
+            store.clone(),
+            SchedulerConfig {
+                max_concurrent: config.concurrent_jobs(),
+                max_queued: config.max_queued_jobs,
+                data_dir: config.data_dir.clone(),
+                assets: assets.clone(),
+                max_crashes: config.max_job_crashes,
+            },
+            start_id,
+        )
+        .await?;
+        let limits = api::Limits {
+            max_message_bytes: config.max_message_bytes,
+            max_upload_bytes: config.max_upload_bytes,
+            max_inflight_upload_bytes: config.max_inflight_upload_bytes,
+            max_job_memory_bytes: config.job_memory(),
+            dataset: crate::demos::dataset::Limits {
+                max_trajectory_length: config.max_trajectory_length,
+                max_transitions: config.max_dataset_transitions,
+                ..Default::default()
+            },
+        };
+        let ctx =
+            Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), assets, limits);
+        tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
+
+        let (stop, stopping) = tokio::sync::watch::channel(false);
+        tokio::spawn(async move {
+            shutdown.await;
+            let _ = stop.send(true);
+        });
+        let mut on_stop = stopping.clone();
+        let mut server =
+            tokio::spawn(api::run(listener, ctx, api::Auth::new(token), tls, async move {
+                let _ = on_stop.wait_for(|s| *s).await;
+            }));
+        let mut stopped = stopping.clone();
+        // (The watch's guard is dropped before the drain, so this future stays Send.)
+        let stopped = async move {
+            let _ = stopped.wait_for(|s| *s).await;
+        };
+        tokio::select! {
+            served = &mut server => served??,
+            () = stopped => match tokio::time::timeout(DRAIN, &mut server).await {
+                Ok(served) => served??,
+                // Long-lived streams (watch, control) would hold the server open forever.
+                Err(_) => {
+                    tracing::warn!("calls still open {} s after the signal; closing them", DRAIN.as_secs());
+                    server.abort();
+                }
+            },
+        }
+        // Running jobs save their whole run and go back to the queue; they resume at the
+        // next start.
+        scheduler.shutdown(JOBS_SAVE).await;
+        store.close().await;
+        tracing::info!("ciqld stopped");
+        Ok(())
+    }
+}
