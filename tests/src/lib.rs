@@ -52,13 +52,24 @@ impl Server {
     /// Starts `ciqld serve` on 127.0.0.1:0 over `data_dir`, waiting (at most 60 s) for the
     /// `ciqld: listening on ADDR` line that tells which port it got.
     pub fn start(data_dir: &Path, extra: &[&str]) -> Server {
+        Self::spawn(data_dir, extra, "warn", Stdio::inherit())
+    }
+
+    /// As [`Server::start`], logging with filter `log` (CIQL_LOG) into the file `log_file`.
+    pub fn start_logging(data_dir: &Path, extra: &[&str], log: &str, log_file: &Path) -> Server {
+        let file = std::fs::File::create(log_file).expect("creating the log file");
+        Self::spawn(data_dir, extra, log, Stdio::from(file))
+    }
+
+    fn spawn(data_dir: &Path, extra: &[&str], log: &str, stderr: Stdio) -> Server {
         let mut child = command("ciqld")
             .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
-            .env("CIQL_LOG", "warn")
+            .env("CIQL_LOG", log)
+            .env("NO_COLOR", "1")
             .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
+            .stderr(stderr)
             .spawn()
             .expect("spawning ciqld");
         let stdout = child.stdout.take().expect("piped stdout");

@@ -858,3 +858,130 @@ async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a
     assert!(resumed.resumed_from_step > 0, "the stop saved the run: {resumed:?}");
     c.jobs.cancel(pb::CancelJobRequest { id: job.id }).await.unwrap();
 }
+
+/// The statements ciqld logged (target `sqlx::query`) in `log` from byte `from` to `to`,
+/// each as the first words sqlx summarises it by (its `summary` field).
+fn statements(log: &std::path::Path, from: usize, to: usize) -> Vec<String> {
+    let text = std::fs::read(log).unwrap();
+    let window =
+        String::from_utf8_lossy(&text[from.min(text.len())..to.min(text.len())]).into_owned();
+    window
+        .lines()
+        .filter(|l| l.contains("sqlx::query"))
+        .map(|l| {
+            let summary = l.split("summary=\"").nth(1).unwrap_or(l);
+            summary.split('"').next().unwrap_or(summary).to_owned()
+        })
+        .collect()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
+    const WATCHERS: usize = 200;
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ciqld.log");
+    let server = Server::start_logging(
+        &dir.path().join("data"),
+        &["--max-concurrent-jobs", "1"],
+        "warn,sqlx::query=debug",
+        &log,
+    );
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c
+        .upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
+    let create = pb::CreateJobRequest {
+        algorithm: "iq-learn".into(),
+        dataset_ids: vec![d.id],
+        settings: Some(settings),
+        ..Default::default()
+    };
+    let job = c.jobs.create(create).await.unwrap().into_inner().jobs[0].id;
+
+    // 200 streams over 4 connections, each reading until it has seen `until`.
+    let (seen_tx, mut seen_rx) = tokio::sync::mpsc::unbounded_channel::<(usize, i64)>();
+    let (until_tx, until_rx) = tokio::sync::watch::channel(i64::MAX);
+    let mut channels = Vec::new();
+    for _ in 0..4 {
+        channels.push(server.channel().await);
+    }
+    let mut watchers = Vec::new();
+    for w in 0..WATCHERS {
+        let mut client = pb::jobs_client::JobsClient::new(channels[w % 4].clone());
+        let (seen, until) = (seen_tx.clone(), until_rx.clone());
+        watchers.push(tokio::spawn(async move {
+            let mut stream = client
+                .watch(pb::WatchJobRequest { id: job, after_seq: 0 })
+                .await
+                .unwrap()
+                .into_inner();
+            let mut last = 0;
+            while let Some(e) = stream.message().await.unwrap() {
+                if e.seq == 0 {
+                    continue;
+                }
+                assert_eq!(e.seq, last + 1, "watcher {w}: events in order, none missed");
+                last = e.seq;
+                let _ = seen.send((w, last));
+                if last >= *until.borrow() {
+                    break;
+                }
+            }
+            last
+        }));
+    }
+    // Every watcher live: each has seen an event stored after all of them subscribed.
+    let mut newest = vec![0i64; WATCHERS];
+    let wait_all = |newest: &Vec<i64>, at: i64| newest.iter().all(|&s| s >= at);
+    let start = loop {
+        let (w, s) = tokio::time::timeout(Duration::from_secs(120), seen_rx.recv())
+            .await
+            .expect("events keep coming")
+            .unwrap();
+        newest[w] = s;
+        if wait_all(&newest, 1) {
+            break *newest.iter().max().unwrap() + 1;
+        }
+    };
+    while !wait_all(&newest, start) {
+        let (w, s) = seen_rx.recv().await.unwrap();
+        newest[w] = s;
+    }
+    let from = std::fs::metadata(&log).unwrap().len() as usize;
+    // Twenty more events, each delivered to all 200.
+    let end = start + 20;
+    until_tx.send(end).unwrap();
+    while !wait_all(&newest, end) {
+        let (w, s) = tokio::time::timeout(Duration::from_secs(120), seen_rx.recv())
+            .await
+            .expect("events keep coming")
+            .unwrap();
+        newest[w] = s;
+    }
+    let to = std::fs::metadata(&log).unwrap().len() as usize;
+    for w in watchers {
+        assert!(w.await.unwrap() >= end);
+    }
+    c.jobs.cancel(pb::CancelJobRequest { id: job }).await.unwrap();
+
+    let window = statements(&log, from, to);
+    let inserts = window.iter().filter(|s| s.contains("INSERT INTO job_events")).count();
+    assert!(inserts >= 15, "about 20 events were stored in the window: {inserts}\n{window:#?}");
+    let other: Vec<&String> = window
+        .iter()
+        .filter(|s| {
+            !(s.contains("INSERT INTO job_events")
+                || s.starts_with("UPDATE jobs SET step")
+                || s.starts_with("BEGIN")
+                || s.starts_with("COMMIT"))
+        })
+        .collect();
+    assert!(
+        other.is_empty(),
+        "with {WATCHERS} watchers, {inserts} events cost these statements beyond their own writes: {other:#?}"
+    );
+}

@@ -4,12 +4,12 @@ use crate::learn::precision::PrecisionSetting;
 use ciql_proto::v1 as pb;
 
 use crate::error::{Error, Result};
-use crate::jobs::Event;
+use crate::jobs::{Event, JobState};
 use crate::learn::confidence::{ActuatorRule, ConfidenceParams, ConfidenceSummary, HISTOGRAM_BINS};
 use crate::learn::learner::{FilterForm, Init, UpdateMetrics};
 use crate::learn::objectives::{Algorithm, Chi2Weighting};
 use crate::learn::train::{Evaluation, TrainConfig, WarmupPolicy};
-use crate::store::{DatasetInfo, EventRow, Format, JobRow, JobState, PolicyRow};
+use crate::store::{DatasetInfo, EventRow, Format, JobRow, PolicyRow};
 
 /// A name users pick: 1 to 100 of letters, digits, '.', '_', '-'.
 pub fn name(field: &str, value: &str) -> Result<()> {
@@ -261,10 +261,6 @@ pub fn evaluation_to_pb(e: &Evaluation) -> pb::Evaluation {
     }
 }
 
-fn stored_evaluation(json: Option<&str>) -> Option<pb::Evaluation> {
-    json.and_then(|j| serde_json::from_str::<Evaluation>(j).ok()).map(|e| evaluation_to_pb(&e))
-}
-
 pub fn state_to_pb(s: JobState) -> pb::JobState {
     match s {
         JobState::Queued => pb::JobState::Queued,
@@ -296,11 +292,11 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         dataset_ids: j.dataset_ids.clone(),
         seed: j.seed,
         device: j.device.clone(),
-        config_json: j.config.clone(),
+        config_json: serde_json::to_string(&j.config).expect("settings serialise"),
         step: j.step,
         updates: j.updates,
         attempts: j.attempts,
-        last_evaluation: stored_evaluation(j.last_evaluation.as_deref()),
+        last_evaluation: j.last_evaluation.as_ref().map(evaluation_to_pb),
         best_grasp_success_rate: j.best_success,
         message: j.message.clone(),
         policy_id: j.policy_id.unwrap_or(0),
@@ -309,7 +305,7 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         started_at: j.started_at.clone().unwrap_or_default(),
         finished_at: j.finished_at.clone().unwrap_or_default(),
         cancel_requested: j.cancel_requested,
-        best_tested: stored_evaluation(j.best_tested.as_deref()),
+        best_tested: j.best_tested.as_ref().map(evaluation_to_pb),
         best_step: j.best_step,
     }
 }
@@ -328,7 +324,7 @@ fn losses_to_pb(m: &UpdateMetrics) -> pb::UpdateLosses {
 
 pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
     use pb::job_event::Body;
-    let body = match Event::from_json(&e.body)? {
+    let body = match e.body.clone() {
         Event::Started { attempt, resumed_from_step, precision, overlap, threads } => {
             Body::Started(pb::JobStarted {
                 attempt,
@@ -393,7 +389,7 @@ pub fn policy_to_pb(p: &PolicyRow) -> pb::Policy {
                 tested: c.tested.as_ref().map(evaluation_to_pb),
             })
             .collect(),
-        last_evaluation: stored_evaluation(p.last_evaluation.as_deref()),
+        last_evaluation: p.last_evaluation.as_ref().map(evaluation_to_pb),
         created_at: p.created_at.clone(),
     }
 }

@@ -9,10 +9,11 @@ use tonic::{Request, Response, Status};
 use super::Context;
 use super::convert;
 use crate::error::{Error, Result};
+use crate::jobs::Event;
 use crate::learn::objectives::Algorithm;
 use crate::learn::parse_device;
 use crate::sim::registry;
-use crate::store::{JobFilter, NewJob};
+use crate::store::{EventRow, JobFilter, NewJob};
 
 /// Events read from the store per round while catching up.
 const WATCH_PAGE: u32 = 500;
@@ -92,9 +93,9 @@ pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<V
             env: env.clone(),
             seed,
             device: device.clone(),
-            config: serde_json::to_string(&config).expect("settings serialise"),
-            report_every,
             updates: config.updates as u64,
+            config,
+            report_every,
             dataset_ids: r.dataset_ids.clone(),
         });
     }
@@ -153,8 +154,10 @@ impl Jobs for JobsApi {
             return Err(Error::invalid("after_seq", "must not be negative").into());
         }
         let store = self.ctx.store.clone();
+        // Subscribed before the job and its past events are read: an event stored after
+        // the reads arrives live, one stored before is in the reads.
+        let mut live = self.ctx.scheduler.subscribe_job(r.id);
         let job = store.job(r.id).await?;
-        let mut changes = self.ctx.scheduler.subscribe();
         let (tx, rx) = tokio::sync::mpsc::channel(64);
         tokio::spawn(async move {
             let snapshot = pb::JobEvent {
@@ -166,36 +169,48 @@ impl Jobs for JobsApi {
             if tx.send(Ok(snapshot)).await.is_err() {
                 return;
             }
+            // Sends `row` unless seen; whether the stream is over (the job's last event
+            // went, or the caller left).
+            let send = async |row: &EventRow, last: &mut i64| -> bool {
+                if row.seq <= *last {
+                    return false;
+                }
+                *last = row.seq;
+                let finished = matches!(row.body, Event::Finished { .. });
+                tx.send(convert::event_to_pb(row).map_err(Status::from)).await.is_err() || finished
+            };
             let mut last = r.after_seq;
+            let mut catch_up = true;
             loop {
-                // Seen before reading: an event stored after the read wakes the wait below.
-                changes.borrow_and_update();
-                let page = match store.job_events(r.id, last, WATCH_PAGE).await {
-                    Ok(page) => page,
-                    Err(e) => return drop(tx.send(Err(e.into())).await),
-                };
-                for row in &page {
-                    last = row.seq;
-                    let event = convert::event_to_pb(row).map_err(Status::from);
-                    let finished = matches!(
-                        &event,
-                        Ok(pb::JobEvent { body: Some(pb::job_event::Body::Finished(_)), .. })
-                    );
-                    if tx.send(event).await.is_err() || finished {
-                        return;
+                // From the store: at the start, and after falling behind the live channel.
+                while catch_up {
+                    let page = match store.job_events(r.id, last, WATCH_PAGE).await {
+                        Ok(page) => page,
+                        Err(e) => return drop(tx.send(Err(e.into())).await),
+                    };
+                    for row in &page {
+                        if send(row, &mut last).await {
+                            return;
+                        }
                     }
+                    catch_up = page.len() as u32 == WATCH_PAGE;
                 }
-                if page.len() as u32 == WATCH_PAGE {
-                    continue;
-                }
-                // A job that ended before `after_seq` has nothing more to say.
-                match store.job(r.id).await {
-                    Ok(job) if job.state.is_finished() && job.last_seq <= last => return,
-                    Ok(_) => {}
-                    Err(e) => return drop(tx.send(Err(e.into())).await),
+                // A job that ended at or before `after_seq` has nothing more to say.
+                if job.state.is_finished() && job.last_seq <= last {
+                    return;
                 }
                 tokio::select! {
-                    changed = changes.changed() => if changed.is_err() { return },
+                    received = live.recv() => match received {
+                        // A gap means events this watcher has not seen: read them.
+                        Ok(row) if row.seq > last + 1 => catch_up = true,
+                        Ok(row) => {
+                            if send(&row, &mut last).await {
+                                return;
+                            }
+                        }
+                        Err(tokio::sync::broadcast::error::RecvError::Lagged(_)) => catch_up = true,
+                        Err(tokio::sync::broadcast::error::RecvError::Closed) => return,
+                    },
                     () = tx.closed() => return,
                 }
             }

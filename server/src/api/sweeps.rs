@@ -10,10 +10,10 @@ use tonic::{Request, Response, Status};
 
 use super::{Context, convert, jobs};
 use crate::error::{Error, Result};
-use crate::jobs::report;
+use crate::jobs::{JobState, report};
 use crate::learn::objectives::Algorithm;
 use crate::learn::reward;
-use crate::store::{JobState, SweepCell, SweepRow};
+use crate::store::{SweepCell, SweepRow};
 
 /// Jobs one sweep may make, at most.
 const MAX_SWEEP_JOBS: usize = 1000;
@@ -152,7 +152,7 @@ impl SweepsApi {
         let id = self
             .ctx
             .store
-            .insert_sweep(&r.name, &spec.to_string(), &jobs, self.ctx.scheduler.config().max_queued)
+            .insert_sweep(&r.name, &spec, &jobs, self.ctx.scheduler.config().max_queued)
             .await?;
         self.ctx.scheduler.wake();
         Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
@@ -176,11 +176,7 @@ impl SweepsApi {
         let mut left_out = 0;
         for (cell, job) in &sweep.jobs {
             // The re-tested best (jobs from before the re-test: their last evaluation).
-            let evaluation = job
-                .best_tested
-                .as_deref()
-                .or(job.last_evaluation.as_deref())
-                .and_then(|e| serde_json::from_str(e).ok());
+            let evaluation = job.best_tested.or(job.last_evaluation);
             let (Some(evaluation), Some(policy), JobState::Succeeded) =
                 (evaluation, job.policy_id, job.state)
             else {

@@ -197,6 +197,20 @@ pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -
                 ),
             ));
         }
+        // A trajectory is its T + 1 observations: each next state is the following state.
+        let n = d.state_dim;
+        if let Some(t) = (0..d.len().saturating_sub(1))
+            .find(|&t| d.next_states[t * n..(t + 1) * n] != d.states[(t + 1) * n..(t + 2) * n])
+        {
+            return Err(Error::invalid(
+                "chunk",
+                format!(
+                    "{}: next_states row {t} is not states row {} (a trajectory is T + 1 observations in a row; split it where it jumps)",
+                    d.name,
+                    t + 1
+                ),
+            ));
+        }
         let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
         for (what, values) in [
             ("states", &d.states),
@@ -336,6 +350,22 @@ mod tests {
         d.next_states.truncate(80);
         let e = check_recorded(&[d], &spec(), &Limits::default()).unwrap_err();
         assert!(matches!(&e, Error::FailedPrecondition(m) if m.contains("MuJoCo states")), "{e}");
+    }
+
+    #[test]
+    fn recorded_next_states_must_follow_the_states() {
+        let good = from_structured(0, structured(3), &spec(), &Limits::default()).unwrap();
+        check_recorded(std::slice::from_ref(&good), &spec(), &Limits::default()).unwrap();
+        let mut jumps = good.clone();
+        let n = jumps.state_dim;
+        jumps.next_states[n + 2] += 0.5;
+        match check_recorded(&[jumps], &spec(), &Limits::default()) {
+            Err(Error::InvalidArgument { field, reason }) => {
+                assert_eq!(field, "chunk");
+                assert!(reason.contains("next_states row 1 is not states row 2"), "{reason}");
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     #[test]

@@ -1,10 +1,10 @@
 //! The events of a job, stored as JSON (one row each, numbered per job).
 use serde::{Deserialize, Serialize};
 
+use super::JobState;
 use crate::learn::learner::UpdateMetrics;
 use crate::learn::precision::Precision;
 use crate::learn::train::Evaluation;
-use crate::store::JobState;
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(tag = "type", rename_all = "snake_case")]

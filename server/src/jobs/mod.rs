@@ -4,8 +4,11 @@
 //! Talks to the store and the learning domain; knows nothing of gRPC.
 
 mod events;
+pub mod hub;
 pub mod report;
 mod scheduler;
+mod state;
 
 pub use events::Event;
 pub use scheduler::{Scheduler, SchedulerConfig};
+pub use state::JobState;

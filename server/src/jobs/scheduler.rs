@@ -9,12 +9,13 @@ use std::time::{Duration, Instant};
 
 use tokio::sync::{Notify, watch};
 
-use super::Event;
+use super::hub::EventHub;
+use super::{Event, JobState};
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::{Error, Result};
 use crate::learn::{checkpoint, parse_device, train};
 use crate::sim::registry::CompiledEnv;
-use crate::store::{CheckpointRow, JobChange, JobRow, JobState, NewPolicy, Store};
+use crate::store::{CheckpointRow, EventRow, JobChange, JobRow, NewPolicy, Store};
 
 #[derive(Debug, Clone)]
 pub struct SchedulerConfig {
@@ -45,8 +46,10 @@ struct Inner {
     running: Mutex<HashMap<i64, Arc<AtomicBool>>>,
     /// Set when the server stops: running jobs save their run and go back to the queue.
     stopping: AtomicBool,
-    /// Bumped after every stored event.
+    /// Bumped after every stored event (sweep watchers look at their grid then).
     events: watch::Sender<u64>,
+    /// Every stored event, live, to the watchers of its job.
+    hub: EventHub,
     idle: Notify,
     /// No job is claimed before this (after a save failed for lack of disk space).
     paused_until: Mutex<Option<Instant>>,
@@ -68,15 +71,11 @@ impl Scheduler {
             state: JobState::Cancelled,
             message: "cancelled (the server stopped before the job saw the request)".into(),
             policy_id: None,
-        }
-        .to_json();
-        let failed = |message: &str| {
-            Event::Finished {
-                state: JobState::Failed,
-                message: message.to_owned(),
-                policy_id: None,
-            }
-            .to_json()
+        };
+        let failed = |message: &str| Event::Finished {
+            state: JobState::Failed,
+            message: message.to_owned(),
+            policy_id: None,
         };
         for (id, state) in
             store.requeue_interrupted_jobs(&cancelled, config.max_crashes, failed).await?
@@ -96,6 +95,7 @@ impl Scheduler {
             running: Mutex::new(HashMap::new()),
             stopping: AtomicBool::new(false),
             events,
+            hub: EventHub::default(),
             idle: Notify::new(),
             paused_until: Mutex::new(None),
         });
@@ -118,10 +118,18 @@ impl Scheduler {
         self.inner.events.subscribe()
     }
 
+    /// Job `id`'s events stored from now on, as they are stored.
+    pub fn subscribe_job(&self, id: i64) -> tokio::sync::broadcast::Receiver<EventRow> {
+        self.inner.hub.subscribe(id)
+    }
+
     /// Cancels job `id`: at once when queued, at its next update when running.
     pub async fn cancel(&self, id: i64) -> Result<JobRow> {
-        let state =
-            self.inner.store.request_cancel(id, &Event::cancelled_while_queued().to_json()).await?;
+        let (state, cancelled) =
+            self.inner.store.request_cancel(id, &Event::cancelled_while_queued()).await?;
+        if let Some(event) = &cancelled {
+            self.inner.hub.publish(event);
+        }
         if state == JobState::Running
             && let Some(flag) = self.inner.running.lock().expect("running jobs").get(&id)
         {
@@ -190,17 +198,18 @@ async fn schedule(inner: Arc<Inner>) {
 
 impl Inner {
     async fn record(&self, id: i64, event: &Event, change: &JobChange) {
-        if let Err(e) = self.store.append_job_event(id, &event.to_json(), change).await {
-            tracing::error!(job = id, error = %e, "storing a job event");
+        match self.store.append_job_event(id, event, change).await {
+            Ok(stored) => self.hub.publish(&stored),
+            Err(e) => tracing::error!(job = id, error = %e, "storing a job event"),
         }
         self.events.send_modify(|v| *v += 1);
     }
 
     async fn finish(&self, id: i64, state: JobState, message: String, policy: Option<NewPolicy>) {
-        let body =
-            |policy_id| Event::Finished { state, message: message.clone(), policy_id }.to_json();
+        let body = |policy_id| Event::Finished { state, message: message.clone(), policy_id };
         match self.store.finish_job(id, state, &message, body, policy.as_ref()).await {
-            Ok(policy_id) => {
+            Ok((policy_id, stored)) => {
+                self.hub.publish(&stored);
                 tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished")
             }
             Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
@@ -301,9 +310,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                         }
                         let change = JobChange {
                             step: Some(*step as u64),
-                            last_evaluation: Some(
-                                serde_json::to_string(evaluation).expect("evaluation serialises"),
-                            ),
+                            last_evaluation: Some(*evaluation),
                             best_success: better.then_some(evaluation.grasp_success_rate),
                             ..JobChange::default()
                         };
@@ -324,9 +331,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                             seeds: test.seeds.clone(),
                         };
                         // The last checkpoint's re-test is the job's newest evaluation.
-                        let last_evaluation = test.last.then(|| {
-                            serde_json::to_string(&test.evaluation).expect("evaluation serialises")
-                        });
+                        let last_evaluation = test.last.then_some(test.evaluation);
                         handle.block_on(inner2.record(
                             id,
                             &event,
@@ -411,11 +416,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
     }
     if let Some(step) = outcome.best_step {
         // The job's best is now the re-tested one (or the best screened, without a re-test).
-        let tested = outcome
-            .tests
-            .iter()
-            .find(|t| t.step == step)
-            .map(|t| serde_json::to_string(&t.evaluation).expect("evaluation serialises"));
+        let tested = outcome.tests.iter().find(|t| t.step == step).map(|t| t.evaluation);
         let change = JobChange {
             best_success: outcome.best_grasp_success_rate,
             best_step: Some(step as u64),
@@ -437,8 +438,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
 
 /// The job's settings and its demonstrations, concatenated in the job's dataset order.
 async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<RecordedDemo>)> {
-    let config: train::TrainConfig = serde_json::from_str(&job.config)
-        .map_err(|e| Error::Internal(anyhow::anyhow!("stored job settings: {e}")))?;
+    let config = job.config.clone();
     // Jobs stored by an older ciqld were not checked against today's bounds.
     config.validate().map_err(|e| {
         Error::FailedPrecondition(format!("the job's stored settings are out of range: {e}"))

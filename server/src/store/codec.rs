@@ -19,40 +19,94 @@ pub fn blob_to_f64s(blob: &[u8], what: &str) -> Result<Vec<f64>> {
     Ok(blob.chunks_exact(8).map(|c| f64::from_le_bytes(c.try_into().expect("8 bytes"))).collect())
 }
 
-/// The arrays of one trajectory as stored.
+/// The arrays of one trajectory as stored: its T + 1 observations (the states, then the
+/// state after the last action), not states and next states (which repeat all but one row).
 pub struct Encoded {
     pub sha256: String,
-    pub states: Vec<u8>,
-    pub next_states: Vec<u8>,
+    pub observations: Vec<u8>,
     pub actions: Vec<u8>,
     pub rewards: Option<Vec<u8>>,
     pub labels: Option<Vec<u8>>,
 }
 
-pub fn encode(d: &RecordedDemo) -> Encoded {
+/// Encodes `d`, whose next states must be its states shifted by one (uploads are checked
+/// for that: `demos::dataset::check_recorded`). The content hash is over the states and the
+/// next states as they were stored before 0006, so content stored then and now is one.
+pub fn encode(d: &RecordedDemo) -> Result<Encoded> {
+    let n = d.state_dim;
+    if d.is_empty()
+        || d.states.len() != d.len() * n
+        || d.next_states.len() != d.len() * n
+        || d.states[n..] != d.next_states[..d.next_states.len() - n]
+    {
+        return Err(Error::Internal(anyhow::anyhow!(
+            "{}: next states that are not the states shifted by one reached the store",
+            d.name
+        )));
+    }
     let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
     let states = f64s_to_blob(&d.states);
-    let next_states = f64s_to_blob(&d.next_states);
+    let last = f64s_to_blob(&d.next_states[d.next_states.len() - n..]);
     let actions = f64s_to_blob(&actions);
     let rewards = (!d.rewards.is_empty()).then(|| f64s_to_blob(&d.rewards));
     let labels = d.labels.as_ref().map(|l| l.iter().map(|&b| u8::from(b)).collect::<Vec<u8>>());
     let mut h = Sha256::new();
     h.update((d.len() as u64).to_le_bytes());
     h.update((d.state_dim as u64).to_le_bytes());
-    for part in
-        [Some(&states), Some(&next_states), Some(&actions), rewards.as_ref(), labels.as_ref()]
-    {
-        // A present-but-empty part and an absent one must hash differently.
-        match part {
-            Some(bytes) => {
-                h.update([1u8]);
-                h.update((bytes.len() as u64).to_le_bytes());
-                h.update(bytes);
-            }
-            None => h.update([0u8]),
-        }
+    hash_part(&mut h, Some(&[&states]));
+    // The next states: the states from the second row on, then the last.
+    hash_part(&mut h, Some(&[&states[n * 8..], &last]));
+    hash_part(&mut h, Some(&[&actions]));
+    match &rewards {
+        Some(r) => hash_part(&mut h, Some(&[r])),
+        None => hash_part(&mut h, None),
     }
-    Encoded { sha256: hex::encode(h.finalize()), states, next_states, actions, rewards, labels }
+    match &labels {
+        Some(l) => hash_part(&mut h, Some(&[l])),
+        None => hash_part(&mut h, None),
+    }
+    let mut observations = states;
+    observations.extend_from_slice(&last);
+    Ok(Encoded { sha256: hex::encode(h.finalize()), observations, actions, rewards, labels })
+}
+
+/// One part of a trajectory's hash, given as the pieces of its bytes: a present-but-empty
+/// part and an absent one hash differently.
+fn hash_part(h: &mut Sha256, pieces: Option<&[&[u8]]>) {
+    match pieces {
+        Some(pieces) => {
+            h.update([1u8]);
+            h.update((pieces.iter().map(|p| p.len()).sum::<usize>() as u64).to_le_bytes());
+            for p in pieces {
+                h.update(p);
+            }
+        }
+        None => h.update([0u8]),
+    }
+}
+
+/// The states and next states of a stored trajectory of `length` actions: `observations`
+/// holds T + 1 rows; `next_observations`, where present, is what 0006 kept of a trajectory
+/// stored before it whose next states did not follow its states.
+pub fn decode_states(
+    observations: &[u8],
+    next_observations: Option<&[u8]>,
+    length: usize,
+    observation_size: usize,
+) -> Result<(Vec<f64>, Vec<f64>)> {
+    let observations = blob_to_f64s(observations, "observations")?;
+    if observations.len() != (length + 1) * observation_size {
+        return Err(Error::Internal(anyhow::anyhow!(
+            "stored observations hold {} numbers, not ({length} + 1) x {observation_size}",
+            observations.len()
+        )));
+    }
+    let states = observations[..length * observation_size].to_vec();
+    let next_states = match next_observations {
+        Some(next) => blob_to_f64s(next, "next_observations")?,
+        None => observations[observation_size..].to_vec(),
+    };
+    Ok((states, next_states))
 }
 
 /// The identity of a dataset's content: its env and its trajectories in order.
@@ -85,14 +139,76 @@ mod tests {
             model_file: None,
             labels: None,
         };
-        let base = encode(&d).sha256;
+        let base = encode(&d).unwrap().sha256;
         assert_eq!(
             base,
-            encode(&RecordedDemo { name: "other".into(), ..d.clone() }).sha256,
+            encode(&RecordedDemo { name: "other".into(), ..d.clone() }).unwrap().sha256,
             "the name is not content"
         );
-        assert_ne!(base, encode(&RecordedDemo { labels: Some(vec![true]), ..d.clone() }).sha256);
-        assert_ne!(base, encode(&RecordedDemo { rewards: vec![0.0], ..d.clone() }).sha256);
+        assert_ne!(
+            base,
+            encode(&RecordedDemo { labels: Some(vec![true]), ..d.clone() }).unwrap().sha256
+        );
+        assert_ne!(base, encode(&RecordedDemo { rewards: vec![0.0], ..d.clone() }).unwrap().sha256);
         assert_ne!(content_sha256("a", std::slice::from_ref(&base)), content_sha256("b", &[base]));
+    }
+
+    /// The hash as ciqld computed it before 0006, from the states and next states blobs.
+    fn hash_before_0006(d: &RecordedDemo) -> String {
+        let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
+        let rewards = (!d.rewards.is_empty()).then(|| f64s_to_blob(&d.rewards));
+        let labels = d.labels.as_ref().map(|l| l.iter().map(|&b| u8::from(b)).collect());
+        let (states, next, actions) =
+            (f64s_to_blob(&d.states), f64s_to_blob(&d.next_states), f64s_to_blob(&actions));
+        let mut h = Sha256::new();
+        h.update((d.len() as u64).to_le_bytes());
+        h.update((d.state_dim as u64).to_le_bytes());
+        for part in [Some(&states), Some(&next), Some(&actions), rewards.as_ref(), labels.as_ref()]
+        {
+            match part {
+                Some(bytes) => {
+                    h.update([1u8]);
+                    h.update((bytes.len() as u64).to_le_bytes());
+                    h.update(bytes);
+                }
+                None => h.update([0u8]),
+            }
+        }
+        hex::encode(h.finalize())
+    }
+
+    #[test]
+    fn observations_are_stored_once_and_hash_as_before() {
+        let (n, t) = (3, 4);
+        let obs: Vec<f64> = (0..(t + 1) * n).map(|i| i as f64 * 0.25 - 1.0).collect();
+        let d = RecordedDemo {
+            name: "demo_1".into(),
+            actions: (0..t).map(|i| [i as f64; 7]).collect(),
+            states: obs[..t * n].to_vec(),
+            next_states: obs[n..].to_vec(),
+            state_dim: n,
+            rewards: vec![0.5; t],
+            model_file: None,
+            labels: Some(vec![true, false, true, true]),
+        };
+        let e = encode(&d).unwrap();
+        assert_eq!(e.observations, f64s_to_blob(&obs), "T + 1 rows, once");
+        for variant in [
+            d.clone(),
+            RecordedDemo { rewards: vec![], labels: None, ..d.clone() },
+            RecordedDemo { labels: Some(vec![false; t]), ..d.clone() },
+        ] {
+            assert_eq!(encode(&variant).unwrap().sha256, hash_before_0006(&variant));
+        }
+        let (states, next) = decode_states(&e.observations, None, t, n).unwrap();
+        assert_eq!((states, next), (d.states.clone(), d.next_states.clone()));
+        assert!(
+            decode_states(&e.observations, None, t + 1, n).is_err(),
+            "a length it does not hold"
+        );
+
+        let mut broken = d.clone();
+        broken.next_states[0] += 1e-9;
+        assert!(encode(&broken).is_err(), "next states that are not the states shifted by one");
     }
 }

@@ -1,7 +1,7 @@
 //! Datasets and their trajectories. A trajectory row is stored once by content and shared
 //! by every dataset that lists it; a dataset is its ordered membership.
 use serde::{Deserialize, Serialize};
-use sqlx::Row;
+use sqlx::types::Json;
 
 use super::Store;
 use super::codec;
@@ -28,19 +28,20 @@ impl Format {
         }
     }
 
-    fn parse(s: &str) -> Result<Self> {
+    /// The format named `s` (as [`Self::as_str`] writes it).
+    pub fn parse(s: &str) -> Option<Self> {
         match s {
-            "hdf5" => Ok(Self::Hdf5),
-            "trajectories" => Ok(Self::Trajectories),
-            "combination" => Ok(Self::Combination),
-            "generated" => Ok(Self::Generated),
-            other => Err(Error::Internal(anyhow::anyhow!("stored dataset format {other:?}"))),
+            "hdf5" => Some(Self::Hdf5),
+            "trajectories" => Some(Self::Trajectories),
+            "combination" => Some(Self::Combination),
+            "generated" => Some(Self::Generated),
+            _ => None,
         }
     }
 }
 
 /// A stored dataset, without its arrays.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct DatasetInfo {
     pub id: i64,
     pub name: String,
@@ -48,13 +49,18 @@ pub struct DatasetInfo {
     pub format: Format,
     pub description: String,
     pub content_sha256: String,
+    #[sqlx(try_from = "i64")]
     pub observation_size: usize,
+    #[sqlx(try_from = "i64")]
     pub action_size: usize,
+    #[sqlx(json)]
     pub source: serde_json::Value,
     pub created_at: String,
-    /// Length of each trajectory, in order.
+    /// Length of each trajectory, in order (from its members).
+    #[sqlx(skip)]
     pub lengths: Vec<usize>,
     /// Whether every trajectory carries labels.
+    #[sqlx(skip)]
     pub labelled: bool,
 }
 
@@ -95,7 +101,8 @@ impl Store {
     pub async fn insert_dataset(&self, new: NewDataset) -> Result<(DatasetInfo, bool)> {
         // Hashes first, blobs one trajectory at a time below: holding every trajectory's
         // blobs beside the parsed arrays would double what a large upload costs.
-        let shas: Vec<String> = new.demos.iter().map(|d| codec::encode(d).sha256).collect();
+        let shas: Vec<String> =
+            new.demos.iter().map(|d| Ok(codec::encode(d)?.sha256)).collect::<Result<_>>()?;
         let content = codec::content_sha256(&new.env, &shas);
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         if let Some(id) =
@@ -122,26 +129,25 @@ impl Store {
         )
         .bind(&new.name)
         .bind(&new.env)
-        .bind(new.format.as_str())
+        .bind(new.format)
         .bind(&new.description)
         .bind(&content)
         .bind(new.observation_size as i64)
         .bind(new.action_size as i64)
-        .bind(new.source.to_string())
+        .bind(Json(&new.source))
         .fetch_one(&mut *tx)
         .await?;
         for (position, demo) in new.demos.iter().enumerate() {
-            let e = codec::encode(demo);
+            let e = codec::encode(demo)?;
             sqlx::query(
-                "INSERT INTO trajectories (sha256, length, observation_size, action_size, states, next_states, actions, rewards, labels)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sha256) DO NOTHING",
+                "INSERT INTO trajectories (sha256, length, observation_size, action_size, observations, actions, rewards, labels)
+                 VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sha256) DO NOTHING",
             )
             .bind(&e.sha256)
             .bind(demo.len() as i64)
             .bind(demo.state_dim as i64)
             .bind(new.action_size as i64)
-            .bind(&e.states)
-            .bind(&e.next_states)
+            .bind(&e.observations)
             .bind(&e.actions)
             .bind(&e.rewards)
             .bind(&e.labels)
@@ -172,8 +178,8 @@ impl Store {
         let mut members: Vec<(i64, String, String)> = Vec::new();
         let (mut obs, mut act) = (0i64, 0i64);
         for (dataset, positions) in picks {
-            let rows = sqlx::query(
-                "SELECT dt.position, dt.trajectory_id, dt.name, t.sha256, t.observation_size, t.action_size FROM dataset_trajectories dt
+            let rows: Vec<(i64, String, String, i64, i64)> = sqlx::query_as(
+                "SELECT dt.trajectory_id, dt.name, t.sha256, t.observation_size, t.action_size FROM dataset_trajectories dt
                  JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position",
             )
             .bind(dataset)
@@ -183,9 +189,9 @@ impl Store {
                 let row = rows.get(p).ok_or_else(|| {
                     Error::FailedPrecondition(format!("dataset {dataset} has no trajectory {p}"))
                 })?;
-                obs = row.get(4);
-                act = row.get(5);
-                members.push((row.get(1), row.get(2), row.get(3)));
+                let (trajectory, member_name, sha, o, a) = row.clone();
+                (obs, act) = (o, a);
+                members.push((trajectory, member_name, sha));
             }
         }
         let shas: Vec<String> = members.iter().map(|m| m.2.clone()).collect();
@@ -221,7 +227,7 @@ impl Store {
         .bind(&content)
         .bind(obs)
         .bind(act)
-        .bind(serde_json::json!({ "parts": parts }).to_string())
+        .bind(Json(serde_json::json!({ "parts": parts })))
         .fetch_one(&mut *tx)
         .await?;
         for (position, (trajectory, member_name, _)) in members.iter().enumerate() {
@@ -239,14 +245,20 @@ impl Store {
 
     /// Dataset `id` without its arrays.
     pub async fn dataset(&self, id: i64) -> Result<DatasetInfo> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+        let info: DatasetInfo = sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {INFO_COLUMNS} FROM datasets WHERE id = ?"
         )))
         .bind(id)
         .fetch_optional(&self.pool)
         .await?
         .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
-        self.info(row).await
+        let members: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position"
+        )))
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
+        Ok(with_members(info, &members))
     }
 
     pub async fn dataset_by_name(&self, name: &str) -> Result<DatasetInfo> {
@@ -260,7 +272,7 @@ impl Store {
 
     /// Every dataset (of `env`, when given), oldest first.
     pub async fn datasets(&self, env: Option<&str>) -> Result<Vec<DatasetInfo>> {
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        let infos: Vec<DatasetInfo> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {INFO_COLUMNS} FROM datasets WHERE (?1 IS NULL OR env = ?1) ORDER BY id"
         )))
         .bind(env)
@@ -269,30 +281,20 @@ impl Store {
         // Every listed dataset's members in one query, not one query per dataset.
         let mut members: std::collections::HashMap<i64, Vec<Member>> =
             std::collections::HashMap::new();
-        let all = sqlx::query(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE (?1 IS NULL OR env = ?1)) ORDER BY dt.dataset_id, dt.position")))
+        let all: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE (?1 IS NULL OR env = ?1)) ORDER BY dt.dataset_id, dt.position")))
             .bind(env)
             .fetch_all(&self.pool)
             .await?;
-        for m in &all {
-            members.entry(m.get("dataset_id")).or_default().push(Member::of(m));
+        for m in all {
+            members.entry(m.dataset_id).or_default().push(m);
         }
-        rows.into_iter()
-            .map(|row| {
-                let id: i64 = row.get("id");
-                info(row, members.remove(&id).unwrap_or_default())
+        Ok(infos
+            .into_iter()
+            .map(|info| {
+                let of = members.remove(&info.id).unwrap_or_default();
+                with_members(info, &of)
             })
-            .collect()
-    }
-
-    /// Dataset `id`'s row as [`DatasetInfo`].
-    async fn info(&self, row: sqlx::sqlite::SqliteRow) -> Result<DatasetInfo> {
-        let members = sqlx::query(sqlx::AssertSqlSafe(format!(
-            "{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position"
-        )))
-        .bind(row.get::<i64, _>("id"))
-        .fetch_all(&self.pool)
-        .await?;
-        info(row, members.iter().map(Member::of).collect())
+            .collect())
     }
 
     /// The trajectories of dataset `id`, in order.
@@ -309,44 +311,16 @@ impl Store {
         first: usize,
         limit: usize,
     ) -> Result<Vec<RecordedDemo>> {
-        let rows = sqlx::query(
-            "SELECT dt.name, t.observation_size, t.action_size, t.states, t.next_states, t.actions, t.rewards, t.labels FROM dataset_trajectories dt
-             JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
+        let rows: Vec<StoredTrajectory> = sqlx::query_as(
+            "SELECT dt.name, t.length, t.observation_size, t.action_size, t.observations, t.next_observations, t.actions, t.rewards, t.labels
+             FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
         )
         .bind(id)
         .bind(i64::try_from(limit).unwrap_or(i64::MAX))
         .bind(i64::try_from(first).unwrap_or(i64::MAX))
         .fetch_all(&self.pool)
         .await?;
-        rows.into_iter()
-            .map(|row| {
-                let action_size = row.get::<i64, _>(2) as usize;
-                if action_size != 7 {
-                    return Err(Error::Internal(anyhow::anyhow!(
-                        "stored actions of {action_size} numbers"
-                    )));
-                }
-                let actions = codec::blob_to_f64s(row.get(5), "actions")?;
-                let rewards: Option<Vec<u8>> = row.get(6);
-                let labels: Option<Vec<u8>> = row.get(7);
-                Ok(RecordedDemo {
-                    name: row.get(0),
-                    state_dim: row.get::<i64, _>(1) as usize,
-                    states: codec::blob_to_f64s(row.get(3), "states")?,
-                    next_states: codec::blob_to_f64s(row.get(4), "next_states")?,
-                    actions: actions
-                        .chunks_exact(7)
-                        .map(|c| std::array::from_fn(|i| c[i]))
-                        .collect(),
-                    rewards: rewards
-                        .map(|r| codec::blob_to_f64s(&r, "rewards"))
-                        .transpose()?
-                        .unwrap_or_default(),
-                    model_file: None,
-                    labels: labels.map(|l| l.into_iter().map(|b| b != 0).collect()),
-                })
-            })
-            .collect()
+        rows.into_iter().map(StoredTrajectory::into_demo).collect()
     }
 
     /// Deletes dataset `id` and the trajectories no other dataset lists; refused while a
@@ -392,38 +366,76 @@ impl Store {
     }
 }
 
-/// A dataset member's length and whether it carries labels, as [`MEMBERS`] selects them.
-struct Member {
+/// A trajectory row as [`Store::dataset_demos_page`] selects it.
+#[derive(sqlx::FromRow)]
+struct StoredTrajectory {
+    name: String,
+    #[sqlx(try_from = "i64")]
     length: usize,
-    labelled: bool,
+    #[sqlx(try_from = "i64")]
+    observation_size: usize,
+    #[sqlx(try_from = "i64")]
+    action_size: usize,
+    observations: Vec<u8>,
+    next_observations: Option<Vec<u8>>,
+    actions: Vec<u8>,
+    rewards: Option<Vec<u8>>,
+    labels: Option<Vec<u8>>,
 }
 
-impl Member {
-    fn of(row: &sqlx::sqlite::SqliteRow) -> Self {
-        Self { length: row.get::<i64, _>("length") as usize, labelled: row.get("labelled") }
+impl StoredTrajectory {
+    fn into_demo(self) -> Result<RecordedDemo> {
+        const ACTION_SIZE: usize = 7;
+        if self.action_size != ACTION_SIZE {
+            return Err(Error::Internal(anyhow::anyhow!(
+                "stored actions of {} numbers",
+                self.action_size
+            )));
+        }
+        let (states, next_states) = codec::decode_states(
+            &self.observations,
+            self.next_observations.as_deref(),
+            self.length,
+            self.observation_size,
+        )?;
+        let actions = codec::blob_to_f64s(&self.actions, "actions")?;
+        Ok(RecordedDemo {
+            name: self.name,
+            state_dim: self.observation_size,
+            states,
+            next_states,
+            actions: actions
+                .chunks_exact(ACTION_SIZE)
+                .map(|c| std::array::from_fn(|i| c[i]))
+                .collect(),
+            rewards: self
+                .rewards
+                .map(|r| codec::blob_to_f64s(&r, "rewards"))
+                .transpose()?
+                .unwrap_or_default(),
+            model_file: None,
+            labels: self.labels.map(|l| l.into_iter().map(|b| b != 0).collect()),
+        })
     }
+}
+
+/// A dataset member's length and whether it carries labels, as [`MEMBERS`] selects them.
+#[derive(sqlx::FromRow)]
+struct Member {
+    dataset_id: i64,
+    #[sqlx(try_from = "i64")]
+    length: usize,
+    labelled: bool,
 }
 
 /// The members of datasets, with the dataset id, to be filtered and ordered by the caller.
 const MEMBERS: &str = "SELECT dt.dataset_id, t.length, t.labels IS NOT NULL AS labelled FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id";
 
-fn info(row: sqlx::sqlite::SqliteRow, members: Vec<Member>) -> Result<DatasetInfo> {
-    let id: i64 = row.get("id");
-    let lengths: Vec<usize> = members.iter().map(|m| m.length).collect();
-    let labelled = !members.is_empty() && members.iter().all(|m| m.labelled);
-    let source: String = row.get("source");
-    Ok(DatasetInfo {
-        id,
-        name: row.get("name"),
-        env: row.get("env"),
-        format: Format::parse(row.get("format"))?,
-        description: row.get("description"),
-        content_sha256: row.get("content_sha256"),
-        observation_size: row.get::<i64, _>("observation_size") as usize,
-        action_size: row.get::<i64, _>("action_size") as usize,
-        source: serde_json::from_str(&source).unwrap_or(serde_json::Value::Null),
-        created_at: row.get("created_at"),
-        lengths,
-        labelled,
-    })
+/// The dataset with its members' lengths and labels.
+fn with_members(info: DatasetInfo, members: &[Member]) -> DatasetInfo {
+    DatasetInfo {
+        lengths: members.iter().map(|m| m.length).collect(),
+        labelled: !members.is_empty() && members.iter().all(|m| m.labelled),
+        ..info
+    }
 }

@@ -1,49 +1,15 @@
 //! Training jobs, their datasets and their events. An event is appended with the job's
 //! progress in one statement group, so the row and the stream never disagree.
-use serde::{Deserialize, Serialize};
-use sqlx::Row;
+use sqlx::types::Json;
 
 use super::Store;
 use crate::error::{Error, Result};
+use crate::jobs::{Event, JobState};
+use crate::learn::evaluate::Evaluation;
+use crate::learn::train::TrainConfig;
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum JobState {
-    Queued,
-    Running,
-    Succeeded,
-    Failed,
-    Cancelled,
-}
-
-impl JobState {
-    pub const ALL: [Self; 5] =
-        [Self::Queued, Self::Running, Self::Succeeded, Self::Failed, Self::Cancelled];
-
-    pub fn as_str(self) -> &'static str {
-        match self {
-            Self::Queued => "queued",
-            Self::Running => "running",
-            Self::Succeeded => "succeeded",
-            Self::Failed => "failed",
-            Self::Cancelled => "cancelled",
-        }
-    }
-
-    pub fn is_finished(self) -> bool {
-        matches!(self, Self::Succeeded | Self::Failed | Self::Cancelled)
-    }
-
-    fn parse(s: &str) -> Result<Self> {
-        Self::ALL
-            .into_iter()
-            .find(|v| v.as_str() == s)
-            .ok_or_else(|| Error::Internal(anyhow::anyhow!("stored job state {s:?}")))
-    }
-}
-
-/// A stored job.
-#[derive(Debug, Clone, PartialEq)]
+/// A stored job, as [`JOB_COLUMNS`] selects it.
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct JobRow {
     pub id: i64,
     pub name: String,
@@ -52,23 +18,26 @@ pub struct JobRow {
     pub env: String,
     pub seed: u64,
     pub device: String,
-    /// JSON of the learner's TrainConfig.
-    pub config: String,
+    #[sqlx(json)]
+    pub config: TrainConfig,
     pub report_every: u64,
     pub updates: u64,
     pub step: u64,
     pub attempts: u32,
     pub cancel_requested: bool,
-    /// JSON of the newest evaluation.
-    pub last_evaluation: Option<String>,
+    /// The newest evaluation.
+    #[sqlx(json(nullable))]
+    pub last_evaluation: Option<Evaluation>,
     pub best_success: Option<f64>,
-    /// The update of the checkpoint served as `best`, and JSON of its re-test.
+    /// The update of the checkpoint served as `best`, and its re-test.
     pub best_step: Option<u64>,
-    pub best_tested: Option<String>,
+    #[sqlx(json(nullable))]
+    pub best_tested: Option<Evaluation>,
     pub message: String,
     pub created_at: String,
     pub started_at: Option<String>,
     pub finished_at: Option<String>,
+    #[sqlx(json)]
     pub dataset_ids: Vec<i64>,
     pub policy_id: Option<i64>,
     pub last_seq: i64,
@@ -82,31 +51,31 @@ pub struct NewJob {
     pub env: String,
     pub seed: u64,
     pub device: String,
-    pub config: String,
+    pub config: TrainConfig,
     pub report_every: u64,
     pub updates: u64,
     pub dataset_ids: Vec<i64>,
 }
 
 /// One stored event.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct EventRow {
     pub job_id: i64,
     pub seq: i64,
     pub at: String,
-    /// JSON of the event.
-    pub body: String,
+    #[sqlx(json)]
+    pub body: Event,
 }
 
 /// What an event changes on the job row besides appending it.
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct JobChange {
     pub step: Option<u64>,
-    pub last_evaluation: Option<String>,
+    pub last_evaluation: Option<Evaluation>,
     pub best_success: Option<f64>,
     pub best_step: Option<u64>,
-    /// JSON of the best checkpoint's re-test.
-    pub best_tested: Option<String>,
+    /// The best checkpoint's re-test.
+    pub best_tested: Option<Evaluation>,
 }
 
 /// Filters of [`Store::jobs`]; empty fields filter nothing.
@@ -122,7 +91,7 @@ const JOB_COLUMNS: &str = "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.
     j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,
-    (SELECT group_concat(jd.dataset_id) FROM (SELECT dataset_id FROM job_datasets WHERE job_id = j.id ORDER BY position) jd) AS dataset_ids";
+    (SELECT json_group_array(jd.dataset_id) FROM (SELECT dataset_id FROM job_datasets WHERE job_id = j.id ORDER BY position) jd) AS dataset_ids";
 
 pub(super) type Tx = sqlx::Transaction<'static, sqlx::Sqlite>;
 
@@ -136,20 +105,20 @@ fn change_query(
          best_step = COALESCE(?, best_step), best_tested = COALESCE(?, best_tested) WHERE id = ?",
     )
     .bind(change.step.map(|s| s as i64))
-    .bind(&change.last_evaluation)
+    .bind(change.last_evaluation.map(Json))
     .bind(change.best_success)
     .bind(change.best_step.map(|s| s as i64))
-    .bind(&change.best_tested)
+    .bind(change.best_tested.map(Json))
     .bind(id)
 }
 
-async fn append(tx: &mut Tx, job_id: i64, body: &str) -> Result<EventRow> {
-    let row = sqlx::query("INSERT INTO job_events (job_id, seq, body) VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = ?1), ?2) RETURNING seq, at")
+async fn append(tx: &mut Tx, job_id: i64, body: &Event) -> Result<EventRow> {
+    let (seq, at): (i64, String) = sqlx::query_as("INSERT INTO job_events (job_id, seq, body) VALUES (?1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = ?1), ?2) RETURNING seq, at")
         .bind(job_id)
-        .bind(body)
+        .bind(Json(body))
         .fetch_one(&mut **tx)
         .await?;
-    Ok(EventRow { job_id, seq: row.get(0), at: row.get(1), body: body.to_owned() })
+    Ok(EventRow { job_id, seq, at, body: body.clone() })
 }
 
 /// Inserts queued jobs inside `tx`.
@@ -177,7 +146,7 @@ pub(super) async fn insert_jobs(
         .bind(&job.env)
         .bind(job.seed as i64)
         .bind(&job.device)
-        .bind(&job.config)
+        .bind(Json(&job.config))
         .bind(job.report_every as i64)
         .bind(job.updates as i64)
         .fetch_one(&mut **tx)
@@ -205,20 +174,19 @@ impl Store {
     }
 
     pub async fn job(&self, id: i64) -> Result<JobRow> {
-        let row = sqlx::query(sqlx::AssertSqlSafe(format!(
+        sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs j WHERE j.id = ?"
         )))
         .bind(id)
         .fetch_optional(&self.pool)
         .await?
-        .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
-        job_row(&row)
+        .ok_or_else(|| Error::NotFound(format!("job {id}")))
     }
 
     /// Jobs matching `filter`, newest first.
     pub async fn jobs(&self, filter: &JobFilter) -> Result<Vec<JobRow>> {
         let states: Vec<&str> = filter.states.iter().map(|s| s.as_str()).collect();
-        let rows = sqlx::query(sqlx::AssertSqlSafe(format!(
+        Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
             "SELECT {JOB_COLUMNS} FROM jobs j WHERE (?1 = '' OR instr(?1, ',' || j.state || ',') > 0) AND (?2 IS NULL OR j.algorithm = ?2)
              AND (?3 IS NULL OR EXISTS (SELECT 1 FROM job_datasets d WHERE d.job_id = j.id AND d.dataset_id = ?3)) ORDER BY j.id DESC LIMIT ?4"
         )))
@@ -227,8 +195,7 @@ impl Store {
         .bind(filter.dataset_id)
         .bind(if filter.limit == 0 { 100 } else { i64::from(filter.limit) })
         .fetch_all(&self.pool)
-        .await?;
-        rows.iter().map(job_row).collect()
+        .await?)
     }
 
     /// Marks the oldest queued job running for server start `start_id` and returns it.
@@ -253,12 +220,12 @@ impl Store {
     /// `failed_body(message)`.
     pub async fn requeue_interrupted_jobs(
         &self,
-        cancelled_body: &str,
+        cancelled_body: &Event,
         max_crashes: u32,
-        failed_body: impl Fn(&str) -> String,
+        failed_body: impl Fn(&str) -> Event,
     ) -> Result<Vec<(i64, JobState)>> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let rows = sqlx::query(
+        let rows: Vec<(i64, JobState, i64)> = sqlx::query_as(
             "UPDATE jobs SET crashes = crashes + 1,
              state = CASE WHEN cancel_requested THEN 'cancelled' WHEN crashes + 1 >= ?1 THEN 'failed' ELSE 'queued' END,
              finished_at = CASE WHEN cancel_requested OR crashes + 1 >= ?1 THEN strftime('%Y-%m-%dT%H:%M:%fZ', 'now') END
@@ -268,9 +235,7 @@ impl Store {
         .fetch_all(&mut *tx)
         .await?;
         let mut out = Vec::new();
-        for row in rows {
-            let (id, state, crashes): (i64, JobState, i64) =
-                (row.get(0), JobState::parse(row.get(1))?, row.get(2));
+        for (id, state, crashes) in rows {
             match state {
                 JobState::Cancelled => drop(append(&mut tx, id, cancelled_body).await?),
                 JobState::Failed => {
@@ -311,7 +276,7 @@ impl Store {
     pub async fn append_job_event(
         &self,
         id: i64,
-        body: &str,
+        body: &Event,
         change: &JobChange,
     ) -> Result<EventRow> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
@@ -322,45 +287,49 @@ impl Store {
     }
 
     /// Ends job `id` in `state` with its final event, registering `policy` (if any) in the
-    /// same transaction. Returns the policy's id.
+    /// same transaction. Returns the policy's id and the stored event.
     pub async fn finish_job(
         &self,
         id: i64,
         state: JobState,
         message: &str,
-        body: impl Fn(Option<i64>) -> String,
+        body: impl Fn(Option<i64>) -> Event,
         policy: Option<&super::NewPolicy>,
-    ) -> Result<Option<i64>> {
+    ) -> Result<(Option<i64>, EventRow)> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
         let policy_id = match policy {
             Some(p) => Some(super::policies::insert(&mut tx, Some(id), p).await?),
             None => None,
         };
         sqlx::query("UPDATE jobs SET state = ?, message = ?, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?")
-            .bind(state.as_str())
+            .bind(state)
             .bind(message)
             .bind(id)
             .execute(&mut *tx)
             .await?;
-        append(&mut tx, id, &body(policy_id)).await?;
+        let event = append(&mut tx, id, &body(policy_id)).await?;
         tx.commit().await?;
-        Ok(policy_id)
+        Ok((policy_id, event))
     }
 
-    /// A cancel request: a queued job ends now (with `cancelled_body`); a running one is
-    /// flagged for its next update. Finished jobs are FAILED_PRECONDITION.
-    pub async fn request_cancel(&self, id: i64, cancelled_body: &str) -> Result<JobState> {
+    /// A cancel request: a queued job ends now (with `cancelled_body`, returned as stored); a
+    /// running one is flagged for its next update. Finished jobs are FAILED_PRECONDITION.
+    pub async fn request_cancel(
+        &self,
+        id: i64,
+        cancelled_body: &Event,
+    ) -> Result<(JobState, Option<EventRow>)> {
         let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let state: String = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
+        let state: JobState = sqlx::query_scalar("SELECT state FROM jobs WHERE id = ?")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?
             .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
-        let state = JobState::parse(&state)?;
+        let mut cancelled = None;
         match state {
             JobState::Queued => {
                 sqlx::query("UPDATE jobs SET state = 'cancelled', cancel_requested = 1, finished_at = strftime('%Y-%m-%dT%H:%M:%fZ', 'now') WHERE id = ?").bind(id).execute(&mut *tx).await?;
-                append(&mut tx, id, cancelled_body).await?;
+                cancelled = Some(append(&mut tx, id, cancelled_body).await?);
             }
             JobState::Running => {
                 sqlx::query("UPDATE jobs SET cancel_requested = 1 WHERE id = ?")
@@ -380,54 +349,16 @@ impl Store {
             }
         }
         tx.commit().await?;
-        Ok(state)
+        Ok((state, cancelled))
     }
 
     /// Events of job `id` with seq > `after`, in order, at most `limit`.
     pub async fn job_events(&self, id: i64, after: i64, limit: u32) -> Result<Vec<EventRow>> {
-        let rows = sqlx::query("SELECT seq, at, body FROM job_events WHERE job_id = ? AND seq > ? ORDER BY seq LIMIT ?")
+        Ok(sqlx::query_as("SELECT job_id, seq, at, body FROM job_events WHERE job_id = ? AND seq > ? ORDER BY seq LIMIT ?")
             .bind(id)
             .bind(after)
             .bind(i64::from(limit))
             .fetch_all(&self.pool)
-            .await?;
-        Ok(rows
-            .into_iter()
-            .map(|r| EventRow { job_id: id, seq: r.get(0), at: r.get(1), body: r.get(2) })
-            .collect())
+            .await?)
     }
-}
-
-fn job_row(row: &sqlx::sqlite::SqliteRow) -> Result<JobRow> {
-    let datasets: Option<String> = row.get("dataset_ids");
-    Ok(JobRow {
-        id: row.get("id"),
-        name: row.get("name"),
-        state: JobState::parse(row.get("state"))?,
-        algorithm: row.get("algorithm"),
-        env: row.get("env"),
-        seed: row.get::<i64, _>("seed") as u64,
-        device: row.get("device"),
-        config: row.get("config"),
-        report_every: row.get::<i64, _>("report_every") as u64,
-        updates: row.get::<i64, _>("updates") as u64,
-        step: row.get::<i64, _>("step") as u64,
-        attempts: row.get::<i64, _>("attempts") as u32,
-        cancel_requested: row.get("cancel_requested"),
-        last_evaluation: row.get("last_evaluation"),
-        best_success: row.get("best_success"),
-        best_step: row.get::<Option<i64>, _>("best_step").map(|s| s as u64),
-        best_tested: row.get("best_tested"),
-        message: row.get("message"),
-        created_at: row.get("created_at"),
-        started_at: row.get("started_at"),
-        finished_at: row.get("finished_at"),
-        dataset_ids: datasets
-            .unwrap_or_default()
-            .split(',')
-            .filter_map(|s| s.parse().ok())
-            .collect(),
-        policy_id: row.get("policy_id"),
-        last_seq: row.get("last_seq"),
-    })
 }

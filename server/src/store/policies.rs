@@ -1,12 +1,13 @@
 //! Policies and their checkpoint folders (paths relative to the data folder, with the
 //! sha256 of their files).
-use sqlx::Row;
+use sqlx::types::Json;
 
 use super::Store;
 use crate::error::{Error, Result};
+use crate::learn::evaluate::Evaluation;
 
 /// One checkpoint folder of a policy.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct CheckpointRow {
     /// "best" or "last".
     pub kind: String,
@@ -17,7 +18,8 @@ pub struct CheckpointRow {
     pub sha256: String,
     pub bytes: u64,
     /// The checkpoint's re-test on held-out episodes, when there was one.
-    pub tested: Option<crate::learn::evaluate::Evaluation>,
+    #[sqlx(json(nullable))]
+    pub tested: Option<Evaluation>,
 }
 
 /// A policy to register.
@@ -31,19 +33,24 @@ pub struct NewPolicy {
     pub checkpoints: Vec<CheckpointRow>,
 }
 
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, PartialEq, sqlx::FromRow)]
 pub struct PolicyRow {
     pub id: i64,
     pub job_id: Option<i64>,
     pub name: String,
     pub algorithm: String,
     pub env: String,
+    #[sqlx(try_from = "i64")]
     pub observation_size: usize,
+    #[sqlx(try_from = "i64")]
     pub action_size: usize,
     pub created_at: String,
+    /// Read by a second query.
+    #[sqlx(skip)]
     pub checkpoints: Vec<CheckpointRow>,
-    /// JSON of the training job's newest evaluation.
-    pub last_evaluation: Option<String>,
+    /// The training job's newest evaluation.
+    #[sqlx(json(nullable))]
+    pub last_evaluation: Option<Evaluation>,
 }
 
 pub(super) async fn insert(
@@ -61,7 +68,6 @@ pub(super) async fn insert(
         .fetch_one(&mut **tx)
         .await?;
     for c in &p.checkpoints {
-        let tested = c.tested.map(|e| serde_json::to_string(&e).expect("evaluations serialise"));
         sqlx::query("INSERT INTO checkpoints (policy_id, kind, step, success_rate, path, sha256, bytes, tested) VALUES (?, ?, ?, ?, ?, ?, ?, ?)")
             .bind(id)
             .bind(&c.kind)
@@ -70,7 +76,7 @@ pub(super) async fn insert(
             .bind(&c.path)
             .bind(&c.sha256)
             .bind(c.bytes as i64)
-            .bind(tested)
+            .bind(c.tested.map(Json))
             .execute(&mut **tx)
             .await?;
     }
@@ -100,7 +106,7 @@ impl Store {
         env: Option<&str>,
         id: Option<i64>,
     ) -> Result<Vec<PolicyRow>> {
-        let rows = sqlx::query(
+        let mut policies: Vec<PolicyRow> = sqlx::query_as(
             "SELECT p.id, p.job_id, p.name, p.algorithm, p.env, p.observation_size, p.action_size, p.created_at, j.last_evaluation FROM policies p
              LEFT JOIN jobs j ON j.id = p.job_id WHERE (?1 IS NULL OR p.job_id = ?1) AND (?2 IS NULL OR p.env = ?2) AND (?3 IS NULL OR p.id = ?3) ORDER BY p.id",
         )
@@ -109,37 +115,12 @@ impl Store {
         .bind(id)
         .fetch_all(&self.pool)
         .await?;
-        let mut out = Vec::with_capacity(rows.len());
-        for row in rows {
-            let id: i64 = row.get(0);
-            let checkpoints = sqlx::query("SELECT kind, step, success_rate, path, sha256, bytes, tested FROM checkpoints WHERE policy_id = ? ORDER BY kind")
-                .bind(id)
+        for p in &mut policies {
+            p.checkpoints = sqlx::query_as("SELECT kind, step, success_rate, path, sha256, bytes, tested FROM checkpoints WHERE policy_id = ? ORDER BY kind")
+                .bind(p.id)
                 .fetch_all(&self.pool)
-                .await?
-                .into_iter()
-                .map(|c| CheckpointRow {
-                    kind: c.get(0),
-                    step: c.get::<i64, _>(1) as u64,
-                    success_rate: c.get(2),
-                    path: c.get(3),
-                    sha256: c.get(4),
-                    bytes: c.get::<i64, _>(5) as u64,
-                    tested: c.get::<Option<String>, _>(6).and_then(|j| serde_json::from_str(&j).ok()),
-                })
-                .collect();
-            out.push(PolicyRow {
-                id,
-                job_id: row.get(1),
-                name: row.get(2),
-                algorithm: row.get(3),
-                env: row.get(4),
-                observation_size: row.get::<i64, _>(5) as usize,
-                action_size: row.get::<i64, _>(6) as usize,
-                created_at: row.get(7),
-                checkpoints,
-                last_evaluation: row.get(8),
-            });
+                .await?;
         }
-        Ok(out)
+        Ok(policies)
     }
 }

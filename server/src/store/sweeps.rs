@@ -1,5 +1,5 @@
 //! Sweeps: a grid of ordinary jobs made by one request, and where each job sits in it.
-use sqlx::Row;
+use sqlx::types::Json;
 
 use super::jobs::{JobRow, insert_jobs};
 use super::{NewJob, Store};
@@ -18,8 +18,8 @@ pub struct SweepCell {
 pub struct SweepRow {
     pub id: i64,
     pub name: String,
-    /// JSON of the request's axes and shared settings.
-    pub spec: String,
+    /// The request's axes and shared settings.
+    pub spec: serde_json::Value,
     pub created_at: String,
     pub jobs: Vec<(SweepCell, JobRow)>,
 }
@@ -29,7 +29,7 @@ impl Store {
     pub async fn insert_sweep(
         &self,
         name: &str,
-        spec: &str,
+        spec: &serde_json::Value,
         jobs: &[(SweepCell, NewJob)],
         max_queued: usize,
     ) -> Result<i64> {
@@ -37,7 +37,7 @@ impl Store {
         let id: i64 =
             sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES (?, ?) RETURNING id")
                 .bind(name)
-                .bind(spec)
+                .bind(Json(spec))
                 .fetch_one(&mut *tx)
                 .await?;
         let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
@@ -58,23 +58,26 @@ impl Store {
     }
 
     pub async fn sweep(&self, id: i64) -> Result<SweepRow> {
-        let row = sqlx::query("SELECT id, name, spec, created_at FROM sweeps WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
-        let cells = sqlx::query("SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = ? ORDER BY job_id").bind(id).fetch_all(&self.pool).await?;
+        let (name, Json(spec), created_at): (String, Json<serde_json::Value>, String) =
+            sqlx::query_as("SELECT name, spec, created_at FROM sweeps WHERE id = ?")
+                .bind(id)
+                .fetch_optional(&self.pool)
+                .await?
+                .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
+        let cells: Vec<(i64, String, i64, f64, u64)> = sqlx::query_as(
+            "SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = ? ORDER BY job_id",
+        )
+        .bind(id)
+        .fetch_all(&self.pool)
+        .await?;
         let mut jobs = Vec::with_capacity(cells.len());
-        for c in cells {
-            let cell = SweepCell {
-                algorithm: c.get(1),
-                dataset_id: c.get(2),
-                theta_n_deg: c.get(3),
-                seed: c.get::<i64, _>(4) as u64,
-            };
-            jobs.push((cell, self.job(c.get(0)).await?));
+        for (job, algorithm, dataset_id, theta_n_deg, seed) in cells {
+            jobs.push((
+                SweepCell { algorithm, dataset_id, theta_n_deg, seed },
+                self.job(job).await?,
+            ));
         }
-        Ok(SweepRow { id, name: row.get(1), spec: row.get(2), created_at: row.get(3), jobs })
+        Ok(SweepRow { id, name, spec, created_at, jobs })
     }
 
     /// Every sweep, newest first.
