@@ -14,7 +14,7 @@ use crate::jobs::{Scheduler, SchedulerConfig};
 use crate::learn::checkpoint::{self, Manifest};
 use crate::learn::learner::{Learner, LearnerConfig};
 use crate::learn::objectives::Algorithm;
-use crate::store::{CheckpointRow, NewPolicy, Store};
+use crate::store::Store;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct ServeReport {
@@ -80,25 +80,10 @@ async fn register(
             (dir, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
         }
     };
-    let manifest: Manifest = serde_json::from_slice(&std::fs::read(dir.join("manifest.json"))?)?;
-    let (sha256, bytes) = checkpoint::digest(&dir)?;
-    let policy = NewPolicy {
-        name: "bench".into(),
-        algorithm: manifest.learner.algorithm.name().into(),
-        env: manifest.env.id.clone(),
-        observation_size: manifest.env.observation_size,
-        action_size: manifest.env.action_size,
-        checkpoints: vec![CheckpointRow {
-            kind: "last".into(),
-            step: manifest.updates as u64,
-            success_rate: manifest.success_rate,
-            path: dir.to_string_lossy().into_owned(),
-            sha256,
-            bytes,
-            tested: None,
-        }],
-    };
-    Ok((store.insert_policy(&policy).await?, manifest.env.observation_size, label))
+    let policy =
+        crate::serving::policy_from_folders("bench".into(), None, &[("last", dir)], data_dir)?;
+    let obs = policy.observation_size;
+    Ok((store.insert_policy(&policy).await?, obs, label))
 }
 
 fn percentile(sorted: &[f64], p: f64) -> f64 {

@@ -13,9 +13,9 @@ use super::hub::EventHub;
 use super::{Event, JobState};
 use crate::demos::robosuite_hdf5::RecordedDemo;
 use crate::error::{Error, Result};
-use crate::learn::{checkpoint, parse_device, train};
+use crate::learn::{parse_device, train};
 use crate::sim::registry::CompiledEnv;
-use crate::store::{CheckpointRow, EventRow, JobChange, JobRow, NewPolicy, Store};
+use crate::store::{EventRow, JobChange, JobRow, NewPolicy, Store};
 
 #[derive(Debug, Clone)]
 pub struct SchedulerConfig {
@@ -455,38 +455,10 @@ async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec
 
 /// The policy a finished job registers: its best checkpoint (if it evaluated) and its last.
 fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) -> Result<NewPolicy> {
-    let mut checkpoints = Vec::new();
-    let mut sizes = None;
-    for kind in ["best", "last"] {
-        let dir = out.join(kind);
-        if !dir.exists() {
-            continue;
-        }
-        let manifest: checkpoint::Manifest = serde_json::from_slice(
-            &std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?,
-        )
-        .map_err(|e| Error::Internal(e.into()))?;
-        let (sha256, bytes) = checkpoint::digest(&dir)?;
-        sizes = Some((manifest.env.observation_size, manifest.env.action_size));
-        let path = dir.strip_prefix(data_dir).unwrap_or(&dir).to_string_lossy().into_owned();
-        checkpoints.push(CheckpointRow {
-            kind: kind.to_owned(),
-            step: manifest.updates as u64,
-            success_rate: manifest.success_rate,
-            path,
-            sha256,
-            bytes,
-            tested: manifest.tested,
-        });
-    }
-    let (observation_size, action_size) = sizes
-        .ok_or_else(|| Error::Internal(anyhow::anyhow!("job {} left no checkpoint", job.id)))?;
-    Ok(NewPolicy {
-        name: if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() },
-        algorithm: job.algorithm.clone(),
-        env: job.env.clone(),
-        observation_size,
-        action_size,
-        checkpoints,
-    })
+    let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
+    let folders = [("best", out.join("best")), ("last", out.join("last"))];
+    let mut policy =
+        crate::serving::policy_from_folders(name, Some(job.algorithm.clone()), &folders, data_dir)?;
+    policy.env = job.env.clone();
+    Ok(policy)
 }

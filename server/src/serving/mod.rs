@@ -3,7 +3,8 @@
 //! Act calls that arrive while a forward pass runs are batched into the next one, so many
 //! concurrent callers cost one forward pass each round instead of one each.
 use std::collections::HashMap;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 
 use tokio::sync::oneshot;
@@ -11,12 +12,15 @@ use tokio::sync::oneshot;
 use crate::error::{Error, Result};
 use crate::learn::checkpoint;
 use crate::learn::learner::Learner;
-use crate::store::{CheckpointRow, PolicyRow, Store};
+use crate::store::{CheckpointRow, NewPolicy, PolicyRow, Store};
 
 /// Rows per forward pass, at most.
 pub const MAX_BATCH_ROWS: usize = 1024;
 /// Checkpoints kept loaded.
 pub const CACHE_CAPACITY: usize = 16;
+/// Act requests waiting for one checkpoint's thread, at most; past it a call is
+/// RESOURCE_EXHAUSTED (retry) instead of queueing without bound behind a busy policy.
+pub const MAX_QUEUED_REQUESTS: usize = 4096;
 
 struct Request {
     observations: Vec<f32>,
@@ -29,19 +33,25 @@ struct Request {
 pub struct Loaded {
     pub policy: PolicyRow,
     pub checkpoint: CheckpointRow,
-    requests: mpsc::Sender<Request>,
+    requests: mpsc::SyncSender<Request>,
 }
 
 impl Loaded {
     /// Actions for `rows` observations (row-major), the mean of the policy or a sample.
     pub async fn act(&self, observations: Vec<f32>, rows: usize, sample: bool) -> Result<Vec<f32>> {
         let (reply, answer) = oneshot::channel();
-        self.requests.send(Request { observations, rows, sample, reply }).map_err(|_| {
-            Error::Internal(anyhow::anyhow!(
-                "the inference thread of policy {} stopped",
-                self.policy.id
-            ))
-        })?;
+        self.requests.try_send(Request { observations, rows, sample, reply }).map_err(
+            |e| match e {
+                mpsc::TrySendError::Full(_) => Error::ResourceExhausted(format!(
+                    "policy {} has {MAX_QUEUED_REQUESTS} act requests waiting; retry shortly",
+                    self.policy.id
+                )),
+                mpsc::TrySendError::Disconnected(_) => Error::Internal(anyhow::anyhow!(
+                    "the inference thread of policy {} stopped",
+                    self.policy.id
+                )),
+            },
+        )?;
         let mut actions = answer.await.map_err(|_| {
             Error::Internal(anyhow::anyhow!(
                 "the inference thread of policy {} dropped a request",
@@ -129,14 +139,21 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
     }
 }
 
-/// Loaded checkpoints by (policy, kind), each with the tick of its last use.
-type LoadedByKey = HashMap<(i64, String), (u64, Arc<Loaded>)>;
+/// A checkpoint in the cache: (policy, kind).
+type Key = (i64, String);
+/// Loaded checkpoints, each with the tick of its last use.
+type LoadedByKey = HashMap<Key, (u64, Arc<Loaded>)>;
+/// The gate of each checkpoint being loaded.
+type Gates = HashMap<Key, Arc<tokio::sync::Mutex<()>>>;
 
 /// The loaded checkpoints, by (policy, kind).
 pub struct PolicyCache {
     store: Store,
     data_dir: PathBuf,
     loaded: Mutex<(LoadedByKey, u64)>,
+    /// One gate per checkpoint being loaded: concurrent first calls wait for one load.
+    loading: Mutex<Gates>,
+    loads: AtomicUsize,
 }
 
 impl std::fmt::Debug for PolicyCache {
@@ -147,7 +164,18 @@ impl std::fmt::Debug for PolicyCache {
 
 impl PolicyCache {
     pub fn new(store: Store, data_dir: PathBuf) -> Self {
-        Self { store, data_dir, loaded: Mutex::new((HashMap::new(), 0)) }
+        Self {
+            store,
+            data_dir,
+            loaded: Mutex::new((HashMap::new(), 0)),
+            loading: Mutex::new(HashMap::new()),
+            loads: AtomicUsize::new(0),
+        }
+    }
+
+    /// Checkpoints loaded from disk so far (each load digests and reads the files).
+    pub fn loads(&self) -> usize {
+        self.loads.load(Ordering::Relaxed)
     }
 
     /// The policy and its checkpoint `kind` ("best", "last", or "" for best where there is
@@ -226,19 +254,175 @@ impl PolicyCache {
             self.insert(&[asked], &hit);
             return Ok(hit);
         }
+        // Single flight: the first caller loads, the others wait for it and find the hit.
+        let gate = self
+            .loading
+            .lock()
+            .expect("policy cache loads")
+            .entry(resolved.clone())
+            .or_default()
+            .clone();
+        let _turn = gate.lock().await;
+        if let Some(hit) = self.lookup(&resolved) {
+            self.insert(&[asked], &hit);
+            return Ok(hit);
+        }
+        let loaded = self.load(policy, checkpoint).await;
+        self.loading.lock().expect("policy cache loads").remove(&resolved);
+        let loaded = loaded?;
+        let keys = if asked == resolved { vec![resolved] } else { vec![asked, resolved] };
+        self.insert(&keys, &loaded);
+        Ok(loaded)
+    }
+
+    /// Loads the checkpoint (off the executor) and starts its inference thread.
+    async fn load(
+        self: &Arc<Self>,
+        policy: PolicyRow,
+        checkpoint: CheckpointRow,
+    ) -> Result<Arc<Loaded>> {
+        self.loads.fetch_add(1, Ordering::Relaxed);
         let this = self.clone();
         let (p, c) = (policy.clone(), checkpoint.clone());
         let learner = tokio::task::spawn_blocking(move || this.load_learner(&p, &c))
             .await
             .map_err(|e| Error::Internal(e.into()))??;
-        let (requests, receiver) = mpsc::channel();
+        let (requests, receiver) = mpsc::sync_channel(MAX_QUEUED_REQUESTS);
         std::thread::Builder::new()
-            .name(format!("policy-{policy_id}-{}", checkpoint.kind))
+            .name(format!("policy-{}-{}", policy.id, checkpoint.kind))
             .spawn(move || infer(learner, receiver))
             .map_err(|e| Error::Internal(e.into()))?;
-        let loaded = Arc::new(Loaded { policy, checkpoint, requests });
-        let keys = if asked == resolved { vec![resolved] } else { vec![asked, resolved] };
-        self.insert(&keys, &loaded);
-        Ok(loaded)
+        Ok(Arc::new(Loaded { policy, checkpoint, requests }))
+    }
+}
+
+/// The policy a set of checkpoint folders makes: `folders` are (kind, folder) pairs, the
+/// missing ones skipped; each folder's manifest gives its update and success, its files'
+/// digest is recorded, and its path is kept relative to `data_dir` where it lies inside.
+/// `algorithm` defaults to the manifests'.
+pub fn policy_from_folders(
+    name: String,
+    algorithm: Option<String>,
+    folders: &[(&str, PathBuf)],
+    data_dir: &Path,
+) -> Result<NewPolicy> {
+    let mut checkpoints = Vec::new();
+    let mut first: Option<checkpoint::Manifest> = None;
+    for (kind, dir) in folders {
+        if !dir.exists() {
+            continue;
+        }
+        let manifest: checkpoint::Manifest = serde_json::from_slice(
+            &std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?,
+        )
+        .map_err(|e| Error::Internal(e.into()))?;
+        let (sha256, bytes) = checkpoint::digest(dir)?;
+        checkpoints.push(CheckpointRow {
+            kind: (*kind).to_owned(),
+            step: manifest.updates as u64,
+            success_rate: manifest.success_rate,
+            path: dir.strip_prefix(data_dir).unwrap_or(dir).to_string_lossy().into_owned(),
+            sha256,
+            bytes,
+            tested: manifest.tested,
+        });
+        first.get_or_insert(manifest);
+    }
+    let manifest = first.ok_or_else(|| {
+        Error::Internal(anyhow::anyhow!("policy {name:?}: none of its checkpoint folders exists"))
+    })?;
+    Ok(NewPolicy {
+        name,
+        algorithm: algorithm.unwrap_or_else(|| manifest.learner.algorithm.name().to_owned()),
+        env: manifest.env.id.clone(),
+        observation_size: manifest.env.observation_size,
+        action_size: manifest.env.action_size,
+        checkpoints,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::learn::checkpoint::Manifest;
+    use crate::learn::learner::LearnerConfig;
+    use crate::learn::objectives::Algorithm;
+
+    /// A store in `dir` holding one freshly initialised policy; its id.
+    async fn policy(dir: &Path) -> (Store, i64) {
+        let store = Store::open(dir).await.unwrap();
+        let config = LearnerConfig { hidden: vec![32, 32], ..LearnerConfig::new(Algorithm::CiqlA) };
+        let spec = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
+        let learner = Learner::new(
+            config.clone(),
+            spec.observation_size,
+            spec.action_size,
+            0.5,
+            tch::Device::Cpu,
+            0,
+        )
+        .unwrap();
+        let folder = dir.join("p").join("last");
+        let manifest = Manifest {
+            learner: config,
+            env: spec,
+            mean_confidence: 0.5,
+            updates: 0,
+            success_rate: None,
+            tested: None,
+        };
+        checkpoint::save(&learner, &manifest, &folder).unwrap();
+        let new = policy_from_folders("p".into(), None, &[("last", folder)], dir).unwrap();
+        assert_eq!(new.checkpoints[0].path, "p/last", "kept relative to the data folder");
+        (store.clone(), store.insert_policy(&new).await.unwrap())
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_first_calls_load_a_checkpoint_once() {
+        let dir = tempfile::tempdir().unwrap();
+        let (store, id) = policy(dir.path()).await;
+        let cache = Arc::new(PolicyCache::new(store, dir.path().to_owned()));
+        let calls: Vec<_> = (0..32)
+            .map(|i| {
+                let cache = cache.clone();
+                // Half ask for the default checkpoint, half name it.
+                tokio::spawn(
+                    async move { cache.get(id, if i % 2 == 0 { "" } else { "last" }).await },
+                )
+            })
+            .collect();
+        let mut loaded = Vec::new();
+        for call in calls {
+            loaded.push(call.await.unwrap().unwrap());
+        }
+        assert_eq!(cache.loads(), 1, "32 concurrent first calls, one load");
+        assert!(loaded.iter().all(|l| Arc::ptr_eq(l, &loaded[0])));
+        let actions = loaded[0].act(vec![0.0; 50], 1, false).await.unwrap();
+        assert_eq!(actions.len(), 7);
+        // A missing policy is an error for every caller and loads nothing.
+        assert!(matches!(cache.get(id + 1, "").await, Err(Error::NotFound(_))));
+        assert_eq!(cache.loads(), 1);
+    }
+
+    #[tokio::test]
+    async fn a_full_queue_refuses_instead_of_growing() {
+        let dir = tempfile::tempdir().unwrap();
+        let (store, id) = policy(dir.path()).await;
+        let policy = store.policy(id).await.unwrap();
+        let checkpoint = policy.checkpoints[0].clone();
+        // A thread that is busy: nothing drains the queue.
+        let (requests, _receiver) = mpsc::sync_channel(MAX_QUEUED_REQUESTS);
+        let loaded = Loaded { policy, checkpoint, requests };
+        let mut waiting = Vec::new();
+        for _ in 0..MAX_QUEUED_REQUESTS {
+            let (reply, answer) = oneshot::channel();
+            let r = Request { observations: vec![0.0; 50], rows: 1, sample: false, reply };
+            loaded.requests.try_send(r).map_err(|_| ()).unwrap();
+            waiting.push(answer);
+        }
+        match loaded.act(vec![0.0; 50], 1, false).await {
+            Err(Error::ResourceExhausted(m)) => assert!(m.contains("retry"), "{m}"),
+            other => panic!("{:?}", other.map(|a| a.len())),
+        }
     }
 }
