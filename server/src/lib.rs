@@ -6,12 +6,18 @@
 //! - [`bounds`] (domain): the range of every number a request may set, in one table.
 //! - [`config`]: what `ciqld serve` is told (address, data folder), every field documented.
 //! - [`error`]: the one domain error type; [`api::status`] maps it once onto gRPC codes.
-//! - [`store`]: the SQLite database in the data folder. All SQL lives here; migrations are
-//!   the numbered files in `migrations/`, applied at start-up.
+//! - [`store`]: the SQLite database in the data folder. All SQL lives here; rows are read
+//!   through `sqlx::FromRow` (structured columns as `Json<T>`, domain enums through
+//!   `text_column!`); migrations are the numbered files in `migrations/`, applied at
+//!   start-up and pinned by checksum once landed.
 //! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
 //!   and parity checks against recorded robosuite data.
 //! - [`demos`] (domain): demonstrations and the file formats they arrive in.
 //! - [`learn`] (domain): confidence scoring and the learners (IQ-Learn, CIQL).
+//! - [`jobs`] (domain): job states and events, the scheduler, the per-job live event hub
+//!   that Watch follows, and the sweep reports.
+//! - [`serving`] (domain): loaded policies (single-flight loads, a bounded queue and an
+//!   inference thread per checkpoint, batching concurrent calls).
 //! - [`daemon`]: the server process as a library: [`Server::bind`] (folder lock, database,
 //!   port) then [`Server::run`] until a shutdown future completes; [`serve`] does both.
 //! - [`cli`]: ciqld's command line (`serve`, and the offline train, eval, env, demos and

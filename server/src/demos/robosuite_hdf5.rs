@@ -17,7 +17,7 @@ use crate::error::{Error, Result};
 pub struct RecordedDemo {
     /// Its group name, e.g. `demo_7`.
     pub name: String,
-    pub actions: Vec<[f64; 7]>,
+    pub actions: Vec<crate::sim::Action>,
     /// Row-major T x `state_dim`.
     pub states: Vec<f64>,
     pub next_states: Vec<f64>,
@@ -114,7 +114,7 @@ pub fn read_with(
     let mut demos = Vec::with_capacity(groups.len());
     for (name, group) in groups {
         let key = |field: &str| format!("data/{name}/{field}");
-        let (actions, t) = tally.actions(&group, &key("actions"), 7)?;
+        let (actions, t) = tally.actions(&group, &key("actions"), crate::sim::ACTION_SIZE)?;
         let rows = Rows::Exactly(t);
         let (states, _, state_dim) =
             hdf5::read(&group, "states", &key("states"), Shape { rows, width, vector: false })?;
@@ -132,7 +132,10 @@ pub fn read_with(
         let model_file = group.attrs().ok().and_then(|a| a.get("model_file").and_then(string_attr));
         demos.push(RecordedDemo {
             name,
-            actions: actions.chunks_exact(7).map(|c| std::array::from_fn(|i| c[i])).collect(),
+            actions: actions
+                .chunks_exact(crate::sim::ACTION_SIZE)
+                .map(|c| std::array::from_fn(|i| c[i]))
+                .collect(),
             states,
             next_states,
             state_dim,
@@ -159,7 +162,10 @@ pub fn write(path: &Path, file: &RecordedFile) -> Result<()> {
         let d = demo.state_dim as u64;
         let mut group = data.create_group(&demo.name);
         let actions: Vec<f64> = demo.actions.iter().flatten().copied().collect();
-        group.create_dataset("actions").with_f64_data(&actions).with_shape(&[t, 7]);
+        group
+            .create_dataset("actions")
+            .with_f64_data(&actions)
+            .with_shape(&[t, crate::sim::ACTION_SIZE as u64]);
         group.create_dataset("states").with_f64_data(&demo.states).with_shape(&[t, d]);
         group.create_dataset("next_states").with_f64_data(&demo.next_states).with_shape(&[t, d]);
         group.create_dataset("rewards").with_f64_data(&demo.rewards);

@@ -133,7 +133,7 @@ enum Noise {
 struct Recorder {
     obs: Vec<Vec<f64>>,
     sim: Vec<Vec<f64>>,
-    actions: Vec<[f64; 7]>,
+    actions: Vec<crate::sim::Action>,
     rewards: Vec<f64>,
     labels: Vec<bool>,
     success: bool,

@@ -118,7 +118,7 @@ impl ReplayBuffer {
         self.len == 0
     }
 
-    pub fn push(&mut self, obs: &[f64], act: &[f64; 7], next_obs: &[f64], done: bool) {
+    pub fn push(&mut self, obs: &[f64], act: &crate::sim::Action, next_obs: &[f64], done: bool) {
         let (o, h) = (self.obs_dim, self.head);
         for (dst, src) in self.obs[h * o..(h + 1) * o].iter_mut().zip(obs) {
             *dst = *src as f32;

@@ -109,7 +109,7 @@ pub(crate) fn to_f32(obs: &[f64]) -> Vec<f32> {
 }
 
 /// The first (only) action of a policy output, as the environment takes it.
-pub(crate) fn to_action(a: &[f32]) -> [f64; 7] {
+pub(crate) fn to_action(a: &[f32]) -> crate::sim::Action {
     std::array::from_fn(|i| f64::from(a[i]))
 }
 

@@ -427,7 +427,7 @@ impl Collector {
         self.push(std::array::from_fn(|_| rng.random_range(-1.0..=1.0)));
     }
 
-    fn push(&mut self, action: [f64; 7]) {
+    fn push(&mut self, action: crate::sim::Action) {
         let step = self.env.step(&action);
         // Episodes end by truncation only: the stored transition is not terminal.
         self.agent.push(&self.obs, &action, &step.observation, false);

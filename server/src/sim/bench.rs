@@ -30,7 +30,7 @@ fn steps_per_sec(compiled: &CompiledEnv, steps: usize, seed: u64) -> Result<f64>
     env.reset(seed);
     let start = Instant::now();
     for _ in 0..steps {
-        let action: [f64; 7] = std::array::from_fn(|_| rng.random_range(-1.0..=1.0));
+        let action: super::Action = std::array::from_fn(|_| rng.random_range(-1.0..=1.0));
         if env.step(&action).truncated {
             env.reset(rng.random());
         }

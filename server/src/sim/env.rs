@@ -416,7 +416,7 @@ impl Env {
 
     /// Applies one action `[dx, dy, dz, droll, dpitch, dyaw, grip]` (each clipped to [-1, 1])
     /// for one control period.
-    pub fn step(&mut self, action: &[f64; 7]) -> Step {
+    pub fn step(&mut self, action: &super::Action) -> Step {
         let arm_action: [f64; 6] = std::array::from_fn(|i| action[i].clamp(-1.0, 1.0));
         let grip = action[6].clamp(-1.0, 1.0);
         let robot = self.robot.clone();

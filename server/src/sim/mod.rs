@@ -24,3 +24,10 @@ pub mod registry;
 pub mod robot;
 pub mod scene;
 pub mod stack;
+
+/// Numbers in one action of every ciql environment (the OSC_POSE controller and the
+/// gripper): `[dx, dy, dz, droll, dpitch, dyaw, grip]`. Specs report it as `action_size`.
+pub const ACTION_SIZE: usize = 7;
+
+/// One action, each number in [-1, 1].
+pub type Action = [f64; ACTION_SIZE];

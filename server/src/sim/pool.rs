@@ -36,7 +36,7 @@ impl EnvPool {
     }
 
     /// Steps environment i with `actions[i]`.
-    pub fn step(&mut self, actions: &[[f64; 7]]) -> Vec<Step> {
+    pub fn step(&mut self, actions: &[super::Action]) -> Vec<Step> {
         assert_eq!(actions.len(), self.envs.len(), "one action per environment");
         self.map(|env, i| env.step(&actions[i]))
     }
@@ -48,7 +48,7 @@ impl EnvPool {
 
     /// Steps the environments that have an action (`actions[i]`), in parallel; the others
     /// stay where they are and give `None`.
-    pub fn step_some(&mut self, actions: &[Option<[f64; 7]>]) -> Vec<Option<Step>> {
+    pub fn step_some(&mut self, actions: &[Option<super::Action>]) -> Vec<Option<Step>> {
         assert_eq!(actions.len(), self.envs.len(), "one entry per environment");
         self.map(|env, i| actions[i].map(|a| env.step(&a)))
     }

@@ -57,7 +57,7 @@ impl EnvSpec {
 /// Every environment this build knows.
 pub const ENV_IDS: [&str; 2] = ["iiwa-lift-v1", "iiwa-stack-v1"];
 
-const ACTION_MEANING: [&str; 7] = [
+const ACTION_MEANING: [&str; super::ACTION_SIZE] = [
     "dx: end-effector x step, +-0.05 m",
     "dy: end-effector y step, +-0.05 m",
     "dz: end-effector z step, +-0.05 m",

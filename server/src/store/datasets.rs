@@ -385,8 +385,7 @@ struct StoredTrajectory {
 
 impl StoredTrajectory {
     fn into_demo(self) -> Result<RecordedDemo> {
-        const ACTION_SIZE: usize = 7;
-        if self.action_size != ACTION_SIZE {
+        if self.action_size != crate::sim::ACTION_SIZE {
             return Err(Error::Internal(anyhow::anyhow!(
                 "stored actions of {} numbers",
                 self.action_size
@@ -405,7 +404,7 @@ impl StoredTrajectory {
             states,
             next_states,
             actions: actions
-                .chunks_exact(ACTION_SIZE)
+                .chunks_exact(crate::sim::ACTION_SIZE)
                 .map(|c| std::array::from_fn(|i| c[i]))
                 .collect(),
             rewards: self
