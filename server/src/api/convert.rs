@@ -4,11 +4,13 @@ use crate::learn::precision::PrecisionSetting;
 use ciql_proto::v1 as pb;
 
 use crate::error::{Error, Result};
+use crate::jobs::plan::JobRequest;
 use crate::jobs::{Event, JobState};
 use crate::learn::confidence::{ActuatorRule, ConfidenceParams, ConfidenceSummary, HISTOGRAM_BINS};
 use crate::learn::learner::{FilterForm, Init, UpdateMetrics};
 use crate::learn::objectives::{Algorithm, Chi2Weighting};
 use crate::learn::train::{Evaluation, TrainConfig, WarmupPolicy};
+use crate::sim::registry;
 use crate::store::{DatasetInfo, EventRow, Format, JobRow, PolicyRow};
 
 /// A name users pick: 1 to 100 of letters, digits, '.', '_', '-'.
@@ -180,6 +182,33 @@ pub fn score_summary_to_pb(
 /// Every value is checked against its bound ([`crate::bounds::train`]) by
 /// `TrainConfig::validate`; widths are converted with checks, never truncated. Returns it
 /// with the progress-report interval.
+/// A CreateJob request as the domain's [`JobRequest`]: names, env, device, confidence,
+/// settings and seeds checked (the datasets are the planner's to check).
+pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
+    let algorithm = Algorithm::parse(&r.algorithm)?;
+    if !r.name.is_empty() {
+        name("name", &r.name)?;
+    }
+    let env = (!r.env.is_empty()).then(|| registry::spec(&r.env).map(|s| s.id)).transpose()?;
+    let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
+    crate::learn::parse_device(&device)?;
+    let confidence = confidence_from_pb(r.confidence.as_ref(), "confidence")?;
+    let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+    crate::bounds::train::SEEDS.check(seeds.len())?;
+    let settings = r.settings.clone().unwrap_or_default();
+    let (config, report_every) = train_config(algorithm, &settings, confidence, seeds[0])?;
+    Ok(JobRequest {
+        name: r.name.clone(),
+        algorithm,
+        dataset_ids: r.dataset_ids.clone(),
+        env,
+        device,
+        config,
+        report_every,
+        seeds,
+    })
+}
+
 pub fn train_config(
     algorithm: Algorithm,
     s: &pb::TrainSettings,

@@ -4,14 +4,13 @@ use std::sync::Arc;
 
 use ciql_proto::v1::{self as pb, datasets_server::Datasets, upload_request::Item};
 use prost::Message as _;
-use rand::SeedableRng as _;
 use tokio::io::AsyncWriteExt as _;
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status, Streaming};
 
 use super::Context;
 use super::convert;
-use crate::demos::{dataset, robomimic_hdf5, robosuite_hdf5};
+use crate::demos::{combine, dataset, robomimic_hdf5, robosuite_hdf5};
 use crate::error::{Error, Result};
 use crate::learn::confidence;
 use crate::sim::registry;
@@ -251,34 +250,9 @@ impl DatasetsApi {
                 parts[0].id, env, other.id, other.env
             )));
         }
-        let k = parts.len();
-        let mut rng = r.seed.map(rand_chacha::ChaCha8Rng::seed_from_u64);
-        let mut picks = Vec::with_capacity(k);
-        let mut transitions = 0usize;
-        for (i, part) in parts.iter().enumerate() {
-            let have = part.lengths.len();
-            let want = if r.total == 0 {
-                have
-            } else {
-                r.total as usize / k + usize::from(i < r.total as usize % k)
-            };
-            if want > have {
-                return Err(Error::FailedPrecondition(format!(
-                    "dataset {} has {have} trajectories; the combination needs {want} of it",
-                    part.id
-                )));
-            }
-            let positions: Vec<usize> = match rng.as_mut() {
-                Some(rng) => {
-                    let mut p = rand::seq::index::sample(rng, have, want).into_vec();
-                    p.sort_unstable();
-                    p
-                }
-                None => (0..want).collect(),
-            };
-            transitions += positions.iter().map(|&p| part.lengths[p]).sum::<usize>();
-            picks.push((part.id, positions));
-        }
+        let drawn: Vec<combine::Part<'_>> =
+            parts.iter().map(|p| combine::Part { dataset_id: p.id, lengths: &p.lengths }).collect();
+        let (picks, transitions) = combine::picks(&drawn, r.total, r.seed)?;
         self.ctx
             .limits
             .dataset

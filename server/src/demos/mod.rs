@@ -1,12 +1,14 @@
 //! Demonstrations as data: trajectories of states and actions, and the file formats they
 //! arrive in. No tonic or sqlx types here.
 //!
+//! - [`combine`]: which trajectories a combination of datasets takes.
 //! - [`dataset`]: checks of demonstrations against an env before storing, length statistics.
 //! - [`hdf5`]: reading untrusted HDF5: every array's shape checked before it is read.
 //! - [`robomimic_hdf5`]: robomimic's HDF5 layout (observations split by key).
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
 //! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
 
+pub mod combine;
 pub mod dataset;
 pub mod hdf5;
 pub mod robomimic_hdf5;

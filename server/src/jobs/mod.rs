@@ -4,7 +4,9 @@
 //! Talks to the store and the learning domain; knows nothing of gRPC.
 
 mod events;
+pub mod follow;
 pub mod hub;
+pub mod plan;
 pub mod report;
 mod scheduler;
 mod state;
