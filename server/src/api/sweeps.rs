@@ -12,7 +12,6 @@ use super::{Context, convert, jobs};
 use crate::error::{Error, Result};
 use crate::jobs::{JobState, report};
 use crate::learn::objectives::Algorithm;
-use crate::learn::reward;
 use crate::store::{SweepCell, SweepRow};
 
 /// Jobs one sweep may make, at most.
@@ -172,55 +171,8 @@ impl SweepsApi {
 
     async fn report(&self, id: i64) -> Result<pb::SweepReport> {
         let sweep = self.ctx.store.sweep(id).await?;
-        let mut finished = Vec::new();
-        let mut left_out = 0;
-        for (cell, job) in &sweep.jobs {
-            // The re-tested best (jobs from before the re-test: their last evaluation).
-            let evaluation = job.best_tested.or(job.last_evaluation);
-            let (Some(evaluation), Some(policy), JobState::Succeeded) =
-                (evaluation, job.policy_id, job.state)
-            else {
-                left_out += 1;
-                continue;
-            };
-            let dataset = self
-                .ctx
-                .store
-                .dataset(cell.dataset_id)
-                .await
-                .map(|d| d.name)
-                .unwrap_or_else(|_| format!("dataset {} (deleted)", cell.dataset_id));
-            // The returns the job's policy recovers over its own demonstrations.
-            let (returns, pearson) = match self.ctx.store.dataset_demos(cell.dataset_id).await {
-                Ok(demos) => {
-                    let (p, c) = self.ctx.policies.checkpoint(policy, "").await?;
-                    let cache = self.ctx.policies.clone();
-                    let alignment = tokio::task::spawn_blocking(move || {
-                        cache.load_learner(&p, &c).map(|l| reward::alignment(&l, &demos))
-                    })
-                    .await
-                    .map_err(|e| Error::Internal(e.into()))??;
-                    (
-                        alignment
-                            .trajectories
-                            .iter()
-                            .map(|t| (t.length, t.discounted_return))
-                            .collect(),
-                        alignment.pearson_return_length,
-                    )
-                }
-                Err(_) => (Vec::new(), None),
-            };
-            finished.push(report::Finished {
-                algorithm: cell.algorithm.clone(),
-                dataset,
-                theta_n_deg: cell.theta_n_deg,
-                seed: cell.seed,
-                evaluation,
-                returns,
-                pearson_return_length: pearson,
-            });
-        }
+        let (finished, left_out) =
+            report::gather(&self.ctx.store, &self.ctx.policies, &sweep).await?;
         let r = report::build(&finished, left_out);
         let markdown = report::markdown(&format!("Sweep {} ({})", sweep.id, sweep.name), &r);
         let row = |key: String, cells: &[report::Stat]| pb::TableRow {

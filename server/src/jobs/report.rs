@@ -1,8 +1,72 @@
 //! The reports of a sweep (../shared/ref/CIQL.md: Table I, Figure 4, the alignment figure,
-//! completion time and table touches), aggregated over the jobs that succeeded. Pure: it
-//! reads finished jobs' evaluations and recovered returns, and writes tables and markdown.
+//! completion time and table touches), aggregated over the jobs that succeeded. [`gather`]
+//! reads what the finished jobs left (their re-tested best, and the returns their policies
+//! recover over their own demonstrations); the rest is pure: tables and markdown.
+use std::sync::Arc;
+
+use crate::error::{Error, Result};
 use crate::learn::objectives::Algorithm;
+use crate::learn::reward;
 use crate::learn::train::Evaluation;
+use crate::serving::PolicyCache;
+use crate::store::{Store, SweepRow};
+
+/// The sweep's succeeded jobs as report input, and how many jobs it left out (not
+/// succeeded, or without an evaluation or a policy).
+pub async fn gather(
+    store: &Store,
+    policies: &Arc<PolicyCache>,
+    sweep: &SweepRow,
+) -> Result<(Vec<Finished>, usize)> {
+    let mut finished = Vec::new();
+    let mut left_out = 0;
+    for (cell, job) in &sweep.jobs {
+        // The re-tested best (jobs from before the re-test: their last evaluation).
+        let evaluation = job.best_tested.or(job.last_evaluation);
+        let (Some(evaluation), Some(policy), crate::jobs::JobState::Succeeded) =
+            (evaluation, job.policy_id, job.state)
+        else {
+            left_out += 1;
+            continue;
+        };
+        let dataset = store
+            .dataset(cell.dataset_id)
+            .await
+            .map(|d| d.name)
+            .unwrap_or_else(|_| format!("dataset {} (deleted)", cell.dataset_id));
+        // The returns the job's policy recovers over its own demonstrations.
+        let (returns, pearson) = match store.dataset_demos(cell.dataset_id).await {
+            Ok(demos) => {
+                let (p, c) = policies.checkpoint(policy, "").await?;
+                let cache = policies.clone();
+                let alignment = tokio::task::spawn_blocking(move || {
+                    cache.load_learner(&p, &c).map(|l| reward::alignment(&l, &demos))
+                })
+                .await
+                .map_err(|e| Error::Internal(e.into()))??;
+                (
+                    alignment
+                        .trajectories
+                        .iter()
+                        .map(|t| (t.length, t.discounted_return))
+                        .collect(),
+                    alignment.pearson_return_length,
+                )
+            }
+            Err(_) => (Vec::new(), None),
+        };
+        finished.push(Finished {
+            algorithm: cell.algorithm.clone(),
+            dataset,
+            theta_n_deg: cell.theta_n_deg,
+            seed: cell.seed,
+            evaluation,
+            returns,
+            pearson_return_length: pearson,
+        });
+    }
+    Ok((finished, left_out))
+}
 
 /// One succeeded job of a sweep.
 #[derive(Debug, Clone, PartialEq)]
