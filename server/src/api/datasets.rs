@@ -5,14 +5,13 @@ use std::sync::Arc;
 use ciql_proto::v1::{self as pb, datasets_server::Datasets, upload_request::Item};
 use prost::Message as _;
 use tokio::io::AsyncWriteExt as _;
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status, Streaming};
 
 use super::Context;
 use super::convert;
-use crate::demos::{combine, dataset, robomimic_hdf5, robosuite_hdf5};
+use crate::demos::{combine, dataset, robomimic_hdf5, robosuite_hdf5, scoring};
 use crate::error::{Error, Result};
-use crate::learn::confidence;
 use crate::sim::registry;
 use crate::store::{Format, NewDataset};
 
@@ -304,115 +303,35 @@ impl DatasetsApi {
     /// the caller at a time. It stops when the caller goes away.
     async fn score(&self, r: pb::ScoreRequest) -> Result<ScoreStream> {
         let params = convert::confidence_from_pb(r.params.as_ref(), "params")?;
-        let info = self.ctx.store.dataset(r.dataset_id).await?;
-        let spec = registry::spec(&info.env)?;
         let (token, cancel_on_drop) = self.ctx.call_token();
-        let pages = pages(&info.lengths);
-        let (mut weights, mut labels) = (Vec::with_capacity(info.lengths.len()), Some(Vec::new()));
-        for &(first, count) in &pages {
-            let page = self.ctx.store.dataset_demos_page(r.dataset_id, first, count).await?;
-            if token.is_cancelled() {
-                return Err(Error::Cancelled);
-            }
-            let (spec, params) = (spec.clone(), params);
-            let (page_weights, page_labels) = tokio::task::spawn_blocking(move || -> Result<_> {
-                let labels: Option<Vec<bool>> = page
-                    .iter()
-                    .map(|d| d.labels.clone())
-                    .collect::<Option<Vec<_>>>()
-                    .map(|l| l.concat());
-                Ok((confidence::score_demos(&page, &spec, &params)?, labels))
-            })
-            .await
-            .map_err(|e| Error::Internal(e.into()))??;
-            weights.extend(page_weights);
-            labels = labels.zip(page_labels).map(|(mut all, page)| {
-                all.extend(page);
-                all
-            });
-        }
-        let flat: Vec<f64> = weights.iter().flatten().copied().collect();
-        let summary = confidence::summarise(&flat, labels.as_deref());
-        drop((flat, labels));
-        let run_id = self
-            .ctx
-            .store
-            .insert_confidence_run(
-                r.dataset_id,
-                &serde_json::to_value(params).expect("params"),
-                &serde_json::to_value(&summary).expect("summary"),
-            )
-            .await?;
-        let first = pb::ScoreResponse {
+        let scored = scoring::score(&self.ctx.store, r.dataset_id, params, &token).await?;
+        let summary = pb::ScoreResponse {
             item: Some(pb::score_response::Item::Summary(convert::score_summary_to_pb(
-                run_id, &summary, &params,
+                scored.run_id,
+                &scored.summary,
+                &params,
             ))),
         };
-        let (tx, rx) = tokio::sync::mpsc::channel(4);
-        let (store, id, include_weights) =
-            (self.ctx.store.clone(), r.dataset_id, r.include_weights);
-        tokio::spawn(async move {
-            // Dropped with the producer: the call's token stays alive while it streams.
-            let _cancel_on_drop = cancel_on_drop;
-            if tx.send(Ok(first)).await.is_err() || !include_weights {
-                return;
-            }
-            let eef = spec.slice(&spec.confidence_eef).expect("scoring checked the slice");
-            let mut weights = weights.into_iter();
-            let mut index = 0;
-            'pages: for (first, count) in pages {
-                let page = match store.dataset_demos_page(id, first, count).await {
-                    Ok(page) => page,
-                    Err(e) => return drop(tx.send(Err(e.into())).await),
-                };
-                for d in page {
-                    let eef_positions = d
-                        .states
-                        .chunks_exact(d.state_dim)
-                        .flat_map(|row| row[eef.clone()].to_vec())
-                        .collect();
-                    let item = pb::TrajectoryWeights {
-                        index: index as u32,
-                        name: d.name,
-                        weights: weights.next().unwrap_or_default(),
-                        eef_positions,
-                    };
-                    index += 1;
-                    if tx
-                        .send(Ok(pb::ScoreResponse {
-                            item: Some(pb::score_response::Item::Weights(item)),
-                        }))
-                        .await
-                        .is_err()
-                    {
-                        break 'pages;
-                    }
-                }
-            }
-            crate::learn::memory::return_freed();
-        });
-        Ok(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx)))
-    }
-}
-
-/// Transitions Score reads from the store at a time (at least one trajectory).
-const SCORE_PAGE_TRANSITIONS: usize = 20_000;
-
-/// (first position, trajectories) of each page of a dataset with these lengths.
-fn pages(lengths: &[usize]) -> Vec<(usize, usize)> {
-    let mut pages = Vec::new();
-    let (mut first, mut held) = (0, 0);
-    for (i, &length) in lengths.iter().enumerate() {
-        if held > 0 && held + length > SCORE_PAGE_TRANSITIONS {
-            pages.push((first, i - first));
-            (first, held) = (i, 0);
+        let head = tokio_stream::once(Ok(summary));
+        if !r.include_weights {
+            return Ok(Box::pin(head));
         }
-        held += length;
+        let trajectories = scored.trajectories(self.ctx.store.clone());
+        let items = tokio_stream::wrappers::ReceiverStream::new(trajectories).map(move |t| {
+            // Held by the stream: the call's token lives while it streams.
+            let _held = &cancel_on_drop;
+            let t = t?;
+            Ok(pb::ScoreResponse {
+                item: Some(pb::score_response::Item::Weights(pb::TrajectoryWeights {
+                    index: t.index as u32,
+                    name: t.name,
+                    weights: t.weights,
+                    eef_positions: t.eef_positions,
+                })),
+            })
+        });
+        Ok(Box::pin(head.chain(items)))
     }
-    if first < lengths.len() {
-        pages.push((first, lengths.len() - first));
-    }
-    pages
 }
 
 /// A stream that broke before its end (the caller went away or sent garbage).
@@ -487,26 +406,5 @@ impl Datasets for DatasetsApi {
         request: Request<pb::GenerateRequest>,
     ) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.generate(request.into_inner()).await?))
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn pages_cover_every_trajectory_once_in_order_within_the_page_size() {
-        let lengths = vec![15_000, 4_000, 3_000, 30_000, 1, 19_999, 2];
-        let pages = pages(&lengths);
-        assert_eq!(pages, vec![(0, 2), (2, 1), (3, 1), (4, 2), (6, 1)]);
-        let mut next = 0;
-        for &(first, count) in &pages {
-            assert_eq!(first, next);
-            let held: usize = lengths[first..first + count].iter().sum();
-            assert!(count == 1 || held <= SCORE_PAGE_TRANSITIONS, "{first}: {held}");
-            next = first + count;
-        }
-        assert_eq!(next, lengths.len());
-        assert!(super::pages(&[]).is_empty());
     }
 }

@@ -6,6 +6,7 @@
 //! - [`hdf5`]: reading untrusted HDF5: every array's shape checked before it is read.
 //! - [`robomimic_hdf5`]: robomimic's HDF5 layout (observations split by key).
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
+//! - [`scoring`]: a stored dataset's confidence, scored a page at a time, and its weights.
 //! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
 
 pub mod combine;
@@ -13,4 +14,5 @@ pub mod dataset;
 pub mod hdf5;
 pub mod robomimic_hdf5;
 pub mod robosuite_hdf5;
+pub mod scoring;
 pub mod scripted;
