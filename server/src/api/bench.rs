@@ -80,8 +80,7 @@ async fn register(
             (dir, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
         }
     };
-    let policy =
-        crate::serving::policy_from_folders("bench".into(), None, &[("last", dir)], data_dir)?;
+    let policy = crate::serving::policy_from_folders("bench".into(), &[("last", dir)], data_dir)?;
     let obs = policy.observation_size;
     Ok((store.insert_policy(&policy).await?, obs, label))
 }

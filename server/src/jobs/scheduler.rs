@@ -457,8 +457,5 @@ async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec
 fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) -> Result<NewPolicy> {
     let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
     let folders = [("best", out.join("best")), ("last", out.join("last"))];
-    let mut policy =
-        crate::serving::policy_from_folders(name, Some(job.algorithm.clone()), &folders, data_dir)?;
-    policy.env = job.env.clone();
-    Ok(policy)
+    crate::serving::policy_from_folders(name, &folders, data_dir)
 }

@@ -250,11 +250,8 @@ impl PolicyCache {
         }
         let (policy, checkpoint) = self.checkpoint(policy_id, kind).await?;
         let resolved = (policy_id, checkpoint.kind.clone());
-        if let Some(hit) = self.lookup(&resolved) {
-            self.insert(&[asked], &hit);
-            return Ok(hit);
-        }
-        // Single flight: the first caller loads, the others wait for it and find the hit.
+        // Single flight: the first caller loads, the others wait for it and find the hit
+        // (as does a caller whose checkpoint was loaded under its other name).
         let gate = self
             .loading
             .lock()
@@ -299,10 +296,9 @@ impl PolicyCache {
 /// The policy a set of checkpoint folders makes: `folders` are (kind, folder) pairs, the
 /// missing ones skipped; each folder's manifest gives its update and success, its files'
 /// digest is recorded, and its path is kept relative to `data_dir` where it lies inside.
-/// `algorithm` defaults to the manifests'.
+/// The algorithm and the env are the manifests'.
 pub fn policy_from_folders(
     name: String,
-    algorithm: Option<String>,
     folders: &[(&str, PathBuf)],
     data_dir: &Path,
 ) -> Result<NewPolicy> {
@@ -333,7 +329,7 @@ pub fn policy_from_folders(
     })?;
     Ok(NewPolicy {
         name,
-        algorithm: algorithm.unwrap_or_else(|| manifest.learner.algorithm.name().to_owned()),
+        algorithm: manifest.learner.algorithm.name().to_owned(),
         env: manifest.env.id.clone(),
         observation_size: manifest.env.observation_size,
         action_size: manifest.env.action_size,
@@ -372,7 +368,7 @@ mod tests {
             tested: None,
         };
         checkpoint::save(&learner, &manifest, &folder).unwrap();
-        let new = policy_from_folders("p".into(), None, &[("last", folder)], dir).unwrap();
+        let new = policy_from_folders("p".into(), &[("last", folder)], dir).unwrap();
         assert_eq!(new.checkpoints[0].path, "p/last", "kept relative to the data folder");
         (store.clone(), store.insert_policy(&new).await.unwrap())
     }
