@@ -1,15 +1,17 @@
 //! Conversions between ciql.v1 messages and domain types, each written once. Checks that
 //! need only the request happen here, with the request's field names in the errors.
-use crate::learn::precision::PrecisionSetting;
 use ciql_proto::v1 as pb;
 
 use crate::error::{Error, Result};
 use crate::jobs::plan::JobRequest;
+use crate::jobs::sweep::SweepRequest;
 use crate::jobs::{Event, JobState};
 use crate::learn::confidence::{ActuatorRule, ConfidenceParams, ConfidenceSummary, HISTOGRAM_BINS};
 use crate::learn::learner::{FilterForm, Init, UpdateMetrics};
 use crate::learn::objectives::{Algorithm, Chi2Weighting};
-use crate::learn::train::{Evaluation, TrainConfig, WarmupPolicy};
+use crate::learn::overrides::Overrides;
+use crate::learn::precision::PrecisionSetting;
+use crate::learn::train::{Evaluation, WarmupPolicy};
 use crate::sim::registry;
 use crate::store::{DatasetInfo, EventRow, Format, JobRow, PolicyRow};
 
@@ -178,10 +180,6 @@ pub fn score_summary_to_pb(
     }
 }
 
-/// The learner's whole configuration from a job request: the preset, then every field set.
-/// Every value is checked against its bound ([`crate::bounds::train`]) by
-/// `TrainConfig::validate`; widths are converted with checks, never truncated. Returns it
-/// with the progress-report interval.
 /// A CreateJob request as the domain's [`JobRequest`]: names, env, device, confidence,
 /// settings and seeds checked (the datasets are the planner's to check).
 pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
@@ -189,14 +187,13 @@ pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
     if !r.name.is_empty() {
         name("name", &r.name)?;
     }
-    let env = (!r.env.is_empty()).then(|| registry::spec(&r.env).map(|s| s.id)).transpose()?;
-    let device = if r.device.is_empty() { "cpu".to_owned() } else { r.device.clone() };
-    crate::learn::parse_device(&device)?;
+    let (env, device) = env_and_device(&r.env, &r.device)?;
     let confidence = confidence_from_pb(r.confidence.as_ref(), "confidence")?;
     let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
     crate::bounds::train::SEEDS.check(seeds.len())?;
-    let settings = r.settings.clone().unwrap_or_default();
-    let (config, report_every) = train_config(algorithm, &settings, confidence, seeds[0])?;
+    let (overrides, report_every) = train_settings(&r.settings.clone().unwrap_or_default())?;
+    let config =
+        overrides.apply(algorithm, confidence, seeds[0]).map_err(|e| e.within("settings"))?;
     Ok(JobRequest {
         name: r.name.clone(),
         algorithm,
@@ -209,69 +206,110 @@ pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
     })
 }
 
-pub fn train_config(
-    algorithm: Algorithm,
-    s: &pb::TrainSettings,
-    confidence: ConfidenceParams,
-    seed: u64,
-) -> Result<(TrainConfig, u64)> {
-    // u64 and u32 settings become usize on the 64-bit targets ciqld builds for; saturate
-    // rather than wrap anywhere else, so that the bound refuses them.
+/// A CreateSweep request as the domain's [`SweepRequest`]: each axis and the shared
+/// fields checked with the request's field names (the grid is the planner's to check).
+pub fn sweep_request(r: &pb::CreateSweepRequest) -> Result<SweepRequest> {
+    name("name", &r.name)?;
+    if r.algorithms.is_empty() {
+        return Err(Error::invalid("algorithms", "name at least one algorithm"));
+    }
+    let algorithms = r
+        .algorithms
+        .iter()
+        .enumerate()
+        .map(|(i, a)| {
+            Algorithm::parse(a).map_err(|_| {
+                Error::invalid(
+                    format!("algorithms[{i}]"),
+                    format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
+                )
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    if r.dataset_ids.is_empty() {
+        return Err(Error::invalid("dataset_ids", "name at least one dataset (or combination)"));
+    }
+    let confidence = confidence_from_pb(r.confidence.as_ref(), "confidence")?;
+    let theta_n_deg =
+        if r.theta_n_deg.is_empty() { vec![confidence.theta_n_deg] } else { r.theta_n_deg.clone() };
+    for (i, &t) in theta_n_deg.iter().enumerate() {
+        crate::bounds::confidence::THETA_N_DEG.check_as(&format!("theta_n_deg[{i}]"), t)?;
+    }
+    let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
+    crate::bounds::train::SEEDS.check(seeds.len())?;
+    let (env, device) = env_and_device(&r.env, &r.device)?;
+    let (overrides, report_every) = train_settings(&r.settings.clone().unwrap_or_default())?;
+    Ok(SweepRequest {
+        name: r.name.clone(),
+        algorithms,
+        dataset_ids: r.dataset_ids.clone(),
+        theta_n_deg,
+        seeds,
+        env,
+        device,
+        overrides,
+        confidence,
+        report_every,
+    })
+}
+
+/// The env a request names (`None`: its datasets') and its device (`cpu` when empty).
+fn env_and_device(env: &str, device: &str) -> Result<(Option<String>, String)> {
+    let env = (!env.is_empty()).then(|| registry::spec(env).map(|s| s.id)).transpose()?;
+    let device = if device.is_empty() { "cpu".to_owned() } else { device.to_owned() };
+    crate::learn::parse_device(&device)?;
+    Ok((env, device))
+}
+
+/// A job's `TrainSettings` as the domain's [`Overrides`] and the progress-report interval.
+/// Unset fields (and empty names) keep the preset's values; u64 and u32 settings saturate
+/// into usize rather than wrap, so that the bounds refuse them. Errors name
+/// `settings.FIELD`.
+pub fn train_settings(s: &pb::TrainSettings) -> Result<(Overrides, u64)> {
     let size = |v: u64| usize::try_from(v).unwrap_or(usize::MAX);
-    let mut c = TrainConfig::preset(&s.preset, algorithm).map_err(|e| e.within("settings"))?;
-    let mut learner = c.learner.clone();
-    learner.batch = s.batch.map_or(learner.batch, |v| size(v.into()));
-    if !s.hidden.is_empty() {
-        learner.hidden = s.hidden.iter().map(|&h| i64::from(h)).collect();
+    let small = |v: Option<u32>| v.map(|v| size(v.into()));
+    let large = |v: Option<u64>| v.map(size);
+    fn named<T>(s: &str, parse: fn(&str) -> Result<T>) -> Result<Option<T>> {
+        if s.is_empty() { Ok(None) } else { parse(s).map(Some).map_err(|e| e.within("settings")) }
     }
-    learner.critic_lr = s.critic_lr.unwrap_or(learner.critic_lr);
-    learner.actor_lr = s.actor_lr.unwrap_or(learner.actor_lr);
-    learner.alpha_ent = s.alpha_ent.unwrap_or(learner.alpha_ent);
-    learner.gamma = s.gamma.unwrap_or(learner.gamma);
-    learner.tau = s.tau.unwrap_or(learner.tau);
-    learner.learn_temperature = s.learn_temperature.unwrap_or(learner.learn_temperature);
-    learner.twin_critic = s.twin_critic.unwrap_or(learner.twin_critic);
-    learner.lambda_min = s.lambda_min.unwrap_or(learner.lambda_min);
-    if !s.init.is_empty() {
-        learner.init = Init::parse(&s.init).map_err(|e| e.within("settings"))?;
-    }
-    if !s.ciqle_chi2.is_empty() {
-        learner.ciqle_chi2 =
-            Chi2Weighting::parse(&s.ciqle_chi2).map_err(|e| e.within("settings"))?;
-    }
-    if !s.filter.is_empty() {
-        learner.filter = FilterForm::parse(&s.filter).map_err(|e| e.within("settings"))?;
-    }
-    c.learner = learner;
-    c.confidence = confidence;
-    c.seed = seed;
-    c.updates = s.updates.map_or(c.updates, size);
-    c.warmup_steps = s.warmup_steps.map_or(c.warmup_steps, size);
-    c.env_steps_per_update =
-        s.env_steps_per_update.map_or(c.env_steps_per_update, |v| size(v.into()));
-    c.agent_buffer = s.agent_buffer.map_or(c.agent_buffer, size);
-    c.train_horizon = s.train_horizon.map_or(c.train_horizon, |v| size(v.into()));
-    if !s.warmup_policy.is_empty() {
-        c.warmup_policy =
-            WarmupPolicy::parse(&s.warmup_policy).map_err(|e| e.within("settings"))?;
-    }
-    c.distinct_agent_batches = s.distinct_agent_batches.unwrap_or(c.distinct_agent_batches);
-    c.screen_every = s.screen_every.map_or(c.screen_every, size);
-    c.screen_episodes = s.screen_episodes.map_or(c.screen_episodes, |v| size(v.into()));
-    c.screen_horizon = s.screen_horizon.map_or(c.screen_horizon, |v| size(v.into()));
-    c.keep_top = s.keep_top.map_or(c.keep_top, |v| size(v.into()));
-    c.test_episodes = s.test_episodes.map_or(c.test_episodes, |v| size(v.into()));
-    c.test_seeds = s.test_seeds.map_or(c.test_seeds, |v| size(v.into()));
-    c.test_horizon = s.test_horizon.map_or(c.test_horizon, |v| size(v.into()));
-    c.checkpoint_every = s.checkpoint_every.map_or(c.checkpoint_every, size);
-    c.lr_end_factor = s.lr_end_factor.unwrap_or(c.lr_end_factor);
-    c.precision = PrecisionSetting::parse(&s.precision).map_err(|e| e.within("settings"))?;
-    c.overlap = s.overlap.unwrap_or(c.overlap);
-    c.validate().map_err(|e| e.within("settings"))?;
+    let overrides = Overrides {
+        preset: s.preset.clone(),
+        updates: large(s.updates),
+        batch: small(s.batch),
+        hidden: (!s.hidden.is_empty()).then(|| s.hidden.iter().map(|&h| i64::from(h)).collect()),
+        critic_lr: s.critic_lr,
+        actor_lr: s.actor_lr,
+        alpha_ent: s.alpha_ent,
+        gamma: s.gamma,
+        tau: s.tau,
+        learn_temperature: s.learn_temperature,
+        twin_critic: s.twin_critic,
+        lambda_min: s.lambda_min,
+        init: named(&s.init, Init::parse)?,
+        ciqle_chi2: named(&s.ciqle_chi2, Chi2Weighting::parse)?,
+        filter: named(&s.filter, FilterForm::parse)?,
+        warmup_steps: large(s.warmup_steps),
+        warmup_policy: named(&s.warmup_policy, WarmupPolicy::parse)?,
+        env_steps_per_update: small(s.env_steps_per_update),
+        agent_buffer: large(s.agent_buffer),
+        distinct_agent_batches: s.distinct_agent_batches,
+        train_horizon: small(s.train_horizon),
+        screen_every: large(s.screen_every),
+        screen_episodes: small(s.screen_episodes),
+        screen_horizon: small(s.screen_horizon),
+        keep_top: small(s.keep_top),
+        test_episodes: small(s.test_episodes),
+        test_seeds: small(s.test_seeds),
+        test_horizon: small(s.test_horizon),
+        checkpoint_every: large(s.checkpoint_every),
+        lr_end_factor: s.lr_end_factor,
+        precision: named(&s.precision, PrecisionSetting::parse)?,
+        overlap: s.overlap,
+    };
     let report_every = crate::bounds::train::REPORT_EVERY
         .check(s.report_every.unwrap_or(100))
         .map_err(|e| e.within("settings"))?;
-    Ok((c, report_every))
+    Ok((overrides, report_every))
 }
 
 pub fn evaluation_to_pb(e: &Evaluation) -> pb::Evaluation {

@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::jobs::follow::{self, Followed};
 use crate::jobs::plan;
 use crate::learn::objectives::Algorithm;
-use crate::store::{JobFilter, NewJob};
+use crate::store::JobFilter;
 
 #[derive(Debug)]
 pub struct JobsApi {
@@ -25,7 +25,8 @@ impl JobsApi {
     }
 
     async fn create(&self, r: pb::CreateJobRequest) -> Result<pb::CreateJobResponse> {
-        let jobs = prepare(&self.ctx, &r).await?;
+        let limit = self.ctx.limits.max_job_memory_bytes;
+        let jobs = plan::plan(&self.ctx.store, limit, &convert::job_request(&r)?).await?;
         let ids = self.ctx.store.insert_jobs(&jobs, self.ctx.scheduler.config().max_queued).await?;
         self.ctx.scheduler.wake();
         let mut out = Vec::with_capacity(ids.len());
@@ -34,11 +35,6 @@ impl JobsApi {
         }
         Ok(pb::CreateJobResponse { jobs: out })
     }
-}
-
-/// Checks a job request against the store and expands it into one job per seed.
-pub(super) async fn prepare(ctx: &Context, r: &pb::CreateJobRequest) -> Result<Vec<NewJob>> {
-    plan::plan(&ctx.store, ctx.limits.max_job_memory_bytes, &convert::job_request(r)?).await
 }
 
 type WatchStream = Pin<Box<dyn Stream<Item = Result<pb::JobEvent, Status>> + Send>>;

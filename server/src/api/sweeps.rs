@@ -8,14 +8,10 @@ use ciql_proto::v1::{self as pb, sweeps_server::Sweeps};
 use tokio_stream::Stream;
 use tonic::{Request, Response, Status};
 
-use super::{Context, convert, jobs};
+use super::{Context, convert};
 use crate::error::{Error, Result};
-use crate::jobs::{JobState, report};
-use crate::learn::objectives::Algorithm;
-use crate::store::{SweepCell, SweepRow};
-
-/// Jobs one sweep may make, at most.
-const MAX_SWEEP_JOBS: usize = 1000;
+use crate::jobs::{JobState, report, sweep};
+use crate::store::SweepRow;
 
 #[derive(Debug)]
 pub struct SweepsApi {
@@ -77,82 +73,11 @@ impl SweepsApi {
     }
 
     async fn create(&self, r: pb::CreateSweepRequest) -> Result<pb::Sweep> {
-        convert::name("name", &r.name)?;
-        if r.algorithms.is_empty() {
-            return Err(Error::invalid("algorithms", "name at least one algorithm"));
-        }
-        for (i, a) in r.algorithms.iter().enumerate() {
-            Algorithm::parse(a).map_err(|_| {
-                Error::invalid(
-                    format!("algorithms[{i}]"),
-                    format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
-                )
-            })?;
-        }
-        if r.dataset_ids.is_empty() {
-            return Err(Error::invalid(
-                "dataset_ids",
-                "name at least one dataset (or combination)",
-            ));
-        }
-        let base = r.confidence.clone().unwrap_or_default();
-        let thetas: Vec<f64> = if r.theta_n_deg.is_empty() {
-            vec![convert::confidence_from_pb(Some(&base), "confidence")?.theta_n_deg]
-        } else {
-            r.theta_n_deg.clone()
-        };
-        for (i, &t) in thetas.iter().enumerate() {
-            crate::bounds::confidence::THETA_N_DEG.check_as(&format!("theta_n_deg[{i}]"), t)?;
-        }
-        let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
-        // Each list is bounded only by the message size: their product may not fit a usize.
-        let size = [r.algorithms.len(), r.dataset_ids.len(), thetas.len(), seeds.len()]
-            .into_iter()
-            .fold(1usize, usize::saturating_mul);
-        if size > MAX_SWEEP_JOBS {
-            return Err(Error::ResourceExhausted(format!(
-                "the grid has {size} jobs; a sweep makes at most {MAX_SWEEP_JOBS}"
-            )));
-        }
-        let mut jobs = Vec::with_capacity(size);
-        for algorithm in &r.algorithms {
-            for &dataset in &r.dataset_ids {
-                for &theta in &thetas {
-                    let request = pb::CreateJobRequest {
-                        name: format!("{}-{algorithm}-d{dataset}-t{theta}", r.name),
-                        algorithm: algorithm.clone(),
-                        dataset_ids: vec![dataset],
-                        env: r.env.clone(),
-                        settings: r.settings.clone(),
-                        confidence: Some(pb::ConfidenceParams {
-                            theta_n_deg: Some(theta),
-                            ..base.clone()
-                        }),
-                        seeds: seeds.clone(),
-                        device: r.device.clone(),
-                    };
-                    for (job, &seed) in
-                        jobs::prepare(&self.ctx, &request).await?.into_iter().zip(&seeds)
-                    {
-                        jobs.push((
-                            SweepCell {
-                                algorithm: algorithm.clone(),
-                                dataset_id: dataset,
-                                theta_n_deg: theta,
-                                seed,
-                            },
-                            job,
-                        ));
-                    }
-                }
-            }
-        }
-        let spec = serde_json::json!({ "algorithms": r.algorithms, "dataset_ids": r.dataset_ids, "theta_n_deg": thetas, "seeds": seeds, "env": r.env, "device": r.device });
-        let id = self
-            .ctx
-            .store
-            .insert_sweep(&r.name, &spec, &jobs, self.ctx.scheduler.config().max_queued)
-            .await?;
+        let request = convert::sweep_request(&r)?;
+        let jobs =
+            sweep::plan(&self.ctx.store, self.ctx.limits.max_job_memory_bytes, &request).await?;
+        let max_queued = self.ctx.scheduler.config().max_queued;
+        let id = self.ctx.store.insert_sweep(&r.name, &request.spec(), &jobs, max_queued).await?;
         self.ctx.scheduler.wake();
         Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
     }

@@ -34,7 +34,7 @@ pub enum Command {
     #[command(subcommand)]
     Env(env::EnvCommand),
     /// Trains one policy offline from files (no server): for experiments and benchmarks.
-    Train(train::TrainArgs),
+    Train(Box<train::TrainArgs>),
     /// Evaluates a saved checkpoint offline (a training's DIR/best or DIR/last): grasp and
     /// lift success over episodes with deterministic actions, mean length, table touches.
     Eval(eval::EvalArgs),

@@ -5,6 +5,12 @@ use std::time::Instant;
 
 use anyhow::Context as _;
 
+use crate::learn::learner::{FilterForm, Init};
+use crate::learn::objectives::Chi2Weighting;
+use crate::learn::overrides::Overrides;
+use crate::learn::precision::PrecisionSetting;
+use crate::learn::train::WarmupPolicy;
+
 #[derive(Debug, clap::Args)]
 pub struct TrainArgs {
     /// iq-learn, iq-learn-filter, ciql-e or ciql-a.
@@ -16,9 +22,9 @@ pub struct TrainArgs {
     /// Environment the policy trains and is evaluated in.
     #[arg(long, default_value = "iiwa-lift-v1")]
     env: String,
-    /// Updates (the budget).
-    #[arg(long, default_value_t = 50_000)]
-    updates: usize,
+    /// Updates (the budget); default the preset's (50 000; paper 500 000).
+    #[arg(long)]
+    updates: Option<usize>,
     /// Seed of the run.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -26,81 +32,84 @@ pub struct TrainArgs {
     #[arg(long, default_value = "cpu")]
     device: String,
     /// default (batch 256, lr 3e-5, alpha 1e-3), paper (all the authors' run settings: batch
-    /// 1024, lr 5e-6, alpha 1e-3, re-test on 10 test seeds) or iq-learn (IQ-Learn's MuJoCo
-    /// settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    /// 1024, lr 5e-6, alpha 1e-3, 500 000 updates, re-test on 10 test seeds) or iq-learn
+    /// (IQ-Learn's MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    /// Each flag below left out keeps the preset's value.
     #[arg(long, default_value = "default")]
     preset: String,
     /// Noise angle theta_n, degrees.
     #[arg(long, default_value_t = 60.0)]
     theta_n: f64,
-    /// Override the preset's batch size (expert and agent each).
+    /// Batch size (expert and agent each).
     #[arg(long)]
     batch: Option<usize>,
-    /// Override the preset's critic learning rate.
+    /// Critic learning rate.
     #[arg(long)]
     critic_lr: Option<f64>,
-    /// Override the preset's actor learning rate.
+    /// Actor learning rate.
     #[arg(long)]
     actor_lr: Option<f64>,
-    /// Override the preset's entropy temperature alpha_ent.
+    /// Entropy temperature alpha_ent.
     #[arg(long)]
     alpha_ent: Option<f64>,
-    /// Two Q networks, their minimum used (default: one, as the paper).
+    /// Two Q networks, their minimum used (every preset: one, as the paper).
     #[arg(long)]
     twin_critic: bool,
     /// Both learning rates fall linearly to this fraction of the preset's by the last update
-    /// (1: constant).
-    #[arg(long, default_value_t = 1.0)]
-    lr_end_factor: f64,
-    /// Environment steps before the first update.
-    #[arg(long, default_value_t = 2000)]
-    warmup: usize,
-    /// Who takes the warm-up steps: initial (the untrained policy, the authors' runs) or
-    /// random (uniform actions).
-    #[arg(long, default_value = "initial")]
-    warmup_policy: String,
-    /// Draw agent batches with replacement (default: without, the authors' runs).
+    /// (every preset: 1, constant).
+    #[arg(long)]
+    lr_end_factor: Option<f64>,
+    /// Environment steps before the first update (every preset: 2000).
+    #[arg(long)]
+    warmup: Option<usize>,
+    /// Who takes the warm-up steps: initial (the untrained policy, the authors' runs and
+    /// every preset) or random (uniform actions).
+    #[arg(long)]
+    warmup_policy: Option<String>,
+    /// Draw agent batches with replacement (every preset: without, the authors' runs).
     #[arg(long)]
     agent_batches_with_replacement: bool,
-    /// Initial weights: orthogonal (zero biases, the authors' runs) or torch-default.
-    #[arg(long, default_value = "orthogonal")]
-    init: String,
-    /// CIQL-E's (and IQ-Learn(filter)'s) chi-square term: squared (the authors' code) or
-    /// linear (Eq. 9 as printed).
-    #[arg(long, default_value = "squared")]
-    ciqle_chi2: String,
-    /// IQ-Learn(filter)'s form: authors (lambda 1, weights 0 / 1 / actuator) or binary.
-    #[arg(long, default_value = "authors")]
-    filter: String,
-    /// The update's matmuls: auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16), fp32 or
-    /// bf16.
-    #[arg(long, default_value = "auto")]
-    precision: String,
+    /// Initial weights: orthogonal (zero biases, the authors' runs and every preset) or
+    /// torch-default.
+    #[arg(long)]
+    init: Option<String>,
+    /// CIQL-E's (and IQ-Learn(filter)'s) chi-square term: squared (the authors' code and
+    /// every preset) or linear (Eq. 9 as printed).
+    #[arg(long)]
+    ciqle_chi2: Option<String>,
+    /// IQ-Learn(filter)'s form: authors (lambda 1, weights 0 / 1 / actuator; every preset) or
+    /// binary.
+    #[arg(long)]
+    filter: Option<String>,
+    /// The update's matmuls: auto (bf16 where the CPU has AMX-BF16 or AVX512-BF16; every
+    /// preset), fp32 or bf16.
+    #[arg(long)]
+    precision: Option<String>,
     /// Step the environment after each update instead of beside it.
     #[arg(long)]
     no_overlap: bool,
     /// Screen every N updates (0: never): a cheap evaluation (lift criterion) that ranks
-    /// checkpoints.
-    #[arg(long, default_value_t = 1000)]
-    screen_every: u64,
-    /// Screening episodes.
-    #[arg(long, default_value_t = 10)]
-    screen_episodes: u32,
-    /// Screening episode length.
-    #[arg(long, default_value_t = 200)]
-    screen_horizon: u32,
-    /// Screened checkpoints kept, by score, for the re-test.
-    #[arg(long, default_value_t = 5)]
-    keep_top: u32,
-    /// Re-test episodes per test seed at the end (0: no re-test).
-    #[arg(long, default_value_t = 100)]
-    test_episodes: u32,
-    /// Test seeds of the re-test (the paper: 10).
-    #[arg(long, default_value_t = 2)]
-    test_seeds: u32,
-    /// Re-test episode length.
-    #[arg(long, default_value_t = 500)]
-    test_horizon: u32,
+    /// checkpoints. Every preset: 1000.
+    #[arg(long)]
+    screen_every: Option<usize>,
+    /// Screening episodes (every preset: 10).
+    #[arg(long)]
+    screen_episodes: Option<usize>,
+    /// Screening episode length (every preset: 200).
+    #[arg(long)]
+    screen_horizon: Option<usize>,
+    /// Screened checkpoints kept, by score, for the re-test (every preset: 5).
+    #[arg(long)]
+    keep_top: Option<usize>,
+    /// Re-test episodes per test seed at the end (0: no re-test; every preset: 100).
+    #[arg(long)]
+    test_episodes: Option<usize>,
+    /// Test seeds of the re-test (default 2; paper 10).
+    #[arg(long)]
+    test_seeds: Option<usize>,
+    /// Re-test episode length (every preset: 500).
+    #[arg(long)]
+    test_horizon: Option<usize>,
     /// Cores the run may use (libtorch's threads for the updates, one fewer with the
     /// environment beside them; evaluations step over all); 0: all.
     #[arg(long, default_value_t = 0)]
@@ -109,12 +118,51 @@ pub struct TrainArgs {
     /// summary.json.
     #[arg(long)]
     out: PathBuf,
-    /// Save the whole run every N updates.
-    #[arg(long, default_value_t = 10_000)]
-    checkpoint_every: usize,
+    /// Save the whole run every N updates (every preset: 10 000).
+    #[arg(long)]
+    checkpoint_every: Option<usize>,
     /// Continue the run saved in OUT/resume exactly where it stopped (same settings).
     #[arg(long)]
     resume: bool,
+}
+
+impl TrainArgs {
+    /// The flags over the preset: one mapping (and one set of checks) with a job's settings.
+    fn overrides(&self) -> crate::error::Result<Overrides> {
+        fn named<T>(
+            s: &Option<String>,
+            parse: fn(&str) -> crate::error::Result<T>,
+        ) -> crate::error::Result<Option<T>> {
+            s.as_deref().map(parse).transpose()
+        }
+        Ok(Overrides {
+            preset: self.preset.clone(),
+            updates: self.updates,
+            batch: self.batch,
+            critic_lr: self.critic_lr,
+            actor_lr: self.actor_lr,
+            alpha_ent: self.alpha_ent,
+            twin_critic: self.twin_critic.then_some(true),
+            init: named(&self.init, Init::parse)?,
+            ciqle_chi2: named(&self.ciqle_chi2, Chi2Weighting::parse)?,
+            filter: named(&self.filter, FilterForm::parse)?,
+            warmup_steps: self.warmup,
+            warmup_policy: named(&self.warmup_policy, WarmupPolicy::parse)?,
+            distinct_agent_batches: self.agent_batches_with_replacement.then_some(false),
+            screen_every: self.screen_every,
+            screen_episodes: self.screen_episodes,
+            screen_horizon: self.screen_horizon,
+            keep_top: self.keep_top,
+            test_episodes: self.test_episodes,
+            test_seeds: self.test_seeds,
+            test_horizon: self.test_horizon,
+            checkpoint_every: self.checkpoint_every,
+            lr_end_factor: self.lr_end_factor,
+            precision: named(&self.precision, PrecisionSetting::parse)?,
+            overlap: self.no_overlap.then_some(false),
+            ..Overrides::default()
+        })
+    }
 }
 
 pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
@@ -122,37 +170,8 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     use crate::sim::{registry::CompiledEnv, scene};
     let algorithm = Algorithm::parse(&args.algorithm)?;
     let device = crate::learn::parse_device(&args.device)?;
-    // The flags as a job's settings: one mapping (and one set of checks) for both.
-    let settings = ciql_proto::v1::TrainSettings {
-        preset: args.preset.clone(),
-        updates: Some(args.updates as u64),
-        batch: args.batch.map(|b| u32::try_from(b).unwrap_or(u32::MAX)),
-        critic_lr: args.critic_lr,
-        actor_lr: args.actor_lr,
-        alpha_ent: args.alpha_ent,
-        twin_critic: args.twin_critic.then_some(true),
-        warmup_steps: Some(args.warmup as u64),
-        warmup_policy: args.warmup_policy.clone(),
-        distinct_agent_batches: Some(!args.agent_batches_with_replacement),
-        init: args.init.clone(),
-        ciqle_chi2: args.ciqle_chi2.clone(),
-        filter: args.filter.clone(),
-        screen_every: Some(args.screen_every),
-        screen_episodes: Some(args.screen_episodes),
-        screen_horizon: Some(args.screen_horizon),
-        keep_top: Some(args.keep_top),
-        test_episodes: Some(args.test_episodes),
-        test_seeds: Some(args.test_seeds),
-        test_horizon: Some(args.test_horizon),
-        checkpoint_every: Some(args.checkpoint_every as u64),
-        lr_end_factor: Some(args.lr_end_factor),
-        precision: args.precision.clone(),
-        overlap: Some(!args.no_overlap),
-        ..Default::default()
-    };
     let confidence = ConfidenceParams { theta_n_deg: args.theta_n, ..ConfidenceParams::default() };
-    let (config, _) =
-        crate::api::convert::train_config(algorithm, &settings, confidence, args.seed)?;
+    let config = args.overrides()?.apply(algorithm, confidence, args.seed)?;
     let demos = super::read_demos(&args.demos)?;
     let compiled = CompiledEnv::build(&args.env, args.seed, &scene::assets_dir())?;
     std::fs::create_dir_all(&args.out)
@@ -227,4 +246,50 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
     std::fs::write(args.out.join("summary.json"), serde_json::to_vec_pretty(&summary)?)?;
     println!("{}", serde_json::to_string(&summary["outcome"])?);
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use clap::Parser as _;
+
+    use super::*;
+    use crate::learn::{confidence::ConfidenceParams, objectives::Algorithm};
+
+    fn config(flags: &[&str]) -> crate::learn::train::TrainConfig {
+        #[derive(clap::Parser)]
+        struct Flags {
+            #[command(flatten)]
+            train: TrainArgs,
+        }
+        let base = ["train", "--algorithm", "ciql-a", "--demos", "d.hdf5", "--out", "o"];
+        let args = Flags::try_parse_from(base.iter().chain(flags)).unwrap().train;
+        args.overrides().unwrap().apply(Algorithm::CiqlA, ConfidenceParams::default(), 0).unwrap()
+    }
+
+    #[test]
+    fn flags_left_out_keep_the_presets_values() {
+        // They once had defaults of their own that replaced the paper preset's budget and
+        // test seeds.
+        let paper = config(&["--preset", "paper"]);
+        assert_eq!(
+            paper,
+            crate::learn::train::TrainConfig::preset("paper", Algorithm::CiqlA).unwrap()
+        );
+        let set = config(&[
+            "--preset",
+            "paper",
+            "--updates",
+            "900",
+            "--test-seeds",
+            "3",
+            "--no-overlap",
+            "--warmup-policy",
+            "random",
+        ]);
+        assert_eq!(
+            (set.updates, set.test_seeds, set.overlap, set.learner.batch),
+            (900, 3, false, 1024)
+        );
+        assert_eq!(set.warmup_policy, WarmupPolicy::Random);
+    }
 }

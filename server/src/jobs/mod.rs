@@ -10,6 +10,7 @@ pub mod plan;
 pub mod report;
 mod scheduler;
 mod state;
+pub mod sweep;
 
 pub use events::Event;
 pub use scheduler::{Scheduler, SchedulerConfig};

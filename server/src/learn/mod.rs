@@ -15,6 +15,7 @@
 //! - [`checkpoint`]: safetensors weights plus a JSON manifest.
 //! - [`evaluate`]: success rates over batched episodes, with their Wilson intervals.
 //! - [`protocol`]: screening, the kept checkpoints, the re-test and the best of it.
+//! - [`overrides`]: a preset and the settings over it (a job's, or `ciqld train`'s flags).
 //! - [`train`]: the online loop, screening, the re-test, best and last checkpoints.
 //! - [`reward`]: recovered rewards, returns and the alignment report.
 
@@ -28,6 +29,7 @@ pub mod learner;
 pub mod memory;
 pub mod nets;
 pub mod objectives;
+pub mod overrides;
 pub mod precision;
 pub mod protocol;
 pub mod reward;
