@@ -985,3 +985,102 @@ async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
         "with {WATCHERS} watchers, {inserts} events cost these statements beyond their own writes: {other:#?}"
     );
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn sweep_watchers_follow_progress_without_reading_the_database() {
+    const WATCHERS: usize = 20;
+    let dir = tempfile::tempdir().unwrap();
+    let log = dir.path().join("ciqld.log");
+    let server = Server::start_logging(
+        &dir.path().join("data"),
+        &["--max-concurrent-jobs", "1"],
+        "warn,sqlx::query=debug",
+        &log,
+    );
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c
+        .upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
+    let mut sweeps = pb::sweeps_client::SweepsClient::new(server.channel().await);
+    // Two jobs: one trains, one waits in the queue.
+    let sweep = sweeps
+        .create(pb::CreateSweepRequest {
+            name: "watched".into(),
+            algorithms: vec!["iq-learn".into()],
+            dataset_ids: vec![d.id],
+            seeds: vec![0, 1],
+            settings: Some(settings),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .id;
+
+    // Each watcher reports the newest step it saw; the stream must end with every job over.
+    let (seen_tx, mut seen_rx) = tokio::sync::mpsc::unbounded_channel::<(usize, u64)>();
+    let mut watchers = Vec::new();
+    for w in 0..WATCHERS {
+        let mut client = pb::sweeps_client::SweepsClient::new(server.channel().await);
+        let seen = seen_tx.clone();
+        watchers.push(tokio::spawn(async move {
+            let mut stream =
+                client.watch(pb::GetSweepRequest { id: sweep }).await.unwrap().into_inner();
+            let (mut newest, mut last) = (0, None);
+            while let Some(s) = stream.message().await.unwrap() {
+                let step = s.jobs.iter().map(|j| j.step).sum::<u64>();
+                assert!(step >= newest, "watcher {w}: steps never go back ({newest} then {step})");
+                newest = step;
+                let _ = seen.send((w, step));
+                last = Some(s);
+            }
+            last.expect("at least one snapshot")
+        }));
+    }
+    let mut newest = vec![0u64; WATCHERS];
+    let mut wait_all = async |at: u64, newest: &mut Vec<u64>| {
+        while !newest.iter().all(|&s| s >= at) {
+            let (w, s) = tokio::time::timeout(Duration::from_secs(120), seen_rx.recv())
+                .await
+                .expect("snapshots keep coming")
+                .unwrap();
+            newest[w] = s;
+        }
+    };
+    wait_all(1, &mut newest).await;
+    let start = *newest.iter().max().unwrap() + 10;
+    wait_all(start, &mut newest).await;
+    let from = std::fs::metadata(&log).unwrap().len() as usize;
+    // Twenty progress events, each seen by all 20 watchers.
+    wait_all(start + 200, &mut newest).await;
+    let to = std::fs::metadata(&log).unwrap().len() as usize;
+    sweeps.cancel(pb::GetSweepRequest { id: sweep }).await.unwrap();
+    for w in watchers {
+        let last = tokio::time::timeout(Duration::from_secs(60), w)
+            .await
+            .expect("the watch ends once the sweep is over")
+            .unwrap();
+        assert!(last.finished && last.cancelled == 2, "{last:?}");
+    }
+
+    let window = statements(&log, from, to);
+    let inserts = window.iter().filter(|s| s.contains("INSERT INTO job_events")).count();
+    assert!(inserts >= 15, "about 20 events were stored in the window: {inserts}\n{window:#?}");
+    let other: Vec<&String> = window
+        .iter()
+        .filter(|s| {
+            !(s.contains("INSERT INTO job_events")
+                || s.starts_with("UPDATE jobs SET step")
+                || s.starts_with("BEGIN")
+                || s.starts_with("COMMIT"))
+        })
+        .collect();
+    assert!(
+        other.is_empty(),
+        "with {WATCHERS} sweep watchers, {inserts} events cost these statements beyond their own writes: {other:#?}"
+    );
+}

@@ -2,15 +2,14 @@
 //! whole.
 use std::pin::Pin;
 use std::sync::Arc;
-use std::time::Duration;
 
 use ciql_proto::v1::{self as pb, sweeps_server::Sweeps};
-use tokio_stream::Stream;
+use tokio_stream::{Stream, StreamExt as _};
 use tonic::{Request, Response, Status};
 
 use super::{Context, convert};
 use crate::error::{Error, Result};
-use crate::jobs::{JobState, report, sweep};
+use crate::jobs::{JobState, follow, report, sweep};
 use crate::store::SweepRow;
 
 #[derive(Debug)]
@@ -173,32 +172,11 @@ impl Sweeps for SweepsApi {
         request: Request<pb::GetSweepRequest>,
     ) -> Result<Response<WatchStream>, Status> {
         let id = request.into_inner().id;
-        let store = self.ctx.store.clone();
-        let first = store.sweep(id).await?;
-        let mut changes = self.ctx.scheduler.subscribe();
-        let (tx, rx) = tokio::sync::mpsc::channel(16);
-        tokio::spawn(async move {
-            let mut sweep = first;
-            loop {
-                changes.borrow_and_update();
-                let message = sweep_to_pb(&sweep);
-                let done = message.finished;
-                if tx.send(Ok(message)).await.is_err() || done {
-                    return;
-                }
-                tokio::select! {
-                    changed = changes.changed() => if changed.is_err() { return },
-                    () = tx.closed() => return,
-                }
-                // Many jobs report often: one snapshot per 200 ms is plenty for a whole grid.
-                tokio::time::sleep(Duration::from_millis(200)).await;
-                sweep = match store.sweep(id).await {
-                    Ok(s) => s,
-                    Err(e) => return drop(tx.send(Err(e.into())).await),
-                };
-            }
-        });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        let followed =
+            follow::follow_sweep(self.ctx.store.clone(), &self.ctx.scheduler, id).await?;
+        let stream = tokio_stream::wrappers::ReceiverStream::new(followed)
+            .map(|s| s.map(|s| sweep_to_pb(&s)).map_err(Status::from));
+        Ok(Response::new(Box::pin(stream)))
     }
 
     async fn cancel(

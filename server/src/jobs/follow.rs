@@ -1,10 +1,19 @@
-//! Following a job: the job as it is, then its stored events in order, live, until its last.
+//! Following a job (the job as it is, then its stored events in order, live, until its
+//! last) and a sweep (its grid as it is, then again after each change, until every job
+//! ended). Both learn of events from the scheduler's live channels, not by polling.
+use std::collections::HashSet;
+use std::pin::Pin;
+use std::task::Poll;
+
 use tokio::sync::broadcast::error::RecvError;
 use tokio::sync::mpsc;
+use tokio_stream::wrappers::BroadcastStream;
+use tokio_stream::wrappers::errors::BroadcastStreamRecvError;
+use tokio_stream::{Stream, StreamExt as _, StreamMap};
 
 use super::{Event, Scheduler};
 use crate::error::Result;
-use crate::store::{EventRow, JobRow, Store};
+use crate::store::{EventRow, JobRow, Store, SweepRow};
 
 /// Events read from the store per round while catching up.
 pub const CATCH_UP_PAGE: u32 = 500;
@@ -84,4 +93,86 @@ pub async fn follow(
         }
     });
     Ok(rx)
+}
+
+/// Follows sweep `id`: the receiver gets the sweep as it is, then the sweep again after
+/// each change of its jobs (the changes that arrived together as one), and ends with the
+/// snapshot in which every job has finished, or when dropped. A progress event moves a
+/// job's step in memory; only the rarer events (a start, a screening, a re-test, the end)
+/// re-read that one job, and falling behind a live channel re-reads the sweep.
+pub async fn follow_sweep(
+    store: Store,
+    scheduler: &Scheduler,
+    id: i64,
+) -> Result<mpsc::Receiver<Result<SweepRow>>> {
+    // The grid's jobs never change; subscribed to before the snapshot is read, so an event
+    // stored after the read arrives live and one stored before is in the read.
+    let mut live = StreamMap::new();
+    for (_, job) in store.sweep(id).await?.jobs.iter().filter(|(_, j)| !j.state.is_finished()) {
+        live.insert(job.id, BroadcastStream::new(scheduler.subscribe_job(job.id)));
+    }
+    let mut sweep = store.sweep(id).await?;
+    let (tx, rx) = mpsc::channel(4);
+    tokio::spawn(async move {
+        loop {
+            let finished = sweep.jobs.iter().all(|(_, j)| j.state.is_finished());
+            if tx.send(Ok(sweep.clone())).await.is_err() || finished {
+                return;
+            }
+            let first = tokio::select! {
+                next = live.next() => match next {
+                    Some(next) => next,
+                    None => return,
+                },
+                () = tx.closed() => return,
+            };
+            let (mut reread, mut changed) = (false, HashSet::new());
+            let mut note =
+                |(job, received): (i64, Result<EventRow, BroadcastStreamRecvError>)| match received
+                {
+                    Ok(EventRow { body: Event::Progress { step, .. }, seq, .. }) => {
+                        if let Some((_, j)) = sweep.jobs.iter_mut().find(|(_, j)| j.id == job) {
+                            (j.step, j.last_seq) = (step, seq);
+                        }
+                    }
+                    Ok(EventRow { body: Event::Checkpoint { .. }, seq, .. }) => {
+                        if let Some((_, j)) = sweep.jobs.iter_mut().find(|(_, j)| j.id == job) {
+                            j.last_seq = seq;
+                        }
+                    }
+                    Ok(_) => drop(changed.insert(job)),
+                    Err(BroadcastStreamRecvError::Lagged(_)) => reread = true,
+                };
+            note(first);
+            while let Some(next) = ready(&mut live).await {
+                note(next);
+            }
+            let fresh = if reread {
+                store.sweep(id).await.map(|s| sweep = s)
+            } else {
+                refresh(&store, &mut sweep, &changed).await
+            };
+            if let Err(e) = fresh {
+                return drop(tx.send(Err(e)).await);
+            }
+        }
+    });
+    Ok(rx)
+}
+
+/// Re-reads the jobs in `changed` into `sweep`.
+async fn refresh(store: &Store, sweep: &mut SweepRow, changed: &HashSet<i64>) -> Result<()> {
+    for (_, job) in sweep.jobs.iter_mut().filter(|(_, j)| changed.contains(&j.id)) {
+        *job = store.job(job.id).await?;
+    }
+    Ok(())
+}
+
+/// The stream's next item if one is waiting now; `None` if it would have to wait (or ended).
+async fn ready<S: Stream + Unpin>(stream: &mut S) -> Option<S::Item> {
+    std::future::poll_fn(|cx| match Pin::new(&mut *stream).poll_next(cx) {
+        Poll::Ready(item) => Poll::Ready(item),
+        Poll::Pending => Poll::Ready(None),
+    })
+    .await
 }

@@ -1,13 +1,13 @@
 //! The scheduler: a queue in the database, at most `max_concurrent` jobs training at once,
 //! each on a blocking thread. Every event is written to the store before training goes on,
-//! and a watch channel wakes the streams that follow jobs.
+//! and the event hub hands each stored event to the streams that follow its job.
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
-use tokio::sync::{Notify, watch};
+use tokio::sync::Notify;
 
 use super::hub::EventHub;
 use super::{Event, JobState};
@@ -46,8 +46,6 @@ struct Inner {
     running: Mutex<HashMap<i64, Arc<AtomicBool>>>,
     /// Set when the server stops: running jobs save their run and go back to the queue.
     stopping: AtomicBool,
-    /// Bumped after every stored event (sweep watchers look at their grid then).
-    events: watch::Sender<u64>,
     /// Every stored event, live, to the watchers of its job.
     hub: EventHub,
     idle: Notify,
@@ -86,7 +84,6 @@ impl Scheduler {
                 "job interrupted by the last shutdown"
             );
         }
-        let (events, _) = watch::channel(0);
         let inner = Arc::new(Inner {
             store,
             config,
@@ -94,7 +91,6 @@ impl Scheduler {
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
             stopping: AtomicBool::new(false),
-            events,
             hub: EventHub::default(),
             idle: Notify::new(),
             paused_until: Mutex::new(None),
@@ -111,11 +107,6 @@ impl Scheduler {
     /// Looks at the queue now (after jobs were created).
     pub fn wake(&self) {
         self.inner.wake.notify_one();
-    }
-
-    /// A receiver that changes after every stored event of any job.
-    pub fn subscribe(&self) -> watch::Receiver<u64> {
-        self.inner.events.subscribe()
     }
 
     /// Job `id`'s events stored from now on, as they are stored.
@@ -135,7 +126,6 @@ impl Scheduler {
         {
             flag.store(true, Ordering::SeqCst);
         }
-        self.inner.events.send_modify(|v| *v += 1);
         self.inner.store.job(id).await
     }
 
@@ -202,7 +192,6 @@ impl Inner {
             Ok(stored) => self.hub.publish(&stored),
             Err(e) => tracing::error!(job = id, error = %e, "storing a job event"),
         }
-        self.events.send_modify(|v| *v += 1);
     }
 
     async fn finish(&self, id: i64, state: JobState, message: String, policy: Option<NewPolicy>) {
@@ -214,7 +203,6 @@ impl Inner {
             }
             Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
         }
-        self.events.send_modify(|v| *v += 1);
     }
 }
 
