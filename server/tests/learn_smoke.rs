@@ -200,6 +200,15 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         |_| true,
     )
     .unwrap();
+    // The same checkpoints, byte for byte, in other folders.
+    let digests = |o: &train::TrainOutcome| {
+        o.checkpoints.iter().map(|(kind, c)| (*kind, c.sha256.clone())).collect::<Vec<_>>()
+    };
+    let want = digests(&a);
+    assert_eq!(digests(&b), want);
+    assert_eq!(want.iter().map(|(k, _)| *k).collect::<Vec<_>>(), ["best", "last"]);
+    let (mut a, mut b) = (a, b);
+    (a.checkpoints, b.checkpoints) = (Vec::new(), Vec::new());
     assert_eq!(a, b);
     let (la, _) = checkpoint::load(&straight.path().join("last"), tch::Device::Cpu).unwrap();
     let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();
@@ -246,6 +255,8 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         },
     )
     .unwrap();
+    assert_eq!(digests(&c), want);
+    let c = train::TrainOutcome { checkpoints: Vec::new(), ..c };
     assert_eq!((&c, updates_after), (&a, 0));
     assert!(
         a.best_step.is_some()

@@ -44,12 +44,12 @@ async fn register(
     data_dir: &Path,
     bench: &ServeBench,
 ) -> anyhow::Result<(i64, usize, String)> {
-    let (dir, label) = match &bench.checkpoint {
-        Some(dir) => (
-            std::fs::canonicalize(dir)
-                .map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", dir.display()))?,
-            dir.display().to_string(),
-        ),
+    let (saved, label) = match &bench.checkpoint {
+        Some(dir) => {
+            let found = std::fs::canonicalize(dir)
+                .map_err(|e| anyhow::anyhow!("--checkpoint {}: {e}", dir.display()))?;
+            (checkpoint::Saved::read(&found)?, dir.display().to_string())
+        }
         None => {
             let dir = data_dir.join("bench").join("last");
             let config = LearnerConfig {
@@ -65,7 +65,7 @@ async fn register(
                 tch::Device::Cpu,
                 0,
             )?;
-            checkpoint::save(
+            let saved = checkpoint::save(
                 &learner,
                 &Manifest {
                     learner: config,
@@ -77,10 +77,10 @@ async fn register(
                 },
                 &dir,
             )?;
-            (dir, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
+            (saved, format!("freshly initialised CIQL-A, hidden {0}x{0}", bench.hidden))
         }
     };
-    let policy = crate::serving::policy_from_folders("bench".into(), &[("last", dir)], data_dir)?;
+    let policy = crate::serving::policy_of("bench".into(), &[("last", saved)], data_dir)?;
     let obs = policy.observation_size;
     Ok((store.insert_policy(&policy).await?, obs, label))
 }

@@ -416,7 +416,8 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
         }
     }
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
-    match policy_of(&job, &out, &inner.config.data_dir) {
+    let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
+    match crate::serving::policy_of(name, &outcome.checkpoints, &inner.config.data_dir) {
         Ok(policy) => inner.finish(id, state, String::new(), Some(policy)).await,
         Err(e) => {
             inner.finish(id, JobState::Failed, format!("registering the policy: {e}"), None).await
@@ -439,11 +440,4 @@ async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec
         })?);
     }
     Ok((config, demos))
-}
-
-/// The policy a finished job registers: its best checkpoint (if it evaluated) and its last.
-fn policy_of(job: &JobRow, out: &std::path::Path, data_dir: &std::path::Path) -> Result<NewPolicy> {
-    let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
-    let folders = [("best", out.join("best")), ("last", out.join("last"))];
-    crate::serving::policy_from_folders(name, &folders, data_dir)
 }

@@ -1,7 +1,7 @@
 //! Checkpoints: the actor, critic and target weights as safetensors, beside a JSON manifest
 //! of the learner's configuration, the env spec and the run's progress. A checkpoint loads
 //! back into a learner that acts bit-identically.
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 use tch::Device;
@@ -25,6 +25,29 @@ pub struct Manifest {
     /// saved before the protocol re-tested them, and from those not re-tested).
     #[serde(default)]
     pub tested: Option<crate::learn::evaluate::Evaluation>,
+}
+
+/// A checkpoint as written: its folder, its manifest and its files' digest (what a policy
+/// records when it registers the checkpoint, and checks whenever it loads it).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Saved {
+    pub dir: PathBuf,
+    pub manifest: Manifest,
+    /// sha256 (hex) of [`digest`].
+    pub sha256: String,
+    pub bytes: u64,
+}
+
+impl Saved {
+    /// The checkpoint in `dir`, described from its files (one this process did not write).
+    pub fn read(dir: &Path) -> Result<Self> {
+        Self::written(dir, read_manifest(dir)?)
+    }
+
+    fn written(dir: &Path, manifest: Manifest) -> Result<Self> {
+        let (sha256, bytes) = digest(dir)?;
+        Ok(Self { dir: dir.to_owned(), manifest, sha256, bytes })
+    }
 }
 
 const MANIFEST: &str = "manifest.json";
@@ -67,7 +90,7 @@ fn write_manifest(manifest: &Manifest, dir: &Path) -> Result<()> {
 }
 
 /// Writes the checkpoint `dir` atomically ([`write_folder`]).
-pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
+pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<Saved> {
     write_folder(dir, "checkpoint", |partial| {
         for (params, name) in [
             (&learner.actor_params, ACTOR),
@@ -78,7 +101,8 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<()> {
                 .map_err(|e| io(e, partial))?;
         }
         write_manifest(manifest, partial)
-    })
+    })?;
+    Saved::written(dir, manifest.clone())
 }
 
 fn read_manifest(dir: &Path) -> Result<Manifest> {
@@ -88,7 +112,7 @@ fn read_manifest(dir: &Path) -> Result<Manifest> {
 
 /// Changes the manifest of the checkpoint in `dir` by `edit`, in place: written beside it,
 /// then renamed over it (the weights are not touched).
-pub fn annotate(dir: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
+pub fn annotate(dir: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<Saved> {
     let mut manifest = read_manifest(dir)?;
     edit(&mut manifest);
     let json = serde_json::to_vec_pretty(&manifest).map_err(|e| io(e, dir))?;
@@ -98,12 +122,13 @@ pub fn annotate(dir: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
     if written.is_err() {
         let _ = std::fs::remove_file(&partial);
     }
-    written.map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))
+    written.map_err(|e| Error::io(format_args!("checkpoint {}", dir.display()), e))?;
+    Saved::written(dir, manifest)
 }
 
 /// Copies the checkpoint in `src` to another folder `dst` with its manifest changed by
 /// `edit`, atomically as [`save`] writes.
-pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<()> {
+pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Result<Saved> {
     let mut manifest = read_manifest(src)?;
     edit(&mut manifest);
     write_folder(dst, "checkpoint", |partial| {
@@ -112,7 +137,8 @@ pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Resu
                 .map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         }
         write_manifest(&manifest, partial)
-    })
+    })?;
+    Saved::written(dst, manifest)
 }
 
 /// sha256 (hex) over a checkpoint folder's files, in a fixed order, and their total bytes.

@@ -319,6 +319,10 @@ pub struct TrainOutcome {
     /// Whether the environment stepped beside the update.
     #[serde(default)]
     pub overlap: bool,
+    /// The checkpoints this call wrote for a policy, by kind: `best` (once re-tested) then
+    /// `last`, each with its digest.
+    #[serde(skip)]
+    pub checkpoints: Vec<(&'static str, checkpoint::Saved)>,
 }
 
 /// The learning-rate factor at update `step` of `updates` (1-based): 1 at the first, `end` at
@@ -521,6 +525,7 @@ pub fn train(
         mean_confidence: expert.mean_confidence,
         precision,
         overlap: config.overlap,
+        checkpoints: Vec::new(),
     };
     let resume_dir = out.join("resume");
     let mut first_step = 1;
@@ -693,7 +698,8 @@ pub fn train(
     })?;
     // `last` is written when training ends or is cancelled (a cancelled job keeps it as its
     // policy); a run resumed into its re-test writes the same again.
-    checkpoint::save(&learner, &manifest(outcome.updates, &learner), &out.join("last"))?;
+    let last = checkpoint::save(&learner, &manifest(outcome.updates, &learner), &out.join("last"))?;
+    outcome.checkpoints = vec![("last", last)];
     progress(&Progress::CheckpointSaved { step: outcome.updates, best: false });
     if outcome.cancelled {
         return Ok(outcome);
@@ -783,17 +789,20 @@ fn choose_best(out: &Path, outcome: &mut TrainOutcome) -> Result<usize> {
         },
     };
     let source = if last { out.join("last") } else { protocol::screened_dir(out, step) };
-    checkpoint::copy_as(&source, &out.join("best"), |m| {
+    let best = checkpoint::copy_as(&source, &out.join("best"), |m| {
         m.success_rate = rate;
         m.tested = tested;
     })?;
+    outcome.checkpoints.insert(0, ("best", best));
     // The last checkpoint's manifest carries its own re-test.
     if let Some(t) = outcome.tests.iter().find(|t| t.last) {
         let e = t.evaluation;
-        checkpoint::annotate(&out.join("last"), |m| {
+        let last = checkpoint::annotate(&out.join("last"), |m| {
             m.success_rate = Some(e.grasp_success_rate);
             m.tested = Some(e);
         })?;
+        outcome.checkpoints.retain(|(kind, _)| *kind != "last");
+        outcome.checkpoints.push(("last", last));
     }
     outcome.best_step = Some(step);
     outcome.best_grasp_success_rate = rate;

@@ -293,47 +293,36 @@ impl PolicyCache {
     }
 }
 
-/// The policy a set of checkpoint folders makes: `folders` are (kind, folder) pairs, the
-/// missing ones skipped; each folder's manifest gives its update and success, its files'
-/// digest is recorded, and its path is kept relative to `data_dir` where it lies inside.
-/// The algorithm and the env are the manifests'.
-pub fn policy_from_folders(
+/// The policy a set of checkpoints makes: `checkpoints` are (kind, checkpoint) pairs, each
+/// recorded with its update, success and digest, its path relative to `data_dir` where it
+/// lies inside. The algorithm and the env are the first checkpoint's.
+pub fn policy_of(
     name: String,
-    folders: &[(&str, PathBuf)],
+    checkpoints: &[(&str, checkpoint::Saved)],
     data_dir: &Path,
 ) -> Result<NewPolicy> {
-    let mut checkpoints = Vec::new();
-    let mut first: Option<checkpoint::Manifest> = None;
-    for (kind, dir) in folders {
-        if !dir.exists() {
-            continue;
-        }
-        let manifest: checkpoint::Manifest = serde_json::from_slice(
-            &std::fs::read(dir.join("manifest.json")).map_err(|e| Error::Internal(e.into()))?,
-        )
-        .map_err(|e| Error::Internal(e.into()))?;
-        let (sha256, bytes) = checkpoint::digest(dir)?;
-        checkpoints.push(CheckpointRow {
+    let Some((_, first)) = checkpoints.first() else {
+        return Err(Error::Internal(anyhow::anyhow!("policy {name:?}: no checkpoint")));
+    };
+    let rows = checkpoints
+        .iter()
+        .map(|(kind, c)| CheckpointRow {
             kind: (*kind).to_owned(),
-            step: manifest.updates as u64,
-            success_rate: manifest.success_rate,
-            path: dir.strip_prefix(data_dir).unwrap_or(dir).to_string_lossy().into_owned(),
-            sha256,
-            bytes,
-            tested: manifest.tested,
-        });
-        first.get_or_insert(manifest);
-    }
-    let manifest = first.ok_or_else(|| {
-        Error::Internal(anyhow::anyhow!("policy {name:?}: none of its checkpoint folders exists"))
-    })?;
+            step: c.manifest.updates as u64,
+            success_rate: c.manifest.success_rate,
+            path: c.dir.strip_prefix(data_dir).unwrap_or(&c.dir).to_string_lossy().into_owned(),
+            sha256: c.sha256.clone(),
+            bytes: c.bytes,
+            tested: c.manifest.tested,
+        })
+        .collect();
     Ok(NewPolicy {
         name,
-        algorithm: manifest.learner.algorithm.name().to_owned(),
-        env: manifest.env.id.clone(),
-        observation_size: manifest.env.observation_size,
-        action_size: manifest.env.action_size,
-        checkpoints,
+        algorithm: first.manifest.learner.algorithm.name().to_owned(),
+        env: first.manifest.env.id.clone(),
+        observation_size: first.manifest.env.observation_size,
+        action_size: first.manifest.env.action_size,
+        checkpoints: rows,
     })
 }
 
@@ -367,8 +356,8 @@ mod tests {
             success_rate: None,
             tested: None,
         };
-        checkpoint::save(&learner, &manifest, &folder).unwrap();
-        let new = policy_from_folders("p".into(), &[("last", folder)], dir).unwrap();
+        let saved = checkpoint::save(&learner, &manifest, &folder).unwrap();
+        let new = policy_of("p".into(), &[("last", saved)], dir).unwrap();
         assert_eq!(new.checkpoints[0].path, "p/last", "kept relative to the data folder");
         (store.clone(), store.insert_policy(&new).await.unwrap())
     }
