@@ -88,7 +88,7 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         let (b, _) = checkpoint::load(&dir.join("last"), tch::Device::Cpu).unwrap();
         assert_eq!(manifest.updates, 300);
         assert_eq!(manifest.env.id, "iiwa-lift-v1");
-        let obs: Vec<f32> = demos[0].states[..50 * 4].iter().map(|&v| v as f32).collect();
+        let obs: Vec<f32> = demos[0].states()[..50 * 4].iter().map(|&v| v as f32).collect();
         assert_eq!(a.act_mean(&obs), b.act_mean(&obs));
         assert!(dir.join("best/actor.safetensors").exists());
 
@@ -212,7 +212,7 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     assert_eq!(a, b);
     let (la, _) = checkpoint::load(&straight.path().join("last"), tch::Device::Cpu).unwrap();
     let (lb, _) = checkpoint::load(&stopped.path().join("last"), tch::Device::Cpu).unwrap();
-    let obs: Vec<f32> = demos[0].states[..50 * 5].iter().map(|&v| v as f32).collect();
+    let obs: Vec<f32> = demos[0].states()[..50 * 5].iter().map(|&v| v as f32).collect();
     assert_eq!(la.act_mean(&obs), lb.act_mean(&obs));
     // Kept at 20, 40 and 60 at most two: 2 or 3 re-tests (the last among them), 2 seeds each.
     assert!(

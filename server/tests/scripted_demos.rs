@@ -32,7 +32,7 @@ fn each_kind_has_its_lengths_better_succeeds_and_failed_never_lifts() {
         assert_eq!(imported.demos.len(), count);
         for (demo, original) in imported.demos.iter().zip(&demos) {
             assert!(quality.lengths().contains(&demo.len()), "{quality:?}: length {}", demo.len());
-            assert_eq!(demo.state_dim, 50);
+            assert_eq!(demo.state_dim(), 50);
             assert_eq!(demo, &original.obs, "{quality:?}: the file does not read back as written");
             let labels = demo.labels.as_ref().expect("labels");
             assert_eq!(labels.len(), demo.len());

@@ -123,7 +123,7 @@ fn the_composed_scene_has_the_recorded_names_and_moves_like_it() {
             env_r.set_state(demo.state(0)).unwrap();
             env_c.set_state(demo.state(0)).unwrap();
             let (mut lifted_r, mut lifted_c) = (false, false);
-            for (k, action) in demo.actions.iter().enumerate() {
+            for (k, action) in demo.actions().iter().enumerate() {
                 let (a, b) = (env_r.step(action), env_c.step(action));
                 lifted_r |= a.success;
                 lifted_c |= b.success;

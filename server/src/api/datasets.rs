@@ -10,7 +10,7 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::Context;
 use super::convert;
-use crate::demos::{combine, dataset, robomimic_hdf5, robosuite_hdf5, scoring};
+use crate::demos::{Trajectory, combine, dataset, robomimic_hdf5, robosuite_hdf5, scoring};
 use crate::error::{Error, Result};
 use crate::sim::registry;
 use crate::store::{Format, NewDataset};
@@ -129,7 +129,7 @@ impl DatasetsApi {
         stream: &mut Streaming<pb::UploadRequest>,
         spec: &registry::EnvSpec,
         held: &mut Option<tokio::sync::OwnedSemaphorePermit>,
-    ) -> Result<Vec<robosuite_hdf5::RecordedDemo>> {
+    ) -> Result<Vec<Trajectory>> {
         let limits = self.ctx.limits.dataset;
         let mut demos = Vec::new();
         let (mut total, mut transitions) = (0u64, 0usize);

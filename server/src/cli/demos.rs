@@ -4,6 +4,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context as _;
 use clap::Subcommand;
 
+use crate::demos::Trajectory;
+
 #[derive(Debug, Subcommand)]
 pub enum DemosCommand {
     /// Runs the scripted imperfect demonstrator on iiwa-lift-v1 and writes the trajectories
@@ -84,15 +86,15 @@ fn inspect(path: &Path, demo: usize, step: usize) -> anyhow::Result<()> {
         .get(demo)
         .with_context(|| format!("--demo {demo}: {} holds {n} demonstrations", path.display()))?;
     anyhow::ensure!(step < d.len(), "--step {step}: {} has {} transitions", d.name, d.len());
-    let row = |v: &[f64]| v[step * d.state_dim..(step + 1) * d.state_dim].to_vec();
+    let row = |v: &[f64]| v[step * d.state_dim()..(step + 1) * d.state_dim()].to_vec();
     let json = serde_json::json!({
         "name": d.name,
         "length": d.len(),
         "step": step,
-        "observation": row(&d.states),
-        "action": d.actions[step],
+        "observation": row(d.states()),
+        "action": d.actions()[step],
         "reward": d.rewards.get(step),
-        "next_observation": row(&d.next_states),
+        "next_observation": row(d.next_states()),
         "label": d.labels.as_ref().map(|l| l[step]),
     });
     println!("{json}");
@@ -130,12 +132,10 @@ fn generate(quality: &str, count: usize, seed: u64, out: &Path, json: bool) -> a
     let env_args = serde_json::json!({ "env_name": "Lift", "ciql_env": compiled.spec.id, "robots": ["IIWA"], "controller": "OSC_POSE", "control_freq": compiled.spec.control_hz, "generator": "ciql scripted demonstrator", "quality": quality, "seed": seed });
     let (obs_path, sim_path) =
         (out.join(format!("{name}.obs.hdf5")), out.join(format!("{name}.sim.hdf5")));
-    let file = |pick: fn(&scripted::ScriptedDemo) -> &robosuite_hdf5::RecordedDemo| {
-        robosuite_hdf5::RecordedFile {
-            env: "Lift".to_owned(),
-            env_args: env_args.clone(),
-            demos: demos.iter().map(|d| pick(d).clone()).collect(),
-        }
+    let file = |pick: fn(&scripted::ScriptedDemo) -> &Trajectory| robosuite_hdf5::RecordedFile {
+        env: "Lift".to_owned(),
+        env_args: env_args.clone(),
+        demos: demos.iter().map(|d| pick(d).clone()).collect(),
     };
     robosuite_hdf5::write(&obs_path, &file(|d| &d.obs))?;
     robosuite_hdf5::write(&sim_path, &file(|d| &d.sim))?;

@@ -81,9 +81,7 @@ fn cores() -> usize {
 }
 
 /// Every demonstration of the given robosuite HDF5 files, in order.
-fn read_demos(
-    paths: &[PathBuf],
-) -> anyhow::Result<Vec<crate::demos::robosuite_hdf5::RecordedDemo>> {
+fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<crate::demos::Trajectory>> {
     let mut demos = Vec::new();
     for path in paths {
         demos.extend(crate::demos::robosuite_hdf5::read(path)?.demos);

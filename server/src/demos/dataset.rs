@@ -3,7 +3,7 @@
 //! (`trajectories[2].observations`), so a caller can find what it sent wrong.
 use serde::{Deserialize, Serialize};
 
-use super::robosuite_hdf5::RecordedDemo;
+use super::Trajectory;
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
 
@@ -49,7 +49,7 @@ impl Limits {
 }
 
 /// A trajectory as a live recorder sends it: T + 1 observations, T actions, and optional
-/// T rewards and labels. Converted to a [`RecordedDemo`] by [`from_structured`].
+/// T rewards and labels. Converted to a [`Trajectory`] by [`from_structured`].
 #[derive(Debug, Clone, PartialEq, Default)]
 pub struct Structured {
     pub name: String,
@@ -78,7 +78,7 @@ pub fn from_structured(
     t: Structured,
     spec: &EnvSpec,
     limits: &Limits,
-) -> Result<RecordedDemo> {
+) -> Result<Trajectory> {
     let field = |name: &str| format!("trajectories[{index}].{name}");
     let (o, a) = (spec.observation_size, spec.action_size);
     if t.actions.is_empty() {
@@ -140,39 +140,37 @@ pub fn from_structured(
     finite(&field("actions"), &t.actions)?;
     finite(&field("rewards"), &t.rewards)?;
     let name = if t.name.is_empty() { format!("demo_{}", index + 1) } else { t.name };
-    Ok(RecordedDemo {
-        name,
-        actions: t.actions.chunks_exact(a).map(|c| std::array::from_fn(|i| c[i])).collect(),
-        states: t.observations[..len * o].to_vec(),
-        next_states: t.observations[o..].to_vec(),
-        state_dim: o,
-        rewards: t.rewards,
-        model_file: None,
-        labels: (!t.labels.is_empty()).then_some(t.labels),
-    })
+    let actions = t.actions.chunks_exact(a).map(|c| std::array::from_fn(|i| c[i])).collect();
+    Ok(Trajectory::new(name, t.observations, o, actions)
+        .map_err(|e| e.within(&format!("trajectories[{index}]")))?
+        .with_rewards(t.rewards)
+        .with_labels((!t.labels.is_empty()).then_some(t.labels)))
 }
 
 /// Checks demonstrations read from a file against `spec`: the observation size must be the
 /// env's (FAILED_PRECONDITION otherwise: the file and the env disagree), every number
 /// finite, lengths within the limits.
-pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -> Result<()> {
+pub fn check_recorded(demos: &[Trajectory], spec: &EnvSpec, limits: &Limits) -> Result<()> {
     if demos.is_empty() {
         return Err(Error::invalid(
             "chunk",
             "the file holds no demonstrations (no data/demo_N groups)",
         ));
     }
-    limits.check_size(demos.len(), demos.iter().map(RecordedDemo::len).sum())?;
+    limits.check_size(demos.len(), demos.iter().map(Trajectory::len).sum())?;
     for d in demos {
-        if d.state_dim != spec.observation_size {
-            let hint = if d.state_dim == 40 {
+        if d.state_dim() != spec.observation_size {
+            let hint = if d.state_dim() == 40 {
                 " (this looks like a file of MuJoCo states, .sim.hdf5; upload the observations, .obs.hdf5)"
             } else {
                 ""
             };
             return Err(Error::FailedPrecondition(format!(
                 "dataset and env disagree: {} has states of {} numbers, {} observations have {}{hint}",
-                d.name, d.state_dim, spec.id, spec.observation_size
+                d.name,
+                d.state_dim(),
+                spec.id,
+                spec.observation_size
             )));
         }
         if d.is_empty() {
@@ -197,27 +195,10 @@ pub fn check_recorded(demos: &[RecordedDemo], spec: &EnvSpec, limits: &Limits) -
                 ),
             ));
         }
-        // A trajectory is its T + 1 observations: each next state is the following state.
-        let n = d.state_dim;
-        if let Some(t) = (0..d.len().saturating_sub(1))
-            .find(|&t| d.next_states[t * n..(t + 1) * n] != d.states[(t + 1) * n..(t + 2) * n])
+        let actions: Vec<f64> = d.actions().iter().flatten().copied().collect();
+        for (what, values) in
+            [("observations", d.observations()), ("actions", &actions), ("rewards", &d.rewards)]
         {
-            return Err(Error::invalid(
-                "chunk",
-                format!(
-                    "{}: next_states row {t} is not states row {} (a trajectory is T + 1 observations in a row; split it where it jumps)",
-                    d.name,
-                    t + 1
-                ),
-            ));
-        }
-        let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
-        for (what, values) in [
-            ("states", &d.states),
-            ("next_states", &d.next_states),
-            ("actions", &actions),
-            ("rewards", &d.rewards),
-        ] {
             if let Some((i, v)) = first_non_finite(values) {
                 return Err(Error::invalid(
                     "chunk",
@@ -292,10 +273,10 @@ mod tests {
         let mut t = structured(3);
         t.observations = (0..200).map(f64::from).collect();
         let d = from_structured(4, t, &spec(), &Limits::default()).unwrap();
-        assert_eq!((d.name.as_str(), d.len(), d.state_dim), ("demo_5", 3, 50));
+        assert_eq!((d.name.as_str(), d.len(), d.state_dim()), ("demo_5", 3, 50));
         assert_eq!(d.state(1)[0], 50.0);
         assert_eq!(d.final_state()[0], 150.0);
-        assert_eq!(d.next_states[0], 50.0);
+        assert_eq!(d.next_states()[0], 50.0);
     }
 
     #[test]
@@ -344,28 +325,9 @@ mod tests {
 
     #[test]
     fn recorded_states_of_the_wrong_size_disagree_with_the_env() {
-        let mut d = from_structured(0, structured(2), &spec(), &Limits::default()).unwrap();
-        d.state_dim = 40;
-        d.states.truncate(80);
-        d.next_states.truncate(80);
+        let d = Trajectory::new("sim".into(), vec![0.0; 3 * 40], 40, vec![[0.0; 7]; 2]).unwrap();
         let e = check_recorded(&[d], &spec(), &Limits::default()).unwrap_err();
         assert!(matches!(&e, Error::FailedPrecondition(m) if m.contains("MuJoCo states")), "{e}");
-    }
-
-    #[test]
-    fn recorded_next_states_must_follow_the_states() {
-        let good = from_structured(0, structured(3), &spec(), &Limits::default()).unwrap();
-        check_recorded(std::slice::from_ref(&good), &spec(), &Limits::default()).unwrap();
-        let mut jumps = good.clone();
-        let n = jumps.state_dim;
-        jumps.next_states[n + 2] += 0.5;
-        match check_recorded(&[jumps], &spec(), &Limits::default()) {
-            Err(Error::InvalidArgument { field, reason }) => {
-                assert_eq!(field, "chunk");
-                assert!(reason.contains("next_states row 1 is not states row 2"), "{reason}");
-            }
-            other => panic!("{other:?}"),
-        }
     }
 
     #[test]

@@ -8,6 +8,7 @@
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
 //! - [`scoring`]: a stored dataset's confidence, scored a page at a time, and its weights.
 //! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
+//! - [`trajectory`]: a demonstration in memory, T + 1 observations around T actions.
 
 pub mod combine;
 pub mod dataset;
@@ -16,3 +17,6 @@ pub mod robomimic_hdf5;
 pub mod robosuite_hdf5;
 pub mod scoring;
 pub mod scripted;
+pub mod trajectory;
+
+pub use trajectory::Trajectory;

@@ -5,9 +5,10 @@
 //! name); slices no key names, taken together, from `object` (robosuite's object state).
 use std::path::Path;
 
+use super::Trajectory;
 use super::dataset::Limits;
 use super::hdf5::{self, Rows, Shape, Width};
-use super::robosuite_hdf5::{RecordedDemo, RecordedFile};
+use super::robosuite_hdf5::RecordedFile;
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
 
@@ -151,19 +152,11 @@ pub fn read(
             hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
         let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?
             .map(|v| v.into_iter().map(|x| x != 0.0).collect::<Vec<bool>>());
-        demos.push(RecordedDemo {
-            name,
-            actions: actions
-                .chunks_exact(spec.action_size)
-                .map(|c| std::array::from_fn(|i| c[i]))
-                .collect(),
-            states,
-            next_states,
-            state_dim: spec.observation_size,
-            rewards,
-            model_file: None,
-            labels,
-        });
+        let actions =
+            actions.chunks_exact(spec.action_size).map(|c| std::array::from_fn(|i| c[i])).collect();
+        let n = spec.observation_size;
+        let demo = Trajectory::from_transitions("file", name, &states, &next_states, n, actions)?;
+        demos.push(demo.with_rewards(rewards).with_labels(labels));
     }
     Ok(RecordedFile { env: String::new(), env_args, demos })
 }
@@ -184,8 +177,9 @@ mod tests {
         demo.create_dataset("rewards").with_f64_data(&vec![0.0; t]);
         // Observation value = 1000 * row + column, so the joined order can be checked.
         let expected: Vec<f64> =
-            (0..t).flat_map(|r| (0..50).map(move |c| (1000 * r + c) as f64)).collect();
-        for group in ["obs", "next_obs"] {
+            (0..=t).flat_map(|r| (0..50).map(move |c| (1000 * r + c) as f64)).collect();
+        // next_obs row r is obs row r + 1.
+        for (group, shift) in [("obs", 0), ("next_obs", 1)] {
             let mut g = demo.create_group(group);
             let mut keys: Vec<(String, usize, usize)> = vec![("object".into(), 0, 10)];
             for s in spec.observation_slices.iter().filter(|s| s.start >= 10) {
@@ -194,7 +188,7 @@ mod tests {
             keys.push(("robot0_eef_vel_lin".into(), 99, 3));
             keys.reverse();
             for (k, start, len) in keys {
-                let values: Vec<f64> = (0..t)
+                let values: Vec<f64> = (shift..t + shift)
                     .flat_map(|r| (0..len).map(move |c| (1000 * r + start + c) as f64))
                     .collect();
                 g.create_dataset(&k).with_f64_data(&values).with_shape(&[t as u64, len as u64]);
@@ -216,9 +210,8 @@ mod tests {
         let spec = crate::sim::registry::spec("iiwa-lift-v1").unwrap();
         let file = read(&path, &spec, &Limits::default(), &|| false).unwrap();
         let d = &file.demos[0];
-        assert_eq!((d.len(), d.state_dim), (4, 50));
-        assert_eq!(d.states, expected);
-        assert_eq!(d.next_states, expected);
+        assert_eq!((d.len(), d.state_dim()), (4, 50));
+        assert_eq!(d.observations(), expected);
         // Stack needs keys this file lacks; the error names them.
         let stack = crate::sim::registry::spec("iiwa-stack-v1").unwrap();
         let e = read(&path, &stack, &Limits::default(), &|| false).unwrap_err().to_string();

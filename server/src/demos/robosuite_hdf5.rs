@@ -7,54 +7,11 @@ use std::path::Path;
 
 use hdf5_pure::{AttrValue, FileBuilder};
 
+use super::Trajectory;
 use super::dataset::Limits;
 use super::hdf5::{self, Rows, Shape, Width};
 
 use crate::error::{Error, Result};
-
-/// One recorded demonstration.
-#[derive(Debug, Clone, PartialEq)]
-pub struct RecordedDemo {
-    /// Its group name, e.g. `demo_7`.
-    pub name: String,
-    pub actions: Vec<crate::sim::Action>,
-    /// Row-major T x `state_dim`.
-    pub states: Vec<f64>,
-    pub next_states: Vec<f64>,
-    pub state_dim: usize,
-    pub rewards: Vec<f64>,
-    /// The scene MJCF it was recorded in, when the file carries it.
-    pub model_file: Option<String>,
-    /// Ground truth per transition where the data come from ciql's scripted demonstrator
-    /// (dataset `labels`: 1 purposeful, 0 noise); robosuite's own tools ignore it.
-    pub labels: Option<Vec<bool>>,
-}
-
-impl RecordedDemo {
-    pub fn len(&self) -> usize {
-        self.actions.len()
-    }
-
-    pub fn is_empty(&self) -> bool {
-        self.actions.is_empty()
-    }
-
-    /// State `t` (0 <= t < T) as a slice.
-    pub fn state(&self, t: usize) -> &[f64] {
-        &self.states[t * self.state_dim..(t + 1) * self.state_dim]
-    }
-
-    /// The state after the last action.
-    pub fn final_state(&self) -> &[f64] {
-        let t = self.len() - 1;
-        &self.next_states[t * self.state_dim..(t + 1) * self.state_dim]
-    }
-
-    /// State after `k` actions, 0 <= k <= T.
-    pub fn state_after(&self, k: usize) -> &[f64] {
-        if k < self.len() { self.state(k) } else { self.final_state() }
-    }
-}
 
 /// A whole file.
 #[derive(Debug, Clone, PartialEq)]
@@ -64,7 +21,7 @@ pub struct RecordedFile {
     /// The recording's environment arguments (robots, controller configuration, ...).
     pub env_args: serde_json::Value,
     /// In the file's natural order: demo_1, demo_2, ..., demo_10.
-    pub demos: Vec<RecordedDemo>,
+    pub demos: Vec<Trajectory>,
 }
 
 fn string_attr(value: &AttrValue) -> Option<String> {
@@ -130,19 +87,13 @@ pub fn read_with(
         let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?
             .map(|v| v.into_iter().map(|x| x != 0.0).collect());
         let model_file = group.attrs().ok().and_then(|a| a.get("model_file").and_then(string_attr));
-        demos.push(RecordedDemo {
-            name,
-            actions: actions
-                .chunks_exact(crate::sim::ACTION_SIZE)
-                .map(|c| std::array::from_fn(|i| c[i]))
-                .collect(),
-            states,
-            next_states,
-            state_dim,
-            rewards,
-            model_file,
-            labels,
-        });
+        let actions = actions
+            .chunks_exact(crate::sim::ACTION_SIZE)
+            .map(|c| std::array::from_fn(|i| c[i]))
+            .collect();
+        let demo =
+            Trajectory::from_transitions("file", name, &states, &next_states, state_dim, actions)?;
+        demos.push(demo.with_rewards(rewards).with_labels(labels).with_model_file(model_file));
     }
     Ok(RecordedFile { env, env_args, demos })
 }
@@ -159,15 +110,15 @@ pub fn write(path: &Path, file: &RecordedFile) -> Result<()> {
     for demo in &file.demos {
         let t = demo.len() as u64;
         total += t;
-        let d = demo.state_dim as u64;
+        let d = demo.state_dim() as u64;
         let mut group = data.create_group(&demo.name);
-        let actions: Vec<f64> = demo.actions.iter().flatten().copied().collect();
+        let actions: Vec<f64> = demo.actions().iter().flatten().copied().collect();
         group
             .create_dataset("actions")
             .with_f64_data(&actions)
             .with_shape(&[t, crate::sim::ACTION_SIZE as u64]);
-        group.create_dataset("states").with_f64_data(&demo.states).with_shape(&[t, d]);
-        group.create_dataset("next_states").with_f64_data(&demo.next_states).with_shape(&[t, d]);
+        group.create_dataset("states").with_f64_data(demo.states()).with_shape(&[t, d]);
+        group.create_dataset("next_states").with_f64_data(demo.next_states()).with_shape(&[t, d]);
         group.create_dataset("rewards").with_f64_data(&demo.rewards);
         let mut dones = vec![0u8; demo.len()];
         if let Some(last) = dones.last_mut() {

@@ -99,8 +99,8 @@ impl Scored {
                 };
                 for d in page {
                     let eef_positions = d
-                        .states
-                        .chunks_exact(d.state_dim)
+                        .states()
+                        .chunks_exact(d.state_dim())
                         .flat_map(|row| row[self.eef.clone()].to_vec())
                         .collect();
                     let item = ScoredTrajectory {

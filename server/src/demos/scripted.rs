@@ -15,7 +15,7 @@ use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 use serde::{Deserialize, Serialize};
 
-use super::robosuite_hdf5::RecordedDemo;
+use super::Trajectory;
 use crate::error::{Error, Result};
 use crate::sim::env::{Env, EnvConfig};
 use crate::sim::registry::CompiledEnv;
@@ -56,8 +56,8 @@ impl Quality {
 #[derive(Debug, Clone)]
 pub struct ScriptedDemo {
     /// Observations (T x 50) and MuJoCo states (T x 40), as `.obs.hdf5` and `.sim.hdf5` hold them.
-    pub obs: RecordedDemo,
-    pub sim: RecordedDemo,
+    pub obs: Trajectory,
+    pub sim: Trajectory,
     pub success: bool,
 }
 
@@ -181,17 +181,12 @@ impl Recorder {
     fn finish(self, name: String, model_file: &str) -> ScriptedDemo {
         let demo = |states: &[Vec<f64>]| {
             let dim = states[0].len();
-            let t = states.len() - 1;
-            RecordedDemo {
-                name: name.clone(),
-                actions: self.actions.clone(),
-                states: states[..t].iter().flatten().copied().collect(),
-                next_states: states[1..].iter().flatten().copied().collect(),
-                state_dim: dim,
-                rewards: self.rewards.clone(),
-                model_file: Some(model_file.to_owned()),
-                labels: Some(self.labels.clone()),
-            }
+            let observations = states.iter().flatten().copied().collect();
+            Trajectory::new(name.clone(), observations, dim, self.actions.clone())
+                .expect("one state more than actions")
+                .with_rewards(self.rewards.clone())
+                .with_model_file(Some(model_file.to_owned()))
+                .with_labels(Some(self.labels.clone()))
         };
         ScriptedDemo { obs: demo(&self.obs), sim: demo(&self.sim), success: self.success }
     }

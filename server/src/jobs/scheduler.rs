@@ -11,7 +11,7 @@ use tokio::sync::Notify;
 
 use super::hub::EventHub;
 use super::{Event, JobState};
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::learn::{parse_device, train};
 use crate::sim::registry::CompiledEnv;
@@ -426,7 +426,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
 }
 
 /// The job's settings and its demonstrations, concatenated in the job's dataset order.
-async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<RecordedDemo>)> {
+async fn prepare(inner: &Inner, job: &JobRow) -> Result<(train::TrainConfig, Vec<Trajectory>)> {
     let config = job.config.clone();
     // Jobs stored by an older ciqld were not checked against today's bounds.
     config.validate().map_err(|e| {

@@ -11,7 +11,7 @@ use super::learner::{Learner, LearnerConfig, random_batch};
 use super::objectives::Algorithm;
 use super::precision::{PrecisionSetting, cpu_has_bf16};
 use super::train::{Compute, Progress, TrainConfig};
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::Result;
 use crate::sim::registry::CompiledEnv;
 
@@ -90,7 +90,7 @@ pub struct TrainBench {
 /// last checkpoint on 10 episodes (keep_top 0), which is timed.
 pub fn train(
     compiled: &CompiledEnv,
-    demos: &[RecordedDemo],
+    demos: &[Trajectory],
     updates: usize,
     precision: PrecisionSetting,
     overlap: bool,

@@ -6,7 +6,7 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
 use super::learner::Batch;
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 
 fn rows(values: &[f32], n: usize, width: usize, device: Device) -> Tensor {
@@ -32,19 +32,19 @@ pub struct ExpertBuffer {
 
 impl ExpertBuffer {
     /// From observation trajectories and their weights (one per transition).
-    pub fn new(demos: &[RecordedDemo], weights: &[Vec<f64>], device: Device) -> Result<Self> {
+    pub fn new(demos: &[Trajectory], weights: &[Vec<f64>], device: Device) -> Result<Self> {
         let obs_dim = demos
             .first()
-            .map(|d| d.state_dim)
+            .map(|d| d.state_dim())
             .ok_or_else(|| Error::invalid("datasets", "no demonstrations"))?;
         let (mut obs, mut next, mut act, mut w) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
         for (d, dw) in demos.iter().zip(weights) {
-            if d.state_dim != obs_dim || dw.len() != d.len() {
+            if d.state_dim() != obs_dim || dw.len() != d.len() {
                 return Err(Error::invalid("datasets", format!("{}: ragged trajectory", d.name)));
             }
-            obs.extend(d.states.iter().map(|&v| v as f32));
-            next.extend(d.next_states.iter().map(|&v| v as f32));
-            act.extend(d.actions.iter().flatten().map(|&v| v as f32));
+            obs.extend(d.states().iter().map(|&v| v as f32));
+            next.extend(d.next_states().iter().map(|&v| v as f32));
+            act.extend(d.actions().iter().flatten().map(|&v| v as f32));
             w.extend(dw.iter().map(|&v| v as f32));
         }
         let len = w.len();

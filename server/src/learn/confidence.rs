@@ -8,7 +8,7 @@
 //! configured weight in [1, 2]; alpha = mean w.
 use serde::{Deserialize, Serialize};
 
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
 
@@ -155,7 +155,7 @@ pub fn score_trajectory(input: &ScoredInput<'_>, params: &ConfidenceParams) -> V
 /// Scores every transition of a dataset of observation trajectories (robosuite `.obs`
 /// layout) with the end-effector and target slices the env spec names.
 pub fn score_demos(
-    demos: &[RecordedDemo],
+    demos: &[Trajectory],
     spec: &EnvSpec,
     params: &ConfidenceParams,
 ) -> Result<Vec<Vec<f64>>> {
@@ -172,19 +172,22 @@ pub fn score_demos(
     demos
         .iter()
         .map(|d| {
-            if d.state_dim != spec.observation_size {
+            if d.state_dim() != spec.observation_size {
                 return Err(Error::FailedPrecondition(format!(
                     "{}: observations of {} numbers, {} has {}",
-                    d.name, d.state_dim, spec.id, spec.observation_size
+                    d.name,
+                    d.state_dim(),
+                    spec.id,
+                    spec.observation_size
                 )));
             }
             let rows = |v: &[f64]| -> Vec<[f64; 3]> {
-                v.chunks_exact(d.state_dim).map(|row| point(row, &eef)).collect()
+                v.chunks_exact(d.state_dim()).map(|row| point(row, &eef)).collect()
             };
-            let p = rows(&d.states);
-            let p_next = rows(&d.next_states);
+            let p = rows(d.states());
+            let p_next = rows(d.next_states());
             let o: Vec<[f64; 3]> =
-                d.states.chunks_exact(d.state_dim).map(|row| point(row, &target)).collect();
+                d.states().chunks_exact(d.state_dim()).map(|row| point(row, &target)).collect();
             Ok(score_trajectory(
                 &ScoredInput { eef: &p, eef_next: &p_next, target: &o, rewards: &d.rewards },
                 params,

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use super::learner::Learner;
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 
 /// Policy samples averaged to estimate V(s).
 pub const VALUE_SAMPLES: i64 = 16;
@@ -90,18 +90,18 @@ pub fn recover_transitions(
 }
 
 /// Recovers the rewards of every transition of `demos` with `learner`'s critic and policy.
-pub fn alignment(learner: &Learner, demos: &[RecordedDemo]) -> Alignment {
+pub fn alignment(learner: &Learner, demos: &[Trajectory]) -> Alignment {
     let gamma = learner.config.gamma;
     let f32s = |v: &[f64]| v.iter().map(|&x| x as f32).collect::<Vec<_>>();
     let trajectories: Vec<TrajectoryReward> = demos
         .iter()
         .map(|d| {
-            let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
+            let actions: Vec<f64> = d.actions().iter().flatten().copied().collect();
             let rewards = recover_transitions(
                 learner,
-                &f32s(&d.states),
+                &f32s(d.states()),
                 &f32s(&actions),
-                &f32s(&d.next_states),
+                &f32s(d.next_states()),
             );
             TrajectoryReward {
                 name: d.name.clone(),

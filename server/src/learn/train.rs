@@ -23,7 +23,7 @@ use super::learner::{Learner, LearnerConfig, Policy, UpdateMetrics};
 use super::objectives::Algorithm;
 use super::precision::{Precision, PrecisionSetting, cpu_has_bf16};
 use super::protocol::{self, Test};
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::Result;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
@@ -472,7 +472,7 @@ pub struct Compute {
 /// `threads`.
 pub fn train(
     compiled: &CompiledEnv,
-    demos: &[RecordedDemo],
+    demos: &[Trajectory],
     config: &TrainConfig,
     compute: Compute,
     out: &Path,
@@ -1041,7 +1041,7 @@ mod tests {
     #[test]
     fn a_resumed_run_ends_exactly_where_an_uninterrupted_one_does_with_and_without_overlap() {
         let compiled = lift();
-        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(
+        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
             &compiled,
             crate::demos::scripted::Quality::Better,
             2,
@@ -1120,7 +1120,7 @@ mod tests {
         // (the policy after update t-1 acts either way); only the update that first samples
         // each transition moves, so the runs differ.
         let compiled = lift();
-        let demos: Vec<RecordedDemo> = crate::demos::scripted::generate_set(
+        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
             &compiled,
             crate::demos::scripted::Quality::Better,
             2,

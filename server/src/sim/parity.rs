@@ -11,7 +11,7 @@ use serde::Serialize;
 use super::env::{Env, EnvConfig};
 use super::lift::{LiftTask, OBSERVATION_SIZE};
 use super::scene;
-use crate::demos::robosuite_hdf5::{self, RecordedDemo};
+use crate::demos::{Trajectory, robosuite_hdf5};
 use crate::error::{Error, Result};
 
 /// Replay horizons, in actions, at which the end-effector error is reported.
@@ -54,13 +54,14 @@ pub struct DemoParity {
 }
 
 /// Checks one demo given in both files (`obs`: 50-number observations, `sim`: MuJoCo states).
-pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Result<DemoParity> {
-    if obs.state_dim != OBSERVATION_SIZE {
+pub fn check_demo(obs: &Trajectory, sim: &Trajectory, assets: &Path) -> Result<DemoParity> {
+    if obs.state_dim() != OBSERVATION_SIZE {
         return Err(Error::invalid(
             "obs",
             format!(
                 "{}: states have {} numbers, expected {OBSERVATION_SIZE}",
-                obs.name, obs.state_dim
+                obs.name,
+                obs.state_dim()
             ),
         ));
     }
@@ -98,7 +99,7 @@ pub fn check_demo(obs: &RecordedDemo, sim: &RecordedDemo, assets: &Path) -> Resu
     env.set_state(sim.state(0))?;
     let mut replay_eef_err_mm = Vec::new();
     let mut replay_lifted = false;
-    for (k, action) in sim.actions.iter().enumerate() {
+    for (k, action) in sim.actions().iter().enumerate() {
         let step = env.step(action);
         replay_lifted |= step.success;
         let taken = k + 1;

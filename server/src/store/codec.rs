@@ -2,7 +2,7 @@
 //! bytes, and the content hashes that make the same data stored once.
 use sha2::{Digest, Sha256};
 
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 
 pub fn f64s_to_blob(values: &[f64]) -> Vec<u8> {
@@ -29,33 +29,28 @@ pub struct Encoded {
     pub labels: Option<Vec<u8>>,
 }
 
-/// Encodes `d`, whose next states must be its states shifted by one (uploads are checked
-/// for that: `demos::dataset::check_recorded`). The content hash is over the states and the
-/// next states as they were stored before 0006, so content stored then and now is one.
-pub fn encode(d: &RecordedDemo) -> Result<Encoded> {
-    let n = d.state_dim;
-    if d.is_empty()
-        || d.states.len() != d.len() * n
-        || d.next_states.len() != d.len() * n
-        || d.states[n..] != d.next_states[..d.next_states.len() - n]
-    {
+/// Encodes `d` (whose next states are its states shifted by one: every trajectory but one
+/// stored before 0006 that jumped). The content hash is over the states and the next states
+/// as they were stored before 0006, so content stored then and now is one.
+pub fn encode(d: &Trajectory) -> Result<Encoded> {
+    if d.is_empty() || !d.is_continuous() {
         return Err(Error::Internal(anyhow::anyhow!(
             "{}: next states that are not the states shifted by one reached the store",
             d.name
         )));
     }
-    let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
-    let states = f64s_to_blob(&d.states);
-    let last = f64s_to_blob(&d.next_states[d.next_states.len() - n..]);
+    let n = d.state_dim();
+    let actions: Vec<f64> = d.actions().iter().flatten().copied().collect();
+    let observations = f64s_to_blob(d.observations());
     let actions = f64s_to_blob(&actions);
     let rewards = (!d.rewards.is_empty()).then(|| f64s_to_blob(&d.rewards));
     let labels = d.labels.as_ref().map(|l| l.iter().map(|&b| u8::from(b)).collect::<Vec<u8>>());
     let mut h = Sha256::new();
     h.update((d.len() as u64).to_le_bytes());
-    h.update((d.state_dim as u64).to_le_bytes());
-    hash_part(&mut h, Some(&[&states]));
-    // The next states: the states from the second row on, then the last.
-    hash_part(&mut h, Some(&[&states[n * 8..], &last]));
+    h.update((n as u64).to_le_bytes());
+    // The states (all rows but the last), then the next states (all but the first).
+    hash_part(&mut h, Some(&[&observations[..d.len() * n * 8]]));
+    hash_part(&mut h, Some(&[&observations[n * 8..]]));
     hash_part(&mut h, Some(&[&actions]));
     match &rewards {
         Some(r) => hash_part(&mut h, Some(&[r])),
@@ -65,8 +60,6 @@ pub fn encode(d: &RecordedDemo) -> Result<Encoded> {
         Some(l) => hash_part(&mut h, Some(&[l])),
         None => hash_part(&mut h, None),
     }
-    let mut observations = states;
-    observations.extend_from_slice(&last);
     Ok(Encoded { sha256: hex::encode(h.finalize()), observations, actions, rewards, labels })
 }
 
@@ -83,30 +76,6 @@ fn hash_part(h: &mut Sha256, pieces: Option<&[&[u8]]>) {
         }
         None => h.update([0u8]),
     }
-}
-
-/// The states and next states of a stored trajectory of `length` actions: `observations`
-/// holds T + 1 rows; `next_observations`, where present, is what 0006 kept of a trajectory
-/// stored before it whose next states did not follow its states.
-pub fn decode_states(
-    observations: &[u8],
-    next_observations: Option<&[u8]>,
-    length: usize,
-    observation_size: usize,
-) -> Result<(Vec<f64>, Vec<f64>)> {
-    let observations = blob_to_f64s(observations, "observations")?;
-    if observations.len() != (length + 1) * observation_size {
-        return Err(Error::Internal(anyhow::anyhow!(
-            "stored observations hold {} numbers, not ({length} + 1) x {observation_size}",
-            observations.len()
-        )));
-    }
-    let states = observations[..length * observation_size].to_vec();
-    let next_states = match next_observations {
-        Some(next) => blob_to_f64s(next, "next_observations")?,
-        None => observations[observation_size..].to_vec(),
-    };
-    Ok((states, next_states))
 }
 
 /// The identity of a dataset's content: its env and its trajectories in order.
@@ -129,40 +98,28 @@ mod tests {
         let v = [1.5, -0.0, f64::MAX, 1e-300];
         assert_eq!(blob_to_f64s(&f64s_to_blob(&v), "x").unwrap(), v);
         assert!(blob_to_f64s(&[0u8; 7], "x").is_err());
-        let d = RecordedDemo {
-            name: "demo_1".into(),
-            actions: vec![[0.0; 7]],
-            states: vec![0.0; 3],
-            next_states: vec![1.0; 3],
-            state_dim: 3,
-            rewards: vec![],
-            model_file: None,
-            labels: None,
-        };
+        let d =
+            Trajectory::new("demo_1".into(), vec![0.0, 0.0, 0.0, 1.0, 1.0, 1.0], 3, vec![[0.0; 7]])
+                .unwrap();
         let base = encode(&d).unwrap().sha256;
-        assert_eq!(
-            base,
-            encode(&RecordedDemo { name: "other".into(), ..d.clone() }).unwrap().sha256,
-            "the name is not content"
-        );
-        assert_ne!(
-            base,
-            encode(&RecordedDemo { labels: Some(vec![true]), ..d.clone() }).unwrap().sha256
-        );
-        assert_ne!(base, encode(&RecordedDemo { rewards: vec![0.0], ..d.clone() }).unwrap().sha256);
+        let mut renamed = d.clone();
+        renamed.name = "other".into();
+        assert_eq!(base, encode(&renamed).unwrap().sha256, "the name is not content");
+        assert_ne!(base, encode(&d.clone().with_labels(Some(vec![true]))).unwrap().sha256);
+        assert_ne!(base, encode(&d.clone().with_rewards(vec![0.0])).unwrap().sha256);
         assert_ne!(content_sha256("a", std::slice::from_ref(&base)), content_sha256("b", &[base]));
     }
 
     /// The hash as ciqld computed it before 0006, from the states and next states blobs.
-    fn hash_before_0006(d: &RecordedDemo) -> String {
-        let actions: Vec<f64> = d.actions.iter().flatten().copied().collect();
+    fn hash_before_0006(d: &Trajectory) -> String {
+        let actions: Vec<f64> = d.actions().iter().flatten().copied().collect();
         let rewards = (!d.rewards.is_empty()).then(|| f64s_to_blob(&d.rewards));
         let labels = d.labels.as_ref().map(|l| l.iter().map(|&b| u8::from(b)).collect());
         let (states, next, actions) =
-            (f64s_to_blob(&d.states), f64s_to_blob(&d.next_states), f64s_to_blob(&actions));
+            (f64s_to_blob(d.states()), f64s_to_blob(d.next_states()), f64s_to_blob(&actions));
         let mut h = Sha256::new();
         h.update((d.len() as u64).to_le_bytes());
-        h.update((d.state_dim as u64).to_le_bytes());
+        h.update((d.state_dim() as u64).to_le_bytes());
         for part in [Some(&states), Some(&next), Some(&actions), rewards.as_ref(), labels.as_ref()]
         {
             match part {
@@ -181,34 +138,24 @@ mod tests {
     fn observations_are_stored_once_and_hash_as_before() {
         let (n, t) = (3, 4);
         let obs: Vec<f64> = (0..(t + 1) * n).map(|i| i as f64 * 0.25 - 1.0).collect();
-        let d = RecordedDemo {
-            name: "demo_1".into(),
-            actions: (0..t).map(|i| [i as f64; 7]).collect(),
-            states: obs[..t * n].to_vec(),
-            next_states: obs[n..].to_vec(),
-            state_dim: n,
-            rewards: vec![0.5; t],
-            model_file: None,
-            labels: Some(vec![true, false, true, true]),
-        };
+        let actions = (0..t).map(|i| [i as f64; 7]).collect();
+        let d = Trajectory::new("demo_1".into(), obs.clone(), n, actions)
+            .unwrap()
+            .with_rewards(vec![0.5; t])
+            .with_labels(Some(vec![true, false, true, true]));
         let e = encode(&d).unwrap();
         assert_eq!(e.observations, f64s_to_blob(&obs), "T + 1 rows, once");
         for variant in [
             d.clone(),
-            RecordedDemo { rewards: vec![], labels: None, ..d.clone() },
-            RecordedDemo { labels: Some(vec![false; t]), ..d.clone() },
+            d.clone().with_rewards(vec![]).with_labels(None),
+            d.clone().with_labels(Some(vec![false; t])),
         ] {
             assert_eq!(encode(&variant).unwrap().sha256, hash_before_0006(&variant));
         }
-        let (states, next) = decode_states(&e.observations, None, t, n).unwrap();
-        assert_eq!((states, next), (d.states.clone(), d.next_states.clone()));
-        assert!(
-            decode_states(&e.observations, None, t + 1, n).is_err(),
-            "a length it does not hold"
-        );
-
-        let mut broken = d.clone();
-        broken.next_states[0] += 1e-9;
-        assert!(encode(&broken).is_err(), "next states that are not the states shifted by one");
+        let jumps = Trajectory::new("j".into(), obs, n, vec![[0.0; 7]; t])
+            .unwrap()
+            .with_stored_next_states(vec![0.0; t * n])
+            .unwrap();
+        assert!(encode(&jumps).is_err(), "next states that are not the states shifted by one");
     }
 }

@@ -5,7 +5,7 @@ use sqlx::types::Json;
 
 use super::Store;
 use super::codec;
-use crate::demos::robosuite_hdf5::RecordedDemo;
+use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 
 /// How a dataset came to be.
@@ -90,7 +90,7 @@ pub struct NewDataset {
     pub source: serde_json::Value,
     pub observation_size: usize,
     pub action_size: usize,
-    pub demos: Vec<RecordedDemo>,
+    pub demos: Vec<Trajectory>,
 }
 
 const INFO_COLUMNS: &str = "id, name, env, format, description, content_sha256, observation_size, action_size, source, created_at";
@@ -145,7 +145,7 @@ impl Store {
             )
             .bind(&e.sha256)
             .bind(demo.len() as i64)
-            .bind(demo.state_dim as i64)
+            .bind(demo.state_dim() as i64)
             .bind(new.action_size as i64)
             .bind(&e.observations)
             .bind(&e.actions)
@@ -298,7 +298,7 @@ impl Store {
     }
 
     /// The trajectories of dataset `id`, in order.
-    pub async fn dataset_demos(&self, id: i64) -> Result<Vec<RecordedDemo>> {
+    pub async fn dataset_demos(&self, id: i64) -> Result<Vec<Trajectory>> {
         self.dataset(id).await?;
         self.dataset_demos_page(id, 0, i64::MAX as usize).await
     }
@@ -310,7 +310,7 @@ impl Store {
         id: i64,
         first: usize,
         limit: usize,
-    ) -> Result<Vec<RecordedDemo>> {
+    ) -> Result<Vec<Trajectory>> {
         let rows: Vec<StoredTrajectory> = sqlx::query_as(
             "SELECT dt.name, t.length, t.observation_size, t.action_size, t.observations, t.next_observations, t.actions, t.rewards, t.labels
              FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
@@ -384,37 +384,34 @@ struct StoredTrajectory {
 }
 
 impl StoredTrajectory {
-    fn into_demo(self) -> Result<RecordedDemo> {
+    fn into_demo(self) -> Result<Trajectory> {
         if self.action_size != crate::sim::ACTION_SIZE {
             return Err(Error::Internal(anyhow::anyhow!(
                 "stored actions of {} numbers",
                 self.action_size
             )));
         }
-        let (states, next_states) = codec::decode_states(
-            &self.observations,
-            self.next_observations.as_deref(),
-            self.length,
-            self.observation_size,
-        )?;
-        let actions = codec::blob_to_f64s(&self.actions, "actions")?;
-        Ok(RecordedDemo {
-            name: self.name,
-            state_dim: self.observation_size,
-            states,
-            next_states,
-            actions: actions
-                .chunks_exact(crate::sim::ACTION_SIZE)
-                .map(|c| std::array::from_fn(|i| c[i]))
-                .collect(),
-            rewards: self
-                .rewards
-                .map(|r| codec::blob_to_f64s(&r, "rewards"))
-                .transpose()?
-                .unwrap_or_default(),
-            model_file: None,
-            labels: self.labels.map(|l| l.into_iter().map(|b| b != 0).collect()),
-        })
+        let actions: Vec<_> = codec::blob_to_f64s(&self.actions, "actions")?
+            .chunks_exact(crate::sim::ACTION_SIZE)
+            .map(|c| std::array::from_fn(|i| c[i]))
+            .collect();
+        if actions.len() != self.length {
+            return Err(Error::Internal(anyhow::anyhow!(
+                "{}: {} stored actions, {} recorded",
+                self.name,
+                actions.len(),
+                self.length
+            )));
+        }
+        let observations = codec::blob_to_f64s(&self.observations, "observations")?;
+        let mut d = Trajectory::new(self.name, observations, self.observation_size, actions)
+            .map_err(|e| Error::Internal(anyhow::anyhow!("a stored trajectory: {e}")))?;
+        if let Some(next) = &self.next_observations {
+            d = d.with_stored_next_states(codec::blob_to_f64s(next, "next_observations")?)?;
+        }
+        let rewards = self.rewards.map(|r| codec::blob_to_f64s(&r, "rewards")).transpose()?;
+        let labels = self.labels.map(|l| l.into_iter().map(|b| b != 0).collect());
+        Ok(d.with_rewards(rewards.unwrap_or_default()).with_labels(labels))
     }
 }
 

@@ -286,8 +286,8 @@ mod tests {
         let store = Store::open(dir.path()).await.unwrap();
         let demos = store.dataset_demos(1).await.unwrap();
         for (d, (states, next)) in demos.iter().zip([&follows, &jumps]) {
-            assert_eq!((&d.states, &d.next_states), (states, next), "{}", d.name);
-            assert_eq!(d.actions, vec![[0.25; 7]; t]);
+            assert_eq!((d.states(), d.next_states()), (&states[..], &next[..]), "{}", d.name);
+            assert_eq!(d.actions(), vec![[0.25; 7]; t]);
             assert_eq!(d.rewards, vec![0.1, 0.2, 0.3, 0.4]);
             assert_eq!(d.labels, Some(vec![true, false, true, true]));
         }
