@@ -12,10 +12,13 @@
 //!   start-up and pinned by checksum once landed.
 //! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
 //!   and parity checks against recorded robosuite data.
-//! - [`demos`] (domain): demonstrations and the file formats they arrive in.
-//! - [`learn`] (domain): confidence scoring and the learners (IQ-Learn, CIQL).
-//! - [`jobs`] (domain): job states and events, the scheduler, the per-job live event hub
-//!   that Watch follows, and the sweep reports.
+//! - [`demos`] (domain): the in-memory [`demos::Trajectory`] (T + 1 observations around T
+//!   actions) and the file formats demonstrations arrive in.
+//! - [`learn`] (domain): confidence scoring, the learners (IQ-Learn, CIQL), presets and the
+//!   one override type over them ([`learn::overrides::Overrides`]), training.
+//! - [`jobs`] (domain): job states and events, planning a job and a sweep's grid, the
+//!   scheduler, the per-job live event hub that job and sweep Watch follow, and the sweep
+//!   reports.
 //! - [`serving`] (domain): loaded policies (single-flight loads, a bounded queue and an
 //!   inference thread per checkpoint, batching concurrent calls).
 //! - [`daemon`]: the server process as a library: [`Server::bind`] (folder lock, database,
