@@ -875,13 +875,14 @@ fn statements(log: &std::path::Path, from: usize, to: usize) -> Vec<String> {
         .collect()
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
-async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
-    const WATCHERS: usize = 200;
-    let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("ciqld.log");
+/// A ciqld logging its statements (`sqlx::query=debug`) to a file in `dir`, running one job
+/// at a time, with a small dataset uploaded.
+async fn logged_server_with_a_dataset(
+    dir: &std::path::Path,
+) -> (Server, std::path::PathBuf, Clients, pb::Dataset) {
+    let log = dir.join("ciqld.log");
     let server = Server::start_logging(
-        &dir.path().join("data"),
+        &dir.join("data"),
         &["--max-concurrent-jobs", "1"],
         "warn,sqlx::query=debug",
         &log,
@@ -893,6 +894,35 @@ async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
         .unwrap()
         .dataset
         .unwrap();
+    (server, log, c, d)
+}
+
+/// Checks that the statements logged between `from` and `to` are about 20 events' own
+/// writes (their insert and the job's step) and nothing else, with `watchers` following.
+fn only_the_events_own_writes(log: &std::path::Path, from: usize, to: usize, watchers: &str) {
+    let window = statements(log, from, to);
+    let inserts = window.iter().filter(|s| s.contains("INSERT INTO job_events")).count();
+    assert!(inserts >= 15, "about 20 events were stored in the window: {inserts}\n{window:#?}");
+    let other: Vec<&String> = window
+        .iter()
+        .filter(|s| {
+            !(s.contains("INSERT INTO job_events")
+                || s.starts_with("UPDATE jobs SET step")
+                || s.starts_with("BEGIN")
+                || s.starts_with("COMMIT"))
+        })
+        .collect();
+    assert!(
+        other.is_empty(),
+        "with {watchers}, {inserts} events cost these statements beyond their own writes: {other:#?}"
+    );
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
+    const WATCHERS: usize = 200;
+    let dir = tempfile::tempdir().unwrap();
+    let (server, log, mut c, d) = logged_server_with_a_dataset(dir.path()).await;
     let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
     let create = pb::CreateJobRequest {
         algorithm: "iq-learn".into(),
@@ -968,42 +998,14 @@ async fn two_hundred_watchers_of_a_job_cost_the_database_nothing_per_event() {
     }
     c.jobs.cancel(pb::CancelJobRequest { id: job }).await.unwrap();
 
-    let window = statements(&log, from, to);
-    let inserts = window.iter().filter(|s| s.contains("INSERT INTO job_events")).count();
-    assert!(inserts >= 15, "about 20 events were stored in the window: {inserts}\n{window:#?}");
-    let other: Vec<&String> = window
-        .iter()
-        .filter(|s| {
-            !(s.contains("INSERT INTO job_events")
-                || s.starts_with("UPDATE jobs SET step")
-                || s.starts_with("BEGIN")
-                || s.starts_with("COMMIT"))
-        })
-        .collect();
-    assert!(
-        other.is_empty(),
-        "with {WATCHERS} watchers, {inserts} events cost these statements beyond their own writes: {other:#?}"
-    );
+    only_the_events_own_writes(&log, from, to, &format!("{WATCHERS} watchers"));
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 async fn sweep_watchers_follow_progress_without_reading_the_database() {
     const WATCHERS: usize = 20;
     let dir = tempfile::tempdir().unwrap();
-    let log = dir.path().join("ciqld.log");
-    let server = Server::start_logging(
-        &dir.path().join("data"),
-        &["--max-concurrent-jobs", "1"],
-        "warn,sqlx::query=debug",
-        &log,
-    );
-    let mut c = Clients::new(server.channel().await, None);
-    let d = c
-        .upload_trajectories("synthetic", "iiwa-lift-v1", vec![trajectory(40, 0)])
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
+    let (server, log, _, d) = logged_server_with_a_dataset(dir.path()).await;
     let settings = pb::TrainSettings { report_every: Some(10), ..quick_settings(1_000_000) };
     let mut sweeps = pb::sweeps_client::SweepsClient::new(server.channel().await);
     // Two jobs: one trains, one waits in the queue.
@@ -1067,20 +1069,5 @@ async fn sweep_watchers_follow_progress_without_reading_the_database() {
         assert!(last.finished && last.cancelled == 2, "{last:?}");
     }
 
-    let window = statements(&log, from, to);
-    let inserts = window.iter().filter(|s| s.contains("INSERT INTO job_events")).count();
-    assert!(inserts >= 15, "about 20 events were stored in the window: {inserts}\n{window:#?}");
-    let other: Vec<&String> = window
-        .iter()
-        .filter(|s| {
-            !(s.contains("INSERT INTO job_events")
-                || s.starts_with("UPDATE jobs SET step")
-                || s.starts_with("BEGIN")
-                || s.starts_with("COMMIT"))
-        })
-        .collect();
-    assert!(
-        other.is_empty(),
-        "with {WATCHERS} sweep watchers, {inserts} events cost these statements beyond their own writes: {other:#?}"
-    );
+    only_the_events_own_writes(&log, from, to, &format!("{WATCHERS} sweep watchers"));
 }
