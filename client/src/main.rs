@@ -78,9 +78,19 @@ enum Command {
         /// At most this many.
         #[arg(long, default_value_t = 50)]
         limit: u32,
+        /// Draw the listed jobs' learning curves into this PNG (at most 12 jobs): critic and
+        /// actor losses and success against updates, one colour per job.
+        #[arg(long)]
+        plot: Option<PathBuf>,
     },
-    /// Show one job.
-    Job { id: i64 },
+    /// Show one job; --plot draws its learning curves.
+    Job {
+        id: i64,
+        /// Draw the job's learning curves into this PNG: critic and actor losses, the terms
+        /// of the critic's objective, screening and re-test success with 95% intervals.
+        #[arg(long)]
+        plot: Option<PathBuf>,
+    },
     /// Follow a job: a live progress bar with the losses and the last success rate, until it
     /// ends. Ctrl-C detaches; the job keeps running.
     Watch { id: i64 },
@@ -494,10 +504,10 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             datasets::generate(&conn, quality, count, seed, name).await
         }
         Command::Train(a) => jobs::train(&conn, &a).await,
-        Command::Jobs { state, algorithm, dataset, limit } => {
-            jobs::list(&conn, &state, algorithm, dataset, limit).await
+        Command::Jobs { state, algorithm, dataset, limit, plot } => {
+            jobs::list(&conn, &state, algorithm, dataset, limit, plot.as_deref()).await
         }
-        Command::Job { id } => jobs::show(&conn, id).await,
+        Command::Job { id, plot } => jobs::show(&conn, id, plot.as_deref()).await,
         Command::Watch { id } => jobs::watch(&conn, id).await,
         Command::Cancel { id } => jobs::cancel(&conn, id).await,
         Command::Policies { job } => policies::list(&conn, job).await,

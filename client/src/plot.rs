@@ -339,6 +339,231 @@ pub fn alignment_by_algorithm(
     })
 }
 
+/// A job's learning curves, from its events: the losses of each progress event, every
+/// screening and every re-test, against updates.
+#[derive(Debug, Clone, Default)]
+pub struct Curves {
+    pub name: String,
+    pub losses: Vec<(u64, pb::UpdateLosses)>,
+    /// Screenings (and the periodic evaluations of older jobs).
+    pub screenings: Vec<(u64, pb::Evaluation)>,
+    pub tests: Vec<(u64, pb::Evaluation)>,
+}
+
+impl Curves {
+    pub fn from_events(name: &str, events: &[pb::JobEvent]) -> Self {
+        use pb::job_event::Body;
+        let mut c = Curves { name: name.to_owned(), ..Curves::default() };
+        for e in events {
+            match &e.body {
+                Some(Body::Progress(p)) => {
+                    if let Some(l) = p.losses {
+                        c.losses.push((p.step, l));
+                    }
+                }
+                Some(Body::Screened(s)) => c.screenings.extend(s.evaluation.map(|e| (s.step, e))),
+                Some(Body::Evaluated(s)) => c.screenings.extend(s.evaluation.map(|e| (s.step, e))),
+                Some(Body::Tested(t)) => c.tests.extend(t.evaluation.map(|e| (t.step, e))),
+                _ => {}
+            }
+        }
+        // A resumed job repeats the updates after its last saved run: keep the newest.
+        for series in [&mut c.screenings, &mut c.tests] {
+            series.reverse();
+            let mut seen = std::collections::HashSet::new();
+            series.retain(|(step, _)| seen.insert(*step));
+            series.sort_by_key(|(step, _)| *step);
+        }
+        let mut seen = std::collections::HashSet::new();
+        c.losses.reverse();
+        c.losses.retain(|(step, _)| seen.insert(*step));
+        c.losses.sort_by_key(|(step, _)| *step);
+        c
+    }
+
+    fn last_step(&self) -> u64 {
+        let steps = self.losses.iter().map(|p| p.0);
+        steps
+            .chain(self.screenings.iter().map(|p| p.0))
+            .chain(self.tests.iter().map(|p| p.0))
+            .max()
+            .unwrap_or(0)
+    }
+}
+
+/// One panel of lines against updates: `series` are (label, colour, points).
+fn line_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    y_desc: &str,
+    x_max: u64,
+    series: &[(String, RGBColor, Vec<(f64, f64)>)],
+) -> anyhow::Result<()> {
+    let y = padded_range(
+        series.iter().flat_map(|s| s.2.iter().map(|p| p.1)),
+        |d| 0.05 * d.max(1e-6),
+        0.0..1.0,
+    );
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..(x_max.max(1) as f64), y)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("updates")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    for (label, colour, points) in series {
+        let colour = *colour;
+        chart
+            .draw_series(LineSeries::new(points.iter().copied(), colour.stroke_width(2)))
+            .map_err(err)?
+            .label(label.as_str())
+            .legend(move |(x, y)| {
+                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+            });
+    }
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)?;
+    Ok(())
+}
+
+/// Learning curves of one or more jobs in one PNG: the critic and actor losses, the named
+/// terms of the critic's objective (one job), and success against updates: screening (lift
+/// criterion, the selection score) and re-tests (grasp), each point with its 95% Wilson
+/// interval.
+pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Result<()> {
+    let one = jobs.len() == 1;
+    let panels = 3;
+    render(path, (1200, 360 * panels as u32 + 50), |root| {
+        let (top, body) = root.split_vertically(50);
+        top.titled(title, ("sans-serif", 26)).map_err(err)?;
+        let areas = body.split_evenly((panels, 1));
+        let x_max = jobs.iter().map(Curves::last_step).max().unwrap_or(1);
+        let loss = |c: &Curves, f: fn(&pb::UpdateLosses) -> f64| -> Vec<(f64, f64)> {
+            c.losses.iter().map(|(s, l)| (*s as f64, f(l))).collect()
+        };
+        let named = |i: usize, what: &str| {
+            if one { what.to_owned() } else { format!("{} {what}", jobs[i].name) }
+        };
+        let mut critic = Vec::new();
+        let mut actor = Vec::new();
+        for (i, c) in jobs.iter().enumerate() {
+            critic.push((named(i, "critic loss"), series_colour(i), loss(c, |l| l.critic_loss)));
+            actor.push((
+                named(i, "actor loss"),
+                series_colour(if one { 1 } else { i }),
+                loss(c, |l| l.actor_loss),
+            ));
+        }
+        if one {
+            critic.extend(actor.drain(..));
+            line_panel(&areas[0], "losses", "loss", x_max, &critic)?;
+            let c = &jobs[0];
+            let terms: Vec<(String, RGBColor, Vec<(f64, f64)>)> = [
+                ("expert term", loss(c, |l| l.expert_term)),
+                ("value term", loss(c, |l| l.value_term)),
+                ("chi-square term", loss(c, |l| l.chi2_term)),
+                ("noise term", loss(c, |l| l.noise_term)),
+            ]
+            .into_iter()
+            .enumerate()
+            .map(|(i, (label, points))| (label.to_owned(), series_colour(i + 2), points))
+            .collect();
+            line_panel(&areas[1], "terms of the critic's objective", "value", x_max, &terms)?;
+        } else {
+            line_panel(&areas[0], "critic loss", "loss", x_max, &critic)?;
+            line_panel(&areas[1], "actor loss", "loss", x_max, &actor)?;
+        }
+        let area = &areas[panels - 1];
+        let mut chart = ChartBuilder::on(area)
+            .caption("success (95% Wilson intervals)", ("sans-serif", 20))
+            .margin(12)
+            .x_label_area_size(36)
+            .y_label_area_size(70)
+            .build_cartesian_2d(0f64..(x_max.max(1) as f64), 0f64..100f64)
+            .map_err(err)?;
+        chart
+            .configure_mesh()
+            .x_desc("updates")
+            .x_label_formatter(&|x| format!("{x:.0}"))
+            .y_desc("success (%)")
+            .draw()
+            .map_err(err)?;
+        for (i, c) in jobs.iter().enumerate() {
+            let colour = series_colour(i);
+            let lift: Vec<(f64, f64, f64, f64)> = c
+                .screenings
+                .iter()
+                .map(|(s, e)| {
+                    (
+                        *s as f64,
+                        100.0 * e.lift_ci95_low,
+                        100.0 * e.lift_success_rate,
+                        100.0 * e.lift_ci95_high,
+                    )
+                })
+                .collect();
+            chart
+                .draw_series(LineSeries::new(
+                    lift.iter().map(|p| (p.0, p.2)),
+                    colour.stroke_width(2),
+                ))
+                .map_err(err)?
+                .label(named(i, "screening lift"))
+                .legend(move |(x, y)| {
+                    PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+                });
+            chart
+                .draw_series(lift.iter().map(|p| {
+                    ErrorBar::new_vertical(p.0, p.1, p.2, p.3, colour.mix(0.35).filled(), 4)
+                }))
+                .map_err(err)?;
+            let tested: Vec<(f64, f64, f64, f64)> = c
+                .tests
+                .iter()
+                .map(|(s, e)| {
+                    (
+                        *s as f64,
+                        100.0 * e.grasp_ci95_low,
+                        100.0 * e.grasp_success_rate,
+                        100.0 * e.grasp_ci95_high,
+                    )
+                })
+                .collect();
+            let dark = RGBColor(colour.0 / 2, colour.1 / 2, colour.2 / 2);
+            chart
+                .draw_series(tested.iter().map(|p| Circle::new((p.0, p.2), 5, dark.filled())))
+                .map_err(err)?
+                .label(named(i, "re-test grasp"))
+                .legend(move |(x, y)| Circle::new((x + 10, y), 5, dark.filled()));
+            chart
+                .draw_series(
+                    tested.iter().map(|p| {
+                        ErrorBar::new_vertical(p.0, p.1, p.2, p.3, dark.stroke_width(2), 10)
+                    }),
+                )
+                .map_err(err)?;
+        }
+        chart
+            .configure_series_labels()
+            .background_style(WHITE.mix(0.8))
+            .border_style(BLACK)
+            .draw()
+            .map_err(err)?;
+        Ok(())
+    })
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -397,6 +622,76 @@ mod tests {
         alignment_by_algorithm(&dir.path().join("a.png"), &algorithms, &points, &[], "alignment")
             .unwrap();
         assert_eq!(png_size(&dir.path().join("a.png")), SIZE);
+    }
+
+    fn events() -> Vec<pb::JobEvent> {
+        use pb::job_event::Body;
+        let e = |r: f64| pb::Evaluation {
+            episodes: 10,
+            grasp_success_rate: r,
+            lift_success_rate: r,
+            grasp_ci95_low: r * 0.5,
+            grasp_ci95_high: (r * 1.5).min(1.0),
+            lift_ci95_low: r * 0.5,
+            lift_ci95_high: (r * 1.5).min(1.0),
+            ..Default::default()
+        };
+        let mut events = Vec::new();
+        for step in (100..=1000).step_by(100) {
+            let losses = pb::UpdateLosses {
+                critic_loss: 1.0 / step as f64,
+                actor_loss: -0.1,
+                ..Default::default()
+            };
+            events.push(pb::JobEvent {
+                body: Some(Body::Progress(pb::JobProgress {
+                    step,
+                    losses: Some(losses),
+                    ..Default::default()
+                })),
+                ..Default::default()
+            });
+            if step % 500 == 0 {
+                let evaluation = Some(e(step as f64 / 2000.0));
+                events.push(pb::JobEvent {
+                    body: Some(Body::Screened(pb::JobScreened { step, evaluation, kept: true })),
+                    ..Default::default()
+                });
+            }
+        }
+        // Resumed from 800: its progress repeats and the newest counts.
+        let again = pb::UpdateLosses { critic_loss: 7.0, ..Default::default() };
+        events.push(pb::JobEvent {
+            body: Some(Body::Progress(pb::JobProgress {
+                step: 900,
+                losses: Some(again),
+                ..Default::default()
+            })),
+            ..Default::default()
+        });
+        events.push(pb::JobEvent {
+            body: Some(Body::Tested(pb::JobTested {
+                step: 500,
+                evaluation: Some(e(0.3)),
+                ..Default::default()
+            })),
+            ..Default::default()
+        });
+        events
+    }
+
+    #[test]
+    fn learning_curves_of_one_job_and_of_several() {
+        let c = Curves::from_events("job-1", &events());
+        assert_eq!(c.losses.len(), 10);
+        assert_eq!(c.losses[8], (900, pb::UpdateLosses { critic_loss: 7.0, ..Default::default() }));
+        assert_eq!((c.screenings.len(), c.tests.len(), c.last_step()), (2, 1, 1000));
+        let dir = tempfile::tempdir().unwrap();
+        learning_curves(&dir.path().join("one.png"), std::slice::from_ref(&c), "job 1").unwrap();
+        assert_eq!(png_size(&dir.path().join("one.png")), (1200, 3 * 360 + 50));
+        let other = Curves { name: "job-2".into(), ..c.clone() };
+        learning_curves(&dir.path().join("two.png"), &[c, other], "jobs").unwrap();
+        assert_eq!(png_size(&dir.path().join("two.png")), (1200, 3 * 360 + 50));
     }
 
     #[test]

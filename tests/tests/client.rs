@@ -144,6 +144,14 @@ fn every_command_works_against_a_real_server() {
     assert_eq!(jobs[0]["state"], "succeeded");
     assert_eq!(json(&ciql(&["job", &job, "--json"]))["step"], 200);
     assert!(stdout(&ciql(&["jobs", "--state", "succeeded"])).contains("ciql-a"));
+    // Learning curves of the job, then of the listed jobs; under --json stdout stays JSON.
+    let curves = dir.path().join("curves.png");
+    let shown = json(&ciql(&["job", &job, "--plot", curves.to_str().unwrap(), "--json"]));
+    assert_eq!(shown["step"], 200);
+    assert!(is_png(&curves));
+    let listed = dir.path().join("jobs.png");
+    assert!(stdout(&ciql(&["jobs", "--plot", listed.to_str().unwrap()])).contains("wrote"));
+    assert!(is_png(&listed));
 
     // Policies, actions, rewards, evaluation.
     let policies = json(&ciql(&["policies", "--json"]));

@@ -1,4 +1,5 @@
 //! train, jobs, job, watch, cancel.
+use std::path::Path;
 use std::process::ExitCode;
 
 use ciql_proto::v1::{self as pb, jobs_client::JobsClient};
@@ -6,7 +7,7 @@ use pb::job_event::Body;
 
 use super::datasets::confidence_params;
 use crate::output::{self, event_json, job_json, percent, state_from_name, state_name, table};
-use crate::{Conn, SettingsArgs, TrainArgs};
+use crate::{Conn, SettingsArgs, TrainArgs, plot};
 
 fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
     JobsClient::new(conn.channel.clone())
@@ -98,6 +99,7 @@ pub async fn list(
     algorithm: Option<String>,
     dataset: Option<i64>,
     limit: u32,
+    plot: Option<&Path>,
 ) -> anyhow::Result<ExitCode> {
     let states = states
         .iter()
@@ -110,6 +112,20 @@ pub async fn list(
         limit,
     };
     let jobs = client(conn).list(conn.request(request)?).await?.into_inner().jobs;
+    if let Some(path) = plot {
+        if jobs.len() > MAX_PLOTTED_JOBS {
+            anyhow::bail!(
+                "--plot draws at most {MAX_PLOTTED_JOBS} jobs and {} are listed; narrow the list with --limit, --state, --algorithm or --dataset",
+                jobs.len()
+            );
+        }
+        let mut curves = Vec::with_capacity(jobs.len());
+        for j in &jobs {
+            curves.push(plot::Curves::from_events(&label(j), &events(conn, j.id).await?));
+        }
+        plot::learning_curves(path, &curves, "learning curves")?;
+        wrote(conn, path);
+    }
     if conn.json {
         println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
     } else {
@@ -135,8 +151,51 @@ pub async fn list(
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+/// Jobs one learning-curve figure draws, at most (beyond that the colours repeat).
+const MAX_PLOTTED_JOBS: usize = 12;
+
+/// Says where a figure went: on stderr under --json, which keeps stdout one JSON value.
+fn wrote(conn: &Conn, path: &Path) {
+    if conn.json {
+        eprintln!("wrote {}", path.display());
+    } else {
+        println!("wrote {}", path.display());
+    }
+}
+
+/// A job's name in a figure's legend.
+fn label(j: &pb::Job) -> String {
+    format!("{} {}", j.id, if j.name.is_empty() { &j.algorithm } else { &j.name })
+}
+
+/// Every event job `id` has stored so far (a running job's too): its Watch stream read up to
+/// the `last_seq` of the snapshot it starts with.
+async fn events(conn: &Conn, id: i64) -> anyhow::Result<Vec<pb::JobEvent>> {
+    let request = conn.request(pb::WatchJobRequest { id, after_seq: 0 })?;
+    let mut stream = client(conn).watch(request).await?.into_inner();
+    let mut last = None;
+    let mut events = Vec::new();
+    while let Some(e) = stream.message().await? {
+        match (&e.body, last) {
+            (Some(Body::Snapshot(j)), _) => last = Some(j.last_seq),
+            (_, Some(_)) => events.push(e),
+            (_, None) => anyhow::bail!("job {id}: the stream did not start with the job"),
+        }
+        if last.is_some_and(|l| events.last().map_or(0, |e| e.seq) >= l) {
+            break;
+        }
+    }
+    Ok(events)
+}
+
+pub async fn show(conn: &Conn, id: i64, plot: Option<&Path>) -> anyhow::Result<ExitCode> {
     let j = client(conn).get(conn.request(pb::GetJobRequest { id })?).await?.into_inner();
+    if let Some(path) = plot {
+        let curves = plot::Curves::from_events(&label(&j), &events(conn, id).await?);
+        let title = format!("job {} ({}, {})", j.id, j.algorithm, state_name(j.state));
+        plot::learning_curves(path, &[curves], &title)?;
+        wrote(conn, path);
+    }
     if conn.json {
         println!("{}", job_json(&j));
     } else {
