@@ -391,13 +391,16 @@ impl Curves {
     }
 }
 
-/// One panel of lines against updates: `series` are (label, colour, points).
+/// A labelled line: (label, colour, points).
+type Series = (String, RGBColor, Vec<(f64, f64)>);
+
+/// One panel of lines against updates.
 fn line_panel(
     area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
     title: &str,
     y_desc: &str,
     x_max: u64,
-    series: &[(String, RGBColor, Vec<(f64, f64)>)],
+    series: &[Series],
 ) -> anyhow::Result<()> {
     let y = padded_range(
         series.iter().flat_map(|s| s.2.iter().map(|p| p.1)),
@@ -466,10 +469,10 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
             ));
         }
         if one {
-            critic.extend(actor.drain(..));
+            critic.append(&mut actor);
             line_panel(&areas[0], "losses", "loss", x_max, &critic)?;
             let c = &jobs[0];
-            let terms: Vec<(String, RGBColor, Vec<(f64, f64)>)> = [
+            let terms: Vec<Series> = [
                 ("expert term", loss(c, |l| l.expert_term)),
                 ("value term", loss(c, |l| l.value_term)),
                 ("chi-square term", loss(c, |l| l.chi2_term)),
@@ -560,6 +563,46 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
             .border_style(BLACK)
             .draw()
             .map_err(err)?;
+        Ok(())
+    })
+}
+
+/// One panel per job of a sweep (its cell and seed in the panel's title): screening lift
+/// and re-test grasp success against updates, with 95% Wilson intervals, on shared axes.
+pub fn success_by_cell(path: &Path, cells: &[Curves], title: &str) -> anyhow::Result<()> {
+    let columns = (cells.len() as f64).sqrt().ceil().max(1.0) as usize;
+    let rows = cells.len().div_ceil(columns).max(1);
+    render(path, (420 * columns as u32, 300 * rows as u32 + 50), |root| {
+        let (top, body) = root.split_vertically(50);
+        top.titled(title, ("sans-serif", 26)).map_err(err)?;
+        let x_max = cells.iter().map(Curves::last_step).max().unwrap_or(1).max(1) as f64;
+        for (c, area) in cells.iter().zip(body.split_evenly((rows, columns))) {
+            let mut chart = ChartBuilder::on(&area)
+                .caption(&c.name, ("sans-serif", 16))
+                .margin(8)
+                .x_label_area_size(28)
+                .y_label_area_size(40)
+                .build_cartesian_2d(0f64..x_max, 0f64..100f64)
+                .map_err(err)?;
+            chart
+                .configure_mesh()
+                .x_labels(4)
+                .y_labels(5)
+                .x_label_formatter(&|x| format!("{x:.0}"))
+                .draw()
+                .map_err(err)?;
+            let colour = series_colour(0);
+            let lift = c.screenings.iter().map(|(s, e)| (*s as f64, 100.0 * e.lift_success_rate));
+            chart.draw_series(LineSeries::new(lift, colour.stroke_width(1))).map_err(err)?;
+            let dark = RGBColor(colour.0 / 2, colour.1 / 2, colour.2 / 2);
+            chart
+                .draw_series(c.tests.iter().map(|(s, e)| {
+                    let (x, m) = (*s as f64, 100.0 * e.grasp_success_rate);
+                    let (lo, hi) = (100.0 * e.grasp_ci95_low, 100.0 * e.grasp_ci95_high);
+                    ErrorBar::new_vertical(x, lo, m, hi, dark.stroke_width(2), 8)
+                }))
+                .map_err(err)?;
+        }
         Ok(())
     })
 }
@@ -690,8 +733,12 @@ mod tests {
         learning_curves(&dir.path().join("one.png"), std::slice::from_ref(&c), "job 1").unwrap();
         assert_eq!(png_size(&dir.path().join("one.png")), (1200, 3 * 360 + 50));
         let other = Curves { name: "job-2".into(), ..c.clone() };
-        learning_curves(&dir.path().join("two.png"), &[c, other], "jobs").unwrap();
+        learning_curves(&dir.path().join("two.png"), &[c.clone(), other.clone()], "jobs").unwrap();
         assert_eq!(png_size(&dir.path().join("two.png")), (1200, 3 * 360 + 50));
+        // Five cells: a grid of 3 x 2 panels.
+        let cells = vec![c.clone(), other, c.clone(), c.clone(), Curves::default()];
+        success_by_cell(&dir.path().join("cells.png"), &cells, "sweep").unwrap();
+        assert_eq!(png_size(&dir.path().join("cells.png")), (3 * 420, 2 * 300 + 50));
     }
 
     #[test]

@@ -135,7 +135,7 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     }
     let md = std::fs::read_to_string(out.join("report.md")).unwrap();
     assert!(md.contains("## Table I") && md.contains("| iq-learn | ciql-a |"), "{md}");
-    for png in ["success_vs_theta.png", "alignment.png"] {
+    for png in ["success_vs_theta.png", "alignment.png", "curves_by_cell.png"] {
         let bytes = std::fs::read(out.join(png)).unwrap();
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }

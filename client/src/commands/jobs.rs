@@ -170,7 +170,7 @@ fn label(j: &pb::Job) -> String {
 
 /// Every event job `id` has stored so far (a running job's too): its Watch stream read up to
 /// the `last_seq` of the snapshot it starts with.
-async fn events(conn: &Conn, id: i64) -> anyhow::Result<Vec<pb::JobEvent>> {
+pub async fn events(conn: &Conn, id: i64) -> anyhow::Result<Vec<pb::JobEvent>> {
     let request = conn.request(pb::WatchJobRequest { id, after_seq: 0 })?;
     let mut stream = client(conn).watch(request).await?.into_inner();
     let mut last = None;

@@ -8,7 +8,7 @@ use serde_json::{Value, json};
 
 use super::datasets::confidence_params;
 use super::follow;
-use super::jobs::settings;
+use super::jobs::{events, settings};
 use crate::output::{self, evaluation_json, percent, state_name, table};
 use crate::{Conn, SweepArgs};
 
@@ -198,7 +198,42 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
             &format!("sweep {id}: recovered return against length"),
         )?;
         written = vec![md, theta, alignment];
+        // One panel of learning curves per job, in the grid's order.
+        let sweep = client(conn).get(conn.request(pb::GetSweepRequest { id })?).await?.into_inner();
+        if sweep.jobs.len() > MAX_CURVE_PANELS {
+            eprintln!(
+                "curves_by_cell.png left out: the sweep has {} jobs, a figure draws at most {MAX_CURVE_PANELS} (ciql jobs --plot draws a chosen few)",
+                sweep.jobs.len()
+            );
+            return print_report(conn, &r, &written);
+        }
+        let mut cells = Vec::with_capacity(sweep.jobs.len());
+        for j in &sweep.jobs {
+            let name = format!(
+                "{} d{} t{} s{} (job {})",
+                j.algorithm, j.dataset_id, j.theta_n_deg, j.seed, j.job_id
+            );
+            cells.push(crate::plot::Curves::from_events(&name, &events(conn, j.job_id).await?));
+        }
+        let curves = dir.join("curves_by_cell.png");
+        crate::plot::success_by_cell(
+            &curves,
+            &cells,
+            &format!("sweep {id}: screening lift (line) and re-test grasp (95% intervals)"),
+        )?;
+        written.push(curves);
     }
+    print_report(conn, &r, &written)
+}
+
+/// Jobs a sweep's curve figure draws, at most (an 8 x 8 grid).
+const MAX_CURVE_PANELS: usize = 64;
+
+fn print_report(
+    conn: &Conn,
+    r: &pb::SweepReport,
+    written: &[std::path::PathBuf],
+) -> anyhow::Result<ExitCode> {
     if conn.json {
         let cell = |s: &pb::Stat| {
             let rate = s.episodes > 0;
