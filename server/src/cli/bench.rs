@@ -119,15 +119,12 @@ impl BenchCommand {
                     precision,
                     crate::learn::parse_device(&device)?,
                 )?;
-                if json {
-                    println!("{}", serde_json::to_string(&report)?);
-                } else {
-                    println!(
+                print(&report, json, |report| {
+                    format!(
                         "CIQL-A update, batch {batch}+{batch}, hidden {hidden}, {} threads, {}: {:.1} updates/s",
                         report.threads, report.precision, report.updates_per_sec
-                    );
-                }
-                Ok(())
+                    )
+                })
             }
             BenchCommand::Train {
                 demos,
@@ -156,10 +153,8 @@ impl BenchCommand {
                     threads,
                     crate::learn::parse_device(&device)?,
                 )?;
-                if json {
-                    println!("{}", serde_json::to_string(&report)?);
-                } else {
-                    println!(
+                print(&report, json, |report| {
+                    format!(
                         "training loop, {updates} updates, {}, overlap {}, {} cores: {:.1} updates/s, {:.1} env steps/s, {:.2} evaluation episodes/s",
                         report.precision,
                         report.overlap,
@@ -167,9 +162,8 @@ impl BenchCommand {
                         report.updates_per_sec,
                         report.env_steps_per_sec,
                         report.eval_episodes_per_sec
-                    );
-                }
-                Ok(())
+                    )
+                })
             }
             BenchCommand::Serve {
                 callers,
@@ -191,10 +185,8 @@ impl BenchCommand {
                     checkpoint,
                 };
                 let report = runtime.block_on(crate::api::bench::run(bench))?;
-                if json {
-                    println!("{}", serde_json::to_string(&report)?);
-                } else {
-                    println!(
+                print(&report, json, |report| {
+                    format!(
                         "act at batch 1: p50 {:.0} us, p99 {:.0} us; {} callers on {} connections: {:.0} actions/s ({})",
                         report.p50_us,
                         report.p99_us,
@@ -202,9 +194,8 @@ impl BenchCommand {
                         report.connections,
                         report.throughput_per_sec,
                         report.policy
-                    );
-                }
-                Ok(())
+                    )
+                })
             }
             BenchCommand::Env { env, scene_from, steps, threads, json } => {
                 env_steps(&env, scene_from.as_deref(), steps, threads, json)
@@ -238,17 +229,28 @@ fn env_steps(
     let threads =
         threads.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get()));
     let report = bench::run(&compiled, &scene_name, steps, threads)?;
-    if json {
-        println!("{}", serde_json::to_string(&report)?);
-    } else {
-        println!(
+    print(&report, json, |report| {
+        format!(
             "{}: {:.0} env steps/s on one thread, {:.0} on {} threads (scene {})",
             report.task,
             report.steps_per_sec_single,
             report.steps_per_sec_parallel,
             report.threads,
             report.scene
-        );
+        )
+    })
+}
+
+/// Prints `report` as one JSON object with `json`, else as the line `line` makes of it.
+fn print<R: serde::Serialize>(
+    report: &R,
+    json: bool,
+    line: impl FnOnce(&R) -> String,
+) -> anyhow::Result<()> {
+    if json {
+        println!("{}", serde_json::to_string(report)?);
+    } else {
+        println!("{}", line(report));
     }
     Ok(())
 }
