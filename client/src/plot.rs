@@ -44,6 +44,23 @@ fn err(e: impl std::fmt::Display) -> anyhow::Error {
     anyhow::anyhow!("drawing: {e}")
 }
 
+/// The chart's legend, in a white box with a black border.
+fn legend<'a, CT: plotters::coord::CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'a>, CT>,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()
+        .map_err(err)
+}
+
+/// `colour` at half its brightness (a series' second kind of mark).
+fn darker(colour: RGBColor) -> RGBColor {
+    RGBColor(colour.0 / 2, colour.1 / 2, colour.2 / 2)
+}
+
 /// Draws into an RGB buffer of `size` with `draw`, then writes it to `path` as a PNG (the
 /// `png` crate: plotters' own encoder would pull in a whole image library).
 fn render(
@@ -277,12 +294,7 @@ pub fn success_against_theta(
                 }))
                 .map_err(err)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        legend(&mut chart)?;
         Ok(())
     })
 }
@@ -329,12 +341,7 @@ pub fn alignment_by_algorithm(
                 .label(format!("{a} (Pearson r {r})"))
                 .legend(move |(x, y)| Circle::new((x + 10, y), 4, colour.filled()));
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        legend(&mut chart)?;
         Ok(())
     })
 }
@@ -431,12 +438,7 @@ fn line_panel(
                 PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
             });
     }
-    chart
-        .configure_series_labels()
-        .background_style(WHITE.mix(0.8))
-        .border_style(BLACK)
-        .draw()
-        .map_err(err)?;
+    legend(&mut chart)?;
     Ok(())
 }
 
@@ -543,7 +545,7 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
                     )
                 })
                 .collect();
-            let dark = RGBColor(colour.0 / 2, colour.1 / 2, colour.2 / 2);
+            let dark = darker(colour);
             chart
                 .draw_series(tested.iter().map(|p| Circle::new((p.0, p.2), 5, dark.filled())))
                 .map_err(err)?
@@ -557,12 +559,7 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
                 )
                 .map_err(err)?;
         }
-        chart
-            .configure_series_labels()
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()
-            .map_err(err)?;
+        legend(&mut chart)?;
         Ok(())
     })
 }
@@ -594,7 +591,7 @@ pub fn success_by_cell(path: &Path, cells: &[Curves], title: &str) -> anyhow::Re
             let colour = series_colour(0);
             let lift = c.screenings.iter().map(|(s, e)| (*s as f64, 100.0 * e.lift_success_rate));
             chart.draw_series(LineSeries::new(lift, colour.stroke_width(1))).map_err(err)?;
-            let dark = RGBColor(colour.0 / 2, colour.1 / 2, colour.2 / 2);
+            let dark = darker(colour);
             chart
                 .draw_series(c.tests.iter().map(|(s, e)| {
                     let (x, m) = (*s as f64, 100.0 * e.grasp_success_rate);
