@@ -67,7 +67,10 @@ impl Trajectory {
         actions: Vec<Action>,
     ) -> Result<Self> {
         let (t, n) = (actions.len(), state_dim);
-        if t == 0 || n == 0 || states.len() != t * n || next_states.len() != t * n {
+        if t == 0 {
+            return Err(Error::invalid(field, format!("{name}: empty trajectory (no actions)")));
+        }
+        if n == 0 || states.len() != t * n || next_states.len() != t * n {
             return Err(Error::invalid(
                 field,
                 format!(
@@ -213,6 +216,8 @@ mod tests {
             Trajectory::from_transitions("file", "d".into(), &states, &next, 1, vec![[0.0; 7]; 3])
                 .unwrap_err();
         assert!(e.to_string().contains("next_states row 1 is not states row 2"), "{e}");
+        let e = Trajectory::from_transitions("file", "d".into(), &[], &[], 1, vec![]).unwrap_err();
+        assert!(e.to_string().contains("d: empty trajectory"), "{e}");
         // Stored before 0006, the jump is kept as it was.
         let t =
             Trajectory::new("d".into(), vec![0.0, 1.0, 2.0, 3.0], 1, vec![[0.0; 7]; 3]).unwrap();
