@@ -375,16 +375,9 @@ impl Curves {
             }
         }
         // A resumed job repeats the updates after its last saved run: keep the newest.
-        for series in [&mut c.screenings, &mut c.tests] {
-            series.reverse();
-            let mut seen = std::collections::HashSet::new();
-            series.retain(|(step, _)| seen.insert(*step));
-            series.sort_by_key(|(step, _)| *step);
-        }
-        let mut seen = std::collections::HashSet::new();
-        c.losses.reverse();
-        c.losses.retain(|(step, _)| seen.insert(*step));
-        c.losses.sort_by_key(|(step, _)| *step);
+        newest_per_step(&mut c.losses);
+        newest_per_step(&mut c.screenings);
+        newest_per_step(&mut c.tests);
         c
     }
 
@@ -400,6 +393,14 @@ impl Curves {
 
 /// A labelled line: (label, colour, points).
 type Series = (String, RGBColor, Vec<(f64, f64)>);
+
+/// Keeps the last of the points recorded at each step, in step order.
+fn newest_per_step<T>(series: &mut Vec<(u64, T)>) {
+    series.reverse();
+    let mut seen = std::collections::HashSet::new();
+    series.retain(|(step, _)| seen.insert(*step));
+    series.sort_by_key(|(step, _)| *step);
+}
 
 /// One panel of lines against updates.
 fn line_panel(
