@@ -1,6 +1,7 @@
 # ciqld in a container. The build stage runs the project's own `make deps` and `make build`
 # (the steps CI exercises); the runtime stage holds the binaries, the native libraries
-# beside them (rpath $ORIGIN/../lib) and the robosuite assets, run as a non-root user.
+# beside them (rpath $ORIGIN/../lib), the robosuite assets, and EGL with Mesa's software
+# renderer (videos, with no GPU), run as a non-root user.
 
 FROM rust:1.95-bookworm AS build
 RUN apt-get update \
@@ -18,6 +19,7 @@ RUN mkdir -p /opt/ciql/bin /opt/ciql/lib \
 FROM debian:bookworm-slim AS runtime
 RUN apt-get update \
  && apt-get install -y --no-install-recommends ca-certificates libstdc++6 \
+      libegl1 libegl-mesa0 libgl1-mesa-dri \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /var/lib/ciql ciql \
  && mkdir -p /var/lib/ciql \

@@ -10,6 +10,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         "ciql/v1/jobs.proto",
         "ciql/v1/policies.proto",
         "ciql/v1/sweeps.proto",
+        "ciql/v1/video.proto",
     ];
     for proto in protos {
         println!("cargo:rerun-if-changed={proto}");

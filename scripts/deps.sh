@@ -4,6 +4,7 @@
 #   .deps/libtorch/          libtorch 2.13.0 (CPU; CUDA with CIQL_CUDA=1), for tch
 #   .deps/mujoco/lib/        libmujoco 3.17.0 plus the libmujoco.so name mujoco-rs links to
 #   .deps/robosuite/assets/  robosuite 1.5.2's model assets (IIWA, grippers, arenas, bases, textures)
+# and checks for (installs, as root on Debian) the EGL libraries videos render with.
 # Nothing is pip-installed: wheels are downloaded, the files we need are copied out, the
 # wheels are deleted. Idempotent: when .deps matches this script and the pins, it touches no
 # network and says so in one line.
@@ -16,6 +17,27 @@ locks=("$root/scripts/wheels-cpu.txt")
 if [ "${CIQL_CUDA:-0}" = 1 ]; then
   variant=cuda
   locks+=("$root/scripts/wheels-cuda.txt")
+fi
+
+# System libraries for rendering videos (`--video`): EGL with Mesa's software device, so
+# MuJoCo renders offscreen with no GPU and no display. Debian's packages; installed here
+# when missing and this is root with apt-get (CI, the Docker build), else named.
+egl_packages=(libegl1 libegl-mesa0 libgl1-mesa-dri)
+have_egl() {
+  ldconfig -p 2>/dev/null | grep -q 'libEGL\.so\.1 ' \
+    && ldconfig -p 2>/dev/null | grep -q 'libEGL_mesa\.so\.0 ' \
+    && compgen -G '/usr/lib/*/dri/swrast_dri.so' >/dev/null
+}
+if ! have_egl; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "deps: installing ${egl_packages[*]} (EGL and Mesa's software renderer, for videos)"
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends "${egl_packages[@]}" >/dev/null
+  fi
+  if ! have_egl; then
+    echo "deps: EGL with Mesa's software renderer is missing; videos need it: apt-get install ${egl_packages[*]}" >&2
+    exit 1
+  fi
 fi
 
 # The stamp names everything that decides the contents of .deps.

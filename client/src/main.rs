@@ -141,7 +141,20 @@ enum DatasetsCommand {
         env: Option<String>,
     },
     /// One dataset by id or name, with its length histogram.
-    Show { dataset: String },
+    Show {
+        dataset: String,
+        /// Replay trajectories in the simulator into this folder, one video each, with each
+        /// transition's confidence (the default noise-angle parameters) as a coloured bar.
+        #[arg(long, value_name = "OUT_DIR")]
+        video: Option<PathBuf>,
+        /// Positions of the trajectories to replay (default the first), e.g. 0,1.
+        #[arg(long, value_delimiter = ',', requires = "video")]
+        trajectories: Vec<u32>,
+        /// The videos' cameras (repeat for a second view): frontview (default), sideview,
+        /// birdview, agentview.
+        #[arg(long = "camera", value_name = "NAME", requires = "video")]
+        cameras: Vec<String>,
+    },
     /// Delete a dataset (refused while an unfinished job uses it).
     Delete { id: i64 },
     /// A named combination, e.g. Better-Worse-Failed(60): TOTAL trajectories split evenly.
@@ -398,6 +411,15 @@ struct EvalArgs {
     horizon: u32,
     #[arg(long, default_value = "")]
     checkpoint: String,
+    /// Also record a video of each episode (at most 20) into this folder: the server
+    /// renders them (H.264 MP4, each frame captioned with the step, the shaped reward, grasp
+    /// and lift) and streams them here.
+    #[arg(long, value_name = "OUT_DIR")]
+    video: Option<PathBuf>,
+    /// The videos' cameras, side by side (repeat for a second view): frontview (default),
+    /// sideview, birdview, agentview.
+    #[arg(long = "camera", value_name = "NAME")]
+    cameras: Vec<String>,
 }
 
 #[derive(Debug, Subcommand)]
@@ -478,8 +500,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             datasets::upload(&conn, &a.files, a.name, &a.env, &a.description).await
         }
         Command::Datasets(DatasetsCommand::List { env }) => datasets::list(&conn, env).await,
-        Command::Datasets(DatasetsCommand::Show { dataset }) => {
-            datasets::show(&conn, &dataset).await
+        Command::Datasets(DatasetsCommand::Show { dataset, video, trajectories, cameras }) => {
+            let replay = video.map(|dir| datasets::Replay { dir, trajectories, cameras });
+            datasets::show(&conn, &dataset, replay).await
         }
         Command::Datasets(DatasetsCommand::Delete { id }) => datasets::delete(&conn, id).await,
         Command::Datasets(DatasetsCommand::Combine {
@@ -533,8 +556,6 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sweep(SweepCommand::Report { id, out }) => {
             sweeps::report(&conn, id, out.as_deref()).await
         }
-        Command::Eval(a) => {
-            policies::eval(&conn, a.policy, a.episodes, a.seed, a.horizon, a.checkpoint).await
-        }
+        Command::Eval(a) => policies::eval(&conn, a).await,
     }
 }

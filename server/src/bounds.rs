@@ -166,6 +166,21 @@ pub mod datasets {
     pub const COMBINE_PARTS: Bound<usize> = Bound::closed("dataset_ids", 1, 100);
 }
 
+/// Videos: a policy's rollouts, a dataset's replays.
+pub mod video {
+    use super::Bound;
+
+    /// Episodes one Render call records (each is rendered, a few seconds of CPU a second of
+    /// video with Mesa's software renderer).
+    pub const EPISODES: Bound<u32> = Bound::closed("episodes", 1, 20);
+    /// Actions per recorded episode.
+    pub const HORIZON: Bound<u32> = Bound::closed("horizon", 1, 1000);
+    /// Trajectories one dataset Render call replays.
+    pub const TRAJECTORIES: Bound<usize> = Bound::closed("trajectories", 1, 20);
+    /// Cameras side by side.
+    pub const CAMERAS: Bound<usize> = Bound::closed("cameras", 1, 2);
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

@@ -19,6 +19,8 @@
 //! - [`jobs`] (domain): job states and events, planning a job and a sweep's grid, the
 //!   scheduler, the per-job live event hub that job and sweep Watch follow, and the sweep
 //!   reports.
+//! - [`video`] (domain): rollout and replay videos: MuJoCo's offscreen renderer on EGL,
+//!   captions, H.264 MP4 (OpenH264 built from source); on a render thread of their own.
 //! - [`serving`] (domain): loaded policies (single-flight loads, a bounded queue and an
 //!   inference thread per checkpoint, batching concurrent calls).
 //! - [`daemon`]: the server process as a library: [`Server::bind`] (folder lock, database,
@@ -40,6 +42,7 @@ pub mod learn;
 pub mod serving;
 pub mod sim;
 pub mod store;
+pub mod video;
 
 pub use daemon::{Server, serve};
 

@@ -274,3 +274,78 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
         |dir: &std::path::Path| std::fs::read(dir.join("best").join("actor.safetensors")).unwrap();
     assert_eq!(read(straight.path()), read(retest.path()));
 }
+
+#[test]
+fn ciqld_eval_writes_one_playable_video_per_episode_in_which_the_arm_moves() {
+    use ciql_server::video::{caption::BAND_HEIGHT, mp4, render::Image};
+    tch::set_num_threads(1);
+    let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 0)
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
+    let out = tempfile::tempdir().unwrap();
+    let config = TrainConfig {
+        learner: LearnerConfig {
+            hidden: vec![64, 64],
+            batch: 32,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        },
+        updates: 40,
+        warmup_steps: 100,
+        screen_every: 0,
+        test_episodes: 0,
+        ..TrainConfig::new(Algorithm::CiqlA)
+    };
+    let run = out.path().join("run");
+    let compute = Compute { device: tch::Device::Cpu, threads: 1 };
+    train::train(&compiled, &demos, &config, compute, &run, false, |_| true).unwrap();
+
+    let videos = out.path().join("videos");
+    let eval = std::process::Command::new(env!("CARGO_BIN_EXE_ciqld"))
+        .args(["eval", "--checkpoint", run.join("last").to_str().unwrap()])
+        .args(["--episodes", "2", "--horizon", "60", "--json", "--video", videos.to_str().unwrap()])
+        .output()
+        .unwrap();
+    assert!(eval.status.success(), "{eval:?}");
+    let report: serde_json::Value = serde_json::from_slice(&eval.stdout).unwrap();
+    let listed = report["videos"].as_array().unwrap();
+    assert_eq!(listed.len(), 2, "{report}");
+    let picture_bytes = |f: &Image| (f.height - BAND_HEIGHT) * f.width * 3;
+    for (i, entry) in listed.iter().enumerate() {
+        let path = videos.join(format!("episode-{i:03}.mp4"));
+        assert_eq!(entry["path"], path.to_str().unwrap());
+        let decoded = mp4::decode(&std::fs::read(&path).unwrap()).unwrap();
+        // One frame per action: the horizon, or fewer where the cube was lifted.
+        let frames = entry["frames"].as_u64().unwrap() as usize;
+        assert_eq!(decoded.frames.len(), frames);
+        assert!(frames == 60 || entry["lifted"] == true, "{entry}");
+        assert!((decoded.fps - 20.0).abs() < 1e-6);
+        let (first, last) = (&decoded.frames[0], decoded.frames.last().unwrap());
+        assert_eq!((first.width, first.height), (384, 288 + BAND_HEIGHT));
+        // Every frame differs from the one before (the caption's step at least) ...
+        assert!(decoded.frames.windows(2).all(|w| w[0].rgb != w[1].rgb));
+        // ... and the picture itself changes: the arm moves.
+        let n = picture_bytes(first);
+        let moved = first.rgb[..n]
+            .iter()
+            .zip(&last.rgb[..n])
+            .map(|(a, b)| f64::from(a.abs_diff(*b)))
+            .sum::<f64>()
+            / n as f64;
+        assert!(moved > 1.0, "episode {i}: the picture hardly changed ({moved:.2} per byte)");
+    }
+    // A camera the scene lacks is refused by name, before anything is written.
+    let bad = std::process::Command::new(env!("CARGO_BIN_EXE_ciqld"))
+        .args(["eval", "--checkpoint", run.join("last").to_str().unwrap(), "--episodes", "1"])
+        .args(["--video", out.path().join("none").to_str().unwrap(), "--camera", "topview"])
+        .output()
+        .unwrap();
+    assert!(!bad.status.success());
+    assert!(
+        String::from_utf8_lossy(&bad.stderr).contains("--camera[0]: unknown camera \"topview\""),
+        "{bad:?}"
+    );
+}

@@ -204,3 +204,23 @@ fn a_snapshot_continues_the_episode_bit_identically_in_another_environment() {
     let resumed: Vec<Step> = plan[15..].iter().map(|act| b.step(act)).collect();
     assert_eq!(straight, resumed);
 }
+
+#[test]
+fn a_shown_observation_comes_back_from_the_scene_it_poses() {
+    // A replay's picture poses the scene from a recorded observation alone (no MuJoCo state):
+    // every number the observation holds must come back, in a fresh environment.
+    for id in ENV_IDS {
+        let c = compiled(id);
+        let (_, steps) = rollout(&c, 5, 40);
+        let mut fresh = c.instance(EnvConfig::default()).unwrap();
+        for step in steps.iter().step_by(7) {
+            fresh.show_observation(&step.observation).unwrap();
+            let back = fresh.observation();
+            let worst =
+                back.iter().zip(&step.observation).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+            assert!(worst < 1e-9, "{id}: the shown observation differs by {worst}");
+        }
+        let err = fresh.show_observation(&[0.0; 3]).unwrap_err().to_string();
+        assert!(err.starts_with("observation: expected"), "{err}");
+    }
+}

@@ -4,7 +4,7 @@ use ciql_tests::{bin, checkout, generate, run, stdout};
 #[test]
 fn ciqld_help_describes_every_subcommand_and_flag() {
     let top = stdout(&run("ciqld", &["--help"]));
-    for command in ["serve", "env", "train", "eval", "demos", "bench"] {
+    for command in ["serve", "env", "train", "eval", "frame", "demos", "bench"] {
         assert!(top.contains(command), "{command} missing from:\n{top}");
     }
     for (args, flags) in [
@@ -40,8 +40,18 @@ fn ciqld_help_describes_every_subcommand_and_flag() {
         ),
         (
             &["eval", "--help"],
-            &["--checkpoint", "--episodes", "--seed", "--horizon", "--device", "--json"],
+            &[
+                "--checkpoint",
+                "--episodes",
+                "--seed",
+                "--horizon",
+                "--device",
+                "--video",
+                "--camera",
+                "--json",
+            ],
         ),
+        (&["frame", "--help"], &["--video", "--at", "--out"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--out"]),
         (&["demos", "score", "--help"], &["--demos", "--theta-n", "--mu", "--actuator"]),
         (
@@ -137,7 +147,8 @@ fn ciql_help_describes_every_command_and_flag() {
         (&["job", "--help"], &["--plot"]),
         (&["act", "--help"], &["--obs", "--obs-file", "--checkpoint", "--sample"]),
         (&["reward", "--help"], &["--dataset", "--plot"]),
-        (&["eval", "--help"], &["--episodes", "--seed", "--horizon"]),
+        (&["eval", "--help"], &["--episodes", "--seed", "--horizon", "--video", "--camera"]),
+        (&["datasets", "show", "--help"], &["--video", "--trajectories", "--camera"]),
         (&["demos", "generate", "--help"], &["--quality", "--count", "--seed", "--name"]),
         (&["sweep", "--help"], &["create", "list", "show", "watch", "cancel", "report"]),
         (

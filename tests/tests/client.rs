@@ -22,6 +22,11 @@ fn last_json_line(out: &Output) -> Value {
     serde_json::from_str(text.lines().last().expect("output")).unwrap()
 }
 
+/// An MP4 file of `bytes` bytes (its first box is `ftyp`).
+fn is_mp4(path: &Path, bytes: u64) -> bool {
+    std::fs::read(path).is_ok_and(|b| b.len() as u64 == bytes && b.get(4..8) == Some(b"ftyp"))
+}
+
 fn is_png(path: &Path) -> bool {
     std::fs::read(path).is_ok_and(|b| b.len() > 1000 && b.starts_with(b"\x89PNG\r\n\x1a\n"))
 }
@@ -98,6 +103,45 @@ fn every_command_works_against_a_real_server() {
     let mix = json(&ciql(&["datasets", "combine", "--name", "bw", &b, &w, "--json"]));
     assert_eq!(mix["trajectories"], 3);
     let m = mix["id"].to_string();
+
+    // Replays of recorded trajectories, one video each, streamed to files.
+    let replays = dir.path().join("replays");
+    let replayed = json(&ciql(&[
+        "datasets",
+        "show",
+        &m,
+        "--video",
+        replays.to_str().unwrap(),
+        "--trajectories",
+        "0,1",
+        "--json",
+    ]));
+    let videos = replayed["videos"].as_array().unwrap();
+    assert_eq!(videos.len(), 2, "{replayed}");
+    for (i, v) in videos.iter().enumerate() {
+        let path = replays.join(format!("trajectory-{i:03}.mp4"));
+        assert_eq!(v["path"], path.to_str().unwrap());
+        // One frame per transition of a Better demonstration (100 to 150 actions).
+        assert!((100..=150).contains(&v["frames"].as_u64().unwrap()), "{v}");
+        assert!(v["mean_confidence"].as_f64().is_some_and(|w| (0.0..=1.0).contains(&w)), "{v}");
+        assert!(is_mp4(&path, v["bytes"].as_u64().unwrap()), "{}", path.display());
+    }
+    let past = ciql(&[
+        "datasets",
+        "show",
+        &m,
+        "--video",
+        replays.to_str().unwrap(),
+        "--trajectories",
+        "0,7",
+    ]);
+    assert!(!past.status.success());
+    assert!(
+        String::from_utf8_lossy(&past.stderr)
+            .contains("trajectories[1]: 7 is past the dataset's 3 trajectories"),
+        "{}",
+        String::from_utf8_lossy(&past.stderr)
+    );
 
     // Score, with plots.
     let plots = dir.path().join("plots");
@@ -179,6 +223,34 @@ fn every_command_works_against_a_real_server() {
     assert!(is_png(&figure));
     let eval = json(&ciql(&["eval", &policy, "--episodes", "2", "--horizon", "30", "--json"]));
     assert_eq!(eval["evaluation"]["episodes"], 2);
+    // The same episodes recorded: rendered on the server, streamed here.
+    let rollouts = dir.path().join("rollouts");
+    let recorded = json(&ciql(&[
+        "eval",
+        &policy,
+        "--episodes",
+        "2",
+        "--horizon",
+        "30",
+        "--video",
+        rollouts.to_str().unwrap(),
+        "--camera",
+        "frontview",
+        "--camera",
+        "sideview",
+        "--json",
+    ]));
+    assert_eq!(recorded["evaluation"], eval["evaluation"]);
+    let videos = recorded["videos"].as_array().unwrap();
+    assert_eq!(videos.len(), 2, "{recorded}");
+    for (i, v) in videos.iter().enumerate() {
+        let frames = v["frames"].as_u64().unwrap();
+        assert!(frames == 30 || (v["lifted"] == true && frames < 30), "{v}");
+        // Two views side by side above the caption band.
+        assert_eq!((v["width"].as_u64(), v["height"].as_u64()), (Some(768), Some(352)), "{v}");
+        let path = rollouts.join(format!("episode-{i:03}.mp4"));
+        assert!(is_mp4(&path, v["bytes"].as_u64().unwrap()), "{}", path.display());
+    }
 
     // A long job cancelled, then watched to its end.
     let mut args =

@@ -180,14 +180,37 @@ pub async fn list(conn: &Conn, env: Option<String>) -> anyhow::Result<ExitCode> 
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn show(conn: &Conn, dataset: &str) -> anyhow::Result<ExitCode> {
+/// `datasets show --video`: which trajectories to replay into which folder.
+#[derive(Debug)]
+pub struct Replay {
+    pub dir: PathBuf,
+    pub trajectories: Vec<u32>,
+    pub cameras: Vec<String>,
+}
+
+pub async fn show(conn: &Conn, dataset: &str, replay: Option<Replay>) -> anyhow::Result<ExitCode> {
     let request = match dataset.parse::<i64>() {
         Ok(id) => pb::GetDatasetRequest { id, name: String::new() },
         Err(_) => pb::GetDatasetRequest { id: 0, name: dataset.to_owned() },
     };
     let d = client(conn).get(conn.request(request)?).await?.into_inner();
+    let mut videos = Vec::new();
+    if let Some(replay) = &replay {
+        let request = pb::RenderDatasetRequest {
+            dataset_id: d.id,
+            trajectories: replay.trajectories.clone(),
+            params: None,
+            video: super::video::options(&replay.cameras),
+        };
+        let stream = client(conn).render(conn.request(request)?).await?.into_inner();
+        videos = super::video::save(stream, &replay.dir, conn.json).await?;
+    }
     if conn.json {
-        println!("{}", dataset_json(&d));
+        let mut out = dataset_json(&d);
+        if replay.is_some() {
+            out["videos"] = serde_json::Value::Array(videos);
+        }
+        println!("{out}");
         return Ok(ExitCode::SUCCESS);
     }
     println!("dataset      {} {:?}", d.id, d.name);

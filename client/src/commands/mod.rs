@@ -10,6 +10,7 @@ pub mod jobs;
 pub mod policies;
 pub mod sweeps;
 pub mod system;
+pub mod video;
 
 impl Conn {
     /// Wraps a request message, adding the bearer token when one is configured.

@@ -176,18 +176,12 @@ pub async fn reward(
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn eval(
-    conn: &Conn,
-    policy: i64,
-    episodes: u32,
-    seed: Option<u64>,
-    horizon: u32,
-    checkpoint: String,
-) -> anyhow::Result<ExitCode> {
+pub async fn eval(conn: &Conn, a: crate::EvalArgs) -> anyhow::Result<ExitCode> {
+    let crate::EvalArgs { policy, episodes, seed, horizon, checkpoint, video, cameras } = a;
     let r = client(conn)
         .evaluate(conn.request(pb::EvaluateRequest {
             policy_id: policy,
-            checkpoint,
+            checkpoint: checkpoint.clone(),
             episodes,
             seed,
             horizon,
@@ -195,10 +189,24 @@ pub async fn eval(
         .await?
         .into_inner();
     let e = r.evaluation.unwrap_or_default();
+    // The same episodes (seeds), recorded.
+    let mut videos = Vec::new();
+    if let Some(dir) = &video {
+        let request = pb::RenderPolicyRequest {
+            policy_id: policy,
+            checkpoint,
+            episodes,
+            seed,
+            horizon,
+            video: super::video::options(&cameras),
+        };
+        let stream = client(conn).render(conn.request(request)?).await?.into_inner();
+        videos = super::video::save(stream, dir, conn.json).await?;
+    }
     if conn.json {
         println!(
             "{}",
-            json!({ "policy_id": policy, "evaluation": evaluation_json(r.evaluation.as_ref()), "seconds": r.seconds })
+            json!({ "policy_id": policy, "evaluation": evaluation_json(r.evaluation.as_ref()), "seconds": r.seconds, "videos": videos })
         );
     } else {
         println!(

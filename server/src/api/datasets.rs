@@ -1,4 +1,4 @@
-//! `ciql.v1.Datasets`: upload, list, get, delete, score, combine.
+//! `ciql.v1.Datasets`: upload, list, get, delete, score, combine, generate, replay videos.
 use std::pin::Pin;
 use std::sync::Arc;
 
@@ -10,10 +10,13 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::Context;
 use super::convert;
+use super::video::{self, VideoStream};
 use crate::demos::{Trajectory, combine, dataset, robomimic_hdf5, robosuite_hdf5, scoring};
 use crate::error::{Error, Result};
+use crate::learn::confidence;
 use crate::sim::registry;
 use crate::store::{Format, NewDataset};
+use crate::video::record::{self, Replay};
 
 #[derive(Debug)]
 pub struct DatasetsApi {
@@ -334,6 +337,38 @@ impl DatasetsApi {
     }
 }
 
+impl DatasetsApi {
+    async fn render(&self, r: pb::RenderDatasetRequest) -> Result<VideoStream> {
+        let info = self.ctx.store.dataset(r.dataset_id).await?;
+        let positions = video::positions(&r.trajectories, info.lengths.len())?;
+        let params = convert::confidence_from_pb(r.params.as_ref(), "params")?;
+        let cameras = video::cameras(r.video.as_ref())?;
+        let compiled = self.ctx.compiled(&info.env).await?;
+        let mut trajectories = Vec::with_capacity(positions.len());
+        for &p in &positions {
+            trajectories.extend(self.ctx.store.dataset_demos_page(r.dataset_id, p, 1).await?);
+        }
+        let assets = self.ctx.assets.clone();
+        video::stream(
+            &self.ctx,
+            Box::new(move |stop, each| {
+                let weights = confidence::score_demos(&trajectories, &compiled.spec, &params)?;
+                let replays: Vec<Replay<'_>> = positions
+                    .iter()
+                    .zip(&trajectories)
+                    .zip(weights)
+                    .map(|((&position, trajectory), w)| Replay {
+                        position,
+                        trajectory,
+                        confidence: w.iter().map(|&x| x as f32).collect(),
+                    })
+                    .collect();
+                record::replays(&replays, &compiled, &cameras, &assets, stop, each)
+            }),
+        )
+    }
+}
+
 /// A stream that broke before its end (the caller went away or sent garbage).
 fn broken(status: Status) -> Error {
     Error::invalid(
@@ -399,6 +434,15 @@ impl Datasets for DatasetsApi {
         request: Request<pb::CombineRequest>,
     ) -> Result<Response<pb::Dataset>, Status> {
         Ok(Response::new(self.combine(request.into_inner()).await?))
+    }
+
+    type RenderStream = VideoStream;
+
+    async fn render(
+        &self,
+        request: Request<pb::RenderDatasetRequest>,
+    ) -> Result<Response<VideoStream>, Status> {
+        Ok(Response::new(self.render(request.into_inner()).await?))
     }
 
     async fn generate(

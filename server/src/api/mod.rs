@@ -31,6 +31,7 @@ mod policies;
 pub mod status;
 mod sweeps;
 mod system;
+mod video;
 
 pub use auth::Auth;
 
@@ -75,6 +76,8 @@ pub struct Context {
     pub envs: Mutex<HashMap<String, CompiledEnv>>,
     /// Bytes of uploads in progress, one permit a byte ([`Limits::max_inflight_upload_bytes`]).
     pub upload_budget: Arc<tokio::sync::Semaphore>,
+    /// Video recordings that may run at once ([`video::RENDER_SLOTS`]).
+    pub render_slots: Arc<tokio::sync::Semaphore>,
     /// Cancelled when the server begins to stop: long calls (evaluations, parses) end then
     /// instead of keeping the process alive.
     pub stopping: CancellationToken,
@@ -111,8 +114,22 @@ impl Context {
                     .unwrap_or(usize::MAX)
                     .min(tokio::sync::Semaphore::MAX_PERMITS),
             )),
+            render_slots: Arc::new(tokio::sync::Semaphore::new(video::RENDER_SLOTS)),
             stopping: CancellationToken::new(),
         }
+    }
+
+    /// The compiled scene of `env`, built once per server (off the executor).
+    pub async fn compiled(&self, env: &str) -> crate::error::Result<CompiledEnv> {
+        if let Some(c) = self.envs.lock().expect("envs").get(env) {
+            return Ok(c.clone());
+        }
+        let (id, assets) = (env.to_owned(), self.assets.clone());
+        let compiled = tokio::task::spawn_blocking(move || CompiledEnv::build(&id, 0, &assets))
+            .await
+            .map_err(|e| crate::error::Error::Internal(e.into()))??;
+        self.envs.lock().expect("envs").insert(env.to_owned(), compiled.clone());
+        Ok(compiled)
     }
 
     /// A token for one call's blocking work: cancelled when the call's future is dropped

@@ -1,4 +1,4 @@
-//! `ciql.v1.Policies`: list, get, act, control sessions, reward recovery, evaluation.
+//! `ciql.v1.Policies`: list, get, act, control sessions, reward recovery, evaluation, videos.
 use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
@@ -9,9 +9,10 @@ use tonic::{Request, Response, Status, Streaming};
 
 use super::Context;
 use super::convert;
+use super::video::{self, VideoStream};
 use crate::error::{Error, Result};
 use crate::learn::{reward, train};
-use crate::sim::registry::CompiledEnv;
+use crate::video::record::{self, Rollouts};
 
 use crate::bounds::policies::{ACTION, OBSERVATION};
 
@@ -129,7 +130,7 @@ impl PoliciesApi {
         use crate::bounds::policies as b;
         let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
         let episodes = b::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
-        let compiled = self.compiled(&policy.env).await?;
+        let compiled = self.ctx.compiled(&policy.env).await?;
         let horizon = if r.horizon == 0 {
             compiled.spec.horizon
         } else {
@@ -162,15 +163,30 @@ impl PoliciesApi {
         })
     }
 
-    /// The compiled scene of `env`, built once per server.
-    async fn compiled(&self, env: &str) -> Result<CompiledEnv> {
-        if let Some(c) = self.ctx.envs.lock().expect("envs").get(env) {
-            return Ok(c.clone());
-        }
-        let (id, assets) = (env.to_owned(), self.ctx.assets.clone());
-        let compiled = blocking(move || CompiledEnv::build(&id, 0, &assets)).await?;
-        self.ctx.envs.lock().expect("envs").insert(env.to_owned(), compiled.clone());
-        Ok(compiled)
+    async fn render(&self, r: pb::RenderPolicyRequest) -> Result<VideoStream> {
+        use crate::bounds::{policies::EVAL_SEED, video as b};
+        let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
+        let episodes = b::EPISODES.check(if r.episodes == 0 { 1 } else { r.episodes })?;
+        let compiled = self.ctx.compiled(&policy.env).await?;
+        let horizon = match r.horizon {
+            0 => compiled.spec.horizon,
+            h => b::HORIZON.check(h)? as usize,
+        };
+        let plan = Rollouts {
+            episodes: episodes as usize,
+            horizon,
+            seed_base: EVAL_SEED
+                .check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?,
+            cameras: video::cameras(r.video.as_ref())?,
+        };
+        let cache = self.ctx.policies.clone();
+        video::stream(
+            &self.ctx,
+            Box::new(move |stop, each| {
+                let learner = cache.load_learner(&policy, &checkpoint)?;
+                record::rollouts(&learner.policy(), &compiled, &plan, stop, each)
+            }),
+        )
     }
 }
 
@@ -285,5 +301,14 @@ impl Policies for PoliciesApi {
         request: Request<pb::EvaluateRequest>,
     ) -> Result<Response<pb::EvaluateResponse>, Status> {
         Ok(Response::new(self.evaluate(request.into_inner()).await?))
+    }
+
+    type RenderStream = VideoStream;
+
+    async fn render(
+        &self,
+        request: Request<pb::RenderPolicyRequest>,
+    ) -> Result<Response<VideoStream>, Status> {
+        Ok(Response::new(self.render(request.into_inner()).await?))
     }
 }

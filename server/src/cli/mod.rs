@@ -1,5 +1,5 @@
 //! `ciqld`'s command line: `serve` runs the server ([`crate::daemon`]); the other commands
-//! work offline on files (train, eval, env, demos, bench), one module each.
+//! work offline on files (train, eval, frame, env, demos, bench), one module each.
 use std::io::Write as _;
 use std::path::PathBuf;
 
@@ -14,6 +14,7 @@ mod bench;
 mod demos;
 mod env;
 mod eval;
+mod frame;
 mod train;
 
 /// ciqld stores demonstrations, trains policies with Confidence-based Inverse soft-Q
@@ -38,6 +39,8 @@ pub enum Command {
     /// Evaluates a saved checkpoint offline (a training's DIR/best or DIR/last): grasp and
     /// lift success over episodes with deterministic actions, mean length, table touches.
     Eval(eval::EvalArgs),
+    /// Writes one frame of a video (`ciqld eval --video`, `ciql ... --video`) to a PNG.
+    Frame(frame::FrameArgs),
     /// Demonstrations: the scripted demonstrator.
     #[command(subcommand)]
     Demos(demos::DemosCommand),
@@ -69,6 +72,7 @@ impl Cli {
             Command::Env(command) => command.run(),
             Command::Train(args) => train::run(&args),
             Command::Eval(args) => args.run(),
+            Command::Frame(args) => args.run(),
             Command::Demos(command) => command.run(),
             Command::Bench(command) => command.run(),
         }
@@ -87,6 +91,24 @@ fn read_demos(paths: &[PathBuf]) -> anyhow::Result<Vec<crate::demos::Trajectory>
         demos.extend(crate::demos::robosuite_hdf5::read(path)?.demos);
     }
     Ok(demos)
+}
+
+/// Writes `bytes` to `path` whole or not at all: into a temporary file beside it, synced,
+/// then renamed over it.
+fn write_atomically(path: &std::path::Path, bytes: &[u8]) -> crate::error::Result<()> {
+    use crate::error::Error;
+    let dir =
+        path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(std::path::Path::new("."));
+    let what = || format!("writing {}", path.display());
+    let mut file = tempfile::NamedTempFile::new_in(dir).map_err(|e| Error::io(what(), e))?;
+    // A file for the user to open, not a secret: the usual mode, not the temporary's 0600.
+    use std::os::unix::fs::PermissionsExt as _;
+    std::fs::set_permissions(file.path(), std::fs::Permissions::from_mode(0o644))
+        .map_err(|e| Error::io(what(), e))?;
+    file.write_all(bytes).map_err(|e| Error::io(what(), e))?;
+    file.as_file().sync_all().map_err(|e| Error::io(what(), e))?;
+    file.persist(path).map_err(|e| Error::io(what(), e.error))?;
+    Ok(())
 }
 
 /// Completes on the first SIGINT or SIGTERM.

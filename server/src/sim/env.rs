@@ -79,6 +79,9 @@ pub trait Task: Send + Sync {
     fn is_grasping(&self, data: &MjData<Arc<MjModel>>, robot: &RobotIndex) -> bool;
     /// Places the task's objects for a new episode.
     fn place_objects(&self, data: &mut MjData<Arc<MjModel>>, rng: &mut ChaCha8Rng);
+    /// Puts the task's objects where `observation` (one of this task's) says they are, at
+    /// rest: for showing a recorded observation ([`Env::show_observation`]).
+    fn pose_objects(&self, data: &mut MjData<Arc<MjModel>>, observation: &[f64]);
 }
 
 /// Length of the robot's part of every task's observation ([`write_proprio`]).
@@ -126,6 +129,8 @@ impl Table {
 pub struct TableObject {
     pub body: usize,
     pub qpos: usize,
+    /// Its free joint's first velocity address.
+    pub dof: usize,
     pub geoms: Vec<usize>,
     pub half_size: [f64; 3],
 }
@@ -139,6 +144,7 @@ impl TableObject {
         Ok(Self {
             body,
             qpos: model.jnt_qposadr()[joint] as usize,
+            dof: model.jnt_dofadr()[joint] as usize,
             geoms: collision_geoms(model, body),
             half_size: model.geom_size()[geom],
         })
@@ -151,6 +157,14 @@ impl TableObject {
     /// Its radius in the table plane (robosuite's `horizontal_radius`).
     pub fn horizontal_radius(&self) -> f64 {
         self.half_size[0].hypot(self.half_size[1])
+    }
+
+    /// Puts it at `pos` turned by `quat_xyzw` (an observation's order), at rest.
+    pub fn set_pose(&self, data: &mut MjData<Arc<MjModel>>, pos: &[f64], quat_xyzw: &[f64]) {
+        let [x, y, z, w] = [quat_xyzw[0], quat_xyzw[1], quat_xyzw[2], quat_xyzw[3]];
+        let pose = [pos[0], pos[1], pos[2], w, x, y, z];
+        data.qpos_mut()[self.qpos..self.qpos + 7].copy_from_slice(&pose);
+        data.qvel_mut()[self.dof..self.dof + 6].fill(0.0);
     }
 
     /// Puts it at (x, y) resting 1 cm above the table (robosuite's z_offset), turned by `yaw`.
@@ -283,6 +297,48 @@ impl Env {
         &self.data
     }
 
+    /// The data for MuJoCo's renderer, which takes them mutably (`mjv_updateScene`) but only
+    /// reads the state; nothing else may change them behind the environment's back.
+    pub fn data_for_rendering(&mut self) -> &mut MjData<Arc<MjModel>> {
+        &mut self.data
+    }
+
+    /// Poses the scene as a recorded observation of this task describes it, for showing it
+    /// (a replay's picture): the arm's joints from their cos and sin and their velocities,
+    /// the gripper's joints, the task's objects (at rest); then the kinematics of the moment
+    /// the observation was taken (see `kinematics_before_last_step`). What the observation
+    /// holds comes back from [`Env::observation`]; the episode counters and the controller
+    /// are untouched.
+    pub fn show_observation(&mut self, observation: &[f64]) -> Result<()> {
+        let size = self.task.observation_size();
+        if observation.len() != size {
+            return Err(Error::invalid(
+                "observation",
+                format!("expected {size} numbers, got {}", observation.len()),
+            ));
+        }
+        let p = size - PROPRIO_SIZE;
+        let robot = self.robot.clone();
+        self.data.reset();
+        for i in 0..ARM_DOF {
+            let (cos, sin) = (observation[p + i], observation[p + 7 + i]);
+            self.data.qpos_mut()[robot.arm_qpos[i]] = sin.atan2(cos);
+            self.data.qvel_mut()[robot.arm_dof[i]] = observation[p + 14 + i];
+        }
+        for i in 0..6 {
+            self.data.qpos_mut()[robot.gripper_qpos[i]] = observation[p + 28 + i];
+            self.data.qvel_mut()[robot.gripper_dof[i]] = observation[p + 34 + i];
+        }
+        self.task.pose_objects(&mut self.data, observation);
+        self.kinematics_before_last_step();
+        Ok(())
+    }
+
+    /// The observation of the current state.
+    pub fn observation(&self) -> Vec<f64> {
+        self.observe()
+    }
+
     pub fn snapshot(&self) -> EnvSnapshot {
         EnvSnapshot {
             mujoco: self.data.state(INTEGRATION_STATE).into_vec(),
@@ -379,14 +435,23 @@ impl Env {
     /// moving qpos back by one timestep with the recorded qvel recovers that pose exactly.
     pub fn observe_recorded_state(&mut self, state: &[f64]) -> Result<Vec<f64>> {
         let (qpos, qvel) = self.split_state(state)?;
-        let mut previous = qpos.to_vec();
-        self.model.integrate_pos(&mut previous, qvel, -self.model.opt().timestep);
         self.data.set_time(state[0]);
         self.data.qvel_mut().copy_from_slice(qvel);
+        self.data.qpos_mut().copy_from_slice(qpos);
+        self.kinematics_before_last_step();
+        Ok(self.observe())
+    }
+
+    /// Body and site poses as the start of the physics step that led to the current qpos
+    /// computed them (qpos moved back one timestep by qvel), qpos itself kept: the moment an
+    /// observation records (robosuite's, and [`Env::step`]'s, after `mj_step`).
+    fn kinematics_before_last_step(&mut self) {
+        let qpos = self.data.qpos().to_vec();
+        let mut previous = qpos.clone();
+        self.model.integrate_pos(&mut previous, self.data.qvel(), -self.model.opt().timestep);
         self.data.qpos_mut().copy_from_slice(&previous);
         self.data.kinematics();
-        self.data.qpos_mut().copy_from_slice(qpos);
-        Ok(self.observe())
+        self.data.qpos_mut().copy_from_slice(&qpos);
     }
 
     /// qpos and qvel of a recorded state `[time, qpos(nq), qvel(nv)]`, checked for length.

@@ -88,4 +88,8 @@ impl Task for LiftTask {
         let yaw = rng.random_range(0.0..std::f64::consts::TAU);
         self.cube.place(data, &self.table, x, y, yaw);
     }
+
+    fn pose_objects(&self, data: &mut MjData<Arc<MjModel>>, observation: &[f64]) {
+        self.cube.set_pose(data, &observation[0..3], &observation[3..7]);
+    }
 }

@@ -149,4 +149,9 @@ impl Task for StackTask {
             rng.random_range(0.0..std::f64::consts::TAU),
         );
     }
+
+    fn pose_objects(&self, data: &mut MjData<Arc<MjModel>>, observation: &[f64]) {
+        self.cube_a.set_pose(data, &observation[0..3], &observation[3..7]);
+        self.cube_b.set_pose(data, &observation[7..10], &observation[10..14]);
+    }
 }
