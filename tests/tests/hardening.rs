@@ -557,6 +557,40 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     let ticks = busy() - before;
     assert!(ticks < 100, "the server used {ticks} clock ticks of CPU in 2 s after the caller left");
 
+    // Render: bounds, then the render slots: two long recordings hold both, a third is
+    // refused, and once their callers leave the slots are free again and the CPU is idle.
+    let render = |episodes: u32, horizon: u32, cameras: &[&str]| pb::RenderPolicyRequest {
+        policy_id: policy,
+        episodes,
+        horizon,
+        video: Some(pb::VideoOptions { cameras: cameras.iter().map(|c| c.to_string()).collect() }),
+        ..Default::default()
+    };
+    expect(c.policies.render(render(21, 10, &[])).await, Code::InvalidArgument, "episodes");
+    expect(c.policies.render(render(1, 1001, &[])).await, Code::InvalidArgument, "horizon");
+    expect(
+        c.policies.render(render(1, 10, &["frontview", "fisheye"])).await,
+        Code::InvalidArgument,
+        "video.cameras[1]: unknown camera \"fisheye\"",
+    );
+    let first = c.policies.render(render(20, 1000, &[])).await.unwrap();
+    let second = c.policies.render(render(20, 1000, &[])).await.unwrap();
+    let third = c.policies.render(render(1, 10, &[])).await;
+    expect(third, Code::ResourceExhausted, "videos are being recorded");
+    drop((first, second));
+    tokio::time::sleep(Duration::from_millis(1500)).await;
+    let before = busy();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let ticks = busy() - before;
+    assert!(ticks < 100, "abandoned recordings used {ticks} clock ticks of CPU in 2 s");
+    let mut short = c.policies.render(render(1, 5, &[])).await.unwrap().into_inner();
+    let mut frames = None;
+    while let Some(chunk) = short.message().await.unwrap() {
+        frames = chunk.summary.map(|s| s.frames).or(frames);
+    }
+    assert_eq!(frames, Some(5));
+    alive_with(&mut c, 1, 1).await;
+
     // The abandoned evaluation does not keep the server from stopping: it would run for
     // many minutes; shutdown waits at most its grace period for calls.
     drop(c);

@@ -2,6 +2,7 @@
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::error::Error;
 use crate::learn::learner::Policy;
 use crate::sim::registry::CompiledEnv;
 use crate::video::record::{self, Rollouts};
@@ -105,10 +106,11 @@ fn write_videos(
     plan: &Rollouts,
     quiet_stdout: bool,
 ) -> anyhow::Result<Vec<serde_json::Value>> {
-    use anyhow::Context as _;
-    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let mut written = Vec::new();
     record::rollouts(policy, compiled, plan, &|| false, &mut |video| {
+        // Made once the first video exists: a machine that cannot render gets no folder.
+        std::fs::create_dir_all(dir)
+            .map_err(|e| Error::io(format!("creating {}", dir.display()), e))?;
         let path = dir.join(&video.name);
         super::write_atomically(&path, &video.mp4)?;
         let line = format!(
