@@ -3,7 +3,8 @@
 # Starts a release ciqld (token required) on a fresh data folder under out/demo, then with
 # ciql: generates Better, Worse and Failed demonstrations, uploads them, scores them, trains
 # CIQL-A and IQ-Learn on the same mix, watches both, evaluates both side by side, writes the
-# plots, queries an action and the rewards, and stops the server.
+# plots, queries an action and the rewards, records a video of each policy and replays of
+# the demonstrations, draws the learning curves, and stops the server.
 # DEMO_UPDATES (default 4000) sets the training budget of each job.
 set -euo pipefail
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
@@ -78,12 +79,26 @@ observation=$(sed -n 's/.*"observation":\[\([^]]*\)\].*/\1/p' "$out/observation.
 "$ciql" act "$p_ciql_a" --obs "$observation"
 echo "(the demonstrator did: $(sed -n 's/.*"action":\[\([^]]*\)\].*/\1/p' "$out/observation.json"))"
 
+step "watch both policies: one video of each on the first held-out episode, its first 200 steps (rendered by ciqld, MuJoCo offscreen on EGL), replays of a Better, a Worse and a Failed demonstration with their confidence, and the learning curves of both jobs"
+"$ciql" eval "$p_ciql_a" --episodes 1 --seed 2000000 --horizon 200 --video "$out/videos/ciql-a" --camera frontview --camera sideview
+"$ciql" eval "$p_iq" --episodes 1 --seed 2000000 --horizon 200 --video "$out/videos/iq-learn" --camera frontview --camera sideview
+"$ciql" datasets show "$mix" --video "$out/videos/replays" --trajectories 0,10,20 > /dev/null
+for name in ciql-a iq-learn; do
+  "$ciqld" frame --video "$out/videos/$name/episode-000.mp4" --at -1 --out "$out/videos/$name/last-frame.png"
+done
+"$ciql" job "$ciql_a" --plot "$out/plots/curves_ciql-a.png"
+"$ciql" job "$iq" --plot "$out/plots/curves_iq-learn.png"
+"$ciql" jobs --plot "$out/plots/curves_both.png"
+
 kill -TERM "$server"
 wait "$server"
 trap - EXIT
 step "done in $(( $(date +%s) - started )) s; ciqld stopped cleanly. Outputs are in ${out#"$root"/}:"
 echo "  comparison.txt  the two policies side by side"
-echo "  plots/          confidence_histogram.png, confidence_trajectories.png, alignment_ciql-a.png, alignment_iq-learn.png"
+echo "  plots/          confidence_histogram.png, confidence_trajectories.png, alignment_ciql-a.png, alignment_iq-learn.png,"
+echo "                  curves_ciql-a.png, curves_iq-learn.png, curves_both.png (learning curves)"
+echo "  videos/         ciql-a/ and iq-learn/: episode-000.mp4 (front and side views) and its last-frame.png;"
+echo "                  replays/: trajectories 0, 10, 20 of the mix (Better, Worse, Failed) with their confidence"
 echo "  demos/          the generated robosuite HDF5 files"
 echo "  data/ciql.db    the SQLite database (datasets, jobs, events, policies); data/jobs/ the checkpoints"
 echo "  ciqld.log       the server's log"

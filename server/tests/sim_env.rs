@@ -224,3 +224,29 @@ fn a_shown_observation_comes_back_from_the_scene_it_poses() {
         assert!(err.starts_with("observation: expected"), "{err}");
     }
 }
+
+#[test]
+fn a_replayed_observation_is_pictured_as_the_live_scene_it_came_from() {
+    use ciql_server::video::render::Renderer;
+    let c = compiled("iiwa-lift-v1");
+    let cameras = vec!["frontview".to_owned(), "sideview".to_owned()];
+    let mut renderer = Renderer::new(&c.model, &cameras).unwrap();
+    let mut live = c.instance(EnvConfig::default()).unwrap();
+    live.reset(3);
+    let start = renderer.picture(live.data_for_rendering()).unwrap();
+    let mut observation = Vec::new();
+    for a in actions(3, 25) {
+        observation = live.step(&a).observation;
+    }
+    let moved = renderer.picture(live.data_for_rendering()).unwrap();
+    // A fresh environment posed from the observation alone (as a dataset replay does).
+    let mut fresh = c.instance(EnvConfig::default()).unwrap();
+    fresh.show_observation(&observation).unwrap();
+    let shown = renderer.picture(fresh.data_for_rendering()).unwrap();
+    assert_eq!((shown.width, shown.height), (2 * 384, 288));
+    let same = moved.mean_abs_diff(&shown);
+    assert!(same < 0.5, "the replayed picture differs from the live one by {same:.2} per byte");
+    // Both are pictures of the workcell that changed as the arm moved, not of an empty sky.
+    let arm = start.mean_abs_diff(&moved);
+    assert!(arm > 1.0, "25 random actions hardly changed the picture ({arm:.2} per byte)");
+}

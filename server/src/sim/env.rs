@@ -330,6 +330,9 @@ impl Env {
             self.data.qvel_mut()[robot.gripper_dof[i]] = observation[p + 34 + i];
         }
         self.task.pose_objects(&mut self.data, observation);
+        // The whole forward pass first: kinematics alone leaves the cameras (mj_camlight)
+        // unplaced after the reset, and a picture needs them.
+        self.data.forward();
         self.kinematics_before_last_step();
         Ok(())
     }

@@ -130,8 +130,10 @@ impl Renderer {
                 ))
             })?;
         let mut inner = inner;
-        // No sites: robosuite's are markers for code (the grip site's long green cylinder),
-        // not parts of the workcell.
+        // As robosuite renders: no collision geoms (group 0; drawn, they flicker through the
+        // visual meshes they overlap) and no sites (markers for code, such as the grip
+        // site's long green cylinder).
+        inner.opts_mut().geomgroup[0] = 0;
         inner.opts_mut().sitegroup = [0; 6];
         Ok(Self { inner, cameras: ids })
     }
