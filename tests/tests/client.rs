@@ -106,16 +106,11 @@ fn every_command_works_against_a_real_server() {
 
     // Replays of recorded trajectories, one video each, streamed to files.
     let replays = dir.path().join("replays");
-    let replayed = json(&ciql(&[
-        "datasets",
-        "show",
-        &m,
-        "--video",
-        replays.to_str().unwrap(),
-        "--trajectories",
-        "0,1",
-        "--json",
-    ]));
+    let replay = |which: &str| {
+        let out = replays.to_str().unwrap();
+        ciql(&["datasets", "show", &m, "--video", out, "--trajectories", which, "--json"])
+    };
+    let replayed = json(&replay("0,1"));
     let videos = replayed["videos"].as_array().unwrap();
     assert_eq!(videos.len(), 2, "{replayed}");
     for (i, v) in videos.iter().enumerate() {
@@ -126,15 +121,7 @@ fn every_command_works_against_a_real_server() {
         assert!(v["mean_confidence"].as_f64().is_some_and(|w| (0.0..=1.0).contains(&w)), "{v}");
         assert!(is_mp4(&path, v["bytes"].as_u64().unwrap()), "{}", path.display());
     }
-    let past = ciql(&[
-        "datasets",
-        "show",
-        &m,
-        "--video",
-        replays.to_str().unwrap(),
-        "--trajectories",
-        "0,7",
-    ]);
+    let past = replay("0,7");
     assert!(!past.status.success());
     assert!(
         String::from_utf8_lossy(&past.stderr)

@@ -578,17 +578,29 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     let third = c.policies.render(render(1, 10, &[])).await;
     expect(third, Code::ResourceExhausted, "videos are being recorded");
     drop((first, second));
-    tokio::time::sleep(Duration::from_millis(1500)).await;
-    let before = busy();
-    tokio::time::sleep(Duration::from_secs(2)).await;
-    let ticks = busy() - before;
-    assert!(ticks < 100, "abandoned recordings used {ticks} clock ticks of CPU in 2 s");
-    let mut short = c.policies.render(render(1, 5, &[])).await.unwrap().into_inner();
+    // Their threads see the callers gone at their next frame (or once set up) and give the
+    // slots back: within seconds a new recording is taken, and it runs to its end.
+    let waited = Instant::now();
+    let mut short = loop {
+        match c.policies.render(render(1, 5, &[])).await {
+            Ok(stream) => break stream.into_inner(),
+            Err(s) if s.code() == Code::ResourceExhausted && waited.elapsed().as_secs() < 30 => {
+                tokio::time::sleep(Duration::from_millis(200)).await
+            }
+            Err(s) => panic!("the render slots were not given back: {s:?}"),
+        }
+    };
     let mut frames = None;
     while let Some(chunk) = short.message().await.unwrap() {
         frames = chunk.summary.map(|s| s.frames).or(frames);
     }
     assert_eq!(frames, Some(5));
+    // And nothing keeps rendering: the server's CPU time stands still.
+    tokio::time::sleep(Duration::from_millis(500)).await;
+    let before = busy();
+    tokio::time::sleep(Duration::from_secs(2)).await;
+    let ticks = busy() - before;
+    assert!(ticks < 100, "abandoned recordings used {ticks} clock ticks of CPU in 2 s");
     alive_with(&mut c, 1, 1).await;
 
     // The abandoned evaluation does not keep the server from stopping: it would run for
