@@ -28,6 +28,13 @@ use crate::error::Result;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
 
+/// The default preset's learning rates fall linearly to this fraction of theirs by the last
+/// update. Measured on human Better(30), CIQL-A, 60 000 updates, the authors' protocol
+/// (docs/results.md, 2026-12-17): re-tested best 50.5% and 70.5% on training seeds 1 and 2
+/// against 47.0% and 45.5% at a constant rate in the same wall time, and better last
+/// checkpoints (38.5% and 70.5% against 14.0% and 41.0%).
+pub const DEFAULT_LR_END_FACTOR: f64 = 0.1;
+
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
 /// from IQ-Learn's MuJoCo settings for the optimiser (see [`LearnerConfig`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -229,11 +236,17 @@ impl TrainConfig {
     /// authors' runs did: their learner ([`LearnerConfig::paper`]: batch 1024, lr 5e-6, one
     /// Q network), 500 000 updates, warm-up by the initial policy, agent batches without
     /// replacement, screening every 1000 updates and the re-test on 10 test seeds x 100
-    /// episodes. `default` and `iq-learn` share the rest of [`TrainConfig::new`].
+    /// episodes. `default` lowers both learning rates linearly to [`DEFAULT_LR_END_FACTOR`]
+    /// of theirs over the run; `iq-learn` keeps them constant. Both share the rest of
+    /// [`TrainConfig::new`].
     pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
         let learner = LearnerConfig::preset(name, algorithm)?;
         let base = Self { learner, ..Self::new(algorithm) };
-        Ok(if name == "paper" { Self { updates: 500_000, test_seeds: 10, ..base } } else { base })
+        Ok(match name {
+            "paper" => Self { updates: 500_000, test_seeds: 10, ..base },
+            "" | "default" => Self { lr_end_factor: DEFAULT_LR_END_FACTOR, ..base },
+            _ => base,
+        })
     }
 
     pub fn new(algorithm: Algorithm) -> Self {
@@ -957,6 +970,11 @@ mod tests {
         );
         let d = TrainConfig::preset("default", Algorithm::CiqlA).unwrap();
         assert_eq!((d.learner.batch, d.updates, d.test_seeds), (256, 50_000, 2));
+        // Only the default decays its learning rates (docs/results.md measured it).
+        assert_eq!(d.lr_end_factor, DEFAULT_LR_END_FACTOR);
+        assert_eq!(TrainConfig::preset("", Algorithm::CiqlA).unwrap(), d);
+        assert_eq!(p.lr_end_factor, 1.0);
+        assert_eq!(TrainConfig::preset("iq-learn", Algorithm::CiqlA).unwrap().lr_end_factor, 1.0);
         assert!(TrainConfig::preset("fast", Algorithm::CiqlA).is_err());
     }
 
