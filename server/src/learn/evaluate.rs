@@ -103,6 +103,14 @@ impl Evaluation {
     }
 }
 
+/// The paper's grasp criterion: a shaped reward of at least this.
+pub const GRASP_REWARD: f64 = 0.45;
+
+/// Whether a step counts as a grasp: the paper's criterion, or success itself.
+pub fn is_grasp(step: &crate::sim::env::Step) -> bool {
+    step.reward.total() >= GRASP_REWARD || step.success
+}
+
 /// An observation as the networks take it.
 pub(crate) fn to_f32(obs: &[f64]) -> Vec<f32> {
     obs.iter().map(|&v| v as f32).collect()
@@ -191,8 +199,7 @@ pub fn evaluate_until(
         for (i, step) in steps.into_iter().enumerate() {
             let (Some(step), Some(episode)) = (step, running[i].as_mut()) else { continue };
             episode.t += 1;
-            // Grasping means a shaped reward of at least 0.45 (paper), or success itself.
-            if episode.grasped_at.is_none() && (step.reward.total() >= 0.45 || step.success) {
+            if episode.grasped_at.is_none() && is_grasp(&step) {
                 episode.grasped_at = Some(episode.t);
             }
             episode.lifted |= step.success;

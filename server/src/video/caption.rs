@@ -16,8 +16,7 @@ const DIM: [u8; 3] = [70, 70, 78];
 const MARK: [u8; 3] = [255, 255, 255];
 const TEXT_PX: f32 = 13.0;
 
-/// The paper's grasp criterion: a shaped reward of at least 0.45.
-const GRASP_THRESHOLD: f64 = 0.45;
+use crate::learn::evaluate::GRASP_REWARD as GRASP_THRESHOLD;
 
 /// What a rollout's frame says.
 #[derive(Debug, Clone, PartialEq)]

@@ -8,7 +8,7 @@ use super::mp4::Mp4Encoder;
 use super::render::Renderer;
 use crate::demos::Trajectory;
 use crate::error::{Error, Result};
-use crate::learn::evaluate::{to_action, to_f32};
+use crate::learn::evaluate::{is_grasp, to_action, to_f32};
 use crate::learn::learner::Policy;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
@@ -69,8 +69,7 @@ pub fn rollouts(
             }
             let action = to_action(&policy.act_mean(&to_f32(&obs)));
             let step = env.step(&action);
-            // The paper's grasp criterion, as evaluation counts it.
-            grasped |= step.reward.total() >= 0.45 || step.success;
+            grasped |= is_grasp(&step);
             lifted |= step.success;
             let picture = renderer.picture(env.data_for_rendering())?;
             let frame = captioner.rollout(
