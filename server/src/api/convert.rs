@@ -11,6 +11,7 @@ use crate::learn::learner::{FilterForm, Init, UpdateMetrics};
 use crate::learn::objectives::{Algorithm, Chi2Weighting};
 use crate::learn::overrides::Overrides;
 use crate::learn::precision::PrecisionSetting;
+use crate::learn::reward;
 use crate::learn::train::{Evaluation, WarmupPolicy};
 use crate::sim::registry;
 use crate::store::{DatasetInfo, EventRow, Format, JobRow, PolicyRow};
@@ -458,5 +459,23 @@ pub fn policy_to_pb(p: &PolicyRow) -> pb::Policy {
             .collect(),
         last_evaluation: p.last_evaluation.as_ref().map(evaluation_to_pb),
         created_at: p.created_at.clone(),
+    }
+}
+
+pub fn alignment_to_pb(a: &reward::Alignment) -> pb::RecoverRewardResponse {
+    pb::RecoverRewardResponse {
+        rewards: vec![],
+        trajectories: a
+            .trajectories
+            .iter()
+            .enumerate()
+            .map(|(i, t)| pb::TrajectoryReturn {
+                index: i as u32,
+                name: t.name.clone(),
+                length: t.length as u32,
+                discounted_return: t.discounted_return,
+            })
+            .collect(),
+        pearson_return_length: a.pearson_return_length,
     }
 }

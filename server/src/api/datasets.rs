@@ -11,7 +11,7 @@ use tonic::{Request, Response, Status, Streaming};
 use super::Context;
 use super::convert;
 use super::video::{self, VideoStream};
-use crate::demos::{Trajectory, combine, dataset, robomimic_hdf5, robosuite_hdf5, scoring};
+use crate::demos::{Trajectory, combine, dataset, robosuite_hdf5, scoring};
 use crate::error::{Error, Result};
 use crate::learn::confidence;
 use crate::sim::registry;
@@ -110,13 +110,8 @@ impl DatasetsApi {
         tokio::task::spawn_blocking(move || {
             let path = spool.path().to_owned();
             let stop = || token.is_cancelled();
-            let read = if robomimic_hdf5::is_robomimic(&path) {
-                robomimic_hdf5::read(&path, &spec, &limits, &stop)
-            } else {
-                robosuite_hdf5::read_with(&path, &limits, None, &stop)
-            };
             // The file's problems are the chunks' problems, as the caller sent them.
-            read.map_err(|e| match e {
+            crate::demos::read_hdf5(&path, &spec, &limits, &stop).map_err(|e| match e {
                 Error::InvalidArgument { reason, .. } => Error::invalid("chunk", reason),
                 other => other,
             })

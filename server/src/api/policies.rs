@@ -11,7 +11,8 @@ use super::Context;
 use super::convert;
 use super::video::{self, VideoStream};
 use crate::error::{Error, Result};
-use crate::learn::{reward, train};
+use crate::learn::train;
+use crate::serving::off_executor;
 use crate::video::record::{self, Rollouts};
 
 use crate::bounds::policies::{ACTION, OBSERVATION};
@@ -21,8 +22,20 @@ pub struct PoliciesApi {
     ctx: Arc<Context>,
 }
 
-async fn blocking<T: Send + 'static>(f: impl FnOnce() -> Result<T> + Send + 'static) -> Result<T> {
-    tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))?
+/// N observations, N actions and N next observations, each row of its width and bounds.
+fn check_transitions(t: &pb::Transitions, o: usize, a: usize) -> Result<()> {
+    let n =
+        convert::rows("transitions.observations", &t.observations, o, "observation", OBSERVATION)?;
+    for (field, values, width, what, bound) in [
+        ("transitions.actions", &t.actions, a, "action", ACTION),
+        ("transitions.next_observations", &t.next_observations, o, "observation", OBSERVATION),
+    ] {
+        let m = convert::rows(field, values, width, what, bound)?;
+        if m != n {
+            return Err(Error::invalid(field, format!("{m} rows for {n} observations")));
+        }
+    }
+    Ok(())
 }
 
 impl PoliciesApi {
@@ -44,81 +57,19 @@ impl PoliciesApi {
     }
 
     async fn recover(&self, r: pb::RecoverRewardRequest) -> Result<pb::RecoverRewardResponse> {
-        let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
-        let (o, a) = (policy.observation_size, policy.action_size);
+        let found = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
+        let cache = &self.ctx.policies;
         match r.input {
             Some(pb::recover_reward_request::Input::Transitions(t)) => {
-                let n = convert::rows(
-                    "transitions.observations",
-                    &t.observations,
-                    o,
-                    "observation",
-                    OBSERVATION,
-                )?;
-                for (field, values, width, what, bound) in [
-                    ("transitions.actions", &t.actions, a, "action", ACTION),
-                    (
-                        "transitions.next_observations",
-                        &t.next_observations,
-                        o,
-                        "observation",
-                        OBSERVATION,
-                    ),
-                ] {
-                    let m = convert::rows(field, values, width, what, bound)?;
-                    if m != n {
-                        return Err(Error::invalid(
-                            field,
-                            format!("{m} rows for {n} observations"),
-                        ));
-                    }
-                }
-                let cache = self.ctx.policies.clone();
-                let rewards = blocking(move || {
-                    let learner = cache.load_learner(&policy, &checkpoint)?;
-                    Ok(reward::recover_transitions(
-                        &learner,
-                        &t.observations,
-                        &t.actions,
-                        &t.next_observations,
-                    ))
-                })
-                .await?;
-                Ok(pb::RecoverRewardResponse {
-                    rewards,
-                    trajectories: vec![],
-                    pearson_return_length: None,
-                })
+                check_transitions(&t, found.0.observation_size, found.0.action_size)?;
+                let rewards = cache
+                    .recover_transitions(found, t.observations, t.actions, t.next_observations)
+                    .await?;
+                Ok(pb::RecoverRewardResponse { rewards, ..Default::default() })
             }
             Some(pb::recover_reward_request::Input::DatasetId(id)) => {
-                let info = self.ctx.store.dataset(id).await?;
-                if info.env != policy.env {
-                    return Err(Error::FailedPrecondition(format!(
-                        "dataset and env disagree: dataset {id} was recorded in {}, policy {} acts in {}",
-                        info.env, policy.id, policy.env
-                    )));
-                }
-                let demos = self.ctx.store.dataset_demos(id).await?;
-                let cache = self.ctx.policies.clone();
-                let alignment = blocking(move || {
-                    Ok(reward::alignment(&cache.load_learner(&policy, &checkpoint)?, &demos))
-                })
-                .await?;
-                Ok(pb::RecoverRewardResponse {
-                    rewards: vec![],
-                    trajectories: alignment
-                        .trajectories
-                        .iter()
-                        .enumerate()
-                        .map(|(i, t)| pb::TrajectoryReturn {
-                            index: i as u32,
-                            name: t.name.clone(),
-                            length: t.length as u32,
-                            discounted_return: t.discounted_return,
-                        })
-                        .collect(),
-                    pearson_return_length: alignment.pearson_return_length,
-                })
+                let alignment = cache.dataset_alignment(found, id).await?;
+                Ok(convert::alignment_to_pb(&alignment))
             }
             None => Err(Error::invalid("input", "send transitions or a dataset_id")),
         }
@@ -141,7 +92,7 @@ impl PoliciesApi {
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
         let (token, _cancel_on_drop) = self.ctx.call_token();
-        let evaluation = blocking(move || {
+        let evaluation = off_executor(move || {
             let learner = cache.load_learner(&policy, &checkpoint)?;
             // The episodes' environments step on every core (no spin-waiting threads: a
             // training job beside it only shares the cores).

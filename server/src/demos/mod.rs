@@ -20,3 +20,20 @@ pub mod scripted;
 pub mod trajectory;
 
 pub use trajectory::Trajectory;
+
+/// Reads an HDF5 file of recorded demonstrations in either layout: robomimic's (its
+/// observations split by key, assembled into `spec`'s observation) or robosuite's. Every
+/// array's declared shape is checked against `limits` before it is read; `stop` is asked
+/// between demos (CANCELLED when it says so).
+pub fn read_hdf5(
+    path: &std::path::Path,
+    spec: &crate::sim::registry::EnvSpec,
+    limits: &dataset::Limits,
+    stop: &dyn Fn() -> bool,
+) -> crate::error::Result<robosuite_hdf5::RecordedFile> {
+    if robomimic_hdf5::is_robomimic(path) {
+        robomimic_hdf5::read(path, spec, limits, stop)
+    } else {
+        robosuite_hdf5::read_with(path, limits, None, stop)
+    }
+}

@@ -10,8 +10,8 @@ use std::sync::{Arc, Mutex, mpsc};
 use tokio::sync::oneshot;
 
 use crate::error::{Error, Result};
-use crate::learn::checkpoint;
 use crate::learn::learner::Learner;
+use crate::learn::{checkpoint, reward};
 use crate::store::{CheckpointRow, NewPolicy, PolicyRow, Store};
 
 /// Rows per forward pass, at most.
@@ -21,6 +21,14 @@ pub const CACHE_CAPACITY: usize = 16;
 /// Act requests waiting for one checkpoint's thread, at most; past it a call is
 /// RESOURCE_EXHAUSTED (retry) instead of queueing without bound behind a busy policy.
 pub const MAX_QUEUED_REQUESTS: usize = 4096;
+
+/// Runs blocking work (checkpoint loads, forward passes over many rows) on tokio's
+/// blocking pool.
+pub async fn off_executor<T: Send + 'static>(
+    f: impl FnOnce() -> Result<T> + Send + 'static,
+) -> Result<T> {
+    tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))?
+}
 
 struct Request {
     observations: Vec<f32>,
@@ -210,6 +218,46 @@ impl PolicyCache {
             )));
         }
         Ok(checkpoint::load(&dir, tch::Device::Cpu)?.0)
+    }
+
+    /// The rewards a checkpoint recovers for N transitions (row-major float32: observations
+    /// and next observations N x obs, actions N x act; the caller checks the shapes). The
+    /// forward passes run off the executor.
+    pub async fn recover_transitions(
+        self: &Arc<Self>,
+        (policy, checkpoint): (PolicyRow, CheckpointRow),
+        observations: Vec<f32>,
+        actions: Vec<f32>,
+        next_observations: Vec<f32>,
+    ) -> Result<Vec<f64>> {
+        let cache = self.clone();
+        off_executor(move || {
+            let learner = cache.load_learner(&policy, &checkpoint)?;
+            Ok(reward::recover_transitions(&learner, &observations, &actions, &next_observations))
+        })
+        .await
+    }
+
+    /// Every stored trajectory of a dataset's recovered discounted return, and how it
+    /// aligns with length. The dataset must come from the policy's environment.
+    pub async fn dataset_alignment(
+        self: &Arc<Self>,
+        (policy, checkpoint): (PolicyRow, CheckpointRow),
+        dataset_id: i64,
+    ) -> Result<reward::Alignment> {
+        let info = self.store.dataset(dataset_id).await?;
+        if info.env != policy.env {
+            return Err(Error::FailedPrecondition(format!(
+                "dataset and env disagree: dataset {dataset_id} was recorded in {}, policy {} acts in {}",
+                info.env, policy.id, policy.env
+            )));
+        }
+        let demos = self.store.dataset_demos(dataset_id).await?;
+        let cache = self.clone();
+        off_executor(move || {
+            Ok(reward::alignment(&cache.load_learner(&policy, &checkpoint)?, &demos))
+        })
+        .await
     }
 
     /// The cached checkpoint under `key`, marked as just used.
