@@ -1,8 +1,11 @@
 //! Shared harness of the end-to-end tests: the real `ciqld` and `ciql` binaries, a real
-//! port (0, picked by the kernel), a real SQLite file in a temporary data folder.
+//! port (0, picked by the kernel), a real SQLite file in a temporary data folder, and a real
+//! PostgreSQL server ([`postgres`]) where a test runs against one.
 //!
 //! The binaries are the ones cargo built beside this test executable (`make test` builds
 //! them first with `cargo build --bins`).
+pub mod postgres;
+
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Output, Stdio};

@@ -3,8 +3,8 @@
 use serde::{Deserialize, Serialize};
 use sqlx::types::Json;
 
-use super::Store;
 use super::codec;
+use super::{Store, on_pool};
 use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 
@@ -99,33 +99,34 @@ impl Store {
     /// Stores `new` in one transaction, or answers the dataset that already holds the same
     /// content (`true`). A name taken by other content is ALREADY_EXISTS.
     pub async fn insert_dataset(&self, new: NewDataset) -> Result<(DatasetInfo, bool)> {
-        // Hashes first, blobs one trajectory at a time below: holding every trajectory's
-        // blobs beside the parsed arrays would double what a large upload costs.
-        let shas: Vec<String> =
-            new.demos.iter().map(|d| Ok(codec::encode(d)?.sha256)).collect::<Result<_>>()?;
-        let content = codec::content_sha256(&new.env, &shas);
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        if let Some(id) =
-            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?")
-                .bind(&content)
+        on_pool!(self, |p, d| {
+            // Hashes first, blobs one trajectory at a time below: holding every trajectory's
+            // blobs beside the parsed arrays would double what a large upload costs.
+            let shas: Vec<String> =
+                new.demos.iter().map(|d| Ok(codec::encode(d)?.sha256)).collect::<Result<_>>()?;
+            let content = codec::content_sha256(&new.env, &shas);
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            if let Some(id) =
+                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = $1")
+                    .bind(&content)
+                    .fetch_optional(&mut *tx)
+                    .await?
+            {
+                drop(tx);
+                return Ok((self.dataset(id).await?, true));
+            }
+            let taken: Option<i64> = sqlx::query_scalar("SELECT id FROM datasets WHERE name = $1")
+                .bind(&new.name)
                 .fetch_optional(&mut *tx)
-                .await?
-        {
-            drop(tx);
-            return Ok((self.dataset(id).await?, true));
-        }
-        let taken: Option<i64> = sqlx::query_scalar("SELECT id FROM datasets WHERE name = ?")
-            .bind(&new.name)
-            .fetch_optional(&mut *tx)
-            .await?;
-        if let Some(id) = taken {
-            return Err(Error::AlreadyExists(format!(
-                "dataset name {:?} (dataset {id}, other content)",
-                new.name
-            )));
-        }
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES (?, ?, ?, ?, ?, ?, ?, ?) RETURNING id",
+                .await?;
+            if let Some(id) = taken {
+                return Err(Error::AlreadyExists(format!(
+                    "dataset name {:?} (dataset {id}, other content)",
+                    new.name
+                )));
+            }
+            let id: i64 = sqlx::query_scalar(
+            "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
         )
         .bind(&new.name)
         .bind(&new.env)
@@ -137,11 +138,11 @@ impl Store {
         .bind(Json(&new.source))
         .fetch_one(&mut *tx)
         .await?;
-        for (position, demo) in new.demos.iter().enumerate() {
-            let e = codec::encode(demo)?;
-            sqlx::query(
+            for (position, demo) in new.demos.iter().enumerate() {
+                let e = codec::encode(demo)?;
+                sqlx::query(
                 "INSERT INTO trajectories (sha256, length, observation_size, action_size, observations, actions, rewards, labels)
-                 VALUES (?, ?, ?, ?, ?, ?, ?, ?) ON CONFLICT (sha256) DO NOTHING",
+                 VALUES ($1, $2, $3, $4, $5, $6, $7, $8) ON CONFLICT (sha256) DO NOTHING",
             )
             .bind(&e.sha256)
             .bind(demo.len() as i64)
@@ -153,16 +154,17 @@ impl Store {
             .bind(&e.labels)
             .execute(&mut *tx)
             .await?;
-            sqlx::query("INSERT INTO dataset_trajectories (dataset_id, position, trajectory_id, name) SELECT ?, ?, id, ? FROM trajectories WHERE sha256 = ?")
+                sqlx::query("INSERT INTO dataset_trajectories (dataset_id, position, trajectory_id, name) SELECT $1, $2, id, $3 FROM trajectories WHERE sha256 = $4")
                 .bind(id)
                 .bind(position as i64)
                 .bind(&demo.name)
                 .bind(&e.sha256)
                 .execute(&mut *tx)
                 .await?;
-        }
-        tx.commit().await?;
-        Ok((self.dataset(id).await?, false))
+            }
+            tx.commit().await?;
+            Ok((self.dataset(id).await?, false))
+        })
     }
 
     /// A combination: `picks` are (dataset id, positions) in order; the new dataset lists
@@ -174,52 +176,56 @@ impl Store {
         description: &str,
         picks: &[(i64, Vec<usize>)],
     ) -> Result<(DatasetInfo, bool)> {
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let mut members: Vec<(i64, String, String)> = Vec::new();
-        let (mut obs, mut act) = (0i64, 0i64);
-        for (dataset, positions) in picks {
-            let rows: Vec<(i64, String, String, i64, i64)> = sqlx::query_as(
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            let mut members: Vec<(i64, String, String)> = Vec::new();
+            let (mut obs, mut act) = (0i64, 0i64);
+            for (dataset, positions) in picks {
+                let rows: Vec<(i64, String, String, i64, i64)> = sqlx::query_as(
                 "SELECT dt.trajectory_id, dt.name, t.sha256, t.observation_size, t.action_size FROM dataset_trajectories dt
-                 JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position",
+                 JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = $1 ORDER BY dt.position",
             )
             .bind(dataset)
             .fetch_all(&mut *tx)
             .await?;
-            for &p in positions {
-                let row = rows.get(p).ok_or_else(|| {
-                    Error::FailedPrecondition(format!("dataset {dataset} has no trajectory {p}"))
-                })?;
-                let (trajectory, member_name, sha, o, a) = row.clone();
-                (obs, act) = (o, a);
-                members.push((trajectory, member_name, sha));
+                for &p in positions {
+                    let row = rows.get(p).ok_or_else(|| {
+                        Error::FailedPrecondition(format!(
+                            "dataset {dataset} has no trajectory {p}"
+                        ))
+                    })?;
+                    let (trajectory, member_name, sha, o, a) = row.clone();
+                    (obs, act) = (o, a);
+                    members.push((trajectory, member_name, sha));
+                }
             }
-        }
-        let shas: Vec<String> = members.iter().map(|m| m.2.clone()).collect();
-        let content = codec::content_sha256(env, &shas);
-        if let Some(id) =
-            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = ?")
-                .bind(&content)
-                .fetch_optional(&mut *tx)
-                .await?
-        {
-            drop(tx);
-            return Ok((self.dataset(id).await?, true));
-        }
-        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = ?")
-            .bind(name)
-            .fetch_optional(&mut *tx)
-            .await?
-        {
-            return Err(Error::AlreadyExists(format!(
-                "dataset name {name:?} (dataset {id}, other content)"
-            )));
-        }
-        let parts: Vec<serde_json::Value> = picks
-            .iter()
-            .map(|(d, p)| serde_json::json!({ "dataset_id": d, "trajectories": p.len() }))
-            .collect();
-        let id: i64 = sqlx::query_scalar(
-            "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES (?, ?, 'combination', ?, ?, ?, ?, ?) RETURNING id",
+            let shas: Vec<String> = members.iter().map(|m| m.2.clone()).collect();
+            let content = codec::content_sha256(env, &shas);
+            if let Some(id) =
+                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = $1")
+                    .bind(&content)
+                    .fetch_optional(&mut *tx)
+                    .await?
+            {
+                drop(tx);
+                return Ok((self.dataset(id).await?, true));
+            }
+            if let Some(id) =
+                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = $1")
+                    .bind(name)
+                    .fetch_optional(&mut *tx)
+                    .await?
+            {
+                return Err(Error::AlreadyExists(format!(
+                    "dataset name {name:?} (dataset {id}, other content)"
+                )));
+            }
+            let parts: Vec<serde_json::Value> = picks
+                .iter()
+                .map(|(d, p)| serde_json::json!({ "dataset_id": d, "trajectories": p.len() }))
+                .collect();
+            let id: i64 = sqlx::query_scalar(
+            "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES ($1, $2, 'combination', $3, $4, $5, $6, $7) RETURNING id",
         )
         .bind(name)
         .bind(env)
@@ -230,71 +236,78 @@ impl Store {
         .bind(Json(serde_json::json!({ "parts": parts })))
         .fetch_one(&mut *tx)
         .await?;
-        for (position, (trajectory, member_name, _)) in members.iter().enumerate() {
-            sqlx::query("INSERT INTO dataset_trajectories (dataset_id, position, trajectory_id, name) VALUES (?, ?, ?, ?)")
+            for (position, (trajectory, member_name, _)) in members.iter().enumerate() {
+                sqlx::query("INSERT INTO dataset_trajectories (dataset_id, position, trajectory_id, name) VALUES ($1, $2, $3, $4)")
                 .bind(id)
                 .bind(position as i64)
                 .bind(trajectory)
                 .bind(member_name)
                 .execute(&mut *tx)
                 .await?;
-        }
-        tx.commit().await?;
-        Ok((self.dataset(id).await?, false))
+            }
+            tx.commit().await?;
+            Ok((self.dataset(id).await?, false))
+        })
     }
 
     /// Dataset `id` without its arrays.
     pub async fn dataset(&self, id: i64) -> Result<DatasetInfo> {
-        let info: DatasetInfo = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "SELECT {INFO_COLUMNS} FROM datasets WHERE id = ?"
-        )))
-        .bind(id)
-        .fetch_optional(&self.pool)
-        .await?
-        .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
-        let members: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "{MEMBERS} WHERE dt.dataset_id = ? ORDER BY dt.position"
-        )))
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?;
-        Ok(with_members(info, &members))
+        on_pool!(self, |p, d| {
+            let info: DatasetInfo = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                "SELECT {INFO_COLUMNS} FROM datasets WHERE id = $1"
+            )))
+            .bind(id)
+            .fetch_optional(p)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
+            let members: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                "{MEMBERS} WHERE dt.dataset_id = $1 ORDER BY dt.position"
+            )))
+            .bind(id)
+            .fetch_all(p)
+            .await?;
+            Ok(with_members(info, &members))
+        })
     }
 
     pub async fn dataset_by_name(&self, name: &str) -> Result<DatasetInfo> {
-        let id: i64 = sqlx::query_scalar("SELECT id FROM datasets WHERE name = ?")
-            .bind(name)
-            .fetch_optional(&self.pool)
-            .await?
-            .ok_or_else(|| Error::NotFound(format!("dataset {name:?}")))?;
-        self.dataset(id).await
+        on_pool!(self, |p, d| {
+            let id: i64 = sqlx::query_scalar("SELECT id FROM datasets WHERE name = $1")
+                .bind(name)
+                .fetch_optional(p)
+                .await?
+                .ok_or_else(|| Error::NotFound(format!("dataset {name:?}")))?;
+            self.dataset(id).await
+        })
     }
 
     /// Every dataset (of `env`, when given), oldest first.
     pub async fn datasets(&self, env: Option<&str>) -> Result<Vec<DatasetInfo>> {
-        let infos: Vec<DatasetInfo> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "SELECT {INFO_COLUMNS} FROM datasets WHERE (?1 IS NULL OR env = ?1) ORDER BY id"
-        )))
-        .bind(env)
-        .fetch_all(&self.pool)
-        .await?;
-        // Every listed dataset's members in one query, not one query per dataset.
-        let mut members: std::collections::HashMap<i64, Vec<Member>> =
-            std::collections::HashMap::new();
-        let all: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE (?1 IS NULL OR env = ?1)) ORDER BY dt.dataset_id, dt.position")))
+        on_pool!(self, |p, d| {
+            let infos: Vec<DatasetInfo> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                "SELECT {INFO_COLUMNS} FROM datasets WHERE ($1 IS NULL OR env = $1) ORDER BY id"
+            )))
             .bind(env)
-            .fetch_all(&self.pool)
+            .fetch_all(p)
             .await?;
-        for m in all {
-            members.entry(m.dataset_id).or_default().push(m);
-        }
-        Ok(infos
-            .into_iter()
-            .map(|info| {
-                let of = members.remove(&info.id).unwrap_or_default();
-                with_members(info, &of)
-            })
-            .collect())
+            // Every listed dataset's members in one query, not one query per dataset.
+            let mut members: std::collections::HashMap<i64, Vec<Member>> =
+                std::collections::HashMap::new();
+            let all: Vec<Member> = sqlx::query_as(sqlx::AssertSqlSafe(format!("{MEMBERS} WHERE dt.dataset_id IN (SELECT id FROM datasets WHERE ($1 IS NULL OR env = $1)) ORDER BY dt.dataset_id, dt.position")))
+            .bind(env)
+            .fetch_all(p)
+            .await?;
+            for m in all {
+                members.entry(m.dataset_id).or_default().push(m);
+            }
+            Ok(infos
+                .into_iter()
+                .map(|info| {
+                    let of = members.remove(&info.id).unwrap_or_default();
+                    with_members(info, &of)
+                })
+                .collect())
+        })
     }
 
     /// The trajectories of dataset `id`, in order.
@@ -311,43 +324,47 @@ impl Store {
         first: usize,
         limit: usize,
     ) -> Result<Vec<Trajectory>> {
-        let rows: Vec<StoredTrajectory> = sqlx::query_as(
+        on_pool!(self, |p, d| {
+            let rows: Vec<StoredTrajectory> = sqlx::query_as(
             "SELECT dt.name, t.length, t.observation_size, t.action_size, t.observations, t.next_observations, t.actions, t.rewards, t.labels
-             FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = ? ORDER BY dt.position LIMIT ? OFFSET ?",
+             FROM dataset_trajectories dt JOIN trajectories t ON t.id = dt.trajectory_id WHERE dt.dataset_id = $1 ORDER BY dt.position LIMIT $2 OFFSET $3",
         )
         .bind(id)
         .bind(i64::try_from(limit).unwrap_or(i64::MAX))
         .bind(i64::try_from(first).unwrap_or(i64::MAX))
-        .fetch_all(&self.pool)
+        .fetch_all(p)
         .await?;
-        rows.into_iter().map(StoredTrajectory::into_demo).collect()
+            rows.into_iter().map(StoredTrajectory::into_demo).collect()
+        })
     }
 
     /// Deletes dataset `id` and the trajectories no other dataset lists; refused while a
     /// queued or running job trains on it. Returns the trajectories removed.
     pub async fn delete_dataset(&self, id: i64) -> Result<u32> {
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE id = ?")
-            .bind(id)
-            .fetch_optional(&mut *tx)
-            .await?
-            .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
-        let active: Option<i64> = sqlx::query_scalar("SELECT j.id FROM job_datasets jd JOIN jobs j ON j.id = jd.job_id WHERE jd.dataset_id = ? AND j.state IN ('queued', 'running') LIMIT 1")
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE id = $1")
+                .bind(id)
+                .fetch_optional(&mut *tx)
+                .await?
+                .ok_or_else(|| Error::NotFound(format!("dataset {id}")))?;
+            let active: Option<i64> = sqlx::query_scalar("SELECT j.id FROM job_datasets jd JOIN jobs j ON j.id = jd.job_id WHERE jd.dataset_id = $1 AND j.state IN ('queued', 'running') LIMIT 1")
             .bind(id)
             .fetch_optional(&mut *tx)
             .await?;
-        if let Some(job) = active {
-            return Err(Error::FailedPrecondition(format!(
-                "dataset {id} is used by job {job}, which has not finished (cancel it first)"
-            )));
-        }
-        sqlx::query("DELETE FROM datasets WHERE id = ?").bind(id).execute(&mut *tx).await?;
-        let removed = sqlx::query("DELETE FROM trajectories WHERE NOT EXISTS (SELECT 1 FROM dataset_trajectories dt WHERE dt.trajectory_id = trajectories.id)")
+            if let Some(job) = active {
+                return Err(Error::FailedPrecondition(format!(
+                    "dataset {id} is used by job {job}, which has not finished (cancel it first)"
+                )));
+            }
+            sqlx::query("DELETE FROM datasets WHERE id = $1").bind(id).execute(&mut *tx).await?;
+            let removed = sqlx::query("DELETE FROM trajectories WHERE NOT EXISTS (SELECT 1 FROM dataset_trajectories dt WHERE dt.trajectory_id = trajectories.id)")
             .execute(&mut *tx)
             .await?
             .rows_affected();
-        tx.commit().await?;
-        Ok(removed as u32)
+            tx.commit().await?;
+            Ok(removed as u32)
+        })
     }
 
     /// Records a confidence run and returns its id.
@@ -357,12 +374,14 @@ impl Store {
         params: &serde_json::Value,
         summary: &serde_json::Value,
     ) -> Result<i64> {
-        Ok(sqlx::query_scalar("INSERT INTO confidence_runs (dataset_id, params, summary) VALUES (?, ?, ?) RETURNING id")
+        on_pool!(self, |p, d| {
+            Ok(sqlx::query_scalar("INSERT INTO confidence_runs (dataset_id, params, summary) VALUES ($1, $2, $3) RETURNING id")
             .bind(dataset_id)
             .bind(params.to_string())
             .bind(summary.to_string())
-            .fetch_one(&self.pool)
+            .fetch_one(p)
             .await?)
+        })
     }
 }
 

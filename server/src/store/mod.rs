@@ -1,12 +1,16 @@
-//! The store: ciqld's SQLite database in the data folder, through sqlx. All SQL lives in this
-//! module; the schema is the numbered migrations in `migrations/` (never edited once landed),
-//! applied when the store opens. Nothing here knows about gRPC or tensors.
+//! The store: ciqld's database through sqlx, SQLite by default (`DATA_DIR/ciql.db`) or
+//! PostgreSQL (`--database postgres://...`), the same tables with the same meaning on both.
+//! All SQL lives in this module, written once where the two agree (numbered `$N`
+//! parameters, which SQLite reads too) and per [`Dialect`] where they do not. The schema is
+//! the numbered migrations in `migrations/sqlite/` and `migrations/postgres/` (never edited
+//! once landed), applied when the store opens. Nothing here knows about gRPC or tensors.
 use std::path::Path;
 use std::str::FromStr;
 use std::time::Duration;
 
 use anyhow::Context as _;
 use sqlx::SqlitePool;
+use sqlx::postgres::{PgConnectOptions, PgPool, PgPoolOptions};
 use sqlx::sqlite::{SqliteConnectOptions, SqliteJournalMode, SqlitePoolOptions, SqliteSynchronous};
 
 use crate::error::{Error, Result};
@@ -18,40 +22,73 @@ pub mod lock;
 pub mod policies;
 pub mod sweeps;
 
+#[cfg(test)]
+mod both;
+
 pub use datasets::{DatasetInfo, Format, NewDataset};
 pub use jobs::{EventRow, JobChange, JobFilter, JobRow, NewJob};
 pub use policies::{CheckpointRow, NewPolicy, PolicyRow};
 pub use sweeps::{SweepCell, SweepRow};
+
+/// Runs `$body` with `$p` bound to the store's pool, whichever database it is, and `$d` to
+/// its [`Dialect`]: the body is compiled once per database, so a query written once runs on
+/// both.
+macro_rules! on_pool {
+    ($store:expr, |$p:ident, $d:ident| $body:expr) => {
+        match &$store.pool {
+            $crate::store::Pool::Sqlite($p) => {
+                #[allow(unused_variables)]
+                let $d = $crate::store::Dialect::Sqlite;
+                $body
+            }
+            $crate::store::Pool::Postgres($p) => {
+                #[allow(unused_variables)]
+                let $d = $crate::store::Dialect::Postgres;
+                $body
+            }
+        }
+    };
+}
+pub(crate) use on_pool;
 
 /// Stores an enum as its name in a TEXT column: `$name(value)` gives the name, `$parse(&str)`
 /// the value (None for a name this build does not know, a decode error naming the column's
 /// value rather than a panic).
 macro_rules! text_column {
     ($t:ty, $name:path, $parse:path) => {
-        impl sqlx::Type<sqlx::Sqlite> for $t {
-            fn type_info() -> sqlx::sqlite::SqliteTypeInfo {
-                <&str as sqlx::Type<sqlx::Sqlite>>::type_info()
+        impl<DB: sqlx::Database> sqlx::Type<DB> for $t
+        where
+            for<'a> &'a str: sqlx::Type<DB>,
+        {
+            fn type_info() -> DB::TypeInfo {
+                <&str as sqlx::Type<DB>>::type_info()
             }
-            fn compatible(ty: &sqlx::sqlite::SqliteTypeInfo) -> bool {
-                <&str as sqlx::Type<sqlx::Sqlite>>::compatible(ty)
+            fn compatible(ty: &DB::TypeInfo) -> bool {
+                <&str as sqlx::Type<DB>>::compatible(ty)
             }
         }
-        impl<'r> sqlx::Decode<'r, sqlx::Sqlite> for $t {
+        impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for $t
+        where
+            &'r str: sqlx::Decode<'r, DB>,
+        {
             fn decode(
-                value: sqlx::sqlite::SqliteValueRef<'r>,
+                value: <DB as sqlx::Database>::ValueRef<'r>,
             ) -> std::result::Result<Self, sqlx::error::BoxDynError> {
-                let s = <&str as sqlx::Decode<sqlx::Sqlite>>::decode(value)?;
+                let s = <&str as sqlx::Decode<DB>>::decode(value)?;
                 $parse(s).ok_or_else(|| {
                     format!("stored {} {s:?} is not one this build knows", stringify!($t)).into()
                 })
             }
         }
-        impl sqlx::Encode<'_, sqlx::Sqlite> for $t {
+        impl<'q, DB: sqlx::Database> sqlx::Encode<'q, DB> for $t
+        where
+            &'q str: sqlx::Encode<'q, DB>,
+        {
             fn encode_by_ref(
                 &self,
-                args: &mut sqlx::sqlite::SqliteArgumentsBuffer,
+                args: &mut <DB as sqlx::Database>::ArgumentBuffer,
             ) -> std::result::Result<sqlx::encode::IsNull, sqlx::error::BoxDynError> {
-                <&str as sqlx::Encode<sqlx::Sqlite>>::encode($name(*self), args)
+                <&str as sqlx::Encode<DB>>::encode($name(*self), args)
             }
         }
     };
@@ -59,11 +96,46 @@ macro_rules! text_column {
 text_column!(crate::jobs::JobState, crate::jobs::JobState::as_str, crate::jobs::JobState::parse);
 text_column!(datasets::Format, datasets::Format::as_str, datasets::Format::parse);
 
+/// A nullable BIGINT read as `Option<u64>` (PostgreSQL has no unsigned integers; the store
+/// writes counts as i64): a field `#[sqlx(try_from = "NullableBigint")]`.
+pub(crate) struct NullableBigint(Option<i64>);
+
+impl<DB: sqlx::Database> sqlx::Type<DB> for NullableBigint
+where
+    i64: sqlx::Type<DB>,
+{
+    fn type_info() -> DB::TypeInfo {
+        <i64 as sqlx::Type<DB>>::type_info()
+    }
+    fn compatible(ty: &DB::TypeInfo) -> bool {
+        <i64 as sqlx::Type<DB>>::compatible(ty)
+    }
+}
+
+impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for NullableBigint
+where
+    Option<i64>: sqlx::Decode<'r, DB>,
+{
+    fn decode(
+        value: <DB as sqlx::Database>::ValueRef<'r>,
+    ) -> std::result::Result<Self, sqlx::error::BoxDynError> {
+        Ok(Self(<Option<i64> as sqlx::Decode<DB>>::decode(value)?))
+    }
+}
+
+impl TryFrom<NullableBigint> for Option<u64> {
+    type Error = std::num::TryFromIntError;
+    fn try_from(v: NullableBigint) -> std::result::Result<Self, Self::Error> {
+        v.0.map(u64::try_from).transpose()
+    }
+}
+
 /// File name of the database inside the data folder.
 pub const DATABASE_FILE: &str = "ciql.db";
 
 /// The migrations compiled into the binary, so a deployed ciqld needs no migrations folder.
-static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations");
+static MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/sqlite");
+static PG_MIGRATOR: sqlx::migrate::Migrator = sqlx::migrate!("../migrations/postgres");
 
 impl From<sqlx::Error> for Error {
     fn from(e: sqlx::Error) -> Self {
@@ -72,6 +144,16 @@ impl From<sqlx::Error> for Error {
         const SQLITE_IOERR: i64 = 10;
         const SQLITE_FULL: i64 = 13;
         let storage = match &e {
+            sqlx::Error::Database(db)
+                if db.try_downcast_ref::<sqlx::postgres::PgDatabaseError>().is_some() =>
+            {
+                // PostgreSQL's SQLSTATE: 53100 disk_full, 25006 read_only_sql_transaction.
+                match db.code().as_deref() {
+                    Some("53100") => Some(crate::error::Storage::Full),
+                    Some("25006") => Some(crate::error::Storage::ReadOnly),
+                    _ => None,
+                }
+            }
             sqlx::Error::Database(db) => {
                 match db.code().and_then(|c| c.parse::<i64>().ok()).map(|c| c & 0xff) {
                     Some(SQLITE_FULL) => Some(crate::error::Storage::Full),
@@ -93,10 +175,103 @@ impl From<sqlx::Error> for Error {
     }
 }
 
+/// Where the store's database lives: `sqlite://PATH` (the embedded default,
+/// `DATA_DIR/ciql.db`) or `postgres://USER@HOST:PORT/NAME` (a server every ciqld process of
+/// a cluster reaches).
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub enum Database {
+    Sqlite(std::path::PathBuf),
+    Postgres(String),
+}
+
+impl Database {
+    /// `--database`'s value: a `sqlite://` path (absolute as `sqlite:///abs/path`, or
+    /// relative) or a `postgres://` / `postgresql://` URL.
+    pub fn parse(url: &str) -> std::result::Result<Self, String> {
+        if let Some(path) = url.strip_prefix("sqlite://") {
+            let path = path.split('?').next().unwrap_or_default();
+            if path.is_empty() {
+                return Err(format!("{url:?} names no file (sqlite://PATH)"));
+            }
+            Ok(Self::Sqlite(path.into()))
+        } else if url.starts_with("postgres://") || url.starts_with("postgresql://") {
+            PgConnectOptions::from_str(url).map_err(|e| format!("{}: {e}", redacted(url)))?;
+            Ok(Self::Postgres(url.to_owned()))
+        } else {
+            Err(format!(
+                "{:?} is neither sqlite://PATH nor postgres://USER@HOST/NAME",
+                redacted(url)
+            ))
+        }
+    }
+
+    /// The default: `DATA_DIR/ciql.db`.
+    pub fn in_folder(data_dir: &Path) -> Self {
+        Self::Sqlite(data_dir.join(DATABASE_FILE))
+    }
+
+    /// For logs and messages: the URL without its password.
+    pub fn describe(&self) -> String {
+        match self {
+            Self::Sqlite(path) => format!("sqlite://{}", path.display()),
+            Self::Postgres(url) => redacted(url),
+        }
+    }
+}
+
+/// A URL with any password replaced by `***`.
+fn redacted(url: &str) -> String {
+    match (url.find("://"), url.rfind('@')) {
+        (Some(scheme), Some(at)) if at > scheme => {
+            let userinfo = &url[scheme + 3..at];
+            match userinfo.split_once(':') {
+                Some((user, _)) => format!("{}{user}:***{}", &url[..scheme + 3], &url[at..]),
+                None => url.to_owned(),
+            }
+        }
+        _ => url.to_owned(),
+    }
+}
+
+/// The database a [`Store`] talks to.
+#[derive(Debug, Clone)]
+pub(crate) enum Pool {
+    Sqlite(SqlitePool),
+    Postgres(PgPool),
+}
+
+/// What the SQL of the two databases does not share.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub(crate) enum Dialect {
+    Sqlite,
+    Postgres,
+}
+
+impl Dialect {
+    /// Opens a transaction that writes. SQLite takes the write lock at BEGIN IMMEDIATE, so
+    /// two writers never deadlock upgrading read locks; PostgreSQL locks rows as it goes.
+    pub(crate) fn begin_write(self) -> &'static str {
+        match self {
+            Self::Sqlite => "BEGIN IMMEDIATE",
+            Self::Postgres => "BEGIN",
+        }
+    }
+
+    /// The current UTC time as the text the schema stores (`2026-12-17T13:34:44.869Z`).
+    pub(crate) fn now(self) -> &'static str {
+        match self {
+            Self::Sqlite => "strftime('%Y-%m-%dT%H:%M:%fZ', 'now')",
+            Self::Postgres => {
+                "to_char(now() AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"Z\"')"
+            }
+        }
+    }
+}
+
 /// A handle to the database; cheap to clone (a connection pool).
 #[derive(Debug, Clone)]
 pub struct Store {
-    pool: SqlitePool,
+    pool: Pool,
 }
 
 impl Store {
@@ -105,81 +280,117 @@ impl Store {
     pub async fn open(data_dir: &Path) -> Result<Self> {
         std::fs::create_dir_all(data_dir)
             .with_context(|| format!("creating data folder {}", data_dir.display()))?;
-        let path = data_dir.join(DATABASE_FILE);
-        let options = SqliteConnectOptions::from_str("sqlite:")
-            .map_err(Error::from)?
-            .filename(&path)
-            .create_if_missing(true)
-            // WAL: readers never block the writer, and a killed process leaves the database
-            // intact (the log is replayed on the next open).
-            .journal_mode(SqliteJournalMode::Wal)
-            // FULL: a committed upload survives power loss too, not just a process crash.
-            .synchronous(SqliteSynchronous::Full)
-            .foreign_keys(true)
-            .busy_timeout(Duration::from_secs(5));
-        let pool = SqlitePoolOptions::new()
-            .max_connections(4)
-            .connect_with(options)
-            .await
-            .with_context(|| format!("opening {}", path.display()))?;
-        MIGRATOR
-            .run(&pool)
-            .await
-            .map_err(|e| anyhow::Error::new(e).context("applying migrations"))?;
-        let store = Self { pool };
-        store.reclaim_free_pages().await?;
+        Self::connect(&Database::in_folder(data_dir)).await
+    }
+
+    /// Opens `database` (a SQLite file is created when missing; a PostgreSQL database must
+    /// exist) and applies every pending migration.
+    pub async fn connect(database: &Database) -> Result<Self> {
+        let store = match database {
+            Database::Sqlite(path) => Self { pool: Pool::Sqlite(open_sqlite(path).await?) },
+            Database::Postgres(url) => {
+                let options = PgConnectOptions::from_str(url).map_err(Error::from)?;
+                let pool = PgPoolOptions::new()
+                    .max_connections(8)
+                    .acquire_timeout(Duration::from_secs(10))
+                    .connect_with(options)
+                    .await
+                    .with_context(|| format!("connecting to {}", redacted(url)))?;
+                PG_MIGRATOR
+                    .run(&pool)
+                    .await
+                    .map_err(|e| anyhow::Error::new(e).context("applying migrations"))?;
+                Self { pool: Pool::Postgres(pool) }
+            }
+        };
+        if let Pool::Sqlite(pool) = &store.pool {
+            reclaim_free_pages(pool).await?;
+        }
         Ok(store)
     }
 
-    /// Rewrites the file when more than a quarter of it is free pages (as after a migration
-    /// that rewrote a table, such as 0006, or after deleting large datasets), so the disk
-    /// space comes back; SQLite otherwise keeps free pages for reuse and never shrinks.
-    async fn reclaim_free_pages(&self) -> Result<()> {
-        let (free, total): (i64, i64) =
-            sqlx::query_as("SELECT (SELECT freelist_count FROM pragma_freelist_count), (SELECT page_count FROM pragma_page_count)")
-                .fetch_one(&self.pool)
-                .await?;
-        if total > 0 && free * 4 > total {
-            tracing::info!(
-                free_pages = free,
-                pages = total,
-                "reclaiming the database's free pages (VACUUM)"
-            );
-            sqlx::query("VACUUM").execute(&self.pool).await?;
+    /// Which database this is: `sqlite` or `postgres`.
+    pub fn kind(&self) -> &'static str {
+        match self.pool {
+            Pool::Sqlite(_) => "sqlite",
+            Pool::Postgres(_) => "postgres",
         }
-        Ok(())
     }
 
     /// Records one server start and returns its id.
     pub async fn record_start(&self, version: &str, pid: u32) -> Result<i64> {
-        let id = sqlx::query_scalar(
-            "INSERT INTO server_starts (version, pid) VALUES (?, ?) RETURNING id",
+        on_pool!(self, |p, d| Ok(sqlx::query_scalar(
+            "INSERT INTO server_starts (version, pid) VALUES ($1, $2) RETURNING id",
         )
         .bind(version)
         .bind(i64::from(pid))
-        .fetch_one(&self.pool)
-        .await?;
-        Ok(id)
+        .fetch_one(p)
+        .await?))
     }
 
     /// The version of the newest migration applied, 0 for an empty database.
     pub async fn schema_version(&self) -> Result<i64> {
-        let version: Option<i64> =
+        let version: Option<i64> = on_pool!(self, |p, d| {
             sqlx::query_scalar("SELECT MAX(version) FROM _sqlx_migrations WHERE success")
-                .fetch_one(&self.pool)
-                .await?;
+                .fetch_one(p)
+                .await?
+        });
         Ok(version.unwrap_or(0))
     }
 
-    /// The journal mode SQLite reports for this database (`wal` once opened by [`Store::open`]).
+    /// The journal mode SQLite reports for this database (`wal` once opened by
+    /// [`Store::open`]); PostgreSQL has none (`postgres`).
     pub async fn journal_mode(&self) -> Result<String> {
-        Ok(sqlx::query_scalar("PRAGMA journal_mode").fetch_one(&self.pool).await?)
+        match &self.pool {
+            Pool::Sqlite(p) => Ok(sqlx::query_scalar("PRAGMA journal_mode").fetch_one(p).await?),
+            Pool::Postgres(_) => Ok("postgres".into()),
+        }
     }
 
-    /// Waits for open connections to finish and closes them, checkpointing the WAL.
+    /// Waits for open connections to finish and closes them, checkpointing SQLite's WAL.
     pub async fn close(&self) {
-        self.pool.close().await;
+        on_pool!(self, |p, d| p.close().await)
     }
+}
+
+async fn open_sqlite(path: &Path) -> Result<SqlitePool> {
+    let options = SqliteConnectOptions::from_str("sqlite:")
+        .map_err(Error::from)?
+        .filename(path)
+        .create_if_missing(true)
+        // WAL: readers never block the writer, and a killed process leaves the database
+        // intact (the log is replayed on the next open).
+        .journal_mode(SqliteJournalMode::Wal)
+        // FULL: a committed upload survives power loss too, not just a process crash.
+        .synchronous(SqliteSynchronous::Full)
+        .foreign_keys(true)
+        .busy_timeout(Duration::from_secs(5));
+    let pool = SqlitePoolOptions::new()
+        .max_connections(4)
+        .connect_with(options)
+        .await
+        .with_context(|| format!("opening {}", path.display()))?;
+    MIGRATOR.run(&pool).await.map_err(|e| anyhow::Error::new(e).context("applying migrations"))?;
+    Ok(pool)
+}
+
+/// Rewrites a SQLite file when more than a quarter of it is free pages (as after a migration
+/// that rewrote a table, such as 0006, or after deleting large datasets), so the disk space
+/// comes back; SQLite otherwise keeps free pages for reuse and never shrinks.
+async fn reclaim_free_pages(pool: &SqlitePool) -> Result<()> {
+    let (free, total): (i64, i64) =
+        sqlx::query_as("SELECT (SELECT freelist_count FROM pragma_freelist_count), (SELECT page_count FROM pragma_page_count)")
+            .fetch_one(pool)
+            .await?;
+    if total > 0 && free * 4 > total {
+        tracing::info!(
+            free_pages = free,
+            pages = total,
+            "reclaiming the database's free pages (VACUUM)"
+        );
+        sqlx::query("VACUUM").execute(pool).await?;
+    }
+    Ok(())
 }
 
 #[cfg(test)]
@@ -293,7 +504,10 @@ mod tests {
         }
         let kept: Vec<Option<i64>> =
             sqlx::query_scalar("SELECT length(next_observations) FROM trajectories ORDER BY id")
-                .fetch_all(&store.pool)
+                .fetch_all(match &store.pool {
+                    Pool::Sqlite(p) => p,
+                    Pool::Postgres(_) => unreachable!(),
+                })
                 .await
                 .unwrap();
         assert_eq!(

@@ -2,7 +2,7 @@
 use sqlx::types::Json;
 
 use super::jobs::{JobRow, insert_jobs};
-use super::{NewJob, Store};
+use super::{NewJob, Store, on_pool};
 use crate::error::{Error, Result};
 
 /// Where a job sits in its sweep's grid.
@@ -24,6 +24,11 @@ pub struct SweepRow {
     pub jobs: Vec<(SweepCell, JobRow)>,
 }
 
+/// A sweep's name, spec and creation time, as stored.
+type SweepHead = (String, Json<serde_json::Value>, String);
+/// A sweep job's row: job id, algorithm, dataset id, theta_n, seed.
+type StoredCell = (i64, String, i64, f64, i64);
+
 impl Store {
     /// The sweep and all its jobs, queued in one transaction.
     pub async fn insert_sweep(
@@ -33,47 +38,55 @@ impl Store {
         jobs: &[(SweepCell, NewJob)],
         max_queued: usize,
     ) -> Result<i64> {
-        let mut tx = self.pool.begin_with("BEGIN IMMEDIATE").await?;
-        let id: i64 =
-            sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES (?, ?) RETURNING id")
-                .bind(name)
-                .bind(Json(spec))
-                .fetch_one(&mut *tx)
-                .await?;
         let new: Vec<NewJob> = jobs.iter().map(|(_, j)| j.clone()).collect();
-        let ids = insert_jobs(&mut tx, &new, max_queued).await?;
-        for ((cell, _), job) in jobs.iter().zip(ids) {
-            sqlx::query("INSERT INTO sweep_jobs (sweep_id, job_id, algorithm, dataset_id, theta_n_deg, seed) VALUES (?, ?, ?, ?, ?, ?)")
-                .bind(id)
-                .bind(job)
-                .bind(&cell.algorithm)
-                .bind(cell.dataset_id)
-                .bind(cell.theta_n_deg)
-                .bind(cell.seed as i64)
-                .execute(&mut *tx)
-                .await?;
-        }
-        tx.commit().await?;
-        Ok(id)
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            let id: i64 =
+                sqlx::query_scalar("INSERT INTO sweeps (name, spec) VALUES ($1, $2) RETURNING id")
+                    .bind(name)
+                    .bind(Json(spec))
+                    .fetch_one(&mut *tx)
+                    .await?;
+            let ids = insert_jobs!(tx, &new, max_queued);
+            for ((cell, _), job) in jobs.iter().zip(ids) {
+                sqlx::query("INSERT INTO sweep_jobs (sweep_id, job_id, algorithm, dataset_id, theta_n_deg, seed) VALUES ($1, $2, $3, $4, $5, $6)")
+                    .bind(id)
+                    .bind(job)
+                    .bind(&cell.algorithm)
+                    .bind(cell.dataset_id)
+                    .bind(cell.theta_n_deg)
+                    .bind(cell.seed as i64)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+            Ok(id)
+        })
     }
 
     pub async fn sweep(&self, id: i64) -> Result<SweepRow> {
-        let (name, Json(spec), created_at): (String, Json<serde_json::Value>, String) =
-            sqlx::query_as("SELECT name, spec, created_at FROM sweeps WHERE id = ?")
-                .bind(id)
-                .fetch_optional(&self.pool)
-                .await?
-                .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
-        let cells: Vec<(i64, String, i64, f64, u64)> = sqlx::query_as(
-            "SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = ? ORDER BY job_id",
-        )
-        .bind(id)
-        .fetch_all(&self.pool)
-        .await?;
+        let ((name, Json(spec), created_at), cells): (SweepHead, Vec<StoredCell>) = on_pool!(
+            self,
+            |p, d| {
+                let head =
+                    sqlx::query_as("SELECT name, spec, created_at FROM sweeps WHERE id = $1")
+                        .bind(id)
+                        .fetch_optional(p)
+                        .await?
+                        .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
+                let cells = sqlx::query_as(
+                "SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = $1 ORDER BY job_id",
+            )
+            .bind(id)
+            .fetch_all(p)
+            .await?;
+                (head, cells)
+            }
+        );
         let mut jobs = Vec::with_capacity(cells.len());
         for (job, algorithm, dataset_id, theta_n_deg, seed) in cells {
             jobs.push((
-                SweepCell { algorithm, dataset_id, theta_n_deg, seed },
+                SweepCell { algorithm, dataset_id, theta_n_deg, seed: seed as u64 },
                 self.job(job).await?,
             ));
         }
@@ -82,9 +95,9 @@ impl Store {
 
     /// Every sweep, newest first.
     pub async fn sweeps(&self) -> Result<Vec<SweepRow>> {
-        let ids: Vec<i64> = sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id DESC")
-            .fetch_all(&self.pool)
-            .await?;
+        let ids: Vec<i64> = on_pool!(self, |p, d| {
+            sqlx::query_scalar("SELECT id FROM sweeps ORDER BY id DESC").fetch_all(p).await?
+        });
         let mut out = Vec::with_capacity(ids.len());
         for id in ids {
             out.push(self.sweep(id).await?);

@@ -1,0 +1,340 @@
+//! The store on both databases: the SQLite and PostgreSQL schemas agree, and every kind of
+//! statement the store runs gives the same answers on a real PostgreSQL server as on a
+//! SQLite file.
+use std::collections::BTreeSet;
+
+use ciql_tests::postgres::Postgres;
+
+use super::*;
+use crate::demos::Trajectory;
+use crate::jobs::{Event, JobState};
+use crate::learn::evaluate::Evaluation;
+use crate::learn::objectives::Algorithm;
+use crate::learn::train::TrainConfig;
+
+/// (table, column, NOT NULL) of every table but sqlx's own.
+async fn sqlite_columns(store: &Store) -> BTreeSet<(String, String, bool)> {
+    let Pool::Sqlite(p) = &store.pool else { unreachable!() };
+    let rows: Vec<(String, String, bool)> = sqlx::query_as(
+        "SELECT m.name, c.name, c.\"notnull\" OR c.pk > 0 FROM sqlite_master m JOIN pragma_table_info(m.name) c
+         WHERE m.type = 'table' AND m.name NOT LIKE 'sqlite_%' AND m.name <> '_sqlx_migrations'",
+    )
+    .fetch_all(p)
+    .await
+    .unwrap();
+    rows.into_iter().collect()
+}
+
+async fn postgres_columns(store: &Store) -> BTreeSet<(String, String, bool)> {
+    let Pool::Postgres(p) = &store.pool else { unreachable!() };
+    let rows: Vec<(String, String, bool)> = sqlx::query_as(
+        "SELECT table_name::TEXT, column_name::TEXT, is_nullable = 'NO' FROM information_schema.columns
+         WHERE table_schema = 'public' AND table_name <> '_sqlx_migrations'",
+    )
+    .fetch_all(p)
+    .await
+    .unwrap();
+    rows.into_iter().collect()
+}
+
+#[tokio::test]
+async fn sqlite_and_postgres_schemas_agree_on_tables_columns_and_nulls() {
+    let pg = Postgres::start();
+    let dir = tempfile::tempdir().unwrap();
+    let sqlite = Store::open(dir.path()).await.unwrap();
+    let postgres = Store::connect(&Database::parse(&pg.database()).unwrap()).await.unwrap();
+    assert_eq!(postgres.kind(), "postgres");
+    let (s, p) = (sqlite_columns(&sqlite).await, postgres_columns(&postgres).await);
+    assert!(s.len() > 60, "{s:?}");
+    let only = |a: &BTreeSet<_>, b: &BTreeSet<_>| a.difference(b).cloned().collect::<Vec<_>>();
+    assert!(s == p, "only in SQLite: {:?}\nonly in PostgreSQL: {:?}", only(&s, &p), only(&p, &s));
+    // Opening again applies nothing twice.
+    let again = Store::connect(&Database::parse(&pg.database()).unwrap()).await.unwrap();
+    assert_eq!(again.schema_version().await.unwrap(), 1);
+}
+
+fn trajectory(name: &str, t: usize, shift: f64) -> Trajectory {
+    let n = 3;
+    let obs = (0..(t + 1) * n).map(|i| i as f64 * 0.25 + shift).collect();
+    let actions = (0..t).map(|i| [i as f64 * 0.1 - shift; 7]).collect();
+    Trajectory::new(name.into(), obs, n, actions)
+        .unwrap()
+        .with_rewards((0..t).map(|i| i as f64).collect())
+        .with_labels(Some((0..t).map(|i| i % 2 == 0).collect()))
+}
+
+fn dataset(name: &str, demos: Vec<Trajectory>) -> NewDataset {
+    NewDataset {
+        name: name.into(),
+        env: "iiwa-lift-v1".into(),
+        format: Format::Trajectories,
+        description: "d".into(),
+        source: serde_json::json!({ "file_env": "Lift", "n": [1, 2.5e-7] }),
+        observation_size: 3,
+        action_size: 7,
+        demos,
+    }
+}
+
+fn evaluation(rate: f64) -> Evaluation {
+    Evaluation {
+        episodes: 10,
+        grasp_success_rate: rate,
+        lift_success_rate: rate / 2.0,
+        mean_episode_length: 123.5,
+        mean_table_touches: 0.3,
+    }
+}
+
+/// Everything a scenario read back, with the clocks' times left out.
+#[derive(Debug, PartialEq)]
+struct Seen {
+    datasets: Vec<(DatasetInfo, bool)>,
+    demos: Vec<Vec<f64>>,
+    jobs: Vec<JobRow>,
+    events: Vec<(i64, i64, Event)>,
+    policies: Vec<PolicyRow>,
+    sweep: (String, serde_json::Value, Vec<(SweepCell, i64, JobState)>),
+    requeued: Vec<(i64, JobState)>,
+    cancels: Vec<String>,
+    removed: u32,
+    filtered: Vec<Vec<i64>>,
+}
+
+fn untimed(mut info: DatasetInfo) -> DatasetInfo {
+    info.created_at.clear();
+    info
+}
+
+fn untimed_job(mut j: JobRow) -> JobRow {
+    j.created_at.clear();
+    j.started_at = j.started_at.map(|_| "set".into());
+    j.finished_at = j.finished_at.map(|_| "set".into());
+    j
+}
+
+async fn scenario(store: &Store) -> Seen {
+    let a = dataset("a", vec![trajectory("demo_1", 4, 0.0), trajectory("demo_2", 2, 1.0)]);
+    let (first, existed) = store.insert_dataset(a).await.unwrap();
+    let again =
+        dataset("a-again", vec![trajectory("demo_1", 4, 0.0), trajectory("demo_2", 2, 1.0)]);
+    let (same, existed_again) = store.insert_dataset(again).await.unwrap();
+    assert!(!existed && existed_again && same.id == first.id);
+    let taken = store.insert_dataset(dataset("a", vec![trajectory("x", 3, 9.0)])).await;
+    assert!(matches!(taken, Err(Error::AlreadyExists(_))), "{taken:?}");
+    let (b, _) =
+        store.insert_dataset(dataset("b", vec![trajectory("demo_9", 5, 2.0)])).await.unwrap();
+    let (c, _) = store
+        .insert_combination("a+b", "iiwa-lift-v1", "mix", &[(first.id, vec![1]), (b.id, vec![0])])
+        .await
+        .unwrap();
+    store
+        .insert_confidence_run(c.id, &serde_json::json!({"mu": 10}), &serde_json::json!({}))
+        .await
+        .unwrap();
+    let demos = store.dataset_demos(c.id).await.unwrap();
+    let page = store.dataset_demos_page(first.id, 1, 1).await.unwrap();
+    assert_eq!(page.len(), 1);
+    assert_eq!(page[0].name, "demo_2");
+
+    let config = TrainConfig::preset("default", Algorithm::CiqlA).unwrap();
+    let job = |name: &str, datasets: Vec<i64>| NewJob {
+        name: name.into(),
+        algorithm: "ciql-a".into(),
+        env: "iiwa-lift-v1".into(),
+        seed: 7,
+        device: "cpu".into(),
+        config: config.clone(),
+        report_every: 100,
+        updates: 1000,
+        dataset_ids: datasets,
+    };
+    let ids = store
+        .insert_jobs(&[job("j1", vec![c.id, first.id]), job("j2", vec![b.id])], 10)
+        .await
+        .unwrap();
+    let over = store.insert_jobs(&vec![job("j3", vec![b.id]); 9], 10).await;
+    assert!(matches!(over, Err(Error::ResourceExhausted(_))), "{over:?}");
+    let start = store.record_start("test", 1).await.unwrap();
+    let claimed = store.claim_next_job(start).await.unwrap().unwrap();
+    assert_eq!(claimed.id, ids[0]);
+    let started = Event::Started {
+        attempt: 1,
+        resumed_from_step: 0,
+        precision: None,
+        overlap: true,
+        threads: 1,
+    };
+    store.append_job_event(ids[0], &started, &JobChange::default()).await.unwrap();
+    let screened = Event::Screened { step: 500, evaluation: evaluation(0.3), kept: true };
+    let change = JobChange {
+        step: Some(500),
+        last_evaluation: Some(evaluation(0.3)),
+        best_success: Some(0.3),
+        best_step: Some(500),
+        best_tested: Some(evaluation(0.25)),
+    };
+    store.append_job_event(ids[0], &screened, &change).await.unwrap();
+    store.update_job(ids[0], &JobChange { step: Some(600), ..Default::default() }).await.unwrap();
+    let policy = NewPolicy {
+        name: "p".into(),
+        algorithm: "ciql-a".into(),
+        env: "iiwa-lift-v1".into(),
+        observation_size: 3,
+        action_size: 7,
+        checkpoints: vec![CheckpointRow {
+            kind: "best".into(),
+            step: 500,
+            success_rate: Some(0.25),
+            path: "jobs/1/best".into(),
+            sha256: "ab".into(),
+            bytes: 4096,
+            tested: Some(evaluation(0.25)),
+        }],
+    };
+    let (policy_id, finished) = store
+        .finish_job(
+            ids[0],
+            JobState::Succeeded,
+            "done",
+            |policy_id| Event::Finished {
+                state: JobState::Succeeded,
+                message: "done".into(),
+                policy_id,
+            },
+            Some(&policy),
+        )
+        .await
+        .unwrap();
+    assert_eq!(finished.seq, 3);
+    let bench_policy = store.insert_policy(&policy).await.unwrap();
+    assert!(policy_id.is_some() && bench_policy > policy_id.unwrap());
+
+    let cell = |algorithm: &str, seed| SweepCell {
+        algorithm: algorithm.into(),
+        dataset_id: b.id,
+        theta_n_deg: 60.0,
+        seed,
+    };
+    let sweep_id = store
+        .insert_sweep(
+            "s",
+            &serde_json::json!({ "updates": 1000, "lr": 3e-5 }),
+            &[
+                (cell("ciql-a", 0), job("s1", vec![b.id])),
+                (cell("iq-learn", 1), job("s2", vec![b.id])),
+            ],
+            10,
+        )
+        .await
+        .unwrap();
+    let sweep = store.sweep(sweep_id).await.unwrap();
+    assert_eq!(store.sweeps().await.unwrap().len(), 1);
+    let mut cancels = Vec::new();
+    let (state, cancelled) =
+        store.request_cancel(sweep.jobs[0].1.id, &Event::cancelled_while_queued()).await.unwrap();
+    cancels.push(format!("{state:?} {}", cancelled.is_some()));
+    let running = store.claim_next_job(start).await.unwrap().unwrap();
+    let (state, cancelled) =
+        store.request_cancel(running.id, &Event::cancelled_while_queued()).await.unwrap();
+    cancels.push(format!("{state:?} {}", cancelled.is_some()));
+    let done = store.request_cancel(ids[0], &Event::cancelled_while_queued()).await;
+    cancels.push(format!("{done:?}"));
+    // A restart: the flagged running job ends cancelled; another claimed one is requeued.
+    store.claim_next_job(start).await.unwrap().unwrap();
+    let requeued = store
+        .requeue_interrupted_jobs(&Event::cancelled_while_queued(), 3, |m| Event::Finished {
+            state: JobState::Failed,
+            message: m.into(),
+            policy_id: None,
+        })
+        .await
+        .unwrap();
+    store.requeue_job(ids[1]).await.unwrap();
+    let in_use = store.delete_dataset(b.id).await;
+    assert!(matches!(in_use, Err(Error::FailedPrecondition(_))), "{in_use:?}");
+    let removed = store.delete_dataset(same.id).await.unwrap_or(u32::MAX);
+
+    let all = store.jobs(&JobFilter::default()).await.unwrap();
+    let mut events = Vec::new();
+    for j in &all {
+        for e in store.job_events(j.id, 0, 100).await.unwrap() {
+            events.push((e.job_id, e.seq, e.body));
+        }
+    }
+    let ids_of = |rows: Vec<JobRow>| rows.iter().map(|j| j.id).collect::<Vec<_>>();
+    let filtered = vec![
+        ids_of(
+            store
+                .jobs(&JobFilter { states: vec![JobState::Queued], ..Default::default() })
+                .await
+                .unwrap(),
+        ),
+        ids_of(
+            store
+                .jobs(&JobFilter {
+                    states: vec![JobState::Succeeded, JobState::Cancelled],
+                    algorithm: Some("ciql-a".into()),
+                    dataset_id: Some(b.id),
+                    limit: 5,
+                })
+                .await
+                .unwrap(),
+        ),
+    ];
+    let mut policies = store.policies(None, Some("iiwa-lift-v1"), None).await.unwrap();
+    for p in &mut policies {
+        p.created_at.clear();
+    }
+    let sweep = store.sweep(sweep_id).await.unwrap();
+    Seen {
+        datasets: store
+            .datasets(None)
+            .await
+            .unwrap()
+            .into_iter()
+            .map(|d| (untimed(d), existed))
+            .collect(),
+        demos: demos.iter().map(|d| d.states().to_vec()).collect(),
+        jobs: all.into_iter().map(untimed_job).collect(),
+        events,
+        policies,
+        sweep: (
+            sweep.name,
+            sweep.spec,
+            sweep.jobs.into_iter().map(|(c, j)| (c, j.id, j.state)).collect(),
+        ),
+        requeued,
+        cancels,
+        removed,
+        filtered,
+    }
+}
+
+#[tokio::test]
+async fn every_statement_answers_the_same_on_postgres_as_on_sqlite() {
+    let pg = Postgres::start();
+    let dir = tempfile::tempdir().unwrap();
+    let sqlite = scenario(&Store::open(dir.path()).await.unwrap()).await;
+    let store = Store::connect(&Database::parse(&pg.database()).unwrap()).await.unwrap();
+    let postgres = scenario(&store).await;
+    assert_eq!(sqlite.datasets.len(), 2, "{:?}", sqlite.datasets);
+    assert_eq!(sqlite.jobs.len(), 4);
+    assert!(sqlite.events.len() >= 5, "{:?}", sqlite.events);
+    assert_eq!(sqlite, postgres);
+}
+
+#[test]
+fn database_urls_are_parsed_and_their_passwords_kept_out_of_messages() {
+    assert_eq!(
+        Database::parse("sqlite:///var/lib/ciql/ciql.db"),
+        Ok(Database::Sqlite("/var/lib/ciql/ciql.db".into()))
+    );
+    assert_eq!(Database::parse("sqlite://data/x.db"), Ok(Database::Sqlite("data/x.db".into())));
+    let pg = Database::parse("postgres://ciql:s3cret@db:5432/ciql").unwrap();
+    assert_eq!(pg.describe(), "postgres://ciql:***@db:5432/ciql");
+    assert!(Database::parse("postgresql://u@h/db").is_ok());
+    let e = Database::parse("mysql://u:pw@h/db").unwrap_err();
+    assert!(e.contains("neither sqlite://PATH nor postgres://") && !e.contains("pw"), "{e}");
+    assert!(Database::parse("sqlite://").unwrap_err().contains("names no file"));
+}

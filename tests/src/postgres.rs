@@ -1,0 +1,172 @@
+//! A real PostgreSQL server for tests: `initdb` and `pg_ctl` of the machine's PostgreSQL
+//! (`/usr/lib/postgresql/*/bin`, or `CIQL_PG_BIN`) in a temporary folder, on a free port of
+//! 127.0.0.1, trusting local connections; stopped and removed when dropped. initdb refuses
+//! to run as root, so as root the cluster belongs to (and runs as) the `postgres` user.
+//!
+//! Each test takes a database of its own ([`Postgres::database`]), so tests share one server
+//! per test process without seeing each other's rows.
+use std::path::{Path, PathBuf};
+use std::process::{Command, Stdio};
+use std::sync::atomic::{AtomicUsize, Ordering};
+
+/// A running PostgreSQL cluster.
+pub struct Postgres {
+    dir: tempfile::TempDir,
+    bin: PathBuf,
+    port: u16,
+    databases: AtomicUsize,
+}
+
+/// The folder of PostgreSQL's server binaries: `CIQL_PG_BIN`, else the newest
+/// `/usr/lib/postgresql/N/bin` with an initdb. Panics with what to install when none is.
+pub fn bin_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os("CIQL_PG_BIN") {
+        return PathBuf::from(dir);
+    }
+    let mut found: Vec<(u32, PathBuf)> = std::fs::read_dir("/usr/lib/postgresql")
+        .into_iter()
+        .flatten()
+        .flatten()
+        .filter_map(|e| {
+            let version = e.file_name().to_str()?.parse::<u32>().ok()?;
+            let bin = e.path().join("bin");
+            bin.join("initdb").exists().then_some((version, bin))
+        })
+        .collect();
+    found.sort();
+    found.pop().map(|(_, bin)| bin).unwrap_or_else(|| {
+        panic!(
+            "these tests start a real PostgreSQL server, and none is installed: no \
+             /usr/lib/postgresql/*/bin/initdb (install Debian's postgresql package, as \
+             `make deps` does as root, or point CIQL_PG_BIN at a folder with initdb and pg_ctl)"
+        )
+    })
+}
+
+fn is_root() -> bool {
+    // SAFETY: geteuid has no preconditions.
+    unsafe { libc::geteuid() == 0 }
+}
+
+/// `program args...`, as the `postgres` user when this process is root.
+fn as_owner(program: &Path) -> Command {
+    if is_root() {
+        let mut c = Command::new("runuser");
+        c.args(["-u", "postgres", "--"]).arg(program);
+        c
+    } else {
+        Command::new(program)
+    }
+}
+
+fn run(mut command: Command, what: &str) {
+    let out = command
+        .stdin(Stdio::null())
+        .output()
+        .unwrap_or_else(|e| panic!("{what}: could not run it: {e}"));
+    assert!(
+        out.status.success(),
+        "{what} failed ({}):\n{}\n{}",
+        out.status,
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+}
+
+fn free_port() -> u16 {
+    std::net::TcpListener::bind("127.0.0.1:0")
+        .and_then(|l| l.local_addr())
+        .map(|a| a.port())
+        .expect("a free port")
+}
+
+impl Postgres {
+    /// initdb, then start the server and wait until it accepts connections.
+    pub fn start() -> Postgres {
+        let bin = bin_dir();
+        let dir = tempfile::Builder::new().prefix("ciql-pg-").tempdir().expect("a temp folder");
+        if is_root() {
+            // The cluster's folder must belong to the user that runs it.
+            run(
+                {
+                    let mut c = Command::new("chown");
+                    c.args(["postgres:postgres"]).arg(dir.path());
+                    c
+                },
+                "chown of the cluster folder to postgres",
+            );
+        }
+        let data = dir.path().join("data");
+        run(
+            {
+                let mut c = as_owner(&bin.join("initdb"));
+                c.arg("-D").arg(&data).args([
+                    "-U",
+                    "ciql",
+                    "--auth=trust",
+                    "-E",
+                    "UTF8",
+                    "--locale=C",
+                    "--no-sync",
+                ]);
+                c
+            },
+            "initdb",
+        );
+        // A few tries: another process may take the free port between the probe and start.
+        for attempt in 0.. {
+            let port = free_port();
+            let mut c = as_owner(&bin.join("pg_ctl"));
+            c.arg("-D").arg(&data).arg("-l").arg(dir.path().join("server.log")).args([
+                "-w",
+                "-t",
+                "60",
+                "-o",
+                &format!(
+                    "-p {port} -c listen_addresses=127.0.0.1 -k {} -c fsync=off -c synchronous_commit=off -c full_page_writes=off -c max_connections=200",
+                    dir.path().display()
+                ),
+                "start",
+            ]);
+            let out = c.stdin(Stdio::null()).output().expect("running pg_ctl start");
+            if out.status.success() {
+                return Postgres { dir, bin, port, databases: AtomicUsize::new(0) };
+            }
+            let log = std::fs::read_to_string(dir.path().join("server.log")).unwrap_or_default();
+            assert!(
+                attempt < 3,
+                "pg_ctl start failed ({}):\n{}\n{log}",
+                out.status,
+                String::from_utf8_lossy(&out.stderr)
+            );
+        }
+        unreachable!()
+    }
+
+    /// The port it listens on (127.0.0.1).
+    pub fn port(&self) -> u16 {
+        self.port
+    }
+
+    /// A new, empty database on this server; its `postgres://` URL.
+    pub fn database(&self) -> String {
+        let name = format!("ciql_{}", self.databases.fetch_add(1, Ordering::Relaxed));
+        run(
+            {
+                let mut c = Command::new(self.bin.join("createdb"));
+                c.args(["-h", "127.0.0.1", "-p", &self.port.to_string(), "-U", "ciql", &name]);
+                c
+            },
+            "createdb",
+        );
+        format!("postgres://ciql@127.0.0.1:{}/{name}", self.port)
+    }
+}
+
+impl Drop for Postgres {
+    fn drop(&mut self) {
+        let mut c = as_owner(&self.bin.join("pg_ctl"));
+        c.arg("-D").arg(self.dir.path().join("data")).args(["-m", "immediate", "-w", "stop"]);
+        let _ = c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).status();
+    }
+}
