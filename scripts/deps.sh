@@ -4,7 +4,8 @@
 #   .deps/libtorch/          libtorch 2.13.0 (CPU; CUDA with CIQL_CUDA=1), for tch
 #   .deps/mujoco/lib/        libmujoco 3.17.0 plus the libmujoco.so name mujoco-rs links to
 #   .deps/robosuite/assets/  robosuite 1.5.2's model assets (IIWA, grippers, arenas, bases, textures)
-# and checks for (installs, as root on Debian) the EGL libraries videos render with.
+# and checks for (installs, as root on Debian) the EGL libraries videos render with and
+# PostgreSQL's server binaries the tests start a real PostgreSQL with.
 # Nothing is pip-installed: wheels are downloaded, the files we need are copied out, the
 # wheels are deleted. Idempotent: when .deps matches this script and the pins, it touches no
 # network and says so in one line.
@@ -37,6 +38,22 @@ if ! have_egl; then
   if ! have_egl; then
     echo "deps: EGL with Mesa's software renderer is missing; videos need it: apt-get install ${egl_packages[*]}" >&2
     exit 1
+  fi
+fi
+
+# PostgreSQL's server binaries (initdb, pg_ctl): the tests start a real PostgreSQL server
+# to run the store and the service on it (`ciqld serve --database postgres://...`). Installed
+# here when missing and this is root with apt-get (CI); else named. ciqld itself needs none:
+# SQLite is the embedded default, and a cluster's PostgreSQL runs where the lab runs it.
+have_postgres() { compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null || [ -x "${CIQL_PG_BIN:-/nonexistent}/initdb" ]; }
+if ! have_postgres; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "deps: installing postgresql (the tests start a real PostgreSQL server)"
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends postgresql >/dev/null
+  fi
+  if ! have_postgres; then
+    echo "deps: PostgreSQL's server binaries are missing; the PostgreSQL tests need them: apt-get install postgresql (or set CIQL_PG_BIN)" >&2
   fi
 fi
 

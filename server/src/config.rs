@@ -11,10 +11,16 @@ pub struct ServeConfig {
     #[arg(long, env = "CIQL_LISTEN", default_value = "127.0.0.1:50051")]
     pub addr: SocketAddr,
 
-    /// Folder holding the SQLite database (ciql.db, in WAL mode) and the checkpoint files;
-    /// created when missing.
+    /// Folder holding the SQLite database (ciql.db, in WAL mode, unless --database names
+    /// another) and the checkpoint files; created when missing.
     #[arg(long, env = "CIQL_DATA_DIR", default_value = "ciql-data")]
     pub data_dir: PathBuf,
+
+    /// The database: sqlite://PATH (default: DATA_DIR/ciql.db) or
+    /// postgres://USER[:PASSWORD]@HOST[:PORT]/NAME (the database must exist; ciqld applies
+    /// its migrations). Give the password through the environment, not the command line.
+    #[arg(long, env = "CIQL_DATABASE", hide_env_values = true, value_parser = crate::store::Database::parse)]
+    pub database: Option<crate::store::Database>,
 
     /// Bearer token every RPC must carry (`authorization: Bearer TOKEN`), except the health
     /// service. Unset: no token is asked for (bind to loopback then).
@@ -95,6 +101,11 @@ impl ServeConfig {
     }
 
     /// --max-job-memory, or half the physical memory.
+    /// The database this server uses: `--database`, else DATA_DIR/ciql.db.
+    pub fn database(&self) -> crate::store::Database {
+        self.database.clone().unwrap_or_else(|| crate::store::Database::in_folder(&self.data_dir))
+    }
+
     pub fn job_memory(&self) -> u64 {
         self.max_job_memory.unwrap_or_else(|| physical_memory() / 2)
     }

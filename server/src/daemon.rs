@@ -65,7 +65,9 @@ impl Server {
             _ => None,
         };
         let lock = FolderLock::acquire(&config.data_dir)?;
-        let store = Store::open(&config.data_dir).await?;
+        std::fs::create_dir_all(&config.data_dir)
+            .with_context(|| format!("creating data folder {}", config.data_dir.display()))?;
+        let store = Store::connect(&config.database()).await?;
         let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
         // Spools of uploads a killed server left behind were never stored: remove them, and
         // so are half-written saves of runs (the last whole save beside them stays).
@@ -120,7 +122,7 @@ impl Server {
         };
         let ctx =
             Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), assets, limits);
-        tracing::info!(%addr, data_dir = %config.data_dir.display(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
+        tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
 
         let (stop, stopping) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {

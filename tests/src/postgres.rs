@@ -170,3 +170,44 @@ impl Drop for Postgres {
         let _ = c.stdin(Stdio::null()).stdout(Stdio::null()).stderr(Stdio::null()).status();
     }
 }
+
+/// The database a test's ciqld uses: its data folder's SQLite file, or a fresh database on
+/// a real PostgreSQL server of the test's own (`--database postgres://...`).
+pub enum Db {
+    Sqlite,
+    /// The server lives as long as the test holds this.
+    Postgres {
+        server: Postgres,
+        url: String,
+    },
+}
+
+impl Db {
+    pub fn sqlite() -> Db {
+        Db::Sqlite
+    }
+
+    /// Starts a PostgreSQL server and takes a database on it.
+    pub fn postgres() -> Db {
+        let server = Postgres::start();
+        let url = server.database();
+        Db::Postgres { server, url }
+    }
+
+    /// `ciqld serve` over `data_dir` with `extra` flags, on this database.
+    pub fn start(&self, data_dir: &Path, extra: &[&str]) -> crate::Server {
+        match self {
+            Db::Sqlite => crate::Server::start(data_dir, extra),
+            Db::Postgres { url, .. } => {
+                let mut flags = vec!["--database", url.as_str()];
+                flags.extend_from_slice(extra);
+                let server = crate::Server::start(data_dir, &flags);
+                assert!(
+                    !data_dir.join("ciql.db").exists(),
+                    "ciqld on {url} made a SQLite file in its data folder"
+                );
+                server
+            }
+        }
+    }
+}

@@ -6,6 +6,7 @@ use std::time::Duration;
 
 use ciql_proto::v1 as pb;
 use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+use ciql_tests::postgres::Db;
 use ciql_tests::{Server, generate};
 use pb::job_event::Body;
 use tonic::Code;
@@ -21,12 +22,11 @@ fn finished(events: &[pb::JobEvent]) -> &pb::JobFinished {
     }
 }
 
-#[tokio::test]
-async fn upload_score_train_watch_act_reward_evaluate() {
+async fn upload_score_train_watch_act_reward_evaluate_with(db: &Db) {
     let dir = tempfile::tempdir().unwrap();
     let better = generate(&dir.path().join("demos"), "better", 2, 0);
     let worse = generate(&dir.path().join("demos"), "worse", 1, 7);
-    let server = Server::start(&dir.path().join("data"), &[]);
+    let server = db.start(&dir.path().join("data"), &[]);
     let mut c = Clients::new(server.channel().await, None);
 
     // Upload: HDF5 files and structured trajectories.
@@ -357,9 +357,18 @@ async fn upload_score_train_watch_act_reward_evaluate() {
 }
 
 #[tokio::test]
-async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
+async fn upload_score_train_watch_act_reward_evaluate() {
+    upload_score_train_watch_act_reward_evaluate_with(&Db::sqlite()).await
+}
+
+#[tokio::test]
+async fn upload_score_train_watch_act_reward_evaluate_on_postgres() {
+    upload_score_train_watch_act_reward_evaluate_with(&Db::postgres()).await
+}
+
+async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_with(db: &Db) {
     let dir = tempfile::tempdir().unwrap();
-    let mut server = Server::start(dir.path(), &[]);
+    let mut server = db.start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
     let d = c
         .upload_trajectories(
@@ -413,7 +422,7 @@ async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
 
     // Restarted on the same data folder, the job resumes from its saved run and finishes;
     // watching from the last sequence number seen continues the stream with no gap.
-    let server = Server::start(dir.path(), &[]);
+    let server = db.start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
     let rest = c.watch_to_end(job.id, last_seen).await;
     let seqs: Vec<i64> = rest[1..].iter().map(|e| e.seq).collect();
@@ -435,9 +444,20 @@ async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
 }
 
 #[tokio::test]
-async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update() {
+async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap() {
+    a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_with(&Db::sqlite()).await
+}
+
+#[tokio::test]
+async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_on_postgres() {
+    a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_with(&Db::postgres()).await
+}
+
+async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_with(
+    db: &Db,
+) {
     let dir = tempfile::tempdir().unwrap();
-    let server = Server::start(dir.path(), &["--max-concurrent-jobs", "1"]);
+    let server = db.start(dir.path(), &["--max-concurrent-jobs", "1"]);
     let mut c = Clients::new(server.channel().await, None);
     let d = c
         .upload_trajectories(
@@ -510,6 +530,21 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
             .jobs
             .is_empty()
     );
+}
+
+#[tokio::test]
+async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update() {
+    cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_with(&Db::sqlite())
+        .await
+}
+
+#[tokio::test]
+async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_on_postgres()
+{
+    cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_with(
+        &Db::postgres(),
+    )
+    .await
 }
 
 async fn hold_open_upload(
@@ -597,12 +632,11 @@ fn expect(result: Result<impl std::fmt::Debug, tonic::Status>, code: Code, field
     );
 }
 
-#[tokio::test]
-async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() {
+async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing_with(db: &Db) {
     let dir = tempfile::tempdir().unwrap();
     let demos = dir.path().join("demos");
     generate(&demos, "better", 1, 3);
-    let server = Server::start(
+    let server = db.start(
         &dir.path().join("data"),
         &["--max-trajectory-length", "200", "--max-upload-bytes", "2000000"],
     );
@@ -809,9 +843,20 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() 
 }
 
 #[tokio::test]
-async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open() {
+async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing() {
+    bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing_with(&Db::sqlite()).await
+}
+
+#[tokio::test]
+async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing_on_postgres() {
+    bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing_with(&Db::postgres()).await
+}
+
+async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open_with(
+    db: &Db,
+) {
     let dir = tempfile::tempdir().unwrap();
-    let mut server = Server::start(dir.path(), &[]);
+    let mut server = db.start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
     let d = c
         .upload_trajectories(
@@ -845,7 +890,7 @@ async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a
     assert!(status.success(), "{status:?}");
     drop(stream);
 
-    let server = Server::start(dir.path(), &[]);
+    let server = db.start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
     let mut stream =
         c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
@@ -857,6 +902,23 @@ async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a
     };
     assert!(resumed.resumed_from_step > 0, "the stop saved the run: {resumed:?}");
     c.jobs.cancel(pb::CancelJobRequest { id: job.id }).await.unwrap();
+}
+
+#[tokio::test]
+async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open() {
+    sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open_with(
+        &Db::sqlite(),
+    )
+    .await
+}
+
+#[tokio::test]
+async fn sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open_on_postgres()
+ {
+    sigterm_saves_a_running_job_which_resumes_at_the_next_start_even_with_a_watch_open_with(
+        &Db::postgres(),
+    )
+    .await
 }
 
 /// The statements ciqld logged (target `sqlx::query`) in `log` from byte `from` to `to`,
