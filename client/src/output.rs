@@ -105,7 +105,7 @@ pub fn job_json(j: &pb::Job) -> Value {
         "id": j.id, "name": j.name, "state": state_name(j.state), "algorithm": j.algorithm, "env": j.env,
         "dataset_ids": j.dataset_ids, "seed": j.seed, "device": j.device,
         "config": serde_json::from_str::<Value>(&j.config_json).unwrap_or(Value::Null),
-        "step": j.step, "updates": j.updates, "attempts": j.attempts, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
+        "step": j.step, "updates": j.updates, "attempts": j.attempts, "worker": j.worker, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
         "best_grasp_success_rate": j.best_grasp_success_rate, "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
         "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested,
     })
@@ -117,7 +117,7 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
         Some(Body::Snapshot(j)) => ("snapshot", job_json(j)),
         Some(Body::Started(s)) => (
             "started",
-            json!({ "attempt": s.attempt, "resumed_from_step": s.resumed_from_step, "precision": s.precision, "overlap": s.overlap, "threads": s.threads }),
+            json!({ "attempt": s.attempt, "worker": s.worker, "resumed_from_step": s.resumed_from_step, "precision": s.precision, "overlap": s.overlap, "threads": s.threads }),
         ),
         Some(Body::Progress(p)) => {
             let l = p.losses.unwrap_or_default();

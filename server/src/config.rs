@@ -22,6 +22,15 @@ pub struct ServeConfig {
     #[arg(long, env = "CIQL_DATABASE", hide_env_values = true, value_parser = crate::store::Database::parse)]
     pub database: Option<crate::store::Database>,
 
+    /// The artifact folder: checkpoints and saved runs (`jobs/ID/`). Default: the data
+    /// folder. With workers on other machines, a folder every process reaches (a shared
+    /// volume or network filesystem), the same path for all.
+    #[arg(long, env = "CIQL_ARTIFACTS")]
+    pub artifacts: Option<PathBuf>,
+
+    #[command(flatten)]
+    pub worker: WorkerIdentity,
+
     /// Bearer token every RPC must carry (`authorization: Bearer TOKEN`), except the health
     /// service. Unset: no token is asked for (bind to loopback then).
     #[arg(long, env = "CIQL_TOKEN", hide_env_values = true)]
@@ -71,7 +80,8 @@ pub struct ServeConfig {
     #[arg(long, env = "CIQL_MAX_JOB_CRASHES", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_job_crashes: u32,
 
-    /// Jobs training at once; default one per two cores (at least one).
+    /// Jobs training at once; default one per two cores (at least one). 0: this server
+    /// trains nothing (workers do: `ciqld worker`).
     #[arg(long, env = "CIQL_MAX_CONCURRENT_JOBS")]
     pub max_concurrent_jobs: Option<usize>,
 
@@ -100,21 +110,110 @@ impl ServeConfig {
         Ok(token)
     }
 
-    /// --max-job-memory, or half the physical memory.
     /// The database this server uses: `--database`, else DATA_DIR/ciql.db.
     pub fn database(&self) -> crate::store::Database {
         self.database.clone().unwrap_or_else(|| crate::store::Database::in_folder(&self.data_dir))
     }
 
+    /// Where checkpoints and saved runs live: `--artifacts`, else the data folder.
+    pub fn artifacts(&self) -> PathBuf {
+        self.artifacts.clone().unwrap_or_else(|| self.data_dir.clone())
+    }
+
+    /// --max-job-memory, or half the physical memory.
     pub fn job_memory(&self) -> u64 {
         self.max_job_memory.unwrap_or_else(|| physical_memory() / 2)
     }
 
     pub fn concurrent_jobs(&self) -> usize {
-        self.max_concurrent_jobs.unwrap_or_else(|| {
-            std::thread::available_parallelism().map_or(1, |n| n.get() / 2).max(1)
+        concurrent_jobs(self.max_concurrent_jobs)
+    }
+}
+
+/// How a process that trains jobs names itself and holds them.
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerIdentity {
+    /// This process's name as a worker, stored with each job it runs (`ciql job` shows it).
+    /// Unique among the processes sharing a database; a restarted worker with the same name
+    /// takes its interrupted jobs back at once (others wait for their leases to run out).
+    /// Default: HOST-PID.
+    #[arg(long, env = "CIQL_WORKER_NAME")]
+    pub name: Option<String>,
+
+    /// Seconds a claimed job stays held without renewal: after a worker dies, another
+    /// takes its jobs over this long after its last heartbeat.
+    #[arg(long, env = "CIQL_LEASE_SECONDS", default_value_t = 30.0, value_parser = positive_seconds)]
+    pub lease_seconds: f64,
+
+    /// Seconds between lease renewals (which also pick up cancel requests); well under
+    /// --lease-seconds.
+    #[arg(long, env = "CIQL_HEARTBEAT_SECONDS", default_value_t = 5.0, value_parser = positive_seconds)]
+    pub heartbeat_seconds: f64,
+}
+
+fn positive_seconds(s: &str) -> Result<f64, String> {
+    match s.parse::<f64>() {
+        Ok(v) if (0.1..=86_400.0).contains(&v) => Ok(v),
+        _ => Err(format!("{s:?} is not a number of seconds in [0.1, 86400]")),
+    }
+}
+
+impl WorkerIdentity {
+    /// --name, or HOST-PID.
+    pub fn name(&self) -> String {
+        self.name.clone().unwrap_or_else(|| {
+            let host = std::fs::read_to_string("/proc/sys/kernel/hostname")
+                .map(|h| h.trim().to_owned())
+                .ok()
+                .filter(|h| !h.is_empty())
+                .unwrap_or_else(|| "localhost".to_owned());
+            format!("{host}-{}", std::process::id())
         })
     }
+
+    /// Checks the heartbeat beats well within the lease.
+    pub fn check(&self) -> anyhow::Result<()> {
+        if self.heartbeat_seconds * 2.0 > self.lease_seconds {
+            anyhow::bail!(
+                "--heartbeat-seconds {} must be at most half of --lease-seconds {}: a lease must outlive a missed beat",
+                self.heartbeat_seconds,
+                self.lease_seconds
+            );
+        }
+        if self.name.as_deref().is_some_and(|n| n.is_empty() || n.len() > 200) {
+            anyhow::bail!("--name must have 1 to 200 characters");
+        }
+        Ok(())
+    }
+}
+
+/// `ciqld worker`: trains jobs from a shared database; serves nothing.
+#[derive(Debug, Clone, clap::Args)]
+pub struct WorkerConfig {
+    /// The database every process of the cluster shares: postgres://USER[:PASSWORD]@HOST/NAME
+    /// (sqlite://PATH works too, for one machine).
+    #[arg(long, env = "CIQL_DATABASE", hide_env_values = true, value_parser = crate::store::Database::parse)]
+    pub database: crate::store::Database,
+
+    /// The artifact folder every process reaches (the same as ciqld serve's --artifacts).
+    #[arg(long, env = "CIQL_ARTIFACTS")]
+    pub artifacts: PathBuf,
+
+    #[command(flatten)]
+    pub worker: WorkerIdentity,
+
+    /// Jobs training at once; default one per two cores (at least one).
+    #[arg(long, env = "CIQL_MAX_CONCURRENT_JOBS")]
+    pub max_concurrent_jobs: Option<usize>,
+
+    /// As ciqld serve's: a job whose process died this many times while it ran fails.
+    #[arg(long, env = "CIQL_MAX_JOB_CRASHES", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
+    pub max_job_crashes: u32,
+}
+
+/// One job per two cores (at least one) where not set.
+pub fn concurrent_jobs(set: Option<usize>) -> usize {
+    set.unwrap_or_else(|| std::thread::available_parallelism().map_or(1, |n| n.get() / 2).max(1))
 }
 
 /// The machine's physical memory, bytes (4 GiB where the system does not say).

@@ -55,6 +55,7 @@ impl Server {
     /// left half-written, and binds the address (port 0: a free one, see [`Self::local_addr`]).
     pub async fn bind(config: ServeConfig) -> anyhow::Result<Server> {
         let token = config.token()?;
+        config.worker.check()?;
         let tls = match (&config.tls_cert, &config.tls_key) {
             (Some(cert), Some(key)) => Some(api::Tls {
                 cert: std::fs::read(cert)
@@ -69,10 +70,9 @@ impl Server {
             .with_context(|| format!("creating data folder {}", config.data_dir.display()))?;
         let store = Store::connect(&config.database()).await?;
         let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
-        // Spools of uploads a killed server left behind were never stored: remove them, and
-        // so are half-written saves of runs (the last whole save beside them stays).
+        // Spools of uploads a killed server left behind were never stored: remove them
+        // (half-written saves of runs go when the job is next claimed).
         let _ = std::fs::remove_dir_all(config.data_dir.join("tmp"));
-        crate::learn::train::remove_partial_saves(&config.data_dir.join("jobs"));
         let listener = TcpListener::bind(config.addr)
             .await
             .with_context(|| format!("binding {}", config.addr))?;
@@ -102,13 +102,18 @@ impl Server {
             SchedulerConfig {
                 max_concurrent: config.concurrent_jobs(),
                 max_queued: config.max_queued_jobs,
-                data_dir: config.data_dir.clone(),
+                artifacts: config.artifacts(),
                 assets: assets.clone(),
                 max_crashes: config.max_job_crashes,
+                worker: config.worker.name(),
+                lease: Duration::from_secs_f64(config.worker.lease_seconds),
+                heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
+                takeover: store.kind() == "postgres",
             },
             start_id,
         )
         .await?;
+        scheduler.relay_other_processes_events().await?;
         let limits = api::Limits {
             max_message_bytes: config.max_message_bytes,
             max_upload_bytes: config.max_upload_bytes,
@@ -120,9 +125,15 @@ impl Server {
                 ..Default::default()
             },
         };
-        let ctx =
-            Context::new(store.clone(), scheduler.clone(), config.data_dir.clone(), assets, limits);
-        tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
+        let ctx = Context::new(
+            store.clone(),
+            scheduler.clone(),
+            config.data_dir.clone(),
+            config.artifacts(),
+            assets,
+            limits,
+        );
+        tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), artifacts = %config.artifacts().display(), worker = %config.worker.name(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
 
         let (stop, stopping) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
@@ -157,4 +168,42 @@ impl Server {
         tracing::info!("ciqld stopped");
         Ok(())
     }
+}
+
+/// `ciqld worker`: claims and trains jobs from a shared database until `shutdown`
+/// completes, then lets running jobs save and return to the queue (as `ciqld serve` does).
+/// Serves nothing; there is no folder lock (the database's leases keep workers apart).
+pub async fn work(
+    config: crate::config::WorkerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.worker.check()?;
+    std::fs::create_dir_all(&config.artifacts)
+        .with_context(|| format!("creating the artifact folder {}", config.artifacts.display()))?;
+    let store = Store::connect(&config.database).await?;
+    let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
+    let name = config.worker.name();
+    let jobs = crate::config::concurrent_jobs(config.max_concurrent_jobs);
+    let scheduler = Scheduler::start(
+        store.clone(),
+        SchedulerConfig {
+            max_concurrent: jobs,
+            max_queued: usize::MAX,
+            artifacts: config.artifacts.clone(),
+            assets: crate::sim::scene::assets_dir(),
+            max_crashes: config.max_job_crashes,
+            worker: name.clone(),
+            lease: Duration::from_secs_f64(config.worker.lease_seconds),
+            heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
+            takeover: store.kind() == "postgres",
+        },
+        start_id,
+    )
+    .await?;
+    tracing::info!(worker = %name, database = %config.database.describe(), artifacts = %config.artifacts.display(), jobs, start_id, "ciqld worker running");
+    shutdown.await;
+    tracing::info!(worker = %name, "stopping: running jobs save their run and return to the queue");
+    scheduler.shutdown(JOBS_SAVE).await;
+    store.close().await;
+    Ok(())
 }

@@ -27,6 +27,11 @@ pub enum Error {
     /// is stopping.
     #[error("cancelled: the caller went away or the server is stopping")]
     Cancelled,
+    /// A worker's write about a running job found the job held by another claim: its lease
+    /// ran out (the worker stalled or lost the database) and another worker took the job
+    /// over. The write changed nothing; the worker stops the job.
+    #[error("job {0} is no longer held by this worker (its lease passed to another)")]
+    LeaseLost(i64),
     /// The data folder cannot take the write: the disk is full, or the folder is read-only.
     /// Not the caller's fault and not a bug: the operator can fix it, and the same call
     /// succeeds after. Training jobs that meet it go back to the queue.

@@ -199,7 +199,9 @@ impl Db {
         match self {
             Db::Sqlite => crate::Server::start(data_dir, extra),
             Db::Postgres { url, .. } => {
-                let mut flags = vec!["--database", url.as_str()];
+                // A fixed name: a restarted server takes its own interrupted jobs back at
+                // once, as a restarted worker of the same name does.
+                let mut flags = vec!["--database", url.as_str(), "--name", "serve-1"];
                 flags.extend_from_slice(extra);
                 let server = crate::Server::start(data_dir, &flags);
                 assert!(
@@ -209,5 +211,50 @@ impl Db {
                 server
             }
         }
+    }
+}
+
+/// A `ciqld worker` child process; killed when dropped.
+pub struct Worker {
+    pub child: std::process::Child,
+    pub name: String,
+}
+
+impl Worker {
+    /// `ciqld worker --database URL --artifacts DIR --name NAME` with `extra` flags, its
+    /// log (CIQL_LOG=info) in `log`.
+    pub fn start(url: &str, artifacts: &Path, name: &str, extra: &[&str], log: &Path) -> Worker {
+        let file = std::fs::File::create(log).expect("creating the worker's log");
+        let child = crate::command("ciqld")
+            .args(["worker", "--database", url, "--artifacts"])
+            .arg(artifacts)
+            .args(["--name", name])
+            .args(extra)
+            .env("CIQL_LOG", "info")
+            .env("NO_COLOR", "1")
+            .stdout(Stdio::null())
+            .stderr(Stdio::from(file))
+            .spawn()
+            .expect("spawning ciqld worker");
+        Worker { child, name: name.to_owned() }
+    }
+
+    /// Sends `signal` (SIGKILL, SIGTERM) to the worker.
+    pub fn signal(&self, signal: libc::c_int) {
+        let pid = libc::pid_t::try_from(self.child.id()).expect("pid fits pid_t");
+        // SAFETY: kill(2) on our own child's pid.
+        assert_eq!(unsafe { libc::kill(pid, signal) }, 0, "kill({pid}, {signal})");
+    }
+
+    /// Waits for the worker to exit.
+    pub fn wait(&mut self) -> std::process::ExitStatus {
+        self.child.wait().expect("waiting for the worker")
+    }
+}
+
+impl Drop for Worker {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }

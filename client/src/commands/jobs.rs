@@ -220,6 +220,9 @@ pub async fn show(conn: &Conn, id: i64, plot: Option<&Path>) -> anyhow::Result<E
         if !j.message.is_empty() {
             println!("message: {}", j.message);
         }
+        if !j.worker.is_empty() {
+            println!("worker: {} (attempt {})", j.worker, j.attempts);
+        }
         println!("settings: {}", j.config_json);
     }
     Ok(ExitCode::SUCCESS)
@@ -284,11 +287,13 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_message(state_name(j.state));
             }
             Some(Body::Started(s)) => {
+                let on =
+                    if s.worker.is_empty() { String::new() } else { format!(" on {}", s.worker) };
                 let how = if s.precision.is_empty() {
-                    String::new()
+                    on
                 } else {
                     format!(
-                        " ({}, {} libtorch threads{})",
+                        "{on} ({}, {} libtorch threads{})",
                         s.precision,
                         s.threads,
                         if s.overlap { ", env beside the update" } else { "" }

@@ -100,9 +100,13 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
         SchedulerConfig {
             max_concurrent: 1,
             max_queued: 1,
-            data_dir: data_dir.clone(),
+            artifacts: data_dir.clone(),
             assets: crate::sim::scene::assets_dir(),
             max_crashes: 3,
+            worker: "bench".into(),
+            lease: std::time::Duration::from_secs(30),
+            heartbeat: std::time::Duration::from_secs(5),
+            takeover: false,
         },
         start_id,
     )
@@ -111,6 +115,7 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
     let ctx = Context::new(
         store.clone(),
         scheduler,
+        data_dir.clone(),
         data_dir.clone(),
         crate::sim::scene::assets_dir(),
         limits,

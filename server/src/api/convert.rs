@@ -354,6 +354,7 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
     pb::Job {
         id: j.id,
         name: j.name.clone(),
+        worker: j.worker.clone().unwrap_or_default(),
         state: state_to_pb(j.state).into(),
         algorithm: j.algorithm.clone(),
         env: j.env.clone(),
@@ -393,13 +394,14 @@ fn losses_to_pb(m: &UpdateMetrics) -> pb::UpdateLosses {
 pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
     use pb::job_event::Body;
     let body = match e.body.clone() {
-        Event::Started { attempt, resumed_from_step, precision, overlap, threads } => {
+        Event::Started { worker, attempt, resumed_from_step, precision, overlap, threads } => {
             Body::Started(pb::JobStarted {
                 attempt,
                 resumed_from_step,
                 precision: precision.map(|p| p.name().to_owned()).unwrap_or_default(),
                 overlap,
                 threads,
+                worker: worker.unwrap_or_default(),
             })
         }
         Event::Progress { step, updates, losses, updates_per_sec, eta_s } => {

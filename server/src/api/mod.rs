@@ -97,11 +97,12 @@ impl Context {
         store: Store,
         scheduler: Scheduler,
         data_dir: PathBuf,
+        artifacts: PathBuf,
         assets: PathBuf,
         limits: Limits,
     ) -> Self {
         Self {
-            policies: Arc::new(PolicyCache::new(store.clone(), data_dir.clone())),
+            policies: Arc::new(PolicyCache::new(store.clone(), artifacts)),
             store,
             started: Instant::now(),
             scheduler,

@@ -14,6 +14,7 @@ impl From<Error> for Status {
             Error::Unauthenticated(_) => Code::Unauthenticated,
             Error::ResourceExhausted(_) => Code::ResourceExhausted,
             Error::Cancelled => Code::Cancelled,
+            Error::LeaseLost(_) => Code::Aborted,
             Error::Storage(crate::error::Storage::Full) => Code::ResourceExhausted,
             Error::Storage(crate::error::Storage::ReadOnly) => Code::FailedPrecondition,
             Error::Internal(cause) => {
@@ -85,6 +86,11 @@ mod tests {
                 Error::ResourceExhausted("upload over 1 GiB".into()),
                 Code::ResourceExhausted,
                 "upload over 1 GiB",
+            ),
+            (
+                Error::LeaseLost(4),
+                Code::Aborted,
+                "job 4 is no longer held by this worker (its lease passed to another)",
             ),
             (
                 Error::Storage(crate::error::Storage::Full),

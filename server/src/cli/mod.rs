@@ -31,6 +31,10 @@ pub enum Command {
     /// Open (or create) the database in the data folder, apply migrations, and serve gRPC
     /// (ciql.v1, grpc.health.v1, reflection) until SIGINT or SIGTERM.
     Serve(ServeConfig),
+    /// Claim and train jobs from a shared database (PostgreSQL) with an artifact folder
+    /// every process reaches; serves nothing. Stops on SIGINT or SIGTERM, its running jobs
+    /// saved and returned to the queue.
+    Worker(crate::config::WorkerConfig),
     /// Checks and measures the simulation environments.
     #[command(subcommand)]
     Env(env::EnvCommand),
@@ -68,6 +72,16 @@ impl Cli {
                 // seen its cancellation) must not hold the process: jobs have saved by now.
                 runtime.shutdown_timeout(std::time::Duration::from_secs(2));
                 served
+            }
+            Command::Worker(config) => {
+                let runtime =
+                    tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                let worked = runtime.block_on(async {
+                    let stop = shutdown_signal()?;
+                    crate::daemon::work(config, stop).await
+                });
+                runtime.shutdown_timeout(std::time::Duration::from_secs(2));
+                worked
             }
             Command::Env(command) => command.run(),
             Command::Train(args) => train::run(&args),

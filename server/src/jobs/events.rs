@@ -13,6 +13,9 @@ pub enum Event {
     /// `precision`, `overlap` and `threads` say how the updates run (absent from events
     /// stored by older servers).
     Started {
+        /// The worker that runs this attempt (absent from events of older servers).
+        #[serde(default, skip_serializing_if = "Option::is_none")]
+        worker: Option<String>,
         attempt: u32,
         resumed_from_step: u64,
         #[serde(default)]

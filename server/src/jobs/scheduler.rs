@@ -1,6 +1,13 @@
 //! The scheduler: a queue in the database, at most `max_concurrent` jobs training at once,
 //! each on a blocking thread. Every event is written to the store before training goes on,
 //! and the event hub hands each stored event to the streams that follow its job.
+//!
+//! Jobs are claimed under a lease: the worker's name and the claim's attempt, renewed every
+//! `heartbeat` for `lease`. Many workers (processes, machines) may share one PostgreSQL
+//! database and artifact folder: each claims different jobs (`FOR UPDATE SKIP LOCKED`), a job
+//! whose worker died is taken over once its lease runs out and resumes from its last saved
+//! run, and a worker that lost its lease finds every further write refused and stops the
+//! job. The heartbeat also carries cancel requests to the worker that runs the job.
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -15,7 +22,7 @@ use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::learn::{parse_device, train};
 use crate::sim::registry::CompiledEnv;
-use crate::store::{EventRow, JobChange, JobRow, NewPolicy, Store};
+use crate::store::{EventRow, Interrupted, JobChange, JobRow, Lease, NewPolicy, Store};
 
 #[derive(Debug, Clone)]
 pub struct SchedulerConfig {
@@ -23,12 +30,30 @@ pub struct SchedulerConfig {
     pub max_concurrent: usize,
     /// Jobs waiting, at most (creating more is RESOURCE_EXHAUSTED).
     pub max_queued: usize,
-    /// The data folder: checkpoints go to `jobs/<id>/` inside it.
-    pub data_dir: PathBuf,
+    /// The artifact folder every worker reaches: checkpoints and saved runs go to
+    /// `jobs/<id>/` inside it (the data folder, unless `--artifacts` names another).
+    pub artifacts: PathBuf,
     /// robosuite's assets, for composing the scenes.
     pub assets: PathBuf,
     /// Process deaths while a job ran before it fails instead of resuming.
     pub max_crashes: u32,
+    /// This worker's name (stored with the jobs it claims).
+    pub worker: String,
+    /// How long a claim holds without renewal.
+    pub lease: Duration,
+    /// How often the leases are renewed (and cancel requests picked up).
+    pub heartbeat: Duration,
+    /// Take over running jobs whose lease ran out (other processes share the database);
+    /// off for a SQLite file, which one process holds.
+    pub takeover: bool,
+}
+
+/// A claimed job's lease and its flags: cancel (asked by a caller), lost (another worker
+/// took the job over).
+struct Claim {
+    lease: Lease,
+    cancel: AtomicBool,
+    lost: AtomicBool,
 }
 
 /// Cheap to clone; one per server.
@@ -42,8 +67,8 @@ struct Inner {
     config: SchedulerConfig,
     start_id: i64,
     wake: Notify,
-    /// Cancel flags of the running jobs.
-    running: Mutex<HashMap<i64, Arc<AtomicBool>>>,
+    /// The running jobs' claims.
+    running: Mutex<HashMap<i64, Arc<Claim>>>,
     /// Set when the server stops: running jobs save their run and go back to the queue.
     stopping: AtomicBool,
     /// Every stored event, live, to the watchers of its job.
@@ -75,8 +100,13 @@ impl Scheduler {
             message: message.to_owned(),
             policy_id: None,
         };
+        // A SQLite file has one process (its folder lock): every running job was its. On a
+        // shared database, only the jobs this worker's name held; others' wait for their
+        // leases to run out.
+        let which =
+            if config.takeover { Interrupted::OfWorker(&config.worker) } else { Interrupted::All };
         for (id, state) in
-            store.requeue_interrupted_jobs(&cancelled, config.max_crashes, failed).await?
+            store.requeue_interrupted_jobs(which, &cancelled, config.max_crashes, failed).await?
         {
             tracing::info!(
                 job = id,
@@ -96,6 +126,7 @@ impl Scheduler {
             paused_until: Mutex::new(None),
         });
         tokio::spawn(schedule(inner.clone()));
+        tokio::spawn(heartbeat(inner.clone()));
         inner.wake.notify_one();
         Ok(Self { inner })
     }
@@ -107,6 +138,16 @@ impl Scheduler {
     /// Looks at the queue now (after jobs were created).
     pub fn wake(&self) {
         self.inner.wake.notify_one();
+    }
+
+    /// Hands the watchers in this process the events other processes store (workers on a
+    /// shared PostgreSQL database), as their transactions commit; no polling. After a lost
+    /// connection it catches every watched job up from the store. Nothing on SQLite.
+    pub async fn relay_other_processes_events(&self) -> Result<()> {
+        if let Some(notifications) = self.inner.store.event_notifications().await? {
+            tokio::spawn(relay(self.inner.clone(), notifications));
+        }
+        Ok(())
     }
 
     /// Job `id`'s events stored from now on, as they are stored.
@@ -121,10 +162,12 @@ impl Scheduler {
         if let Some(event) = &cancelled {
             self.inner.hub.publish(event);
         }
+        // Running here: at its next update; on another worker: at that worker's next
+        // heartbeat, which reads the flag.
         if state == JobState::Running
-            && let Some(flag) = self.inner.running.lock().expect("running jobs").get(&id)
+            && let Some(claim) = self.inner.running.lock().expect("running jobs").get(&id)
         {
-            flag.store(true, Ordering::SeqCst);
+            claim.cancel.store(true, Ordering::SeqCst);
         }
         self.inner.store.job(id).await
     }
@@ -161,16 +204,23 @@ async fn schedule(inner: Arc<Inner>) {
         if inner.paused_until.lock().expect("pause").is_some_and(|until| Instant::now() < until) {
             continue;
         }
-        while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent.max(1)
-        {
-            match inner.store.claim_next_job(inner.start_id).await {
+        if inner.config.takeover {
+            take_back_expired(&inner).await;
+        }
+        while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent {
+            let lease_s = inner.config.lease.as_secs_f64();
+            match inner.store.claim_next_job(inner.start_id, &inner.config.worker, lease_s).await {
                 Ok(Some(job)) => {
-                    let flag = Arc::new(AtomicBool::new(job.cancel_requested));
-                    inner.running.lock().expect("running jobs").insert(job.id, flag.clone());
+                    let claim = Arc::new(Claim {
+                        lease: Lease::of(&job, &inner.config.worker),
+                        cancel: AtomicBool::new(job.cancel_requested),
+                        lost: AtomicBool::new(false),
+                    });
+                    inner.running.lock().expect("running jobs").insert(job.id, claim.clone());
                     let inner = inner.clone();
                     tokio::spawn(async move {
                         let id = job.id;
-                        run(&inner, job, flag).await;
+                        run(&inner, job, &claim).await;
                         inner.running.lock().expect("running jobs").remove(&id);
                         inner.wake.notify_one();
                         inner.idle.notify_waiters();
@@ -186,20 +236,155 @@ async fn schedule(inner: Arc<Inner>) {
     }
 }
 
+async fn relay(inner: Arc<Inner>, mut notifications: crate::store::jobs::EventNotifications) {
+    loop {
+        if inner.stopping.load(Ordering::SeqCst) {
+            return;
+        }
+        let catch_up: Vec<(i64, i64)> = match notifications.next().await {
+            // Only jobs someone here watches, and only events not yet handed out (this
+            // process's own scheduler publishes its events before their notification comes).
+            Ok(Some((job, seq))) => match inner.hub.newest(job) {
+                Some(newest) if seq > newest => {
+                    vec![(job, if newest > 0 { newest } else { seq - 1 })]
+                }
+                _ => vec![],
+            },
+            Ok(None) => {
+                tracing::warn!(
+                    "lost the database's event notifications; catching the watched jobs up"
+                );
+                inner.hub.watched().into_iter().filter(|(_, newest)| *newest > 0).collect()
+            }
+            Err(e) => {
+                tracing::warn!(error = %e, "receiving event notifications; retrying in 1 s");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+                continue;
+            }
+        };
+        for (job, after) in catch_up {
+            match inner.store.job_events(job, after, super::hub::LIVE_EVENTS as u32).await {
+                Ok(events) => events.iter().for_each(|e| inner.hub.publish(e)),
+                Err(e) => tracing::warn!(job, error = %e, "reading a notified job event"),
+            }
+        }
+    }
+}
+
+/// Running jobs whose lease ran out (their worker died or lost the database) go back to the
+/// queue, or end where a cancel was asked or they crashed too often.
+async fn take_back_expired(inner: &Inner) {
+    let cancelled = Event::Finished {
+        state: JobState::Cancelled,
+        message: "cancelled (its worker stopped before the job saw the request)".into(),
+        policy_id: None,
+    };
+    let failed = |message: &str| Event::Finished {
+        state: JobState::Failed,
+        message: message.to_owned(),
+        policy_id: None,
+    };
+    match inner
+        .store
+        .requeue_interrupted_jobs(
+            Interrupted::Expired,
+            &cancelled,
+            inner.config.max_crashes,
+            failed,
+        )
+        .await
+    {
+        Ok(jobs) => {
+            for (id, state) in jobs {
+                tracing::warn!(
+                    job = id,
+                    state = state.as_str(),
+                    "a job's lease ran out: its worker is gone"
+                );
+            }
+        }
+        Err(e) => tracing::error!(error = %e, "taking back jobs whose lease ran out"),
+    }
+}
+
+/// Renews this worker's leases every `heartbeat`; a job missing from the renewed ones was
+/// taken over (it stops without writing), a job flagged in the database is cancelled.
+async fn heartbeat(inner: Arc<Inner>) {
+    loop {
+        tokio::time::sleep(inner.config.heartbeat).await;
+        if inner.stopping.load(Ordering::SeqCst)
+            && inner.running.lock().expect("running jobs").is_empty()
+        {
+            return;
+        }
+        // Only jobs claimed before the renewal are judged by it.
+        let before: Vec<i64> =
+            inner.running.lock().expect("running jobs").keys().copied().collect();
+        if before.is_empty() {
+            continue;
+        }
+        let renewed =
+            inner.store.renew_leases(&inner.config.worker, inner.config.lease.as_secs_f64()).await;
+        let renewed: HashMap<i64, bool> = match renewed {
+            Ok(rows) => rows.into_iter().collect(),
+            Err(e) => {
+                // The lease runs on; the next beat tries again.
+                tracing::warn!(error = %e, "renewing the job leases");
+                continue;
+            }
+        };
+        let running = inner.running.lock().expect("running jobs");
+        for (id, claim) in before.iter().filter_map(|id| Some((id, running.get(id)?))) {
+            match renewed.get(id) {
+                Some(&cancel) => {
+                    if cancel {
+                        claim.cancel.store(true, Ordering::SeqCst);
+                    }
+                }
+                None => {
+                    if !claim.lost.swap(true, Ordering::SeqCst) {
+                        tracing::warn!(
+                            job = id,
+                            "this worker lost the job's lease: another worker took it over; stopping it"
+                        );
+                    }
+                }
+            }
+        }
+    }
+}
+
 impl Inner {
-    async fn record(&self, id: i64, event: &Event, change: &JobChange) {
-        match self.store.append_job_event(id, event, change).await {
+    async fn record(&self, claim: &Claim, event: &Event, change: &JobChange) {
+        match self.store.append_job_event(&claim.lease, event, change).await {
             Ok(stored) => self.hub.publish(&stored),
-            Err(e) => tracing::error!(job = id, error = %e, "storing a job event"),
+            Err(Error::LeaseLost(id)) => {
+                tracing::warn!(job = id, "the job's lease passed to another worker; stopping it");
+                claim.lost.store(true, Ordering::SeqCst);
+            }
+            Err(e) => tracing::error!(job = claim.lease.job_id, error = %e, "storing a job event"),
         }
     }
 
-    async fn finish(&self, id: i64, state: JobState, message: String, policy: Option<NewPolicy>) {
+    async fn finish(
+        &self,
+        claim: &Claim,
+        state: JobState,
+        message: String,
+        policy: Option<NewPolicy>,
+    ) {
+        let id = claim.lease.job_id;
         let body = |policy_id| Event::Finished { state, message: message.clone(), policy_id };
-        match self.store.finish_job(id, state, &message, body, policy.as_ref()).await {
+        match self.store.finish_job(&claim.lease, state, &message, body, policy.as_ref()).await {
             Ok((policy_id, stored)) => {
                 self.hub.publish(&stored);
                 tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished")
+            }
+            Err(Error::LeaseLost(_)) => {
+                tracing::warn!(
+                    job = id,
+                    "the job's lease passed to another worker before it ended here"
+                )
             }
             Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
         }
@@ -207,17 +392,20 @@ impl Inner {
 }
 
 /// Runs one claimed job to its end (or back to the queue when the server stops).
-async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
+async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     let id = job.id;
-    let out = inner.config.data_dir.join("jobs").join(id.to_string());
+    let out = inner.config.artifacts.join("jobs").join(id.to_string());
+    // A save this job's last worker left half-written (it died mid-save; the whole save
+    // before it stays): this worker holds the job now, so nobody else is writing it.
+    train::remove_partial_saves_of(&out);
     let prepared = prepare(inner, &job).await;
     let (config, demos) = match prepared {
         Ok(p) => p,
-        Err(e) => return inner.finish(id, JobState::Failed, e.to_string(), None).await,
+        Err(e) => return inner.finish(claim, JobState::Failed, e.to_string(), None).await,
     };
     let device = match parse_device(&job.device) {
         Ok(device) => device,
-        Err(e) => return inner.finish(id, JobState::Failed, e.to_string(), None).await,
+        Err(e) => return inner.finish(claim, JobState::Failed, e.to_string(), None).await,
     };
     let resumed_from_step = train::saved_run_step(&out).unwrap_or(0) as u64;
     // Each job gets its share of the cores, so that concurrent jobs do not oversubscribe
@@ -229,24 +417,26 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
     .max(1);
     let (precision, overlap) = (config.resolved_precision(device), config.overlap);
     let started = Event::Started {
+        worker: Some(inner.config.worker.clone()),
         attempt: job.attempts,
         resumed_from_step,
         precision: Some(precision),
         overlap,
         threads: config.update_threads(threads) as u32,
     };
-    inner.record(id, &started, &JobChange::default()).await;
+    inner.record(claim, &started, &JobChange::default()).await;
     tracing::info!(
         job = id,
         attempt = job.attempts,
         resumed_from_step,
+        worker = %inner.config.worker,
         precision = precision.name(),
         overlap,
         "job started"
     );
 
     let handle = tokio::runtime::Handle::current();
-    let (inner2, job2, out2, cancel2) = (inner.clone(), job.clone(), out.clone(), cancel.clone());
+    let (inner2, job2, out2, claim2) = (inner.clone(), job.clone(), out.clone(), claim.clone());
     let trained = tokio::task::spawn_blocking(move || {
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
         std::fs::create_dir_all(&out2)
@@ -262,8 +452,11 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
             &out2,
             true,
             |progress| {
-                let keep_going =
-                    || !(cancel2.load(Ordering::SeqCst) || inner2.stopping.load(Ordering::SeqCst));
+                let keep_going = || {
+                    !(claim2.cancel.load(Ordering::SeqCst)
+                        || claim2.lost.load(Ordering::SeqCst)
+                        || inner2.stopping.load(Ordering::SeqCst))
+                };
                 let (event, change) = match progress {
                     train::Progress::Update { step, metrics } => {
                         let step = *step as u64;
@@ -280,7 +473,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                                 eta_s,
                             };
                             handle.block_on(inner2.record(
-                                id,
+                                &claim2,
                                 &event,
                                 &JobChange { step: Some(step), ..JobChange::default() },
                             ));
@@ -321,7 +514,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                         // The last checkpoint's re-test is the job's newest evaluation.
                         let last_evaluation = test.last.then_some(test.evaluation);
                         handle.block_on(inner2.record(
-                            id,
+                            &claim2,
                             &event,
                             &JobChange { last_evaluation, ..JobChange::default() },
                         ));
@@ -339,7 +532,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                         JobChange::default(),
                     ),
                 };
-                handle.block_on(inner2.record(id, &event, &change));
+                handle.block_on(inner2.record(&claim2, &event, &change));
                 true
             },
         )?;
@@ -360,7 +553,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
             *inner.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
             // The database may refuse the write too while the disk is full or read-only:
             // keep trying, so that the job does not stay `running` with nothing running it.
-            while let Err(e) = inner.store.requeue_job(id).await {
+            while let Err(e) = inner.store.requeue_job(&claim.lease).await {
                 if inner.stopping.load(Ordering::SeqCst) {
                     return;
                 }
@@ -379,15 +572,15 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                 // The data folder's and the assets' paths mean nothing to the caller.
                 other => other
                     .to_string()
-                    .replace(&inner.config.data_dir.display().to_string(), "<data folder>")
+                    .replace(&inner.config.artifacts.display().to_string(), "<artifacts>")
                     .replace(&inner.config.assets.display().to_string(), "<assets>"),
             };
-            return inner.finish(id, JobState::Failed, message, None).await;
+            return inner.finish(claim, JobState::Failed, message, None).await;
         }
         Err(panic) => {
             return inner
                 .finish(
-                    id,
+                    claim,
                     JobState::Failed,
                     format!("training stopped unexpectedly: {panic}"),
                     None,
@@ -395,9 +588,13 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
                 .await;
         }
     };
-    if outcome.cancelled && !cancel.load(Ordering::SeqCst) {
+    if claim.lost.load(Ordering::SeqCst) {
+        // Another worker holds the job now and resumes it from the last whole save.
+        return;
+    }
+    if outcome.cancelled && !claim.cancel.load(Ordering::SeqCst) {
         // The server is stopping: the run is saved; the job resumes at the next start.
-        if let Err(e) = inner.store.requeue_job(id).await {
+        if let Err(e) = inner.store.requeue_job(&claim.lease).await {
             tracing::error!(job = id, error = %e, "returning a job to the queue");
         }
         return;
@@ -411,16 +608,18 @@ async fn run(inner: &Arc<Inner>, job: JobRow, cancel: Arc<AtomicBool>) {
             best_tested: tested,
             ..JobChange::default()
         };
-        if let Err(e) = inner.store.update_job(id, &change).await {
+        if let Err(e) = inner.store.update_job(&claim.lease, &change).await {
             tracing::error!(job = id, error = %e, "storing the job's best checkpoint");
         }
     }
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
     let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
-    match crate::serving::policy_of(name, &outcome.checkpoints, &inner.config.data_dir) {
-        Ok(policy) => inner.finish(id, state, String::new(), Some(policy)).await,
+    match crate::serving::policy_of(name, &outcome.checkpoints, &inner.config.artifacts) {
+        Ok(policy) => inner.finish(claim, state, String::new(), Some(policy)).await,
         Err(e) => {
-            inner.finish(id, JobState::Failed, format!("registering the policy: {e}"), None).await
+            inner
+                .finish(claim, JobState::Failed, format!("registering the policy: {e}"), None)
+                .await
         }
     }
 }

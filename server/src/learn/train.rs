@@ -381,17 +381,14 @@ fn save_run(dir: &Path, state: &RunState, learner: &Learner, agent: &ReplayBuffe
     })
 }
 
-/// Removes the half-written saves (`resume.partial`, `best.partial`, ...) under each job
-/// folder of `jobs`: a process that died while saving leaves them; the whole save before
-/// it is beside them.
-pub fn remove_partial_saves(jobs: &Path) {
-    let Ok(entries) = std::fs::read_dir(jobs) else { return };
-    for job in entries.flatten() {
-        let Ok(inner) = std::fs::read_dir(job.path()) else { continue };
-        for entry in inner.flatten() {
-            if entry.path().extension().is_some_and(|e| e == "partial") {
-                let _ = std::fs::remove_dir_all(entry.path());
-            }
+/// Removes the half-written saves (`resume.partial`, `best.partial`, ...) in the job folder
+/// `out`: a process that died while saving leaves them; the whole save before it is beside
+/// them. Only the worker that holds the job calls it (another may share the folder).
+pub fn remove_partial_saves_of(out: &Path) {
+    let Ok(entries) = std::fs::read_dir(out) else { return };
+    for entry in entries.flatten() {
+        if entry.path().extension().is_some_and(|e| e == "partial") {
+            let _ = std::fs::remove_dir_all(entry.path());
         }
     }
 }

@@ -50,7 +50,8 @@ async fn sqlite_and_postgres_schemas_agree_on_tables_columns_and_nulls() {
     assert!(s == p, "only in SQLite: {:?}\nonly in PostgreSQL: {:?}", only(&s, &p), only(&p, &s));
     // Opening again applies nothing twice.
     let again = Store::connect(&Database::parse(&pg.database()).unwrap()).await.unwrap();
-    assert_eq!(again.schema_version().await.unwrap(), 1);
+    let newest = PG_MIGRATOR.iter().map(|m| m.version).max().unwrap();
+    assert_eq!(again.schema_version().await.unwrap(), newest);
 }
 
 fn trajectory(name: &str, t: usize, shift: f64) -> Trajectory {
@@ -156,16 +157,19 @@ async fn scenario(store: &Store) -> Seen {
     let over = store.insert_jobs(&vec![job("j3", vec![b.id]); 9], 10).await;
     assert!(matches!(over, Err(Error::ResourceExhausted(_))), "{over:?}");
     let start = store.record_start("test", 1).await.unwrap();
-    let claimed = store.claim_next_job(start).await.unwrap().unwrap();
+    let claimed = store.claim_next_job(start, "w1", 30.0).await.unwrap().unwrap();
+    let lease = Lease::of(&claimed, "w1");
+    assert_eq!(claimed.worker.as_deref(), Some("w1"));
     assert_eq!(claimed.id, ids[0]);
     let started = Event::Started {
+        worker: Some("w1".into()),
         attempt: 1,
         resumed_from_step: 0,
         precision: None,
         overlap: true,
         threads: 1,
     };
-    store.append_job_event(ids[0], &started, &JobChange::default()).await.unwrap();
+    store.append_job_event(&lease, &started, &JobChange::default()).await.unwrap();
     let screened = Event::Screened { step: 500, evaluation: evaluation(0.3), kept: true };
     let change = JobChange {
         step: Some(500),
@@ -174,8 +178,8 @@ async fn scenario(store: &Store) -> Seen {
         best_step: Some(500),
         best_tested: Some(evaluation(0.25)),
     };
-    store.append_job_event(ids[0], &screened, &change).await.unwrap();
-    store.update_job(ids[0], &JobChange { step: Some(600), ..Default::default() }).await.unwrap();
+    store.append_job_event(&lease, &screened, &change).await.unwrap();
+    store.update_job(&lease, &JobChange { step: Some(600), ..Default::default() }).await.unwrap();
     let policy = NewPolicy {
         name: "p".into(),
         algorithm: "ciql-a".into(),
@@ -194,7 +198,7 @@ async fn scenario(store: &Store) -> Seen {
     };
     let (policy_id, finished) = store
         .finish_job(
-            ids[0],
+            &lease,
             JobState::Succeeded,
             "done",
             |policy_id| Event::Finished {
@@ -234,23 +238,66 @@ async fn scenario(store: &Store) -> Seen {
     let (state, cancelled) =
         store.request_cancel(sweep.jobs[0].1.id, &Event::cancelled_while_queued()).await.unwrap();
     cancels.push(format!("{state:?} {}", cancelled.is_some()));
-    let running = store.claim_next_job(start).await.unwrap().unwrap();
+    let running = store.claim_next_job(start, "w2", 30.0).await.unwrap().unwrap();
+    assert_eq!(store.renew_leases("w2", 30.0).await.unwrap(), vec![(running.id, false)]);
     let (state, cancelled) =
         store.request_cancel(running.id, &Event::cancelled_while_queued()).await.unwrap();
     cancels.push(format!("{state:?} {}", cancelled.is_some()));
     let done = store.request_cancel(ids[0], &Event::cancelled_while_queued()).await;
     cancels.push(format!("{done:?}"));
-    // A restart: the flagged running job ends cancelled; another claimed one is requeued.
-    store.claim_next_job(start).await.unwrap().unwrap();
+    assert_eq!(
+        store.renew_leases("w2", 30.0).await.unwrap(),
+        vec![(running.id, true)],
+        "the cancel reaches the worker"
+    );
+    // A lease that ran out: its job is taken back; a job another worker holds is not.
+    let stale = store.claim_next_job(start, "w3", 0.0).await.unwrap().unwrap();
+    tokio::time::sleep(std::time::Duration::from_millis(20)).await;
+    let stale_lease = Lease::of(&stale, "w3");
+    let failed =
+        |m: &str| Event::Finished { state: JobState::Failed, message: m.into(), policy_id: None };
+    let expired = store
+        .requeue_interrupted_jobs(Interrupted::Expired, &Event::cancelled_while_queued(), 3, failed)
+        .await
+        .unwrap();
+    assert_eq!(expired, vec![(stale.id, JobState::Queued)]);
+    let refused = store.append_job_event(&stale_lease, &started, &JobChange::default()).await;
+    assert!(matches!(refused, Err(Error::LeaseLost(id)) if id == stale.id), "{refused:?}");
+    let again = store.claim_next_job(start, "w4", 30.0).await.unwrap().unwrap();
+    assert_eq!((again.id, again.attempts), (stale.id, stale.attempts + 1));
+    let stale_finish = store
+        .finish_job(
+            &stale_lease,
+            JobState::Succeeded,
+            "",
+            |_| Event::cancelled_while_queued(),
+            None,
+        )
+        .await;
+    assert!(
+        matches!(stale_finish, Err(Error::LeaseLost(_))),
+        "a taken-over job cannot be ended by its old worker"
+    );
+    let mine = store
+        .requeue_interrupted_jobs(
+            Interrupted::OfWorker("w4"),
+            &Event::cancelled_while_queued(),
+            3,
+            failed,
+        )
+        .await
+        .unwrap();
+    assert_eq!(mine, vec![(again.id, JobState::Queued)]);
+    // A restart of the one process on a file: the flagged running job ends cancelled, the
+    // other (its third interruption, under 5) goes back to the queue.
+    store.claim_next_job(start, "w1", 30.0).await.unwrap().unwrap();
     let requeued = store
-        .requeue_interrupted_jobs(&Event::cancelled_while_queued(), 3, |m| Event::Finished {
-            state: JobState::Failed,
-            message: m.into(),
-            policy_id: None,
+        .requeue_interrupted_jobs(Interrupted::All, &Event::cancelled_while_queued(), 5, |m| {
+            Event::Finished { state: JobState::Failed, message: m.into(), policy_id: None }
         })
         .await
         .unwrap();
-    store.requeue_job(ids[1]).await.unwrap();
+    store.requeue_job(&Lease::of(&running, "w2")).await.unwrap();
     let in_use = store.delete_dataset(b.id).await;
     assert!(matches!(in_use, Err(Error::FailedPrecondition(_))), "{in_use:?}");
     let removed = store.delete_dataset(same.id).await.unwrap_or(u32::MAX);

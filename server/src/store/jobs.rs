@@ -47,6 +47,8 @@ pub struct JobRow {
     pub dataset_ids: Vec<i64>,
     pub policy_id: Option<i64>,
     pub last_seq: i64,
+    /// The worker running the job, or that ran it last.
+    pub worker: Option<String>,
 }
 
 /// A job to queue.
@@ -71,6 +73,37 @@ pub struct EventRow {
     pub at: String,
     #[sqlx(json)]
     pub body: Event,
+}
+
+/// PostgreSQL's channel of stored job events (payload `JOB:SEQ`).
+pub const EVENTS_CHANNEL: &str = "ciql_job_events";
+
+/// A worker's hold on a claimed job: its name and the claim's attempt number (each claim
+/// counts one more). Every write about a running job carries it; after another claim took
+/// the job over, the write changes nothing and answers [`Error::LeaseLost`].
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Lease {
+    pub job_id: i64,
+    pub worker: String,
+    pub attempt: u32,
+}
+
+impl Lease {
+    pub fn of(job: &JobRow, worker: &str) -> Lease {
+        Lease { job_id: job.id, worker: worker.to_owned(), attempt: job.attempts }
+    }
+}
+
+/// Which running jobs [`Store::requeue_interrupted_jobs`] takes back.
+#[derive(Debug, Clone, Copy)]
+pub enum Interrupted<'a> {
+    /// Every running job: the one process on a SQLite file starts (its folder lock proves
+    /// no other process runs them).
+    All,
+    /// The jobs a worker of this name held: it died and started again.
+    OfWorker(&'a str),
+    /// Jobs whose lease ran out: their worker died or lost the database.
+    Expired,
 }
 
 /// What an event changes on the job row besides appending it.
@@ -98,7 +131,7 @@ fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at,
+    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -106,7 +139,7 @@ fn job_columns(d: Dialect) -> &'static str {
         ),
         Dialect::Postgres => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at,
+    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -136,15 +169,45 @@ macro_rules! apply_change {
 }
 
 /// Appends event `$body` of job `$job_id` inside transaction `$tx`; the stored [`EventRow`].
+/// On PostgreSQL the same transaction notifies `ciql_job_events` with `JOB:SEQ`, so every
+/// process serving Watch learns of it when it commits, whichever process wrote it.
 macro_rules! append {
-    ($tx:expr, $job_id:expr, $body:expr) => {{
+    ($tx:expr, $d:expr, $job_id:expr, $body:expr) => {{
         let (job_id, body): (i64, &Event) = ($job_id, $body);
         let (seq, at): (i64, String) = sqlx::query_as("INSERT INTO job_events (job_id, seq, body) VALUES ($1, (SELECT COALESCE(MAX(seq), 0) + 1 FROM job_events WHERE job_id = $1), $2) RETURNING seq, at")
             .bind(job_id)
             .bind(Json(body))
             .fetch_one(&mut *$tx)
             .await?;
+        if $d == Dialect::Postgres {
+            sqlx::query("SELECT pg_notify($1, $2)")
+                .bind(EVENTS_CHANNEL)
+                .bind(format!("{job_id}:{seq}"))
+                .execute(&mut *$tx)
+                .await?;
+        }
         EventRow { job_id, seq, at, body: body.clone() }
+    }};
+}
+
+/// Refuses (with [`Error::LeaseLost`], the transaction rolled back) unless `$lease` still
+/// holds its job inside transaction `$tx`; on PostgreSQL the job's row stays locked until
+/// the transaction ends, so no takeover can slip between the check and the writes.
+macro_rules! check_lease {
+    ($tx:expr, $lease:expr) => {{
+        let lease: &Lease = $lease;
+        let held = sqlx::query(
+            "UPDATE jobs SET worker = worker WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3",
+        )
+        .bind(lease.job_id)
+        .bind(&lease.worker)
+        .bind(i64::from(lease.attempt))
+        .execute(&mut *$tx)
+        .await?
+        .rows_affected();
+        if held != 1 {
+            return Err(Error::LeaseLost(lease.job_id));
+        }
     }};
 }
 
@@ -237,15 +300,31 @@ impl Store {
         })
     }
 
-    /// Marks the oldest queued job running for server start `start_id` and returns it.
-    pub async fn claim_next_job(&self, start_id: i64) -> Result<Option<JobRow>> {
+    /// Marks the oldest queued job running for server start `start_id`, held by `worker`
+    /// for `lease_s` seconds (until [`Store::renew_leases`] extends it), and returns it. On
+    /// PostgreSQL the row is picked `FOR UPDATE SKIP LOCKED`: workers claiming at once take
+    /// different jobs and never wait on each other.
+    pub async fn claim_next_job(
+        &self,
+        start_id: i64,
+        worker: &str,
+        lease_s: f64,
+    ) -> Result<Option<JobRow>> {
         let id: Option<i64> = on_pool!(self, |p, d| {
             sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET state = 'running', attempts = attempts + 1, start_id = $1, started_at = COALESCE(started_at, {})
-                 WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT 1) RETURNING id",
-                d.now()
+                "UPDATE jobs SET state = 'running', attempts = attempts + 1, start_id = $1, worker = $2, lease_expires_at = {},
+                 started_at = COALESCE(started_at, {})
+                 WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT 1{}) RETURNING id",
+                d.seconds_from_now("$3"),
+                d.now(),
+                match d {
+                    Dialect::Sqlite => "",
+                    Dialect::Postgres => " FOR UPDATE SKIP LOCKED",
+                }
             )))
             .bind(start_id)
+            .bind(worker)
+            .bind(lease_s)
             .fetch_optional(p)
             .await?
         });
@@ -255,43 +334,71 @@ impl Store {
         }
     }
 
-    /// After a crash or restart: jobs left running go back to the queue (to resume from their
-    /// saved run), or are cancelled where a cancel was asked, or fail where this was the
-    /// `max_crashes`-th time the process died while they ran. Returns (id, new state) of
-    /// each; the cancelled ones get the event `cancelled_body`, the failed ones
+    /// Extends by `lease_s` seconds the lease of every job `worker` runs; returns those
+    /// jobs with their cancel flags. A job the worker thinks it runs and that is not among
+    /// them was taken over (its lease had run out): the worker stops it without writing.
+    pub async fn renew_leases(&self, worker: &str, lease_s: f64) -> Result<Vec<(i64, bool)>> {
+        on_pool!(self, |p, d| {
+            Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
+            "UPDATE jobs SET lease_expires_at = {} WHERE state = 'running' AND worker = $1 RETURNING id, cancel_requested",
+            d.seconds_from_now("$2")
+        )))
+        .bind(worker)
+        .bind(lease_s)
+        .fetch_all(p)
+        .await?)
+        })
+    }
+
+    /// Running jobs no process runs any more (`which`) go back to the queue (to resume from
+    /// their saved run), or are cancelled where a cancel was asked, or fail where this was
+    /// the `max_crashes`-th time their process died while they ran. Returns (id, new state)
+    /// of each; the cancelled ones get the event `cancelled_body`, the failed ones
     /// `failed_body(message)`.
     pub async fn requeue_interrupted_jobs(
         &self,
+        which: Interrupted<'_>,
         cancelled_body: &Event,
         max_crashes: u32,
         failed_body: impl Fn(&str) -> Event,
     ) -> Result<Vec<(i64, JobState)>> {
+        let (kind, worker) = match which {
+            Interrupted::All => ("all", ""),
+            Interrupted::OfWorker(name) => ("worker", name),
+            Interrupted::Expired => ("expired", ""),
+        };
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
             let rows: Vec<(i64, JobState, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET crashes = crashes + 1,
+                "UPDATE jobs SET crashes = crashes + 1, lease_expires_at = NULL,
                  state = CASE WHEN cancel_requested THEN 'cancelled' WHEN crashes + 1 >= $1 THEN 'failed' ELSE 'queued' END,
-                 finished_at = CASE WHEN cancel_requested OR crashes + 1 >= $1 THEN {} END
-                 WHERE state = 'running' RETURNING id, state, crashes",
-                d.now()
+                 finished_at = CASE WHEN cancel_requested OR crashes + 1 >= $1 THEN {now} END
+                 WHERE state = 'running' AND ($2 = 'all' OR ($2 = 'worker' AND worker = $3) OR ($2 = 'expired' AND lease_expires_at < {now}))
+                 RETURNING id, state, crashes",
+                now = d.now()
             )))
             .bind(i64::from(max_crashes))
+            .bind(kind)
+            .bind(worker)
             .fetch_all(&mut *tx)
             .await?;
+            // RETURNING's order is the database's; events go out in job order on both.
+            let mut rows = rows;
+            rows.sort_by_key(|(id, _, _)| *id);
             let mut out = Vec::new();
             for (id, state, crashes) in rows {
                 match state {
-                    JobState::Cancelled => drop(append!(tx, id, cancelled_body)),
+                    JobState::Cancelled => drop(append!(tx, d, id, cancelled_body)),
                     JobState::Failed => {
                         let message = format!(
-                            "failed: the server process died {crashes} times while this job ran (killed, out of memory, or a crash); it is not resumed again (--max-job-crashes {max_crashes})"
+                            "failed: the process running it died {crashes} times while it ran (killed, out of memory, a crash or a lost machine); it is not resumed again (--max-job-crashes {max_crashes})"
                         );
                         sqlx::query("UPDATE jobs SET message = $1 WHERE id = $2")
                             .bind(&message)
                             .bind(id)
                             .execute(&mut *tx)
                             .await?;
-                        append!(tx, id, &failed_body(&message));
+                        append!(tx, d, id, &failed_body(&message));
                     }
                     _ => {}
                 }
@@ -302,57 +409,70 @@ impl Store {
         })
     }
 
-    /// A running job goes back to the queue (the server is stopping; its run is saved).
-    pub async fn requeue_job(&self, id: i64) -> Result<()> {
+    /// A running job goes back to the queue (its worker is stopping; its run is saved).
+    /// Nothing changes where the lease was lost.
+    pub async fn requeue_job(&self, lease: &Lease) -> Result<()> {
         on_pool!(self, |p, d| {
-            sqlx::query("UPDATE jobs SET state = 'queued' WHERE id = $1 AND state = 'running'")
-                .bind(id)
-                .execute(p)
-                .await?;
+            sqlx::query(
+                "UPDATE jobs SET state = 'queued', lease_expires_at = NULL WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3",
+            )
+            .bind(lease.job_id)
+            .bind(&lease.worker)
+            .bind(i64::from(lease.attempt))
+            .execute(p)
+            .await?;
         });
         Ok(())
     }
 
-    /// Applies `change` to job `id`'s row.
-    pub async fn update_job(&self, id: i64, change: &JobChange) -> Result<()> {
-        on_pool!(self, |p, d| apply_change!(p, id, change));
+    /// Applies `change` to the row of the job `lease` holds.
+    pub async fn update_job(&self, lease: &Lease, change: &JobChange) -> Result<()> {
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            check_lease!(tx, lease);
+            apply_change!(&mut *tx, lease.job_id, change);
+            tx.commit().await?;
+        });
         Ok(())
     }
 
-    /// Appends one event of job `id` and applies `change` to the row.
+    /// Appends one event of the job `lease` holds and applies `change` to its row.
     pub async fn append_job_event(
         &self,
-        id: i64,
+        lease: &Lease,
         body: &Event,
         change: &JobChange,
     ) -> Result<EventRow> {
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            let event = append!(tx, id, body);
-            apply_change!(&mut *tx, id, change);
+            check_lease!(tx, lease);
+            let event = append!(tx, d, lease.job_id, body);
+            apply_change!(&mut *tx, lease.job_id, change);
             tx.commit().await?;
             Ok(event)
         })
     }
 
-    /// Ends job `id` in `state` with its final event, registering `policy` (if any) in the
-    /// same transaction. Returns the policy's id and the stored event.
+    /// Ends the job `lease` holds in `state` with its final event, registering `policy` (if
+    /// any) in the same transaction. Returns the policy's id and the stored event.
     pub async fn finish_job(
         &self,
-        id: i64,
+        lease: &Lease,
         state: JobState,
         message: &str,
         body: impl Fn(Option<i64>) -> Event,
         policy: Option<&super::NewPolicy>,
     ) -> Result<(Option<i64>, EventRow)> {
+        let id = lease.job_id;
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
+            check_lease!(tx, lease);
             let policy_id = match policy {
                 Some(policy) => Some(super::policies::insert_policy!(tx, Some(id), policy)),
                 None => None,
             };
             sqlx::query(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET state = $1, message = $2, finished_at = {} WHERE id = $3",
+                "UPDATE jobs SET state = $1, message = $2, finished_at = {}, lease_expires_at = NULL WHERE id = $3",
                 d.now()
             )))
             .bind(state)
@@ -360,7 +480,7 @@ impl Store {
             .bind(id)
             .execute(&mut *tx)
             .await?;
-            let event = append!(tx, id, &body(policy_id));
+            let event = append!(tx, d, id, &body(policy_id));
             tx.commit().await?;
             Ok((policy_id, event))
         })
@@ -394,7 +514,7 @@ impl Store {
                     .bind(id)
                     .execute(&mut *tx)
                     .await?;
-                    cancelled = Some(append!(tx, id, cancelled_body));
+                    cancelled = Some(append!(tx, d, id, cancelled_body));
                 }
                 JobState::Running => {
                     sqlx::query("UPDATE jobs SET cancel_requested = TRUE WHERE id = $1")
@@ -430,5 +550,56 @@ impl Store {
         .fetch_all(p)
         .await?)
         })
+    }
+}
+
+/// Job events stored by any process on a shared PostgreSQL database, as they commit (the
+/// `ciql_job_events` notifications).
+pub struct EventNotifications {
+    listener: sqlx::postgres::PgListener,
+}
+
+impl std::fmt::Debug for EventNotifications {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("EventNotifications").finish_non_exhaustive()
+    }
+}
+
+impl EventNotifications {
+    /// The next stored event's (job, seq); `None` when the connection was lost (notifications
+    /// sent meanwhile are gone: catch up from the store; the next call reconnects).
+    pub async fn next(&mut self) -> Result<Option<(i64, i64)>> {
+        loop {
+            match self.listener.try_recv().await? {
+                None => return Ok(None),
+                Some(n) => {
+                    let parsed = n.payload().split_once(':').and_then(|(job, seq)| {
+                        Some((job.parse::<i64>().ok()?, seq.parse::<i64>().ok()?))
+                    });
+                    match parsed {
+                        Some(event) => return Ok(Some(event)),
+                        None => tracing::warn!(
+                            payload = n.payload(),
+                            "a job event notification that is not JOB:SEQ"
+                        ),
+                    }
+                }
+            }
+        }
+    }
+}
+
+impl Store {
+    /// On PostgreSQL, a listener for the job events every process stores; on SQLite none
+    /// (one process writes the file and publishes its own events).
+    pub async fn event_notifications(&self) -> Result<Option<EventNotifications>> {
+        match &self.pool {
+            super::Pool::Sqlite(_) => Ok(None),
+            super::Pool::Postgres(p) => {
+                let mut listener = sqlx::postgres::PgListener::connect_with(p).await?;
+                listener.listen(EVENTS_CHANNEL).await?;
+                Ok(Some(EventNotifications { listener }))
+            }
+        }
     }
 }

@@ -26,7 +26,7 @@ pub mod sweeps;
 mod both;
 
 pub use datasets::{DatasetInfo, Format, NewDataset};
-pub use jobs::{EventRow, JobChange, JobFilter, JobRow, NewJob};
+pub use jobs::{EventRow, Interrupted, JobChange, JobFilter, JobRow, Lease, NewJob};
 pub use policies::{CheckpointRow, NewPolicy, PolicyRow};
 pub use sweeps::{SweepCell, SweepRow};
 
@@ -257,6 +257,18 @@ impl Dialect {
         }
     }
 
+    /// The UTC time `param` (a float of seconds, e.g. `$3`) from now, as [`Dialect::now`].
+    pub(crate) fn seconds_from_now(self, param: &str) -> String {
+        match self {
+            Self::Sqlite => {
+                format!("strftime('%Y-%m-%dT%H:%M:%fZ', 'now', '+' || {param} || ' seconds')")
+            }
+            Self::Postgres => format!(
+                "to_char((now() + make_interval(secs => {param})) AT TIME ZONE 'UTC', 'YYYY-MM-DD\"T\"HH24:MI:SS.MS\"Z\"')"
+            ),
+        }
+    }
+
     /// The current UTC time as the text the schema stores (`2026-12-17T13:34:44.869Z`).
     pub(crate) fn now(self) -> &'static str {
         match self {
@@ -402,29 +414,35 @@ mod tests {
     /// migration's checksum (SHA-384 of its SQL), first 24 hex digits, pinned here.
     #[test]
     fn landed_migrations_keep_their_checksums() {
-        let pinned = [
+        let sqlite = [
             (1, "da224cd2e2a62466edfc3848"),
             (2, "7abecd6642fd28298743005d"),
             (3, "b6564945e33831ff2d743716"),
             (4, "fb9ecebf1b099803e7829661"),
             (5, "2016c3a27544437e0cf4a6be"),
             (6, "44112017031da16b6d886ecf"),
+            (7, "036e25d22b450c30916d75d8"),
         ];
-        let compiled: Vec<(i64, String)> =
-            MIGRATOR.iter().map(|m| (m.version, hex::encode(&m.checksum[..12]))).collect();
-        for (version, checksum) in pinned {
-            let found = compiled.iter().find(|(v, _)| *v == version).map(|(_, c)| c.as_str());
+        let postgres = [(1, "1952dfa39e1e546c6377dfd0"), (2, "7c3c8c95fff7297d32b9bd92")];
+        for (migrator, pinned, folder) in
+            [(&MIGRATOR, &sqlite[..], "sqlite"), (&PG_MIGRATOR, &postgres[..], "postgres")]
+        {
+            let compiled: Vec<(i64, String)> =
+                migrator.iter().map(|m| (m.version, hex::encode(&m.checksum[..12]))).collect();
+            for &(version, checksum) in pinned {
+                let found = compiled.iter().find(|(v, _)| *v == version).map(|(_, c)| c.as_str());
+                assert_eq!(
+                    found,
+                    Some(checksum),
+                    "migrations/{folder}/{version:04} changed after it landed: add a new migration instead"
+                );
+            }
             assert_eq!(
-                found,
-                Some(checksum),
-                "migration {version:04} changed after it landed: add a new migration instead"
+                compiled.len(),
+                pinned.len(),
+                "a new migration in migrations/{folder}: pin its checksum here once it lands"
             );
         }
-        assert_eq!(
-            compiled.len(),
-            pinned.len(),
-            "a new migration: pin its checksum here once it lands"
-        );
     }
 
     #[tokio::test]

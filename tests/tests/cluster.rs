@@ -1,0 +1,303 @@
+//! Past one machine: one `ciqld serve --max-concurrent-jobs 0` and several `ciqld worker`
+//! processes on a real PostgreSQL server and a shared artifact folder. Jobs spread over the
+//! workers, a worker killed mid-job hands its job to another once its lease runs out (the job
+//! resumes from its saved run, its events numbered without a gap), Watch on the API process
+//! follows events the workers store (LISTEN/NOTIFY), and no job is ever run by two workers
+//! at once.
+use std::collections::BTreeMap;
+use std::time::{Duration, Instant};
+
+use ciql_proto::v1 as pb;
+use ciql_tests::Server;
+use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+use ciql_tests::postgres::{Postgres, Worker};
+use pb::job_event::Body;
+
+/// Leases short enough for a test: a dead worker's job moves after about 3 s.
+const LEASE: [&str; 4] = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"];
+
+struct Cluster {
+    _pg: Postgres,
+    url: String,
+    dir: tempfile::TempDir,
+    server: Server,
+}
+
+impl Cluster {
+    fn start() -> Cluster {
+        let pg = Postgres::start();
+        let url = pg.database();
+        let dir = tempfile::tempdir().unwrap();
+        let artifacts = dir.path().join("artifacts");
+        let server = Server::start(
+            &dir.path().join("api"),
+            &[
+                "--database",
+                &url,
+                "--artifacts",
+                artifacts.to_str().unwrap(),
+                "--max-concurrent-jobs",
+                "0",
+            ],
+        );
+        Cluster { _pg: pg, url, dir, server }
+    }
+
+    fn worker(&self, name: &str, jobs: usize) -> Worker {
+        let mut flags = vec!["--max-concurrent-jobs".to_owned(), jobs.to_string()];
+        flags.extend(LEASE.iter().map(|s| s.to_string()));
+        let flags: Vec<&str> = flags.iter().map(String::as_str).collect();
+        Worker::start(
+            &self.url,
+            &self.dir.path().join("artifacts"),
+            name,
+            &flags,
+            &self.dir.path().join(format!("{name}.log")),
+        )
+    }
+
+    fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
+    }
+}
+
+async fn create(c: &mut Clients, dataset: i64, settings: pb::TrainSettings, n: u32) -> Vec<i64> {
+    let mut ids = Vec::new();
+    for seed in 0..n {
+        let jobs = c
+            .jobs
+            .create(pb::CreateJobRequest {
+                algorithm: "ciql-a".into(),
+                dataset_ids: vec![dataset],
+                settings: Some(settings.clone()),
+                seeds: vec![u64::from(seed)],
+                ..Default::default()
+            })
+            .await
+            .unwrap()
+            .into_inner()
+            .jobs;
+        ids.extend(jobs.iter().map(|j| j.id));
+    }
+    ids
+}
+
+async fn job(c: &mut Clients, id: i64) -> pb::Job {
+    c.jobs.get(pb::GetJobRequest { id }).await.unwrap().into_inner()
+}
+
+/// Every event of a finished job is numbered 1, 2, 3, ...; its attempts are its Started
+/// events, numbered 1, 2, ...; within each attempt the progress only moves forward, and an
+/// attempt resumes no later than where the one before it had come: two workers never wrote
+/// for the job at once. Returns the workers of its attempts in order.
+fn check_one_worker_at_a_time(id: i64, events: &[pb::JobEvent], attempts: u32) -> Vec<String> {
+    let seqs: Vec<i64> = events.iter().map(|e| e.seq).collect();
+    assert_eq!(seqs, (1..=seqs.len() as i64).collect::<Vec<_>>(), "job {id}: gap-free events");
+    let mut workers = Vec::new();
+    let mut last_step = 0u64;
+    for e in events {
+        match &e.body {
+            Some(Body::Started(s)) => {
+                assert_eq!(s.attempt as usize, workers.len() + 1, "job {id}: attempts in order");
+                assert!(
+                    s.resumed_from_step <= last_step,
+                    "job {id}: attempt {} resumed from {} past the {last_step} reached",
+                    s.attempt,
+                    s.resumed_from_step
+                );
+                assert!(!s.worker.is_empty(), "job {id}: a start names its worker");
+                workers.push(s.worker.clone());
+                last_step = s.resumed_from_step;
+            }
+            Some(Body::Progress(p)) => {
+                assert!(
+                    p.step > last_step,
+                    "job {id}: progress went back ({} after {last_step}): two writers",
+                    p.step
+                );
+                last_step = p.step;
+            }
+            _ => {}
+        }
+    }
+    assert_eq!(workers.len(), attempts as usize, "job {id}: one Started per attempt");
+    match events.last().and_then(|e| e.body.as_ref()) {
+        Some(Body::Finished(f)) => {
+            assert_eq!(f.state(), pb::JobState::Succeeded, "job {id}: {}", f.message)
+        }
+        other => panic!("job {id} did not end with Finished: {other:?}"),
+    }
+    workers
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_the_other() {
+    let cluster = Cluster::start();
+    let mut c = Clients::new(cluster.server.channel().await, None);
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings { checkpoint_every: Some(200), ..quick_settings(2500) };
+    let ids = create(&mut c, d.id, settings, 2).await;
+    // Nothing trains in the API process.
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    assert_eq!(job(&mut c, ids[0]).await.state(), pb::JobState::Queued);
+
+    let mut a = cluster.worker("worker-a", 1);
+    // Room for its own job and the one it takes over.
+    let _b = cluster.worker("worker-b", 2);
+    let deadline = Instant::now() + Duration::from_secs(120);
+    let running = loop {
+        let jobs = [job(&mut c, ids[0]).await, job(&mut c, ids[1]).await];
+        if jobs.iter().all(|j| j.state() == pb::JobState::Running) {
+            break jobs;
+        }
+        assert!(Instant::now() < deadline, "both jobs running within 120 s: {jobs:?}");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    };
+    let mut workers: Vec<&str> = running.iter().map(|j| j.worker.as_str()).collect();
+    workers.sort();
+    assert_eq!(workers, ["worker-a", "worker-b"], "two jobs run on different workers at once");
+    let victim = running.iter().find(|j| j.worker == "worker-a").unwrap().id;
+
+    // Watched through the API process, which trains nothing: these are the workers' events,
+    // relayed by the database's notifications. Once worker-a has saved the run, kill it.
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: victim, after_seq: 0 }).await.unwrap().into_inner();
+    let mut seen = Vec::new();
+    loop {
+        let event = stream.message().await.unwrap().expect("the job ended before a save");
+        let saved = matches!(&event.body, Some(Body::Checkpoint(k)) if k.kind == "resume");
+        seen.push(event);
+        if saved {
+            break;
+        }
+    }
+    a.signal(libc::SIGKILL);
+    let killed = Instant::now();
+    a.wait();
+    let mut taken_over = None;
+    while let Some(event) = stream.message().await.unwrap() {
+        if matches!(&event.body, Some(Body::Started(s)) if s.attempt == 2) {
+            taken_over.get_or_insert(killed.elapsed());
+        }
+        seen.push(event);
+    }
+    let delay = taken_over.expect("the job started again on another worker");
+    eprintln!("worker-a killed; its job started again on worker-b after {delay:?}");
+    // The lease (3 s) and the takeover's next look at the queue (2 s) bound the wait.
+    assert!(delay >= Duration::from_secs(2), "taken over before the lease ran out: {delay:?}");
+    assert!(
+        delay < Duration::from_secs(15),
+        "{delay:?}; worker-b's log:\n{}",
+        cluster.log("worker-b")
+    );
+
+    let done = job(&mut c, victim).await;
+    assert_eq!((done.state(), done.step, done.attempts), (pb::JobState::Succeeded, 2500, 2));
+    assert_eq!(done.worker, "worker-b");
+    let workers = check_one_worker_at_a_time(victim, &seen[1..], done.attempts);
+    assert_eq!(workers, ["worker-a", "worker-b"]);
+    // The policy the other worker registered loads from the shared artifacts, in the API
+    // process.
+    let act = c
+        .policies
+        .act(pb::ActRequest {
+            policy_id: done.policy_id,
+            observations: vec![0.1; 50],
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    assert_eq!(act.actions.len(), 7);
+    // A cancel asked of the API process reaches the worker that runs the job (at its next
+    // heartbeat).
+    let other = ids.iter().copied().find(|&id| id != victim).unwrap();
+    if job(&mut c, other).await.state() == pb::JobState::Running {
+        let asked = Instant::now();
+        c.jobs.cancel(pb::CancelJobRequest { id: other }).await.unwrap();
+        let events = c.watch_to_end(other, 0).await;
+        let end = match events.last().and_then(|e| e.body.as_ref()) {
+            Some(Body::Finished(f)) => f.state(),
+            other => panic!("{other:?}"),
+        };
+        eprintln!("a cancel reached worker-b's job in {:?}", asked.elapsed());
+        assert_eq!(end, pb::JobState::Cancelled);
+        assert!(asked.elapsed() < Duration::from_secs(20), "{:?}", asked.elapsed());
+    }
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn twenty_jobs_on_three_workers_are_each_run_by_one_worker_at_a_time() {
+    let cluster = Cluster::start();
+    let mut c = Clients::new(cluster.server.channel().await, None);
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0), trajectory(35, 1)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings {
+        checkpoint_every: Some(100),
+        warmup_steps: Some(100),
+        ..quick_settings(400)
+    };
+    let ids = create(&mut c, d.id, settings, 20).await;
+    let mut workers: BTreeMap<&str, Worker> =
+        ["w1", "w2", "w3"].into_iter().map(|n| (n, cluster.worker(n, 1))).collect();
+    // Kill one worker outright once it has run a job for a while, and later another: their
+    // jobs go to the others after the lease; the first comes back under its name and takes
+    // its own interrupted job back at once.
+    let deadline = Instant::now() + Duration::from_secs(600);
+    let mut killed = Vec::new();
+    loop {
+        let jobs = c.jobs.list(pb::ListJobsRequest::default()).await.unwrap().into_inner().jobs;
+        let done = jobs.iter().filter(|j| j.state() == pb::JobState::Succeeded).count();
+        if done == ids.len() {
+            break;
+        }
+        assert!(
+            jobs.iter().all(|j| matches!(
+                j.state(),
+                pb::JobState::Queued | pb::JobState::Running | pb::JobState::Succeeded
+            )),
+            "{jobs:?}"
+        );
+        let busy = |name: &str| {
+            jobs.iter()
+                .any(|j| j.state() == pb::JobState::Running && j.worker == name && j.step >= 150)
+        };
+        if killed.is_empty() && done >= 3 && busy("w1") {
+            workers.get_mut("w1").unwrap().signal(libc::SIGKILL);
+            workers.get_mut("w1").unwrap().wait();
+            killed.push("w1");
+        } else if killed.len() == 1 && done >= 8 && busy("w2") {
+            workers.get_mut("w2").unwrap().signal(libc::SIGKILL);
+            workers.get_mut("w2").unwrap().wait();
+            killed.push("w2");
+            workers.insert("w1", cluster.worker("w1", 1));
+        }
+        assert!(Instant::now() < deadline, "20 jobs on 3 workers within 600 s ({done} done)");
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    }
+    assert_eq!(killed, ["w1", "w2"], "both kills happened");
+    let mut attempts_total = 0;
+    let mut by_worker: BTreeMap<String, usize> = BTreeMap::new();
+    for &id in &ids {
+        let j = job(&mut c, id).await;
+        let events = c.watch_to_end(id, 0).await;
+        let workers = check_one_worker_at_a_time(id, &events[1..], j.attempts);
+        assert_eq!(workers.last().unwrap(), &j.worker);
+        attempts_total += j.attempts;
+        for w in workers {
+            *by_worker.entry(w).or_default() += 1;
+        }
+    }
+    eprintln!("20 jobs, {attempts_total} attempts: {by_worker:?}");
+    assert!(attempts_total >= 22, "the two killed workers' jobs ran again: {attempts_total}");
+    assert!(by_worker.len() == 3, "every worker ran jobs: {by_worker:?}");
+}
