@@ -22,8 +22,8 @@ RUN apt-get update \
       libegl1 libegl-mesa0 libgl1-mesa-dri \
  && rm -rf /var/lib/apt/lists/* \
  && useradd --system --uid 10001 --home-dir /var/lib/ciql ciql \
- && mkdir -p /var/lib/ciql \
- && chown ciql /var/lib/ciql
+ && mkdir -p /var/lib/ciql /var/lib/ciql-artifacts \
+ && chown ciql /var/lib/ciql /var/lib/ciql-artifacts
 COPY --from=build /opt/ciql /opt/ciql
 ENV CIQL_DATA_DIR=/var/lib/ciql \
     CIQL_LISTEN=0.0.0.0:50051 \

@@ -1,6 +1,14 @@
 # Local deployment of ciqld: `CIQL_TOKEN=$(openssl rand -hex 16) docker compose up -d`, then
 # `CIQL_TOKEN=... ciql --addr http://127.0.0.1:50051 info`. The database and checkpoints live
 # in the named volume ciql-data; the token is required on every call except health.
+#
+# The `cluster` profile: PostgreSQL, one ciqld serve that trains nothing (port 50052), two
+# ciqld workers, and a shared artifact volume:
+#   export CIQL_TOKEN=$(openssl rand -hex 16) CIQL_PG_PASSWORD=$(openssl rand -hex 16)
+#   docker compose --profile cluster up -d postgres api worker-1 worker-2
+#   ciql --addr http://127.0.0.1:50052 info
+# A worker on another machine runs the same image with `worker --name NAME`, CIQL_DATABASE
+# pointing at this PostgreSQL and CIQL_ARTIFACTS at the same shared folder (README: Cluster).
 services:
   ciqld:
     build:
@@ -19,5 +27,74 @@ services:
     # SIGTERM saves running jobs' runs; they resume at the next start.
     stop_grace_period: 90s
 
+  postgres:
+    profiles: ["cluster"]
+    image: postgres:15-bookworm
+    environment:
+      POSTGRES_USER: ciql
+      POSTGRES_PASSWORD: ${CIQL_PG_PASSWORD:?set CIQL_PG_PASSWORD, e.g. export CIQL_PG_PASSWORD=$(openssl rand -hex 16)}
+      POSTGRES_DB: ciql
+    volumes:
+      - ciql-pg:/var/lib/postgresql/data
+    healthcheck:
+      test: ["CMD", "pg_isready", "-U", "ciql", "-d", "ciql"]
+      interval: 5s
+      retries: 12
+    restart: unless-stopped
+
+  api:
+    profiles: ["cluster"]
+    image: ciql:0.1.0
+    command: ["serve", "--max-concurrent-jobs", "0", "--name", "api"]
+    ports:
+      - "127.0.0.1:50052:50051"
+    environment:
+      CIQL_TOKEN: ${CIQL_TOKEN:?set CIQL_TOKEN}
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_ARTIFACTS: /var/lib/ciql-artifacts
+      CIQL_LOG: info
+    volumes:
+      - ciql-artifacts:/var/lib/ciql-artifacts
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: unless-stopped
+    stop_grace_period: 30s
+
+  worker-1:
+    profiles: ["cluster"]
+    image: ciql:0.1.0
+    command: ["worker", "--name", "worker-1"]
+    environment:
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_ARTIFACTS: /var/lib/ciql-artifacts
+      CIQL_LOG: info
+    volumes:
+      - ciql-artifacts:/var/lib/ciql-artifacts
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: unless-stopped
+    # SIGTERM: running jobs save their runs and go back to the queue for any worker.
+    stop_grace_period: 90s
+
+  worker-2:
+    profiles: ["cluster"]
+    image: ciql:0.1.0
+    command: ["worker", "--name", "worker-2"]
+    environment:
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_ARTIFACTS: /var/lib/ciql-artifacts
+      CIQL_LOG: info
+    volumes:
+      - ciql-artifacts:/var/lib/ciql-artifacts
+    depends_on:
+      postgres:
+        condition: service_healthy
+    restart: unless-stopped
+    stop_grace_period: 90s
+
 volumes:
   ciql-data: {}
+  ciql-pg: {}
+  ciql-artifacts: {}

@@ -6,10 +6,12 @@
 //! - [`bounds`] (domain): the range of every number a request may set, in one table.
 //! - [`config`]: what `ciqld serve` is told (address, data folder), every field documented.
 //! - [`error`]: the one domain error type; [`api::status`] maps it once onto gRPC codes.
-//! - [`store`]: the SQLite database in the data folder. All SQL lives here; rows are read
-//!   through `sqlx::FromRow` (structured columns as `Json<T>`, domain enums through
-//!   `text_column!`); migrations are the numbered files in `migrations/`, applied at
-//!   start-up and pinned by checksum once landed.
+//! - [`store`]: the database, SQLite in the data folder or PostgreSQL (`--database`). All SQL
+//!   lives here, written once and compiled per database (`on_pool!`, [`store::Dialect`]
+//!   where they differ); rows are read through `sqlx::FromRow` (structured columns as
+//!   `Json<T>`, domain enums through `text_column!`); job leases and their fencing; the
+//!   events' NOTIFY on PostgreSQL; migrations are the numbered files in `migrations/sqlite/`
+//!   and `migrations/postgres/`, applied at start-up and pinned by checksum once landed.
 //! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
 //!   and parity checks against recorded robosuite data.
 //! - [`demos`] (domain): the in-memory [`demos::Trajectory`] (T + 1 observations around T
@@ -17,14 +19,16 @@
 //! - [`learn`] (domain): confidence scoring, the learners (IQ-Learn, CIQL), presets and the
 //!   one override type over them ([`learn::overrides::Overrides`]), training.
 //! - [`jobs`] (domain): job states and events, planning a job and a sweep's grid, the
-//!   scheduler, the per-job live event hub that job and sweep Watch follow, and the sweep
-//!   reports.
+//!   scheduler (claims under leases renewed by a heartbeat, takeover of expired ones), the
+//!   per-job live event hub that job and sweep Watch follow (fed by this process's jobs and,
+//!   on PostgreSQL, by other processes' through LISTEN/NOTIFY), and the sweep reports.
 //! - [`video`] (domain): rollout and replay videos: MuJoCo's offscreen renderer on EGL,
 //!   captions, H.264 MP4 (OpenH264 built from source); on a render thread of their own.
 //! - [`serving`] (domain): loaded policies (single-flight loads, a bounded queue and an
 //!   inference thread per checkpoint, batching concurrent calls).
 //! - [`daemon`]: the server process as a library: [`Server::bind`] (folder lock, database,
-//!   port) then [`Server::run`] until a shutdown future completes; [`serve`] does both.
+//!   port) then [`Server::run`] until a shutdown future completes; [`serve`] does both;
+//!   [`daemon::work`] is `ciqld worker` (jobs only, no gRPC).
 //! - [`cli`]: ciqld's command line (`serve`, and the offline train, eval, env, demos and
 //!   bench commands, one module each); `main.rs` only parses and calls it.
 //! - [`api`]: the gRPC adapter: assembles the tonic server (health, reflection, ciql.v1

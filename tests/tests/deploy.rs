@@ -187,3 +187,61 @@ fn the_compose_file_builds_an_existing_stage_and_configures_the_token_port_and_v
         service["command"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
     assert_eq!(command, ["serve"]);
 }
+
+#[test]
+fn the_cluster_profile_runs_postgres_an_api_that_trains_nothing_and_two_workers_on_shared_artifacts()
+ {
+    let docs = YamlLoader::load_from_str(&read("compose.yaml")).expect("compose.yaml is YAML");
+    let compose = &docs[0];
+    let services = &compose["services"];
+    let profile = |name: &str| -> Vec<String> {
+        services[name]["profiles"]
+            .as_vec()
+            .map(|v| v.iter().filter_map(Yaml::as_str).map(str::to_owned).collect())
+            .unwrap_or_default()
+    };
+    for name in ["postgres", "api", "worker-1", "worker-2"] {
+        assert_eq!(profile(name), ["cluster"], "{name} is in the cluster profile");
+    }
+    assert!(profile("ciqld").is_empty(), "the single-node ciqld stays the default");
+    let dockerfile = read("Dockerfile");
+    let mut names = Vec::new();
+    for name in ["api", "worker-1", "worker-2"] {
+        let s = &services[name];
+        let command: Vec<&str> =
+            s["command"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+        let help = stdout(&run("ciqld", &[command[0], "--help"]));
+        for flag in command.iter().filter(|a| a.starts_with("--")) {
+            assert!(help.contains(flag), "ciqld {} has no {flag}", command[0]);
+        }
+        let name_at = command.iter().position(|a| *a == "--name").expect("a --name");
+        names.push(command[name_at + 1].to_owned());
+        let env = s["environment"].as_hash().unwrap();
+        for (k, _) in env {
+            let k = k.as_str().unwrap();
+            assert!(help.contains(k) || k == "CIQL_LOG", "ciqld {} does not read {k}", command[0]);
+        }
+        let database = env[&Yaml::String("CIQL_DATABASE".into())].as_str().unwrap();
+        assert!(
+            database.starts_with("postgres://") && database.contains("@postgres:5432/"),
+            "{database}"
+        );
+        let artifacts = env[&Yaml::String("CIQL_ARTIFACTS".into())].as_str().unwrap();
+        let volume = s["volumes"][0].as_str().unwrap();
+        let (volume, mount) = volume.split_once(':').unwrap();
+        assert_eq!((volume, mount), ("ciql-artifacts", artifacts), "{name} shares the artifacts");
+        assert!(!compose["volumes"][volume].is_badvalue(), "volume {volume} is declared");
+        // The image makes the folder for its user, so the named volume starts writable.
+        assert!(
+            dockerfile.contains(artifacts)
+                && dockerfile.contains(&format!("chown ciql /var/lib/ciql {artifacts}")),
+            "the Dockerfile makes {artifacts} for ciql"
+        );
+        assert_eq!(s["depends_on"]["postgres"]["condition"].as_str(), Some("service_healthy"));
+    }
+    assert_eq!(services["api"]["command"][2].as_str(), Some("0"), "the API process trains nothing");
+    names.sort();
+    names.dedup();
+    assert_eq!(names.len(), 3, "every process has its own worker name");
+    assert!(!compose["volumes"]["ciql-pg"].is_badvalue());
+}

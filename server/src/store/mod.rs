@@ -242,7 +242,7 @@ pub(crate) enum Pool {
 
 /// What the SQL of the two databases does not share.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
-pub(crate) enum Dialect {
+pub enum Dialect {
     Sqlite,
     Postgres,
 }
