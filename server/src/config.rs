@@ -209,6 +209,11 @@ pub struct WorkerConfig {
     /// As ciqld serve's: a job whose process died this many times while it ran fails.
     #[arg(long, env = "CIQL_MAX_JOB_CRASHES", default_value_t = 3, value_parser = clap::value_parser!(u32).range(1..))]
     pub max_job_crashes: u32,
+
+    /// Threads each job trains with; default: the cores this process may use over
+    /// --max-concurrent-jobs. Set it where several workers share one machine.
+    #[arg(long, env = "CIQL_JOB_THREADS", value_parser = clap::value_parser!(u32).range(1..=256))]
+    pub job_threads: Option<u32>,
 }
 
 /// One job per two cores (at least one) where not set.

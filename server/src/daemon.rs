@@ -109,6 +109,7 @@ impl Server {
                 lease: Duration::from_secs_f64(config.worker.lease_seconds),
                 heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
                 takeover: store.kind() == "postgres",
+                job_threads: None,
             },
             start_id,
         )
@@ -196,6 +197,7 @@ pub async fn work(
             lease: Duration::from_secs_f64(config.worker.lease_seconds),
             heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
             takeover: store.kind() == "postgres",
+            job_threads: config.job_threads.map(|t| t as usize),
         },
         start_id,
     )

@@ -107,6 +107,7 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
             lease: std::time::Duration::from_secs(30),
             heartbeat: std::time::Duration::from_secs(5),
             takeover: false,
+            job_threads: None,
         },
         start_id,
     )

@@ -43,6 +43,8 @@ pub struct SchedulerConfig {
     pub lease: Duration,
     /// How often the leases are renewed (and cancel requests picked up).
     pub heartbeat: Duration,
+    /// Threads each job trains with; None: the cores over `max_concurrent`.
+    pub job_threads: Option<usize>,
     /// Take over running jobs whose lease ran out (other processes share the database);
     /// off for a SQLite file, which one process holds.
     pub takeover: bool,
@@ -412,9 +414,11 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     // them (OpenMP threads spin-waiting on each other cut updates/s tenfold on this
     // project's 2-core machine); `train` sets libtorch's thread count (per thread) from it,
     // one fewer when the environment steps on its own thread.
-    let threads = (std::thread::available_parallelism().map_or(1, |n| n.get())
-        / inner.config.max_concurrent.max(1))
-    .max(1);
+    let threads = inner.config.job_threads.unwrap_or_else(|| {
+        (std::thread::available_parallelism().map_or(1, |n| n.get())
+            / inner.config.max_concurrent.max(1))
+        .max(1)
+    });
     let (precision, overlap) = (config.resolved_precision(device), config.overlap);
     let started = Event::Started {
         worker: Some(inner.config.worker.clone()),
