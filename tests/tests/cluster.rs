@@ -147,9 +147,13 @@ async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_t
     assert_eq!(job(&mut c, ids[0]).await.state(), pb::JobState::Queued);
 
     let mut a = cluster.worker("worker-a", 1);
-    // Room for its own job and the one it takes over.
-    let _b = cluster.worker("worker-b", 2);
     let deadline = Instant::now() + Duration::from_secs(120);
+    while job(&mut c, ids[0]).await.state() != pb::JobState::Running {
+        assert!(Instant::now() < deadline, "worker-a took no job within 120 s");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    // Room for the other job and the one it takes over.
+    let _b = cluster.worker("worker-b", 2);
     let running = loop {
         let jobs = [job(&mut c, ids[0]).await, job(&mut c, ids[1]).await];
         if jobs.iter().all(|j| j.state() == pb::JobState::Running) {

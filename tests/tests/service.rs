@@ -969,7 +969,12 @@ fn only_the_events_own_writes(log: &std::path::Path, from: usize, to: usize, wat
         .iter()
         .filter(|s| {
             !(s.contains("INSERT INTO job_events")
+                // The event's fenced update of its job (one statement: the change and the
+                // lease check).
                 || s.starts_with("UPDATE jobs SET step")
+                // The worker's lease renewal: one per heartbeat, whatever the events and
+                // the watchers.
+                || s.starts_with("UPDATE jobs SET lease_expires_at")
                 || s.starts_with("BEGIN")
                 || s.starts_with("COMMIT"))
         })

@@ -148,23 +148,33 @@ fn job_columns(d: Dialect) -> &'static str {
     }
 }
 
-/// Runs the UPDATE that applies a [`JobChange`] to job `$id` (unset fields keep their
-/// values) on `$executor`.
+/// Runs, inside transaction `$tx`, the UPDATE that applies a [`JobChange`] (unset fields keep
+/// their values) to the job `$lease` holds, and refuses with [`Error::LeaseLost`] (the
+/// transaction rolled back) unless the lease still holds it: one statement is both the
+/// write and the fence. On PostgreSQL the row stays locked until the transaction ends, so
+/// no takeover slips between it and the writes after it.
 macro_rules! apply_change {
-    ($executor:expr, $id:expr, $change:expr) => {{
-        let change: &JobChange = $change;
-        sqlx::query(
+    ($tx:expr, $lease:expr, $change:expr) => {{
+        let (lease, change): (&Lease, &JobChange) = ($lease, $change);
+        let held = sqlx::query(
             "UPDATE jobs SET step = COALESCE($1, step), last_evaluation = COALESCE($2, last_evaluation), best_success = COALESCE($3, best_success),
-             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested) WHERE id = $6",
+             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested)
+             WHERE id = $6 AND state = 'running' AND worker = $7 AND attempts = $8",
         )
         .bind(change.step.map(|s| s as i64))
         .bind(change.last_evaluation.map(Json))
         .bind(change.best_success)
         .bind(change.best_step.map(|s| s as i64))
         .bind(change.best_tested.map(Json))
-        .bind($id)
-        .execute($executor)
-        .await?;
+        .bind(lease.job_id)
+        .bind(&lease.worker)
+        .bind(i64::from(lease.attempt))
+        .execute(&mut *$tx)
+        .await?
+        .rows_affected();
+        if held != 1 {
+            return Err(Error::LeaseLost(lease.job_id));
+        }
     }};
 }
 
@@ -187,27 +197,6 @@ macro_rules! append {
                 .await?;
         }
         EventRow { job_id, seq, at, body: body.clone() }
-    }};
-}
-
-/// Refuses (with [`Error::LeaseLost`], the transaction rolled back) unless `$lease` still
-/// holds its job inside transaction `$tx`; on PostgreSQL the job's row stays locked until
-/// the transaction ends, so no takeover can slip between the check and the writes.
-macro_rules! check_lease {
-    ($tx:expr, $lease:expr) => {{
-        let lease: &Lease = $lease;
-        let held = sqlx::query(
-            "UPDATE jobs SET worker = worker WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3",
-        )
-        .bind(lease.job_id)
-        .bind(&lease.worker)
-        .bind(i64::from(lease.attempt))
-        .execute(&mut *$tx)
-        .await?
-        .rows_affected();
-        if held != 1 {
-            return Err(Error::LeaseLost(lease.job_id));
-        }
     }};
 }
 
@@ -429,8 +418,7 @@ impl Store {
     pub async fn update_job(&self, lease: &Lease, change: &JobChange) -> Result<()> {
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            check_lease!(tx, lease);
-            apply_change!(&mut *tx, lease.job_id, change);
+            apply_change!(tx, lease, change);
             tx.commit().await?;
         });
         Ok(())
@@ -445,9 +433,8 @@ impl Store {
     ) -> Result<EventRow> {
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            check_lease!(tx, lease);
+            apply_change!(tx, lease, change);
             let event = append!(tx, d, lease.job_id, body);
-            apply_change!(&mut *tx, lease.job_id, change);
             tx.commit().await?;
             Ok(event)
         })
@@ -466,20 +453,27 @@ impl Store {
         let id = lease.job_id;
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            check_lease!(tx, lease);
-            let policy_id = match policy {
-                Some(policy) => Some(super::policies::insert_policy!(tx, Some(id), policy)),
-                None => None,
-            };
-            sqlx::query(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET state = $1, message = $2, finished_at = {}, lease_expires_at = NULL WHERE id = $3",
+            // The end is fenced as every other write (and on PostgreSQL locks the row first).
+            let held = sqlx::query(sqlx::AssertSqlSafe(format!(
+                "UPDATE jobs SET state = $1, message = $2, finished_at = {}, lease_expires_at = NULL
+                 WHERE id = $3 AND state = 'running' AND worker = $4 AND attempts = $5",
                 d.now()
             )))
             .bind(state)
             .bind(message)
             .bind(id)
+            .bind(&lease.worker)
+            .bind(i64::from(lease.attempt))
             .execute(&mut *tx)
-            .await?;
+            .await?
+            .rows_affected();
+            if held != 1 {
+                return Err(Error::LeaseLost(id));
+            }
+            let policy_id = match policy {
+                Some(policy) => Some(super::policies::insert_policy!(tx, Some(id), policy)),
+                None => None,
+            };
             let event = append!(tx, d, id, &body(policy_id));
             tx.commit().await?;
             Ok((policy_id, event))
