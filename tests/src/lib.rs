@@ -18,9 +18,12 @@ pub fn checkout() -> PathBuf {
 
 /// Path of a workspace binary built in the same profile as the running test.
 pub fn bin(name: &str) -> PathBuf {
-    // The test executable lives in target/<profile>/deps/; binaries in target/<profile>/.
+    // A test executable lives in target/<profile>/deps/, a binary of this crate (the
+    // cluster benchmark) in target/<profile>/, beside the workspace's binaries.
     let exe = std::env::current_exe().expect("current_exe");
-    let profile_dir = exe.parent().and_then(Path::parent).expect("target/<profile>/deps/<test>");
+    let dir = exe.parent().expect("the executable's folder");
+    let profile_dir =
+        if dir.ends_with("deps") { dir.parent().expect("target/<profile>") } else { dir };
     let path = profile_dir.join(name);
     assert!(
         path.exists(),
