@@ -219,19 +219,28 @@ async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_t
         .into_inner();
     assert_eq!(act.actions.len(), 7);
     // A cancel asked of the API process reaches the worker that runs the job (at its next
-    // heartbeat).
+    // heartbeat): a long job, cancelled once a worker runs it.
+    let long = create(&mut c, d.id, quick_settings(1_000_000), 1).await[0];
+    let deadline = Instant::now() + Duration::from_secs(120);
+    while job(&mut c, long).await.state() != pb::JobState::Running {
+        assert!(Instant::now() < deadline, "the long job did not start");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let asked = Instant::now();
+    c.jobs.cancel(pb::CancelJobRequest { id: long }).await.unwrap();
+    let events = c.watch_to_end(long, 0).await;
+    let end = match events.last().and_then(|e| e.body.as_ref()) {
+        Some(Body::Finished(f)) => f.state(),
+        other => panic!("{other:?}"),
+    };
+    eprintln!("a cancel reached the worker's job in {:?}", asked.elapsed());
+    assert_eq!(end, pb::JobState::Cancelled);
+    assert!(asked.elapsed() < Duration::from_secs(30), "{:?}", asked.elapsed());
     let other = ids.iter().copied().find(|&id| id != victim).unwrap();
-    if job(&mut c, other).await.state() == pb::JobState::Running {
-        let asked = Instant::now();
-        c.jobs.cancel(pb::CancelJobRequest { id: other }).await.unwrap();
-        let events = c.watch_to_end(other, 0).await;
-        let end = match events.last().and_then(|e| e.body.as_ref()) {
-            Some(Body::Finished(f)) => f.state(),
-            other => panic!("{other:?}"),
-        };
-        eprintln!("a cancel reached worker-b's job in {:?}", asked.elapsed());
-        assert_eq!(end, pb::JobState::Cancelled);
-        assert!(asked.elapsed() < Duration::from_secs(20), "{:?}", asked.elapsed());
+    let deadline = Instant::now() + Duration::from_secs(180);
+    while job(&mut c, other).await.state() != pb::JobState::Succeeded {
+        assert!(Instant::now() < deadline, "job {other} did not finish");
+        tokio::time::sleep(Duration::from_millis(300)).await;
     }
 }
 
