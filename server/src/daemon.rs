@@ -114,7 +114,7 @@ impl Server {
             start_id,
         )
         .await?;
-        scheduler.relay_other_processes_events().await?;
+        scheduler.follow_other_processes().await?;
         let limits = api::Limits {
             max_message_bytes: config.max_message_bytes,
             max_upload_bytes: config.max_upload_bytes,
@@ -202,6 +202,7 @@ pub async fn work(
         start_id,
     )
     .await?;
+    scheduler.follow_other_processes().await?;
     tracing::info!(worker = %name, database = %config.database.describe(), artifacts = %config.artifacts.display(), jobs, start_id, "ciqld worker running");
     shutdown.await;
     tracing::info!(worker = %name, "stopping: running jobs save their run and return to the queue");

@@ -142,11 +142,12 @@ impl Scheduler {
         self.inner.wake.notify_one();
     }
 
-    /// Hands the watchers in this process the events other processes store (workers on a
-    /// shared PostgreSQL database), as their transactions commit; no polling. After a lost
-    /// connection it catches every watched job up from the store. Nothing on SQLite.
-    pub async fn relay_other_processes_events(&self) -> Result<()> {
-        if let Some(notifications) = self.inner.store.event_notifications().await? {
+    /// On a shared PostgreSQL database: hands the watchers in this process the events other
+    /// processes store (workers), as their transactions commit, and looks at the queue as
+    /// soon as any process queues jobs; no polling for either. After a lost connection it
+    /// catches every watched job up from the store. Nothing on SQLite.
+    pub async fn follow_other_processes(&self) -> Result<()> {
+        if let Some(notifications) = self.inner.store.notifications().await? {
             tokio::spawn(relay(self.inner.clone(), notifications));
         }
         Ok(())
@@ -238,7 +239,8 @@ async fn schedule(inner: Arc<Inner>) {
     }
 }
 
-async fn relay(inner: Arc<Inner>, mut notifications: crate::store::jobs::EventNotifications) {
+async fn relay(inner: Arc<Inner>, mut notifications: crate::store::jobs::Notifications) {
+    use crate::store::jobs::Notice;
     loop {
         if inner.stopping.load(Ordering::SeqCst) {
             return;
@@ -246,20 +248,23 @@ async fn relay(inner: Arc<Inner>, mut notifications: crate::store::jobs::EventNo
         let catch_up: Vec<(i64, i64)> = match notifications.next().await {
             // Only jobs someone here watches, and only events not yet handed out (this
             // process's own scheduler publishes its events before their notification comes).
-            Ok(Some((job, seq))) => match inner.hub.newest(job) {
+            Ok(Notice::Event(job, seq)) => match inner.hub.newest(job) {
                 Some(newest) if seq > newest => {
                     vec![(job, if newest > 0 { newest } else { seq - 1 })]
                 }
                 _ => vec![],
             },
-            Ok(None) => {
-                tracing::warn!(
-                    "lost the database's event notifications; catching the watched jobs up"
-                );
+            Ok(Notice::Queued) => {
+                inner.wake.notify_one();
+                vec![]
+            }
+            Ok(Notice::Lost) => {
+                tracing::warn!("lost the database's notifications; catching the watched jobs up");
+                inner.wake.notify_one();
                 inner.hub.watched().into_iter().filter(|(_, newest)| *newest > 0).collect()
             }
             Err(e) => {
-                tracing::warn!(error = %e, "receiving event notifications; retrying in 1 s");
+                tracing::warn!(error = %e, "receiving notifications; retrying in 1 s");
                 tokio::time::sleep(Duration::from_secs(1)).await;
                 continue;
             }

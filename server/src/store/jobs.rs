@@ -77,6 +77,8 @@ pub struct EventRow {
 
 /// PostgreSQL's channel of stored job events (payload `JOB:SEQ`).
 pub const EVENTS_CHANNEL: &str = "ciql_job_events";
+/// PostgreSQL's channel that jobs were queued (new, or back in the queue).
+pub const QUEUED_CHANNEL: &str = "ciql_jobs_queued";
 
 /// A worker's hold on a claimed job: its name and the claim's attempt number (each claim
 /// counts one more). Every write about a running job carries it; after another claim took
@@ -203,7 +205,7 @@ macro_rules! append {
 /// Inserts queued jobs `$jobs: &[NewJob]` inside transaction `$tx`, refusing more than
 /// `$max_queued` waiting in all; their ids.
 macro_rules! insert_jobs {
-    ($tx:expr, $jobs:expr, $max_queued:expr) => {{
+    ($tx:expr, $d:expr, $jobs:expr, $max_queued:expr) => {{
         let (jobs, max_queued): (&[$crate::store::NewJob], usize) = ($jobs, $max_queued);
         let queued: i64 = sqlx::query_scalar("SELECT COUNT(*) FROM jobs WHERE state = 'queued'")
             .fetch_one(&mut *$tx)
@@ -239,6 +241,10 @@ macro_rules! insert_jobs {
             }
             ids.push(id);
         }
+        if $d == $crate::store::Dialect::Postgres {
+            // Idle workers claim at once instead of at their next look at the queue.
+            sqlx::query("SELECT pg_notify($1, '')").bind($crate::store::jobs::QUEUED_CHANNEL).execute(&mut *$tx).await?;
+        }
         ids
     }};
 }
@@ -249,7 +255,7 @@ impl Store {
     pub async fn insert_jobs(&self, jobs: &[NewJob], max_queued: usize) -> Result<Vec<i64>> {
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            let ids = insert_jobs!(tx, jobs, max_queued);
+            let ids = insert_jobs!(tx, d, jobs, max_queued);
             tx.commit().await?;
             Ok(ids)
         })
@@ -393,6 +399,12 @@ impl Store {
                 }
                 out.push((id, state));
             }
+            if d == Dialect::Postgres && out.iter().any(|(_, state)| *state == JobState::Queued) {
+                sqlx::query("SELECT pg_notify($1, '')")
+                    .bind(QUEUED_CHANNEL)
+                    .execute(&mut *tx)
+                    .await?;
+            }
             tx.commit().await?;
             Ok(out)
         })
@@ -410,6 +422,9 @@ impl Store {
             .bind(i64::from(lease.attempt))
             .execute(p)
             .await?;
+            if d == Dialect::Postgres {
+                sqlx::query("SELECT pg_notify($1, '')").bind(QUEUED_CHANNEL).execute(p).await?;
+            }
         });
         Ok(())
     }
@@ -547,52 +562,62 @@ impl Store {
     }
 }
 
-/// Job events stored by any process on a shared PostgreSQL database, as they commit (the
-/// `ciql_job_events` notifications).
-pub struct EventNotifications {
+/// What other processes on a shared PostgreSQL database tell this one, as their
+/// transactions commit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Notice {
+    /// Job `.0` stored its event `.1`.
+    Event(i64, i64),
+    /// Jobs were queued.
+    Queued,
+    /// The connection was lost: notices sent meanwhile are gone (catch up from the store).
+    Lost,
+}
+
+/// The `ciql_job_events` and `ciql_jobs_queued` notifications.
+pub struct Notifications {
     listener: sqlx::postgres::PgListener,
 }
 
-impl std::fmt::Debug for EventNotifications {
+impl std::fmt::Debug for Notifications {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("EventNotifications").finish_non_exhaustive()
+        f.debug_struct("Notifications").finish_non_exhaustive()
     }
 }
 
-impl EventNotifications {
-    /// The next stored event's (job, seq); `None` when the connection was lost (notifications
-    /// sent meanwhile are gone: catch up from the store; the next call reconnects).
-    pub async fn next(&mut self) -> Result<Option<(i64, i64)>> {
+impl Notifications {
+    /// The next notice (after [`Notice::Lost`], the next call reconnects).
+    pub async fn next(&mut self) -> Result<Notice> {
         loop {
-            match self.listener.try_recv().await? {
-                None => return Ok(None),
-                Some(n) => {
-                    let parsed = n.payload().split_once(':').and_then(|(job, seq)| {
-                        Some((job.parse::<i64>().ok()?, seq.parse::<i64>().ok()?))
-                    });
-                    match parsed {
-                        Some(event) => return Ok(Some(event)),
-                        None => tracing::warn!(
-                            payload = n.payload(),
-                            "a job event notification that is not JOB:SEQ"
-                        ),
-                    }
-                }
+            let Some(n) = self.listener.try_recv().await? else { return Ok(Notice::Lost) };
+            if n.channel() == QUEUED_CHANNEL {
+                return Ok(Notice::Queued);
+            }
+            let parsed = n
+                .payload()
+                .split_once(':')
+                .and_then(|(job, seq)| Some((job.parse::<i64>().ok()?, seq.parse::<i64>().ok()?)));
+            match parsed {
+                Some((job, seq)) => return Ok(Notice::Event(job, seq)),
+                None => tracing::warn!(
+                    payload = n.payload(),
+                    "a job event notification that is not JOB:SEQ"
+                ),
             }
         }
     }
 }
 
 impl Store {
-    /// On PostgreSQL, a listener for the job events every process stores; on SQLite none
-    /// (one process writes the file and publishes its own events).
-    pub async fn event_notifications(&self) -> Result<Option<EventNotifications>> {
+    /// On PostgreSQL, a listener for what every process stores (events, queued jobs); on
+    /// SQLite none (one process writes the file and knows what it wrote).
+    pub async fn notifications(&self) -> Result<Option<Notifications>> {
         match &self.pool {
             super::Pool::Sqlite(_) => Ok(None),
             super::Pool::Postgres(p) => {
                 let mut listener = sqlx::postgres::PgListener::connect_with(p).await?;
-                listener.listen(EVENTS_CHANNEL).await?;
-                Ok(Some(EventNotifications { listener }))
+                listener.listen_all([EVENTS_CHANNEL, QUEUED_CHANNEL]).await?;
+                Ok(Some(Notifications { listener }))
             }
         }
     }

@@ -47,7 +47,7 @@ impl Store {
                     .bind(Json(spec))
                     .fetch_one(&mut *tx)
                     .await?;
-            let ids = insert_jobs!(tx, &new, max_queued);
+            let ids = insert_jobs!(tx, d, &new, max_queued);
             for ((cell, _), job) in jobs.iter().zip(ids) {
                 sqlx::query("INSERT INTO sweep_jobs (sweep_id, job_id, algorithm, dataset_id, theta_n_deg, seed) VALUES ($1, $2, $3, $4, $5, $6)")
                     .bind(id)
