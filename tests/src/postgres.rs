@@ -258,3 +258,56 @@ impl Drop for Worker {
         let _ = self.child.wait();
     }
 }
+
+/// One `ciqld serve --max-concurrent-jobs 0` (it trains nothing) on a fresh database of a
+/// real PostgreSQL server, with an artifact folder for workers to share; workers are started
+/// with [`Cluster::worker`], each logging into the cluster's folder.
+pub struct Cluster {
+    _pg: Postgres,
+    pub url: String,
+    pub dir: tempfile::TempDir,
+    pub server: crate::Server,
+}
+
+impl Cluster {
+    pub fn start() -> Cluster {
+        let pg = Postgres::start();
+        let url = pg.database();
+        let dir = tempfile::tempdir().expect("a temp folder");
+        let artifacts = dir.path().join("artifacts");
+        let server = crate::Server::start(
+            &dir.path().join("api"),
+            &[
+                "--database",
+                &url,
+                "--artifacts",
+                artifacts.to_str().expect("a UTF-8 temp path"),
+                "--max-concurrent-jobs",
+                "0",
+            ],
+        );
+        Cluster { _pg: pg, url, dir, server }
+    }
+
+    /// The artifact folder every process of the cluster shares.
+    pub fn artifacts(&self) -> PathBuf {
+        self.dir.path().join("artifacts")
+    }
+
+    /// `ciqld worker --name NAME` on the cluster's database and artifacts, with `extra`
+    /// flags; its log is [`Cluster::log`].
+    pub fn worker(&self, name: &str, extra: &[&str]) -> Worker {
+        Worker::start(
+            &self.url,
+            &self.artifacts(),
+            name,
+            extra,
+            &self.dir.path().join(format!("{name}.log")),
+        )
+    }
+
+    /// What worker `name` logged so far.
+    pub fn log(&self, name: &str) -> String {
+        std::fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
+    }
+}

@@ -8,57 +8,19 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use ciql_proto::v1 as pb;
-use ciql_tests::Server;
 use ciql_tests::grpc::{Clients, quick_settings, trajectory};
-use ciql_tests::postgres::{Postgres, Worker};
+use ciql_tests::postgres::{Cluster, Worker};
 use pb::job_event::Body;
 
 /// Leases short enough for a test: a dead worker's job moves after about 3 s.
 const LEASE: [&str; 4] = ["--lease-seconds", "3", "--heartbeat-seconds", "0.5"];
 
-struct Cluster {
-    _pg: Postgres,
-    url: String,
-    dir: tempfile::TempDir,
-    server: Server,
-}
-
-impl Cluster {
-    fn start() -> Cluster {
-        let pg = Postgres::start();
-        let url = pg.database();
-        let dir = tempfile::tempdir().unwrap();
-        let artifacts = dir.path().join("artifacts");
-        let server = Server::start(
-            &dir.path().join("api"),
-            &[
-                "--database",
-                &url,
-                "--artifacts",
-                artifacts.to_str().unwrap(),
-                "--max-concurrent-jobs",
-                "0",
-            ],
-        );
-        Cluster { _pg: pg, url, dir, server }
-    }
-
-    fn worker(&self, name: &str, jobs: usize) -> Worker {
-        let mut flags = vec!["--max-concurrent-jobs".to_owned(), jobs.to_string()];
-        flags.extend(LEASE.iter().map(|s| s.to_string()));
-        let flags: Vec<&str> = flags.iter().map(String::as_str).collect();
-        Worker::start(
-            &self.url,
-            &self.dir.path().join("artifacts"),
-            name,
-            &flags,
-            &self.dir.path().join(format!("{name}.log")),
-        )
-    }
-
-    fn log(&self, name: &str) -> String {
-        std::fs::read_to_string(self.dir.path().join(format!("{name}.log"))).unwrap_or_default()
-    }
+/// A worker with 3-second leases training `jobs` jobs at once.
+fn worker(cluster: &Cluster, name: &str, jobs: usize) -> Worker {
+    let jobs = jobs.to_string();
+    let mut flags = vec!["--max-concurrent-jobs", jobs.as_str()];
+    flags.extend_from_slice(&LEASE);
+    cluster.worker(name, &flags)
 }
 
 async fn create(c: &mut Clients, dataset: i64, settings: pb::TrainSettings, n: u32) -> Vec<i64> {
@@ -146,14 +108,14 @@ async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_t
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert_eq!(job(&mut c, ids[0]).await.state(), pb::JobState::Queued);
 
-    let mut a = cluster.worker("worker-a", 1);
+    let mut a = worker(&cluster, "worker-a", 1);
     let deadline = Instant::now() + Duration::from_secs(120);
     while job(&mut c, ids[0]).await.state() != pb::JobState::Running {
         assert!(Instant::now() < deadline, "worker-a took no job within 120 s");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
     // Room for the other job and the one it takes over.
-    let _b = cluster.worker("worker-b", 2);
+    let _b = worker(&cluster, "worker-b", 2);
     let running = loop {
         let jobs = [job(&mut c, ids[0]).await, job(&mut c, ids[1]).await];
         if jobs.iter().all(|j| j.state() == pb::JobState::Running) {
@@ -261,7 +223,7 @@ async fn twenty_jobs_on_three_workers_are_each_run_by_one_worker_at_a_time() {
     };
     let ids = create(&mut c, d.id, settings, 20).await;
     let mut workers: BTreeMap<&str, Worker> =
-        ["w1", "w2", "w3"].into_iter().map(|n| (n, cluster.worker(n, 1))).collect();
+        ["w1", "w2", "w3"].into_iter().map(|n| (n, worker(&cluster, n, 1))).collect();
     // Kill one worker outright once it has run a job for a while, and later another: their
     // jobs go to the others after the lease; the first comes back under its name and takes
     // its own interrupted job back at once.
@@ -292,7 +254,7 @@ async fn twenty_jobs_on_three_workers_are_each_run_by_one_worker_at_a_time() {
             workers.get_mut("w2").unwrap().signal(libc::SIGKILL);
             workers.get_mut("w2").unwrap().wait();
             killed.push("w2");
-            workers.insert("w1", cluster.worker("w1", 1));
+            workers.insert("w1", worker(&cluster, "w1", 1));
         }
         assert!(Instant::now() < deadline, "20 jobs on 3 workers within 600 s ({done} done)");
         tokio::time::sleep(Duration::from_millis(250)).await;

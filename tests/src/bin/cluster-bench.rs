@@ -12,9 +12,8 @@
 use std::time::{Duration, Instant};
 
 use ciql_proto::v1 as pb;
-use ciql_tests::Server;
 use ciql_tests::grpc::{Clients, trajectory};
-use ciql_tests::postgres::{Postgres, Worker};
+use ciql_tests::postgres::{Cluster, Worker};
 
 struct Args {
     jobs: u32,
@@ -49,22 +48,8 @@ fn parse() -> Args {
 /// One sweep of `jobs` jobs on `workers` workers: its wall time, from the sweep's creation
 /// to its last job's success.
 async fn run(args: &Args, workers: usize) -> Duration {
-    let pg = Postgres::start();
-    let url = pg.database();
-    let dir = tempfile::tempdir().unwrap();
-    let artifacts = dir.path().join("artifacts");
-    let server = Server::start(
-        &dir.path().join("api"),
-        &[
-            "--database",
-            &url,
-            "--artifacts",
-            artifacts.to_str().unwrap(),
-            "--max-concurrent-jobs",
-            "0",
-        ],
-    );
-    let mut c = Clients::new(server.channel().await, None);
+    let cluster = Cluster::start();
+    let mut c = Clients::new(cluster.server.channel().await, None);
     let d = c
         .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(60, 0), trajectory(70, 1)])
         .await
@@ -76,19 +61,15 @@ async fn run(args: &Args, workers: usize) -> Duration {
     let threads = args.threads.unwrap_or((cores / workers).max(1));
     let running: Vec<Worker> = (0..workers)
         .map(|i| {
-            let name = format!("bench-{i}");
-            Worker::start(
-                &url,
-                &artifacts,
-                &name,
+            cluster.worker(
+                &format!("bench-{i}"),
                 &["--max-concurrent-jobs", "1", "--job-threads", &threads.to_string()],
-                &dir.path().join(format!("{name}.log")),
             )
         })
         .collect();
     let seeds: Vec<String> = (0..args.jobs).map(|s| s.to_string()).collect();
     let started = Instant::now();
-    let out = server.ciql(&[
+    let out = cluster.server.ciql(&[
         "sweep",
         "create",
         "--name",
