@@ -95,6 +95,33 @@ pub struct NewDataset {
 
 const INFO_COLUMNS: &str = "id, name, env, format, description, content_sha256, observation_size, action_size, source, created_at";
 
+/// Inside transaction `$tx`: returns (from the enclosing function) the stored dataset of
+/// content `$content` with `true` where there is one, or ALREADY_EXISTS where name `$name`
+/// is taken by other content; goes on where neither.
+macro_rules! stored_or_free {
+    ($store:expr, $tx:ident, $content:expr, $name:expr) => {{
+        let (content, name): (&str, &str) = ($content, $name);
+        if let Some(id) =
+            sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = $1")
+                .bind(content)
+                .fetch_optional(&mut *$tx)
+                .await?
+        {
+            drop($tx);
+            return Ok(($store.dataset(id).await?, true));
+        }
+        if let Some(id) = sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = $1")
+            .bind(name)
+            .fetch_optional(&mut *$tx)
+            .await?
+        {
+            return Err(Error::AlreadyExists(format!(
+                "dataset name {name:?} (dataset {id}, other content)"
+            )));
+        }
+    }};
+}
+
 impl Store {
     /// Stores `new` in one transaction, or answers the dataset that already holds the same
     /// content (`true`). A name taken by other content is ALREADY_EXISTS.
@@ -106,25 +133,7 @@ impl Store {
                 new.demos.iter().map(|d| Ok(codec::encode(d)?.sha256)).collect::<Result<_>>()?;
             let content = codec::content_sha256(&new.env, &shas);
             let mut tx = p.begin_with(d.begin_write()).await?;
-            if let Some(id) =
-                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = $1")
-                    .bind(&content)
-                    .fetch_optional(&mut *tx)
-                    .await?
-            {
-                drop(tx);
-                return Ok((self.dataset(id).await?, true));
-            }
-            let taken: Option<i64> = sqlx::query_scalar("SELECT id FROM datasets WHERE name = $1")
-                .bind(&new.name)
-                .fetch_optional(&mut *tx)
-                .await?;
-            if let Some(id) = taken {
-                return Err(Error::AlreadyExists(format!(
-                    "dataset name {:?} (dataset {id}, other content)",
-                    new.name
-                )));
-            }
+            stored_or_free!(self, tx, &content, &new.name);
             let id: i64 = sqlx::query_scalar(
             "INSERT INTO datasets (name, env, format, description, content_sha256, observation_size, action_size, source) VALUES ($1, $2, $3, $4, $5, $6, $7, $8) RETURNING id",
         )
@@ -201,25 +210,7 @@ impl Store {
             }
             let shas: Vec<String> = members.iter().map(|m| m.2.clone()).collect();
             let content = codec::content_sha256(env, &shas);
-            if let Some(id) =
-                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE content_sha256 = $1")
-                    .bind(&content)
-                    .fetch_optional(&mut *tx)
-                    .await?
-            {
-                drop(tx);
-                return Ok((self.dataset(id).await?, true));
-            }
-            if let Some(id) =
-                sqlx::query_scalar::<_, i64>("SELECT id FROM datasets WHERE name = $1")
-                    .bind(name)
-                    .fetch_optional(&mut *tx)
-                    .await?
-            {
-                return Err(Error::AlreadyExists(format!(
-                    "dataset name {name:?} (dataset {id}, other content)"
-                )));
-            }
+            stored_or_free!(self, tx, &content, name);
             let parts: Vec<serde_json::Value> = picks
                 .iter()
                 .map(|(d, p)| serde_json::json!({ "dataset_id": d, "trajectories": p.len() }))
