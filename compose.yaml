@@ -8,7 +8,9 @@
 #   docker compose --profile cluster up -d postgres api worker-1 worker-2
 #   ciql --addr http://127.0.0.1:50052 info
 # A worker on another machine runs the same image with `worker --name NAME`, CIQL_DATABASE
-# pointing at this PostgreSQL and CIQL_ARTIFACTS at the same shared folder (README: Cluster).
+# pointing at this PostgreSQL and CIQL_ARTIFACTS at the same shared folder (README: Cluster);
+# or every process sets CIQL_ARTIFACTS=s3://BUCKET/PREFIX and the AWS_* variables instead of
+# the shared volume (README: Artifacts in a bucket).
 services:
   ciqld:
     build:

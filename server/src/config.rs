@@ -22,11 +22,18 @@ pub struct ServeConfig {
     #[arg(long, env = "CIQL_DATABASE", hide_env_values = true, value_parser = crate::store::Database::parse)]
     pub database: Option<crate::store::Database>,
 
-    /// The artifact folder: checkpoints and saved runs (`jobs/ID/`). Default: the data
-    /// folder. With workers on other machines, a folder every process reaches (a shared
-    /// volume or network filesystem), the same path for all.
-    #[arg(long, env = "CIQL_ARTIFACTS")]
-    pub artifacts: Option<PathBuf>,
+    /// The artifact store: checkpoints and saved runs (`jobs/ID/`). A folder (default: the
+    /// data folder; with workers on other machines, a shared volume or network filesystem,
+    /// the same path for all) or an S3-compatible bucket, s3://BUCKET[/PREFIX] (credentials,
+    /// region and endpoint from AWS_ACCESS_KEY_ID, AWS_SECRET_ACCESS_KEY, AWS_REGION,
+    /// AWS_ENDPOINT_URL; AWS_ALLOW_HTTP=true for a plain-HTTP endpoint).
+    #[arg(long, env = "CIQL_ARTIFACTS", value_parser = crate::artifacts::Location::parse)]
+    pub artifacts: Option<crate::artifacts::Location>,
+
+    /// With a bucket: the local copy that jobs train in and policies load from (default:
+    /// DATA_DIR/artifacts).
+    #[arg(long, env = "CIQL_ARTIFACTS_CACHE")]
+    pub artifacts_cache: Option<PathBuf>,
 
     #[command(flatten)]
     pub worker: WorkerIdentity,
@@ -116,8 +123,15 @@ impl ServeConfig {
     }
 
     /// Where checkpoints and saved runs live: `--artifacts`, else the data folder.
-    pub fn artifacts(&self) -> PathBuf {
-        self.artifacts.clone().unwrap_or_else(|| self.data_dir.clone())
+    pub fn artifacts(&self) -> crate::artifacts::Location {
+        self.artifacts
+            .clone()
+            .unwrap_or_else(|| crate::artifacts::Location::Folder(self.data_dir.clone()))
+    }
+
+    /// The local copy of a bucket: `--artifacts-cache`, else DATA_DIR/artifacts.
+    pub fn artifacts_cache(&self) -> PathBuf {
+        self.artifacts_cache.clone().unwrap_or_else(|| self.data_dir.join("artifacts"))
     }
 
     /// --max-job-memory, or half the physical memory.
@@ -195,9 +209,14 @@ pub struct WorkerConfig {
     #[arg(long, env = "CIQL_DATABASE", hide_env_values = true, value_parser = crate::store::Database::parse)]
     pub database: crate::store::Database,
 
-    /// The artifact folder every process reaches (the same as ciqld serve's --artifacts).
-    #[arg(long, env = "CIQL_ARTIFACTS")]
-    pub artifacts: PathBuf,
+    /// The artifact store every process reaches (the same as ciqld serve's --artifacts): a
+    /// folder, or s3://BUCKET[/PREFIX] (AWS_* variables as for ciqld serve).
+    #[arg(long, env = "CIQL_ARTIFACTS", value_parser = crate::artifacts::Location::parse)]
+    pub artifacts: crate::artifacts::Location,
+
+    /// With a bucket: the local copy jobs train in (default: TMPDIR/ciql-artifacts-NAME).
+    #[arg(long, env = "CIQL_ARTIFACTS_CACHE")]
+    pub artifacts_cache: Option<PathBuf>,
 
     #[command(flatten)]
     pub worker: WorkerIdentity,

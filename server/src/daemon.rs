@@ -10,6 +10,7 @@ use anyhow::Context as _;
 use tokio::net::TcpListener;
 
 use crate::api::{self, Context};
+use crate::artifacts::Artifacts;
 use crate::config::ServeConfig;
 use crate::jobs::{Scheduler, SchedulerConfig};
 use crate::store::{Store, lock::FolderLock};
@@ -97,12 +98,13 @@ impl Server {
             tracing::warn!(%addr, "serving without a token on a non-loopback address: anyone who reaches it can call every RPC (set CIQL_TOKEN)");
         }
         let assets = crate::sim::scene::assets_dir();
+        let artifacts = Artifacts::open(&config.artifacts(), &config.artifacts_cache())?;
         let scheduler = Scheduler::start(
             store.clone(),
             SchedulerConfig {
                 max_concurrent: config.concurrent_jobs(),
                 max_queued: config.max_queued_jobs,
-                artifacts: config.artifacts(),
+                artifacts: artifacts.clone(),
                 assets: assets.clone(),
                 max_crashes: config.max_job_crashes,
                 worker: config.worker.name(),
@@ -130,11 +132,11 @@ impl Server {
             store.clone(),
             scheduler.clone(),
             config.data_dir.clone(),
-            config.artifacts(),
+            artifacts.clone(),
             assets,
             limits,
         );
-        tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), artifacts = %config.artifacts().display(), worker = %config.worker.name(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
+        tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), artifacts = %artifacts.describe(), worker = %config.worker.name(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
 
         let (stop, stopping) = tokio::sync::watch::channel(false);
         tokio::spawn(async move {
@@ -179,18 +181,21 @@ pub async fn work(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.worker.check()?;
-    std::fs::create_dir_all(&config.artifacts)
-        .with_context(|| format!("creating the artifact folder {}", config.artifacts.display()))?;
+    let name = config.worker.name();
+    let cache = config
+        .artifacts_cache
+        .clone()
+        .unwrap_or_else(|| std::env::temp_dir().join(format!("ciql-artifacts-{name}")));
+    let artifacts = Artifacts::open(&config.artifacts, &cache)?;
     let store = Store::connect(&config.database).await?;
     let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
-    let name = config.worker.name();
     let jobs = crate::config::concurrent_jobs(config.max_concurrent_jobs);
     let scheduler = Scheduler::start(
         store.clone(),
         SchedulerConfig {
             max_concurrent: jobs,
             max_queued: usize::MAX,
-            artifacts: config.artifacts.clone(),
+            artifacts: artifacts.clone(),
             assets: crate::sim::scene::assets_dir(),
             max_crashes: config.max_job_crashes,
             worker: name.clone(),
@@ -203,7 +208,7 @@ pub async fn work(
     )
     .await?;
     scheduler.follow_other_processes().await?;
-    tracing::info!(worker = %name, database = %config.database.describe(), artifacts = %config.artifacts.display(), jobs, start_id, "ciqld worker running");
+    tracing::info!(worker = %name, database = %config.database.describe(), artifacts = %artifacts.describe(), jobs, start_id, "ciqld worker running");
     shutdown.await;
     tracing::info!(worker = %name, "stopping: running jobs save their run and return to the queue");
     scheduler.shutdown(JOBS_SAVE).await;

@@ -49,6 +49,9 @@ pub enum Storage {
     Full,
     /// A read-only file system or no permission (EROFS, EACCES, SQLITE_READONLY).
     ReadOnly,
+    /// The artifact store's bucket refused the call or did not answer (after the client's
+    /// retries): down, unreachable, or the credentials are wrong.
+    Unreachable,
 }
 
 impl Storage {
@@ -60,6 +63,9 @@ impl Storage {
             }
             Self::ReadOnly => {
                 "the server cannot write its data folder (read-only or not permitted): nothing was stored; its operator must make the folder writable"
+            }
+            Self::Unreachable => {
+                "the server's artifact store (its bucket) refused the call or did not answer: nothing was stored; its operator must check the bucket, its endpoint and credentials"
             }
         }
     }

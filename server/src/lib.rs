@@ -12,6 +12,8 @@
 //!   `Json<T>`, domain enums through `text_column!`); job leases and their fencing; the
 //!   events' NOTIFY on PostgreSQL; migrations are the numbered files in `migrations/sqlite/`
 //!   and `migrations/postgres/`, applied at start-up and pinned by checksum once landed.
+//! - [`artifacts`]: where checkpoints and saved runs live, a folder or an S3-compatible
+//!   bucket (`object_store`; one object per saved folder, one PUT, its sha256 checked).
 //! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
 //!   and parity checks against recorded robosuite data.
 //! - [`demos`] (domain): the in-memory [`demos::Trajectory`] (T + 1 observations around T
@@ -35,6 +37,7 @@
 //!   services) and keeps each handler to validate, convert, call, map.
 
 pub mod api;
+pub mod artifacts;
 pub mod bounds;
 pub mod cli;
 pub mod config;

@@ -5,6 +5,7 @@
 //! The binaries are the ones cargo built beside this test executable (`make test` builds
 //! them first with `cargo build --bins`).
 pub mod postgres;
+pub mod s3;
 
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
@@ -58,20 +59,32 @@ impl Server {
     /// Starts `ciqld serve` on 127.0.0.1:0 over `data_dir`, waiting (at most 60 s) for the
     /// `ciqld: listening on ADDR` line that tells which port it got.
     pub fn start(data_dir: &Path, extra: &[&str]) -> Server {
-        Self::spawn(data_dir, extra, "warn", Stdio::inherit())
+        Self::spawn(data_dir, extra, &[], "warn", Stdio::inherit())
+    }
+
+    /// As [`Server::start`], with the variables `env` set (an S3 endpoint's, for one).
+    pub fn start_with_env(data_dir: &Path, extra: &[&str], env: &[(String, String)]) -> Server {
+        Self::spawn(data_dir, extra, env, "warn", Stdio::inherit())
     }
 
     /// As [`Server::start`], logging with filter `log` (CIQL_LOG) into the file `log_file`.
     pub fn start_logging(data_dir: &Path, extra: &[&str], log: &str, log_file: &Path) -> Server {
         let file = std::fs::File::create(log_file).expect("creating the log file");
-        Self::spawn(data_dir, extra, log, Stdio::from(file))
+        Self::spawn(data_dir, extra, &[], log, Stdio::from(file))
     }
 
-    fn spawn(data_dir: &Path, extra: &[&str], log: &str, stderr: Stdio) -> Server {
+    fn spawn(
+        data_dir: &Path,
+        extra: &[&str],
+        env: &[(String, String)],
+        log: &str,
+        stderr: Stdio,
+    ) -> Server {
         let mut child = command("ciqld")
             .args(["serve", "--addr", "127.0.0.1:0", "--data-dir"])
             .arg(data_dir)
             .args(extra)
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .env("CIQL_LOG", log)
             .env("NO_COLOR", "1")
             .stdout(Stdio::piped())

@@ -221,15 +221,22 @@ pub struct Worker {
 }
 
 impl Worker {
-    /// `ciqld worker --database URL --artifacts DIR --name NAME` with `extra` flags, its
-    /// log (CIQL_LOG=info) in `log`.
-    pub fn start(url: &str, artifacts: &Path, name: &str, extra: &[&str], log: &Path) -> Worker {
+    /// `ciqld worker --database URL --artifacts STORE --name NAME` with `extra` flags and the
+    /// variables `env`, its log (CIQL_LOG=info) in `log`.
+    pub fn start(
+        url: &str,
+        artifacts: &str,
+        name: &str,
+        extra: &[&str],
+        env: &[(String, String)],
+        log: &Path,
+    ) -> Worker {
         let file = std::fs::File::create(log).expect("creating the worker's log");
         let child = crate::command("ciqld")
-            .args(["worker", "--database", url, "--artifacts"])
-            .arg(artifacts)
+            .args(["worker", "--database", url, "--artifacts", artifacts])
             .args(["--name", name])
             .args(extra)
+            .envs(env.iter().map(|(k, v)| (k, v)))
             .env("CIQL_LOG", "info")
             .env("NO_COLOR", "1")
             .stdout(Stdio::null())
@@ -259,49 +266,86 @@ impl Drop for Worker {
     }
 }
 
+/// The bucket a [`Cluster::start_with_bucket`] keeps its artifacts in.
+pub const BUCKET: &str = "ciql";
+/// Their prefix in it.
+pub const PREFIX: &str = "lab/artifacts";
+
 /// One `ciqld serve --max-concurrent-jobs 0` (it trains nothing) on a fresh database of a
-/// real PostgreSQL server, with an artifact folder for workers to share; workers are started
-/// with [`Cluster::worker`], each logging into the cluster's folder.
+/// real PostgreSQL server, with an artifact store for workers to share: a folder, or a bucket
+/// of a real S3-compatible server where every process keeps its own local copy (as machines
+/// that share nothing but the database and the bucket). Workers are started with
+/// [`Cluster::worker`], each logging into the cluster's folder.
 pub struct Cluster {
     _pg: Postgres,
     pub url: String,
     pub dir: tempfile::TempDir,
     pub server: crate::Server,
+    /// The S3 server, where the artifacts are in a bucket.
+    pub s3: Option<crate::s3::S3>,
 }
 
 impl Cluster {
+    /// The artifacts in a shared folder.
     pub fn start() -> Cluster {
+        Self::start_sharing(None)
+    }
+
+    /// The artifacts in `s3://ciql/lab/artifacts` on a real S3-compatible server.
+    pub fn start_with_bucket() -> Cluster {
+        Self::start_sharing(Some(crate::s3::S3::start(&[BUCKET])))
+    }
+
+    fn start_sharing(s3: Option<crate::s3::S3>) -> Cluster {
         let pg = Postgres::start();
         let url = pg.database();
         let dir = tempfile::tempdir().expect("a temp folder");
-        let artifacts = dir.path().join("artifacts");
-        let server = crate::Server::start(
+        let artifacts = Self::location(dir.path(), s3.is_some());
+        let env = s3.as_ref().map(|s| s.env()).unwrap_or_default();
+        let server = crate::Server::start_with_env(
             &dir.path().join("api"),
-            &[
-                "--database",
-                &url,
-                "--artifacts",
-                artifacts.to_str().expect("a UTF-8 temp path"),
-                "--max-concurrent-jobs",
-                "0",
-            ],
+            &["--database", &url, "--artifacts", &artifacts, "--max-concurrent-jobs", "0"],
+            &env,
         );
-        Cluster { _pg: pg, url, dir, server }
+        Cluster { _pg: pg, url, dir, server, s3 }
     }
 
-    /// The artifact folder every process of the cluster shares.
-    pub fn artifacts(&self) -> PathBuf {
-        self.dir.path().join("artifacts")
+    fn location(dir: &Path, bucket: bool) -> String {
+        if bucket {
+            format!("s3://{BUCKET}/{PREFIX}")
+        } else {
+            dir.join("artifacts").to_str().expect("a UTF-8 temp path").to_owned()
+        }
+    }
+
+    /// The artifact store every process of the cluster shares (`--artifacts`).
+    pub fn artifacts(&self) -> String {
+        Self::location(self.dir.path(), self.s3.is_some())
+    }
+
+    /// The local folder worker `name` trains in: the shared folder, or with a bucket its own
+    /// copy.
+    pub fn local_artifacts(&self, name: &str) -> PathBuf {
+        match self.s3 {
+            None => self.dir.path().join("artifacts"),
+            Some(_) => self.dir.path().join(format!("{name}-artifacts")),
+        }
     }
 
     /// `ciqld worker --name NAME` on the cluster's database and artifacts, with `extra`
     /// flags; its log is [`Cluster::log`].
     pub fn worker(&self, name: &str, extra: &[&str]) -> Worker {
+        let cache = self.local_artifacts(name);
+        let mut flags: Vec<&str> = extra.to_vec();
+        if self.s3.is_some() {
+            flags.extend(["--artifacts-cache", cache.to_str().expect("a UTF-8 temp path")]);
+        }
         Worker::start(
             &self.url,
             &self.artifacts(),
             name,
-            extra,
+            &flags,
+            &self.s3.as_ref().map(|s| s.env()).unwrap_or_default(),
             &self.dir.path().join(format!("{name}.log")),
         )
     }

@@ -276,3 +276,78 @@ async fn twenty_jobs_on_three_workers_are_each_run_by_one_worker_at_a_time() {
     assert!(attempts_total >= 22, "the two killed workers' jobs ran again: {attempts_total}");
     assert!(by_worker.len() == 3, "every worker ran jobs: {by_worker:?}");
 }
+
+/// With the artifacts in a bucket of a real S3-compatible server, the workers and the API
+/// process share nothing but the database and the bucket (each trains in and loads from its
+/// own local copy): a killed worker's job resumes on another from the run it published, the
+/// policy serves from the API process through the bucket, and an object changed in the
+/// bucket is refused.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn workers_that_share_only_a_bucket_resume_each_others_jobs_and_serve_their_policies() {
+    use ciql_tests::postgres::{BUCKET, PREFIX};
+    let cluster = Cluster::start_with_bucket();
+    let s3 = cluster.s3.as_ref().unwrap();
+    let mut c = Clients::new(cluster.server.channel().await, None);
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let settings = pb::TrainSettings { checkpoint_every: Some(200), ..quick_settings(2500) };
+    let id = create(&mut c, d.id, settings, 1).await[0];
+    let job_keys = format!("{PREFIX}/jobs/{id}/");
+
+    let mut a = worker(&cluster, "worker-a", 1);
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id, after_seq: 0 }).await.unwrap().into_inner();
+    let mut seen = Vec::new();
+    let mut saves = 0;
+    while saves < 2 {
+        let event = stream.message().await.unwrap().expect("the job ended before two saves");
+        saves +=
+            usize::from(matches!(&event.body, Some(Body::Checkpoint(k)) if k.kind == "resume"));
+        seen.push(event);
+    }
+    // A save's event is stored once the save is in the bucket.
+    assert_eq!(s3.keys(BUCKET, &job_keys), [format!("{job_keys}resume.tar")]);
+    a.signal(libc::SIGKILL);
+    a.wait();
+    let _b = worker(&cluster, "worker-b", 1);
+    while let Some(event) = stream.message().await.unwrap() {
+        seen.push(event);
+    }
+    let done = job(&mut c, id).await;
+    assert_eq!((done.state(), done.step, done.attempts), (pb::JobState::Succeeded, 2500, 2));
+    assert_eq!(check_one_worker_at_a_time(id, &seen[1..], 2), ["worker-a", "worker-b"]);
+    // worker-b's own folder started empty: it resumed from what worker-a published.
+    let resumed = seen.iter().find_map(|e| match &e.body {
+        Some(Body::Started(s)) if s.attempt == 2 => Some(s.resumed_from_step),
+        _ => None,
+    });
+    assert!(resumed.is_some_and(|s| s >= 400), "attempt 2 resumed from {resumed:?}");
+    assert!(!cluster.local_artifacts("worker-a").join(format!("jobs/{id}/last")).exists());
+    assert_eq!(
+        s3.keys(BUCKET, &job_keys),
+        ["best.tar", "last.tar", "resume.tar"].map(|k| format!("{job_keys}{k}"))
+    );
+
+    // The API process trained nothing and holds no copy: it loads the policy from the bucket.
+    let api_copy = cluster.dir.path().join("api").join("artifacts").join(format!("jobs/{id}"));
+    assert!(!api_copy.exists());
+    let act = |checkpoint: &str| pb::ActRequest {
+        policy_id: done.policy_id,
+        checkpoint: checkpoint.into(),
+        observations: vec![0.1; 50],
+        ..Default::default()
+    };
+    let best = c.policies.act(act("best")).await.unwrap().into_inner();
+    assert_eq!(best.actions.len(), 7);
+    assert!(api_copy.join("best").join("manifest.json").exists());
+    // An object changed in the bucket does not load.
+    std::fs::write(s3.object_file(BUCKET, &format!("{job_keys}last.tar")), b"not the checkpoint")
+        .unwrap();
+    let err = c.policies.act(act("last")).await.unwrap_err();
+    assert_eq!(err.code(), tonic::Code::FailedPrecondition, "{err:?}");
+    assert!(err.message().contains("does not match its recorded sha256"), "{}", err.message());
+}

@@ -95,12 +95,13 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
     let store = Store::open(&data_dir).await?;
     let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
     let (policy_id, obs_dim, label) = register(&store, &data_dir, &bench).await?;
+    let artifacts = crate::artifacts::Artifacts::folder(&data_dir)?;
     let scheduler = Scheduler::start(
         store.clone(),
         SchedulerConfig {
             max_concurrent: 1,
             max_queued: 1,
-            artifacts: data_dir.clone(),
+            artifacts: artifacts.clone(),
             assets: crate::sim::scene::assets_dir(),
             max_crashes: 3,
             worker: "bench".into(),
@@ -117,7 +118,7 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
         store.clone(),
         scheduler,
         data_dir.clone(),
-        data_dir.clone(),
+        artifacts,
         crate::sim::scene::assets_dir(),
         limits,
     );

@@ -97,7 +97,7 @@ impl Context {
         store: Store,
         scheduler: Scheduler,
         data_dir: PathBuf,
-        artifacts: PathBuf,
+        artifacts: crate::artifacts::Artifacts,
         assets: PathBuf,
         limits: Limits,
     ) -> Self {

@@ -17,6 +17,7 @@ impl From<Error> for Status {
             Error::LeaseLost(_) => Code::Aborted,
             Error::Storage(crate::error::Storage::Full) => Code::ResourceExhausted,
             Error::Storage(crate::error::Storage::ReadOnly) => Code::FailedPrecondition,
+            Error::Storage(crate::error::Storage::Unreachable) => Code::Unavailable,
             Error::Internal(cause) => {
                 tracing::error!(error = format!("{cause:#}"), "internal error");
                 return Status::internal("internal error (details are in the server log)");
@@ -101,6 +102,11 @@ mod tests {
                 Error::Storage(crate::error::Storage::ReadOnly),
                 Code::FailedPrecondition,
                 crate::error::Storage::ReadOnly.message(),
+            ),
+            (
+                Error::Storage(crate::error::Storage::Unreachable),
+                Code::Unavailable,
+                crate::error::Storage::Unreachable.message(),
             ),
         ];
         for (e, code, message) in cases {

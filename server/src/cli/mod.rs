@@ -30,9 +30,9 @@ pub struct Cli {
 pub enum Command {
     /// Open (or create) the database in the data folder, apply migrations, and serve gRPC
     /// (ciql.v1, grpc.health.v1, reflection) until SIGINT or SIGTERM.
-    Serve(ServeConfig),
-    /// Claim and train jobs from a shared database (PostgreSQL) with an artifact folder
-    /// every process reaches; serves nothing. Stops on SIGINT or SIGTERM, its running jobs
+    Serve(Box<ServeConfig>),
+    /// Claim and train jobs from a shared database (PostgreSQL) with an artifact store
+    /// (a folder or a bucket) every process reaches; serves nothing. Stops on SIGINT or SIGTERM, its running jobs
     /// saved and returned to the queue.
     Worker(crate::config::WorkerConfig),
     /// Checks and measures the simulation environments.
@@ -61,7 +61,7 @@ impl Cli {
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;
                 let served = runtime.block_on(async {
-                    let server = Server::bind(config).await?;
+                    let server = Server::bind(*config).await?;
                     // The first line on stdout is the contract with scripts and tests that
                     // pass port 0.
                     println!("ciqld: listening on {}", server.local_addr());

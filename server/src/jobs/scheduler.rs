@@ -18,6 +18,7 @@ use tokio::sync::Notify;
 
 use super::hub::EventHub;
 use super::{Event, JobState};
+use crate::artifacts::{Artifacts, Published};
 use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::learn::{parse_device, train};
@@ -30,9 +31,10 @@ pub struct SchedulerConfig {
     pub max_concurrent: usize,
     /// Jobs waiting, at most (creating more is RESOURCE_EXHAUSTED).
     pub max_queued: usize,
-    /// The artifact folder every worker reaches: checkpoints and saved runs go to
-    /// `jobs/<id>/` inside it (the data folder, unless `--artifacts` names another).
-    pub artifacts: PathBuf,
+    /// The artifact store every worker reaches: checkpoints and saved runs go to
+    /// `jobs/<id>/` in it (the data folder, unless `--artifacts` names another folder or a
+    /// bucket).
+    pub artifacts: Artifacts,
     /// robosuite's assets, for composing the scenes.
     pub assets: PathBuf,
     /// Process deaths while a job ran before it fails instead of resuming.
@@ -396,15 +398,65 @@ impl Inner {
             Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
         }
     }
+
+    /// A job that met `e` before its end: back to the queue (from its last whole save) for
+    /// a storage problem, which is not the job's fault (the scheduler then waits before it
+    /// claims anything again); failed for anything else.
+    async fn back_to_queue_or_fail(&self, claim: &Claim, e: Error) {
+        let id = claim.lease.job_id;
+        if let Error::Storage(storage) = e {
+            tracing::warn!(
+                job = id,
+                problem = storage.message(),
+                "job returned to the queue: its save could not be written"
+            );
+            *self.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
+            // The database may refuse the write too while the disk is full or read-only:
+            // keep trying, so that the job does not stay `running` with nothing running it.
+            while let Err(e) = self.store.requeue_job(&claim.lease).await {
+                if self.stopping.load(Ordering::SeqCst) {
+                    return;
+                }
+                tracing::warn!(job = id, error = %e, "returning a job to the queue; retrying in 1 s");
+                tokio::time::sleep(Duration::from_secs(1)).await;
+            }
+            return;
+        }
+        // Internal causes name server paths: they go to the log, not to the job.
+        let message = match &e {
+            Error::Internal(cause) => {
+                tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
+                "failed: an internal error (details are in the server log)".to_owned()
+            }
+            // The artifact folder's and the assets' paths mean nothing to the caller.
+            other => other
+                .to_string()
+                .replace(&self.config.artifacts.root().display().to_string(), "<artifacts>")
+                .replace(&self.config.assets.display().to_string(), "<assets>"),
+        };
+        self.finish(claim, JobState::Failed, message, None).await
+    }
 }
 
 /// Runs one claimed job to its end (or back to the queue when the server stops).
 async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     let id = job.id;
-    let out = inner.config.artifacts.join("jobs").join(id.to_string());
-    // A save this job's last worker left half-written (it died mid-save; the whole save
-    // before it stays): this worker holds the job now, so nobody else is writing it.
-    train::remove_partial_saves_of(&out);
+    let artifacts = inner.config.artifacts.clone();
+    let out = artifacts.job_dir(id);
+    // This worker holds the job now, so nobody else is writing its saves: with a bucket, the
+    // local folder becomes the bucket's copy; a save the job's last worker left half-written
+    // (it died mid-save; the whole save before it stays) goes.
+    let out2 = out.clone();
+    let fetched = crate::serving::off_executor(move || {
+        let published = artifacts.fetch_job(id)?;
+        train::remove_partial_saves_of(&out2);
+        Ok(published)
+    })
+    .await;
+    let published = match fetched {
+        Ok(published) => Arc::new(Mutex::new(published)),
+        Err(e) => return inner.back_to_queue_or_fail(claim, e).await,
+    };
     let prepared = prepare(inner, &job).await;
     let (config, demos) = match prepared {
         Ok(p) => p,
@@ -446,6 +498,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
 
     let handle = tokio::runtime::Handle::current();
     let (inner2, job2, out2, claim2) = (inner.clone(), job.clone(), out.clone(), claim.clone());
+    let published2 = published.clone();
     let trained = tokio::task::spawn_blocking(move || {
         let compiled = CompiledEnv::build(&job2.env, job2.seed, &inner2.config.assets)?;
         std::fs::create_dir_all(&out2)
@@ -529,17 +582,23 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
                         ));
                         return keep_going();
                     }
-                    train::Progress::CheckpointSaved { step, best } => (
-                        Event::Checkpoint {
-                            step: *step as u64,
-                            kind: if *best { "best" } else { "last" }.to_owned(),
-                        },
-                        JobChange::default(),
-                    ),
-                    train::Progress::RunSaved { step } => (
-                        Event::Checkpoint { step: *step as u64, kind: "resume".to_owned() },
-                        JobChange::default(),
-                    ),
+                    train::Progress::CheckpointSaved { step, best } => {
+                        publish(&inner2, &claim2, &published2);
+                        (
+                            Event::Checkpoint {
+                                step: *step as u64,
+                                kind: if *best { "best" } else { "last" }.to_owned(),
+                            },
+                            JobChange::default(),
+                        )
+                    }
+                    train::Progress::RunSaved { step } => {
+                        publish(&inner2, &claim2, &published2);
+                        (
+                            Event::Checkpoint { step: *step as u64, kind: "resume".to_owned() },
+                            JobChange::default(),
+                        )
+                    }
                 };
                 handle.block_on(inner2.record(&claim2, &event, &change));
                 true
@@ -551,41 +610,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
 
     let outcome = match trained {
         Ok(Ok(outcome)) => outcome,
-        Ok(Err(Error::Storage(storage))) => {
-            // Not the job's fault: it goes back to the queue (from its last whole save) and
-            // the scheduler waits before it claims anything again.
-            tracing::warn!(
-                job = id,
-                problem = storage.message(),
-                "job returned to the queue: its save could not be written"
-            );
-            *inner.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
-            // The database may refuse the write too while the disk is full or read-only:
-            // keep trying, so that the job does not stay `running` with nothing running it.
-            while let Err(e) = inner.store.requeue_job(&claim.lease).await {
-                if inner.stopping.load(Ordering::SeqCst) {
-                    return;
-                }
-                tracing::warn!(job = id, error = %e, "returning a job to the queue; retrying in 1 s");
-                tokio::time::sleep(Duration::from_secs(1)).await;
-            }
-            return;
-        }
-        Ok(Err(e)) => {
-            // Internal causes name server paths: they go to the log, not to the job.
-            let message = match &e {
-                Error::Internal(cause) => {
-                    tracing::error!(job = id, error = format!("{cause:#}"), "job failed");
-                    "failed: an internal error (details are in the server log)".to_owned()
-                }
-                // The data folder's and the assets' paths mean nothing to the caller.
-                other => other
-                    .to_string()
-                    .replace(&inner.config.artifacts.display().to_string(), "<artifacts>")
-                    .replace(&inner.config.assets.display().to_string(), "<assets>"),
-            };
-            return inner.finish(claim, JobState::Failed, message, None).await;
-        }
+        Ok(Err(e)) => return inner.back_to_queue_or_fail(claim, e).await,
         Err(panic) => {
             return inner
                 .finish(
@@ -623,13 +648,39 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     }
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
     let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
-    match crate::serving::policy_of(name, &outcome.checkpoints, &inner.config.artifacts) {
+    // The policy's files reach the artifact store before the policy is registered.
+    let (inner2, claim2) = (inner.clone(), claim.clone());
+    let published =
+        crate::serving::off_executor(move || publish_or_fail(&inner2, &claim2, &published)).await;
+    if let Err(e) = published {
+        return inner.back_to_queue_or_fail(claim, e).await;
+    }
+    match crate::serving::policy_of(name, &outcome.checkpoints, inner.config.artifacts.root()) {
         Ok(policy) => inner.finish(claim, state, String::new(), Some(policy)).await,
         Err(e) => {
             inner
                 .finish(claim, JobState::Failed, format!("registering the policy: {e}"), None)
                 .await
         }
+    }
+}
+
+/// Publishes the job's saves to the artifact store (a bucket; nothing for a folder), unless
+/// another worker holds the job now. Blocks.
+fn publish_or_fail(inner: &Inner, claim: &Claim, published: &Mutex<Published>) -> Result<()> {
+    if claim.lost.load(Ordering::SeqCst) {
+        return Ok(());
+    }
+    let mut published = published.lock().expect("published");
+    inner.config.artifacts.publish_job(claim.lease.job_id, &mut published)
+}
+
+/// The same during training: a save that could not be published stays local until the
+/// next save publishes it (a worker that takes the job over meanwhile resumes from the
+/// bucket's older save).
+fn publish(inner: &Inner, claim: &Claim, published: &Mutex<Published>) {
+    if let Err(e) = publish_or_fail(inner, claim, published) {
+        tracing::warn!(job = claim.lease.job_id, error = %e, "publishing the job's save to the artifact store; the next save tries again");
     }
 }
 

@@ -3,12 +3,13 @@
 //! Act calls that arrive while a forward pass runs are batched into the next one, so many
 //! concurrent callers cost one forward pass each round instead of one each.
 use std::collections::HashMap;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 
 use tokio::sync::oneshot;
 
+use crate::artifacts::Artifacts;
 use crate::error::{Error, Result};
 use crate::learn::learner::Learner;
 use crate::learn::{checkpoint, reward};
@@ -157,7 +158,7 @@ type Gates = HashMap<Key, Arc<tokio::sync::Mutex<()>>>;
 /// The loaded checkpoints, by (policy, kind).
 pub struct PolicyCache {
     store: Store,
-    data_dir: PathBuf,
+    artifacts: Artifacts,
     loaded: Mutex<(LoadedByKey, u64)>,
     /// One gate per checkpoint being loaded: concurrent first calls wait for one load.
     loading: Mutex<Gates>,
@@ -166,15 +167,15 @@ pub struct PolicyCache {
 
 impl std::fmt::Debug for PolicyCache {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("PolicyCache").field("data_dir", &self.data_dir).finish_non_exhaustive()
+        f.debug_struct("PolicyCache").field("artifacts", &self.artifacts).finish_non_exhaustive()
     }
 }
 
 impl PolicyCache {
-    pub fn new(store: Store, data_dir: PathBuf) -> Self {
+    pub fn new(store: Store, artifacts: Artifacts) -> Self {
         Self {
             store,
-            data_dir,
+            artifacts,
             loaded: Mutex::new((HashMap::new(), 0)),
             loading: Mutex::new(HashMap::new()),
             loads: AtomicUsize::new(0),
@@ -206,10 +207,13 @@ impl PolicyCache {
         Ok((policy, checkpoint))
     }
 
-    /// A fresh learner from a checkpoint, its files checked against the recorded sha256.
-    /// Blocks: call it off the executor.
+    /// A fresh learner from a checkpoint (from the artifact store's bucket when the local
+    /// copy is missing or stale), its files checked against the recorded sha256. Blocks:
+    /// call it off the executor.
     pub fn load_learner(&self, policy: &PolicyRow, checkpoint: &CheckpointRow) -> Result<Learner> {
-        let dir = self.data_dir.join(&checkpoint.path);
+        let current =
+            |dir: &Path| checkpoint::digest(dir).is_ok_and(|(sha, _)| sha == checkpoint.sha256);
+        let dir = self.artifacts.checkout(&checkpoint.path, current)?;
         let (sha, _) = checkpoint::digest(&dir)?;
         if sha != checkpoint.sha256 {
             return Err(Error::FailedPrecondition(format!(
@@ -414,7 +418,7 @@ mod tests {
     async fn concurrent_first_calls_load_a_checkpoint_once() {
         let dir = tempfile::tempdir().unwrap();
         let (store, id) = policy(dir.path()).await;
-        let cache = Arc::new(PolicyCache::new(store, dir.path().to_owned()));
+        let cache = Arc::new(PolicyCache::new(store, Artifacts::folder(dir.path()).unwrap()));
         let calls: Vec<_> = (0..32)
             .map(|i| {
                 let cache = cache.clone();

@@ -1,6 +1,7 @@
 //! `cluster-bench`: the wall time of one sweep of short jobs on 1, 2, ... workers sharing a
-//! real PostgreSQL server and an artifact folder, beside one `ciqld serve
-//! --max-concurrent-jobs 0`: a benchmark that prints figures, not a test.
+//! real PostgreSQL server and an artifact store (a folder, or with `--store bucket` a bucket
+//! of a real S3-compatible server, each worker with its own local copy), beside one `ciqld
+//! serve --max-concurrent-jobs 0`: a benchmark that prints figures, not a test.
 //!
 //! ```sh
 //! cargo build --release --bins && target/release/cluster-bench --jobs 8 --workers 1,3 --updates 1500
@@ -20,10 +21,12 @@ struct Args {
     workers: Vec<usize>,
     updates: u64,
     threads: Option<usize>,
+    bucket: bool,
 }
 
 fn parse() -> Args {
-    let mut args = Args { jobs: 8, workers: vec![1, 3], updates: 1500, threads: None };
+    let mut args =
+        Args { jobs: 8, workers: vec![1, 3], updates: 1500, threads: None, bucket: false };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -31,12 +34,21 @@ fn parse() -> Args {
             "--jobs" => args.jobs = value().parse().expect("--jobs N"),
             "--updates" => args.updates = value().parse().expect("--updates N"),
             "--threads" => args.threads = Some(value().parse().expect("--threads N")),
+            "--store" => {
+                args.bucket = match value().as_str() {
+                    "folder" => false,
+                    "bucket" => true,
+                    other => panic!("--store folder|bucket, not {other}"),
+                }
+            }
             "--workers" => {
                 args.workers =
                     value().split(',').map(|w| w.parse().expect("--workers 1,3")).collect()
             }
             "-h" | "--help" => {
-                println!("cluster-bench [--jobs 8] [--workers 1,3] [--updates 1500] [--threads T]");
+                println!(
+                    "cluster-bench [--jobs 8] [--workers 1,3] [--updates 1500] [--threads T] [--store folder|bucket]"
+                );
                 std::process::exit(0);
             }
             other => panic!("unknown flag {other} (see --help)"),
@@ -48,7 +60,7 @@ fn parse() -> Args {
 /// One sweep of `jobs` jobs on `workers` workers: its wall time, from the sweep's creation
 /// to its last job's success.
 async fn run(args: &Args, workers: usize) -> Duration {
-    let cluster = Cluster::start();
+    let cluster = if args.bucket { Cluster::start_with_bucket() } else { Cluster::start() };
     let mut c = Clients::new(cluster.server.channel().await, None);
     let d = c
         .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(60, 0), trajectory(70, 1)])
@@ -128,8 +140,9 @@ async fn main() {
     let base = walls[0].1.as_secs_f64();
     for (w, wall) in &walls {
         println!(
-            "{{\"jobs\": {}, \"updates\": {}, \"workers\": {w}, \"cores\": {cores}, \"wall_s\": {:.1}, \"speedup_vs_{}\": {:.2}}}",
+            "{{\"jobs\": {}, \"updates\": {}, \"store\": \"{}\", \"workers\": {w}, \"cores\": {cores}, \"wall_s\": {:.1}, \"speedup_vs_{}\": {:.2}}}",
             args.jobs,
+            if args.bucket { "bucket" } else { "folder" },
             args.updates,
             wall.as_secs_f64(),
             walls[0].0,
