@@ -44,6 +44,23 @@ async fn create(c: &mut Clients, dataset: i64, settings: pb::TrainSettings, n: u
     ids
 }
 
+/// The cluster, a client of its API process, and a dataset of two short trajectories there.
+async fn with_dataset(cluster: Cluster) -> (Cluster, Clients, i64) {
+    let mut c = Clients::new(cluster.server.channel().await, None);
+    let d = c
+        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)])
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    (cluster, c, d.id)
+}
+
+/// 2500 updates, the run saved every 200.
+fn saving_every_200() -> pb::TrainSettings {
+    pb::TrainSettings { checkpoint_every: Some(200), ..quick_settings(2500) }
+}
+
 async fn job(c: &mut Clients, id: i64) -> pb::Job {
     c.jobs.get(pb::GetJobRequest { id }).await.unwrap().into_inner()
 }
@@ -94,16 +111,8 @@ fn check_one_worker_at_a_time(id: i64, events: &[pb::JobEvent], attempts: u32) -
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_the_other() {
-    let cluster = Cluster::start();
-    let mut c = Clients::new(cluster.server.channel().await, None);
-    let d = c
-        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)])
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
-    let settings = pb::TrainSettings { checkpoint_every: Some(200), ..quick_settings(2500) };
-    let ids = create(&mut c, d.id, settings, 2).await;
+    let (cluster, mut c, d) = with_dataset(Cluster::start()).await;
+    let ids = create(&mut c, d, saving_every_200(), 2).await;
     // Nothing trains in the API process.
     tokio::time::sleep(Duration::from_secs(3)).await;
     assert_eq!(job(&mut c, ids[0]).await.state(), pb::JobState::Queued);
@@ -182,7 +191,7 @@ async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_t
     assert_eq!(act.actions.len(), 7);
     // A cancel asked of the API process reaches the worker that runs the job (at its next
     // heartbeat): a long job, cancelled once a worker runs it.
-    let long = create(&mut c, d.id, quick_settings(1_000_000), 1).await[0];
+    let long = create(&mut c, d, quick_settings(1_000_000), 1).await[0];
     let deadline = Instant::now() + Duration::from_secs(120);
     while job(&mut c, long).await.state() != pb::JobState::Running {
         assert!(Instant::now() < deadline, "the long job did not start");
@@ -285,17 +294,9 @@ async fn twenty_jobs_on_three_workers_are_each_run_by_one_worker_at_a_time() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn workers_that_share_only_a_bucket_resume_each_others_jobs_and_serve_their_policies() {
     use ciql_tests::postgres::{BUCKET, PREFIX};
-    let cluster = Cluster::start_with_bucket();
+    let (cluster, mut c, d) = with_dataset(Cluster::start_with_bucket()).await;
     let s3 = cluster.s3.as_ref().unwrap();
-    let mut c = Clients::new(cluster.server.channel().await, None);
-    let d = c
-        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0), trajectory(50, 1)])
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
-    let settings = pb::TrainSettings { checkpoint_every: Some(200), ..quick_settings(2500) };
-    let id = create(&mut c, d.id, settings, 1).await[0];
+    let id = create(&mut c, d, saving_every_200(), 1).await[0];
     let job_keys = format!("{PREFIX}/jobs/{id}/");
 
     let mut a = worker(&cluster, "worker-a", 1);

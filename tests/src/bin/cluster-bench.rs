@@ -142,8 +142,8 @@ async fn main() {
         println!(
             "{{\"jobs\": {}, \"updates\": {}, \"store\": \"{}\", \"workers\": {w}, \"cores\": {cores}, \"wall_s\": {:.1}, \"speedup_vs_{}\": {:.2}}}",
             args.jobs,
-            if args.bucket { "bucket" } else { "folder" },
             args.updates,
+            if args.bucket { "bucket" } else { "folder" },
             wall.as_secs_f64(),
             walls[0].0,
             base / wall.as_secs_f64()
