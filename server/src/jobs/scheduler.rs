@@ -582,16 +582,14 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
                         ));
                         return keep_going();
                     }
-                    train::Progress::CheckpointSaved { step, best } => {
-                        publish(&inner2, &claim2, &published2);
-                        (
-                            Event::Checkpoint {
-                                step: *step as u64,
-                                kind: if *best { "best" } else { "last" }.to_owned(),
-                            },
-                            JobChange::default(),
-                        )
-                    }
+                    // `last` and `best` reach the bucket once, before the policy registers.
+                    train::Progress::CheckpointSaved { step, best } => (
+                        Event::Checkpoint {
+                            step: *step as u64,
+                            kind: if *best { "best" } else { "last" }.to_owned(),
+                        },
+                        JobChange::default(),
+                    ),
                     train::Progress::RunSaved { step } => {
                         publish(&inner2, &claim2, &published2);
                         (
