@@ -257,9 +257,14 @@ pub struct SettingsArgs {
     pub critic_lr: Option<f64>,
     #[arg(long)]
     pub actor_lr: Option<f64>,
-    /// Both learning rates fall linearly to this fraction of theirs by the last update (1: constant).
+    /// Both learning rates fall linearly to this fraction of theirs (1: constant; default 0.1)
+    /// by update --lr-decay-updates.
     #[arg(long)]
     pub lr_end_factor: Option<f64>,
+    /// The update by which the rates reach --lr-end-factor and stay there (0, the default: the
+    /// last update).
+    #[arg(long)]
+    pub lr_decay_updates: Option<u64>,
     /// Environment steps before the first update.
     #[arg(long)]
     pub warmup: Option<u64>,

@@ -112,6 +112,8 @@ pub mod train {
     pub const CHECKPOINT_EVERY: Bound<usize> = Bound::closed("checkpoint_every", 0, 100_000_000);
     pub const REPORT_EVERY: Bound<u64> = Bound::closed("report_every", 1, 100_000_000);
     pub const LR_END_FACTOR: Bound<f64> = Bound::above("lr_end_factor", 0.0, 1.0);
+    /// 0: the decay lasts the whole run.
+    pub const LR_DECAY_UPDATES: Bound<usize> = Bound::closed("lr_decay_updates", 0, 100_000_000);
     /// Seeds of one job request (one job each).
     pub const SEEDS: Bound<usize> = Bound::closed("seeds", 1, 1000);
 }

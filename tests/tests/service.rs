@@ -777,6 +777,14 @@ async fn bad_input_gets_its_status_code_and_names_its_field_and_loses_nothing_wi
         ..job("ciql-a", "", vec![good.id])
     };
     expect(c.jobs.create(bad_decay).await, Code::InvalidArgument, "settings.lr_end_factor");
+    let long_decay = pb::CreateJobRequest {
+        settings: Some(pb::TrainSettings {
+            lr_decay_updates: Some(u64::MAX),
+            ..quick_settings(10)
+        }),
+        ..job("ciql-a", "", vec![good.id])
+    };
+    expect(c.jobs.create(long_decay).await, Code::InvalidArgument, "settings.lr_decay_updates");
     let zero = pb::CreateJobRequest {
         settings: Some(pb::TrainSettings { updates: Some(0), ..quick_settings(10) }),
         ..job("ciql-a", "", vec![good.id])

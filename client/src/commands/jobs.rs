@@ -23,6 +23,7 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         critic_lr: a.critic_lr,
         actor_lr: a.actor_lr,
         lr_end_factor: a.lr_end_factor,
+        lr_decay_updates: a.lr_decay_updates,
         warmup_steps: a.warmup,
         warmup_policy: a.warmup_policy.clone().unwrap_or_default(),
         distinct_agent_batches: a.agent_batches_with_replacement.then_some(false),

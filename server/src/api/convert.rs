@@ -304,6 +304,7 @@ pub fn train_settings(s: &pb::TrainSettings) -> Result<(Overrides, u64)> {
         test_horizon: small(s.test_horizon),
         checkpoint_every: large(s.checkpoint_every),
         lr_end_factor: s.lr_end_factor,
+        lr_decay_updates: large(s.lr_decay_updates),
         precision: named(&s.precision, PrecisionSetting::parse)?,
         overlap: s.overlap,
     };

@@ -55,10 +55,14 @@ pub struct TrainArgs {
     /// Two Q networks, their minimum used (every preset: one, as the paper).
     #[arg(long)]
     twin_critic: bool,
-    /// Both learning rates fall linearly to this fraction of the preset's by the last update
-    /// (every preset: 1, constant).
+    /// Both learning rates fall linearly to this fraction of the preset's by update
+    /// --lr-decay-updates (default preset 0.1; paper and iq-learn 1, constant).
     #[arg(long)]
     lr_end_factor: Option<f64>,
+    /// The update by which the rates reach --lr-end-factor and stay there (0, the default: the
+    /// last update).
+    #[arg(long)]
+    lr_decay_updates: Option<usize>,
     /// Environment steps before the first update (every preset: 2000).
     #[arg(long)]
     warmup: Option<usize>,
@@ -158,6 +162,7 @@ impl TrainArgs {
             test_horizon: self.test_horizon,
             checkpoint_every: self.checkpoint_every,
             lr_end_factor: self.lr_end_factor,
+            lr_decay_updates: self.lr_decay_updates,
             precision: named(&self.precision, PrecisionSetting::parse)?,
             overlap: self.no_overlap.then_some(false),
             ..Overrides::default()

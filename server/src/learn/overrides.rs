@@ -43,6 +43,7 @@ pub struct Overrides {
     pub test_horizon: Option<usize>,
     pub checkpoint_every: Option<usize>,
     pub lr_end_factor: Option<f64>,
+    pub lr_decay_updates: Option<usize>,
     pub precision: Option<PrecisionSetting>,
     pub overlap: Option<bool>,
 }
@@ -92,6 +93,7 @@ impl Overrides {
         set(&mut c.test_horizon, &self.test_horizon);
         set(&mut c.checkpoint_every, &self.checkpoint_every);
         set(&mut c.lr_end_factor, &self.lr_end_factor);
+        set(&mut c.lr_decay_updates, &self.lr_decay_updates);
         set(&mut c.precision, &self.precision);
         set(&mut c.overlap, &self.overlap);
         c.confidence = confidence;

@@ -88,10 +88,15 @@ pub struct TrainConfig {
     /// Save the whole run (for exact resume) every this many updates. Default 10 000.
     pub checkpoint_every: usize,
     /// Both learning rates fall linearly from the preset's values at the first update to
-    /// this fraction of them at the last (PyTorch's `LinearLR` end_factor); 1 keeps them
-    /// constant. Default 1.
+    /// this fraction of them at update `lr_decay_updates` (PyTorch's `LinearLR` end_factor)
+    /// and stay there; 1 keeps them constant. Default 0.1 (the default preset; `paper` and
+    /// `iq-learn`: 1).
     #[serde(default = "one")]
     pub lr_end_factor: f64,
+    /// The update at which the decay reaches `lr_end_factor` (a floor after it); 0: the last
+    /// update. Default 0.
+    #[serde(default)]
+    pub lr_decay_updates: usize,
     /// The update's matmuls: auto (bf16 where the CPU multiplies it natively), fp32 or bf16
     /// ([`crate::learn::precision`]). Default auto.
     #[serde(default)]
@@ -190,6 +195,7 @@ impl TrainConfig {
         b::TEST_HORIZON.check(self.test_horizon)?;
         b::CHECKPOINT_EVERY.check(self.checkpoint_every)?;
         b::LR_END_FACTOR.check(self.lr_end_factor)?;
+        b::LR_DECAY_UPDATES.check(self.lr_decay_updates)?;
         self.learner.validate()?;
         self.confidence.validate().map_err(|e| e.within("confidence"))
     }
@@ -270,6 +276,7 @@ impl TrainConfig {
             seed: 0,
             checkpoint_every: 10_000,
             lr_end_factor: 1.0,
+            lr_decay_updates: 0,
             precision: PrecisionSetting::Auto,
             overlap: true,
         }
@@ -338,13 +345,13 @@ pub struct TrainOutcome {
     pub checkpoints: Vec<(&'static str, checkpoint::Saved)>,
 }
 
-/// The learning-rate factor at update `step` of `updates` (1-based): 1 at the first, `end` at
-/// the last, linear between.
-fn lr_scale(step: usize, updates: usize, end: f64) -> f64 {
-    if updates <= 1 {
-        return 1.0;
+/// The learning-rate factor at update `step` (1-based) of a decay that lasts `horizon`
+/// updates: 1 at the first, `end` at update `horizon`, linear between, `end` after.
+fn lr_scale(step: usize, horizon: usize, end: f64) -> f64 {
+    if horizon <= 1 {
+        return if step > 1 { end } else { 1.0 };
     }
-    let t = (step.saturating_sub(1)) as f64 / (updates - 1) as f64;
+    let t = (step.saturating_sub(1)) as f64 / (horizon - 1) as f64;
     1.0 + (end - 1.0) * t.min(1.0)
 }
 
@@ -631,8 +638,12 @@ pub fn train(
                 }
             });
         }
+        let decay = match config.lr_decay_updates {
+            0 => config.updates,
+            n => n,
+        };
         for step in first_step..=config.updates {
-            learner.set_lr_scale(lr_scale(step, config.updates, config.lr_end_factor));
+            learner.set_lr_scale(lr_scale(step, decay, config.lr_end_factor));
             let metrics = if config.overlap {
                 // The batches first: the steps' transitions are for the next update.
                 let (expert_batch, agent_batch) = (
@@ -830,6 +841,16 @@ mod tests {
         assert!((lr_scale(101, 101, 0.1) - 0.1).abs() < 1e-12);
         assert_eq!(lr_scale(40, 101, 1.0), 1.0);
         assert_eq!(lr_scale(1, 1, 0.1), 1.0);
+    }
+
+    #[test]
+    fn a_shorter_decay_holds_its_end_factor_after_it() {
+        // Over 61 updates to 0.1: 1 - 0.9 * 30/60 = 0.55 at update 31, 0.1 from 61 on.
+        assert!((lr_scale(31, 61, 0.1) - 0.55).abs() < 1e-12);
+        assert!((lr_scale(61, 61, 0.1) - 0.1).abs() < 1e-12);
+        assert!((lr_scale(250_000, 61, 0.1) - 0.1).abs() < 1e-12);
+        // A one-update decay: the first update at the full rate, the floor from the second.
+        assert_eq!(lr_scale(2, 1, 0.25), 0.25);
     }
 
     #[test]
@@ -1031,6 +1052,14 @@ mod tests {
             }
         }
         assert!(TrainConfig::new(Algorithm::CiqlA).validate().is_ok());
+        let long =
+            TrainConfig { lr_decay_updates: 100_000_001, ..TrainConfig::new(Algorithm::CiqlA) };
+        match long.validate() {
+            Err(crate::error::Error::InvalidArgument { field, .. }) => {
+                assert_eq!(field, "lr_decay_updates")
+            }
+            other => panic!("{other:?}"),
+        }
     }
 
     fn lift() -> CompiledEnv {
