@@ -227,6 +227,16 @@ impl TrainConfig {
         demos + agent + networks + activations + FIXED
     }
 
+    /// The learning-rate factor at update `step` (1-based): the decay to `lr_end_factor` over
+    /// `lr_decay_updates` updates (0: the whole run), held after it.
+    pub fn lr_factor(&self, step: usize) -> f64 {
+        let horizon = match self.lr_decay_updates {
+            0 => self.updates,
+            n => n,
+        };
+        lr_scale(step, horizon, self.lr_end_factor)
+    }
+
     /// The precision the updates run in on `device` (`auto` resolved on this CPU).
     pub fn resolved_precision(&self, device: Device) -> Precision {
         self.precision.resolve(device, cpu_has_bf16())
@@ -638,12 +648,8 @@ pub fn train(
                 }
             });
         }
-        let decay = match config.lr_decay_updates {
-            0 => config.updates,
-            n => n,
-        };
         for step in first_step..=config.updates {
-            learner.set_lr_scale(lr_scale(step, decay, config.lr_end_factor));
+            learner.set_lr_scale(config.lr_factor(step));
             let metrics = if config.overlap {
                 // The batches first: the steps' transitions are for the next update.
                 let (expert_batch, agent_batch) = (
@@ -851,6 +857,15 @@ mod tests {
         assert!((lr_scale(250_000, 61, 0.1) - 0.1).abs() < 1e-12);
         // A one-update decay: the first update at the full rate, the floor from the second.
         assert_eq!(lr_scale(2, 1, 0.25), 0.25);
+        // A run's factor: over the whole run when lr_decay_updates is 0, else over its own.
+        let run =
+            TrainConfig { updates: 101, lr_end_factor: 0.1, ..TrainConfig::new(Algorithm::CiqlA) };
+        assert!((run.lr_factor(51) - 0.55).abs() < 1e-12);
+        assert!((run.lr_factor(101) - 0.1).abs() < 1e-12);
+        let floor = TrainConfig { lr_decay_updates: 61, ..run };
+        assert!((floor.lr_factor(31) - 0.55).abs() < 1e-12);
+        assert!((floor.lr_factor(51) - 0.1 - 0.9 * 10.0 / 60.0).abs() < 1e-12);
+        assert!((floor.lr_factor(101) - 0.1).abs() < 1e-12);
     }
 
     #[test]
