@@ -339,8 +339,12 @@ enum SweepCommand {
     Cancel { id: i64 },
     /// The paper's reports over the sweep: Table I, success against theta_n, alignment,
     /// completion time and table touches; writes report.md and the figures into --out.
+    /// Several sweeps run with the same settings (a study extended by later sweeps with more
+    /// seeds, datasets or learners) report as one: `ciql sweep report 2 3 5`.
     Report {
-        id: i64,
+        /// One or more sweeps (at most 20); no cell may be in two of them.
+        #[arg(required = true)]
+        ids: Vec<i64>,
         /// Folder for report.md, success_vs_theta.png and alignment.png.
         #[arg(long)]
         out: Option<PathBuf>,
@@ -558,8 +562,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sweep(SweepCommand::Show { id }) => sweeps::show(&conn, id).await,
         Command::Sweep(SweepCommand::Watch { id }) => sweeps::watch(&conn, id).await,
         Command::Sweep(SweepCommand::Cancel { id }) => sweeps::cancel(&conn, id).await,
-        Command::Sweep(SweepCommand::Report { id, out }) => {
-            sweeps::report(&conn, id, out.as_deref()).await
+        Command::Sweep(SweepCommand::Report { ids, out }) => {
+            sweeps::report(&conn, &ids, out.as_deref()).await
         }
         Command::Eval(a) => policies::eval(&conn, a).await,
     }

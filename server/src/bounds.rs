@@ -168,6 +168,15 @@ pub mod datasets {
     pub const COMBINE_PARTS: Bound<usize> = Bound::closed("dataset_ids", 1, 100);
 }
 
+/// Sweeps: their reports.
+pub mod sweeps {
+    use super::Bound;
+
+    /// Sweeps one report pools (their jobs together at most
+    /// [`crate::jobs::sweep::MAX_SWEEP_JOBS`]).
+    pub const REPORT_SWEEPS: Bound<usize> = Bound::closed("ids", 1, 20);
+}
+
 /// Videos: a policy's rollouts, a dataset's replays.
 pub mod video {
     use super::Bound;

@@ -1,5 +1,6 @@
 //! A small sweep end to end: created and watched with `ciql sweep`, every job run by the
-//! scheduler, reported as the paper's tables with figures; bad grids refused by field.
+//! scheduler, reported as the paper's tables with figures, alone and with a later sweep
+//! that extends it; bad grids and sweeps run otherwise refused by field.
 use ciql_proto::v1 as pb;
 use ciql_tests::grpc::{Clients, quick_settings};
 use ciql_tests::{Server, stdout};
@@ -63,17 +64,7 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     );
 
     // 2 algorithms x 1 dataset x 2 angles x 1 seed = 4 jobs, watched to the end.
-    let created = server.ciql(&[
-        "sweep",
-        "create",
-        "--name",
-        "small",
-        "--algorithms",
-        "iq-learn,ciql-a",
-        "--datasets",
-        &dataset,
-        "--theta-n",
-        "30,60",
+    let tiny = [
         "--updates",
         "100",
         "--batch",
@@ -91,7 +82,20 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         "--test-horizon",
         "30",
         "--watch",
-    ]);
+    ];
+    let grid = [
+        "sweep",
+        "create",
+        "--name",
+        "small",
+        "--algorithms",
+        "iq-learn,ciql-a",
+        "--datasets",
+        &dataset,
+        "--theta-n",
+        "30,60",
+    ];
+    let created = server.ciql(&[&grid[..], &tiny].concat());
     assert!(
         created.status.success(),
         "{}\n{}",
@@ -140,6 +144,35 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         assert!(bytes.starts_with(b"\x89PNG"), "{png}");
     }
 
+    // A later sweep with the same settings extends the study: one report over both.
+    let more = ["sweep", "create", "--name", "more", "--algorithms", "ciql-a", "--datasets"];
+    let more = server.ciql(&[&more[..], &[&dataset, "--seeds", "1"], &tiny].concat());
+    assert!(more.status.success(), "{}", String::from_utf8_lossy(&more.stderr));
+    let more_id = json(&server.ciql(&["sweep", "list", "--json"]))[0]["id"].to_string();
+    assert_ne!(more_id, id);
+    let both = json(&server.ciql(&["sweep", "report", &id, &more_id, "--json"]));
+    assert_eq!(
+        both["sweep_ids"],
+        serde_json::json!([id.parse::<i64>().unwrap(), more_id.parse::<i64>().unwrap()])
+    );
+    assert_eq!(both["jobs_counted"].as_u64(), Some(5));
+    let cells = &both["success_by_dataset"][0]["cells"];
+    assert_eq!((cells[0]["n"].as_u64(), cells[1]["n"].as_u64()), (Some(1), Some(2)), "{both}");
+    assert!(
+        both["markdown"]
+            .as_str()
+            .unwrap()
+            .starts_with(&format!("# Sweeps {id} (small), {more_id} (more)"))
+    );
+    let twice = server.ciql(&["sweep", "report", &id, &id]);
+    assert!(!twice.status.success());
+    assert!(
+        String::from_utf8_lossy(&twice.stderr)
+            .contains(&format!("ids[1]: sweep {id} is named twice")),
+        "{}",
+        String::from_utf8_lossy(&twice.stderr)
+    );
+
     // A second sweep cancelled as a whole.
     let long = json(&server.ciql(&[
         "sweep",
@@ -162,4 +195,23 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
     let watched = server.ciql(&["sweep", "watch", &long_id]);
     assert!(!watched.status.success(), "a cancelled sweep's watch exits non-zero");
     assert!(stdout(&watched).contains("2 cancelled"), "{}", stdout(&watched));
+    // Its settings are not the first sweep's: one report of both is refused, naming them.
+    let e = sweeps
+        .report(pb::ReportSweepsRequest {
+            ids: vec![id.parse().unwrap(), long_id.parse().unwrap()],
+        })
+        .await
+        .unwrap_err();
+    assert_eq!(e.code(), Code::InvalidArgument, "{e:?}");
+    assert!(
+        e.message().starts_with("ids[1]: sweep ")
+            && e.message().contains("updates (100 against 1000000)"),
+        "{e:?}"
+    );
+    let e = sweeps.report(pb::ReportSweepsRequest { ids: vec![] }).await.unwrap_err();
+    assert_eq!(
+        (e.code(), e.message().starts_with("ids: 0 is outside")),
+        (Code::InvalidArgument, true),
+        "{e:?}"
+    );
 }

@@ -175,19 +175,26 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     follow(open, handle, |_| {}, detached).await
 }
 
-pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<ExitCode> {
-    let r = client(conn).report(conn.request(pb::GetSweepRequest { id })?).await?.into_inner();
+pub async fn report(conn: &Conn, ids: &[i64], out: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let request = pb::ReportSweepsRequest { ids: ids.to_vec() };
+    let r = client(conn).report(conn.request(request)?).await?.into_inner();
     let mut written = Vec::new();
     if let Some(dir) = out {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let md = dir.join("report.md");
         std::fs::write(&md, &r.markdown).with_context(|| format!("writing {}", md.display()))?;
+        let what = match ids {
+            [id] => format!("sweep {id}"),
+            _ => {
+                format!("sweeps {}", ids.iter().map(i64::to_string).collect::<Vec<_>>().join(", "))
+            }
+        };
         let theta = dir.join("success_vs_theta.png");
         crate::plot::success_against_theta(
             &theta,
             &r.algorithms,
             &r.success_by_theta,
-            &format!("sweep {id}: grasp success against theta_n"),
+            &format!("{what}: grasp success against theta_n"),
         )?;
         let alignment = dir.join("alignment.png");
         crate::plot::alignment_by_algorithm(
@@ -195,20 +202,25 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
             &r.algorithms,
             &r.alignment,
             &r.algorithms_summary,
-            &format!("sweep {id}: recovered return against length"),
+            &format!("{what}: recovered return against length"),
         )?;
         written = vec![md, theta, alignment];
-        // One panel of learning curves per job, in the grid's order.
-        let sweep = client(conn).get(conn.request(pb::GetSweepRequest { id })?).await?.into_inner();
-        if sweep.jobs.len() > MAX_CURVE_PANELS {
+        // One panel of learning curves per job, in the sweeps' and then the grid's order.
+        let mut jobs = Vec::new();
+        for &id in ids {
+            let sweep =
+                client(conn).get(conn.request(pb::GetSweepRequest { id })?).await?.into_inner();
+            jobs.extend(sweep.jobs);
+        }
+        if jobs.len() > MAX_CURVE_PANELS {
             eprintln!(
-                "curves_by_cell.png left out: the sweep has {} jobs, a figure draws at most {MAX_CURVE_PANELS} (ciql jobs --plot draws a chosen few)",
-                sweep.jobs.len()
+                "curves_by_cell.png left out: the report has {} jobs, a figure draws at most {MAX_CURVE_PANELS} (ciql jobs --plot draws a chosen few)",
+                jobs.len()
             );
             return print_report(conn, &r, &written);
         }
-        let mut cells = Vec::with_capacity(sweep.jobs.len());
-        for j in &sweep.jobs {
+        let mut cells = Vec::with_capacity(jobs.len());
+        for j in &jobs {
             let name = format!(
                 "{} d{} t{} s{} (job {})",
                 j.algorithm, j.dataset_id, j.theta_n_deg, j.seed, j.job_id
@@ -219,7 +231,7 @@ pub async fn report(conn: &Conn, id: i64, out: Option<&Path>) -> anyhow::Result<
         crate::plot::success_by_cell(
             &curves,
             &cells,
-            &format!("sweep {id}: screening lift (line) and re-test grasp (95% intervals)"),
+            &format!("{what}: screening lift (line) and re-test grasp (95% intervals)"),
         )?;
         written.push(curves);
     }
@@ -250,7 +262,7 @@ fn print_report(
         println!(
             "{}",
             json!({
-                "sweep_id": r.sweep_id, "algorithms": r.algorithms, "jobs_counted": r.jobs_counted, "jobs_left_out": r.jobs_left_out,
+                "sweep_id": r.sweep_id, "sweep_ids": r.sweep_ids, "algorithms": r.algorithms, "jobs_counted": r.jobs_counted, "jobs_left_out": r.jobs_left_out,
                 "success_by_dataset": rows(&r.success_by_dataset), "success_by_theta": rows(&r.success_by_theta),
                 "algorithms_summary": r.algorithms_summary.iter().map(|s| json!({
                     "algorithm": s.algorithm, "pearson_return_length": s.pearson_return_length, "completion_steps": stat(&s.completion_steps),

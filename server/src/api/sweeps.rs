@@ -93,18 +93,39 @@ impl SweepsApi {
         Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
     }
 
-    async fn report(&self, id: i64) -> Result<pb::SweepReport> {
-        let sweep = self.ctx.store.sweep(id).await?;
+    async fn report(&self, ids: &[i64]) -> Result<pb::SweepReport> {
+        crate::bounds::sweeps::REPORT_SWEEPS.check(ids.len())?;
+        let mut sweeps: Vec<SweepRow> = Vec::with_capacity(ids.len());
+        for (i, &id) in ids.iter().enumerate() {
+            if ids[..i].contains(&id) {
+                return Err(Error::invalid(
+                    format!("ids[{i}]"),
+                    format!("sweep {id} is named twice"),
+                ));
+            }
+            sweeps.push(self.ctx.store.sweep(id).await?);
+        }
+        let jobs: usize = sweeps.iter().map(|s| s.jobs.len()).sum();
+        if jobs > sweep::MAX_SWEEP_JOBS {
+            return Err(Error::ResourceExhausted(format!(
+                "the sweeps have {jobs} jobs; a report pools at most {}",
+                sweep::MAX_SWEEP_JOBS
+            )));
+        }
+        report::check_poolable(&sweeps)?;
         let (finished, left_out) =
-            report::gather(&self.ctx.store, &self.ctx.policies, &sweep).await?;
+            report::gather(&self.ctx.store, &self.ctx.policies, &sweeps).await?;
         let r = report::build(&finished, left_out);
-        let markdown = report::markdown(&format!("Sweep {} ({})", sweep.id, sweep.name), &r);
+        let names: Vec<String> = sweeps.iter().map(|s| format!("{} ({})", s.id, s.name)).collect();
+        let title = format!("Sweep{} {}", if names.len() > 1 { "s" } else { "" }, names.join(", "));
+        let markdown = report::markdown(&title, &r);
         let row = |key: String, cells: &[report::Stat]| pb::TableRow {
             key,
             cells: cells.iter().map(stat_to_pb).collect(),
         };
         Ok(pb::SweepReport {
-            sweep_id: sweep.id,
+            sweep_id: ids[0],
+            sweep_ids: ids.to_vec(),
             algorithms: r.algorithms.clone(),
             success_by_dataset: r.by_dataset.iter().map(|(d, c)| row(d.clone(), c)).collect(),
             success_by_theta: r.by_theta.iter().map(|(t, c)| row(format!("{t}"), c)).collect(),
@@ -188,8 +209,8 @@ impl Sweeps for SweepsApi {
 
     async fn report(
         &self,
-        request: Request<pb::GetSweepRequest>,
+        request: Request<pb::ReportSweepsRequest>,
     ) -> Result<Response<pb::SweepReport>, Status> {
-        Ok(Response::new(self.report(request.into_inner().id).await?))
+        Ok(Response::new(self.report(&request.into_inner().ids).await?))
     }
 }

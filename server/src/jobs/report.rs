@@ -9,18 +9,19 @@ use crate::learn::objectives::Algorithm;
 use crate::learn::reward;
 use crate::learn::train::Evaluation;
 use crate::serving::PolicyCache;
-use crate::store::{Store, SweepRow};
+use crate::store::{JobRow, Store, SweepCell, SweepRow};
 
-/// The sweep's succeeded jobs as report input, and how many jobs it left out (not
-/// succeeded, or without an evaluation or a policy).
+/// The sweeps' succeeded jobs as report input, and how many jobs they left out (not
+/// succeeded, or without an evaluation or a policy). Several sweeps must pass
+/// [`check_poolable`] first.
 pub async fn gather(
     store: &Store,
     policies: &Arc<PolicyCache>,
-    sweep: &SweepRow,
+    sweeps: &[SweepRow],
 ) -> Result<(Vec<Finished>, usize)> {
     let mut finished = Vec::new();
     let mut left_out = 0;
-    for (cell, job) in &sweep.jobs {
+    for (cell, job) in sweeps.iter().flat_map(|s| &s.jobs) {
         // The re-tested best (jobs from before the re-test: their last evaluation).
         let evaluation = job.best_tested.or(job.last_evaluation);
         let (Some(evaluation), Some(policy), crate::jobs::JobState::Succeeded) =
@@ -66,6 +67,98 @@ pub async fn gather(
         });
     }
     Ok((finished, left_out))
+}
+
+/// Whether one report may pool the jobs of these sweeps (in the request's order, field
+/// `ids[i]`): each job's settings but the grid's axes (algorithm, dataset, theta_n, seed)
+/// and how often it saved must be the first job's, and no cell (algorithm, dataset,
+/// theta_n, seed) may be in two sweeps. A report of a single sweep always passes.
+pub fn check_poolable(sweeps: &[SweepRow]) -> Result<()> {
+    let mut first: Option<(i64, serde_json::Value)> = None;
+    let mut cells: Vec<(&SweepCell, i64, i64)> = Vec::new();
+    for (i, sweep) in sweeps.iter().enumerate() {
+        let field = || format!("ids[{i}]");
+        for (cell, job) in &sweep.jobs {
+            let settings = pooled_settings(job);
+            match &first {
+                None => first = Some((sweep.id, settings)),
+                Some((first_sweep, expected)) => {
+                    let mut differ = Vec::new();
+                    differences("", expected, &settings, &mut differ);
+                    if !differ.is_empty() {
+                        return Err(Error::invalid(
+                            field(),
+                            format!(
+                                "sweep {}'s job {} ran with other settings than sweep {first_sweep}'s jobs: {}; a report pools only jobs run alike",
+                                sweep.id,
+                                job.id,
+                                differ.join(", ")
+                            ),
+                        ));
+                    }
+                }
+            }
+            let same = |c: &SweepCell| {
+                c.algorithm == cell.algorithm
+                    && c.dataset_id == cell.dataset_id
+                    && c.theta_n_deg == cell.theta_n_deg
+                    && c.seed == cell.seed
+            };
+            if let Some((_, other_sweep, other_job)) = cells.iter().find(|(c, ..)| same(c)) {
+                return Err(Error::invalid(
+                    field(),
+                    format!(
+                        "sweep {}'s job {} ({}, dataset {}, theta_n {}, seed {}) repeats sweep {other_sweep}'s job {other_job}",
+                        sweep.id,
+                        job.id,
+                        cell.algorithm,
+                        cell.dataset_id,
+                        cell.theta_n_deg,
+                        cell.seed
+                    ),
+                ));
+            }
+            cells.push((cell, sweep.id, job.id));
+        }
+    }
+    Ok(())
+}
+
+/// A job's environment and training settings without what a grid varies (algorithm, seed,
+/// theta_n) or what does not change the run (`checkpoint_every`), as JSON.
+fn pooled_settings(job: &JobRow) -> serde_json::Value {
+    let mut config = serde_json::to_value(&job.config).unwrap_or_default();
+    if let Some(c) = config.as_object_mut() {
+        c.remove("seed");
+        c.remove("checkpoint_every");
+        for (part, key) in [("learner", "algorithm"), ("confidence", "theta_n_deg")] {
+            if let Some(p) = c.get_mut(part).and_then(|p| p.as_object_mut()) {
+                p.remove(key);
+            }
+        }
+    }
+    serde_json::json!({ "env": job.env, "settings": config })
+}
+
+/// Where `b` differs from `a`, as `path (a's value against b's)`, settings paths without
+/// the wrapper (`settings.learner.batch` is `learner.batch`).
+fn differences(path: &str, a: &serde_json::Value, b: &serde_json::Value, out: &mut Vec<String>) {
+    use serde_json::Value;
+    match (a, b) {
+        (Value::Object(x), Value::Object(y)) => {
+            let keys = x.keys().chain(y.keys().filter(|k| !x.contains_key(*k)));
+            for k in keys {
+                let sub = match path {
+                    "" | "settings" => k.clone(),
+                    _ => format!("{path}.{k}"),
+                };
+                let null = Value::Null;
+                differences(&sub, x.get(k).unwrap_or(&null), y.get(k).unwrap_or(&null), out);
+            }
+        }
+        _ if a != b => out.push(format!("{path} ({a} against {b})")),
+        _ => {}
+    }
 }
 
 /// One succeeded job of a sweep.
@@ -361,5 +454,103 @@ mod tests {
         assert!(md.contains("| 30 | - | 40.0 ± 0.0 (n=1); [17, 69] of 10 |"), "{md}");
         assert!(md.contains("4 jobs counted") && md.contains("2 left out"));
         assert_eq!(r.summaries[1].pearson_return_length, Some(-1.0));
+    }
+
+    fn stored(id: i64, algorithm: Algorithm, seed: u64, theta: f64) -> (SweepCell, JobRow) {
+        let mut config = crate::learn::train::TrainConfig::preset("", algorithm).unwrap();
+        config.seed = seed;
+        config.confidence.theta_n_deg = theta;
+        let name = algorithm.name().to_owned();
+        let cell = SweepCell { algorithm: name.clone(), dataset_id: 1, theta_n_deg: theta, seed };
+        let job = JobRow {
+            id,
+            name: format!("job {id}"),
+            state: crate::jobs::JobState::Succeeded,
+            algorithm: name,
+            env: String::new(),
+            seed,
+            device: "cpu".into(),
+            config,
+            report_every: 100,
+            updates: 50_000,
+            step: 50_000,
+            attempts: 1,
+            cancel_requested: false,
+            last_evaluation: None,
+            best_success: None,
+            best_step: None,
+            best_tested: None,
+            message: String::new(),
+            created_at: String::new(),
+            started_at: None,
+            finished_at: None,
+            dataset_ids: vec![1],
+            policy_id: None,
+            last_seq: 0,
+            worker: None,
+        };
+        (cell, job)
+    }
+
+    fn sweep(id: i64, jobs: Vec<(SweepCell, JobRow)>) -> SweepRow {
+        SweepRow {
+            id,
+            name: format!("sweep {id}"),
+            spec: serde_json::Value::Null,
+            created_at: String::new(),
+            jobs,
+        }
+    }
+
+    fn refusal(sweeps: &[SweepRow]) -> (String, String) {
+        match check_poolable(sweeps) {
+            Err(Error::InvalidArgument { field, reason }) => (field, reason),
+            other => panic!("expected INVALID_ARGUMENT, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn sweeps_pool_when_only_the_grids_axes_and_saving_differ() {
+        let first = sweep(1, vec![stored(1, Algorithm::CiqlA, 0, 60.0)]);
+        let (cell, mut job) = stored(7, Algorithm::IqLearn, 2, 30.0);
+        job.config.checkpoint_every = 5000;
+        let other = sweep(3, vec![(cell, job), stored(8, Algorithm::CiqlA, 1, 60.0)]);
+        check_poolable(&[first.clone(), other]).unwrap();
+        check_poolable(std::slice::from_ref(&first)).unwrap();
+    }
+
+    #[test]
+    fn sweeps_run_otherwise_are_refused_naming_the_sweep_and_every_setting_that_differs() {
+        let first = sweep(1, vec![stored(1, Algorithm::CiqlA, 0, 60.0)]);
+        let (cell, mut job) = stored(9, Algorithm::CiqlA, 1, 60.0);
+        job.config.lr_decay_updates = 60_000;
+        job.config.learner.batch = 32;
+        let (field, reason) = refusal(&[first.clone(), sweep(4, vec![(cell, job)])]);
+        assert_eq!(field, "ids[1]");
+        assert_eq!(
+            reason,
+            "sweep 4's job 9 ran with other settings than sweep 1's jobs: learner.batch (256 against 32), lr_decay_updates (0 against 60000); a report pools only jobs run alike"
+        );
+        let (cell, mut job) = stored(10, Algorithm::CiqlA, 1, 60.0);
+        job.env = "other".into();
+        let (_, reason) = refusal(&[first, sweep(5, vec![(cell, job)])]);
+        assert!(reason.contains(": env (\"\" against \"other\");"), "{reason}");
+    }
+
+    #[test]
+    fn a_cell_in_two_sweeps_is_refused_naming_both_jobs() {
+        let first = sweep(1, vec![stored(1, Algorithm::CiqlA, 0, 60.0)]);
+        let second = sweep(
+            2,
+            vec![stored(5, Algorithm::CiqlA, 1, 60.0), stored(6, Algorithm::CiqlA, 0, 60.0)],
+        );
+        assert_eq!(
+            refusal(&[first, second]),
+            (
+                "ids[1]".to_owned(),
+                "sweep 2's job 6 (ciql-a, dataset 1, theta_n 60, seed 0) repeats sweep 1's job 1"
+                    .to_owned()
+            )
+        );
     }
 }
