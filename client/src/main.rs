@@ -342,7 +342,8 @@ enum SweepCommand {
     /// Several sweeps run with the same settings (a study extended by later sweeps with more
     /// seeds, datasets or learners) report as one: `ciql sweep report 2 3 5`.
     Report {
-        /// One or more sweeps (at most 20); no cell may be in two of them.
+        /// One or more sweeps (at most 20) whose jobs ran alike; no cell may be in two of
+        /// them, except as a failed or cancelled job.
         #[arg(required = true)]
         ids: Vec<i64>,
         /// Folder for report.md, success_vs_theta.png and alignment.png.

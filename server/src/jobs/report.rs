@@ -5,6 +5,7 @@
 use std::sync::Arc;
 
 use crate::error::{Error, Result};
+use crate::jobs::JobState;
 use crate::learn::objectives::Algorithm;
 use crate::learn::reward;
 use crate::learn::train::Evaluation;
@@ -24,7 +25,7 @@ pub async fn gather(
     for (cell, job) in sweeps.iter().flat_map(|s| &s.jobs) {
         // The re-tested best (jobs from before the re-test: their last evaluation).
         let evaluation = job.best_tested.or(job.last_evaluation);
-        let (Some(evaluation), Some(policy), crate::jobs::JobState::Succeeded) =
+        let (Some(evaluation), Some(policy), JobState::Succeeded) =
             (evaluation, job.policy_id, job.state)
         else {
             left_out += 1;
@@ -72,7 +73,8 @@ pub async fn gather(
 /// Whether one report may pool the jobs of these sweeps (in the request's order, field
 /// `ids[i]`): each job's settings but the grid's axes (algorithm, dataset, theta_n, seed)
 /// and how often it saved must be the first job's, and no cell (algorithm, dataset,
-/// theta_n, seed) may be in two sweeps. A report of a single sweep always passes.
+/// theta_n, seed) may be in two sweeps, except as a failed or cancelled job (a later sweep
+/// may run again what an earlier one did not finish). A report of a single sweep passes.
 pub fn check_poolable(sweeps: &[SweepRow]) -> Result<()> {
     let mut first: Option<(i64, serde_json::Value)> = None;
     let mut cells: Vec<(&SweepCell, i64, i64)> = Vec::new();
@@ -97,6 +99,9 @@ pub fn check_poolable(sweeps: &[SweepRow]) -> Result<()> {
                         ));
                     }
                 }
+            }
+            if matches!(job.state, JobState::Failed | JobState::Cancelled) {
+                continue;
             }
             let same = |c: &SweepCell| {
                 c.algorithm == cell.algorithm
@@ -465,7 +470,7 @@ mod tests {
         let job = JobRow {
             id,
             name: format!("job {id}"),
-            state: crate::jobs::JobState::Succeeded,
+            state: JobState::Succeeded,
             algorithm: name,
             env: String::new(),
             seed,
@@ -538,19 +543,27 @@ mod tests {
     }
 
     #[test]
-    fn a_cell_in_two_sweeps_is_refused_naming_both_jobs() {
+    fn a_cell_in_two_sweeps_is_refused_naming_both_jobs_unless_one_did_not_finish() {
         let first = sweep(1, vec![stored(1, Algorithm::CiqlA, 0, 60.0)]);
         let second = sweep(
             2,
             vec![stored(5, Algorithm::CiqlA, 1, 60.0), stored(6, Algorithm::CiqlA, 0, 60.0)],
         );
         assert_eq!(
-            refusal(&[first, second]),
+            refusal(&[first.clone(), second]),
             (
                 "ids[1]".to_owned(),
                 "sweep 2's job 6 (ciql-a, dataset 1, theta_n 60, seed 0) repeats sweep 1's job 1"
                     .to_owned()
             )
         );
+        // A cell one sweep did not finish may be run again by another.
+        for state in [JobState::Failed, JobState::Cancelled] {
+            let mut unfinished = first.clone();
+            unfinished.jobs[0].1.state = state;
+            let again = sweep(2, vec![stored(6, Algorithm::CiqlA, 0, 60.0)]);
+            check_poolable(&[unfinished.clone(), again.clone()]).unwrap();
+            check_poolable(&[again, unfinished]).unwrap();
+        }
     }
 }
