@@ -103,13 +103,7 @@ pub fn check_poolable(sweeps: &[SweepRow]) -> Result<()> {
             if matches!(job.state, JobState::Failed | JobState::Cancelled) {
                 continue;
             }
-            let same = |c: &SweepCell| {
-                c.algorithm == cell.algorithm
-                    && c.dataset_id == cell.dataset_id
-                    && c.theta_n_deg == cell.theta_n_deg
-                    && c.seed == cell.seed
-            };
-            if let Some((_, other_sweep, other_job)) = cells.iter().find(|(c, ..)| same(c)) {
+            if let Some((_, other_sweep, other_job)) = cells.iter().find(|(c, ..)| *c == cell) {
                 return Err(Error::invalid(
                     field(),
                     format!(
