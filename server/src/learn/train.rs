@@ -85,7 +85,9 @@ pub struct TrainConfig {
     pub test_horizon: usize,
     /// Seed of the run: networks, sampling, environment episodes.
     pub seed: u64,
-    /// Save the whole run (for exact resume) every this many updates. Default 10 000.
+    /// Save the whole run (for exact resume) every this many updates, when training ends and
+    /// after each re-test; 0: only when stopped (cancelled, or the server stopping). Default
+    /// 10 000.
     pub checkpoint_every: usize,
     /// Both learning rates fall linearly from the preset's values at the first update to
     /// this fraction of them at update `lr_decay_updates` (PyTorch's `LinearLR` end_factor)
@@ -485,8 +487,9 @@ pub struct Compute {
 }
 
 /// Runs a training from demonstrations; checkpoints go to `out/best` and `out/last`, the
-/// whole run to `out/resume` every `checkpoint_every` updates and when cancelled. With
-/// `resume`, a run saved there continues exactly where it stopped (same settings required).
+/// whole run to `out/resume` every `checkpoint_every` updates, when training ends, after each
+/// re-test (those three with `checkpoint_every` > 0) and when cancelled. With `resume`, a run
+/// saved there continues exactly where it stopped (same settings required).
 ///
 /// `compute.threads` is the number of cores the run may use. With `overlap`, each iteration samples
 /// the batches, then runs update t on this thread while the environment takes its steps on
@@ -731,11 +734,29 @@ pub fn train(
     if outcome.cancelled {
         return Ok(outcome);
     }
+    // With saves on, the whole run is saved when training ends and again after each re-test,
+    // so that a server killed while re-testing resumes at the re-tests left, not at the last
+    // periodic save (up to `checkpoint_every` updates and every re-test again).
+    let saves = config.checkpoint_every > 0 && config.test_episodes > 0;
+    if saves && first_step <= config.updates {
+        save(outcome.updates, &outcome, &learner, &lock(), &rng)?;
+        progress(&Progress::RunSaved { step: outcome.updates });
+    }
     let progress = std::cell::RefCell::new(progress);
     let stop = || !(progress.borrow_mut())(&Progress::Testing);
-    let finished = run_tests(compiled, config, out, &mut outcome, threads, &stop, &mut |test| {
-        (progress.borrow_mut())(&Progress::Tested(test.clone()))
-    })?;
+    let finished =
+        run_tests(compiled, config, out, &mut outcome, threads, &stop, &mut |test, outcome| {
+            // Reported first: killed between the two, the test runs again (and is reported
+            // twice) rather than being kept without its event.
+            if !(progress.borrow_mut())(&Progress::Tested(test.clone())) {
+                return Ok(false);
+            }
+            if saves {
+                save(outcome.updates, outcome, &learner, &lock(), &rng)?;
+                (progress.borrow_mut())(&Progress::RunSaved { step: outcome.updates });
+            }
+            Ok(true)
+        })?;
     if !finished {
         // Stopped while re-testing: the whole run is saved at its last update, with the
         // tests done so far; resumed, it tests the rest.
@@ -750,7 +771,8 @@ pub fn train(
 }
 
 /// Re-tests each kept checkpoint (oldest first) and the last, skipping those `outcome`
-/// already holds; false when `stop` or `report` asked to stop.
+/// already holds; `report` is given each test once `outcome` holds it. False when `stop` or
+/// `report` asked to stop.
 fn run_tests(
     compiled: &CompiledEnv,
     config: &TrainConfig,
@@ -758,7 +780,7 @@ fn run_tests(
     outcome: &mut TrainOutcome,
     threads: usize,
     stop: &dyn Fn() -> bool,
-    report: &mut dyn FnMut(&Test) -> bool,
+    report: &mut dyn FnMut(&Test, &TrainOutcome) -> Result<bool>,
 ) -> Result<bool> {
     if config.test_episodes == 0 {
         return Ok(true);
@@ -798,7 +820,7 @@ fn run_tests(
         }
         let test = Test { step, last, evaluation: Evaluation::pooled(&seeds), seeds };
         outcome.tests.push(test.clone());
-        if !report(&test) {
+        if !report(&test, outcome)? {
             return Ok(false);
         }
     }
@@ -1170,6 +1192,78 @@ mod tests {
                 (resumed.overlap, resumed.precision),
                 (overlap, precision.resolve(Device::Cpu, false))
             );
+        }
+    }
+
+    /// Copies folder `from` to `to` (files and folders), as a killed process leaves it.
+    fn copy_tree(from: &Path, to: &Path) {
+        std::fs::create_dir_all(to).unwrap();
+        for entry in std::fs::read_dir(from).unwrap() {
+            let entry = entry.unwrap();
+            let target = to.join(entry.file_name());
+            if entry.file_type().unwrap().is_dir() {
+                copy_tree(&entry.path(), &target);
+            } else {
+                std::fs::copy(entry.path(), target).unwrap();
+            }
+        }
+    }
+
+    #[test]
+    fn a_run_killed_while_re_testing_resumes_at_the_re_tests_it_had_left() {
+        let compiled = lift();
+        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
+            &compiled,
+            crate::demos::scripted::Quality::Better,
+            2,
+            0,
+        )
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
+        let mut config = short(true, PrecisionSetting::Fp32);
+        (config.screen_every, config.screen_episodes, config.screen_horizon) = (10, 1, 20);
+        (config.keep_top, config.test_episodes, config.test_seeds, config.test_horizon) =
+            (3, 1, 2, 20);
+        let compute = Compute { device: Device::Cpu, threads: 2 };
+        let dir = tempfile::tempdir().unwrap();
+        // The whole run, its folder copied at each save after training: what a kill (no
+        // chance to save) right after that save would leave.
+        let mut saves_after_training = Vec::new();
+        let whole =
+            train(&compiled, &demos, &config, compute, &dir.path().join("whole"), false, |p| {
+                if let Progress::RunSaved { step: 30 } = p {
+                    let copy = dir.path().join(format!("killed-{}", saves_after_training.len()));
+                    copy_tree(&dir.path().join("whole"), &copy);
+                    saves_after_training.push(copy);
+                }
+                true
+            })
+            .unwrap();
+        // Kept: 10, 20 and 30 (ties keep the later), 30 the last: tests at 10, 20 and the last,
+        // the run saved when training ended and after each test.
+        assert_eq!(whole.tests.len(), 3, "{:?}", whole.tests);
+        assert_eq!(saves_after_training.len(), 4);
+        for (done, killed) in saves_after_training.iter().enumerate() {
+            assert_eq!(saved_run_step(killed), Some(30));
+            let (mut updates, mut tested) = (0, Vec::new());
+            let resumed = train(&compiled, &demos, &config, compute, killed, true, |p| {
+                match p {
+                    Progress::Update { .. } => updates += 1,
+                    Progress::Tested(t) => tested.push(t.step),
+                    _ => {}
+                }
+                true
+            })
+            .unwrap();
+            // No update runs again, and only the tests not yet done, in the same order.
+            let left: Vec<usize> = whole.tests[done..].iter().map(|t| t.step).collect();
+            assert_eq!((updates, &tested), (0, &left), "killed after {done} tests");
+            assert_eq!(resumed.tests, whole.tests, "killed after {done} tests");
+            assert_eq!(resumed.best_step, whole.best_step);
+            assert!(!resumed.cancelled);
         }
     }
 
