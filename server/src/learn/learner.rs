@@ -287,8 +287,8 @@ pub struct Learner {
 
 impl Learner {
     /// A fresh learner (float32 updates; see [`Learner::with_precision`]). `mean_confidence`
-    /// is mean w over the whole expert set. Weights are drawn from libtorch's generator (seed
-    /// it with `tch::manual_seed`), sampling noise from a stream seeded with `seed`.
+    /// is mean w over the whole expert set. Weights are drawn from libtorch's generator seeded
+    /// with `seed`, sampling noise from a stream seeded with `seed`.
     pub fn new(
         config: LearnerConfig,
         obs_dim: usize,
@@ -299,6 +299,12 @@ impl Learner {
     ) -> Result<Self> {
         config.validate()?;
         let (o, a) = (obs_dim as i64, act_dim as i64);
+        // libtorch's generator is one per process: held from its seeding to the last draw, so
+        // that learners made at once (two jobs starting, a re-test or a policy loading beside
+        // a job starting) each draw their own seed's weights.
+        static INIT: std::sync::Mutex<()> = std::sync::Mutex::new(());
+        let _drawing = INIT.lock().unwrap_or_else(std::sync::PoisonError::into_inner);
+        tch::manual_seed(seed as i64);
         // The var stores only initialise (libtorch's generator, in a fixed order) and name
         // the variables; the networks' parameters are the flat tensors made from them.
         let (actor_vs, critic_vs, target_vs) =
@@ -677,6 +683,34 @@ pub fn random_batch(b: usize, obs_dim: usize, act_dim: usize, device: Device) ->
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn learners_made_at_once_on_several_threads_draw_their_own_seeds_weights() {
+        let config = LearnerConfig::new(Algorithm::CiqlA);
+        let weights = |seed: u64| {
+            let l = Learner::new(config.clone(), 50, 7, 0.6, Device::Cpu, seed).unwrap();
+            let values = |p: &Params| Vec::<f32>::try_from(p.flat().to_kind(Kind::Float)).unwrap();
+            (values(&l.actor_params), values(&l.critic_params))
+        };
+        let alone: Vec<_> = (0..4).map(weights).collect();
+        assert_ne!(alone[0].0, alone[1].0, "seeds 0 and 1 drew the same actor");
+        std::thread::scope(|s| {
+            let threads: Vec<_> = (0..4u64)
+                .map(|t| {
+                    let (weights, alone) = (&weights, &alone);
+                    s.spawn(move || {
+                        for k in 0..5 {
+                            let seed = (t + k) % 4;
+                            let (actor, critic) = weights(seed);
+                            let (a, c) = &alone[seed as usize];
+                            assert!(actor == *a && critic == *c, "seed {seed} on thread {t}");
+                        }
+                    })
+                })
+                .collect();
+            threads.into_iter().for_each(|t| t.join().unwrap());
+        });
+    }
 
     #[test]
     fn updates_keep_every_loss_finite_and_move_the_target_toward_the_critic() {

@@ -514,7 +514,6 @@ pub fn train(
     let threads = threads.max(1);
     let precision = config.resolved_precision(device);
     tch::set_num_threads(config.update_threads(threads) as i32);
-    tch::manual_seed(config.seed as i64);
     let mut rng = ChaCha8Rng::seed_from_u64(config.seed);
     let mut weights = confidence::score_demos(demos, &compiled.spec, &config.confidence)?;
     if config.learner.algorithm == Algorithm::IqLearnFilter {
@@ -1104,6 +1103,17 @@ mod tests {
             .expect("the Lift scene compiles (run `make deps` for the assets)")
     }
 
+    /// Two scripted Better demonstrations (seed `seed`) to train on.
+    fn two_scripted_demos(compiled: &CompiledEnv, seed: u64) -> Vec<Trajectory> {
+        use crate::demos::scripted::{Quality, generate_set};
+        generate_set(compiled, Quality::Better, 2, seed)
+            .unwrap()
+            .0
+            .into_iter()
+            .map(|d| d.obs)
+            .collect()
+    }
+
     /// A short run's settings: small networks, a few updates, saves every 10.
     fn short(overlap: bool, precision: PrecisionSetting) -> TrainConfig {
         let mut c = TrainConfig::new(Algorithm::CiqlA);
@@ -1122,17 +1132,7 @@ mod tests {
     #[test]
     fn a_resumed_run_ends_exactly_where_an_uninterrupted_one_does_with_and_without_overlap() {
         let compiled = lift();
-        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
-            &compiled,
-            crate::demos::scripted::Quality::Better,
-            2,
-            0,
-        )
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+        let demos = two_scripted_demos(&compiled, 0);
         for (overlap, precision) in [
             (true, PrecisionSetting::Fp32),
             (false, PrecisionSetting::Fp32),
@@ -1212,17 +1212,7 @@ mod tests {
     #[test]
     fn a_run_killed_while_re_testing_resumes_at_the_re_tests_it_had_left() {
         let compiled = lift();
-        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
-            &compiled,
-            crate::demos::scripted::Quality::Better,
-            2,
-            0,
-        )
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+        let demos = two_scripted_demos(&compiled, 0);
         let mut config = short(true, PrecisionSetting::Fp32);
         (config.screen_every, config.screen_episodes, config.screen_horizon) = (10, 1, 20);
         (config.keep_top, config.test_episodes, config.test_seeds, config.test_horizon) =
@@ -1273,17 +1263,7 @@ mod tests {
         // (the policy after update t-1 acts either way); only the update that first samples
         // each transition moves, so the runs differ.
         let compiled = lift();
-        let demos: Vec<Trajectory> = crate::demos::scripted::generate_set(
-            &compiled,
-            crate::demos::scripted::Quality::Better,
-            2,
-            1,
-        )
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+        let demos = two_scripted_demos(&compiled, 1);
         let dir = tempfile::tempdir().unwrap();
         let run = |overlap: bool| {
             train(
