@@ -281,6 +281,19 @@ impl Artifacts {
         Ok(())
     }
 
+    /// Once job `id` has ended (its end stored): removes the run's save, which only a resume
+    /// reads (the replay buffer and the optimisers' moments, tens of MB a job), here and
+    /// from the bucket. The checkpoints stay.
+    pub fn drop_run_save(&self, id: i64, published: &mut Published) -> Result<()> {
+        let dir = self.job_dir(id).join(RESUME);
+        match std::fs::remove_dir_all(&dir) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(Error::io(format_args!("removing {}", dir.display()), e)),
+        }
+        self.publish_job(id, published)
+    }
+
     /// The local folder of the saved folder `path` (`jobs/ID/NAME`, as policies record it),
     /// downloaded from the bucket when `current` says the local copy is missing or stale.
     pub fn checkout(&self, path: &str, current: impl FnOnce(&Path) -> bool) -> Result<PathBuf> {
@@ -643,6 +656,12 @@ mod tests {
             assert!(matches!(missing, Error::NotFound(_)), "{missing}");
             // A job the bucket has nothing of: an empty folder.
             assert_eq!(b.fetch_job(8).unwrap(), Published::default());
+            // The job ended: its run's save leaves both copies, its checkpoints stay.
+            a.drop_run_save(7, &mut published).unwrap();
+            assert_eq!(keys(&s3), ["lab/jobs/7/screened/2000.tar"]);
+            assert_eq!(saved_folders(&job).unwrap(), ["screened/2000"]);
+            assert_eq!(published.0.keys().collect::<Vec<_>>(), ["screened/2000"]);
+            a.drop_run_save(7, &mut published).unwrap();
             s3
         })
         .await
@@ -664,6 +683,9 @@ mod tests {
         save(&folder.job_dir(3).join("last"), &[("manifest.json", b"{}")]);
         folder.publish_job(3, &mut published).unwrap();
         assert_eq!(published, Published::default());
+        save(&folder.job_dir(3).join("resume"), &[("run.json", b"{}")]);
+        folder.drop_run_save(3, &mut published).unwrap();
+        assert_eq!(saved_folders(&folder.job_dir(3)).unwrap(), ["last"]);
         let dir = folder.checkout("jobs/3/last", |_| panic!("a folder is always current")).unwrap();
         assert_eq!(dir, tmp.path().join("shared/jobs/3/last"));
         assert!(dir.join("manifest.json").exists());

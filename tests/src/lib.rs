@@ -152,6 +152,16 @@ impl Drop for Server {
     }
 }
 
+/// Waits (at most 30 s) until `done` holds, for what a server does just after it has said a
+/// job ended (the stream's last event); panics naming `what` otherwise.
+pub async fn eventually(what: &str, mut done: impl FnMut() -> bool) {
+    let start = Instant::now();
+    while !done() {
+        assert!(start.elapsed() < Duration::from_secs(30), "after 30 s: {what}");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+}
+
 /// stdout of a finished command as text.
 pub fn stdout(output: &Output) -> String {
     String::from_utf8_lossy(&output.stdout).into_owned()

@@ -8,6 +8,7 @@ use std::collections::BTreeMap;
 use std::time::{Duration, Instant};
 
 use ciql_proto::v1 as pb;
+use ciql_tests::eventually;
 use ciql_tests::grpc::{Clients, quick_settings, trajectory};
 use ciql_tests::postgres::{Cluster, Worker};
 use pb::job_event::Body;
@@ -328,10 +329,10 @@ async fn workers_that_share_only_a_bucket_resume_each_others_jobs_and_serve_thei
     });
     assert!(resumed.is_some_and(|s| s >= 400), "attempt 2 resumed from {resumed:?}");
     assert!(!cluster.local_artifacts("worker-a").join(format!("jobs/{id}/last")).exists());
-    assert_eq!(
-        s3.keys(BUCKET, &job_keys),
-        ["best.tar", "last.tar", "resume.tar"].map(|k| format!("{job_keys}{k}"))
-    );
+    // The ended job's run save leaves the bucket (and worker-b's copy); the policy's stay.
+    let kept = ["best.tar", "last.tar"].map(|k| format!("{job_keys}{k}"));
+    eventually("resume.tar removed from the bucket", || s3.keys(BUCKET, &job_keys) == kept).await;
+    assert!(!cluster.local_artifacts("worker-b").join(format!("jobs/{id}/resume")).exists());
 
     // The API process trained nothing and holds no copy: it loads the policy from the bucket.
     let api_copy = cluster.dir.path().join("api").join("artifacts").join(format!("jobs/{id}"));

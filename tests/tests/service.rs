@@ -7,7 +7,7 @@ use std::time::Duration;
 use ciql_proto::v1 as pb;
 use ciql_tests::grpc::{Clients, quick_settings, trajectory};
 use ciql_tests::postgres::Db;
-use ciql_tests::{Server, generate};
+use ciql_tests::{Server, eventually, generate};
 use pb::job_event::Body;
 use tonic::Code;
 
@@ -227,6 +227,14 @@ async fn upload_score_train_watch_act_reward_evaluate_with(db: &Db) {
     );
     let kinds: Vec<&str> = policy.checkpoints.iter().map(|k| k.kind.as_str()).collect();
     assert_eq!(kinds, ["best", "last"]);
+    // The run was saved when training ended; now that the job has ended, nothing resumes it
+    // and the save goes. The checkpoints stay.
+    let job_dir = server.data_dir.join("jobs").join(job.id.to_string());
+    let saved =
+        events.iter().any(|e| matches!(&e.body, Some(Body::Checkpoint(k)) if k.kind == "resume"));
+    assert!(saved, "the run was saved when training ended");
+    eventually("the ended job's run save removed", || !job_dir.join("resume").exists()).await;
+    assert!(job_dir.join("best").is_dir() && job_dir.join("last").is_dir());
     // The policy serves the best re-tested checkpoint and says so; the job too.
     let best = &policy.checkpoints[0];
     assert_eq!((best.step, best.tested.as_ref()), (winner.step, winner.evaluation.as_ref()));

@@ -381,21 +381,31 @@ impl Inner {
         state: JobState,
         message: String,
         policy: Option<NewPolicy>,
-    ) {
+    ) -> bool {
         let id = claim.lease.job_id;
         let body = |policy_id| Event::Finished { state, message: message.clone(), policy_id };
         match self.store.finish_job(&claim.lease, state, &message, body, policy.as_ref()).await {
             Ok((policy_id, stored)) => {
                 self.hub.publish(&stored);
-                tracing::info!(job = id, state = state.as_str(), policy = policy_id, "job finished")
+                tracing::info!(
+                    job = id,
+                    state = state.as_str(),
+                    policy = policy_id,
+                    "job finished"
+                );
+                true
             }
             Err(Error::LeaseLost(_)) => {
                 tracing::warn!(
                     job = id,
                     "the job's lease passed to another worker before it ended here"
-                )
+                );
+                false
             }
-            Err(e) => tracing::error!(job = id, error = %e, "storing the end of a job"),
+            Err(e) => {
+                tracing::error!(job = id, error = %e, "storing the end of a job");
+                false
+            }
         }
     }
 
@@ -434,7 +444,7 @@ impl Inner {
                 .replace(&self.config.artifacts.root().display().to_string(), "<artifacts>")
                 .replace(&self.config.assets.display().to_string(), "<assets>"),
         };
-        self.finish(claim, JobState::Failed, message, None).await
+        self.finish(claim, JobState::Failed, message, None).await;
     }
 }
 
@@ -460,11 +470,17 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     let prepared = prepare(inner, &job).await;
     let (config, demos) = match prepared {
         Ok(p) => p,
-        Err(e) => return inner.finish(claim, JobState::Failed, e.to_string(), None).await,
+        Err(e) => {
+            inner.finish(claim, JobState::Failed, e.to_string(), None).await;
+            return;
+        }
     };
     let device = match parse_device(&job.device) {
         Ok(device) => device,
-        Err(e) => return inner.finish(claim, JobState::Failed, e.to_string(), None).await,
+        Err(e) => {
+            inner.finish(claim, JobState::Failed, e.to_string(), None).await;
+            return;
+        }
     };
     let resumed_from_step = train::saved_run_step(&out).unwrap_or(0) as u64;
     // Each job gets its share of the cores, so that concurrent jobs do not oversubscribe
@@ -610,14 +626,9 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
         Ok(Ok(outcome)) => outcome,
         Ok(Err(e)) => return inner.back_to_queue_or_fail(claim, e).await,
         Err(panic) => {
-            return inner
-                .finish(
-                    claim,
-                    JobState::Failed,
-                    format!("training stopped unexpectedly: {panic}"),
-                    None,
-                )
-                .await;
+            let message = format!("training stopped unexpectedly: {panic}");
+            inner.finish(claim, JobState::Failed, message, None).await;
+            return;
         }
     };
     if claim.lost.load(Ordering::SeqCst) {
@@ -647,19 +658,36 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     let state = if outcome.cancelled { JobState::Cancelled } else { JobState::Succeeded };
     let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
     // The policy's files reach the artifact store before the policy is registered.
-    let (inner2, claim2) = (inner.clone(), claim.clone());
-    let published =
-        crate::serving::off_executor(move || publish_or_fail(&inner2, &claim2, &published)).await;
-    if let Err(e) = published {
+    let (inner2, claim2, published2) = (inner.clone(), claim.clone(), published.clone());
+    let sent =
+        crate::serving::off_executor(move || publish_or_fail(&inner2, &claim2, &published2)).await;
+    if let Err(e) = sent {
         return inner.back_to_queue_or_fail(claim, e).await;
     }
-    match crate::serving::policy_of(name, &outcome.checkpoints, inner.config.artifacts.root()) {
-        Ok(policy) => inner.finish(claim, state, String::new(), Some(policy)).await,
+    let policy = match crate::serving::policy_of(
+        name,
+        &outcome.checkpoints,
+        inner.config.artifacts.root(),
+    ) {
+        Ok(policy) => policy,
         Err(e) => {
-            inner
-                .finish(claim, JobState::Failed, format!("registering the policy: {e}"), None)
-                .await
+            let message = format!("registering the policy: {e}");
+            inner.finish(claim, JobState::Failed, message, None).await;
+            return;
         }
+    };
+    if !inner.finish(claim, state, String::new(), Some(policy)).await {
+        return;
+    }
+    // Ended and stored: nothing resumes the run again, so its save goes (a kill before this
+    // leaves it behind, unread). The failed keep theirs, for a look at what they had.
+    let artifacts = inner.config.artifacts.clone();
+    let dropped = crate::serving::off_executor(move || {
+        artifacts.drop_run_save(id, &mut published.lock().expect("published"))
+    })
+    .await;
+    if let Err(e) = dropped {
+        tracing::warn!(job = id, error = %e, "removing the ended job's run save");
     }
 }
 
