@@ -261,8 +261,8 @@ pub struct SettingsArgs {
     /// by update --lr-decay-updates.
     #[arg(long)]
     pub lr_end_factor: Option<f64>,
-    /// The update by which the rates reach --lr-end-factor and stay there (0, the default: the
-    /// last update).
+    /// The update by which the rates reach --lr-end-factor and stay there, or the last where
+    /// the run is shorter (0: the last update; default preset 60000, the others 0).
     #[arg(long)]
     pub lr_decay_updates: Option<u64>,
     /// Environment steps before the first update.

@@ -59,8 +59,8 @@ pub struct TrainArgs {
     /// --lr-decay-updates (default preset 0.1; paper and iq-learn 1, constant).
     #[arg(long)]
     lr_end_factor: Option<f64>,
-    /// The update by which the rates reach --lr-end-factor and stay there (0, the default: the
-    /// last update).
+    /// The update by which the rates reach --lr-end-factor and stay there, or the last where
+    /// the run is shorter (0: the last update; default preset 60000, the others 0).
     #[arg(long)]
     lr_decay_updates: Option<usize>,
     /// Environment steps before the first update (every preset: 2000).

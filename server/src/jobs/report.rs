@@ -522,13 +522,13 @@ mod tests {
     fn sweeps_run_otherwise_are_refused_naming_the_sweep_and_every_setting_that_differs() {
         let first = sweep(1, vec![stored(1, Algorithm::CiqlA, 0, 60.0)]);
         let (cell, mut job) = stored(9, Algorithm::CiqlA, 1, 60.0);
-        job.config.lr_decay_updates = 60_000;
+        job.config.lr_decay_updates = 0;
         job.config.learner.batch = 32;
         let (field, reason) = refusal(&[first.clone(), sweep(4, vec![(cell, job)])]);
         assert_eq!(field, "ids[1]");
         assert_eq!(
             reason,
-            "sweep 4's job 9 ran with other settings than sweep 1's jobs: learner.batch (256 against 32), lr_decay_updates (0 against 60000); a report pools only jobs run alike"
+            "sweep 4's job 9 ran with other settings than sweep 1's jobs: learner.batch (256 against 32), lr_decay_updates (60000 against 0); a report pools only jobs run alike"
         );
         let (cell, mut job) = stored(10, Algorithm::CiqlA, 1, 60.0);
         job.env = "other".into();

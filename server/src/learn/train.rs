@@ -28,12 +28,20 @@ use crate::error::Result;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
 
-/// The default preset's learning rates fall linearly to this fraction of theirs by the last
-/// update. Measured on human Better(30), CIQL-A, 60 000 updates, the authors' protocol
+/// The default preset's learning rates fall linearly to this fraction of theirs by
+/// [`DEFAULT_LR_DECAY_UPDATES`] (the last update of a shorter run). Measured on human Better(30), CIQL-A, 60 000 updates, the authors' protocol
 /// (docs/results.md, 2026-12-17): re-tested best 50.5% and 70.5% on training seeds 1 and 2
 /// against 47.0% and 45.5% at a constant rate in the same wall time, and better last
 /// checkpoints (38.5% and 70.5% against 14.0% and 41.0%).
 pub const DEFAULT_LR_END_FACTOR: f64 = 0.1;
+
+/// The default preset's decay ends here and holds its floor after it in a longer run.
+/// Measured on human data, CIQL-A, 250 000 updates, the authors' protocol (docs/results.md,
+/// 2026-12-17/18), against the decay over the whole run on the same seed: Better(30)
+/// 71.5% against 38.5% (seed 0) and 56.5% against 48.5% (seed 1), Better-Worse(30) 71.0%
+/// against 55.0%, Worse(30) 53.5% against 71.0%: higher on three cells of four, by 10
+/// points on the mean.
+pub const DEFAULT_LR_DECAY_UPDATES: usize = 60_000;
 
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
 /// from IQ-Learn's MuJoCo settings for the optimiser (see [`LearnerConfig`]).
@@ -95,8 +103,9 @@ pub struct TrainConfig {
     /// `iq-learn`: 1).
     #[serde(default = "one")]
     pub lr_end_factor: f64,
-    /// The update at which the decay reaches `lr_end_factor` (a floor after it); 0: the last
-    /// update. Default 0.
+    /// The update at which the decay reaches `lr_end_factor` (a floor after it), or the last
+    /// update where the run is shorter; 0: the last update. Default 60 000 (the default
+    /// preset, [`DEFAULT_LR_DECAY_UPDATES`]); 0 in the others, where the rates are constant.
     #[serde(default)]
     pub lr_decay_updates: usize,
     /// The update's matmuls: auto (bf16 where the CPU multiplies it natively), fp32 or bf16
@@ -230,11 +239,11 @@ impl TrainConfig {
     }
 
     /// The learning-rate factor at update `step` (1-based): the decay to `lr_end_factor` over
-    /// `lr_decay_updates` updates (0: the whole run), held after it.
+    /// `lr_decay_updates` updates (0, or more than the run has: the whole run), held after it.
     pub fn lr_factor(&self, step: usize) -> f64 {
         let horizon = match self.lr_decay_updates {
             0 => self.updates,
-            n => n,
+            n => n.min(self.updates),
         };
         lr_scale(step, horizon, self.lr_end_factor)
     }
@@ -255,14 +264,19 @@ impl TrainConfig {
     /// Q network), 500 000 updates, warm-up by the initial policy, agent batches without
     /// replacement, screening every 1000 updates and the re-test on 10 test seeds x 100
     /// episodes. `default` lowers both learning rates linearly to [`DEFAULT_LR_END_FACTOR`]
-    /// of theirs over the run; `iq-learn` keeps them constant. Both share the rest of
+    /// of theirs over the run's first [`DEFAULT_LR_DECAY_UPDATES`] and holds them there;
+    /// `iq-learn` keeps them constant. Both share the rest of
     /// [`TrainConfig::new`].
     pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
         let learner = LearnerConfig::preset(name, algorithm)?;
         let base = Self { learner, ..Self::new(algorithm) };
         Ok(match name {
             "paper" => Self { updates: 500_000, test_seeds: 10, ..base },
-            "" | "default" => Self { lr_end_factor: DEFAULT_LR_END_FACTOR, ..base },
+            "" | "default" => Self {
+                lr_end_factor: DEFAULT_LR_END_FACTOR,
+                lr_decay_updates: DEFAULT_LR_DECAY_UPDATES,
+                ..base
+            },
             _ => base,
         })
     }
@@ -883,10 +897,15 @@ mod tests {
             TrainConfig { updates: 101, lr_end_factor: 0.1, ..TrainConfig::new(Algorithm::CiqlA) };
         assert!((run.lr_factor(51) - 0.55).abs() < 1e-12);
         assert!((run.lr_factor(101) - 0.1).abs() < 1e-12);
-        let floor = TrainConfig { lr_decay_updates: 61, ..run };
+        let floor = TrainConfig { lr_decay_updates: 61, ..run.clone() };
         assert!((floor.lr_factor(31) - 0.55).abs() < 1e-12);
         assert!((floor.lr_factor(51) - 0.1 - 0.9 * 10.0 / 60.0).abs() < 1e-12);
         assert!((floor.lr_factor(101) - 0.1).abs() < 1e-12);
+        // A decay longer than the run ends with it: the default preset's 60 000 in a short run.
+        let past_the_end = TrainConfig { lr_decay_updates: 60_000, ..run.clone() };
+        for step in [1, 51, 101] {
+            assert_eq!(past_the_end.lr_factor(step), run.lr_factor(step), "update {step}");
+        }
     }
 
     #[test]
@@ -1026,6 +1045,7 @@ mod tests {
         assert_eq!((d.learner.batch, d.updates, d.test_seeds), (256, 50_000, 2));
         // Only the default decays its learning rates (docs/results.md measured it).
         assert_eq!(d.lr_end_factor, DEFAULT_LR_END_FACTOR);
+        assert_eq!((d.lr_decay_updates, p.lr_decay_updates), (DEFAULT_LR_DECAY_UPDATES, 0));
         assert_eq!(TrainConfig::preset("", Algorithm::CiqlA).unwrap(), d);
         assert_eq!(p.lr_end_factor, 1.0);
         assert_eq!(TrainConfig::preset("iq-learn", Algorithm::CiqlA).unwrap().lr_end_factor, 1.0);
