@@ -96,6 +96,11 @@ enum Command {
     Watch { id: i64 },
     /// Cancel a job: a queued one at once, a running one at its next update.
     Cancel { id: i64 },
+    /// Put a job on hold: a queued one is not started; a running one stops at its next
+    /// update with its whole run saved. It waits in the queue until released.
+    Hold { id: i64 },
+    /// Release a held job: back in the queue, it resumes from its saved run.
+    Release { id: i64 },
     /// List trained policies with their checkpoints and metrics.
     Policies {
         /// Only the policy of this job.
@@ -543,6 +548,8 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Job { id, plot } => jobs::show(&conn, id, plot.as_deref()).await,
         Command::Watch { id } => jobs::watch(&conn, id).await,
         Command::Cancel { id } => jobs::cancel(&conn, id).await,
+        Command::Hold { id } => jobs::hold(&conn, id).await,
+        Command::Release { id } => jobs::release(&conn, id).await,
         Command::Policies { job } => policies::list(&conn, job).await,
         Command::Act(a) => {
             policies::act(

@@ -62,6 +62,16 @@ pub fn state_name(s: i32) -> &'static str {
     }
 }
 
+/// A job's state for a table: a held job says so (queued, it waits for `ciql release`;
+/// running, it stops at its next update).
+pub fn state_label(state: i32, held: bool) -> &'static str {
+    match (pb::JobState::try_from(state), held) {
+        (Ok(pb::JobState::Queued), true) => "held",
+        (Ok(pb::JobState::Running), true) => "holding",
+        _ => state_name(state),
+    }
+}
+
 pub fn state_from_name(s: &str) -> anyhow::Result<pb::JobState> {
     Ok(match s {
         "queued" => pb::JobState::Queued,
@@ -107,7 +117,7 @@ pub fn job_json(j: &pb::Job) -> Value {
         "config": serde_json::from_str::<Value>(&j.config_json).unwrap_or(Value::Null),
         "step": j.step, "updates": j.updates, "attempts": j.attempts, "worker": j.worker, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
         "best_grasp_success_rate": j.best_grasp_success_rate, "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
-        "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested,
+        "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested, "held": j.held,
     })
 }
 
@@ -140,6 +150,8 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
             json!({ "step": t.step, "last": t.last, "evaluation": evaluation_json(t.evaluation.as_ref()), "seeds": t.seeds.iter().map(|s| evaluation_json(Some(s))).collect::<Vec<_>>() }),
         ),
         Some(Body::Checkpoint(c)) => ("checkpoint", json!({ "step": c.step, "kind": c.kind })),
+        Some(Body::Held(h)) => ("held", json!({ "step": h.step })),
+        Some(Body::Released(_)) => ("released", json!({})),
         Some(Body::Finished(f)) => (
             "finished",
             json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id }),

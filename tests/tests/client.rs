@@ -245,6 +245,20 @@ fn every_command_works_against_a_real_server() {
     args.extend(QUICK);
     let queued = json(&ciql(&args));
     let long = queued[0]["id"].to_string();
+    // On hold (at once, or at its next update with its run saved), then released.
+    assert_eq!(json(&ciql(&["hold", &long, "--json"]))["held"], true);
+    let waited = std::time::Instant::now();
+    while json(&ciql(&["job", &long, "--json"]))["state"] != "queued" {
+        assert!(waited.elapsed() < Duration::from_secs(30), "the held job never left running");
+        std::thread::sleep(Duration::from_millis(100));
+    }
+    let listed = stdout(&ciql(&["jobs", "--state", "queued"]));
+    assert!(listed.lines().any(|l| l.split_whitespace().nth(2) == Some("held")), "{listed}");
+    let released = stdout(&ciql(&["release", &long]));
+    assert!(released.contains(&format!("job {long} released")), "{released}");
+    let not_held = ciql(&["release", &long]);
+    assert!(!not_held.status.success());
+    assert!(String::from_utf8_lossy(&not_held.stderr).contains("is not on hold"), "{not_held:?}");
     let cancelled = json(&ciql(&["cancel", &long, "--json"]));
     assert!(
         cancelled["cancel_requested"].as_bool().unwrap() || cancelled["state"] == "cancelled",

@@ -198,9 +198,39 @@ async fn two_workers_run_two_jobs_at_once_and_a_killed_workers_job_finishes_on_t
         assert!(Instant::now() < deadline, "the long job did not start");
         tokio::time::sleep(Duration::from_millis(100)).await;
     }
+    // A hold reaches it the same way: the worker saves the run, the job waits in the queue
+    // on hold, and once released a worker resumes it from that save.
+    let asked = Instant::now();
+    c.jobs.hold(pb::HoldJobRequest { id: long }).await.unwrap();
+    let mut stream =
+        c.jobs.watch(pb::WatchJobRequest { id: long, after_seq: 0 }).await.unwrap().into_inner();
+    let held_at = loop {
+        let event = stream.message().await.unwrap().expect("the long job ended instead of holding");
+        if let Some(Body::Held(h)) = event.body {
+            break h.step;
+        }
+    };
+    eprintln!("a hold reached the worker's job in {:?}", asked.elapsed());
+    assert!(asked.elapsed() < Duration::from_secs(30), "{:?}", asked.elapsed());
+    let deadline = Instant::now() + Duration::from_secs(30);
+    while job(&mut c, long).await.state() != pb::JobState::Queued {
+        assert!(Instant::now() < deadline, "the held job stayed running");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    c.jobs.release(pb::ReleaseJobRequest { id: long }).await.unwrap();
+    let deadline = Instant::now() + Duration::from_secs(60);
+    while job(&mut c, long).await.state() != pb::JobState::Running {
+        assert!(Instant::now() < deadline, "the released job did not start again");
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
     let asked = Instant::now();
     c.jobs.cancel(pb::CancelJobRequest { id: long }).await.unwrap();
     let events = c.watch_to_end(long, 0).await;
+    let resumed = events.iter().find_map(|e| match &e.body {
+        Some(Body::Started(s)) if s.attempt == 2 => Some(s.resumed_from_step),
+        _ => None,
+    });
+    assert_eq!(resumed, Some(held_at), "released, it resumes from its hold's save");
     let end = match events.last().and_then(|e| e.body.as_ref()) {
         Some(Body::Finished(f)) => f.state(),
         other => panic!("{other:?}"),

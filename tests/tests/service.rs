@@ -555,6 +555,125 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
     .await
 }
 
+async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_with(db: &Db) {
+    let dir = tempfile::tempdir().unwrap();
+    let server = db.start(dir.path(), &["--max-concurrent-jobs", "1"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c
+        .upload_trajectories(
+            "synthetic",
+            "iiwa-lift-v1",
+            vec![trajectory(40, 0), trajectory(50, 1)],
+        )
+        .await
+        .unwrap()
+        .dataset
+        .unwrap();
+    let create = |updates| pb::CreateJobRequest {
+        algorithm: "ciql-a".into(),
+        dataset_ids: vec![d.id],
+        settings: Some(quick_settings(updates)),
+        ..Default::default()
+    };
+    let first = c.jobs.create(create(3000)).await.unwrap().into_inner().jobs.remove(0);
+    let second = c.jobs.create(create(300)).await.unwrap().into_inner().jobs.remove(0);
+    let mut stream = c
+        .jobs
+        .watch(pb::WatchJobRequest { id: first.id, after_seq: 0 })
+        .await
+        .unwrap()
+        .into_inner();
+    while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
+
+    // Queued: on hold at once. Running: at its next update, its whole run saved.
+    let q = c.jobs.hold(pb::HoldJobRequest { id: second.id }).await.unwrap().into_inner();
+    assert_eq!((q.state(), q.held), (pb::JobState::Queued, true));
+    let r = c.jobs.hold(pb::HoldJobRequest { id: first.id }).await.unwrap().into_inner();
+    assert!(r.held, "{r:?}");
+    let mut seen = Vec::new();
+    let held_at = loop {
+        let event = stream.message().await.unwrap().expect("the job ended instead of holding");
+        if let Some(Body::Held(h)) = &event.body {
+            break h.step;
+        }
+        seen.push(event);
+    };
+    assert!(held_at > 0 && held_at < 3000, "held at {held_at}");
+    assert!(
+        seen.iter().any(
+            |e| matches!(&e.body, Some(Body::Checkpoint(k)) if k.kind == "resume" && k.step == held_at)
+        ),
+        "the run is saved at the update it holds at: {seen:?}"
+    );
+    // Held, neither job starts: the one worker stays free.
+    let get = |id| pb::GetJobRequest { id };
+    let waited = std::time::Instant::now();
+    while c.jobs.get(get(first.id)).await.unwrap().into_inner().state() != pb::JobState::Queued {
+        assert!(waited.elapsed() < Duration::from_secs(30), "the held job never left running");
+        tokio::time::sleep(Duration::from_millis(50)).await;
+    }
+    tokio::time::sleep(Duration::from_secs(3)).await;
+    for id in [first.id, second.id] {
+        let j = c.jobs.get(get(id)).await.unwrap().into_inner();
+        assert_eq!((j.state(), j.held), (pb::JobState::Queued, true), "job {id}");
+    }
+    // Holding a held job again changes nothing.
+    let before = c.jobs.get(get(first.id)).await.unwrap().into_inner();
+    let again = c.jobs.hold(pb::HoldJobRequest { id: first.id }).await.unwrap().into_inner();
+    assert_eq!(again, before);
+
+    // Released, each resumes where it was held, and ends.
+    for id in [second.id, first.id] {
+        let j = c.jobs.release(pb::ReleaseJobRequest { id }).await.unwrap().into_inner();
+        assert!(!j.held, "{j:?}");
+    }
+    let rest = c.watch_to_end(first.id, 0).await;
+    let kinds: Vec<&str> = rest
+        .iter()
+        .filter_map(|e| match &e.body {
+            Some(Body::Held(_)) => Some("held"),
+            Some(Body::Released(_)) => Some("released"),
+            Some(Body::Started(_)) => Some("started"),
+            Some(Body::Finished(_)) => Some("finished"),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(kinds, ["started", "held", "released", "started", "finished"]);
+    let resumed = rest.iter().find_map(|e| match &e.body {
+        Some(Body::Started(s)) if s.attempt == 2 => Some(s.resumed_from_step),
+        _ => None,
+    });
+    assert_eq!(resumed, Some(held_at), "it resumes from the update it was held at");
+    assert_eq!(finished(&rest).state(), pb::JobState::Succeeded);
+    let other = c.watch_to_end(second.id, 0).await;
+    assert!(matches!(&other[1].body, Some(Body::Held(h)) if h.step == 0), "{:?}", other[1]);
+    assert_eq!(finished(&other).state(), pb::JobState::Succeeded);
+    let done = c.jobs.get(get(first.id)).await.unwrap().into_inner();
+    assert_eq!((done.step, done.held), (3000, false));
+
+    // Only a job on hold is released; a finished job is not held.
+    for result in [
+        c.jobs.release(pb::ReleaseJobRequest { id: first.id }).await,
+        c.jobs.hold(pb::HoldJobRequest { id: first.id }).await,
+    ] {
+        let e = result.unwrap_err();
+        assert_eq!(e.code(), Code::FailedPrecondition, "{e:?}");
+        assert!(e.message().contains(&format!("job {}", first.id)), "{e:?}");
+    }
+    let missing = c.jobs.hold(pb::HoldJobRequest { id: 999 }).await.unwrap_err();
+    assert_eq!(missing.code(), Code::NotFound, "{missing:?}");
+}
+
+#[tokio::test]
+async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released() {
+    a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_with(&Db::sqlite()).await
+}
+
+#[tokio::test]
+async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_on_postgres() {
+    a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_with(&Db::postgres()).await
+}
+
 async fn hold_open_upload(
     c: &mut Clients,
     name: &str,

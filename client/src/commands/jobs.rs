@@ -1,4 +1,4 @@
-//! train, jobs, job, watch, cancel.
+//! train, jobs, job, watch, cancel, hold, release.
 use std::path::Path;
 use std::process::ExitCode;
 
@@ -79,7 +79,7 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
             vec![
                 j.id.to_string(),
                 j.name.clone(),
-                state_name(j.state).to_owned(),
+                output::state_label(j.state, j.held).to_owned(),
                 j.algorithm.clone(),
                 format!("{:?}", j.dataset_ids),
                 j.seed.to_string(),
@@ -241,6 +241,32 @@ pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
+pub async fn hold(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let j = client(conn).hold(conn.request(pb::HoldJobRequest { id })?).await?.into_inner();
+    if conn.json {
+        println!("{}", job_json(&j));
+    } else if j.state == i32::from(pb::JobState::Running) {
+        println!(
+            "job {id}: hold requested; it stops at its next update with its run saved, then waits until `ciql release {id}`"
+        );
+    } else {
+        println!("job {id} held at update {}: it waits until `ciql release {id}`", j.step);
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn release(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
+    let j = client(conn).release(conn.request(pb::ReleaseJobRequest { id })?).await?.into_inner();
+    if conn.json {
+        println!("{}", job_json(&j));
+    } else if j.state == i32::from(pb::JobState::Running) {
+        println!("job {id} released before it stopped: it runs on");
+    } else {
+        println!("job {id} released: back in the queue, it resumes from its saved run");
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
 /// A line above the progress bar, or on stdout where there is no bar (not a terminal).
 fn say(bar: &indicatif::ProgressBar, json: bool, line: String) {
     if json {
@@ -285,7 +311,7 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 if let Some(e) = &j.last_evaluation {
                     last_success = percent(e.grasp_success_rate);
                 }
-                bar.set_message(state_name(j.state));
+                bar.set_message(output::state_label(j.state, j.held));
             }
             Some(Body::Started(s)) => {
                 let on =
@@ -388,6 +414,18 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step))
             }
             Some(Body::Checkpoint(_)) => {}
+            Some(Body::Held(h)) => {
+                let line = format!(
+                    "held at update {} (its run is saved): it waits until `ciql release {id}`",
+                    h.step
+                );
+                bar.set_message("held");
+                say(&bar, conn.json, line);
+            }
+            Some(Body::Released(_)) => {
+                bar.set_message("queued");
+                say(&bar, conn.json, "released: back in the queue".to_owned());
+            }
             Some(Body::Finished(f)) => {
                 bar.finish_and_clear();
                 let state = state_name(f.state);

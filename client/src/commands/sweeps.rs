@@ -22,7 +22,7 @@ fn sweep_json(s: &pb::Sweep) -> Value {
         "queued": s.queued, "running": s.running, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
         "jobs": s.jobs.iter().map(|j| json!({
             "job_id": j.job_id, "algorithm": j.algorithm, "dataset_id": j.dataset_id, "theta_n_deg": j.theta_n_deg, "seed": j.seed,
-            "state": state_name(j.state), "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "policy_id": j.policy_id,
+            "state": state_name(j.state), "held": j.held, "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "policy_id": j.policy_id,
         })).collect::<Vec<_>>(),
     })
 }
@@ -57,7 +57,7 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 j.dataset_id.to_string(),
                 format!("{}", j.theta_n_deg),
                 j.seed.to_string(),
-                state_name(j.state).to_owned(),
+                output::state_label(j.state, j.held).to_owned(),
                 format!("{}/{}", j.step, j.updates),
                 j.last_evaluation
                     .as_ref()

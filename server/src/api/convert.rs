@@ -375,6 +375,7 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         started_at: j.started_at.clone().unwrap_or_default(),
         finished_at: j.finished_at.clone().unwrap_or_default(),
         cancel_requested: j.cancel_requested,
+        held: j.held,
         best_tested: j.best_tested.as_ref().map(evaluation_to_pb),
         best_step: j.best_step,
     }
@@ -430,6 +431,8 @@ pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
             seeds: seeds.iter().map(evaluation_to_pb).collect(),
         }),
         Event::Checkpoint { step, kind } => Body::Checkpoint(pb::CheckpointSaved { step, kind }),
+        Event::Held { step } => Body::Held(pb::JobHeld { step }),
+        Event::Released => Body::Released(pb::JobReleased {}),
         Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished {
             state: state_to_pb(state).into(),
             message,

@@ -1,4 +1,4 @@
-//! `ciql.v1.Jobs`: create, get, list, watch, cancel.
+//! `ciql.v1.Jobs`: create, get, list, watch, cancel, hold, release.
 use std::pin::Pin;
 use std::sync::Arc;
 
@@ -110,6 +110,24 @@ impl Jobs for JobsApi {
     ) -> Result<Response<pb::Job>, Status> {
         Ok(Response::new(convert::job_to_pb(
             &self.ctx.scheduler.cancel(request.into_inner().id).await?,
+        )))
+    }
+
+    async fn hold(
+        &self,
+        request: Request<pb::HoldJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(convert::job_to_pb(
+            &self.ctx.scheduler.hold(request.into_inner().id).await?,
+        )))
+    }
+
+    async fn release(
+        &self,
+        request: Request<pb::ReleaseJobRequest>,
+    ) -> Result<Response<pb::Job>, Status> {
+        Ok(Response::new(convert::job_to_pb(
+            &self.ctx.scheduler.release(request.into_inner().id).await?,
         )))
     }
 }

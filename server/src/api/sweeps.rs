@@ -41,6 +41,7 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
                     policy_id: job.policy_id,
                     best_tested: job.best_tested,
                     best_step: job.best_step,
+                    held: j.held,
                 }
             })
             .collect(),

@@ -55,6 +55,13 @@ pub enum Event {
         step: u64,
         kind: String,
     },
+    /// Put on hold: at once for a queued job, after its run was saved for a running one
+    /// (`step`: the update it resumes after). It waits in the queue until released.
+    Held {
+        step: u64,
+    },
+    /// Released from hold: back in the queue, to be claimed (and resumed) as any other.
+    Released,
     Finished {
         state: JobState,
         message: String,

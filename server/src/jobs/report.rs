@@ -475,6 +475,7 @@ mod tests {
             step: 50_000,
             attempts: 1,
             cancel_requested: false,
+            held: false,
             last_evaluation: None,
             best_success: None,
             best_step: None,

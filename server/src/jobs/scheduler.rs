@@ -7,7 +7,7 @@
 //! database and artifact folder: each claims different jobs (`FOR UPDATE SKIP LOCKED`), a job
 //! whose worker died is taken over once its lease runs out and resumes from its last saved
 //! run, and a worker that lost its lease finds every further write refused and stops the
-//! job. The heartbeat also carries cancel requests to the worker that runs the job.
+//! job. The heartbeat also carries cancel and hold requests to the worker that runs the job.
 use std::collections::HashMap;
 use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -23,7 +23,7 @@ use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::learn::{parse_device, train};
 use crate::sim::registry::CompiledEnv;
-use crate::store::{EventRow, Interrupted, JobChange, JobRow, Lease, NewPolicy, Store};
+use crate::store::{EventRow, Interrupted, JobChange, JobRow, Lease, NewPolicy, Renewed, Store};
 
 #[derive(Debug, Clone)]
 pub struct SchedulerConfig {
@@ -43,7 +43,7 @@ pub struct SchedulerConfig {
     pub worker: String,
     /// How long a claim holds without renewal.
     pub lease: Duration,
-    /// How often the leases are renewed (and cancel requests picked up).
+    /// How often the leases are renewed (and cancel and hold requests picked up).
     pub heartbeat: Duration,
     /// Threads each job trains with; None: the cores over `max_concurrent`.
     pub job_threads: Option<usize>,
@@ -52,11 +52,12 @@ pub struct SchedulerConfig {
     pub takeover: bool,
 }
 
-/// A claimed job's lease and its flags: cancel (asked by a caller), lost (another worker
-/// took the job over).
+/// A claimed job's lease and its flags: cancel and hold (asked by a caller), lost (another
+/// worker took the job over).
 struct Claim {
     lease: Lease,
     cancel: AtomicBool,
+    hold: AtomicBool,
     lost: AtomicBool,
 }
 
@@ -177,6 +178,40 @@ impl Scheduler {
         self.inner.store.job(id).await
     }
 
+    /// Puts job `id` on hold: at once when queued; when running, at its next update, with
+    /// its run saved, back to the queue on hold.
+    pub async fn hold(&self, id: i64) -> Result<JobRow> {
+        let (state, held) = self.inner.store.request_hold(id).await?;
+        if let Some(event) = &held {
+            self.inner.hub.publish(event);
+        }
+        if state == JobState::Running {
+            self.set_hold(id, true);
+        }
+        self.inner.store.job(id).await
+    }
+
+    /// Releases held job `id`: back in the queue, it resumes from its saved run.
+    pub async fn release(&self, id: i64) -> Result<JobRow> {
+        let (state, released) = self.inner.store.release_job(id).await?;
+        if let Some(event) = &released {
+            self.inner.hub.publish(event);
+        }
+        if state == JobState::Running {
+            self.set_hold(id, false);
+        }
+        self.inner.wake.notify_one();
+        self.inner.store.job(id).await
+    }
+
+    /// Tells job `id`, where it runs here, to stop (or not) at its next update; on another
+    /// worker, that worker's next heartbeat reads the flag.
+    fn set_hold(&self, id: i64, hold: bool) {
+        if let Some(claim) = self.inner.running.lock().expect("running jobs").get(&id) {
+            claim.hold.store(hold, Ordering::SeqCst);
+        }
+    }
+
     /// Stops scheduling; running jobs save their whole run and return to the queue, to
     /// resume at the next start. Waits up to `timeout` for them.
     pub async fn shutdown(&self, timeout: Duration) {
@@ -219,6 +254,7 @@ async fn schedule(inner: Arc<Inner>) {
                     let claim = Arc::new(Claim {
                         lease: Lease::of(&job, &inner.config.worker),
                         cancel: AtomicBool::new(job.cancel_requested),
+                        hold: AtomicBool::new(false),
                         lost: AtomicBool::new(false),
                     });
                     inner.running.lock().expect("running jobs").insert(job.id, claim.clone());
@@ -317,7 +353,8 @@ async fn take_back_expired(inner: &Inner) {
 }
 
 /// Renews this worker's leases every `heartbeat`; a job missing from the renewed ones was
-/// taken over (it stops without writing), a job flagged in the database is cancelled.
+/// taken over (it stops without writing), a job flagged in the database is cancelled or
+/// held.
 async fn heartbeat(inner: Arc<Inner>) {
     loop {
         tokio::time::sleep(inner.config.heartbeat).await;
@@ -334,8 +371,8 @@ async fn heartbeat(inner: Arc<Inner>) {
         }
         let renewed =
             inner.store.renew_leases(&inner.config.worker, inner.config.lease.as_secs_f64()).await;
-        let renewed: HashMap<i64, bool> = match renewed {
-            Ok(rows) => rows.into_iter().collect(),
+        let renewed: HashMap<i64, Renewed> = match renewed {
+            Ok(rows) => rows.into_iter().map(|r| (r.id, r)).collect(),
             Err(e) => {
                 // The lease runs on; the next beat tries again.
                 tracing::warn!(error = %e, "renewing the job leases");
@@ -345,10 +382,11 @@ async fn heartbeat(inner: Arc<Inner>) {
         let running = inner.running.lock().expect("running jobs");
         for (id, claim) in before.iter().filter_map(|id| Some((id, running.get(id)?))) {
             match renewed.get(id) {
-                Some(&cancel) => {
-                    if cancel {
+                Some(r) => {
+                    if r.cancel_requested {
                         claim.cancel.store(true, Ordering::SeqCst);
                     }
+                    claim.hold.store(r.held, Ordering::SeqCst);
                 }
                 None => {
                     if !claim.lost.swap(true, Ordering::SeqCst) {
@@ -532,6 +570,7 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
             |progress| {
                 let keep_going = || {
                     !(claim2.cancel.load(Ordering::SeqCst)
+                        || claim2.hold.load(Ordering::SeqCst)
                         || claim2.lost.load(Ordering::SeqCst)
                         || inner2.stopping.load(Ordering::SeqCst))
                 };
@@ -636,7 +675,12 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
         return;
     }
     if outcome.cancelled && !claim.cancel.load(Ordering::SeqCst) {
-        // The server is stopping: the run is saved; the job resumes at the next start.
+        // The server is stopping, or the job was put on hold: the run is saved; the job
+        // resumes at the next start, or once released.
+        if claim.hold.load(Ordering::SeqCst) {
+            let held = Event::Held { step: outcome.updates as u64 };
+            inner.record(claim, &held, &JobChange::default()).await;
+        }
         if let Err(e) = inner.store.requeue_job(&claim.lease).await {
             tracing::error!(job = id, error = %e, "returning a job to the queue");
         }

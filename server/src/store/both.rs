@@ -98,6 +98,7 @@ struct Seen {
     sweep: (String, serde_json::Value, Vec<(SweepCell, i64, JobState)>),
     requeued: Vec<(i64, JobState)>,
     cancels: Vec<String>,
+    holds: Vec<String>,
     removed: u32,
     filtered: Vec<Vec<i64>>,
 }
@@ -238,8 +239,34 @@ async fn scenario(store: &Store) -> Seen {
     let (state, cancelled) =
         store.request_cancel(sweep.jobs[0].1.id, &Event::cancelled_while_queued()).await.unwrap();
     cancels.push(format!("{state:?} {}", cancelled.is_some()));
+    // A queued job on hold is passed over until released; holding it again stores nothing.
+    let mut holds = Vec::new();
+    let (state, held) = store.request_hold(ids[1]).await.unwrap();
+    holds.push(format!("{state:?} {:?}", held.map(|e| e.body)));
+    let (state, held) = store.request_hold(ids[1]).await.unwrap();
+    holds.push(format!("{state:?} {:?}", held.map(|e| e.body)));
     let running = store.claim_next_job(start, "w2", 30.0).await.unwrap().unwrap();
-    assert_eq!(store.renew_leases("w2", 30.0).await.unwrap(), vec![(running.id, false)]);
+    assert_ne!(running.id, ids[1], "a held job is not claimed");
+    assert!(store.job(ids[1]).await.unwrap().held);
+    let (state, released) = store.release_job(ids[1]).await.unwrap();
+    holds.push(format!("{state:?} {:?}", released.map(|e| e.body)));
+    holds.push(format!("{:?}", store.release_job(ids[1]).await));
+    holds.push(format!("{:?}", store.request_hold(ids[0]).await));
+    let renewed = |id, cancel_requested, held| Renewed { id, cancel_requested, held };
+    assert_eq!(
+        store.renew_leases("w2", 30.0).await.unwrap(),
+        vec![renewed(running.id, false, false)]
+    );
+    // A running job on hold: its worker learns it at the renewal; released before it
+    // stopped, it runs on.
+    let (state, held) = store.request_hold(running.id).await.unwrap();
+    holds.push(format!("{state:?} {:?}", held.map(|e| e.body)));
+    assert_eq!(
+        store.renew_leases("w2", 30.0).await.unwrap(),
+        vec![renewed(running.id, false, true)]
+    );
+    let (state, released) = store.release_job(running.id).await.unwrap();
+    holds.push(format!("{state:?} {:?}", released.map(|e| e.body)));
     let (state, cancelled) =
         store.request_cancel(running.id, &Event::cancelled_while_queued()).await.unwrap();
     cancels.push(format!("{state:?} {}", cancelled.is_some()));
@@ -247,9 +274,10 @@ async fn scenario(store: &Store) -> Seen {
     cancels.push(format!("{done:?}"));
     assert_eq!(
         store.renew_leases("w2", 30.0).await.unwrap(),
-        vec![(running.id, true)],
+        vec![renewed(running.id, true, false)],
         "the cancel reaches the worker"
     );
+    holds.push(format!("{:?}", store.request_hold(running.id).await));
     // A lease that ran out: its job is taken back; a job another worker holds is not.
     let stale = store.claim_next_job(start, "w3", 0.0).await.unwrap().unwrap();
     tokio::time::sleep(std::time::Duration::from_millis(20)).await;
@@ -278,6 +306,9 @@ async fn scenario(store: &Store) -> Seen {
         matches!(stale_finish, Err(Error::LeaseLost(_))),
         "a taken-over job cannot be ended by its old worker"
     );
+    // A held job whose worker died goes back to the queue on hold.
+    let (state, _) = store.request_hold(again.id).await.unwrap();
+    holds.push(format!("{state:?}"));
     let mine = store
         .requeue_interrupted_jobs(
             Interrupted::OfWorker("w4"),
@@ -288,6 +319,10 @@ async fn scenario(store: &Store) -> Seen {
         .await
         .unwrap();
     assert_eq!(mine, vec![(again.id, JobState::Queued)]);
+    assert!(store.job(again.id).await.unwrap().held);
+    assert!(store.claim_next_job(start, "w5", 30.0).await.unwrap().is_none(), "it stays on hold");
+    let (state, released) = store.release_job(again.id).await.unwrap();
+    holds.push(format!("{state:?} {:?}", released.map(|e| e.body)));
     // A restart of the one process on a file: the flagged running job ends cancelled, the
     // other (its third interruption, under 5) goes back to the queue.
     store.claim_next_job(start, "w1", 30.0).await.unwrap().unwrap();
@@ -353,6 +388,7 @@ async fn scenario(store: &Store) -> Seen {
         ),
         requeued,
         cancels,
+        holds,
         removed,
         filtered,
     }
@@ -368,6 +404,27 @@ async fn every_statement_answers_the_same_on_postgres_as_on_sqlite() {
     assert_eq!(sqlite.datasets.len(), 2, "{:?}", sqlite.datasets);
     assert_eq!(sqlite.jobs.len(), 4);
     assert!(sqlite.events.len() >= 5, "{:?}", sqlite.events);
+    let h = &sqlite.holds;
+    assert_eq!(h.len(), 10, "{h:?}");
+    assert_eq!(
+        [&h[0], &h[1], &h[2], &h[5], &h[6], &h[8], &h[9]],
+        [
+            "Queued Some(Held { step: 0 })",
+            "Queued None",
+            "Queued Some(Released)",
+            "Running None",
+            "Running None",
+            "Running",
+            "Queued Some(Released)"
+        ],
+        "{h:?}"
+    );
+    assert!(
+        h[3].contains("FailedPrecondition") && h[3].contains("is not on hold (queued)"),
+        "{h:?}"
+    );
+    assert!(h[4].contains("FailedPrecondition") && h[4].contains("has already succeeded"), "{h:?}");
+    assert!(h[7].contains("FailedPrecondition") && h[7].contains("is being cancelled"), "{h:?}");
     assert_eq!(sqlite, postgres);
 }
 

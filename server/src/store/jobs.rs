@@ -30,6 +30,8 @@ pub struct JobRow {
     #[sqlx(try_from = "i64")]
     pub attempts: u32,
     pub cancel_requested: bool,
+    /// On hold: queued, no worker claims it; running, it stops at its next update.
+    pub held: bool,
     /// The newest evaluation.
     #[sqlx(json(nullable))]
     pub last_evaluation: Option<Evaluation>,
@@ -80,7 +82,7 @@ pub const EVENTS_CHANNEL: &str = "ciql_job_events";
 /// PostgreSQL's channel that jobs were queued (new, or back in the queue).
 pub const QUEUED_CHANNEL: &str = "ciql_jobs_queued";
 
-/// A worker's hold on a claimed job: its name and the claim's attempt number (each claim
+/// A worker's claim on a job: its name and the claim's attempt number (each claim
 /// counts one more). Every write about a running job carries it; after another claim took
 /// the job over, the write changes nothing and answers [`Error::LeaseLost`].
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -96,13 +98,21 @@ impl Lease {
     }
 }
 
+/// A running job whose lease [`Store::renew_leases`] extended, with what callers asked of it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, sqlx::FromRow)]
+pub struct Renewed {
+    pub id: i64,
+    pub cancel_requested: bool,
+    pub held: bool,
+}
+
 /// Which running jobs [`Store::requeue_interrupted_jobs`] takes back.
 #[derive(Debug, Clone, Copy)]
 pub enum Interrupted<'a> {
     /// Every running job: the one process on a SQLite file starts (its folder lock proves
     /// no other process runs them).
     All,
-    /// The jobs a worker of this name held: it died and started again.
+    /// The jobs a worker of this name ran: it died and started again.
     OfWorker(&'a str),
     /// Jobs whose lease ran out: their worker died or lost the database.
     Expired,
@@ -128,12 +138,21 @@ pub struct JobFilter {
     pub limit: u32,
 }
 
+/// How a finished job ended, after "has already".
+fn finished_verb(state: JobState) -> &'static str {
+    match state {
+        JobState::Succeeded => "succeeded",
+        JobState::Failed => "failed",
+        _ => "been cancelled",
+    }
+}
+
 /// The columns of a [`JobRow`], from `jobs j`; the job's dataset ids as a JSON array.
 fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -141,7 +160,7 @@ fn job_columns(d: Dialect) -> &'static str {
         ),
         Dialect::Postgres => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -295,8 +314,9 @@ impl Store {
         })
     }
 
-    /// Marks the oldest queued job running for server start `start_id`, held by `worker`
-    /// for `lease_s` seconds (until [`Store::renew_leases`] extends it), and returns it. On
+    /// Marks the oldest queued job not on hold running for server start `start_id`, claimed
+    /// by `worker` for `lease_s` seconds (until [`Store::renew_leases`] extends it), and
+    /// returns it. On
     /// PostgreSQL the row is picked `FOR UPDATE SKIP LOCKED`: workers claiming at once take
     /// different jobs and never wait on each other.
     pub async fn claim_next_job(
@@ -309,7 +329,7 @@ impl Store {
             sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
                 "UPDATE jobs SET state = 'running', attempts = attempts + 1, start_id = $1, worker = $2, lease_expires_at = {},
                  started_at = COALESCE(started_at, {})
-                 WHERE id = (SELECT id FROM jobs WHERE state = 'queued' ORDER BY id LIMIT 1{}) RETURNING id",
+                 WHERE id = (SELECT id FROM jobs WHERE state = 'queued' AND NOT held ORDER BY id LIMIT 1{}) RETURNING id",
                 d.seconds_from_now("$3"),
                 d.now(),
                 match d {
@@ -330,12 +350,12 @@ impl Store {
     }
 
     /// Extends by `lease_s` seconds the lease of every job `worker` runs; returns those
-    /// jobs with their cancel flags. A job the worker thinks it runs and that is not among
-    /// them was taken over (its lease had run out): the worker stops it without writing.
-    pub async fn renew_leases(&self, worker: &str, lease_s: f64) -> Result<Vec<(i64, bool)>> {
+    /// jobs with their cancel and hold flags. A job the worker thinks it runs and that is not
+    /// among them was taken over (its lease had run out): the worker stops it without writing.
+    pub async fn renew_leases(&self, worker: &str, lease_s: f64) -> Result<Vec<Renewed>> {
         on_pool!(self, |p, d| {
             Ok(sqlx::query_as(sqlx::AssertSqlSafe(format!(
-            "UPDATE jobs SET lease_expires_at = {} WHERE state = 'running' AND worker = $1 RETURNING id, cancel_requested",
+            "UPDATE jobs SET lease_expires_at = {} WHERE state = 'running' AND worker = $1 RETURNING id, cancel_requested, held",
             d.seconds_from_now("$2")
         )))
         .bind(worker)
@@ -367,7 +387,8 @@ impl Store {
             let rows: Vec<(i64, JobState, i64)> = sqlx::query_as(sqlx::AssertSqlSafe(format!(
                 "UPDATE jobs SET crashes = crashes + 1, lease_expires_at = NULL,
                  state = CASE WHEN cancel_requested THEN 'cancelled' WHEN crashes + 1 >= $1 THEN 'failed' ELSE 'queued' END,
-                 finished_at = CASE WHEN cancel_requested OR crashes + 1 >= $1 THEN {now} END
+                 finished_at = CASE WHEN cancel_requested OR crashes + 1 >= $1 THEN {now} END,
+                 held = held AND NOT cancel_requested AND crashes + 1 < $1
                  WHERE state = 'running' AND ($2 = 'all' OR ($2 = 'worker' AND worker = $3) OR ($2 = 'expired' AND lease_expires_at < {now}))
                  RETURNING id, state, crashes",
                 now = d.now()
@@ -410,8 +431,8 @@ impl Store {
         })
     }
 
-    /// A running job goes back to the queue (its worker is stopping; its run is saved).
-    /// Nothing changes where the lease was lost.
+    /// A running job goes back to the queue (its worker is stopping, or it was put on hold;
+    /// its run is saved), on hold if it was. Nothing changes where the lease was lost.
     pub async fn requeue_job(&self, lease: &Lease) -> Result<()> {
         on_pool!(self, |p, d| {
             sqlx::query(
@@ -470,7 +491,7 @@ impl Store {
             let mut tx = p.begin_with(d.begin_write()).await?;
             // The end is fenced as every other write (and on PostgreSQL locks the row first).
             let held = sqlx::query(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET state = $1, message = $2, finished_at = {}, lease_expires_at = NULL
+                "UPDATE jobs SET state = $1, message = $2, finished_at = {}, lease_expires_at = NULL, held = FALSE
                  WHERE id = $3 AND state = 'running' AND worker = $4 AND attempts = $5",
                 d.now()
             )))
@@ -517,7 +538,7 @@ impl Store {
             match state {
                 JobState::Queued => {
                     sqlx::query(sqlx::AssertSqlSafe(format!(
-                        "UPDATE jobs SET state = 'cancelled', cancel_requested = TRUE, finished_at = {} WHERE id = $1",
+                        "UPDATE jobs SET state = 'cancelled', cancel_requested = TRUE, held = FALSE, finished_at = {} WHERE id = $1",
                         d.now()
                     )))
                     .bind(id)
@@ -534,16 +555,96 @@ impl Store {
                 finished => {
                     return Err(Error::FailedPrecondition(format!(
                         "job {id} has already {}",
-                        match finished {
-                            JobState::Succeeded => "succeeded",
-                            JobState::Failed => "failed",
-                            _ => "been cancelled",
-                        }
+                        finished_verb(finished)
                     )));
                 }
             }
             tx.commit().await?;
             Ok((state, cancelled))
+        })
+    }
+
+    /// A hold request: a queued job goes on hold now (with the event [`Event::Held`] at its
+    /// step, returned as stored); a running one is flagged, to stop at its next update. A held
+    /// job stays as it is; a finished one, or one being cancelled, is FAILED_PRECONDITION.
+    pub async fn request_hold(&self, id: i64) -> Result<(JobState, Option<EventRow>)> {
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            let (state, held, cancel, step): (JobState, bool, bool, i64) = sqlx::query_as(match d {
+                Dialect::Sqlite => {
+                    "SELECT state, held, cancel_requested, step FROM jobs WHERE id = $1"
+                }
+                Dialect::Postgres => {
+                    "SELECT state, held, cancel_requested, step FROM jobs WHERE id = $1 FOR UPDATE"
+                }
+            })
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
+            if state.is_finished() {
+                return Err(Error::FailedPrecondition(format!(
+                    "job {id} has already {}; only a queued or running job can be held",
+                    finished_verb(state)
+                )));
+            }
+            if cancel {
+                return Err(Error::FailedPrecondition(format!(
+                    "job {id} is being cancelled; it cannot be held"
+                )));
+            }
+            let mut stored = None;
+            if !held {
+                sqlx::query("UPDATE jobs SET held = TRUE WHERE id = $1")
+                    .bind(id)
+                    .execute(&mut *tx)
+                    .await?;
+                if state == JobState::Queued {
+                    stored = Some(append!(tx, d, id, &Event::Held { step: step as u64 }));
+                }
+            }
+            tx.commit().await?;
+            Ok((state, stored))
+        })
+    }
+
+    /// Releases held job `id` (with the event [`Event::Released`], returned as stored) where
+    /// it waits in the queue: a worker claims it as any queued job. A running job whose hold
+    /// it had not yet seen just runs on (nothing stored). A job not on hold is
+    /// FAILED_PRECONDITION.
+    pub async fn release_job(&self, id: i64) -> Result<(JobState, Option<EventRow>)> {
+        on_pool!(self, |p, d| {
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            let (state, held): (JobState, bool) = sqlx::query_as(match d {
+                Dialect::Sqlite => "SELECT state, held FROM jobs WHERE id = $1",
+                Dialect::Postgres => "SELECT state, held FROM jobs WHERE id = $1 FOR UPDATE",
+            })
+            .bind(id)
+            .fetch_optional(&mut *tx)
+            .await?
+            .ok_or_else(|| Error::NotFound(format!("job {id}")))?;
+            if !held {
+                return Err(Error::FailedPrecondition(format!(
+                    "job {id} is not on hold ({})",
+                    state.as_str()
+                )));
+            }
+            sqlx::query("UPDATE jobs SET held = FALSE WHERE id = $1")
+                .bind(id)
+                .execute(&mut *tx)
+                .await?;
+            let mut stored = None;
+            if state == JobState::Queued {
+                stored = Some(append!(tx, d, id, &Event::Released));
+                if d == Dialect::Postgres {
+                    sqlx::query("SELECT pg_notify($1, '')")
+                        .bind(QUEUED_CHANNEL)
+                        .execute(&mut *tx)
+                        .await?;
+                }
+            }
+            tx.commit().await?;
+            Ok((state, stored))
         })
     }
 

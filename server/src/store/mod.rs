@@ -26,7 +26,7 @@ pub mod sweeps;
 mod both;
 
 pub use datasets::{DatasetInfo, Format, NewDataset};
-pub use jobs::{EventRow, Interrupted, JobChange, JobFilter, JobRow, Lease, NewJob};
+pub use jobs::{EventRow, Interrupted, JobChange, JobFilter, JobRow, Lease, NewJob, Renewed};
 pub use policies::{CheckpointRow, NewPolicy, PolicyRow};
 pub use sweeps::{SweepCell, SweepRow};
 
