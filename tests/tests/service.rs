@@ -461,11 +461,12 @@ async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_on_p
     a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_with(&Db::postgres()).await
 }
 
-async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_with(
+/// A server that trains one job at a time, and a small synthetic dataset on it.
+async fn one_job_at_a_time_with_a_dataset(
     db: &Db,
-) {
-    let dir = tempfile::tempdir().unwrap();
-    let server = db.start(dir.path(), &["--max-concurrent-jobs", "1"]);
+    dir: &std::path::Path,
+) -> (Server, Clients, pb::Dataset) {
+    let server = db.start(dir, &["--max-concurrent-jobs", "1"]);
     let mut c = Clients::new(server.channel().await, None);
     let d = c
         .upload_trajectories(
@@ -477,6 +478,14 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
         .unwrap()
         .dataset
         .unwrap();
+    (server, c, d)
+}
+
+async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_update_with(
+    db: &Db,
+) {
+    let dir = tempfile::tempdir().unwrap();
+    let (_server, mut c, d) = one_job_at_a_time_with_a_dataset(db, dir.path()).await;
     let create = pb::CreateJobRequest {
         algorithm: "iq-learn".into(),
         dataset_ids: vec![d.id],
@@ -557,18 +566,7 @@ async fn cancelling_a_queued_job_ends_it_at_once_and_a_running_one_at_its_next_u
 
 async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_with(db: &Db) {
     let dir = tempfile::tempdir().unwrap();
-    let server = db.start(dir.path(), &["--max-concurrent-jobs", "1"]);
-    let mut c = Clients::new(server.channel().await, None);
-    let d = c
-        .upload_trajectories(
-            "synthetic",
-            "iiwa-lift-v1",
-            vec![trajectory(40, 0), trajectory(50, 1)],
-        )
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
+    let (_server, mut c, d) = one_job_at_a_time_with_a_dataset(db, dir.path()).await;
     let create = |updates| pb::CreateJobRequest {
         algorithm: "ciql-a".into(),
         dataset_ids: vec![d.id],
