@@ -461,7 +461,7 @@ impl Inner {
             *self.paused_until.lock().expect("pause") = Some(Instant::now() + STORAGE_PAUSE);
             // The database may refuse the write too while the disk is full or read-only:
             // keep trying, so that the job does not stay `running` with nothing running it.
-            while let Err(e) = self.store.requeue_job(&claim.lease).await {
+            while let Err(e) = self.store.requeue_job(&claim.lease, None).await {
                 if self.stopping.load(Ordering::SeqCst) {
                     return;
                 }
@@ -677,12 +677,13 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     if outcome.cancelled && !claim.cancel.load(Ordering::SeqCst) {
         // The server is stopping, or the job was put on hold: the run is saved; the job
         // resumes at the next start, or once released.
-        if claim.hold.load(Ordering::SeqCst) {
-            let held = Event::Held { step: outcome.updates as u64 };
-            inner.record(claim, &held, &JobChange::default()).await;
-        }
-        if let Err(e) = inner.store.requeue_job(&claim.lease).await {
-            tracing::error!(job = id, error = %e, "returning a job to the queue");
+        let held = claim
+            .hold
+            .load(Ordering::SeqCst)
+            .then_some(Event::Held { step: outcome.updates as u64 });
+        match inner.store.requeue_job(&claim.lease, held.as_ref()).await {
+            Ok(stored) => stored.iter().for_each(|event| inner.hub.publish(event)),
+            Err(e) => tracing::error!(job = id, error = %e, "returning a job to the queue"),
         }
         return;
     }

@@ -306,6 +306,12 @@ async fn scenario(store: &Store) -> Seen {
         matches!(stale_finish, Err(Error::LeaseLost(_))),
         "a taken-over job cannot be ended by its old worker"
     );
+    let stale_requeue = store.requeue_job(&stale_lease, Some(&Event::Held { step: 7 })).await;
+    assert!(
+        matches!(stale_requeue, Ok(None)),
+        "nor sent back to the queue, nor given an event: {stale_requeue:?}"
+    );
+    assert_eq!(store.job(again.id).await.unwrap().state, JobState::Running);
     // A held job whose worker died goes back to the queue on hold.
     let (state, _) = store.request_hold(again.id).await.unwrap();
     holds.push(format!("{state:?}"));
@@ -332,7 +338,7 @@ async fn scenario(store: &Store) -> Seen {
         })
         .await
         .unwrap();
-    store.requeue_job(&Lease::of(&running, "w2")).await.unwrap();
+    store.requeue_job(&Lease::of(&running, "w2"), None).await.unwrap();
     let in_use = store.delete_dataset(b.id).await;
     assert!(matches!(in_use, Err(Error::FailedPrecondition(_))), "{in_use:?}");
     let removed = store.delete_dataset(same.id).await.unwrap_or(u32::MAX);

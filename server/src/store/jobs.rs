@@ -432,22 +432,41 @@ impl Store {
     }
 
     /// A running job goes back to the queue (its worker is stopping, or it was put on hold;
-    /// its run is saved), on hold if it was. Nothing changes where the lease was lost.
-    pub async fn requeue_job(&self, lease: &Lease) -> Result<()> {
+    /// its run is saved), on hold if it was, with `event` (the hold's) appended in the same
+    /// transaction: the stored event where there was one. Nothing changes where the lease
+    /// was lost.
+    pub async fn requeue_job(
+        &self,
+        lease: &Lease,
+        event: Option<&Event>,
+    ) -> Result<Option<EventRow>> {
         on_pool!(self, |p, d| {
-            sqlx::query(
+            let mut tx = p.begin_with(d.begin_write()).await?;
+            let requeued = sqlx::query(
                 "UPDATE jobs SET state = 'queued', lease_expires_at = NULL WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3",
             )
             .bind(lease.job_id)
             .bind(&lease.worker)
             .bind(i64::from(lease.attempt))
-            .execute(p)
-            .await?;
-            if d == Dialect::Postgres {
-                sqlx::query("SELECT pg_notify($1, '')").bind(QUEUED_CHANNEL).execute(p).await?;
+            .execute(&mut *tx)
+            .await?
+            .rows_affected();
+            if requeued != 1 {
+                return Ok(None);
             }
-        });
-        Ok(())
+            let stored = match event {
+                Some(body) => Some(append!(tx, d, lease.job_id, body)),
+                None => None,
+            };
+            if d == Dialect::Postgres {
+                sqlx::query("SELECT pg_notify($1, '')")
+                    .bind(QUEUED_CHANNEL)
+                    .execute(&mut *tx)
+                    .await?;
+            }
+            tx.commit().await?;
+            Ok(stored)
+        })
     }
 
     /// Applies `change` to the row of the job `lease` holds.
