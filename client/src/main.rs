@@ -340,6 +340,11 @@ enum SweepCommand {
     Show { id: i64 },
     /// Follow a sweep until every job has ended (Ctrl-C detaches).
     Watch { id: i64 },
+    /// Put every job of the sweep that has not ended on hold: queued ones wait, running ones
+    /// stop at their next update with their run saved (`ciql hold` for each).
+    Hold { id: i64 },
+    /// Release the sweep's held jobs: each resumes from its saved run.
+    Release { id: i64 },
     /// Cancel every job of the sweep that has not ended.
     Cancel { id: i64 },
     /// The paper's reports over the sweep: Table I, success against theta_n, alignment,
@@ -569,7 +574,15 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Sweep(SweepCommand::List) => sweeps::list(&conn).await,
         Command::Sweep(SweepCommand::Show { id }) => sweeps::show(&conn, id).await,
         Command::Sweep(SweepCommand::Watch { id }) => sweeps::watch(&conn, id).await,
-        Command::Sweep(SweepCommand::Cancel { id }) => sweeps::cancel(&conn, id).await,
+        Command::Sweep(SweepCommand::Hold { id }) => {
+            sweeps::act(&conn, id, sweeps::Action::Hold).await
+        }
+        Command::Sweep(SweepCommand::Release { id }) => {
+            sweeps::act(&conn, id, sweeps::Action::Release).await
+        }
+        Command::Sweep(SweepCommand::Cancel { id }) => {
+            sweeps::act(&conn, id, sweeps::Action::Cancel).await
+        }
         Command::Sweep(SweepCommand::Report { ids, out }) => {
             sweeps::report(&conn, &ids, out.as_deref()).await
         }

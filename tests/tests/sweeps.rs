@@ -173,7 +173,7 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         String::from_utf8_lossy(&twice.stderr)
     );
 
-    // A second sweep cancelled as a whole.
+    // A second sweep held, released and cancelled as a whole.
     let long = json(&server.ciql(&[
         "sweep",
         "create",
@@ -190,6 +190,22 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         "--json",
     ]));
     let long_id = long["id"].to_string();
+    // Held as a whole: every job on hold (a running one stops at its next update with its
+    // run saved); held again, nothing changes; released, none is held.
+    let held = json(&server.ciql(&["sweep", "hold", &long_id, "--json"]));
+    assert_eq!(held["held"].as_u64(), Some(2), "{held}");
+    assert!(held["jobs"].as_array().unwrap().iter().all(|j| j["held"] == true), "{held}");
+    let shown = stdout(&server.ciql(&["sweep", "show", &long_id]));
+    assert!(shown.contains("(2 held)"), "{shown}");
+    let again = json(&server.ciql(&["sweep", "hold", &long_id, "--json"]));
+    assert_eq!(again["held"].as_u64(), Some(2), "{again}");
+    let released = json(&server.ciql(&["sweep", "release", &long_id, "--json"]));
+    assert_eq!(released["held"].as_u64(), Some(0), "{released}");
+    assert!(released["jobs"].as_array().unwrap().iter().all(|j| j["held"] == false));
+    let unknown = server.ciql(&["sweep", "hold", "999999"]);
+    assert!(!unknown.status.success());
+    let e = String::from_utf8_lossy(&unknown.stderr);
+    assert!(e.contains("sweep 999999"), "{e}");
     let cancelled = json(&server.ciql(&["sweep", "cancel", &long_id, "--json"]));
     assert_eq!(cancelled["jobs"].as_array().unwrap().len(), 2);
     let watched = server.ciql(&["sweep", "watch", &long_id]);

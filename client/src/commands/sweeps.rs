@@ -1,4 +1,4 @@
-//! sweep create|list|show|watch|cancel|report.
+//! sweep create|list|show|watch|hold|release|cancel|report.
 use std::path::Path;
 use std::process::ExitCode;
 
@@ -19,7 +19,7 @@ fn client(conn: &Conn) -> SweepsClient<tonic::transport::Channel> {
 fn sweep_json(s: &pb::Sweep) -> Value {
     json!({
         "id": s.id, "name": s.name, "created_at": s.created_at, "finished": s.finished,
-        "queued": s.queued, "running": s.running, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
+        "queued": s.queued, "running": s.running, "held": s.held, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
         "jobs": s.jobs.iter().map(|j| json!({
             "job_id": j.job_id, "algorithm": j.algorithm, "dataset_id": j.dataset_id, "theta_n_deg": j.theta_n_deg, "seed": j.seed,
             "state": state_name(j.state), "held": j.held, "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "policy_id": j.policy_id,
@@ -28,8 +28,9 @@ fn sweep_json(s: &pb::Sweep) -> Value {
 }
 
 fn summary_line(s: &pb::Sweep) -> String {
+    let held = if s.held > 0 { format!(" ({} held)", s.held) } else { String::new() };
     format!(
-        "sweep {} {:?}: {} jobs: {} queued, {} running, {} succeeded, {} failed, {} cancelled",
+        "sweep {} {:?}: {} jobs: {} queued, {} running{held}, {} succeeded, {} failed, {} cancelled",
         s.id,
         s.name,
         s.jobs.len(),
@@ -138,11 +139,23 @@ pub async fn show(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
     Ok(ExitCode::SUCCESS)
 }
 
-pub async fn cancel(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
-    print(
-        conn,
-        &client(conn).cancel(conn.request(pb::GetSweepRequest { id })?).await?.into_inner(),
-    );
+/// What `ciql sweep cancel|hold|release` asks of every job of the sweep.
+#[derive(Debug, Clone, Copy)]
+pub enum Action {
+    Cancel,
+    Hold,
+    Release,
+}
+
+pub async fn act(conn: &Conn, id: i64, action: Action) -> anyhow::Result<ExitCode> {
+    let request = conn.request(pb::GetSweepRequest { id })?;
+    let mut c = client(conn);
+    let s = match action {
+        Action::Cancel => c.cancel(request).await?,
+        Action::Hold => c.hold(request).await?,
+        Action::Release => c.release(request).await?,
+    };
+    print(conn, &s.into_inner());
     Ok(ExitCode::SUCCESS)
 }
 

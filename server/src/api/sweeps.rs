@@ -1,5 +1,5 @@
-//! `ciql.v1.Sweeps`: a grid of jobs from one request, watched, cancelled and reported as a
-//! whole.
+//! `ciql.v1.Sweeps`: a grid of jobs from one request, watched, held, cancelled and reported
+//! as a whole.
 use std::pin::Pin;
 use std::sync::Arc;
 
@@ -10,7 +10,7 @@ use tonic::{Request, Response, Status};
 use super::{Context, convert};
 use crate::error::{Error, Result};
 use crate::jobs::{JobState, follow, report, sweep};
-use crate::store::SweepRow;
+use crate::store::{JobRow, SweepRow};
 
 #[derive(Debug)]
 pub struct SweepsApi {
@@ -51,6 +51,7 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
         failed: count(JobState::Failed),
         cancelled: count(JobState::Cancelled),
         finished: s.jobs.iter().all(|(_, j)| j.state.is_finished()),
+        held: s.jobs.iter().filter(|(_, j)| j.held).count() as u32,
     }
 }
 
@@ -82,11 +83,22 @@ impl SweepsApi {
         Ok(sweep_to_pb(&self.ctx.store.sweep(id).await?))
     }
 
-    async fn cancel(&self, id: i64) -> Result<pb::Sweep> {
+    /// Applies `action` (cancel, hold or release) to every job of sweep `id` that has not
+    /// ended and that `wanted` picks. A job the action no longer fits (it ended, or was
+    /// cancelled or released, between the read and the action) is left as it is.
+    async fn each_job<F, Fut>(
+        &self,
+        id: i64,
+        wanted: impl Fn(&JobRow) -> bool,
+        action: F,
+    ) -> Result<pb::Sweep>
+    where
+        F: Fn(i64) -> Fut,
+        Fut: Future<Output = Result<JobRow>>,
+    {
         let sweep = self.ctx.store.sweep(id).await?;
-        for (_, job) in sweep.jobs.iter().filter(|(_, j)| !j.state.is_finished()) {
-            match self.ctx.scheduler.cancel(job.id).await {
-                // It ended between the read and the cancel.
+        for (_, job) in sweep.jobs.iter().filter(|(_, j)| !j.state.is_finished() && wanted(j)) {
+            match action(job.id).await {
                 Ok(_) | Err(Error::FailedPrecondition(_)) => {}
                 Err(e) => return Err(e),
             }
@@ -205,7 +217,27 @@ impl Sweeps for SweepsApi {
         &self,
         request: Request<pb::GetSweepRequest>,
     ) -> Result<Response<pb::Sweep>, Status> {
-        Ok(Response::new(self.cancel(request.into_inner().id).await?))
+        let scheduler = &self.ctx.scheduler;
+        let id = request.into_inner().id;
+        Ok(Response::new(self.each_job(id, |_| true, |job| scheduler.cancel(job)).await?))
+    }
+
+    async fn hold(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
+        let scheduler = &self.ctx.scheduler;
+        let id = request.into_inner().id;
+        Ok(Response::new(self.each_job(id, |j| !j.held, |job| scheduler.hold(job)).await?))
+    }
+
+    async fn release(
+        &self,
+        request: Request<pb::GetSweepRequest>,
+    ) -> Result<Response<pb::Sweep>, Status> {
+        let scheduler = &self.ctx.scheduler;
+        let id = request.into_inner().id;
+        Ok(Response::new(self.each_job(id, |j| j.held, |job| scheduler.release(job)).await?))
     }
 
     async fn report(
