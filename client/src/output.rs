@@ -41,6 +41,36 @@ pub fn lift(e: &pb::Evaluation) -> String {
     rate(e.lift_success_rate, e.lift_ci95_low, e.lift_ci95_high, e.episodes)
 }
 
+/// Seconds as a short duration: `45s`, `56m`, `1h 32m`, `3d 4h`.
+pub fn duration(seconds: f64) -> String {
+    let s = seconds.max(0.0).round() as u64;
+    let m = (s + 30) / 60;
+    if s < 60 {
+        format!("{s}s")
+    } else if m < 60 {
+        format!("{m}m")
+    } else if m < 24 * 60 {
+        format!("{}h {}m", m / 60, m % 60)
+    } else {
+        let h = (s + 1800) / 3600;
+        format!("{}d {}h", h / 24, h % 24)
+    }
+}
+
+/// What a running job has left: its remaining updates' time at the attempt's mean rate
+/// (`56m at 52/s`), `re-testing` once the updates are done; `-` for a job not running or
+/// before its attempt's first progress event.
+pub fn time_left(j: &pb::Job) -> String {
+    if j.state != i32::from(pb::JobState::Running) {
+        return "-".to_owned();
+    }
+    match (j.updates_per_sec, j.eta_s) {
+        _ if j.step >= j.updates => "re-testing".to_owned(),
+        (Some(rate), Some(eta)) => format!("{} at {rate:.0}/s", duration(eta)),
+        _ => "-".to_owned(),
+    }
+}
+
 pub fn format_name(f: i32) -> &'static str {
     match pb::DatasetFormat::try_from(f) {
         Ok(pb::DatasetFormat::Hdf5) => "hdf5",
@@ -118,6 +148,7 @@ pub fn job_json(j: &pb::Job) -> Value {
         "step": j.step, "updates": j.updates, "attempts": j.attempts, "worker": j.worker, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()),
         "best_grasp_success_rate": j.best_grasp_success_rate, "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
         "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested, "held": j.held,
+        "updates_per_sec": j.updates_per_sec, "eta_s": j.eta_s,
     })
 }
 
@@ -168,4 +199,48 @@ pub fn policy_json(p: &pb::Policy) -> Value {
         "checkpoints": p.checkpoints.iter().map(|c| json!({ "kind": c.kind, "step": c.step, "grasp_success_rate": c.grasp_success_rate, "tested": evaluation_json(c.tested.as_ref()), "sha256": c.sha256, "bytes": c.bytes })).collect::<Vec<_>>(),
         "last_evaluation": evaluation_json(p.last_evaluation.as_ref()), "created_at": p.created_at,
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations_round_to_their_two_largest_units() {
+        let cases = [
+            (0.4, "0s"),
+            (59.4, "59s"),
+            (59.6, "1m"),
+            (89.0, "1m"),
+            (90.0, "2m"),
+            (3569.0, "59m"),
+            (3570.0, "1h 0m"),
+            (5520.0, "1h 32m"),
+            (86399.0, "1d 0h"),
+            (86340.0 - 31.0, "23h 58m"),
+            (86400.0, "1d 0h"),
+            (3.0 * 86400.0 + 4.0 * 3600.0 + 1799.0, "3d 4h"),
+            (-5.0, "0s"),
+        ];
+        for (seconds, shown) in cases {
+            assert_eq!(duration(seconds), shown, "{seconds} s");
+        }
+    }
+
+    #[test]
+    fn a_running_job_shows_its_time_left_then_its_re_tests() {
+        let running = |step, rate: Option<f64>| pb::Job {
+            state: pb::JobState::Running.into(),
+            step,
+            updates: 250_000,
+            updates_per_sec: rate,
+            eta_s: rate.map(|r| (250_000 - step) as f64 / r),
+            ..Default::default()
+        };
+        assert_eq!(time_left(&running(75_000, Some(52.0))), "56m at 52/s");
+        assert_eq!(time_left(&running(75_000, None)), "-", "before its first progress event");
+        assert_eq!(time_left(&running(250_000, Some(52.0))), "re-testing");
+        let queued = pb::Job { state: pb::JobState::Queued.into(), ..running(75_000, None) };
+        assert_eq!(time_left(&queued), "-");
+    }
 }

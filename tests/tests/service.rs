@@ -582,6 +582,16 @@ async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_wit
         .unwrap()
         .into_inner();
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Progress(_))) {}
+    // Running, it reports its rate and the time its remaining updates take; queued, neither.
+    let get = |id| pb::GetJobRequest { id };
+    let running = c.jobs.get(get(first.id)).await.unwrap().into_inner();
+    let rate = running.updates_per_sec.expect("a running job's rate");
+    let eta = running.eta_s.expect("a running job's time left");
+    assert!(rate > 0.0 && running.step > 0, "{running:?}");
+    let expected = (running.updates - running.step) as f64 / rate;
+    assert!((eta - expected).abs() <= 1e-9 * expected.max(1.0), "{eta} s, not {expected}");
+    let waiting = c.jobs.get(get(second.id)).await.unwrap().into_inner();
+    assert_eq!((waiting.updates_per_sec, waiting.eta_s), (None, None), "{waiting:?}");
 
     // Queued: on hold at once. Running: at its next update, its whole run saved.
     let q = c.jobs.hold(pb::HoldJobRequest { id: second.id }).await.unwrap().into_inner();
@@ -604,7 +614,6 @@ async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_wit
         "the run is saved at the update it holds at: {seen:?}"
     );
     // Held, neither job starts: the one worker stays free.
-    let get = |id| pb::GetJobRequest { id };
     let waited = std::time::Instant::now();
     while c.jobs.get(get(first.id)).await.unwrap().into_inner().state() != pb::JobState::Queued {
         assert!(waited.elapsed() < Duration::from_secs(30), "the held job never left running");
@@ -614,6 +623,7 @@ async fn a_held_job_waits_with_its_run_saved_and_resumes_there_once_released_wit
     for id in [first.id, second.id] {
         let j = c.jobs.get(get(id)).await.unwrap().into_inner();
         assert_eq!((j.state(), j.held), (pb::JobState::Queued, true), "job {id}");
+        assert_eq!((j.updates_per_sec, j.eta_s), (None, None), "job {id} is not running");
     }
     // Holding a held job again changes nothing.
     let before = c.jobs.get(get(first.id)).await.unwrap().into_inner();

@@ -73,6 +73,22 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
     }
 }
 
+/// The columns of [`job_rows`]. `left`: a running job's time to its last update at the
+/// attempt's rate so far.
+const JOB_COLUMNS: &[&str] = &[
+    "id",
+    "name",
+    "state",
+    "algorithm",
+    "datasets",
+    "seed",
+    "step",
+    "left",
+    "success",
+    "best",
+    "policy",
+];
+
 fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
     jobs.iter()
         .map(|j| {
@@ -84,6 +100,7 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 format!("{:?}", j.dataset_ids),
                 j.seed.to_string(),
                 format!("{}/{}", j.step, j.updates),
+                output::time_left(j),
                 j.last_evaluation
                     .as_ref()
                     .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
@@ -130,24 +147,7 @@ pub async fn list(
     if conn.json {
         println!("{}", serde_json::Value::Array(jobs.iter().map(job_json).collect()));
     } else {
-        println!(
-            "{}",
-            table(
-                &[
-                    "id",
-                    "name",
-                    "state",
-                    "algorithm",
-                    "datasets",
-                    "seed",
-                    "step",
-                    "success",
-                    "best",
-                    "policy"
-                ],
-                job_rows(&jobs)
-            )
-        );
+        println!("{}", table(JOB_COLUMNS, job_rows(&jobs)));
     }
     Ok(ExitCode::SUCCESS)
 }
@@ -200,24 +200,7 @@ pub async fn show(conn: &Conn, id: i64, plot: Option<&Path>) -> anyhow::Result<E
     if conn.json {
         println!("{}", job_json(&j));
     } else {
-        println!(
-            "{}",
-            table(
-                &[
-                    "id",
-                    "name",
-                    "state",
-                    "algorithm",
-                    "datasets",
-                    "seed",
-                    "step",
-                    "success",
-                    "best",
-                    "policy"
-                ],
-                job_rows(std::slice::from_ref(&j))
-            )
-        );
+        println!("{}", table(JOB_COLUMNS, job_rows(std::slice::from_ref(&j))));
         if !j.message.is_empty() {
             println!("message: {}", j.message);
         }
@@ -344,8 +327,11 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_position(p.step);
                 let l = p.losses.unwrap_or_default();
                 let line = format!(
-                    "critic {:.3} actor {:.3} | {:.0} updates/s, eta {:.0} s | success {last_success}",
-                    l.critic_loss, l.actor_loss, p.updates_per_sec, p.eta_s
+                    "critic {:.3} actor {:.3} | {:.0} updates/s, {} left | success {last_success}",
+                    l.critic_loss,
+                    l.actor_loss,
+                    p.updates_per_sec,
+                    output::duration(p.eta_s)
                 );
                 // Without a terminal, one line per tenth of the budget.
                 let tenth = 10 * p.step / p.updates.max(1);

@@ -352,6 +352,8 @@ pub fn state_from_pb(field: &str, s: i32) -> Result<JobState> {
 }
 
 pub fn job_to_pb(j: &JobRow) -> pb::Job {
+    // A rate is the running attempt's: a job not running has none.
+    let rate = j.updates_per_sec.filter(|r| j.state == JobState::Running && *r > 0.0);
     pb::Job {
         id: j.id,
         name: j.name.clone(),
@@ -378,6 +380,8 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         held: j.held,
         best_tested: j.best_tested.as_ref().map(evaluation_to_pb),
         best_step: j.best_step,
+        updates_per_sec: rate,
+        eta_s: rate.map(|r| j.updates.saturating_sub(j.step) as f64 / r),
     }
 }
 

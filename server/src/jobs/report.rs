@@ -488,6 +488,7 @@ mod tests {
             policy_id: None,
             last_seq: 0,
             worker: None,
+            updates_per_sec: None,
         };
         (cell, job)
     }

@@ -592,7 +592,11 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
                             handle.block_on(inner2.record(
                                 &claim2,
                                 &event,
-                                &JobChange { step: Some(step), ..JobChange::default() },
+                                &JobChange {
+                                    step: Some(step),
+                                    updates_per_sec: Some(rate),
+                                    ..JobChange::default()
+                                },
                             ));
                         }
                         return keep_going();

@@ -178,8 +178,10 @@ async fn scenario(store: &Store) -> Seen {
         best_success: Some(0.3),
         best_step: Some(500),
         best_tested: Some(evaluation(0.25)),
+        updates_per_sec: Some(12.5),
     };
     store.append_job_event(&lease, &screened, &change).await.unwrap();
+    assert_eq!(store.job(ids[0]).await.unwrap().updates_per_sec, Some(12.5));
     store.update_job(&lease, &JobChange { step: Some(600), ..Default::default() }).await.unwrap();
     let policy = NewPolicy {
         name: "p".into(),
@@ -308,7 +310,7 @@ async fn scenario(store: &Store) -> Seen {
     );
     let stale_requeue = store.requeue_job(&stale_lease, Some(&Event::Held { step: 7 })).await;
     assert!(
-        matches!(stale_requeue, Ok(None)),
+        matches!(&stale_requeue, Ok(v) if v.is_empty()),
         "nor sent back to the queue, nor given an event: {stale_requeue:?}"
     );
     assert_eq!(store.job(again.id).await.unwrap().state, JobState::Running);
@@ -339,6 +341,19 @@ async fn scenario(store: &Store) -> Seen {
         .await
         .unwrap();
     store.requeue_job(&Lease::of(&running, "w2"), None).await.unwrap();
+    // Released while its worker was already stopping for the hold: back in the queue, not
+    // held, its history saying both.
+    while store.claim_next_job(start, "w6", 30.0).await.unwrap().is_some() {}
+    let late = store.insert_jobs(&[job("j4", vec![b.id])], 10).await.unwrap()[0];
+    let stopping = store.claim_next_job(start, "w7", 30.0).await.unwrap().unwrap();
+    assert_eq!(stopping.id, late);
+    store.request_hold(late).await.unwrap();
+    store.release_job(late).await.unwrap();
+    let back = store.requeue_job(&Lease::of(&stopping, "w7"), Some(&Event::Held { step: 9 })).await;
+    let bodies: Vec<Event> = back.unwrap().into_iter().map(|e| e.body).collect();
+    assert_eq!(bodies, [Event::Held { step: 9 }, Event::Released]);
+    let row = store.job(late).await.unwrap();
+    assert_eq!((row.state, row.held), (JobState::Queued, false));
     let in_use = store.delete_dataset(b.id).await;
     assert!(matches!(in_use, Err(Error::FailedPrecondition(_))), "{in_use:?}");
     let removed = store.delete_dataset(same.id).await.unwrap_or(u32::MAX);
@@ -408,7 +423,7 @@ async fn every_statement_answers_the_same_on_postgres_as_on_sqlite() {
     let store = Store::connect(&Database::parse(&pg.database()).unwrap()).await.unwrap();
     let postgres = scenario(&store).await;
     assert_eq!(sqlite.datasets.len(), 2, "{:?}", sqlite.datasets);
-    assert_eq!(sqlite.jobs.len(), 4);
+    assert_eq!(sqlite.jobs.len(), 5);
     assert!(sqlite.events.len() >= 5, "{:?}", sqlite.events);
     let h = &sqlite.holds;
     assert_eq!(h.len(), 10, "{h:?}");

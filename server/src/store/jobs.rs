@@ -51,6 +51,9 @@ pub struct JobRow {
     pub last_seq: i64,
     /// The worker running the job, or that ran it last.
     pub worker: Option<String>,
+    /// A running job's mean rate over its attempt so far, as of its newest progress event
+    /// (none before the attempt's first).
+    pub updates_per_sec: Option<f64>,
 }
 
 /// A job to queue.
@@ -127,6 +130,8 @@ pub struct JobChange {
     pub best_step: Option<u64>,
     /// The best checkpoint's re-test.
     pub best_tested: Option<Evaluation>,
+    /// The attempt's mean rate so far (a progress event's).
+    pub updates_per_sec: Option<f64>,
 }
 
 /// Filters of [`Store::jobs`]; empty fields filter nothing.
@@ -152,7 +157,7 @@ fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -160,7 +165,7 @@ fn job_columns(d: Dialect) -> &'static str {
         ),
         Dialect::Postgres => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -179,14 +184,15 @@ macro_rules! apply_change {
         let (lease, change): (&Lease, &JobChange) = ($lease, $change);
         let held = sqlx::query(
             "UPDATE jobs SET step = COALESCE($1, step), last_evaluation = COALESCE($2, last_evaluation), best_success = COALESCE($3, best_success),
-             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested)
-             WHERE id = $6 AND state = 'running' AND worker = $7 AND attempts = $8",
+             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested), updates_per_sec = COALESCE($6, updates_per_sec)
+             WHERE id = $7 AND state = 'running' AND worker = $8 AND attempts = $9",
         )
         .bind(change.step.map(|s| s as i64))
         .bind(change.last_evaluation.map(Json))
         .bind(change.best_success)
         .bind(change.best_step.map(|s| s as i64))
         .bind(change.best_tested.map(Json))
+        .bind(change.updates_per_sec)
         .bind(lease.job_id)
         .bind(&lease.worker)
         .bind(i64::from(lease.attempt))
@@ -327,7 +333,7 @@ impl Store {
     ) -> Result<Option<JobRow>> {
         let id: Option<i64> = on_pool!(self, |p, d| {
             sqlx::query_scalar(sqlx::AssertSqlSafe(format!(
-                "UPDATE jobs SET state = 'running', attempts = attempts + 1, start_id = $1, worker = $2, lease_expires_at = {},
+                "UPDATE jobs SET state = 'running', attempts = attempts + 1, start_id = $1, worker = $2, lease_expires_at = {}, updates_per_sec = NULL,
                  started_at = COALESCE(started_at, {})
                  WHERE id = (SELECT id FROM jobs WHERE state = 'queued' AND NOT held ORDER BY id LIMIT 1{}) RETURNING id",
                 d.seconds_from_now("$3"),
@@ -432,32 +438,31 @@ impl Store {
     }
 
     /// A running job goes back to the queue (its worker is stopping, or it was put on hold;
-    /// its run is saved), on hold if it was, with `event` (the hold's) appended in the same
-    /// transaction: the stored event where there was one. Nothing changes where the lease
-    /// was lost.
-    pub async fn requeue_job(
-        &self,
-        lease: &Lease,
-        event: Option<&Event>,
-    ) -> Result<Option<EventRow>> {
+    /// its run is saved), on hold if it still is, with `event` (the hold's) appended in the
+    /// same transaction; where the hold was released while the worker was stopping for it,
+    /// [`Event::Released`] follows it, so the history ends as the row does: queued, not held.
+    /// The stored events, in order; none, and nothing changed, where the lease was lost.
+    pub async fn requeue_job(&self, lease: &Lease, event: Option<&Event>) -> Result<Vec<EventRow>> {
         on_pool!(self, |p, d| {
             let mut tx = p.begin_with(d.begin_write()).await?;
-            let requeued = sqlx::query(
-                "UPDATE jobs SET state = 'queued', lease_expires_at = NULL WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3",
+            let held: Option<bool> = sqlx::query_scalar(
+                "UPDATE jobs SET state = 'queued', lease_expires_at = NULL WHERE id = $1 AND state = 'running' AND worker = $2 AND attempts = $3 RETURNING held",
             )
             .bind(lease.job_id)
             .bind(&lease.worker)
             .bind(i64::from(lease.attempt))
-            .execute(&mut *tx)
-            .await?
-            .rows_affected();
-            if requeued != 1 {
-                return Ok(None);
-            }
-            let stored = match event {
-                Some(body) => Some(append!(tx, d, lease.job_id, body)),
-                None => None,
+            .fetch_optional(&mut *tx)
+            .await?;
+            let Some(held) = held else {
+                return Ok(Vec::new());
             };
+            let mut stored = Vec::new();
+            if let Some(body) = event {
+                stored.push(append!(tx, d, lease.job_id, body));
+                if !held {
+                    stored.push(append!(tx, d, lease.job_id, &Event::Released));
+                }
+            }
             if d == Dialect::Postgres {
                 sqlx::query("SELECT pg_notify($1, '')")
                     .bind(QUEUED_CHANNEL)
@@ -628,8 +633,9 @@ impl Store {
     }
 
     /// Releases held job `id` (with the event [`Event::Released`], returned as stored) where
-    /// it waits in the queue: a worker claims it as any queued job. A running job whose hold
-    /// it had not yet seen just runs on (nothing stored). A job not on hold is
+    /// it waits in the queue: a worker claims it as any queued job. A running job whose worker
+    /// had not yet stopped for the hold runs on (nothing stored; one already stopping goes back
+    /// to the queue not held: see [`Store::requeue_job`]). A job not on hold is
     /// FAILED_PRECONDITION.
     pub async fn release_job(&self, id: i64) -> Result<(JobState, Option<EventRow>)> {
         on_pool!(self, |p, d| {

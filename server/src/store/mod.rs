@@ -423,11 +423,13 @@ mod tests {
             (6, "44112017031da16b6d886ecf"),
             (7, "036e25d22b450c30916d75d8"),
             (8, "c39acdd15bea379a2a070b9c"),
+            (9, "8345b3f96f8ffa32e77889bb"),
         ];
         let postgres = [
             (1, "1952dfa39e1e546c6377dfd0"),
             (2, "7c3c8c95fff7297d32b9bd92"),
             (3, "be076a2289be6b27d48e6037"),
+            (4, "fb4b44d10a937b7b32190efd"),
         ];
         for (migrator, pinned, folder) in
             [(&MIGRATOR, &sqlite[..], "sqlite"), (&PG_MIGRATOR, &postgres[..], "postgres")]
