@@ -59,15 +59,38 @@ pub fn duration(seconds: f64) -> String {
 
 /// What a running job has left: its remaining updates' time at the attempt's mean rate
 /// (`56m at 52/s`), `re-testing` once the updates are done; `-` for a job not running or
-/// before its attempt's first progress event.
-pub fn time_left(j: &pb::Job) -> String {
-    if j.state != i32::from(pb::JobState::Running) {
+/// before its attempt's first progress event. Of a Job or a SweepJob: its `state`, `step`,
+/// `updates`, `updates_per_sec` and `eta_s`.
+pub fn time_left(
+    state: i32,
+    step: u64,
+    updates: u64,
+    rate: Option<f64>,
+    eta: Option<f64>,
+) -> String {
+    if state != i32::from(pb::JobState::Running) {
         return "-".to_owned();
     }
-    match (j.updates_per_sec, j.eta_s) {
-        _ if j.step >= j.updates => "re-testing".to_owned(),
+    match (rate, eta) {
+        _ if step >= updates => "re-testing".to_owned(),
         (Some(rate), Some(eta)) => format!("{} at {rate:.0}/s", duration(eta)),
         _ => "-".to_owned(),
+    }
+}
+
+/// A sweep's updates left and the time they take at its running jobs' combined rate:
+/// `317000 updates left: 1h 45m at 50/s (re-tests not counted)`; empty once none are left.
+pub fn sweep_left(s: &pb::Sweep) -> String {
+    if s.updates_left == 0 {
+        return String::new();
+    }
+    match (s.updates_per_sec, s.eta_s) {
+        (Some(rate), Some(eta)) => format!(
+            "{} updates left: {} at {rate:.0}/s, the running jobs' rate (re-tests not counted)",
+            s.updates_left,
+            duration(eta)
+        ),
+        _ => format!("{} updates left (no job runs yet)", s.updates_left),
     }
 }
 
@@ -229,18 +252,30 @@ mod tests {
 
     #[test]
     fn a_running_job_shows_its_time_left_then_its_re_tests() {
-        let running = |step, rate: Option<f64>| pb::Job {
-            state: pb::JobState::Running.into(),
-            step,
-            updates: 250_000,
+        let running = i32::from(pb::JobState::Running);
+        let left = |step, rate: Option<f64>| {
+            time_left(running, step, 250_000, rate, rate.map(|r| (250_000 - step) as f64 / r))
+        };
+        assert_eq!(left(75_000, Some(52.0)), "56m at 52/s");
+        assert_eq!(left(75_000, None), "-", "before its first progress event");
+        assert_eq!(left(250_000, Some(52.0)), "re-testing");
+        let queued = i32::from(pb::JobState::Queued);
+        assert_eq!(time_left(queued, 0, 250_000, None, None), "-");
+    }
+
+    #[test]
+    fn a_sweep_shows_its_updates_left_and_their_time_at_the_running_rate() {
+        let sweep = |left, rate: Option<f64>| pb::Sweep {
+            updates_left: left,
             updates_per_sec: rate,
-            eta_s: rate.map(|r| (250_000 - step) as f64 / r),
+            eta_s: rate.map(|r| left as f64 / r),
             ..Default::default()
         };
-        assert_eq!(time_left(&running(75_000, Some(52.0))), "56m at 52/s");
-        assert_eq!(time_left(&running(75_000, None)), "-", "before its first progress event");
-        assert_eq!(time_left(&running(250_000, Some(52.0))), "re-testing");
-        let queued = pb::Job { state: pb::JobState::Queued.into(), ..running(75_000, None) };
-        assert_eq!(time_left(&queued), "-");
+        assert_eq!(
+            sweep_left(&sweep(317_000, Some(50.0))),
+            "317000 updates left: 1h 46m at 50/s, the running jobs' rate (re-tests not counted)"
+        );
+        assert_eq!(sweep_left(&sweep(500, None)), "500 updates left (no job runs yet)");
+        assert_eq!(sweep_left(&sweep(0, Some(50.0))), "");
     }
 }

@@ -190,6 +190,38 @@ async fn a_small_sweep_runs_every_job_and_reports_the_tables_and_figures() {
         "--json",
     ]));
     let long_id = long["id"].to_string();
+    // Running, a job reports its rate, and the sweep the time its updates left take.
+    let waited = std::time::Instant::now();
+    let running = loop {
+        let s = json(&server.ciql(&["sweep", "show", &long_id, "--json"]));
+        if s["updates_per_sec"].is_f64() {
+            break s;
+        }
+        assert!(waited.elapsed().as_secs() < 120, "no job of the sweep reported a rate: {s}");
+        std::thread::sleep(std::time::Duration::from_millis(200));
+    };
+    let rate = running["updates_per_sec"].as_f64().unwrap();
+    let left = running["updates_left"].as_u64().unwrap();
+    let steps: u64 =
+        running["jobs"].as_array().unwrap().iter().map(|j| j["step"].as_u64().unwrap()).sum();
+    assert_eq!(left, 2_000_000 - steps, "{running}");
+    let eta = running["eta_s"].as_f64().unwrap();
+    assert!(rate > 0.0 && (eta - left as f64 / rate).abs() <= 1e-6 * eta, "{running}");
+    let job_rates: f64 = running["jobs"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .filter_map(|j| j["updates_per_sec"].as_f64())
+        .sum();
+    assert!(
+        (job_rates - rate).abs() <= 1e-9 * rate,
+        "the sweep's rate is its running jobs': {running}"
+    );
+    let shown = stdout(&server.ciql(&["sweep", "show", &long_id]));
+    assert!(
+        shown.contains("updates left: ") && shown.contains("/s, the running jobs' rate"),
+        "{shown}"
+    );
     // Held as a whole: every job on hold (a running one stops at its next update with its
     // run saved); held again, nothing changes; released, none is held.
     let held = json(&server.ciql(&["sweep", "hold", &long_id, "--json"]));

@@ -100,7 +100,7 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 format!("{:?}", j.dataset_ids),
                 j.seed.to_string(),
                 format!("{}/{}", j.step, j.updates),
-                output::time_left(j),
+                output::time_left(j.state, j.step, j.updates, j.updates_per_sec, j.eta_s),
                 j.last_evaluation
                     .as_ref()
                     .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),

@@ -20,9 +20,11 @@ fn sweep_json(s: &pb::Sweep) -> Value {
     json!({
         "id": s.id, "name": s.name, "created_at": s.created_at, "finished": s.finished,
         "queued": s.queued, "running": s.running, "held": s.held, "succeeded": s.succeeded, "failed": s.failed, "cancelled": s.cancelled,
+        "updates_left": s.updates_left, "updates_per_sec": s.updates_per_sec, "eta_s": s.eta_s,
         "jobs": s.jobs.iter().map(|j| json!({
             "job_id": j.job_id, "algorithm": j.algorithm, "dataset_id": j.dataset_id, "theta_n_deg": j.theta_n_deg, "seed": j.seed,
             "state": state_name(j.state), "held": j.held, "step": j.step, "updates": j.updates, "last_evaluation": evaluation_json(j.last_evaluation.as_ref()), "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "policy_id": j.policy_id,
+            "updates_per_sec": j.updates_per_sec, "eta_s": j.eta_s,
         })).collect::<Vec<_>>(),
     })
 }
@@ -48,6 +50,10 @@ fn print(conn: &Conn, s: &pb::Sweep) {
         return;
     }
     println!("{}", summary_line(s));
+    let left = output::sweep_left(s);
+    if !left.is_empty() {
+        println!("{left}");
+    }
     let rows = s
         .jobs
         .iter()
@@ -60,6 +66,7 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 j.seed.to_string(),
                 output::state_label(j.state, j.held).to_owned(),
                 format!("{}/{}", j.step, j.updates),
+                output::time_left(j.state, j.step, j.updates, j.updates_per_sec, j.eta_s),
                 j.last_evaluation
                     .as_ref()
                     .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
@@ -78,6 +85,7 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 "seed",
                 "state",
                 "step",
+                "left",
                 "last",
                 "best (re-tested)"
             ],
@@ -119,6 +127,7 @@ pub async fn list(conn: &Conn) -> anyhow::Result<ExitCode> {
                     s.running.to_string(),
                     s.succeeded.to_string(),
                     (s.failed + s.cancelled).to_string(),
+                    s.eta_s.map_or("-".to_owned(), output::duration),
                     s.created_at.clone(),
                 ]
             })
@@ -126,7 +135,16 @@ pub async fn list(conn: &Conn) -> anyhow::Result<ExitCode> {
         println!(
             "{}",
             table(
-                &["id", "name", "jobs", "running", "succeeded", "failed or cancelled", "created"],
+                &[
+                    "id",
+                    "name",
+                    "jobs",
+                    "running",
+                    "succeeded",
+                    "failed or cancelled",
+                    "left",
+                    "created"
+                ],
                 rows
             )
         );

@@ -3,6 +3,7 @@
 use ciql_proto::v1 as pb;
 
 use crate::error::{Error, Result};
+use crate::jobs::pace::Pace;
 use crate::jobs::plan::JobRequest;
 use crate::jobs::sweep::SweepRequest;
 use crate::jobs::{Event, JobState};
@@ -352,8 +353,7 @@ pub fn state_from_pb(field: &str, s: i32) -> Result<JobState> {
 }
 
 pub fn job_to_pb(j: &JobRow) -> pb::Job {
-    // A rate is the running attempt's: a job not running has none.
-    let rate = j.updates_per_sec.filter(|r| j.state == JobState::Running && *r > 0.0);
+    let pace = Pace::of([j]);
     pb::Job {
         id: j.id,
         name: j.name.clone(),
@@ -380,8 +380,8 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         held: j.held,
         best_tested: j.best_tested.as_ref().map(evaluation_to_pb),
         best_step: j.best_step,
-        updates_per_sec: rate,
-        eta_s: rate.map(|r| j.updates.saturating_sub(j.step) as f64 / r),
+        updates_per_sec: pace.updates_per_sec,
+        eta_s: pace.eta_s(),
     }
 }
 

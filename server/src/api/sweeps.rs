@@ -9,6 +9,7 @@ use tonic::{Request, Response, Status};
 
 use super::{Context, convert};
 use crate::error::{Error, Result};
+use crate::jobs::pace::Pace;
 use crate::jobs::{JobState, follow, report, sweep};
 use crate::store::{JobRow, SweepRow};
 
@@ -19,6 +20,7 @@ pub struct SweepsApi {
 
 fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
     let count = |state: JobState| s.jobs.iter().filter(|(_, j)| j.state == state).count() as u32;
+    let pace = Pace::of(s.jobs.iter().map(|(_, j)| j));
     pb::Sweep {
         id: s.id,
         name: s.name.clone(),
@@ -42,6 +44,8 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
                     best_tested: job.best_tested,
                     best_step: job.best_step,
                     held: j.held,
+                    updates_per_sec: job.updates_per_sec,
+                    eta_s: job.eta_s,
                 }
             })
             .collect(),
@@ -52,6 +56,9 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
         cancelled: count(JobState::Cancelled),
         finished: s.jobs.iter().all(|(_, j)| j.state.is_finished()),
         held: s.jobs.iter().filter(|(_, j)| j.held).count() as u32,
+        updates_left: pace.updates_left,
+        updates_per_sec: pace.updates_per_sec,
+        eta_s: pace.eta_s(),
     }
 }
 

@@ -6,6 +6,7 @@
 mod events;
 pub mod follow;
 pub mod hub;
+pub mod pace;
 pub mod plan;
 pub mod report;
 mod scheduler;

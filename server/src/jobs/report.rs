@@ -456,40 +456,10 @@ mod tests {
     }
 
     fn stored(id: i64, algorithm: Algorithm, seed: u64, theta: f64) -> (SweepCell, JobRow) {
-        let mut config = crate::learn::train::TrainConfig::preset("", algorithm).unwrap();
-        config.seed = seed;
-        config.confidence.theta_n_deg = theta;
-        let name = algorithm.name().to_owned();
-        let cell = SweepCell { algorithm: name.clone(), dataset_id: 1, theta_n_deg: theta, seed };
-        let job = JobRow {
-            id,
-            name: format!("job {id}"),
-            state: JobState::Succeeded,
-            algorithm: name,
-            env: String::new(),
-            seed,
-            device: "cpu".into(),
-            config,
-            report_every: 100,
-            updates: 50_000,
-            step: 50_000,
-            attempts: 1,
-            cancel_requested: false,
-            held: false,
-            last_evaluation: None,
-            best_success: None,
-            best_step: None,
-            best_tested: None,
-            message: String::new(),
-            created_at: String::new(),
-            started_at: None,
-            finished_at: None,
-            dataset_ids: vec![1],
-            policy_id: None,
-            last_seq: 0,
-            worker: None,
-            updates_per_sec: None,
-        };
+        let mut job = JobRow::sample(id, algorithm, seed);
+        job.config.confidence.theta_n_deg = theta;
+        let cell =
+            SweepCell { algorithm: job.algorithm.clone(), dataset_id: 1, theta_n_deg: theta, seed };
         (cell, job)
     }
 

@@ -56,6 +56,45 @@ pub struct JobRow {
     pub updates_per_sec: Option<f64>,
 }
 
+#[cfg(test)]
+impl JobRow {
+    /// A succeeded job of `algorithm`'s default settings at `seed`, 50 000 updates on dataset
+    /// 1, for tests that need a row (change what they look at with `..`).
+    pub fn sample(id: i64, algorithm: crate::learn::objectives::Algorithm, seed: u64) -> JobRow {
+        let mut config = TrainConfig::preset("", algorithm).expect("the default preset");
+        config.seed = seed;
+        JobRow {
+            id,
+            name: format!("job {id}"),
+            state: JobState::Succeeded,
+            algorithm: algorithm.name().to_owned(),
+            env: String::new(),
+            seed,
+            device: "cpu".into(),
+            config,
+            report_every: 100,
+            updates: 50_000,
+            step: 50_000,
+            attempts: 1,
+            cancel_requested: false,
+            held: false,
+            last_evaluation: None,
+            best_success: None,
+            best_step: None,
+            best_tested: None,
+            message: String::new(),
+            created_at: String::new(),
+            started_at: None,
+            finished_at: None,
+            dataset_ids: vec![1],
+            policy_id: None,
+            last_seq: 0,
+            worker: None,
+            updates_per_sec: None,
+        }
+    }
+}
+
 /// A job to queue.
 #[derive(Debug, Clone)]
 pub struct NewJob {
