@@ -615,11 +615,14 @@ pub fn train(
         tested: None,
     };
     let b = config.learner.batch;
+    // Saves the whole run at `step` and reports it (the caller publishes the save on
+    // [`Progress::RunSaved`]: one call does both, so that no save goes unreported).
     let save = |step: usize,
                 outcome: &TrainOutcome,
                 learner: &Learner,
                 collector: &Collector,
-                rng: &ChaCha8Rng| {
+                rng: &ChaCha8Rng,
+                progress: &mut dyn FnMut(&Progress) -> bool| {
         let state = RunState {
             config: config.clone(),
             step,
@@ -633,6 +636,7 @@ pub fn train(
         };
         save_run(&resume_dir, &state, learner, &collector.agent)?;
         protocol::prune_screened(out, &outcome.kept);
+        progress(&Progress::RunSaved { step });
         Ok::<(), crate::error::Error>(())
     };
     let env_steps = config.env_steps_per_update;
@@ -696,8 +700,7 @@ pub fn train(
             outcome.last_metrics = metrics;
             if !progress(&Progress::Update { step, metrics }) {
                 // Cancelled: keep the whole run so that it can resume from here.
-                save(step, &outcome, &learner, &lock(), &rng)?;
-                progress(&Progress::RunSaved { step });
+                save(step, &outcome, &learner, &lock(), &rng, &mut progress)?;
                 outcome.cancelled = true;
                 break;
             }
@@ -733,8 +736,7 @@ pub fn train(
                 && step % config.checkpoint_every == 0
                 && step < config.updates
             {
-                save(step, &outcome, &learner, &lock(), &rng)?;
-                progress(&Progress::RunSaved { step });
+                save(step, &outcome, &learner, &lock(), &rng, &mut progress)?;
             }
         }
         Ok(())
@@ -752,8 +754,7 @@ pub fn train(
     // periodic save (up to `checkpoint_every` updates and every re-test again).
     let saves = config.checkpoint_every > 0 && config.test_episodes > 0;
     if saves && first_step <= config.updates {
-        save(outcome.updates, &outcome, &learner, &lock(), &rng)?;
-        progress(&Progress::RunSaved { step: outcome.updates });
+        save(outcome.updates, &outcome, &learner, &lock(), &rng, &mut progress)?;
     }
     let progress = std::cell::RefCell::new(progress);
     let stop = || !(progress.borrow_mut())(&Progress::Testing);
@@ -765,16 +766,21 @@ pub fn train(
                 return Ok(false);
             }
             if saves {
-                save(outcome.updates, outcome, &learner, &lock(), &rng)?;
-                (progress.borrow_mut())(&Progress::RunSaved { step: outcome.updates });
+                save(
+                    outcome.updates,
+                    outcome,
+                    &learner,
+                    &lock(),
+                    &rng,
+                    &mut *progress.borrow_mut(),
+                )?;
             }
             Ok(true)
         })?;
     if !finished {
         // Stopped while re-testing: the whole run is saved at its last update, with the
         // tests done so far; resumed, it tests the rest.
-        save(outcome.updates, &outcome, &learner, &lock(), &rng)?;
-        (progress.borrow_mut())(&Progress::RunSaved { step: outcome.updates });
+        save(outcome.updates, &outcome, &learner, &lock(), &rng, &mut *progress.borrow_mut())?;
         outcome.cancelled = true;
         return Ok(outcome);
     }
