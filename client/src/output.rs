@@ -79,7 +79,8 @@ pub fn time_left(
 }
 
 /// A sweep's updates left and the time they take at its running jobs' combined rate:
-/// `317000 updates left: 1h 45m at 50/s (re-tests not counted)`; empty once none are left.
+/// `317000 updates left: 1h 46m at 50/s, the running jobs' rate (re-tests not counted)`, or
+/// `... (no job runs yet)`; empty once none are left.
 pub fn sweep_left(s: &pb::Sweep) -> String {
     if s.updates_left == 0 {
         return String::new();
@@ -240,7 +241,7 @@ mod tests {
             (3570.0, "1h 0m"),
             (5520.0, "1h 32m"),
             (86399.0, "1d 0h"),
-            (86340.0 - 31.0, "23h 58m"),
+            (86309.0, "23h 58m"),
             (86400.0, "1d 0h"),
             (3.0 * 86400.0 + 4.0 * 3600.0 + 1799.0, "3d 4h"),
             (-5.0, "0s"),
