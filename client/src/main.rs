@@ -301,6 +301,10 @@ pub struct SettingsArgs {
     /// Screened checkpoints kept for the re-test (default 5).
     #[arg(long)]
     pub keep_top: Option<u32>,
+    /// Stop the updates once N have passed without a better screening (by lift, then
+    /// grasp), then re-test as at the end of the budget (default 0: run every update).
+    #[arg(long)]
+    pub patience: Option<u64>,
     /// Re-test episodes per test seed at the end (default 100; 0: no re-test).
     #[arg(long)]
     pub test_episodes: Option<u32>,

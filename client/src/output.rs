@@ -57,10 +57,20 @@ pub fn duration(seconds: f64) -> String {
     }
 }
 
+/// A job's updates run of its budget (`83000/250000`), and `, stopped early` where
+/// patience ended them (at `step`).
+pub fn steps(step: u64, updates: u64, stopped_early_at: Option<u64>) -> String {
+    match stopped_early_at {
+        Some(_) => format!("{step}/{updates}, stopped early"),
+        None => format!("{step}/{updates}"),
+    }
+}
+
 /// What a running job has left: its remaining updates' time at the attempt's mean rate
 /// (`56m at 52/s`), `re-testing` once the updates are done; `-` for a job not running or
 /// before its attempt's first progress event. Of a Job or a SweepJob: its `state`, `step`,
-/// `updates`, `updates_per_sec` and `eta_s`.
+/// the update its training ends at (`stopped_early_at`, else `updates`), `updates_per_sec`
+/// and `eta_s`.
 pub fn time_left(
     state: i32,
     step: u64,
@@ -76,6 +86,18 @@ pub fn time_left(
         (Some(rate), Some(eta)) => format!("{} at {rate:.0}/s", duration(eta)),
         _ => "-".to_owned(),
     }
+}
+
+/// The line of a job whose updates stopped early: `stopped at update 83000: no better
+/// screening in the 50000 updates since 33000 (patience 50000); re-testing`.
+pub fn stopped_early(s: &pb::JobStoppedEarly) -> String {
+    format!(
+        "stopped at update {}: no better screening in the {} updates since {} (patience {}); re-testing",
+        s.step,
+        s.step.saturating_sub(s.best_step),
+        s.best_step,
+        s.patience
+    )
 }
 
 /// A sweep's updates left and the time they take at its running jobs' combined rate:
@@ -173,6 +195,7 @@ pub fn job_json(j: &pb::Job) -> Value {
         "best_grasp_success_rate": j.best_grasp_success_rate, "best_step": j.best_step, "best_tested": evaluation_json(j.best_tested.as_ref()), "message": j.message, "policy_id": j.policy_id, "last_seq": j.last_seq,
         "created_at": j.created_at, "started_at": j.started_at, "finished_at": j.finished_at, "cancel_requested": j.cancel_requested, "held": j.held,
         "updates_per_sec": j.updates_per_sec, "eta_s": j.eta_s,
+        "stopped_early_at": j.stopped_early_at,
     })
 }
 
@@ -205,6 +228,10 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
             json!({ "step": t.step, "last": t.last, "evaluation": evaluation_json(t.evaluation.as_ref()), "seeds": t.seeds.iter().map(|s| evaluation_json(Some(s))).collect::<Vec<_>>() }),
         ),
         Some(Body::Checkpoint(c)) => ("checkpoint", json!({ "step": c.step, "kind": c.kind })),
+        Some(Body::StoppedEarly(s)) => (
+            "stopped_early",
+            json!({ "step": s.step, "best_step": s.best_step, "patience": s.patience }),
+        ),
         Some(Body::Held(h)) => ("held", json!({ "step": h.step })),
         Some(Body::Released(_)) => ("released", json!({})),
         Some(Body::Finished(f)) => (
@@ -262,6 +289,21 @@ mod tests {
         assert_eq!(left(250_000, Some(52.0)), "re-testing");
         let queued = i32::from(pb::JobState::Queued);
         assert_eq!(time_left(queued, 0, 250_000, None, None), "-");
+    }
+
+    #[test]
+    fn a_job_stopped_early_says_so_and_re_tests() {
+        assert_eq!(steps(83_000, 250_000, None), "83000/250000");
+        assert_eq!(steps(83_000, 250_000, Some(83_000)), "83000/250000, stopped early");
+        let running = i32::from(pb::JobState::Running);
+        // Its training ends where it stopped: what is left is the re-test.
+        assert_eq!(time_left(running, 83_000, 83_000, None, None), "re-testing");
+        let s = pb::JobStoppedEarly { step: 83_000, best_step: 33_000, patience: 50_000 };
+        assert_eq!(
+            stopped_early(&s),
+            "stopped at update 83000: no better screening in the 50000 updates since 33000 \
+             (patience 50000); re-testing"
+        );
     }
 
     #[test]

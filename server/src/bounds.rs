@@ -104,6 +104,8 @@ pub mod train {
     pub const SCREEN_HORIZON: Bound<usize> = Bound::closed("screen_horizon", 1, 10_000);
     /// Checkpoints kept by screening score (0: none, only the last).
     pub const KEEP_TOP: Bound<usize> = Bound::closed("keep_top", 0, 100);
+    /// Updates without a better screening before the run stops early (0: never).
+    pub const PATIENCE: Bound<usize> = Bound::closed("patience", 0, 100_000_000);
     /// Re-test episodes per test seed (0: no re-test).
     pub const TEST_EPISODES: Bound<usize> = Bound::closed("test_episodes", 0, 10_000);
     pub const TEST_SEEDS: Bound<usize> = Bound::closed("test_seeds", 1, 100);

@@ -140,6 +140,85 @@ fn cancelling_stops_at_the_next_update() {
 }
 
 #[test]
+fn patience_ends_the_updates_and_a_run_resumed_after_it_only_re_tests() {
+    let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
+    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 5)
+        .unwrap()
+        .0
+        .into_iter()
+        .map(|d| d.obs)
+        .collect();
+    // Screenings of 10 steps never grasp or lift (the gripper starts far above the cube):
+    // every one ties the first, at update 10, so 30 updates of patience end the run at 40.
+    let config = TrainConfig {
+        learner: LearnerConfig {
+            hidden: vec![16],
+            batch: 8,
+            ..LearnerConfig::new(Algorithm::IqLearn)
+        },
+        updates: 1000,
+        warmup_steps: 20,
+        screen_every: 10,
+        screen_episodes: 1,
+        screen_horizon: 10,
+        keep_top: 2,
+        patience: 30,
+        test_episodes: 1,
+        test_seeds: 1,
+        test_horizon: 10,
+        checkpoint_every: 500,
+        ..TrainConfig::new(Algorithm::IqLearn)
+    };
+    let out = tempfile::tempdir().unwrap();
+    let mut seen = Vec::new();
+    // Stopped at its first re-test: saved where the updates ended, with no test done.
+    let cut = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        out.path(),
+        false,
+        |p| {
+            match p {
+                Progress::Update { .. } | Progress::Testing => {}
+                other => seen.push(other.clone()),
+            }
+            !matches!(p, Progress::Testing)
+        },
+    )
+    .unwrap();
+    assert!(cut.cancelled && cut.stopped_early && cut.updates == 40, "{cut:?}");
+    assert_eq!(cut.screenings.iter().map(|s| s.0).collect::<Vec<_>>(), [10, 20, 30, 40]);
+    let stop = seen.iter().position(|p| *p == Progress::StoppedEarly { step: 40, best_step: 10 });
+    let screened_40 =
+        seen.iter().position(|p| matches!(p, Progress::Screened { step: 40, .. })).unwrap();
+    assert_eq!(stop, Some(screened_40 + 1), "after the screening that spent it: {seen:?}");
+    assert_eq!(train::saved_run_step(out.path()), Some(40));
+    // Resumed, it runs no update: it re-tests the kept checkpoints and the last, at 40.
+    let mut updates_after = 0;
+    let resumed = train::train(
+        &compiled,
+        &demos,
+        &config,
+        Compute { device: tch::Device::Cpu, threads: 1 },
+        out.path(),
+        true,
+        |p| {
+            updates_after += usize::from(matches!(p, Progress::Update { .. }));
+            true
+        },
+    )
+    .unwrap();
+    assert_eq!((updates_after, resumed.updates, resumed.cancelled), (0, 40, false));
+    assert!(resumed.stopped_early);
+    let tested: Vec<(usize, bool)> = resumed.tests.iter().map(|t| (t.step, t.last)).collect();
+    // Ties keep the later: 30 and 40 kept, 30 re-tested, then the last.
+    assert_eq!(tested, [(30, false), (40, true)]);
+    assert!(resumed.best_step.is_some() && out.path().join("best").exists());
+}
+
+#[test]
 fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
     let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Worse, 1, 7)

@@ -84,6 +84,12 @@ async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_serv
         (pb::TrainSettings { screen_episodes: Some(u32::MAX), ..q() }, "settings.screen_episodes"),
         (pb::TrainSettings { test_seeds: Some(0), ..q() }, "settings.test_seeds"),
         (pb::TrainSettings { keep_top: Some(1000), ..q() }, "settings.keep_top"),
+        (pb::TrainSettings { patience: Some(u64::MAX), ..q() }, "settings.patience"),
+        // Patience counts from screenings: without them it is refused, not ignored.
+        (
+            pb::TrainSettings { patience: Some(1000), screen_every: Some(0), ..q() },
+            "settings.patience",
+        ),
         (pb::TrainSettings { warmup_policy: "scripted".into(), ..q() }, "settings.warmup_policy"),
         (pb::TrainSettings { ciqle_chi2: "cubed".into(), ..q() }, "settings.ciqle_chi2"),
         (pb::TrainSettings { init: "xavier".into(), ..q() }, "settings.init"),

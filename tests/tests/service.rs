@@ -346,6 +346,48 @@ async fn upload_score_train_watch_act_reward_evaluate_with(db: &Db) {
     drop(tx);
     assert!(replies.message().await.unwrap().is_none());
 
+    // With patience the updates end early: 10-step screenings never grasp, so every one ties
+    // the first (update 10) and 30 updates of patience stop the job at 40 of its 1000; it
+    // re-tests and serves a policy as at the end of its budget.
+    let patient = c
+        .jobs
+        .create(pb::CreateJobRequest {
+            algorithm: "iq-learn".into(),
+            dataset_ids: vec![mix.id],
+            settings: Some(pb::TrainSettings {
+                screen_every: Some(10),
+                screen_episodes: Some(1),
+                screen_horizon: Some(10),
+                keep_top: Some(1),
+                patience: Some(30),
+                ..quick_settings(1000)
+            }),
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner()
+        .jobs
+        .remove(0);
+    let events = c.watch_to_end(patient.id, 0).await;
+    let stopped: Vec<&pb::JobStoppedEarly> = events
+        .iter()
+        .filter_map(|e| match &e.body {
+            Some(Body::StoppedEarly(s)) => Some(s),
+            _ => None,
+        })
+        .collect();
+    assert_eq!(stopped, [&pb::JobStoppedEarly { step: 40, best_step: 10, patience: 30 }]);
+    let last_test = events.iter().rev().find_map(|e| match &e.body {
+        Some(Body::Tested(t)) if t.last => Some(t.step),
+        _ => None,
+    });
+    assert_eq!(last_test, Some(40));
+    assert_eq!(finished(&events).state(), pb::JobState::Succeeded);
+    let done = c.jobs.get(pb::GetJobRequest { id: patient.id }).await.unwrap().into_inner();
+    assert_eq!((done.step, done.updates, done.stopped_early_at), (40, 1000, Some(40)));
+    assert!(done.policy_id > 0);
+
     // Datasets used by no running job can be deleted; shared trajectories stay for the mix.
     let removed =
         c.datasets.delete(pb::DeleteDatasetRequest { id: w.id }).await.unwrap().into_inner();

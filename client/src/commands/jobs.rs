@@ -34,6 +34,7 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         screen_episodes: a.screen_episodes,
         screen_horizon: a.screen_horizon,
         keep_top: a.keep_top,
+        patience: a.patience,
         test_episodes: a.test_episodes,
         test_seeds: a.test_seeds,
         test_horizon: a.test_horizon,
@@ -99,8 +100,14 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
                 j.algorithm.clone(),
                 format!("{:?}", j.dataset_ids),
                 j.seed.to_string(),
-                format!("{}/{}", j.step, j.updates),
-                output::time_left(j.state, j.step, j.updates, j.updates_per_sec, j.eta_s),
+                output::steps(j.step, j.updates, j.stopped_early_at),
+                output::time_left(
+                    j.state,
+                    j.step,
+                    j.stopped_early_at.unwrap_or(j.updates),
+                    j.updates_per_sec,
+                    j.eta_s,
+                ),
                 j.last_evaluation
                     .as_ref()
                     .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),
@@ -289,7 +296,7 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
         }
         match &event.body {
             Some(Body::Snapshot(j)) => {
-                bar.set_length(j.updates);
+                bar.set_length(j.stopped_early_at.unwrap_or(j.updates));
                 bar.set_position(j.step);
                 if let Some(e) = &j.last_evaluation {
                     last_success = percent(e.grasp_success_rate);
@@ -395,6 +402,10 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                         seeds.join(", ")
                     ),
                 );
+            }
+            Some(Body::StoppedEarly(s)) => {
+                bar.set_length(s.step);
+                say(&bar, conn.json, output::stopped_early(s));
             }
             Some(Body::Checkpoint(c)) if c.kind == "best" => {
                 say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step))

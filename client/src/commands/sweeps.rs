@@ -65,8 +65,14 @@ fn print(conn: &Conn, s: &pb::Sweep) {
                 format!("{}", j.theta_n_deg),
                 j.seed.to_string(),
                 output::state_label(j.state, j.held).to_owned(),
-                format!("{}/{}", j.step, j.updates),
-                output::time_left(j.state, j.step, j.updates, j.updates_per_sec, j.eta_s),
+                output::steps(j.step, j.updates, j.stopped_early_at),
+                output::time_left(
+                    j.state,
+                    j.step,
+                    j.stopped_early_at.unwrap_or(j.updates),
+                    j.updates_per_sec,
+                    j.eta_s,
+                ),
                 j.last_evaluation
                     .as_ref()
                     .map_or("-".to_owned(), |e| percent(e.grasp_success_rate)),

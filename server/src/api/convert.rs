@@ -300,6 +300,7 @@ pub fn train_settings(s: &pb::TrainSettings) -> Result<(Overrides, u64)> {
         screen_episodes: small(s.screen_episodes),
         screen_horizon: small(s.screen_horizon),
         keep_top: small(s.keep_top),
+        patience: large(s.patience),
         test_episodes: small(s.test_episodes),
         test_seeds: small(s.test_seeds),
         test_horizon: small(s.test_horizon),
@@ -382,6 +383,7 @@ pub fn job_to_pb(j: &JobRow) -> pb::Job {
         best_step: j.best_step,
         updates_per_sec: pace.updates_per_sec,
         eta_s: pace.eta_s(),
+        stopped_early_at: j.stopped_early_at,
     }
 }
 
@@ -435,6 +437,9 @@ pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
             seeds: seeds.iter().map(evaluation_to_pb).collect(),
         }),
         Event::Checkpoint { step, kind } => Body::Checkpoint(pb::CheckpointSaved { step, kind }),
+        Event::StoppedEarly { step, best_step, patience } => {
+            Body::StoppedEarly(pb::JobStoppedEarly { step, best_step, patience })
+        }
         Event::Held { step } => Body::Held(pb::JobHeld { step }),
         Event::Released => Body::Released(pb::JobReleased {}),
         Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished {

@@ -46,6 +46,7 @@ fn sweep_to_pb(s: &SweepRow) -> pb::Sweep {
                     held: j.held,
                     updates_per_sec: job.updates_per_sec,
                     eta_s: job.eta_s,
+                    stopped_early_at: job.stopped_early_at,
                 }
             })
             .collect(),

@@ -105,6 +105,10 @@ pub struct TrainArgs {
     /// Screened checkpoints kept, by score, for the re-test (every preset: 5).
     #[arg(long)]
     keep_top: Option<usize>,
+    /// Stop the updates once N have passed without a better screening, then re-test
+    /// (0: run the whole budget; every preset: 0).
+    #[arg(long)]
+    patience: Option<usize>,
     /// Re-test episodes per test seed at the end (0: no re-test; every preset: 100).
     #[arg(long)]
     test_episodes: Option<usize>,
@@ -157,6 +161,7 @@ impl TrainArgs {
             screen_episodes: self.screen_episodes,
             screen_horizon: self.screen_horizon,
             keep_top: self.keep_top,
+            patience: self.patience,
             test_episodes: self.test_episodes,
             test_seeds: self.test_seeds,
             test_horizon: self.test_horizon,
@@ -220,6 +225,13 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
                     evaluation.describe_grasp(),
                     if *kept { ", kept" } else { "" },
                     started.elapsed().as_secs_f64()
+                ),
+                learn_train::Progress::StoppedEarly { step, best_step } => eprintln!(
+                    "{} stopped at update {step} of {}: no better screening in the {} updates \
+                     since {best_step}",
+                    algorithm.name(),
+                    config.updates,
+                    step - best_step
                 ),
                 learn_train::Progress::Tested(t) => eprintln!(
                     "{} re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, {:.0} s",
@@ -290,10 +302,12 @@ mod tests {
             "--no-overlap",
             "--warmup-policy",
             "random",
+            "--patience",
+            "300",
         ]);
         assert_eq!(
-            (set.updates, set.test_seeds, set.overlap, set.learner.batch),
-            (900, 3, false, 1024)
+            (set.updates, set.test_seeds, set.overlap, set.learner.batch, set.patience),
+            (900, 3, false, 1024, 300)
         );
         assert_eq!(set.warmup_policy, WarmupPolicy::Random);
     }

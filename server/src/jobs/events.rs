@@ -43,6 +43,13 @@ pub enum Event {
         evaluation: Evaluation,
         kept: bool,
     },
+    /// The updates stopped at `step`, `patience` past the best screening (`best_step`)
+    /// without a better one; the re-tests follow.
+    StoppedEarly {
+        step: u64,
+        best_step: u64,
+        patience: u64,
+    },
     /// A kept checkpoint (or the last) re-tested: pooled, and per test seed.
     Tested {
         step: u64,

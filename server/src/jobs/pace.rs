@@ -14,13 +14,18 @@ pub struct Pace {
 }
 
 impl Pace {
+    /// One running attempt's: `updates_left` at its mean `rate` so far (none unless positive).
+    pub fn of_attempt(updates_left: u64, rate: f64) -> Pace {
+        Pace { updates_left, updates_per_sec: (rate > 0.0).then_some(rate) }
+    }
+
     pub fn of<'a>(jobs: impl IntoIterator<Item = &'a JobRow>) -> Pace {
         let (mut updates_left, mut rate) = (0, None::<f64>);
         for j in jobs {
             if j.state.is_finished() {
                 continue;
             }
-            updates_left += j.updates.saturating_sub(j.step);
+            updates_left += j.last_update().saturating_sub(j.step);
             if let Some(r) = j.updates_per_sec.filter(|r| j.state == JobState::Running && *r > 0.0)
             {
                 rate = Some(rate.unwrap_or(0.0) + r);
@@ -50,6 +55,8 @@ mod tests {
         let running = Pace::of([&job(JobState::Running, 400, Some(20.0))]);
         assert_eq!(running, Pace { updates_left: 600, updates_per_sec: Some(20.0) });
         assert_eq!(running.eta_s(), Some(30.0));
+        assert_eq!(running, Pace::of_attempt(600, 20.0));
+        assert_eq!(Pace::of_attempt(600, 0.0).eta_s(), None, "no rate yet");
         // Before its attempt's first progress event; queued with a rate from its last attempt.
         for j in [job(JobState::Running, 0, None), job(JobState::Queued, 400, Some(20.0))] {
             let p = Pace::of([&j]);
@@ -59,6 +66,9 @@ mod tests {
         assert_eq!(done, Pace { updates_left: 0, updates_per_sec: None });
         let testing = Pace::of([&job(JobState::Running, 1000, Some(20.0))]);
         assert_eq!(testing.eta_s(), Some(0.0), "its updates done, it re-tests");
+        let stopped =
+            JobRow { stopped_early_at: Some(400), ..job(JobState::Running, 400, Some(20.0)) };
+        assert_eq!(Pace::of([&stopped]).eta_s(), Some(0.0), "stopped early, it re-tests");
     }
 
     #[test]

@@ -17,6 +17,7 @@ use std::time::{Duration, Instant};
 use tokio::sync::Notify;
 
 use super::hub::EventHub;
+use super::pace::Pace;
 use super::{Event, JobState};
 use crate::artifacts::{Artifacts, Published};
 use crate::demos::Trajectory;
@@ -580,8 +581,8 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
                         if step.is_multiple_of(job2.report_every.max(1)) || step == job2.updates {
                             let rate =
                                 (step - first) as f64 / started.elapsed().as_secs_f64().max(1e-9);
-                            let eta_s =
-                                if rate > 0.0 { (job2.updates - step) as f64 / rate } else { 0.0 };
+                            let pace = Pace::of_attempt(job2.updates.saturating_sub(step), rate);
+                            let eta_s = pace.eta_s().unwrap_or(0.0);
                             let event = Event::Progress {
                                 step,
                                 updates: job2.updates,
@@ -625,6 +626,14 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
                             change,
                         )
                     }
+                    train::Progress::StoppedEarly { step, best_step } => (
+                        Event::StoppedEarly {
+                            step: *step as u64,
+                            best_step: *best_step as u64,
+                            patience: config.patience as u64,
+                        },
+                        JobChange { stopped_early_at: Some(*step as u64), ..JobChange::default() },
+                    ),
                     train::Progress::Tested(test) => {
                         let event = Event::Tested {
                             step: test.step as u64,

@@ -38,6 +38,7 @@ pub struct Overrides {
     pub screen_episodes: Option<usize>,
     pub screen_horizon: Option<usize>,
     pub keep_top: Option<usize>,
+    pub patience: Option<usize>,
     pub test_episodes: Option<usize>,
     pub test_seeds: Option<usize>,
     pub test_horizon: Option<usize>,
@@ -88,6 +89,7 @@ impl Overrides {
         set(&mut c.screen_episodes, &self.screen_episodes);
         set(&mut c.screen_horizon, &self.screen_horizon);
         set(&mut c.keep_top, &self.keep_top);
+        set(&mut c.patience, &self.patience);
         set(&mut c.test_episodes, &self.test_episodes);
         set(&mut c.test_seeds, &self.test_seeds);
         set(&mut c.test_horizon, &self.test_horizon);

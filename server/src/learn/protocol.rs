@@ -49,6 +49,30 @@ pub fn keep(
     kept.iter().any(|(s, _)| *s == step)
 }
 
+/// The update of the run's best screening so far: the first to reach the most lifts, then
+/// grasps (a later screening that only equals it does not count as better).
+pub fn best_screening(screenings: &[(usize, Evaluation)]) -> Option<usize> {
+    let mut best: Option<(usize, (usize, usize))> = None;
+    for (step, e) in screenings {
+        let score = (e.lifts(), e.grasps());
+        if best.is_none_or(|(_, b)| score > b) {
+            best = Some((*step, score));
+        }
+    }
+    best.map(|(step, _)| step)
+}
+
+/// Where a run with `patience` (0: none) stops at update `step`: the update of its best
+/// screening, when `patience` updates or more have passed since it without a better one.
+pub fn patience_spent(
+    screenings: &[(usize, Evaluation)],
+    step: usize,
+    patience: usize,
+) -> Option<usize> {
+    let best = best_screening(screenings).filter(|_| patience > 0)?;
+    (step.saturating_sub(best) >= patience).then_some(best)
+}
+
 /// The folder of the screened checkpoint at `step`.
 pub fn screened_dir(out: &Path, step: usize) -> PathBuf {
     out.join("screened").join(step.to_string())
@@ -107,6 +131,29 @@ mod tests {
         assert!(keep(&mut kept, 5000, e(10, 4, 1), 2));
         assert_eq!(kept.iter().map(|k| k.0).collect::<Vec<_>>(), [2000, 5000]);
         assert!(!keep(&mut kept, 6000, e(10, 0, 0), 0));
+    }
+
+    #[test]
+    fn patience_counts_from_the_first_screening_that_no_later_one_beats() {
+        let s = [
+            (1000, e(10, 0, 0)),
+            (2000, e(10, 3, 1)),
+            (3000, e(10, 9, 0)),
+            (4000, e(10, 1, 1)),
+            (5000, e(10, 2, 1)),
+        ];
+        // More lifts beat more grasps (3000's 9 grasps, no lift); 4000 and 5000 tie 2000's
+        // lift with fewer grasps: 2000 stays the best.
+        assert_eq!(best_screening(&s), Some(2000));
+        assert_eq!(best_screening(&s[..1]), Some(1000));
+        assert_eq!(best_screening(&[]), None);
+        assert_eq!(patience_spent(&s, 5000, 3000), Some(2000));
+        assert_eq!(patience_spent(&s, 5000, 3001), None);
+        assert_eq!(patience_spent(&s, 5000, 0), None, "0: no patience");
+        assert_eq!(patience_spent(&[], 5000, 1), None, "nothing screened yet");
+        // An equal score later does not reset it: a run that never lifts stops too.
+        let flat = [(1000, e(10, 0, 0)), (2000, e(10, 0, 0)), (3000, e(10, 0, 0))];
+        assert_eq!(patience_spent(&flat, 3000, 2000), Some(1000));
     }
 
     #[test]

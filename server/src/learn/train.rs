@@ -5,7 +5,8 @@
 //! lift criterion); the `keep_top` best screened checkpoints are kept, and at the end each
 //! of them and the last is re-tested on held-out episodes (`test_seeds` x `test_episodes`,
 //! horizon 500, grasp and lift); `best` is the best re-tested one. Screening scores select,
-//! so they are biased upwards; only the re-test's rates are reported as the policy's.
+//! so they are biased upwards; only the re-test's rates are reported as the policy's. With
+//! `patience`, the updates end early once that many pass without a better screening.
 use std::path::Path;
 use std::sync::Mutex;
 
@@ -80,6 +81,12 @@ pub struct TrainConfig {
     /// Screened checkpoints kept, by score (then grasp, then the later). Default 5.
     #[serde(default = "ScreenDefaults::keep_top")]
     pub keep_top: usize,
+    /// Stop the updates once this many have passed since the best screening so far without a
+    /// better one ([`protocol::patience_spent`]); the kept checkpoints and the last are then
+    /// re-tested as at the end of the budget. 0: run every update. Default 0 (every preset:
+    /// the Table I cells share their budget).
+    #[serde(default)]
+    pub patience: usize,
     /// Re-test episodes per test seed (0: no re-test; `best` is then the best screened).
     /// Default 100.
     #[serde(default = "ScreenDefaults::test_episodes")]
@@ -201,6 +208,14 @@ impl TrainConfig {
         b::SCREEN_EPISODES.check(self.screen_episodes)?;
         b::SCREEN_HORIZON.check(self.screen_horizon)?;
         b::KEEP_TOP.check(self.keep_top)?;
+        b::PATIENCE.check(self.patience)?;
+        if self.patience > 0 && (self.screen_every == 0 || self.screen_episodes == 0) {
+            return Err(crate::error::Error::invalid(
+                "patience",
+                "counts updates since the best screening: it needs screen_every and \
+                 screen_episodes above 0",
+            ));
+        }
         b::TEST_EPISODES.check(self.test_episodes)?;
         b::TEST_SEEDS.check(self.test_seeds)?;
         b::TEST_HORIZON.check(self.test_horizon)?;
@@ -296,6 +311,7 @@ impl TrainConfig {
             screen_episodes: ScreenDefaults::episodes(),
             screen_horizon: ScreenDefaults::horizon(),
             keep_top: ScreenDefaults::keep_top(),
+            patience: 0,
             test_episodes: ScreenDefaults::test_episodes(),
             test_seeds: ScreenDefaults::test_seeds(),
             test_horizon: ScreenDefaults::test_horizon(),
@@ -323,6 +339,12 @@ pub enum Progress {
         evaluation: Evaluation,
         kept: bool,
     },
+    /// The updates stopped at `step`, `patience` past the best screening (`best_step`)
+    /// without a better one; the re-tests follow.
+    StoppedEarly {
+        step: usize,
+        best_step: usize,
+    },
     /// A kept checkpoint (or the last) re-tested.
     Tested(Test),
     /// Asked every 50 steps of a re-test (nothing to record).
@@ -343,6 +365,9 @@ pub enum Progress {
 pub struct TrainOutcome {
     pub updates: usize,
     pub cancelled: bool,
+    /// The updates stopped before the budget (`patience`); `updates` is the last one run.
+    #[serde(default)]
+    pub stopped_early: bool,
     pub last_metrics: UpdateMetrics,
     /// Every screening, in order.
     #[serde(alias = "evaluations")]
@@ -559,6 +584,7 @@ pub fn train(
     let mut outcome = TrainOutcome {
         updates: 0,
         cancelled: false,
+        stopped_early: false,
         last_metrics: UpdateMetrics::default(),
         screenings: Vec::new(),
         kept: Vec::new(),
@@ -639,6 +665,8 @@ pub fn train(
         progress(&Progress::RunSaved { step });
         Ok::<(), crate::error::Error>(())
     };
+    // A run that stopped early and was saved (resumed into its re-test) runs no more updates.
+    let last_update = if outcome.stopped_early { outcome.updates } else { config.updates };
     let env_steps = config.env_steps_per_update;
     let distinct = config.distinct_agent_batches;
     let update_threads = config.update_threads(threads);
@@ -668,7 +696,7 @@ pub fn train(
                 }
             });
         }
-        for step in first_step..=config.updates {
+        for step in first_step..=last_update {
             learner.set_lr_scale(config.lr_factor(step));
             let metrics = if config.overlap {
                 // The batches first: the steps' transitions are for the next update.
@@ -731,6 +759,13 @@ pub fn train(
                     )?;
                 }
                 progress(&Progress::Screened { step, evaluation, kept });
+                if let Some(best_step) =
+                    protocol::patience_spent(&outcome.screenings, step, config.patience)
+                {
+                    outcome.stopped_early = true;
+                    progress(&Progress::StoppedEarly { step, best_step });
+                    break;
+                }
             }
             if config.checkpoint_every > 0
                 && step % config.checkpoint_every == 0
@@ -753,7 +788,7 @@ pub fn train(
     // so that a server killed while re-testing resumes at the re-tests left, not at the last
     // periodic save (up to `checkpoint_every` updates and every re-test again).
     let saves = config.checkpoint_every > 0 && config.test_episodes > 0;
-    if saves && first_step <= config.updates {
+    if saves && first_step <= last_update {
         save(outcome.updates, &outcome, &learner, &lock(), &rng, &mut progress)?;
     }
     let progress = std::cell::RefCell::new(progress);
@@ -925,6 +960,10 @@ mod tests {
             (TrainConfig { screen_episodes: 100_000, ..base() }, "screen_episodes"),
             (TrainConfig { test_seeds: 0, ..base() }, "test_seeds"),
             (TrainConfig { keep_top: 101, ..base() }, "keep_top"),
+            (TrainConfig { patience: 100_000_001, ..base() }, "patience"),
+            // Patience counts from screenings: none, and it could never end the run.
+            (TrainConfig { patience: 1000, screen_every: 0, ..base() }, "patience"),
+            (TrainConfig { patience: 1000, screen_episodes: 0, ..base() }, "patience"),
             (
                 TrainConfig {
                     learner: LearnerConfig {

@@ -179,10 +179,16 @@ async fn scenario(store: &Store) -> Seen {
         best_step: Some(500),
         best_tested: Some(evaluation(0.25)),
         updates_per_sec: Some(12.5),
+        stopped_early_at: None,
     };
     store.append_job_event(&lease, &screened, &change).await.unwrap();
     assert_eq!(store.job(ids[0]).await.unwrap().updates_per_sec, Some(12.5));
     store.update_job(&lease, &JobChange { step: Some(600), ..Default::default() }).await.unwrap();
+    let stopped = Event::StoppedEarly { step: 600, best_step: 500, patience: 100 };
+    let change = JobChange { stopped_early_at: Some(600), ..Default::default() };
+    store.append_job_event(&lease, &stopped, &change).await.unwrap();
+    let row = store.job(ids[0]).await.unwrap();
+    assert_eq!((row.stopped_early_at, row.last_update(), row.step), (Some(600), 600, 600));
     let policy = NewPolicy {
         name: "p".into(),
         algorithm: "ciql-a".into(),
@@ -213,7 +219,7 @@ async fn scenario(store: &Store) -> Seen {
         )
         .await
         .unwrap();
-    assert_eq!(finished.seq, 3);
+    assert_eq!(finished.seq, 4, "after started, screened and stopped_early");
     let bench_policy = store.insert_policy(&policy).await.unwrap();
     assert!(policy_id.is_some() && bench_policy > policy_id.unwrap());
 

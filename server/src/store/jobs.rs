@@ -54,6 +54,16 @@ pub struct JobRow {
     /// A running job's mean rate over its attempt so far, as of its newest progress event
     /// (none before the attempt's first).
     pub updates_per_sec: Option<f64>,
+    /// The last update where the updates stopped before the budget (`patience`).
+    #[sqlx(try_from = "super::NullableBigint")]
+    pub stopped_early_at: Option<u64>,
+}
+
+impl JobRow {
+    /// The update the job's training ends at: its budget, or where it stopped early.
+    pub fn last_update(&self) -> u64 {
+        self.stopped_early_at.unwrap_or(self.updates)
+    }
 }
 
 #[cfg(test)]
@@ -91,6 +101,7 @@ impl JobRow {
             last_seq: 0,
             worker: None,
             updates_per_sec: None,
+            stopped_early_at: None,
         }
     }
 }
@@ -171,6 +182,8 @@ pub struct JobChange {
     pub best_tested: Option<Evaluation>,
     /// The attempt's mean rate so far (a progress event's).
     pub updates_per_sec: Option<f64>,
+    /// The updates stopped early at this one (patience).
+    pub stopped_early_at: Option<u64>,
 }
 
 /// Filters of [`Store::jobs`]; empty fields filter nothing.
@@ -196,7 +209,7 @@ fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -204,7 +217,7 @@ fn job_columns(d: Dialect) -> &'static str {
         ),
         Dialect::Postgres => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -223,8 +236,9 @@ macro_rules! apply_change {
         let (lease, change): (&Lease, &JobChange) = ($lease, $change);
         let held = sqlx::query(
             "UPDATE jobs SET step = COALESCE($1, step), last_evaluation = COALESCE($2, last_evaluation), best_success = COALESCE($3, best_success),
-             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested), updates_per_sec = COALESCE($6, updates_per_sec)
-             WHERE id = $7 AND state = 'running' AND worker = $8 AND attempts = $9",
+             best_step = COALESCE($4, best_step), best_tested = COALESCE($5, best_tested), updates_per_sec = COALESCE($6, updates_per_sec),
+             stopped_early_at = COALESCE($7, stopped_early_at)
+             WHERE id = $8 AND state = 'running' AND worker = $9 AND attempts = $10",
         )
         .bind(change.step.map(|s| s as i64))
         .bind(change.last_evaluation.map(Json))
@@ -232,6 +246,7 @@ macro_rules! apply_change {
         .bind(change.best_step.map(|s| s as i64))
         .bind(change.best_tested.map(Json))
         .bind(change.updates_per_sec)
+        .bind(change.stopped_early_at.map(|s| s as i64))
         .bind(lease.job_id)
         .bind(&lease.worker)
         .bind(i64::from(lease.attempt))

@@ -424,12 +424,14 @@ mod tests {
             (7, "036e25d22b450c30916d75d8"),
             (8, "c39acdd15bea379a2a070b9c"),
             (9, "8345b3f96f8ffa32e77889bb"),
+            (10, "c52eaebd0d6aa6a1c2f3b522"),
         ];
         let postgres = [
             (1, "1952dfa39e1e546c6377dfd0"),
             (2, "7c3c8c95fff7297d32b9bd92"),
             (3, "be076a2289be6b27d48e6037"),
             (4, "fb4b44d10a937b7b32190efd"),
+            (5, "3ec62b7940ff2f78e27ede41"),
         ];
         for (migrator, pinned, folder) in
             [(&MIGRATOR, &sqlite[..], "sqlite"), (&PG_MIGRATOR, &postgres[..], "postgres")]
