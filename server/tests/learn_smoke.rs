@@ -8,23 +8,23 @@ use ciql_server::learn::train::{self, Compute, Progress, TrainConfig};
 use ciql_server::sim::registry::CompiledEnv;
 use ciql_server::sim::scene;
 
+/// `count` scripted demonstrations of `quality` from `seed`, as observation trajectories.
+fn scripted_demos(
+    compiled: &CompiledEnv,
+    quality: Quality,
+    count: usize,
+    seed: u64,
+) -> Vec<ciql_server::demos::Trajectory> {
+    let set = scripted::generate_set(compiled, quality, count, seed).unwrap().0;
+    set.into_iter().map(|d| d.obs).collect()
+}
+
 #[test]
 fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions() {
     tch::set_num_threads(2);
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let mut demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 2, 0)
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
-    demos.extend(
-        scripted::generate_set(&compiled, Quality::Worse, 1, 0)
-            .unwrap()
-            .0
-            .into_iter()
-            .map(|d| d.obs),
-    );
+    let mut demos = scripted_demos(&compiled, Quality::Better, 2, 0);
+    demos.extend(scripted_demos(&compiled, Quality::Worse, 1, 0));
     let out = tempfile::tempdir().unwrap();
     for algorithm in [Algorithm::CiqlA, Algorithm::IqLearn] {
         let config = TrainConfig {
@@ -106,12 +106,7 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
 #[test]
 fn cancelling_stops_at_the_next_update() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 3)
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+    let demos = scripted_demos(&compiled, Quality::Better, 1, 3);
     let config = TrainConfig {
         learner: LearnerConfig {
             hidden: vec![16],
@@ -142,12 +137,7 @@ fn cancelling_stops_at_the_next_update() {
 #[test]
 fn patience_ends_the_updates_and_a_run_resumed_after_it_only_re_tests() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 5)
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+    let demos = scripted_demos(&compiled, Quality::Better, 1, 5);
     // Screenings of 10 steps never grasp or lift (the gripper starts far above the cube):
     // every one ties the first, at update 10, so 30 updates of patience end the run at 40.
     let config = TrainConfig {
@@ -221,12 +211,7 @@ fn patience_ends_the_updates_and_a_run_resumed_after_it_only_re_tests() {
 #[test]
 fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Worse, 1, 7)
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+    let demos = scripted_demos(&compiled, Quality::Worse, 1, 7);
     let config = TrainConfig {
         learner: LearnerConfig {
             hidden: vec![32, 32],
@@ -359,12 +344,7 @@ fn ciqld_eval_writes_one_playable_video_per_episode_in_which_the_arm_moves() {
     use ciql_server::video::{caption::BAND_HEIGHT, mp4, render::Image};
     tch::set_num_threads(1);
     let compiled = CompiledEnv::build("iiwa-lift-v1", 0, &scene::assets_dir()).unwrap();
-    let demos: Vec<_> = scripted::generate_set(&compiled, Quality::Better, 1, 0)
-        .unwrap()
-        .0
-        .into_iter()
-        .map(|d| d.obs)
-        .collect();
+    let demos = scripted_demos(&compiled, Quality::Better, 1, 0);
     let out = tempfile::tempdir().unwrap();
     let config = TrainConfig {
         learner: LearnerConfig {
