@@ -1141,6 +1141,27 @@ mod tests {
         assert!(batch > small);
     }
 
+    /// A saved run's JSON (`run.json`: the environment's state, the observation, the
+    /// outcome's metrics and rates) must read back bit for bit, or a resumed run is not the
+    /// run: serde_json's default parser rounds some 17-digit numbers to a neighbour (this one,
+    /// a critic loss of a bf16 run on an AVX512-BF16 machine, read back 1 ulp off before
+    /// the workspace turned on its `float_roundtrip`).
+    #[test]
+    fn a_saved_runs_numbers_read_back_bit_for_bit() {
+        let metrics =
+            UpdateMetrics { critic_loss: 0.015140984207391739, ..UpdateMetrics::default() };
+        let back: UpdateMetrics =
+            serde_json::from_slice(&serde_json::to_vec(&metrics).unwrap()).unwrap();
+        assert_eq!(back.critic_loss.to_bits(), metrics.critic_loss.to_bits());
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let values: Vec<f64> = (0..20_000)
+            .map(|_| rng.random::<f64>() * 10f64.powi(rng.random_range(-8..8)))
+            .collect();
+        let back: Vec<f64> = serde_json::from_slice(&serde_json::to_vec(&values).unwrap()).unwrap();
+        let off = values.iter().zip(&back).filter(|(a, b)| a.to_bits() != b.to_bits()).count();
+        assert_eq!(off, 0, "{off} of {} numbers read back changed", values.len());
+    }
+
     #[test]
     fn an_end_factor_outside_zero_to_one_names_the_field() {
         for bad in [0.0, -0.5, 1.5, f64::NAN] {
