@@ -14,45 +14,13 @@ checkpoint is still among the kept ones there (its screening ranked it in the to
 more screenings), and a re-test depends only on the checkpoint.
 """
 import argparse
-import json
-import os
-import subprocess
 
-
-def events(job):
-    cmd = [os.environ.get("CIQL", "ciql"), "--json", "watch", str(job)]
-    out = subprocess.run(cmd, check=True, capture_output=True, text=True).stdout
-    return [json.loads(line) for line in out.splitlines() if line.startswith("{")]
-
-
-def count(rate, episodes):
-    return round(rate * episodes)
+from job_events import protocol, served
 
 
 def replay(job):
-    screenings, tests, budget = [], [], None
-    for e in events(job):
-        body = e["body"]
-        if e["type"] == "snapshot":
-            budget = body["updates"]
-        elif e["type"] == "screened":
-            ev = body["evaluation"]
-            n = ev["episodes"]
-            key = (count(ev["lift_success_rate"], n), count(ev["grasp_success_rate"], n))
-            screenings.append((body["step"], key))
-        elif e["type"] == "tested":
-            tests.append(body)
-    if not tests:
-        raise SystemExit(f"job {job} has no re-test: it has not finished its protocol")
-    served = max(
-        tests,
-        key=lambda t: (
-            count(t["evaluation"]["grasp_success_rate"], t["evaluation"]["episodes"]),
-            count(t["evaluation"]["lift_success_rate"], t["evaluation"]["episodes"]),
-            -t["step"],
-        ),
-    )
-    return budget, screenings, served
+    budget, _, screenings, tests = protocol(job)
+    return budget, screenings, served(tests)
 
 
 def stop_at(screenings, patience, budget):
