@@ -36,7 +36,7 @@ def replay(job, keeps):
     rows = []
     for rule, later_first in (("later on ties", True), ("earlier on ties", False)):
         order = ranked(screenings, later_first)
-        for k in [k for k in keeps if k <= kept] + [kept]:
+        for k in [k for k in keeps if k < kept] + [kept]:
             top = order[:k]
             missing = [s for s in top if s not in by_step]
             if missing:
