@@ -35,13 +35,17 @@ pub fn cameras(field: &str, names: Vec<String>) -> Result<Vec<String>> {
         if !CAMERAS.contains(&name.as_str()) {
             return Err(Error::invalid(
                 format!("{field}[{i}]"),
-                format!("unknown camera {name:?}; known: {}", CAMERAS.join(", ")),
+                format!(
+                    "unknown camera {}; known: {}",
+                    crate::error::quote(name),
+                    CAMERAS.join(", ")
+                ),
             ));
         }
         if names[..i].contains(name) {
             return Err(Error::invalid(
                 format!("{field}[{i}]"),
-                format!("{name:?} is named twice"),
+                format!("{} is named twice", crate::error::quote(name)),
             ));
         }
     }
@@ -91,8 +95,42 @@ impl Image {
 
 /// The renderer of one compiled model, showing the named cameras side by side.
 pub struct Renderer {
-    inner: MjRenderer,
+    /// Dropped by hand, before the thread's EGL state is released (see [`Drop`]).
+    inner: std::mem::ManuallyDrop<MjRenderer>,
     cameras: Vec<usize>,
+}
+
+impl Drop for Renderer {
+    /// Frees MuJoCo's rendering context and the EGL context, then releases this thread's EGL
+    /// state. EGL only marks a context that is still current for deletion when it is
+    /// destroyed; it is freed once no thread has it current. The render thread ends with
+    /// it current, so without the release every recording kept its context (~26 MB with
+    /// Mesa's software renderer) for the life of the process.
+    fn drop(&mut self) {
+        // SAFETY: `inner` is dropped exactly once, here, and never used after.
+        unsafe { std::mem::ManuallyDrop::drop(&mut self.inner) };
+        release_egl_thread();
+    }
+}
+
+/// `eglReleaseThread()`: returns this thread's EGL state to its initial one, making its
+/// current context (if any) not current, which frees a context already destroyed. EGL is
+/// the library glutin (under mujoco-rs) loaded at run time; where it is not loaded this
+/// does nothing.
+fn release_egl_thread() {
+    // SAFETY: libEGL.so.1 is already loaded by the renderer (dlopen only takes another
+    // reference), and eglReleaseThread has this signature in every EGL since 1.2.
+    unsafe {
+        let Ok(egl) = libloading::Library::new("libEGL.so.1") else { return };
+        let release: libloading::Symbol<'_, unsafe extern "C" fn() -> u32> =
+            match egl.get(b"eglReleaseThread\0") {
+                Ok(f) => f,
+                Err(_) => return,
+            };
+        if release() == 0 {
+            tracing::warn!("eglReleaseThread failed; a recording's EGL context may stay allocated");
+        }
+    }
 }
 
 impl std::fmt::Debug for Renderer {
@@ -111,7 +149,10 @@ impl Renderer {
             .iter()
             .map(|name| {
                 model.name_to_id(MjtObjBase::mjOBJ_CAMERA, name).ok_or_else(|| {
-                    Error::invalid("cameras", format!("the scene has no camera {name:?}"))
+                    Error::invalid(
+                        "cameras",
+                        format!("the scene has no camera {}", crate::error::quote(name)),
+                    )
                 })
             })
             .collect::<Result<Vec<_>>>()?;
@@ -135,7 +176,7 @@ impl Renderer {
         // site's long green cylinder).
         inner.opts_mut().geomgroup[0] = 0;
         inner.opts_mut().sitegroup = [0; 6];
-        Ok(Self { inner, cameras: ids })
+        Ok(Self { inner: std::mem::ManuallyDrop::new(inner), cameras: ids })
     }
 
     /// The picture's size: the views side by side.
