@@ -234,6 +234,7 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
         ),
         Some(Body::Held(h)) => ("held", json!({ "step": h.step })),
         Some(Body::Released(_)) => ("released", json!({})),
+        Some(Body::Unreadable(u)) => ("unreadable", json!({ "reason": u.reason })),
         Some(Body::Finished(f)) => (
             "finished",
             json!({ "state": state_name(f.state), "message": f.message, "policy_id": f.policy_id }),

@@ -116,8 +116,28 @@ pub mod train {
     pub const LR_END_FACTOR: Bound<f64> = Bound::above("lr_end_factor", 0.0, 1.0);
     /// 0: the decay lasts the whole run.
     pub const LR_DECAY_UPDATES: Bound<usize> = Bound::closed("lr_decay_updates", 0, 100_000_000);
+    /// Hidden layers named by a request (0: the preset's).
+    pub const HIDDEN_LAYERS_OR_NONE: Bound<usize> = Bound::closed("hidden", 0, 8);
     /// Seeds of one job request (one job each).
     pub const SEEDS: Bound<usize> = Bound::closed("seeds", 1, 1000);
+    /// One training seed: stored in the stores' signed 64-bit columns.
+    pub const SEED: Bound<u64> = Bound::closed("seeds", 0, super::STORED_U64_MAX);
+    /// Datasets one job trains on together.
+    pub const DATASET_IDS: Bound<usize> = Bound::closed("dataset_ids", 1, 100);
+}
+
+/// The largest unsigned number a request may store: the stores' integer columns are
+/// signed 64-bit (SQLite INTEGER, PostgreSQL BIGINT).
+pub const STORED_U64_MAX: u64 = i64::MAX as u64;
+
+/// Listing jobs.
+pub mod jobs {
+    use super::Bound;
+
+    /// States one List call filters by (none: every state).
+    pub const LIST_STATES: Bound<usize> = Bound::closed("states", 0, 5);
+    /// Jobs one List call returns (0: the default, 100).
+    pub const LIST_LIMIT: Bound<u32> = Bound::closed("limit", 0, 10_000);
 }
 
 /// Confidence scoring (`ConfidenceParams`).
@@ -151,8 +171,23 @@ pub mod policies {
     pub const EVAL_EPISODES: Bound<u32> = Bound::closed("episodes", 1, 1000);
     /// Evaluation episode length, actions.
     pub const EVAL_HORIZON: Bound<u32> = Bound::closed("horizon", 1, 10_000);
-    /// First episode seed: episode i uses seed + i, which must not overflow.
-    pub const EVAL_SEED: Bound<u64> = Bound::closed("seed", 0, u64::MAX - 1000);
+    /// First episode seed: episode i uses seed + i, which must not overflow (and stays
+    /// within the stores' signed 64-bit range).
+    pub const EVAL_SEED: Bound<u64> = Bound::closed("seed", 0, super::STORED_U64_MAX - 1000);
+    /// Observations one Act call sends (its batch).
+    pub const ACT_ROWS: Bound<usize> = Bound::closed("observations", 1, 16_384);
+    /// Numbers one Act call sends: [`ACT_ROWS`] observations of at most
+    /// [`crate::demos::hdf5::MAX_WIDTH`] numbers.
+    pub const ACT_VALUES: Bound<usize> = Bound::closed("observations", 1, 16_384 * 512);
+    /// Numbers of one Control observation.
+    pub const CONTROL_VALUES: Bound<usize> = Bound::closed("values", 1, 512);
+    /// Transitions one RecoverReward call sends.
+    pub const REWARD_ROWS: Bound<usize> = Bound::closed("transitions.observations", 1, 65_536);
+    /// Numbers of each of its arrays.
+    pub const REWARD_VALUES: Bound<usize> =
+        Bound::closed("transitions.observations", 1, 65_536 * 512);
+    /// A Control stream's tick counter (echoed back).
+    pub const TICK: Bound<u64> = Bound::closed("tick", 0, super::STORED_U64_MAX);
 }
 
 /// Datasets: generating, combining.
@@ -163,7 +198,10 @@ pub mod datasets {
     pub const GENERATE_COUNT: Bound<u32> = Bound::closed("count", 1, 1000);
     /// Generate's first episode seed: the demonstrator may draw up to 20 episodes per
     /// trajectory kept (plus 100), at seeds seed, seed + 1, ..., which must not overflow.
-    pub const GENERATE_SEED: Bound<u64> = Bound::closed("seed", 0, u64::MAX - 20 * 1000 - 100);
+    pub const GENERATE_SEED: Bound<u64> =
+        Bound::closed("seed", 0, super::STORED_U64_MAX - 20 * 1000 - 100);
+    /// A combination's sampling seed (stored with it).
+    pub const COMBINE_SEED: Bound<u64> = Bound::closed("seed", 0, super::STORED_U64_MAX);
     /// Trajectories a combination takes (0: every trajectory of every part).
     pub const COMBINE_TOTAL: Bound<u32> = Bound::closed("total", 0, 100_000);
     /// Datasets one combination names.
@@ -177,6 +215,9 @@ pub mod sweeps {
     /// Sweeps one report pools (their jobs together at most
     /// [`crate::jobs::sweep::MAX_SWEEP_JOBS`]).
     pub const REPORT_SWEEPS: Bound<usize> = Bound::closed("ids", 1, 20);
+    /// Values of one grid axis (algorithms, dataset_ids, theta_n_deg, seeds); the grid as a
+    /// whole is bounded by [`crate::jobs::sweep::MAX_SWEEP_JOBS`].
+    pub const AXIS: Bound<usize> = Bound::closed("axis", 1, 1000);
 }
 
 /// Videos: a policy's rollouts, a dataset's replays.
@@ -192,6 +233,191 @@ pub mod video {
     pub const TRAJECTORIES: Bound<usize> = Bound::closed("trajectories", 1, 20);
     /// Cameras side by side.
     pub const CAMERAS: Bound<usize> = Bound::closed("cameras", 1, 2);
+}
+
+/// Every numeric or repeated field of every request message, by its full proto name, with
+/// the bound that checks it (a test walks the proto descriptors and fails for a field this
+/// table does not name, so a new field cannot arrive unbounded).
+pub mod requests {
+    use super::{Bound, datasets, jobs, policies, sweeps, train, video};
+    use crate::bounds::confidence as conf;
+
+    /// How one field is checked.
+    #[derive(Debug, Clone, Copy)]
+    pub enum Check {
+        /// An id: looked up in the store (any other value is NOT_FOUND).
+        Id,
+        /// An enum: an unknown number is INVALID_ARGUMENT.
+        Enum,
+        /// A flag.
+        Flag,
+        /// A number in range.
+        U64(Bound<u64>),
+        U32(Bound<u32>),
+        F64(Bound<f64>),
+        F32(Bound<f32>),
+        /// Each element of a repeated field of strings: a name from a fixed list.
+        Name,
+        /// A size in the request that must agree with something else (the policy's
+        /// observation width, the dataset's trajectories, the limits of an upload) and is
+        /// checked there; the message size bounds it first.
+        Checked(&'static str),
+    }
+
+    /// One field: its element check and, for a repeated field, the bound on its count.
+    #[derive(Debug, Clone, Copy)]
+    pub struct Field {
+        pub name: &'static str,
+        pub check: Check,
+        pub count: Option<Bound<usize>>,
+    }
+
+    const fn one(name: &'static str, check: Check) -> Field {
+        Field { name, check, count: None }
+    }
+
+    const fn many(name: &'static str, check: Check, count: Bound<usize>) -> Field {
+        Field { name, check, count: Some(count) }
+    }
+
+    /// Counts that the message size and the dataset limits bound (an upload's arrays are
+    /// checked against `--max-trajectory-length` and the env's widths).
+    const UPLOADED: Bound<usize> = Bound::closed("trajectories", 0, usize::MAX);
+
+    use Check::*;
+    pub const FIELDS: &[Field] = &[
+        // Datasets
+        one("ciql.v1.GetDatasetRequest.id", Id),
+        one("ciql.v1.DeleteDatasetRequest.id", Id),
+        one("ciql.v1.UploadHeader.format", Enum),
+        many(
+            "ciql.v1.Trajectory.observations",
+            Checked("finite, within policies::OBSERVATION, T + 1 rows of the env's width"),
+            UPLOADED,
+        ),
+        many(
+            "ciql.v1.Trajectory.actions",
+            Checked("finite, within policies::ACTION, T rows of the env's width"),
+            UPLOADED,
+        ),
+        many("ciql.v1.Trajectory.rewards", Checked("finite, T of them"), UPLOADED),
+        many("ciql.v1.Trajectory.labels", Flag, UPLOADED),
+        one("ciql.v1.ScoreRequest.dataset_id", Id),
+        one("ciql.v1.ScoreRequest.include_weights", Flag),
+        many("ciql.v1.CombineRequest.dataset_ids", Id, datasets::COMBINE_PARTS),
+        one("ciql.v1.CombineRequest.total", U32(datasets::COMBINE_TOTAL)),
+        one("ciql.v1.CombineRequest.seed", U64(datasets::COMBINE_SEED)),
+        one("ciql.v1.GenerateRequest.count", U32(datasets::GENERATE_COUNT)),
+        one("ciql.v1.GenerateRequest.seed", U64(datasets::GENERATE_SEED)),
+        one("ciql.v1.RenderDatasetRequest.dataset_id", Id),
+        many(
+            "ciql.v1.RenderDatasetRequest.trajectories",
+            Checked("positions within the dataset, each once"),
+            video::TRAJECTORIES,
+        ),
+        many("ciql.v1.VideoOptions.cameras", Name, video::CAMERAS),
+        // Jobs
+        many("ciql.v1.CreateJobRequest.dataset_ids", Id, train::DATASET_IDS),
+        many("ciql.v1.CreateJobRequest.seeds", U64(train::SEED), train::SEEDS),
+        one("ciql.v1.GetJobRequest.id", Id),
+        one("ciql.v1.CancelJobRequest.id", Id),
+        one("ciql.v1.HoldJobRequest.id", Id),
+        one("ciql.v1.ReleaseJobRequest.id", Id),
+        one("ciql.v1.WatchJobRequest.id", Id),
+        one("ciql.v1.WatchJobRequest.after_seq", Checked("not negative")),
+        many("ciql.v1.ListJobsRequest.states", Enum, jobs::LIST_STATES),
+        one("ciql.v1.ListJobsRequest.dataset_id", Id),
+        one("ciql.v1.ListJobsRequest.limit", U32(jobs::LIST_LIMIT)),
+        // Training settings (TrainSettings, shared by jobs and sweeps)
+        one("ciql.v1.TrainSettings.updates", Checked("train::UPDATES, as usize")),
+        one("ciql.v1.TrainSettings.batch", Checked("train::BATCH, as usize")),
+        many(
+            "ciql.v1.TrainSettings.hidden",
+            Checked("train::HIDDEN_WIDTH each"),
+            train::HIDDEN_LAYERS_OR_NONE,
+        ),
+        one("ciql.v1.TrainSettings.critic_lr", F64(train::CRITIC_LR)),
+        one("ciql.v1.TrainSettings.actor_lr", F64(train::ACTOR_LR)),
+        one("ciql.v1.TrainSettings.alpha_ent", F64(train::ALPHA_ENT)),
+        one("ciql.v1.TrainSettings.gamma", F64(train::GAMMA)),
+        one("ciql.v1.TrainSettings.tau", F64(train::TAU)),
+        one("ciql.v1.TrainSettings.learn_temperature", Flag),
+        one("ciql.v1.TrainSettings.twin_critic", Flag),
+        one("ciql.v1.TrainSettings.warmup_steps", Checked("train::WARMUP_STEPS, as usize")),
+        one(
+            "ciql.v1.TrainSettings.env_steps_per_update",
+            Checked("train::ENV_STEPS_PER_UPDATE, as usize"),
+        ),
+        one("ciql.v1.TrainSettings.agent_buffer", Checked("train::AGENT_BUFFER, as usize")),
+        one("ciql.v1.TrainSettings.train_horizon", Checked("train::TRAIN_HORIZON, as usize")),
+        one("ciql.v1.TrainSettings.checkpoint_every", Checked("train::CHECKPOINT_EVERY, as usize")),
+        one("ciql.v1.TrainSettings.report_every", U64(train::REPORT_EVERY)),
+        one("ciql.v1.TrainSettings.lambda_min", F64(train::LAMBDA_MIN)),
+        one("ciql.v1.TrainSettings.lr_end_factor", F64(train::LR_END_FACTOR)),
+        one("ciql.v1.TrainSettings.overlap", Flag),
+        one("ciql.v1.TrainSettings.screen_every", Checked("train::SCREEN_EVERY, as usize")),
+        one("ciql.v1.TrainSettings.screen_episodes", Checked("train::SCREEN_EPISODES, as usize")),
+        one("ciql.v1.TrainSettings.screen_horizon", Checked("train::SCREEN_HORIZON, as usize")),
+        one("ciql.v1.TrainSettings.keep_top", Checked("train::KEEP_TOP, as usize")),
+        one("ciql.v1.TrainSettings.test_episodes", Checked("train::TEST_EPISODES, as usize")),
+        one("ciql.v1.TrainSettings.test_seeds", Checked("train::TEST_SEEDS, as usize")),
+        one("ciql.v1.TrainSettings.test_horizon", Checked("train::TEST_HORIZON, as usize")),
+        one("ciql.v1.TrainSettings.distinct_agent_batches", Flag),
+        one("ciql.v1.TrainSettings.lr_decay_updates", Checked("train::LR_DECAY_UPDATES, as usize")),
+        one("ciql.v1.TrainSettings.patience", Checked("train::PATIENCE, as usize")),
+        one("ciql.v1.ConfidenceParams.theta_n_deg", F64(conf::THETA_N_DEG)),
+        one("ciql.v1.ConfidenceParams.mu", F64(conf::MU)),
+        one("ciql.v1.ConfidenceParams.epsilon", F64(conf::EPSILON)),
+        one("ciql.v1.ConfidenceParams.actuator_weight", F64(conf::ACTUATOR_WEIGHT)),
+        one("ciql.v1.ConfidenceParams.actuator_radius", F64(conf::ACTUATOR_RADIUS)),
+        // Sweeps
+        many("ciql.v1.CreateSweepRequest.algorithms", Name, sweeps::AXIS),
+        many("ciql.v1.CreateSweepRequest.dataset_ids", Id, sweeps::AXIS),
+        many("ciql.v1.CreateSweepRequest.theta_n_deg", F64(conf::THETA_N_DEG), sweeps::AXIS),
+        many("ciql.v1.CreateSweepRequest.seeds", U64(train::SEED), sweeps::AXIS),
+        one("ciql.v1.GetSweepRequest.id", Id),
+        many("ciql.v1.ReportSweepsRequest.ids", Id, sweeps::REPORT_SWEEPS),
+        // Policies
+        one("ciql.v1.GetPolicyRequest.id", Id),
+        one("ciql.v1.ListPoliciesRequest.job_id", Id),
+        one("ciql.v1.ActRequest.policy_id", Id),
+        many("ciql.v1.ActRequest.observations", F32(policies::OBSERVATION), policies::ACT_VALUES),
+        one("ciql.v1.ActRequest.sample", Flag),
+        one("ciql.v1.ControlOpen.policy_id", Id),
+        one("ciql.v1.ControlOpen.sample", Flag),
+        one("ciql.v1.ControlObservation.tick", U64(policies::TICK)),
+        many(
+            "ciql.v1.ControlObservation.values",
+            F32(policies::OBSERVATION),
+            policies::CONTROL_VALUES,
+        ),
+        one("ciql.v1.RecoverRewardRequest.policy_id", Id),
+        one("ciql.v1.RecoverRewardRequest.dataset_id", Id),
+        many(
+            "ciql.v1.Transitions.observations",
+            F32(policies::OBSERVATION),
+            policies::REWARD_VALUES,
+        ),
+        many("ciql.v1.Transitions.actions", F32(policies::ACTION), policies::REWARD_VALUES),
+        many(
+            "ciql.v1.Transitions.next_observations",
+            F32(policies::OBSERVATION),
+            policies::REWARD_VALUES,
+        ),
+        one("ciql.v1.EvaluateRequest.policy_id", Id),
+        one("ciql.v1.EvaluateRequest.episodes", U32(policies::EVAL_EPISODES)),
+        one("ciql.v1.EvaluateRequest.seed", U64(policies::EVAL_SEED)),
+        one("ciql.v1.EvaluateRequest.horizon", U32(policies::EVAL_HORIZON)),
+        one("ciql.v1.RenderPolicyRequest.policy_id", Id),
+        one("ciql.v1.RenderPolicyRequest.episodes", U32(video::EPISODES)),
+        one("ciql.v1.RenderPolicyRequest.seed", U64(policies::EVAL_SEED)),
+        one("ciql.v1.RenderPolicyRequest.horizon", U32(video::HORIZON)),
+    ];
+
+    /// The entry for `name`, if the table has one.
+    pub fn field(name: &str) -> Option<&'static Field> {
+        FIELDS.iter().find(|f| f.name == name)
+    }
 }
 
 #[cfg(test)]
@@ -224,6 +450,78 @@ mod tests {
         assert!(
             matches!(train::HIDDEN_WIDTH.check_as("hidden[1]", 0), Err(Error::InvalidArgument { field, .. }) if field == "hidden[1]")
         );
+    }
+
+    /// Every numeric or repeated field of every message a method takes (and of the
+    /// messages inside them) is named in [`requests::FIELDS`], and every entry names a field
+    /// that exists; unsigned bounds fit the stores' signed 64-bit columns.
+    #[test]
+    fn every_request_field_is_bounded_in_the_table() {
+        use prost::Message as _;
+        use prost_types::field_descriptor_proto::{Label, Type};
+        let set = prost_types::FileDescriptorSet::decode(ciql_proto::v1::FILE_DESCRIPTOR_SET)
+            .expect("the compiled descriptors decode");
+        let mut messages = std::collections::HashMap::new();
+        fn collect<'a>(
+            prefix: &str,
+            m: &'a prost_types::DescriptorProto,
+            out: &mut std::collections::HashMap<String, &'a prost_types::DescriptorProto>,
+        ) {
+            let name = format!("{prefix}.{}", m.name());
+            for n in &m.nested_type {
+                collect(&name, n, out);
+            }
+            out.insert(name, m);
+        }
+        let mut inputs = Vec::new();
+        for file in &set.file {
+            for m in &file.message_type {
+                collect(&format!(".{}", file.package()), m, &mut messages);
+            }
+            for s in &file.service {
+                inputs.extend(s.method.iter().map(|m| m.input_type().to_owned()));
+            }
+        }
+        let (mut seen, mut missing, mut named) = (Vec::new(), Vec::new(), Vec::new());
+        while let Some(t) = inputs.pop() {
+            if seen.contains(&t) {
+                continue;
+            }
+            let Some(m) = messages.get(&t) else { continue };
+            seen.push(t.clone());
+            for f in &m.field {
+                let full = format!("{}.{}", &t[1..], f.name());
+                let repeated = f.label() == Label::Repeated;
+                let scalar = !matches!(f.r#type(), Type::Message | Type::String | Type::Bytes);
+                if f.r#type() == Type::Message {
+                    inputs.push(f.type_name().to_owned());
+                }
+                if !(scalar || repeated) {
+                    continue;
+                }
+                named.push(full.clone());
+                match requests::field(&full) {
+                    None => missing.push(full),
+                    Some(entry) => assert_eq!(
+                        entry.count.is_some(),
+                        repeated,
+                        "{full}: a repeated field has a count bound, a single one none"
+                    ),
+                }
+            }
+        }
+        assert!(missing.is_empty(), "request fields the bounds table does not name: {missing:?}");
+        for entry in requests::FIELDS {
+            assert!(named.iter().any(|n| n == entry.name), "{} is not a request field", entry.name);
+            if let requests::Check::U64(b) = entry.check {
+                assert!(
+                    b.max <= STORED_U64_MAX,
+                    "{}: {} does not fit a signed column",
+                    entry.name,
+                    b
+                );
+            }
+        }
     }
 
     #[test]

@@ -15,8 +15,10 @@ use crate::config::ServeConfig;
 use crate::jobs::{Scheduler, SchedulerConfig};
 use crate::store::{Store, lock::FolderLock};
 
-/// How long calls in flight may run on after the shutdown future completes.
-pub const DRAIN: Duration = Duration::from_secs(10);
+/// How long calls in flight may run on after the shutdown future completes. Streams
+/// (Watch, Control, uploads, videos) end at once with UNAVAILABLE, evaluations stop at their
+/// next step, so this bounds only unary calls already running.
+pub const DRAIN: Duration = Duration::from_secs(2);
 
 /// How long running jobs get to save their whole run at shutdown.
 pub const JOBS_SAVE: Duration = Duration::from_secs(60);
@@ -155,14 +157,17 @@ impl Server {
         };
         tokio::select! {
             served = &mut server => served??,
-            () = stopped => match tokio::time::timeout(DRAIN, &mut server).await {
-                Ok(served) => served??,
-                // Long-lived streams (watch, control) would hold the server open forever.
-                Err(_) => {
-                    tracing::warn!("calls still open {} s after the signal; closing them", DRAIN.as_secs());
-                    server.abort();
+            () = stopped => {
+                // From the signal on, jobs take no update beyond saving their run.
+                scheduler.stop_now();
+                match tokio::time::timeout(DRAIN, &mut server).await {
+                    Ok(served) => served??,
+                    Err(_) => {
+                        tracing::warn!("calls still open {} s after the signal; closing them", DRAIN.as_secs());
+                        server.abort();
+                    }
                 }
-            },
+            }
         }
         // Running jobs save their whole run and go back to the queue; they resume at the
         // next start.

@@ -27,6 +27,14 @@ pub enum Error {
     /// is stopping.
     #[error("cancelled: the caller went away or the server is stopping")]
     Cancelled,
+    /// The server began to stop while the call was open (an upload, a stream): nothing of
+    /// it was stored; the caller retries against this server after its restart or another.
+    #[error("the server is stopping: nothing of this call was stored; retry when it is back")]
+    Stopping,
+    /// A training run met a loss or a gradient that is not finite: the job fails with
+    /// this reason (nothing non-finite is stored or reported).
+    #[error("{0}")]
+    Diverged(String),
     /// A worker's write about a running job found the job held by another claim: its lease
     /// ran out (the worker stalled or lost the database) and another worker took the job
     /// over. The write changed nothing; the worker stops the job.
@@ -143,3 +151,69 @@ impl Error {
 }
 
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+/// Characters of an input that an error message quotes, at most.
+pub const QUOTE_CHARS: usize = 200;
+
+/// `s` quoted for an error message: in double quotes, escaped (quotes, backslashes, control
+/// characters and every non-ASCII character as `\u{..}`, so that no bidirectional mark or
+/// terminal escape reaches a caller's screen or a log), at most [`QUOTE_CHARS`] characters
+/// of it, and its length in characters when it was cut. An error never echoes a whole
+/// input: a long one would make the status trailer larger than clients accept.
+pub fn quote(s: &str) -> String {
+    let mut out = String::with_capacity(s.len().min(QUOTE_CHARS) + 2);
+    out.push('"');
+    let mut chars = s.chars();
+    for c in chars.by_ref().take(QUOTE_CHARS) {
+        match c {
+            '"' => out.push_str("\\\""),
+            '\\' => out.push_str("\\\\"),
+            ' '..='~' => out.push(c),
+            '\n' => out.push_str("\\n"),
+            '\t' => out.push_str("\\t"),
+            _ => out.push_str(&format!("\\u{{{:x}}}", c as u32)),
+        }
+    }
+    out.push('"');
+    if chars.next().is_some() {
+        out.push_str(&format!("... ({} characters)", s.chars().count()));
+    }
+    out
+}
+
+/// Bytes of a status message sent to a caller, at most: a last guard (every input an error
+/// quotes is already cut by [`quote`]) so that the trailer always fits a client's limit.
+pub const MAX_MESSAGE_BYTES: usize = 2048;
+
+/// `message` cut to [`MAX_MESSAGE_BYTES`] on a character boundary.
+pub fn bounded_message(mut message: String) -> String {
+    if message.len() > MAX_MESSAGE_BYTES {
+        let mut end = MAX_MESSAGE_BYTES - 20;
+        while !message.is_char_boundary(end) {
+            end -= 1;
+        }
+        message.truncate(end);
+        message.push_str("... (cut)");
+    }
+    message
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn quoting_escapes_and_cuts_long_inputs() {
+        assert_eq!(quote("demo_1"), "\"demo_1\"");
+        assert_eq!(quote("a\"b\\c\n"), r#""a\"b\\c\n""#);
+        assert_eq!(quote("\u{202e}x\u{1b}"), r#""\u{202e}x\u{1b}""#);
+        let long = "x".repeat(20_000);
+        let q = quote(&long);
+        assert!(q.starts_with(&format!("\"{}\"", "x".repeat(200))), "{q}");
+        assert!(q.ends_with("(20000 characters)"), "{q}");
+        let marks = "\u{202e}".repeat(10_000);
+        assert!(quote(&marks).len() < 2000, "{}", quote(&marks).len());
+        let m = bounded_message("\u{e9}".repeat(5000));
+        assert!(m.len() <= MAX_MESSAGE_BYTES && m.ends_with("(cut)"));
+    }
+}

@@ -419,6 +419,9 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_message("held");
                 say(&bar, conn.json, line);
             }
+            Some(Body::Unreadable(u)) => {
+                say(&bar, conn.json, format!("event {} cannot be read: {}", event.seq, u.reason))
+            }
             Some(Body::Released(_)) => {
                 bar.set_message("queued");
                 say(&bar, conn.json, "released: back in the queue".to_owned());

@@ -26,16 +26,23 @@ impl tonic::service::Interceptor for Auth {
                 "missing token: send the metadata `authorization: Bearer TOKEN`".into(),
             )
         })?;
-        let presented =
-            header.to_str().ok().and_then(|v| v.strip_prefix("Bearer ")).ok_or_else(|| {
-                Error::Unauthenticated("the authorization metadata is not `Bearer TOKEN`".into())
-            })?;
+        let presented = header.to_str().ok().and_then(bearer).ok_or_else(|| {
+            Error::Unauthenticated("the authorization metadata is not `Bearer TOKEN`".into())
+        })?;
         if bool::from(presented.as_bytes().ct_eq(token)) {
             Ok(request)
         } else {
             Err(Error::Unauthenticated("invalid token".into()).into())
         }
     }
+}
+
+/// The token of an `Authorization` value in the Bearer scheme, whose name is
+/// case-insensitive (RFC 7235 section 2.1; RFC 6750): `Bearer T`, `bearer T`, `BEARER  T`.
+fn bearer(value: &str) -> Option<&str> {
+    let (scheme, token) = value.split_once(' ')?;
+    let token = token.trim_start_matches(' ');
+    (scheme.eq_ignore_ascii_case("bearer") && !token.is_empty()).then_some(token)
 }
 
 #[cfg(test)]
@@ -55,6 +62,10 @@ mod tests {
     fn only_the_right_bearer_token_passes() {
         let mut auth = Auth::new(Some("s3cret".into()));
         assert_eq!(call(&mut auth, Some("Bearer s3cret")), Ok(()));
+        assert_eq!(call(&mut auth, Some("bearer s3cret")), Ok(()));
+        assert_eq!(call(&mut auth, Some("BEARER  s3cret")), Ok(()));
+        assert_eq!(call(&mut auth, Some("Basic s3cret")), Err(tonic::Code::Unauthenticated));
+        assert_eq!(call(&mut auth, Some("Bearer ")), Err(tonic::Code::Unauthenticated));
         assert_eq!(call(&mut auth, Some("Bearer s3cre")), Err(tonic::Code::Unauthenticated));
         assert_eq!(call(&mut auth, Some("s3cret")), Err(tonic::Code::Unauthenticated));
         assert_eq!(call(&mut auth, None), Err(tonic::Code::Unauthenticated));

@@ -20,14 +20,52 @@ use crate::store::{DatasetInfo, EventRow, Format, JobRow, PolicyRow};
 /// A name users pick: 1 to 100 of letters, digits, '.', '_', '-'.
 pub fn name(field: &str, value: &str) -> Result<()> {
     if value.is_empty() || value.len() > 100 {
-        return Err(Error::invalid(field, format!("{value:?}: a name has 1 to 100 characters")));
+        return Err(Error::invalid(
+            field,
+            format!(
+                "{}: a name has 1 to 100 characters, not {}",
+                crate::error::quote(value),
+                value.chars().count()
+            ),
+        ));
     }
     if let Some(c) =
         value.chars().find(|c| !(c.is_ascii_alphanumeric() || matches!(c, '.' | '_' | '-')))
     {
         return Err(Error::invalid(
             field,
-            format!("{value:?}: {c:?} is not a letter, digit, '.', '_' or '-'"),
+            format!(
+                "{}: {} is not a letter, digit, '.', '_' or '-'",
+                crate::error::quote(value),
+                crate::error::quote(&c.to_string())
+            ),
+        ));
+    }
+    Ok(())
+}
+
+/// An uploaded trajectory message as the domain's structured trajectory (checked by
+/// [`crate::demos::dataset::from_structured`]).
+pub fn structured(t: pb::Trajectory) -> crate::demos::dataset::Structured {
+    crate::demos::dataset::Structured {
+        name: t.name,
+        observations: t.observations,
+        actions: t.actions,
+        rewards: t.rewards,
+        labels: t.labels,
+    }
+}
+
+/// Characters of a dataset's description, at most.
+pub const MAX_DESCRIPTION_CHARS: usize = 4096;
+
+/// A free-text description: at most [`MAX_DESCRIPTION_CHARS`] characters.
+pub fn description(field: &str, value: &str) -> Result<()> {
+    let n = value.chars().count();
+    if n > MAX_DESCRIPTION_CHARS {
+        return Err(Error::invalid(
+            field,
+            format!("{n} characters; a description has at most {MAX_DESCRIPTION_CHARS}"),
         ));
     }
     Ok(())
@@ -138,7 +176,7 @@ pub fn confidence_from_pb(
         other => {
             return Err(Error::invalid(
                 format!("{prefix}.actuator_rule"),
-                format!("{other:?} is not paper, distance or none"),
+                format!("{} is not paper, distance or none", crate::error::quote(other)),
             ));
         }
     };
@@ -182,6 +220,47 @@ pub fn score_summary_to_pb(
     }
 }
 
+/// A Combine request's own checks (the parts' existence and envs are the store's): a name,
+/// a description, 1 to [`crate::bounds::datasets::COMBINE_PARTS`] parts each named once, the
+/// total and the seed in range.
+pub fn combine_request(r: &pb::CombineRequest) -> Result<()> {
+    use crate::bounds::datasets as b;
+    name("name", &r.name)?;
+    description("description", &r.description)?;
+    if r.dataset_ids.is_empty() {
+        return Err(Error::invalid("dataset_ids", "name at least one dataset"));
+    }
+    b::COMBINE_PARTS.check(r.dataset_ids.len())?;
+    once("dataset_ids", &r.dataset_ids)?;
+    b::COMBINE_TOTAL.check(r.total)?;
+    if let Some(seed) = r.seed {
+        b::COMBINE_SEED.check(seed)?;
+    }
+    Ok(())
+}
+
+/// A ListJobs request as the store's filter: known states (at most five), a known
+/// algorithm, a limit in range.
+pub fn job_filter(r: &pb::ListJobsRequest) -> Result<crate::store::JobFilter> {
+    use crate::bounds::jobs as b;
+    b::LIST_STATES.check(r.states.len())?;
+    let states = r
+        .states
+        .iter()
+        .enumerate()
+        .map(|(i, &s)| state_from_pb(&format!("states[{i}]"), s))
+        .collect::<Result<Vec<_>>>()?;
+    if !r.algorithm.is_empty() {
+        Algorithm::parse(&r.algorithm)?;
+    }
+    Ok(crate::store::JobFilter {
+        states,
+        algorithm: (!r.algorithm.is_empty()).then(|| r.algorithm.clone()),
+        dataset_id: (r.dataset_id != 0).then_some(r.dataset_id),
+        limit: b::LIST_LIMIT.check(r.limit)?,
+    })
+}
+
 /// A CreateJob request as the domain's [`JobRequest`]: names, env, device, confidence,
 /// settings and seeds checked (the datasets are the planner's to check).
 pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
@@ -191,8 +270,10 @@ pub fn job_request(r: &pb::CreateJobRequest) -> Result<JobRequest> {
     }
     let (env, device) = env_and_device(&r.env, &r.device)?;
     let confidence = confidence_from_pb(r.confidence.as_ref(), "confidence")?;
-    let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
-    crate::bounds::train::SEEDS.check(seeds.len())?;
+    if !r.dataset_ids.is_empty() {
+        crate::bounds::train::DATASET_IDS.check(r.dataset_ids.len())?;
+    }
+    let seeds = seeds(&r.seeds, crate::bounds::train::SEEDS)?;
     let (overrides, report_every) = train_settings(&r.settings.clone().unwrap_or_default())?;
     let config =
         overrides.apply(algorithm, confidence, seeds[0]).map_err(|e| e.within("settings"))?;
@@ -215,6 +296,10 @@ pub fn sweep_request(r: &pb::CreateSweepRequest) -> Result<SweepRequest> {
     if r.algorithms.is_empty() {
         return Err(Error::invalid("algorithms", "name at least one algorithm"));
     }
+    let axis = crate::bounds::sweeps::AXIS;
+    axis.check_as("algorithms", r.algorithms.len())?;
+    axis.check_as("dataset_ids", r.dataset_ids.len().max(1))?;
+    axis.check_as("theta_n_deg", r.theta_n_deg.len().max(1))?;
     let algorithms = r
         .algorithms
         .iter()
@@ -223,7 +308,10 @@ pub fn sweep_request(r: &pb::CreateSweepRequest) -> Result<SweepRequest> {
             Algorithm::parse(a).map_err(|_| {
                 Error::invalid(
                     format!("algorithms[{i}]"),
-                    format!("{a:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
+                    format!(
+                        "{} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a",
+                        crate::error::quote(a)
+                    ),
                 )
             })
         })
@@ -237,8 +325,11 @@ pub fn sweep_request(r: &pb::CreateSweepRequest) -> Result<SweepRequest> {
     for (i, &t) in theta_n_deg.iter().enumerate() {
         crate::bounds::confidence::THETA_N_DEG.check_as(&format!("theta_n_deg[{i}]"), t)?;
     }
-    let seeds = if r.seeds.is_empty() { vec![0] } else { r.seeds.clone() };
-    crate::bounds::train::SEEDS.check(seeds.len())?;
+    let seeds = seeds(&r.seeds, axis)?;
+    once("algorithms", &r.algorithms)?;
+    once("dataset_ids", &r.dataset_ids)?;
+    once("theta_n_deg", &theta_n_deg)?;
+    once("seeds", &seeds)?;
     let (env, device) = env_and_device(&r.env, &r.device)?;
     let (overrides, report_every) = train_settings(&r.settings.clone().unwrap_or_default())?;
     Ok(SweepRequest {
@@ -253,6 +344,40 @@ pub fn sweep_request(r: &pb::CreateSweepRequest) -> Result<SweepRequest> {
         confidence,
         report_every,
     })
+}
+
+/// A request's training seeds (none: seed 0), each within [`crate::bounds::train::SEED`]
+/// (the stores keep them in signed 64-bit columns), at most `count` of them.
+fn seeds(asked: &[u64], count: crate::bounds::Bound<usize>) -> Result<Vec<u64>> {
+    if asked.is_empty() {
+        return Ok(vec![0]);
+    }
+    count.check_as("seeds", asked.len())?;
+    for (i, &seed) in asked.iter().enumerate() {
+        crate::bounds::train::SEED.check_as(&format!("seeds[{i}]"), seed)?;
+    }
+    Ok(asked.to_vec())
+}
+
+/// Refuses a grid axis that names a value twice (the sweep would train identical jobs and
+/// its report could not tell their cells apart), naming the field and the value.
+pub fn once<T: PartialEq + std::fmt::Debug>(field: &str, values: &[T]) -> Result<()> {
+    for (i, v) in values.iter().enumerate() {
+        if let Some(first) = values[..i].iter().position(|w| w == v) {
+            let debug = format!("{v:?}");
+            // Strings are quoted (and cut, escaped); numbers are shown as they are.
+            let shown = if debug.starts_with('"') {
+                crate::error::quote(debug.trim_matches('"'))
+            } else {
+                debug
+            };
+            return Err(Error::invalid(
+                format!("{field}[{i}]"),
+                format!("{shown} is named twice (also at {field}[{first}]); name each value once"),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// The env a request names (`None`: its datasets') and its device (`cpu` when empty).
@@ -396,6 +521,8 @@ fn losses_to_pb(m: &UpdateMetrics) -> pb::UpdateLosses {
         noise_term: m.noise_term,
         actor_loss: m.actor_loss,
         alpha_ent: m.alpha_ent,
+        critic_grad_norm: m.critic_grad_norm,
+        actor_grad_norm: m.actor_grad_norm,
     }
 }
 
@@ -442,6 +569,7 @@ pub fn event_to_pb(e: &EventRow) -> Result<pb::JobEvent> {
         }
         Event::Held { step } => Body::Held(pb::JobHeld { step }),
         Event::Released => Body::Released(pb::JobReleased {}),
+        Event::Unreadable { reason } => Body::Unreadable(pb::JobEventUnreadable { reason }),
         Event::Finished { state, message, policy_id } => Body::Finished(pb::JobFinished {
             state: state_to_pb(state).into(),
             message,

@@ -73,7 +73,7 @@ impl DatasetsApi {
             spool.reopen().map_err(|e| Error::io("opening an upload spool", e))?,
         );
         let mut total = 0u64;
-        while let Some(message) = stream.message().await.map_err(broken)? {
+        while let Some(message) = self.next(stream).await? {
             match message.item {
                 Some(Item::Chunk(bytes)) => {
                     total += bytes.len() as u64;
@@ -131,7 +131,7 @@ impl DatasetsApi {
         let limits = self.ctx.limits.dataset;
         let mut demos = Vec::new();
         let (mut total, mut transitions) = (0u64, 0usize);
-        while let Some(message) = stream.message().await.map_err(broken)? {
+        while let Some(message) = self.next(stream).await? {
             match message.item {
                 Some(Item::Trajectory(t)) => {
                     let size = t.encoded_len() as u64;
@@ -143,13 +143,7 @@ impl DatasetsApi {
                         )));
                     }
                     self.reserve(held, 2 * size)?;
-                    let structured = dataset::Structured {
-                        name: t.name,
-                        observations: t.observations,
-                        actions: t.actions,
-                        rewards: t.rewards,
-                        labels: t.labels,
-                    };
+                    let structured = convert::structured(t);
                     let demo = dataset::from_structured(demos.len(), structured, spec, &limits)?;
                     transitions += demo.len();
                     limits.check_size(demos.len() + 1, transitions)?;
@@ -173,12 +167,25 @@ impl DatasetsApi {
         Ok(demos)
     }
 
+    /// The upload's next message; UNAVAILABLE once the server begins to stop (nothing of
+    /// the upload is stored, its spool is removed).
+    async fn next(
+        &self,
+        stream: &mut Streaming<pb::UploadRequest>,
+    ) -> Result<Option<pb::UploadRequest>> {
+        tokio::select! {
+            message = stream.message() => message.map_err(broken),
+            () = self.ctx.stopping.cancelled() => Err(Error::Stopping),
+        }
+    }
+
     async fn upload(&self, mut stream: Streaming<pb::UploadRequest>) -> Result<pb::UploadResponse> {
-        let header = match stream.message().await.map_err(broken)? {
+        let header = match self.next(&mut stream).await? {
             Some(pb::UploadRequest { item: Some(Item::Header(h)) }) => h,
             _ => return Err(Error::invalid("header", "the first message must be the header")),
         };
         convert::name("header.name", &header.name)?;
+        convert::description("header.description", &header.description)?;
         let spec = registry::spec(&header.env).map_err(|e| e.within("header"))?;
         // The call's share of the upload budget, given back when the call ends.
         let mut held = None;
@@ -221,23 +228,9 @@ impl DatasetsApi {
     }
 
     async fn combine(&self, r: pb::CombineRequest) -> Result<pb::Dataset> {
-        use crate::bounds::datasets as b;
-        convert::name("name", &r.name)?;
-        if r.dataset_ids.is_empty() {
-            return Err(Error::invalid("dataset_ids", "name at least one dataset"));
-        }
-        b::COMBINE_PARTS.check(r.dataset_ids.len())?;
-        b::COMBINE_TOTAL.check(r.total)?;
+        convert::combine_request(&r)?;
         let mut parts = Vec::new();
-        for (i, &id) in r.dataset_ids.iter().enumerate() {
-            if let Some(first) = r.dataset_ids[..i].iter().position(|&d| d == id) {
-                return Err(Error::invalid(
-                    format!("dataset_ids[{i}]"),
-                    format!(
-                        "dataset {id} is named twice (also at dataset_ids[{first}]); name each part once"
-                    ),
-                ));
-            }
+        for &id in &r.dataset_ids {
             parts.push(self.ctx.store.dataset(id).await?);
         }
         let env = parts[0].env.clone();
@@ -262,6 +255,7 @@ impl DatasetsApi {
     async fn generate(&self, r: pb::GenerateRequest) -> Result<pb::Dataset> {
         use crate::demos::scripted;
         convert::name("name", &r.name)?;
+        convert::description("description", &r.description)?;
         let env = if r.env.is_empty() { "iiwa-lift-v1" } else { r.env.as_str() };
         let spec = registry::spec(env)?;
         if spec.id != "iiwa-lift-v1" {
@@ -312,7 +306,7 @@ impl DatasetsApi {
         };
         let head = tokio_stream::once(Ok(summary));
         if !r.include_weights {
-            return Ok(Box::pin(head));
+            return Ok(super::until_stopping(head, &self.ctx.stopping));
         }
         let trajectories = scored.trajectories(self.ctx.store.clone());
         let items = tokio_stream::wrappers::ReceiverStream::new(trajectories).map(move |t| {
@@ -328,7 +322,7 @@ impl DatasetsApi {
                 })),
             })
         });
-        Ok(Box::pin(head.chain(items)))
+        Ok(super::until_stopping(head.chain(items), &self.ctx.stopping))
     }
 }
 
@@ -365,11 +359,23 @@ impl DatasetsApi {
 }
 
 /// A stream that broke before its end (the caller went away or sent garbage).
+/// What a broken upload stream means: a message over the size limit (RESOURCE_EXHAUSTED)
+/// or that does not decode (INVALID_ARGUMENT, naming `stream`) as every call reports them;
+/// any other break (the caller went away) as the upload broken off.
 fn broken(status: Status) -> Error {
-    Error::invalid(
-        "stream",
-        format!("the upload broke off ({}); nothing was stored", status.message()),
-    )
+    let status = super::status::inbound(status);
+    match status.code() {
+        tonic::Code::ResourceExhausted => {
+            Error::ResourceExhausted(format!("{}; nothing was stored", status.message()))
+        }
+        _ => Error::invalid(
+            "stream",
+            format!(
+                "the upload broke off ({}); nothing was stored",
+                crate::error::quote(status.message())
+            ),
+        ),
+    }
 }
 
 type ScoreStream = Pin<Box<dyn Stream<Item = Result<pb::ScoreResponse, Status>> + Send>>;

@@ -11,8 +11,6 @@ use super::convert;
 use crate::error::{Error, Result};
 use crate::jobs::follow::{self, Followed};
 use crate::jobs::plan;
-use crate::learn::objectives::Algorithm;
-use crate::store::JobFilter;
 
 #[derive(Debug)]
 pub struct JobsApi {
@@ -56,22 +54,7 @@ impl Jobs for JobsApi {
         &self,
         request: Request<pb::ListJobsRequest>,
     ) -> Result<Response<pb::ListJobsResponse>, Status> {
-        let r = request.into_inner();
-        let states = r
-            .states
-            .iter()
-            .enumerate()
-            .map(|(i, &s)| convert::state_from_pb(&format!("states[{i}]"), s))
-            .collect::<Result<Vec<_>>>()?;
-        if !r.algorithm.is_empty() {
-            Algorithm::parse(&r.algorithm)?;
-        }
-        let filter = JobFilter {
-            states,
-            algorithm: (!r.algorithm.is_empty()).then_some(r.algorithm),
-            dataset_id: (r.dataset_id != 0).then_some(r.dataset_id),
-            limit: r.limit,
-        };
+        let filter = convert::job_filter(&request.into_inner())?;
         let jobs = self.ctx.store.jobs(&filter).await?;
         Ok(Response::new(pb::ListJobsResponse {
             jobs: jobs.iter().map(convert::job_to_pb).collect(),
@@ -101,7 +84,7 @@ impl Jobs for JobsApi {
                 Followed::Event(row) => convert::event_to_pb(&row)?,
             })
         });
-        Ok(Response::new(Box::pin(events)))
+        Ok(Response::new(super::until_stopping(events, &self.ctx.stopping)))
     }
 
     async fn cancel(

@@ -29,6 +29,7 @@ mod datasets;
 mod jobs;
 mod policies;
 pub mod status;
+pub mod surface;
 mod sweeps;
 mod system;
 mod video;
@@ -142,6 +143,49 @@ impl Context {
     }
 }
 
+/// `stream` until the server begins to stop, then one UNAVAILABLE ([`status::stopping`])
+/// and its end: a stream open at SIGTERM (Watch, Control, Score, Render) must not hold the
+/// process open, and its caller learns why it ended and that it may resume.
+pub fn until_stopping<T: Send + 'static>(
+    stream: impl tokio_stream::Stream<Item = Result<T, tonic::Status>> + Send + 'static,
+    stopping: &CancellationToken,
+) -> std::pin::Pin<Box<dyn tokio_stream::Stream<Item = Result<T, tonic::Status>> + Send>> {
+    Box::pin(UntilStopping {
+        inner: Some(Box::pin(stream)),
+        stopped: Box::pin(stopping.clone().cancelled_owned()),
+    })
+}
+
+struct UntilStopping<S> {
+    /// None once the stream has ended (by itself or by the stop).
+    inner: Option<std::pin::Pin<Box<S>>>,
+    stopped: std::pin::Pin<Box<tokio_util::sync::WaitForCancellationFutureOwned>>,
+}
+
+impl<T, S: tokio_stream::Stream<Item = Result<T, tonic::Status>>> tokio_stream::Stream
+    for UntilStopping<S>
+{
+    type Item = Result<T, tonic::Status>;
+
+    fn poll_next(
+        mut self: std::pin::Pin<&mut Self>,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<Option<Self::Item>> {
+        use std::task::Poll;
+        let this = &mut *self;
+        let Some(inner) = this.inner.as_mut() else { return Poll::Ready(None) };
+        if this.stopped.as_mut().poll(cx).is_ready() {
+            this.inner = None;
+            return Poll::Ready(Some(Err(status::stopping())));
+        }
+        let next = inner.as_mut().poll_next(cx);
+        if let Poll::Ready(None) = next {
+            this.inner = None;
+        }
+        next
+    }
+}
+
 /// TLS material, PEM.
 pub struct Tls {
     pub cert: Vec<u8>,
@@ -191,7 +235,7 @@ pub async fn run(
         }
     };
 
-    let mut builder = tonic::transport::Server::builder();
+    let mut builder = tonic::transport::Server::builder().layer(status::CodesLayer);
     if let Some(tls) = tls {
         let identity = tonic::transport::Identity::from_pem(tls.cert, tls.key);
         builder =

@@ -23,9 +23,10 @@ pub struct PoliciesApi {
 }
 
 /// N observations, N actions and N next observations, each row of its width and bounds.
-fn check_transitions(t: &pb::Transitions, o: usize, a: usize) -> Result<()> {
+pub(crate) fn check_transitions(t: &pb::Transitions, o: usize, a: usize) -> Result<()> {
     let n =
         convert::rows("transitions.observations", &t.observations, o, "observation", OBSERVATION)?;
+    crate::bounds::policies::REWARD_ROWS.check(n)?;
     for (field, values, width, what, bound) in [
         ("transitions.actions", &t.actions, a, "action", ACTION),
         ("transitions.next_observations", &t.next_observations, o, "observation", OBSERVATION),
@@ -52,6 +53,7 @@ impl PoliciesApi {
             "observation",
             OBSERVATION,
         )?;
+        crate::bounds::policies::ACT_ROWS.check(rows)?;
         let actions = loaded.act(r.observations, rows, r.sample).await?;
         Ok(pb::ActResponse { actions, batch: rows as u32 })
     }
@@ -187,7 +189,7 @@ impl Policies for PoliciesApi {
         request: Request<Streaming<pb::ControlRequest>>,
     ) -> Result<Response<ControlStream>, Status> {
         let mut inbound = request.into_inner();
-        let open = match inbound.message().await? {
+        let open = match inbound.message().await.map_err(super::status::inbound)? {
             Some(pb::ControlRequest { item: Some(pb::control_request::Item::Open(open)) }) => open,
             _ => {
                 return Err(Error::invalid(
@@ -202,8 +204,9 @@ impl Policies for PoliciesApi {
         tokio::spawn(async move {
             while let Some(message) = inbound.next().await {
                 let reply = async {
-                    match message?.item {
+                    match message.map_err(super::status::inbound)?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
+                            crate::bounds::policies::TICK.check_as("observation.tick", o.tick)?;
                             convert::rows(
                                 "observation.values",
                                 &o.values,
@@ -237,7 +240,10 @@ impl Policies for PoliciesApi {
                 }
             }
         });
-        Ok(Response::new(Box::pin(tokio_stream::wrappers::ReceiverStream::new(rx))))
+        Ok(Response::new(super::until_stopping(
+            tokio_stream::wrappers::ReceiverStream::new(rx),
+            &self.ctx.stopping,
+        )))
     }
 
     async fn recover_reward(

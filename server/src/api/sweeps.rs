@@ -218,7 +218,7 @@ impl Sweeps for SweepsApi {
             follow::follow_sweep(self.ctx.store.clone(), &self.ctx.scheduler, id).await?;
         let stream = tokio_stream::wrappers::ReceiverStream::new(followed)
             .map(|s| s.map(|s| sweep_to_pb(&s)).map_err(Status::from));
-        Ok(Response::new(Box::pin(stream)))
+        Ok(Response::new(super::until_stopping(stream, &self.ctx.stopping)))
     }
 
     async fn cancel(

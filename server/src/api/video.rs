@@ -104,7 +104,7 @@ pub fn stream(ctx: &Context, work: Recording) -> Result<VideoStream> {
         let _held = &cancel_on_drop;
         chunk.map_err(Status::from)
     });
-    Ok(Box::pin(chunks))
+    Ok(super::until_stopping(chunks, &ctx.stopping))
 }
 
 /// A video as chunks, its summary on the last.

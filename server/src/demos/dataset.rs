@@ -4,6 +4,7 @@
 use serde::{Deserialize, Serialize};
 
 use super::Trajectory;
+use crate::bounds::Bound;
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
 
@@ -59,17 +60,78 @@ pub struct Structured {
     pub labels: Vec<bool>,
 }
 
-fn first_non_finite(values: &[f64]) -> Option<(usize, f64)> {
-    values.iter().position(|v| !v.is_finite()).map(|i| (i, values[i]))
+/// Every stored number of a trajectory: finite and within the bounds Act and RecoverReward
+/// take (a number outside them trains networks into overflow and NaN).
+const OBSERVATION: Bound<f32> = crate::bounds::policies::OBSERVATION;
+const ACTION: Bound<f32> = crate::bounds::policies::ACTION;
+/// Rewards stored with an upload (reported, never learned from), under the same bound.
+const REWARD: Bound<f32> = Bound::closed("rewards", -1.0e6, 1.0e6);
+
+/// The first number of `values` (rows of `width` numbers, named by `names`) outside
+/// `bound`: its index and "step S, NAME[k]: V is outside [..]".
+fn outside(
+    values: &[f64],
+    width: usize,
+    names: &[(String, usize)],
+    bound: Bound<f32>,
+) -> Option<(usize, String)> {
+    let (min, max) = (f64::from(bound.min), f64::from(bound.max));
+    let i = values.iter().position(|&v| !(v.is_finite() && v >= min && v <= max))?;
+    let (step, col) = (i / width.max(1), i % width.max(1));
+    let mut start = 0;
+    let mut slice = format!("number {col}");
+    for (name, len) in names {
+        if (start..start + len).contains(&col) {
+            slice = if *len == 1 { name.clone() } else { format!("{name}[{}]", col - start) };
+            break;
+        }
+        start += len;
+    }
+    let v = values[i];
+    let why = if v.is_finite() {
+        format!("{v:e} is outside {bound}")
+    } else {
+        format!("{v} is not a finite number")
+    };
+    Some((i, format!("step {step}, {slice}: {why}")))
 }
 
-fn finite(field: &str, values: &[f64]) -> Result<()> {
-    match first_non_finite(values) {
-        Some((i, v)) => {
-            Err(Error::invalid(format!("{field}[{i}]"), format!("{v} is not a finite number")))
+/// Named runs of a row's numbers: (name, how many).
+type Names = Vec<(String, usize)>;
+
+/// The names of the observation's and the action's numbers, slice by slice.
+fn names(spec: &EnvSpec) -> (Names, Names) {
+    let obs = spec.observation_slices.iter().map(|s| (s.name.clone(), s.len)).collect();
+    let act = spec
+        .action_meaning
+        .iter()
+        .map(|m| (m.split(':').next().unwrap_or(m).trim().to_owned(), 1))
+        .collect();
+    (obs, act)
+}
+
+/// Checks a trajectory's numbers (observations, actions, rewards) against the bounds; the
+/// error of the first number outside names its array and index (`observations[57]`) and,
+/// in its reason, its step and slice.
+fn check_numbers(
+    spec: &EnvSpec,
+    observations: &[f64],
+    actions: &[f64],
+    rewards: &[f64],
+    error: &dyn Fn(&str, String) -> Error,
+) -> Result<()> {
+    let (obs, act) = names(spec);
+    let reward = [("reward".to_owned(), 1)];
+    for (what, values, width, names, bound) in [
+        ("observations", observations, spec.observation_size, &obs[..], OBSERVATION),
+        ("actions", actions, spec.action_size, &act[..], ACTION),
+        ("rewards", rewards, 1, &reward[..], REWARD),
+    ] {
+        if let Some((i, why)) = outside(values, width, names, bound) {
+            return Err(error(&format!("{what}[{i}]"), why));
         }
-        None => Ok(()),
     }
+    Ok(())
 }
 
 /// Checks trajectory `index` of a structured upload and converts it.
@@ -136,9 +198,9 @@ pub fn from_structured(
             format!("ragged trajectory: {} labels for {len} actions", t.labels.len()),
         ));
     }
-    finite(&field("observations"), &t.observations)?;
-    finite(&field("actions"), &t.actions)?;
-    finite(&field("rewards"), &t.rewards)?;
+    check_numbers(spec, &t.observations, &t.actions, &t.rewards, &|what, why| {
+        Error::invalid(field(what), why)
+    })?;
     let name = if t.name.is_empty() { format!("demo_{}", index + 1) } else { t.name };
     let actions = t.actions.chunks_exact(a).map(|c| std::array::from_fn(|i| c[i])).collect();
     Ok(Trajectory::new(name, t.observations, o, actions)
@@ -196,16 +258,9 @@ pub fn check_recorded(demos: &[Trajectory], spec: &EnvSpec, limits: &Limits) -> 
             ));
         }
         let actions: Vec<f64> = d.actions().iter().flatten().copied().collect();
-        for (what, values) in
-            [("observations", d.observations()), ("actions", &actions), ("rewards", &d.rewards)]
-        {
-            if let Some((i, v)) = first_non_finite(values) {
-                return Err(Error::invalid(
-                    "chunk",
-                    format!("{}/{what}[{i}]: {v} is not a finite number", d.name),
-                ));
-            }
-        }
+        check_numbers(spec, d.observations(), &actions, &d.rewards, &|what, why| {
+            Error::invalid("chunk", format!("{}/{what}: {why}", crate::error::quote(&d.name)))
+        })?;
     }
     Ok(())
 }
@@ -310,7 +365,44 @@ mod tests {
                 Structured { actions: vec![f64::INFINITY; 7], ..structured(1) },
                 "trajectories[0].actions[0]",
             ),
+            (
+                Structured {
+                    observations: {
+                        let mut o = vec![0.0; 100];
+                        o[53] = 1e30;
+                        o
+                    },
+                    ..structured(1)
+                },
+                "trajectories[0].observations[53]",
+            ),
+            (
+                Structured {
+                    actions: {
+                        let mut a = vec![0.0; 7];
+                        a[6] = -1e300;
+                        a
+                    },
+                    ..structured(1)
+                },
+                "trajectories[0].actions[6]",
+            ),
+            (Structured { rewards: vec![1e300], ..structured(1) }, "trajectories[0].rewards[0]"),
         ];
+        let huge = Structured {
+            observations: {
+                let mut o = vec![0.0; 100];
+                o[53] = 1e30;
+                o
+            },
+            ..structured(1)
+        };
+        match from_structured(0, huge, &spec(), &limits) {
+            Err(Error::InvalidArgument { reason, .. }) => {
+                assert_eq!(reason, "step 1, cube_quat[0]: 1e30 is outside [-1000000, 1000000]")
+            }
+            other => panic!("{other:?}"),
+        }
         for (t, want) in cases {
             match from_structured(0, t, &spec(), &limits) {
                 Err(Error::InvalidArgument { field, .. }) => assert_eq!(field, want),

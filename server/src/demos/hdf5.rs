@@ -5,7 +5,7 @@
 //! construction: at most `max_trajectory_length` rows of at most [`MAX_WIDTH`] numbers.
 use std::path::Path;
 
-use hdf5_pure::{DType, Dataset, File, Group};
+use hdf5_pure::{AttrValue, DType, Dataset, File, Group};
 
 use super::dataset::Limits;
 use crate::error::{Error, Result};
@@ -17,9 +17,137 @@ pub const MAX_WIDTH: usize = 512;
 /// Bytes of one stored chunk, at most: reading a dataset decompresses a chunk at a time.
 const MAX_CHUNK_BYTES: u64 = 64 << 20;
 
+/// Bytes that reading one object's attributes may fetch from the file, at most. The
+/// attributes ciql parses (robosuite's `env`, `env_args`, a demo's `model_file`) are a few
+/// KB to a few hundred KB; a file whose attributes hold more is refused before the excess
+/// is read (hdf5-pure reads every attribute of an object at once, so a large attribute we
+/// would not parse cannot be skipped, only refused).
+pub const MAX_ATTRIBUTE_BYTES: u64 = 4 << 20;
+
+thread_local! {
+    /// Bytes the attribute read running on this thread may still fetch (None: no attribute
+    /// read is running), and whether it asked for more.
+    static ATTRIBUTE_BUDGET: std::cell::Cell<(Option<u64>, bool)> =
+        const { std::cell::Cell::new((None, false)) };
+}
+
+/// The file as hdf5-pure's source, with positioned reads: every read is charged to the
+/// attribute budget while [`attrs`] runs on the reading thread, and refused, before its
+/// buffer is allocated, once it would pass it.
+struct Metered {
+    file: std::fs::File,
+    len: u64,
+}
+
+impl Metered {
+    fn charge(len: u64) -> std::result::Result<(), hdf5_pure::FormatError> {
+        ATTRIBUTE_BUDGET.with(|b| match b.get() {
+            (None, _) => Ok(()),
+            (Some(left), _) if len <= left => {
+                b.set((Some(left - len), false));
+                Ok(())
+            }
+            (Some(left), _) => {
+                b.set((Some(left), true));
+                Err(hdf5_pure::FormatError::Source(format!(
+                    "attribute data over {} MiB",
+                    MAX_ATTRIBUTE_BYTES >> 20
+                )))
+            }
+        })
+    }
+}
+
+impl hdf5_pure::Source for Metered {
+    fn len(&self) -> u64 {
+        self.len
+    }
+
+    fn read_at(
+        &self,
+        offset: u64,
+        buf: &mut [u8],
+    ) -> std::result::Result<(), hdf5_pure::FormatError> {
+        use std::os::unix::fs::FileExt as _;
+        Self::charge(buf.len() as u64)?;
+        self.file.read_exact_at(buf, offset).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::UnexpectedEof {
+                hdf5_pure::FormatError::UnexpectedEof {
+                    expected: usize::try_from(offset.saturating_add(buf.len() as u64))
+                        .unwrap_or(usize::MAX),
+                    available: usize::try_from(self.len).unwrap_or(usize::MAX),
+                }
+            } else {
+                hdf5_pure::FormatError::Source(e.to_string())
+            }
+        })
+    }
+
+    fn read_exact_at(
+        &self,
+        offset: u64,
+        len: usize,
+    ) -> std::result::Result<Vec<u8>, hdf5_pure::FormatError> {
+        // Charged before the buffer exists (read_at charges nothing more for it).
+        Self::charge(len as u64)?;
+        let end = offset
+            .checked_add(len as u64)
+            .ok_or(hdf5_pure::FormatError::OffsetOverflow { offset, length: len as u64 })?;
+        if end > self.len {
+            return Err(hdf5_pure::FormatError::UnexpectedEof {
+                expected: usize::try_from(end).unwrap_or(usize::MAX),
+                available: usize::try_from(self.len).unwrap_or(usize::MAX),
+            });
+        }
+        let mut buf = vec![0u8; len];
+        let budget = ATTRIBUTE_BUDGET.with(|b| b.replace((None, false)));
+        let read = self.read_at(offset, &mut buf);
+        ATTRIBUTE_BUDGET.with(|b| b.set(budget));
+        read.map(|()| buf)
+    }
+}
+
 /// Opens `path` for reads on demand (metadata and chunks fetched as needed).
 pub fn open(path: &Path) -> Result<File> {
-    File::open_streaming(path).map_err(|e| invalid(format!("not a readable HDF5 file ({e})")))
+    let unreadable = |e: &dyn std::fmt::Display| invalid(format!("not a readable HDF5 file ({e})"));
+    let file = std::fs::File::open(path).map_err(|e| unreadable(&e))?;
+    let len = file.metadata().map_err(|e| unreadable(&e))?.len();
+    File::from_source(Metered { file, len }).map_err(|e| unreadable(&e))
+}
+
+/// The attributes of `group` (called `key` in errors), refused with RESOURCE_EXHAUSTED when
+/// reading them would fetch more than [`MAX_ATTRIBUTE_BYTES`] (nothing past the limit is
+/// read). Attributes that do not decode are left out, as hdf5-pure leaves them.
+pub fn attrs(group: &Group, key: &str) -> Result<std::collections::HashMap<String, AttrValue>> {
+    struct Reset;
+    impl Drop for Reset {
+        fn drop(&mut self) {
+            ATTRIBUTE_BUDGET.with(|b| b.set((None, false)));
+        }
+    }
+    ATTRIBUTE_BUDGET.with(|b| b.set((Some(MAX_ATTRIBUTE_BYTES), false)));
+    let _reset = Reset;
+    let read = group.attrs();
+    let (_, over) = ATTRIBUTE_BUDGET.with(std::cell::Cell::get);
+    if over {
+        return Err(Error::ResourceExhausted(format!(
+            "file: {key}: its attributes hold over {} MiB; ciql reads env, env_args and model_file (a few KB each) and refuses larger attribute data",
+            MAX_ATTRIBUTE_BYTES >> 20
+        )));
+    }
+    read.map_err(|e| invalid(format!("{key}: unreadable attributes ({e})")))
+}
+
+/// [`attrs`], with attributes that cannot be read at all taken as none (those ciql reads
+/// there are optional); over the limit is still refused.
+pub fn optional_attrs(
+    group: &Group,
+    key: &str,
+) -> Result<std::collections::HashMap<String, AttrValue>> {
+    match attrs(group, key) {
+        Err(e @ Error::ResourceExhausted(_)) => Err(e),
+        read => Ok(read.unwrap_or_default()),
+    }
 }
 
 pub fn invalid(reason: impl Into<String>) -> Error {

@@ -89,10 +89,9 @@ pub fn read(
 ) -> Result<RecordedFile> {
     let file = hdf5::open(path)?;
     let (data, groups) = hdf5::demos(&file)?;
-    let env_args = data
-        .attrs()
-        .ok()
-        .and_then(|a| a.get("env_args").and_then(|v| v.as_str().map(str::to_owned)))
+    let env_args = hdf5::optional_attrs(&data, "data")?
+        .get("env_args")
+        .and_then(|v| v.as_str().map(str::to_owned))
         .and_then(|s| serde_json::from_str(&s).ok())
         .unwrap_or(serde_json::Value::Null);
     let mut tally = hdf5::Tally::new(limits, stop, groups.len())?;

@@ -53,8 +53,7 @@ pub fn read_with(
 ) -> Result<RecordedFile> {
     let file = hdf5::open(path)?;
     let (data, groups) = hdf5::demos(&file)?;
-    let attrs =
-        data.attrs().map_err(|e| hdf5::invalid(format!("data: unreadable attributes ({e})")))?;
+    let attrs = hdf5::attrs(&data, "data")?;
     let env = attrs.get("env").and_then(string_attr).unwrap_or_default();
     let env_args = attrs
         .get("env_args")
@@ -86,7 +85,9 @@ pub fn read_with(
             hdf5::read_optional(&group, "rewards", &key("rewards"), vector)?.unwrap_or_default();
         let labels = hdf5::read_optional(&group, "labels", &key("labels"), vector)?
             .map(|v| v.into_iter().map(|x| x != 0.0).collect());
-        let model_file = group.attrs().ok().and_then(|a| a.get("model_file").and_then(string_attr));
+        let model_file = hdf5::optional_attrs(&group, &format!("data/{name}"))?
+            .get("model_file")
+            .and_then(string_attr);
         let actions = actions
             .chunks_exact(crate::sim::ACTION_SIZE)
             .map(|c| std::array::from_fn(|i| c[i]))

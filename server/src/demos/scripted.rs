@@ -37,7 +37,7 @@ impl Quality {
             "failed" => Ok(Self::Failed),
             other => Err(Error::invalid(
                 "quality",
-                format!("{other:?} is not one of better, worse, failed"),
+                format!("{} is not one of better, worse, failed", crate::error::quote(other)),
             )),
         }
     }

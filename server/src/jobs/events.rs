@@ -74,6 +74,11 @@ pub enum Event {
         message: String,
         policy_id: Option<i64>,
     },
+    /// A stored event this build cannot read back (never written as such): reported to
+    /// Watch as what it is, with the reason, instead of failing the stream.
+    Unreadable {
+        reason: String,
+    },
 }
 
 impl Event {
@@ -85,6 +90,18 @@ impl Event {
         serde_json::from_str(body).map_err(|e| {
             crate::error::Error::Internal(anyhow::anyhow!("stored job event {body:?}: {e}"))
         })
+    }
+
+    /// A stored body as the event it is, or [`Event::Unreadable`] with the reason.
+    pub fn from_value(body: serde_json::Value) -> Self {
+        match serde_json::from_value::<Self>(body.clone()) {
+            Ok(event) => event,
+            Err(e) => {
+                let text = body.to_string();
+                tracing::warn!(error = %e, body = %crate::error::quote(&text), "a stored job event cannot be read");
+                Self::Unreadable { reason: format!("{e} in {}", crate::error::quote(&text)) }
+            }
+        }
     }
 
     pub fn cancelled_while_queued() -> Self {

@@ -213,6 +213,14 @@ impl Scheduler {
         }
     }
 
+    /// Stops scheduling at once: no job is claimed from now on, and each running job
+    /// takes no update after its current one but saves its whole run and returns to the
+    /// queue. Does not wait ([`Self::shutdown`] does).
+    pub fn stop_now(&self) {
+        self.inner.stopping.store(true, Ordering::SeqCst);
+        self.inner.wake.notify_one();
+    }
+
     /// Stops scheduling; running jobs save their whole run and return to the queue, to
     /// resume at the next start. Waits up to `timeout` for them.
     pub async fn shutdown(&self, timeout: Duration) {

@@ -37,7 +37,9 @@ impl Adam {
     }
 
     /// Clears the gradient, back-propagates `loss`, and takes one step.
-    pub fn backward_step(&mut self, loss: &Tensor) {
+    /// Returns the gradient's L2 norm; a gradient that is not finite (NaN or infinite
+    /// somewhere) is not applied, so the parameters keep their last finite values.
+    pub fn backward_step(&mut self, loss: &Tensor) -> f64 {
         let mut g = self.params.flat().grad();
         if g.defined() {
             let _ = g.zero_();
@@ -45,7 +47,11 @@ impl Adam {
         loss.backward();
         let g = self.params.flat().grad();
         if !g.defined() {
-            return;
+            return 0.0;
+        }
+        let norm = g.norm().double_value(&[]);
+        if !norm.is_finite() {
+            return norm;
         }
         self.step += 1;
         let bias1 = 1.0 - self.beta1.powi(self.step as i32);
@@ -62,6 +68,7 @@ impl Adam {
             let mut p = self.params.flat().shallow_clone();
             let _ = p.addcdiv_(&(&self.m * -step_size), &denom);
         });
+        norm
     }
 
     /// The moments and the step count, named for a safetensors file (one entry per

@@ -98,7 +98,7 @@ impl Init {
             "torch-default" => Ok(Self::TorchDefault),
             other => Err(Error::invalid(
                 "init",
-                format!("{other:?} is not one of orthogonal, torch-default"),
+                format!("{} is not one of orthogonal, torch-default", crate::error::quote(other)),
             )),
         }
     }
@@ -120,9 +120,10 @@ impl FilterForm {
         match s {
             "authors" => Ok(Self::Authors),
             "binary" => Ok(Self::Binary),
-            other => {
-                Err(Error::invalid("filter", format!("{other:?} is not one of authors, binary")))
-            }
+            other => Err(Error::invalid(
+                "filter",
+                format!("{} is not one of authors, binary", crate::error::quote(other)),
+            )),
         }
     }
 
@@ -196,7 +197,7 @@ impl LearnerConfig {
             "iq-learn" => Ok(Self::iq_learn(algorithm)),
             other => Err(Error::invalid(
                 "preset",
-                format!("{other:?} is not one of {}", PRESETS.join(", ")),
+                format!("{} is not one of {}", crate::error::quote(other), PRESETS.join(", ")),
             )),
         }
     }
@@ -260,6 +261,28 @@ pub struct UpdateMetrics {
     pub noise_term: f64,
     pub actor_loss: f64,
     pub alpha_ent: f64,
+    /// L2 norms of the critic's and the actor's gradients in this update (0 in events
+    /// stored before they were reported).
+    #[serde(default)]
+    pub critic_grad_norm: f64,
+    #[serde(default)]
+    pub actor_grad_norm: f64,
+}
+
+impl UpdateMetrics {
+    /// The first loss or gradient norm that is not a finite number, by name: such an
+    /// update has diverged (its gradient was not applied), and the run cannot go on.
+    pub fn non_finite(&self) -> Option<(&'static str, f64)> {
+        [
+            ("critic_loss", self.critic_loss),
+            ("actor_loss", self.actor_loss),
+            ("critic_grad_norm", self.critic_grad_norm),
+            ("actor_grad_norm", self.actor_grad_norm),
+            ("alpha_ent", self.alpha_ent),
+        ]
+        .into_iter()
+        .find(|(_, v)| !v.is_finite())
+    }
 }
 
 pub struct Learner {
@@ -443,7 +466,7 @@ impl Learner {
             terms.get_or_insert(loss);
         }
         let critic_total = total.expect("at least one Q network");
-        self.critic_opt.backward_step(&critic_total);
+        let critic_grad_norm = self.critic_opt.backward_step(&critic_total);
         let terms = terms.expect("at least one Q network");
 
         // The actor, against the updated critic, whose weights it reads detached: the
@@ -458,14 +481,14 @@ impl Learner {
             &expert.w,
             self.lambda,
         );
-        self.actor_opt.backward_step(&actor_objective);
+        let actor_grad_norm = self.actor_opt.backward_step(&actor_objective);
 
         if let Some((log_alpha, opt)) = &mut self.temperature {
             let target_entropy = -(self.act_dim as f64);
             let alpha_loss = -(log_alpha.flat().shallow_clone()
                 * (sample.log_prob.detach() + target_entropy))
                 .mean(Kind::Float);
-            opt.backward_step(&alpha_loss);
+            let _ = opt.backward_step(&alpha_loss);
         }
 
         // Soft target update: theta' <- theta' + tau (theta - theta').
@@ -483,6 +506,8 @@ impl Learner {
             noise_term: terms.noise_term,
             actor_loss: actor_objective.double_value(&[]),
             alpha_ent: alpha,
+            critic_grad_norm,
+            actor_grad_norm,
         }
     }
 
@@ -710,6 +735,34 @@ mod tests {
                 .collect();
             threads.into_iter().for_each(|t| t.join().unwrap());
         });
+    }
+
+    /// An update on numbers that overflow (or are NaN) reports the first non-finite loss or
+    /// gradient by name, and applies no gradient: the parameters keep their finite values.
+    #[test]
+    fn a_diverging_update_is_reported_and_not_applied() {
+        let config = LearnerConfig {
+            hidden: vec![16, 16],
+            batch: 8,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        };
+        let mut learner = Learner::new(config, 4, 2, 0.6, Device::Cpu, 0).unwrap();
+        let fine = learner
+            .update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+        assert_eq!(fine.non_finite(), None, "{fine:?}");
+        assert!(fine.critic_grad_norm > 0.0 && fine.actor_grad_norm > 0.0, "{fine:?}");
+        let (critic, actor) =
+            (learner.critic_params.flat().copy(), learner.actor_params.flat().copy());
+        let mut bad = random_batch(8, 4, 2, Device::Cpu);
+        bad.obs = bad.obs.fill(f64::NAN);
+        let m = learner.update(&bad, &random_batch(8, 4, 2, Device::Cpu));
+        let (what, value) = m.non_finite().expect("a NaN batch diverges");
+        assert_eq!(what, "critic_loss");
+        assert!(value.is_nan());
+        let same = |a: &Tensor, b: &Tensor| (a - b).abs().max().double_value(&[]) == 0.0;
+        assert!(same(&critic, learner.critic_params.flat()), "a NaN gradient moved the critic");
+        assert!(same(&actor, learner.actor_params.flat()), "a NaN gradient moved the actor");
+        assert!(learner.critic_params.flat().isfinite().all().int64_value(&[]) == 1);
     }
 
     #[test]

@@ -43,17 +43,22 @@ pub fn parse_device(name: &str) -> crate::error::Result<tch::Device> {
         cuda if cuda.starts_with("cuda") => {
             if !tch::Cuda::is_available() {
                 return Err(Error::FailedPrecondition(format!(
-                    "device {name:?}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)"
+                    "device {}: libtorch sees no CUDA device (install with CIQL_CUDA=1 make deps on a GPU host)",
+                    crate::error::quote(name)
                 )));
             }
             match cuda.strip_prefix("cuda:").map(str::parse::<usize>) {
                 None => Ok(tch::Device::Cuda(0)),
                 Some(Ok(i)) => Ok(tch::Device::Cuda(i)),
-                Some(Err(_)) => {
-                    Err(Error::invalid("device", format!("{name:?}: cuda:N needs a number")))
-                }
+                Some(Err(_)) => Err(Error::invalid(
+                    "device",
+                    format!("{}: cuda:N needs a number", crate::error::quote(name)),
+                )),
             }
         }
-        other => Err(Error::invalid("device", format!("{other:?} is not cpu, cuda or cuda:N"))),
+        other => Err(Error::invalid(
+            "device",
+            format!("{} is not cpu, cuda or cuda:N", crate::error::quote(other)),
+        )),
     }
 }

@@ -47,7 +47,10 @@ impl Algorithm {
         Self::ALL.into_iter().find(|a| a.name() == s).ok_or_else(|| {
             crate::error::Error::invalid(
                 "algorithm",
-                format!("{s:?} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a"),
+                format!(
+                    "{} is not one of iq-learn, iq-learn-filter, ciql-e, ciql-a",
+                    crate::error::quote(s)
+                ),
             )
         })
     }
@@ -82,7 +85,7 @@ impl Chi2Weighting {
             "linear" => Ok(Self::Linear),
             other => Err(crate::error::Error::invalid(
                 "ciqle_chi2",
-                format!("{other:?} is not one of squared, linear"),
+                format!("{} is not one of squared, linear", crate::error::quote(other)),
             )),
         }
     }

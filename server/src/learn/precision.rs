@@ -73,7 +73,7 @@ impl PrecisionSetting {
             "bf16" => Ok(Self::Bf16),
             other => Err(Error::invalid(
                 "precision",
-                format!("{other:?} is not one of auto, fp32, bf16"),
+                format!("{} is not one of auto, fp32, bf16", crate::error::quote(other)),
             )),
         }
     }

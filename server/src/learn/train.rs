@@ -157,7 +157,7 @@ impl WarmupPolicy {
             "random" => Ok(Self::Random),
             other => Err(crate::error::Error::invalid(
                 "warmup_policy",
-                format!("{other:?} is not one of initial, random"),
+                format!("{} is not one of initial, random", crate::error::quote(other)),
             )),
         }
     }
@@ -723,6 +723,11 @@ pub fn train(
                 drop(c);
                 learner.update(&expert_batch, &agent_batch)
             };
+            if let Some((what, value)) = metrics.non_finite() {
+                return Err(crate::error::Error::Diverged(format!(
+                    "training diverged at update {step}: {what} is {value} (the networks cannot recover; check the dataset's numbers and the learning rates)"
+                )));
+            }
             learner.update_policy(&mut lock().policy);
             outcome.updates = step;
             outcome.last_metrics = metrics;

@@ -200,10 +200,18 @@ impl PolicyCache {
             "" => pick("best").or_else(|| pick("last")),
             "best" | "last" => pick(kind),
             other => {
-                return Err(Error::invalid("checkpoint", format!("{other:?} is not best or last")));
+                return Err(Error::invalid(
+                    "checkpoint",
+                    format!("{} is not best or last", crate::error::quote(other)),
+                ));
             }
         }
-        .ok_or_else(|| Error::NotFound(format!("checkpoint {kind:?} of policy {policy_id}")))?;
+        .ok_or_else(|| {
+            Error::NotFound(format!(
+                "checkpoint {} of policy {policy_id}",
+                crate::error::quote(kind)
+            ))
+        })?;
         Ok((policy, checkpoint))
     }
 

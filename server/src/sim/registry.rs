@@ -114,7 +114,11 @@ pub fn spec(id: &str) -> Result<EnvSpec> {
         other => {
             return Err(Error::invalid(
                 "env",
-                format!("unknown env {other:?}; known: {}", ENV_IDS.join(", ")),
+                format!(
+                    "unknown env {}; known: {}",
+                    crate::error::quote(other),
+                    ENV_IDS.join(", ")
+                ),
             ));
         }
     };

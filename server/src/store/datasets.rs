@@ -116,7 +116,8 @@ macro_rules! stored_or_free {
             .await?
         {
             return Err(Error::AlreadyExists(format!(
-                "dataset name {name:?} (dataset {id}, other content)"
+                "dataset name {} (dataset {id}, other content)",
+                crate::error::quote(name)
             )));
         }
     }};
@@ -267,7 +268,7 @@ impl Store {
                 .bind(name)
                 .fetch_optional(p)
                 .await?
-                .ok_or_else(|| Error::NotFound(format!("dataset {name:?}")))?;
+                .ok_or_else(|| Error::NotFound(format!("dataset {}", crate::error::quote(name))))?;
             self.dataset(id).await
         })
     }

@@ -16,7 +16,7 @@ pub struct JobRow {
     pub state: JobState,
     pub algorithm: String,
     pub env: String,
-    #[sqlx(try_from = "i64")]
+    #[sqlx(try_from = "crate::store::Bits64")]
     pub seed: u64,
     pub device: String,
     #[sqlx(json)]
@@ -126,8 +126,17 @@ pub struct EventRow {
     pub job_id: i64,
     pub seq: i64,
     pub at: String,
-    #[sqlx(json)]
+    /// Decoded leniently: a stored body this build cannot read (a number it cannot take,
+    /// a kind from a newer build) is [`Event::Unreadable`], so that one bad event never
+    /// fails a Watch or a listing of the job.
+    #[sqlx(try_from = "sqlx::types::Json<serde_json::Value>")]
     pub body: Event,
+}
+
+impl From<sqlx::types::Json<serde_json::Value>> for Event {
+    fn from(body: sqlx::types::Json<serde_json::Value>) -> Self {
+        Event::from_value(body.0)
+    }
 }
 
 /// PostgreSQL's channel of stored job events (payload `JOB:SEQ`).
@@ -800,5 +809,72 @@ impl Store {
                 Ok(Some(Notifications { listener }))
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::store::Pool;
+
+    /// A stored event this build cannot read (a NaN written as null, a kind from a newer
+    /// build) comes back as `Unreadable` with the reason; the events around it as they are.
+    #[tokio::test]
+    async fn an_unreadable_stored_event_is_reported_and_the_rest_read_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).await.unwrap();
+        let Pool::Sqlite(pool) = &store.pool else { panic!("sqlite") };
+        sqlx::query("INSERT INTO jobs (id, name, state, algorithm, env, seed, device, config, report_every, updates) VALUES (1, 'j', 'running', 'ciql-a', 'iiwa-lift-v1', 0, 'cpu', '{}', 100, 10)")
+            .execute(pool)
+            .await
+            .unwrap();
+        let progress = r#"{"type":"progress","step":1,"updates":10,"losses":{"critic_loss":null,"expert_term":0,"value_term":0,"chi2_term":0,"noise_term":0,"actor_loss":0,"alpha_ent":0},"updates_per_sec":1,"eta_s":1}"#;
+        for (seq, body) in [
+            (1, r#"{"type":"released"}"#),
+            (2, progress),
+            (3, r#"{"type":"from_a_newer_build"}"#),
+            (4, r#"{"type":"released"}"#),
+        ] {
+            sqlx::query("INSERT INTO job_events (job_id, seq, body) VALUES (1, ?, ?)")
+                .bind(seq)
+                .bind(body)
+                .execute(pool)
+                .await
+                .unwrap();
+        }
+        let events = store.job_events(1, 0, 10).await.unwrap();
+        let bodies: Vec<&Event> = events.iter().map(|e| &e.body).collect();
+        assert_eq!(bodies.len(), 4);
+        assert_eq!(bodies[0], &Event::Released);
+        assert!(
+            matches!(bodies[1], Event::Unreadable { reason } if reason.contains("critic_loss") || reason.contains("null")),
+            "{:?}",
+            bodies[1]
+        );
+        assert!(matches!(bodies[2], Event::Unreadable { .. }), "{:?}", bodies[2]);
+        assert_eq!(bodies[3], &Event::Released);
+        store.close().await;
+    }
+
+    /// A seed stored wrapped negative (before seeds were bounded to 2^63 - 1) reads back as
+    /// the number that was sent, and the job lists with the others.
+    #[tokio::test]
+    async fn a_seed_stored_wrapped_negative_reads_back_as_sent() {
+        let dir = tempfile::tempdir().unwrap();
+        let store = Store::open(dir.path()).await.unwrap();
+        let Pool::Sqlite(pool) = &store.pool else { panic!("sqlite") };
+        let config = serde_json::to_string(
+            &JobRow::sample(1, crate::learn::objectives::Algorithm::CiqlA, u64::MAX).config,
+        )
+        .unwrap();
+        sqlx::query("INSERT INTO jobs (id, name, state, algorithm, env, seed, device, config, report_every, updates) VALUES (1, 'j', 'queued', 'ciql-a', 'iiwa-lift-v1', ?, 'cpu', ?, 100, 10)")
+            .bind(u64::MAX as i64)
+            .bind(config)
+            .execute(pool)
+            .await
+            .unwrap();
+        assert_eq!(store.job(1).await.unwrap().seed, u64::MAX);
+        assert_eq!(store.jobs(&JobFilter::default()).await.unwrap().len(), 1);
+        store.close().await;
     }
 }

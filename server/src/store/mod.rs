@@ -96,37 +96,62 @@ macro_rules! text_column {
 text_column!(crate::jobs::JobState, crate::jobs::JobState::as_str, crate::jobs::JobState::parse);
 text_column!(datasets::Format, datasets::Format::as_str, datasets::Format::parse);
 
-/// A nullable BIGINT read as `Option<u64>` (PostgreSQL has no unsigned integers; the store
-/// writes counts as i64): a field `#[sqlx(try_from = "NullableBigint")]`.
-pub(crate) struct NullableBigint(Option<i64>);
+/// A newtype `$name($inner)` over a BIGINT column, decoded as `$inner` (`i64` or
+/// `Option<i64>`), for fields read through `#[sqlx(try_from = "...")]`.
+macro_rules! bigint_column {
+    ($(#[$doc:meta])* $name:ident($inner:ty)) => {
+        $(#[$doc])*
+        pub(crate) struct $name($inner);
 
-impl<DB: sqlx::Database> sqlx::Type<DB> for NullableBigint
-where
-    i64: sqlx::Type<DB>,
-{
-    fn type_info() -> DB::TypeInfo {
-        <i64 as sqlx::Type<DB>>::type_info()
-    }
-    fn compatible(ty: &DB::TypeInfo) -> bool {
-        <i64 as sqlx::Type<DB>>::compatible(ty)
-    }
+        impl<DB: sqlx::Database> sqlx::Type<DB> for $name
+        where
+            i64: sqlx::Type<DB>,
+        {
+            fn type_info() -> DB::TypeInfo {
+                <i64 as sqlx::Type<DB>>::type_info()
+            }
+            fn compatible(ty: &DB::TypeInfo) -> bool {
+                <i64 as sqlx::Type<DB>>::compatible(ty)
+            }
+        }
+
+        impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for $name
+        where
+            $inner: sqlx::Decode<'r, DB>,
+        {
+            fn decode(
+                value: <DB as sqlx::Database>::ValueRef<'r>,
+            ) -> std::result::Result<Self, sqlx::error::BoxDynError> {
+                Ok(Self(<$inner as sqlx::Decode<DB>>::decode(value)?))
+            }
+        }
+    };
 }
 
-impl<'r, DB: sqlx::Database> sqlx::Decode<'r, DB> for NullableBigint
-where
-    Option<i64>: sqlx::Decode<'r, DB>,
-{
-    fn decode(
-        value: <DB as sqlx::Database>::ValueRef<'r>,
-    ) -> std::result::Result<Self, sqlx::error::BoxDynError> {
-        Ok(Self(<Option<i64> as sqlx::Decode<DB>>::decode(value)?))
-    }
-}
+bigint_column!(
+    /// A nullable BIGINT read as `Option<u64>` (PostgreSQL has no unsigned integers; the
+    /// store writes counts as i64): a field `#[sqlx(try_from = "NullableBigint")]`.
+    NullableBigint(Option<i64>)
+);
 
 impl TryFrom<NullableBigint> for Option<u64> {
     type Error = std::num::TryFromIntError;
     fn try_from(v: NullableBigint) -> std::result::Result<Self, Self::Error> {
         v.0.map(u64::try_from).transpose()
+    }
+}
+
+bigint_column!(
+    /// An unsigned 64-bit number stored in a signed column by its bits (`v as i64`): read
+    /// back `as u64`, so that a seed stored before requests were bounded to 2^63 - 1 (it was
+    /// written wrapped negative) reads back exactly as it was sent instead of failing every
+    /// listing. A field `#[sqlx(try_from = "Bits64")]`.
+    Bits64(i64)
+);
+
+impl From<Bits64> for u64 {
+    fn from(v: Bits64) -> Self {
+        v.0 as u64
     }
 }
 
@@ -425,6 +450,7 @@ mod tests {
             (8, "c39acdd15bea379a2a070b9c"),
             (9, "8345b3f96f8ffa32e77889bb"),
             (10, "c52eaebd0d6aa6a1c2f3b522"),
+            (11, "d6fc50558f32ebc41d208077"),
         ];
         let postgres = [
             (1, "1952dfa39e1e546c6377dfd0"),
@@ -473,6 +499,81 @@ mod tests {
         let store = Store::open(dir.path()).await.unwrap();
         let second = store.record_start("test", 2).await.unwrap();
         assert_eq!(second, first + 1);
+    }
+
+    async fn exec(pool: &SqlitePool, sql: &'static str) {
+        sqlx::query(sql).execute(pool).await.unwrap();
+    }
+
+    /// 0011 rebuilds datasets and confidence runs with AUTOINCREMENT on a folder written by
+    /// the schema before it: every row and reference kept, deletes still cascade, and no id
+    /// is given twice, neither one deleted before the upgrade (named by a job) nor after.
+    #[tokio::test]
+    async fn migration_0011_keeps_rows_and_never_gives_an_id_twice() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join(DATABASE_FILE);
+        let options = SqliteConnectOptions::from_str("sqlite:")
+            .unwrap()
+            .filename(&path)
+            .create_if_missing(true)
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new().connect_with(options).await.unwrap();
+        MIGRATOR.run_to(10, &pool).await.unwrap();
+        for id in 1..=3 {
+            sqlx::query("INSERT INTO datasets (id, name, env, format, content_sha256, observation_size, action_size) VALUES (?, ?, 'iiwa-lift-v1', 'hdf5', ?, 50, 7)")
+                .bind(id)
+                .bind(format!("d{id}"))
+                .bind(format!("c{id}"))
+                .execute(&pool)
+                .await
+                .unwrap();
+            sqlx::query(
+                "INSERT INTO confidence_runs (dataset_id, params, summary) VALUES (?, '{}', '{}')",
+            )
+            .bind(id)
+            .execute(&pool)
+            .await
+            .unwrap();
+        }
+        exec(&pool, "INSERT INTO trajectories (id, sha256, length, observation_size, action_size, actions, observations) VALUES (1, 't', 1, 50, 7, x'00', x'00')").await;
+        exec(&pool, "INSERT INTO dataset_trajectories (dataset_id, position, trajectory_id, name) VALUES (1, 0, 1, 'demo_1'), (2, 0, 1, 'demo_1')").await;
+        // A finished job trained on dataset 5, deleted before the upgrade (as were 4 and 5).
+        exec(&pool, "INSERT INTO jobs (id, name, state, algorithm, env, seed, device, config, report_every, updates) VALUES (1, 'j', 'succeeded', 'ciql-a', 'iiwa-lift-v1', 0, 'cpu', '{}', 100, 10)").await;
+        exec(&pool, "INSERT INTO job_datasets (job_id, position, dataset_id) VALUES (1, 0, 5)")
+            .await;
+        exec(&pool, "DELETE FROM datasets WHERE id = 3").await;
+        pool.close().await;
+
+        let store = Store::open(dir.path()).await.unwrap();
+        let Pool::Sqlite(pool) = &store.pool else { panic!("sqlite") };
+        let count = |sql: &'static str| async move {
+            sqlx::query_scalar::<_, i64>(sql).fetch_one(pool).await.unwrap()
+        };
+        assert_eq!(count("SELECT COUNT(*) FROM datasets").await, 2);
+        assert_eq!(count("SELECT COUNT(*) FROM confidence_runs").await, 2);
+        assert_eq!(count("SELECT COUNT(*) FROM dataset_trajectories").await, 2);
+        let fk: Vec<(String,)> = sqlx::query_as("SELECT \"table\" FROM pragma_foreign_key_check")
+            .fetch_all(pool)
+            .await
+            .unwrap();
+        assert!(fk.is_empty(), "{fk:?}");
+        let on: i64 = count("PRAGMA foreign_keys").await;
+        assert_eq!(on, 1, "foreign keys are on again after the rebuild");
+        let insert = || async {
+            sqlx::query_scalar::<_, i64>("INSERT INTO datasets (name, env, format, content_sha256, observation_size, action_size) VALUES (hex(randomblob(8)), 'iiwa-lift-v1', 'hdf5', hex(randomblob(8)), 50, 7) RETURNING id")
+                .fetch_one(pool)
+                .await
+                .unwrap()
+        };
+        let next = insert().await;
+        assert_eq!(next, 6, "after the largest id a job names (5), not the largest stored (2)");
+        sqlx::query("DELETE FROM datasets WHERE id = ?").bind(next).execute(pool).await.unwrap();
+        assert_eq!(insert().await, 7, "a deleted id is never given again");
+        // Deletes still cascade to the rebuilt tables' children.
+        sqlx::query("DELETE FROM datasets WHERE id = 1").execute(pool).await.unwrap();
+        assert_eq!(count("SELECT COUNT(*) FROM dataset_trajectories").await, 1);
+        assert_eq!(count("SELECT COUNT(*) FROM confidence_runs").await, 1);
+        store.close().await;
     }
 
     /// 0006 moves stored trajectories from states + next_states to T + 1 observations: a
