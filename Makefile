@@ -34,7 +34,7 @@ demo: build
 # demonstrations for the HDF5 reader, where ../shared has them). The corpus grows in
 # target/fuzz-corpus; crashes land in server/fuzz/artifacts/TARGET/.
 FUZZ_SECONDS ?= 60
-FUZZ_TARGETS := hdf5_file structured_trajectory job_request
+FUZZ_TARGETS := hdf5_file structured_trajectory job_request request_surface
 fuzz: deps
 	@scripts/fuzz.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
 

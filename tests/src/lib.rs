@@ -191,6 +191,68 @@ pub fn generate(out: &Path, quality: &str, count: usize, seed: u64) -> PathBuf {
 }
 
 /// gRPC clients of one server, adding the bearer token (if any) to every call.
+/// What the hardening tests share: reading a server's memory, expecting a refusal that names
+/// its field, and checking that the server is alive and stored nothing more.
+pub mod hostile {
+    use tonic::Code;
+
+    use super::Server;
+    use super::grpc::Clients;
+    use ciql_proto::v1 as pb;
+
+    fn status_kb(server: &Server, key: &str) -> u64 {
+        let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id()))
+            .expect("reading /proc/PID/status");
+        let line = status
+            .lines()
+            .find(|l| l.starts_with(key))
+            .unwrap_or_else(|| panic!("{key} in /proc/PID/status"));
+        line.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()).expect("a size in kB")
+    }
+
+    /// The server's peak resident memory (VmHWM), bytes.
+    pub fn peak_rss(server: &Server) -> u64 {
+        status_kb(server, "VmHWM:") * 1024
+    }
+
+    /// The server's resident memory now (VmRSS), bytes.
+    pub fn rss(server: &Server) -> u64 {
+        status_kb(server, "VmRSS:") * 1024
+    }
+
+    /// The call failed with `code`, its message naming `field`; the status, for more checks.
+    pub fn expect<T: std::fmt::Debug>(
+        result: Result<T, tonic::Status>,
+        code: Code,
+        field: &str,
+    ) -> tonic::Status {
+        let status = result.expect_err("the call should fail");
+        assert_eq!(status.code(), code, "{field}: {status:?}");
+        assert!(status.message().contains(field), "{field:?} not named in {:?}", status.message());
+        status
+    }
+
+    /// The server answers and holds exactly `datasets` datasets and `jobs` jobs.
+    pub async fn alive_with(c: &mut Clients, datasets: usize, jobs: usize) {
+        let d = c
+            .datasets
+            .list(pb::ListDatasetsRequest::default())
+            .await
+            .expect("the server is alive")
+            .into_inner()
+            .datasets;
+        assert_eq!(d.len(), datasets, "{d:?}");
+        let j = c
+            .jobs
+            .list(pb::ListJobsRequest::default())
+            .await
+            .expect("the server is alive")
+            .into_inner()
+            .jobs;
+        assert_eq!(j.len(), jobs, "{j:?}");
+    }
+}
+
 pub mod grpc {
     use ciql_proto::v1 as pb;
     use pb::datasets_client::DatasetsClient;
@@ -267,6 +329,46 @@ pub mod grpc {
                 .upload(tokio_stream::iter(messages))
                 .await
                 .map(tonic::Response::into_inner)
+        }
+
+        /// Uploads `trajectories` as dataset `name` on Lift; the stored dataset.
+        pub async fn dataset(
+            &mut self,
+            name: &str,
+            trajectories: Vec<pb::Trajectory>,
+        ) -> pb::Dataset {
+            self.upload_trajectories(name, "iiwa-lift-v1", trajectories)
+                .await
+                .expect("upload")
+                .dataset
+                .expect("the stored dataset")
+        }
+
+        /// Creates one CIQL-A job on `dataset` with `settings`; the queued job.
+        pub async fn job(&mut self, dataset: i64, settings: pb::TrainSettings) -> pb::Job {
+            self.jobs
+                .create(pb::CreateJobRequest {
+                    algorithm: "ciql-a".into(),
+                    dataset_ids: vec![dataset],
+                    settings: Some(settings),
+                    ..Default::default()
+                })
+                .await
+                .expect("create a job")
+                .into_inner()
+                .jobs
+                .remove(0)
+        }
+
+        /// A policy trained for 10 updates on a fresh 30-step dataset `d`, watched to its
+        /// end: (dataset id, job id, policy id).
+        pub async fn trained_policy(&mut self) -> (i64, i64, i64) {
+            let d = self.dataset("d", vec![trajectory(30, 0)]).await;
+            let job = self.job(d.id, quick_settings(10)).await;
+            match &self.watch_to_end(job.id, 0).await.last().expect("events").body {
+                Some(pb::job_event::Body::Finished(f)) => (d.id, job.id, f.policy_id),
+                other => panic!("the job did not finish: {other:?}"),
+            }
         }
 
         /// Every event of job `id` after `after_seq` until it finishes (the snapshot first).

@@ -8,49 +8,10 @@ use std::time::{Duration, Instant};
 use ciql_proto::v1 as pb;
 use ciql_tests::Server;
 use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+use ciql_tests::hostile::{alive_with, expect, peak_rss};
 use hdf5_pure::FileBuilder;
 use pb::job_event::Body;
 use tonic::Code;
-
-/// The server's peak resident memory (VmHWM), bytes.
-fn peak_rss(server: &Server) -> u64 {
-    let status = std::fs::read_to_string(format!("/proc/{}/status", server.child.id()))
-        .expect("reading /proc/PID/status");
-    let line = status.lines().find(|l| l.starts_with("VmHWM:")).expect("VmHWM in /proc/PID/status");
-    line.split_whitespace().nth(1).and_then(|kb| kb.parse::<u64>().ok()).expect("VmHWM in kB")
-        * 1024
-}
-
-fn expect<T: std::fmt::Debug>(
-    result: Result<T, tonic::Status>,
-    code: Code,
-    field: &str,
-) -> tonic::Status {
-    let status = result.expect_err("the call should fail");
-    assert_eq!(status.code(), code, "{field}: {status:?}");
-    assert!(status.message().contains(field), "{field:?} not named in {:?}", status.message());
-    status
-}
-
-/// The server answers and holds exactly `datasets` datasets and `jobs` jobs.
-async fn alive_with(c: &mut Clients, datasets: usize, jobs: usize) {
-    let d = c
-        .datasets
-        .list(pb::ListDatasetsRequest::default())
-        .await
-        .expect("the server is alive")
-        .into_inner()
-        .datasets;
-    assert_eq!(d.len(), datasets, "{d:?}");
-    let j = c
-        .jobs
-        .list(pb::ListJobsRequest::default())
-        .await
-        .expect("the server is alive")
-        .into_inner()
-        .jobs;
-    assert_eq!(j.len(), jobs, "{j:?}");
-}
 
 #[tokio::test]
 async fn settings_out_of_range_or_over_the_memory_limit_are_refused_and_the_server_lives() {
@@ -475,29 +436,7 @@ async fn acting_evaluating_and_generating_stay_in_bounds_and_stop_with_their_cal
     let dir = tempfile::tempdir().unwrap();
     let mut server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c
-        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(30, 0)])
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
-    let job = c
-        .jobs
-        .create(pb::CreateJobRequest {
-            algorithm: "ciql-a".into(),
-            dataset_ids: vec![d.id],
-            settings: Some(quick_settings(10)),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
-    let policy = match &c.watch_to_end(job.id, 0).await.last().unwrap().body {
-        Some(Body::Finished(f)) => f.policy_id,
-        other => panic!("{other:?}"),
-    };
+    let (_, _, policy) = c.trained_policy().await;
 
     // Huge finite observations: refused by their bound; large ones inside it act in [-1, 1].
     let act = |observations: Vec<f32>| pb::ActRequest {
