@@ -48,6 +48,7 @@ async fn seeds_past_the_stores_range_and_repeated_or_countless_values_are_refuse
     let started = Instant::now();
     let many: Vec<i64> = (1..=100_000).collect();
     expect(c.jobs.create(job(vec![0], many)).await, Code::InvalidArgument, "dataset_ids");
+    println!("100 000 dataset ids refused in {:?}", started.elapsed());
     assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
     let mut wide = sweep(d);
     wide.seeds = vec![i64::MAX as u64 + 1];
@@ -155,6 +156,7 @@ async fn hdf5_attributes_over_the_limit_are_refused_before_they_are_read() {
     assert!(s.message().contains("attributes hold over 4 MiB"), "{}", s.message());
     // The 64 MiB attribute was not read into memory (the spool is on disk).
     let grew = rss(&server).saturating_sub(before);
+    println!("refusing a 64 MiB attribute: RSS grew {} KiB", grew >> 10);
     assert!(grew < 48 << 20, "the server grew {} MiB reading a refused file", grew >> 20);
     alive_with(&mut c, 0, 0).await;
     let ok = c.upload_file("small", "iiwa-lift-v1", &small).await.unwrap().dataset.unwrap();
@@ -406,6 +408,7 @@ async fn codes_are_the_same_everywhere_and_errors_quote_inputs_briefly() {
         assert_eq!(s.code(), Code::InvalidArgument, "{i}: {s:?}");
     }
     let grew = rss(&server).saturating_sub(before);
+    println!("1 000 hostile Act calls: RSS grew {} KiB", grew >> 10);
     assert!(grew < 8 << 20, "1 000 refused Act calls grew the server by {} KiB", grew >> 10);
     alive_with(&mut c, 1, 1).await;
 }
@@ -509,6 +512,7 @@ async fn sigterm_with_streams_open_tells_them_and_exits_within_3_s_with_no_step_
     told(upload.await.unwrap().expect_err("the upload was not stored"));
     let status = server.wait_exit(Duration::from_secs(10));
     let took = stopping.elapsed();
+    println!("SIGTERM with a Watch, a Control session and an upload open: exited in {took:?}");
     assert!(status.success(), "{status:?}");
     assert!(took < Duration::from_secs(3), "ciqld took {took:?} to stop with streams open");
     drop((tx, up_tx));

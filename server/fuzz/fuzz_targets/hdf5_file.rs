@@ -21,8 +21,8 @@ fuzz_target!(|bytes: &[u8]| {
             assert!(read.demos.len() <= limits.max_trajectories);
             assert!(read.demos.iter().map(|d| d.len()).sum::<usize>() <= limits.max_transitions);
             for d in &read.demos {
-                assert_eq!(d.states.len(), d.len() * d.state_dim);
-                assert_eq!(d.next_states.len(), d.len() * d.state_dim);
+                assert_eq!(d.states().len(), d.len() * d.state_dim());
+                assert_eq!(d.next_states().len(), d.len() * d.state_dim());
             }
             let _ = dataset::check_recorded(&read.demos, &spec, &limits);
         }

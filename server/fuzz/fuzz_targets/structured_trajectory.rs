@@ -9,13 +9,14 @@ fuzz_target!(|bytes: &[u8]| {
     let Ok(t) = ciql_proto::v1::Trajectory::decode(bytes) else { return };
     let spec = ciql_server::sim::registry::spec("iiwa-lift-v1").expect("the Lift spec");
     let limits = dataset::Limits { max_trajectory_length: 2000, ..dataset::Limits::default() };
-    let structured = dataset::Structured { name: t.name, observations: t.observations, actions: t.actions, rewards: t.rewards, labels: t.labels };
+    let structured = ciql_server::api::convert::structured(t);
     match dataset::from_structured(0, structured, &spec, &limits) {
         Ok(d) => {
             assert!(!d.is_empty() && d.len() <= limits.max_trajectory_length);
-            assert_eq!(d.states.len(), d.len() * 50);
-            assert_eq!(d.next_states.len(), d.len() * 50);
-            assert!(d.states.iter().chain(&d.next_states).all(|v| v.is_finite()));
+            assert_eq!(d.states().len(), d.len() * 50);
+            assert_eq!(d.next_states().len(), d.len() * 50);
+            // Every stored number is finite and within the bounds Act takes.
+            assert!(d.observations().iter().all(|v| v.is_finite() && v.abs() <= 1e6));
             dataset::check_recorded(&[d], &spec, &limits).expect("a converted trajectory passes the file checks");
         }
         Err(ciql_server::error::Error::InvalidArgument { field, .. }) => assert!(field.starts_with("trajectories[0]."), "{field}"),
