@@ -201,8 +201,14 @@ impl Policies for PoliciesApi {
         };
         let loaded = self.ctx.policies.get(open.policy_id, &open.checkpoint).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
+        let stopping = self.ctx.stopping.clone();
         tokio::spawn(async move {
-            while let Some(message) = inbound.next().await {
+            // Once the server stops, the session ends (the response stream says UNAVAILABLE)
+            // and the request stream is dropped here, so that the connection can close.
+            while let Some(message) = tokio::select! {
+                message = inbound.next() => message,
+                () = stopping.cancelled() => None,
+            } {
                 let reply = async {
                     match message.map_err(super::status::inbound)?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
