@@ -220,6 +220,75 @@ pub fn score_summary_to_pb(
     }
 }
 
+/// An upload's header: its name and description, and the env it names (errors inside
+/// `header`).
+pub fn upload_header(h: &pb::UploadHeader) -> Result<registry::EnvSpec> {
+    name("header.name", &h.name)?;
+    description("header.description", &h.description)?;
+    registry::spec(&h.env).map_err(|e| e.within("header"))
+}
+
+/// A Generate request's own checks: name, description, the env (iiwa-lift-v1, the only
+/// one the scripted demonstrator drives), and its quality, count and first seed.
+pub fn generate_request(
+    r: &pb::GenerateRequest,
+) -> Result<(crate::demos::scripted::Quality, usize, u64)> {
+    use crate::bounds::datasets as b;
+    name("name", &r.name)?;
+    description("description", &r.description)?;
+    let env = if r.env.is_empty() { "iiwa-lift-v1" } else { r.env.as_str() };
+    if registry::spec(env)?.id != "iiwa-lift-v1" {
+        return Err(Error::invalid(
+            "env",
+            format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only"),
+        ));
+    }
+    let quality = crate::demos::scripted::Quality::parse(&r.quality)?;
+    Ok((quality, b::GENERATE_COUNT.check(r.count)? as usize, b::GENERATE_SEED.check(r.seed)?))
+}
+
+/// An Act request's observations: whole rows of `width` numbers in bounds, at most
+/// [`crate::bounds::policies::ACT_ROWS`] of them; their count.
+pub fn act_rows(observations: &[f32], width: usize) -> Result<usize> {
+    use crate::bounds::policies as b;
+    let n = rows("observations", observations, width, "observation", b::OBSERVATION)?;
+    b::ACT_ROWS.check(n)
+}
+
+/// One Control step's observation: its tick in range and exactly one row of `width`
+/// numbers in bounds.
+pub fn control_observation(o: &pb::ControlObservation, width: usize) -> Result<()> {
+    use crate::bounds::policies as b;
+    b::TICK.check_as("observation.tick", o.tick)?;
+    let n = rows("observation.values", &o.values, width, "observation", b::OBSERVATION)?;
+    if n != 1 {
+        return Err(Error::invalid(
+            "observation.values",
+            format!("{n} observations; a control step takes one"),
+        ));
+    }
+    Ok(())
+}
+
+/// The numbers of a rollout request (Evaluate, Policies/Render): episodes (0: `default`)
+/// within `episodes`, the horizon (0: None, the env's) within `horizon`, and the first
+/// episode seed (unset: the screening's base) within [`crate::bounds::policies::EVAL_SEED`].
+pub fn rollout_numbers(
+    (asked_episodes, asked_horizon, asked_seed): (u32, u32, Option<u64>),
+    default: u32,
+    episodes: crate::bounds::Bound<u32>,
+    horizon: crate::bounds::Bound<u32>,
+) -> Result<(usize, Option<usize>, u64)> {
+    let episodes = episodes.check(if asked_episodes == 0 { default } else { asked_episodes })?;
+    let horizon = match asked_horizon {
+        0 => None,
+        h => Some(horizon.check(h)? as usize),
+    };
+    let seed = crate::bounds::policies::EVAL_SEED
+        .check(asked_seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?;
+    Ok((episodes as usize, horizon, seed))
+}
+
 /// A Combine request's own checks (the parts' existence and envs are the store's): a name,
 /// a description, 1 to [`crate::bounds::datasets::COMBINE_PARTS`] parts each named once, the
 /// total and the seed in range.

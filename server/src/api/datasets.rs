@@ -184,9 +184,7 @@ impl DatasetsApi {
             Some(pb::UploadRequest { item: Some(Item::Header(h)) }) => h,
             _ => return Err(Error::invalid("header", "the first message must be the header")),
         };
-        convert::name("header.name", &header.name)?;
-        convert::description("header.description", &header.description)?;
-        let spec = registry::spec(&header.env).map_err(|e| e.within("header"))?;
+        let spec = convert::upload_header(&header)?;
         // The call's share of the upload budget, given back when the call ends.
         let mut held = None;
         let (format, demos, source) = match pb::DatasetFormat::try_from(header.format) {
@@ -254,19 +252,8 @@ impl DatasetsApi {
 
     async fn generate(&self, r: pb::GenerateRequest) -> Result<pb::Dataset> {
         use crate::demos::scripted;
-        convert::name("name", &r.name)?;
-        convert::description("description", &r.description)?;
-        let env = if r.env.is_empty() { "iiwa-lift-v1" } else { r.env.as_str() };
-        let spec = registry::spec(env)?;
-        if spec.id != "iiwa-lift-v1" {
-            return Err(Error::invalid(
-                "env",
-                format!("{env}: the scripted demonstrator drives iiwa-lift-v1 only"),
-            ));
-        }
-        let quality = scripted::Quality::parse(&r.quality)?;
-        let count = crate::bounds::datasets::GENERATE_COUNT.check(r.count)? as usize;
-        let seed = crate::bounds::datasets::GENERATE_SEED.check(r.seed)?;
+        let (quality, count, seed) = convert::generate_request(&r)?;
+        let spec = registry::spec("iiwa-lift-v1")?;
         let assets = self.ctx.assets.clone();
         let (token, _cancel_on_drop) = self.ctx.call_token();
         let (demos, drawn) = tokio::task::spawn_blocking(move || {

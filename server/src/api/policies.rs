@@ -46,14 +46,7 @@ impl PoliciesApi {
 
     async fn act(&self, r: pb::ActRequest) -> Result<pb::ActResponse> {
         let loaded = self.ctx.policies.get(r.policy_id, &r.checkpoint).await?;
-        let rows = convert::rows(
-            "observations",
-            &r.observations,
-            loaded.policy.observation_size,
-            "observation",
-            OBSERVATION,
-        )?;
-        crate::bounds::policies::ACT_ROWS.check(rows)?;
+        let rows = convert::act_rows(&r.observations, loaded.policy.observation_size)?;
         let actions = loaded.act(r.observations, rows, r.sample).await?;
         Ok(pb::ActResponse { actions, batch: rows as u32 })
     }
@@ -82,15 +75,14 @@ impl PoliciesApi {
     async fn evaluate(&self, r: pb::EvaluateRequest) -> Result<pb::EvaluateResponse> {
         use crate::bounds::policies as b;
         let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
-        let episodes = b::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
+        let (episodes, horizon, seed) = convert::rollout_numbers(
+            (r.episodes, r.horizon, r.seed),
+            10,
+            b::EVAL_EPISODES,
+            b::EVAL_HORIZON,
+        )?;
         let compiled = self.ctx.compiled(&policy.env).await?;
-        let horizon = if r.horizon == 0 {
-            compiled.spec.horizon
-        } else {
-            b::EVAL_HORIZON.check(r.horizon)? as usize
-        };
-        let seed =
-            b::EVAL_SEED.check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?;
+        let horizon = horizon.unwrap_or(compiled.spec.horizon);
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
         let (token, _cancel_on_drop) = self.ctx.call_token();
@@ -102,7 +94,7 @@ impl PoliciesApi {
             train::evaluate_until(
                 &learner.policy(),
                 &compiled,
-                episodes as usize,
+                episodes,
                 horizon,
                 seed,
                 threads,
@@ -117,19 +109,15 @@ impl PoliciesApi {
     }
 
     async fn render(&self, r: pb::RenderPolicyRequest) -> Result<VideoStream> {
-        use crate::bounds::{policies::EVAL_SEED, video as b};
+        use crate::bounds::video as b;
         let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
-        let episodes = b::EPISODES.check(if r.episodes == 0 { 1 } else { r.episodes })?;
+        let (episodes, horizon, seed_base) =
+            convert::rollout_numbers((r.episodes, r.horizon, r.seed), 1, b::EPISODES, b::HORIZON)?;
         let compiled = self.ctx.compiled(&policy.env).await?;
-        let horizon = match r.horizon {
-            0 => compiled.spec.horizon,
-            h => b::HORIZON.check(h)? as usize,
-        };
         let plan = Rollouts {
-            episodes: episodes as usize,
-            horizon,
-            seed_base: EVAL_SEED
-                .check(r.seed.unwrap_or(crate::learn::protocol::SCREEN_SEED_BASE))?,
+            episodes,
+            horizon: horizon.unwrap_or(compiled.spec.horizon),
+            seed_base,
             cameras: video::cameras(r.video.as_ref())?,
         };
         let cache = self.ctx.policies.clone();
@@ -212,24 +200,7 @@ impl Policies for PoliciesApi {
                 let reply = async {
                     match message.map_err(super::status::inbound)?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
-                            crate::bounds::policies::TICK.check_as("observation.tick", o.tick)?;
-                            convert::rows(
-                                "observation.values",
-                                &o.values,
-                                loaded.policy.observation_size,
-                                "observation",
-                                OBSERVATION,
-                            )
-                            .and_then(|rows| {
-                                if rows == 1 {
-                                    Ok(())
-                                } else {
-                                    Err(Error::invalid(
-                                        "observation.values",
-                                        format!("{rows} observations; a control step takes one"),
-                                    ))
-                                }
-                            })?;
+                            convert::control_observation(&o, loaded.policy.observation_size)?;
                             let action = loaded.act(o.values, 1, open.sample).await?;
                             Ok(pb::ControlResponse { tick: o.tick, action })
                         }

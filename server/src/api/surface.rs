@@ -81,9 +81,7 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
     match name {
         "Datasets/Upload" => match decode::<pb::UploadRequest>(bytes)?.item {
             Some(pb::upload_request::Item::Header(h)) => {
-                convert::name("header.name", &h.name)?;
-                convert::description("header.description", &h.description)?;
-                registry::spec(&h.env).map_err(|e| e.within("header"))?;
+                convert::upload_header(&h)?;
             }
             Some(pb::upload_request::Item::Trajectory(t)) => {
                 let structured = convert::structured(t);
@@ -97,12 +95,7 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
         }
         "Datasets/Combine" => convert::combine_request(&decode(bytes)?)?,
         "Datasets/Generate" => {
-            let r = decode::<pb::GenerateRequest>(bytes)?;
-            convert::name("name", &r.name)?;
-            convert::description("description", &r.description)?;
-            crate::demos::scripted::Quality::parse(&r.quality)?;
-            crate::bounds::datasets::GENERATE_COUNT.check(r.count)?;
-            crate::bounds::datasets::GENERATE_SEED.check(r.seed)?;
+            convert::generate_request(&decode(bytes)?)?;
         }
         "Datasets/Render" => {
             let r = decode::<pb::RenderDatasetRequest>(bytes)?;
@@ -121,21 +114,11 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
             }
         }
         "Policies/Act" => {
-            let r = decode::<pb::ActRequest>(bytes)?;
-            let rows =
-                convert::rows("observations", &r.observations, o, "observation", pol::OBSERVATION)?;
-            pol::ACT_ROWS.check(rows)?;
+            convert::act_rows(&decode::<pb::ActRequest>(bytes)?.observations, o)?;
         }
         "Policies/Control" => match decode::<pb::ControlRequest>(bytes)?.item {
             Some(pb::control_request::Item::Observation(ob)) => {
-                pol::TICK.check_as("observation.tick", ob.tick)?;
-                convert::rows(
-                    "observation.values",
-                    &ob.values,
-                    o,
-                    "observation",
-                    pol::OBSERVATION,
-                )?;
+                convert::control_observation(&ob, o)?;
             }
             Some(pb::control_request::Item::Open(_)) | None => {}
         },
@@ -148,19 +131,13 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
         }
         "Policies/Evaluate" => {
             let r = decode::<pb::EvaluateRequest>(bytes)?;
-            pol::EVAL_EPISODES.check(if r.episodes == 0 { 10 } else { r.episodes })?;
-            if r.horizon != 0 {
-                pol::EVAL_HORIZON.check(r.horizon)?;
-            }
-            pol::EVAL_SEED.check(r.seed.unwrap_or(0))?;
+            let numbers = (r.episodes, r.horizon, r.seed);
+            convert::rollout_numbers(numbers, 10, pol::EVAL_EPISODES, pol::EVAL_HORIZON)?;
         }
         "Policies/Render" => {
             let r = decode::<pb::RenderPolicyRequest>(bytes)?;
-            vid::EPISODES.check(if r.episodes == 0 { 1 } else { r.episodes })?;
-            if r.horizon != 0 {
-                vid::HORIZON.check(r.horizon)?;
-            }
-            pol::EVAL_SEED.check(r.seed.unwrap_or(0))?;
+            let numbers = (r.episodes, r.horizon, r.seed);
+            convert::rollout_numbers(numbers, 1, vid::EPISODES, vid::HORIZON)?;
             super::video::cameras(r.video.as_ref())?;
         }
         "Sweeps/Create" => {

@@ -501,6 +501,18 @@ mod tests {
         assert_eq!(second, first + 1);
     }
 
+    /// A database in `dir` migrated only to `version`, as an older ciqld left it.
+    async fn at_schema(dir: &Path, version: i64) -> SqlitePool {
+        let options = SqliteConnectOptions::from_str("sqlite:")
+            .unwrap()
+            .filename(dir.join(DATABASE_FILE))
+            .create_if_missing(true)
+            .foreign_keys(true);
+        let pool = SqlitePoolOptions::new().connect_with(options).await.unwrap();
+        MIGRATOR.run_to(version, &pool).await.unwrap();
+        pool
+    }
+
     async fn exec(pool: &SqlitePool, sql: &'static str) {
         sqlx::query(sql).execute(pool).await.unwrap();
     }
@@ -511,14 +523,7 @@ mod tests {
     #[tokio::test]
     async fn migration_0011_keeps_rows_and_never_gives_an_id_twice() {
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join(DATABASE_FILE);
-        let options = SqliteConnectOptions::from_str("sqlite:")
-            .unwrap()
-            .filename(&path)
-            .create_if_missing(true)
-            .foreign_keys(true);
-        let pool = SqlitePoolOptions::new().connect_with(options).await.unwrap();
-        MIGRATOR.run_to(10, &pool).await.unwrap();
+        let pool = at_schema(dir.path(), 10).await;
         for id in 1..=3 {
             sqlx::query("INSERT INTO datasets (id, name, env, format, content_sha256, observation_size, action_size) VALUES (?, ?, 'iiwa-lift-v1', 'hdf5', ?, 50, 7)")
                 .bind(id)
@@ -583,14 +588,7 @@ mod tests {
     async fn migration_0006_keeps_every_stored_number() {
         use crate::store::codec::f64s_to_blob;
         let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join(DATABASE_FILE);
-        let options = SqliteConnectOptions::from_str("sqlite:")
-            .unwrap()
-            .filename(&path)
-            .create_if_missing(true)
-            .foreign_keys(true);
-        let pool = SqlitePoolOptions::new().connect_with(options).await.unwrap();
-        MIGRATOR.run_to(5, &pool).await.unwrap();
+        let pool = at_schema(dir.path(), 5).await;
         let (n, t) = (3usize, 4usize);
         let obs: Vec<f64> = (0..(t + 1) * n).map(|i| (i as f64 - 6.0) * 0.5).collect();
         let follows = (obs[..t * n].to_vec(), obs[n..].to_vec());
