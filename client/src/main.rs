@@ -262,6 +262,34 @@ pub struct SettingsArgs {
     pub critic_lr: Option<f64>,
     #[arg(long)]
     pub actor_lr: Option<f64>,
+    /// Two Q networks, V(s) and V(s') from their minimum (default: one, as the paper).
+    #[arg(long)]
+    pub twin_critic: bool,
+    /// The entropy temperature alpha_ent.
+    #[arg(long)]
+    pub alpha_ent: Option<f64>,
+    /// The rate of a Polyak-averaged copy of the actor (0: none); with it, screening, the
+    /// re-test and serving act with the average.
+    #[arg(long)]
+    pub actor_polyak: Option<f64>,
+    /// The actor steps once every N critic updates (default 1).
+    #[arg(long)]
+    pub actor_every: Option<u32>,
+    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form).
+    #[arg(long)]
+    pub bc_weight: Option<f64>,
+    /// lambda of a gradient penalty on the critic between expert and agent samples.
+    #[arg(long)]
+    pub grad_penalty: Option<f64>,
+    /// Weight of a chi-square term at the current policy's actions.
+    #[arg(long)]
+    pub policy_chi2: Option<f64>,
+    /// Bound Q to +-1/(1-gamma): Q = B tanh(q / B).
+    #[arg(long)]
+    pub bounded_q: bool,
+    /// Normalise observations by the expert set's mean and std (stored with checkpoints).
+    #[arg(long)]
+    pub obs_norm: bool,
     /// Both learning rates fall linearly to this fraction of theirs (1: constant; default 0.1)
     /// by update --lr-decay-updates.
     #[arg(long)]

@@ -124,6 +124,16 @@ pub mod train {
     pub const SEED: Bound<u64> = Bound::closed("seeds", 0, super::STORED_U64_MAX);
     /// Datasets one job trains on together.
     pub const DATASET_IDS: Bound<usize> = Bound::closed("dataset_ids", 1, 100);
+    /// The rate of the actor's Polyak average per actor step (0: no average).
+    pub const ACTOR_POLYAK: Bound<f64> = Bound::closed("actor_polyak", 0.0, 1.0);
+    /// Critic updates per actor update.
+    pub const ACTOR_EVERY: Bound<usize> = Bound::closed("actor_every", 1, 1000);
+    /// beta of the confidence-weighted behaviour-cloning term (0: none).
+    pub const BC_WEIGHT: Bound<f64> = Bound::closed("bc_weight", 0.0, 1000.0);
+    /// lambda of the gradient penalty between expert and agent samples (0: none).
+    pub const GRAD_PENALTY: Bound<f64> = Bound::closed("grad_penalty", 0.0, 1000.0);
+    /// Weight of the chi-square term at the current policy's actions (0: none).
+    pub const POLICY_CHI2: Bound<f64> = Bound::closed("policy_chi2", 0.0, 1000.0);
 }
 
 /// The largest unsigned number a request may store: the stores' integer columns are
@@ -365,6 +375,13 @@ pub mod requests {
         one("ciql.v1.TrainSettings.distinct_agent_batches", Flag),
         one("ciql.v1.TrainSettings.lr_decay_updates", Checked("train::LR_DECAY_UPDATES, as usize")),
         one("ciql.v1.TrainSettings.patience", Checked("train::PATIENCE, as usize")),
+        one("ciql.v1.TrainSettings.actor_polyak", F64(train::ACTOR_POLYAK)),
+        one("ciql.v1.TrainSettings.actor_every", Checked("train::ACTOR_EVERY, as usize")),
+        one("ciql.v1.TrainSettings.bc_weight", F64(train::BC_WEIGHT)),
+        one("ciql.v1.TrainSettings.grad_penalty", F64(train::GRAD_PENALTY)),
+        one("ciql.v1.TrainSettings.policy_chi2", F64(train::POLICY_CHI2)),
+        one("ciql.v1.TrainSettings.bounded_q", Flag),
+        one("ciql.v1.TrainSettings.obs_norm", Flag),
         one("ciql.v1.ConfidenceParams.theta_n_deg", F64(conf::THETA_N_DEG)),
         one("ciql.v1.ConfidenceParams.mu", F64(conf::MU)),
         one("ciql.v1.ConfidenceParams.epsilon", F64(conf::EPSILON)),

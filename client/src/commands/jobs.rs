@@ -42,6 +42,15 @@ pub fn settings(a: &SettingsArgs) -> pb::TrainSettings {
         report_every: a.report_every,
         precision: a.precision.clone().unwrap_or_default(),
         overlap: a.no_overlap.then_some(false),
+        twin_critic: a.twin_critic.then_some(true),
+        alpha_ent: a.alpha_ent,
+        actor_polyak: a.actor_polyak,
+        actor_every: a.actor_every,
+        bc_weight: a.bc_weight,
+        grad_penalty: a.grad_penalty,
+        policy_chi2: a.policy_chi2,
+        bounded_q: a.bounded_q.then_some(true),
+        obs_norm: a.obs_norm.then_some(true),
         ..Default::default()
     }
 }

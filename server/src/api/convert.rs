@@ -503,6 +503,13 @@ pub fn train_settings(s: &pb::TrainSettings) -> Result<(Overrides, u64)> {
         lr_decay_updates: large(s.lr_decay_updates),
         precision: named(&s.precision, PrecisionSetting::parse)?,
         overlap: s.overlap,
+        actor_polyak: s.actor_polyak,
+        actor_every: small(s.actor_every),
+        bc_weight: s.bc_weight,
+        grad_penalty: s.grad_penalty,
+        policy_chi2: s.policy_chi2,
+        bounded_q: s.bounded_q,
+        obs_norm: s.obs_norm,
     };
     let report_every = crate::bounds::train::REPORT_EVERY
         .check(s.report_every.unwrap_or(100))
@@ -592,6 +599,14 @@ fn losses_to_pb(m: &UpdateMetrics) -> pb::UpdateLosses {
         alpha_ent: m.alpha_ent,
         critic_grad_norm: m.critic_grad_norm,
         actor_grad_norm: m.actor_grad_norm,
+        q_expert: m.q_expert,
+        q_agent: m.q_agent,
+        reward_expert: m.reward_expert,
+        reward_agent: m.reward_agent,
+        log_std: m.log_std,
+        bc_term: m.bc_term,
+        penalty_term: m.penalty_term,
+        policy_chi2_term: m.policy_chi2_term,
     }
 }
 

@@ -52,9 +52,32 @@ pub struct TrainArgs {
     /// Entropy temperature alpha_ent.
     #[arg(long)]
     alpha_ent: Option<f64>,
-    /// Two Q networks, their minimum used (every preset: one, as the paper).
+    /// Two Q networks, V(s) and V(s') from their minimum (every preset: one, as the paper).
     #[arg(long)]
     twin_critic: bool,
+    /// The levers against the late collapse (each off in every preset; docs/guide.md).
+    /// The rate of a Polyak-averaged copy of the actor (0: none); with it, screening, the
+    /// re-test and serving act with the average.
+    #[arg(long)]
+    actor_polyak: Option<f64>,
+    /// The actor steps once every N critic updates (every preset: 1).
+    #[arg(long)]
+    actor_every: Option<usize>,
+    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form).
+    #[arg(long)]
+    bc_weight: Option<f64>,
+    /// lambda of a gradient penalty on the critic between expert and agent samples.
+    #[arg(long)]
+    grad_penalty: Option<f64>,
+    /// Weight of a chi-square term at the current policy's actions.
+    #[arg(long)]
+    policy_chi2: Option<f64>,
+    /// Bound Q to +-1/(1-gamma): Q = B tanh(q / B).
+    #[arg(long)]
+    bounded_q: bool,
+    /// Normalise observations by the expert set's mean and std (stored with checkpoints).
+    #[arg(long)]
+    obs_norm: bool,
     /// Both learning rates fall linearly to this fraction of the preset's by update
     /// --lr-decay-updates (default preset 0.1; paper and iq-learn 1, constant).
     #[arg(long)]
@@ -170,6 +193,13 @@ impl TrainArgs {
             lr_decay_updates: self.lr_decay_updates,
             precision: named(&self.precision, PrecisionSetting::parse)?,
             overlap: self.no_overlap.then_some(false),
+            actor_polyak: self.actor_polyak,
+            actor_every: self.actor_every,
+            bc_weight: self.bc_weight,
+            grad_penalty: self.grad_penalty,
+            policy_chi2: self.policy_chi2,
+            bounded_q: self.bounded_q.then_some(true),
+            obs_norm: self.obs_norm.then_some(true),
             ..Overrides::default()
         })
     }

@@ -22,7 +22,7 @@ pub const CATCH_UP_PAGE: u32 = 500;
 #[derive(Debug, Clone)]
 pub enum Followed {
     Job(Box<JobRow>),
-    Event(EventRow),
+    Event(Box<EventRow>),
 }
 
 /// Follows job `id` from after event `after_seq`: the receiver gets the job, its stored
@@ -54,7 +54,7 @@ pub async fn follow(
             }
             *last = row.seq;
             let finished = matches!(row.body, Event::Finished { .. });
-            tx.send(Ok(Followed::Event(row))).await.is_err() || finished
+            tx.send(Ok(Followed::Event(Box::new(row)))).await.is_err() || finished
         };
         let mut last = after_seq;
         let mut catch_up = true;

@@ -31,6 +31,11 @@ pub struct ExpertBuffer {
 }
 
 impl ExpertBuffer {
+    /// The mean and standard deviation of the set's observations, per number.
+    pub fn obs_norm(&self) -> super::learner::ObsNorm {
+        super::learner::ObsNorm::of(&self.obs)
+    }
+
     /// From observation trajectories and their weights (one per transition).
     pub fn new(demos: &[Trajectory], weights: &[Vec<f64>], device: Device) -> Result<Self> {
         let obs_dim = demos

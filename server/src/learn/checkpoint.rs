@@ -54,6 +54,11 @@ const MANIFEST: &str = "manifest.json";
 const ACTOR: &str = "actor.safetensors";
 const CRITIC: &str = "critic.safetensors";
 const TARGET: &str = "target.safetensors";
+/// The actor's Polyak average (with `actor_polyak`) and the observation normalisation (with
+/// `obs_norm`): written only by learners that have them.
+const AVERAGE: &str = "actor_average.safetensors";
+const OBS_NORM: &str = "obs_norm.safetensors";
+const OPTIONAL: [&str; 2] = [AVERAGE, OBS_NORM];
 
 fn io(e: impl std::fmt::Display, path: &Path) -> Error {
     Error::native(format_args!("checkpoint {}", path.display()), e)
@@ -100,6 +105,14 @@ pub fn save(learner: &Learner, manifest: &Manifest, dir: &Path) -> Result<Saved>
             tch::Tensor::write_safetensors(&params.named(), partial.join(name))
                 .map_err(|e| io(e, partial))?;
         }
+        if let Some(average) = &learner.average_params {
+            tch::Tensor::write_safetensors(&average.named(), partial.join(AVERAGE))
+                .map_err(|e| io(e, partial))?;
+        }
+        if let Some(norm) = &learner.obs_norm {
+            tch::Tensor::write_safetensors(&norm.named(), partial.join(OBS_NORM))
+                .map_err(|e| io(e, partial))?;
+        }
         write_manifest(manifest, partial)
     })?;
     Saved::written(dir, manifest.clone())
@@ -132,7 +145,8 @@ pub fn copy_as(src: &Path, dst: &Path, edit: impl FnOnce(&mut Manifest)) -> Resu
     let mut manifest = read_manifest(src)?;
     edit(&mut manifest);
     write_folder(dst, "checkpoint", |partial| {
-        for name in [ACTOR, CRITIC, TARGET] {
+        let optional = OPTIONAL.into_iter().filter(|name| src.join(name).exists());
+        for name in [ACTOR, CRITIC, TARGET].into_iter().chain(optional) {
             std::fs::copy(src.join(name), partial.join(name))
                 .map_err(|e| Error::io(format_args!("checkpoint {}", partial.display()), e))?;
         }
@@ -147,7 +161,10 @@ pub fn digest(dir: &Path) -> Result<(String, u64)> {
     use sha2::{Digest, Sha256};
     let mut h = Sha256::new();
     let mut bytes = 0u64;
-    for name in [MANIFEST, ACTOR, CRITIC, TARGET] {
+    // The optional files count where present, so that a checkpoint without them has the
+    // digest it always had.
+    let optional = OPTIONAL.into_iter().filter(|name| dir.join(name).exists());
+    for name in [MANIFEST, ACTOR, CRITIC, TARGET].into_iter().chain(optional) {
         let data = std::fs::read(dir.join(name)).map_err(|e| io(e, &dir.join(name)))?;
         h.update(name.as_bytes());
         h.update((data.len() as u64).to_le_bytes());
@@ -162,7 +179,7 @@ pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
     let bytes = std::fs::read(dir.join(MANIFEST))
         .map_err(|e| Error::NotFound(format!("checkpoint {} ({e})", dir.display())))?;
     let manifest: Manifest = serde_json::from_slice(&bytes).map_err(|e| io(e, dir))?;
-    let learner = Learner::new(
+    let mut learner = Learner::new(
         manifest.learner.clone(),
         manifest.env.observation_size,
         manifest.env.action_size,
@@ -170,17 +187,25 @@ pub fn load(dir: &Path, device: Device) -> Result<(Learner, Manifest)> {
         device,
         0,
     )?;
-    for (params, name) in [
+    let read = |name: &str| -> Result<std::collections::HashMap<String, tch::Tensor>> {
+        let tensors = tch::Tensor::read_safetensors(dir.join(name)).map_err(|e| io(e, dir))?;
+        Ok(tensors.into_iter().map(|(n, t)| (n, t.to_device(device))).collect())
+    };
+    let mut nets = vec![
         (&learner.actor_params, ACTOR),
         (&learner.critic_params, CRITIC),
         (&learner.target_params, TARGET),
-    ] {
-        let saved: std::collections::HashMap<String, tch::Tensor> =
-            tch::Tensor::read_safetensors(dir.join(name))
-                .map_err(|e| io(e, dir))?
-                .into_iter()
-                .collect();
-        params.load("", &saved).map_err(|e| io(format_args!("{name}: {e}"), dir))?;
+    ];
+    if let Some(average) = &learner.average_params {
+        nets.push((average, AVERAGE));
+    }
+    for (params, name) in nets {
+        params.load("", &read(name)?).map_err(|e| io(format_args!("{name}: {e}"), dir))?;
+    }
+    if manifest.learner.obs_norm {
+        let norm = super::learner::ObsNorm::from_named(&read(OBS_NORM)?)
+            .ok_or_else(|| io(format_args!("{OBS_NORM}: no mean or std"), dir))?;
+        learner.set_obs_norm(norm);
     }
     Ok((learner, manifest))
 }

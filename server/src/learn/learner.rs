@@ -9,7 +9,9 @@ use tch::{Device, Kind, Tensor};
 
 use super::adam::Adam;
 use super::nets::{Actor, Critic, Params, Registry, Sample, standard_normal};
-use super::objectives::{Algorithm, Chi2Weighting, CriticBatch, actor_loss, critic_loss};
+use super::objectives::{
+    Algorithm, Chi2Weighting, CriticBatch, actor_loss, critic_loss, policy_chi2_term,
+};
 use super::precision::Precision;
 use crate::error::{Error, Result};
 
@@ -54,6 +56,36 @@ pub struct LearnerConfig {
     /// which ran binary.
     #[serde(default = "FilterForm::legacy")]
     pub filter: FilterForm,
+    /// The levers against the late collapse (docs/study.md); each off by default, and absent
+    /// from settings stored before they existed, which ran without them.
+    /// Rate of a Polyak-averaged copy of the actor per actor step; 0: none. With it, the
+    /// policy that is evaluated and served is the average ([`Learner::policy`]).
+    #[serde(default)]
+    pub actor_polyak: f64,
+    /// The actor (and a learned temperature) steps once every `actor_every` updates.
+    #[serde(default = "one_update")]
+    pub actor_every: usize,
+    /// beta of the confidence-weighted behaviour-cloning term on the actor (TD3+BC's form,
+    /// [`bc_term`]); 0: none.
+    #[serde(default)]
+    pub bc_weight: f64,
+    /// lambda of the gradient penalty on the critic ([`gradient_penalty`]); 0: none.
+    #[serde(default)]
+    pub grad_penalty: f64,
+    /// Weight of the chi-square term at the current policy's actions
+    /// ([`super::objectives::policy_chi2_term`]); 0: none.
+    #[serde(default)]
+    pub policy_chi2: f64,
+    /// Q = B tanh(q / B), B = 1 / (1 - gamma) ([`Critic::bounded`]).
+    #[serde(default)]
+    pub bounded_q: bool,
+    /// Observations normalised by the expert set's mean and standard deviation ([`ObsNorm`]).
+    #[serde(default)]
+    pub obs_norm: bool,
+}
+
+fn one_update() -> usize {
+    1
 }
 
 /// Initial weights of every linear layer.
@@ -163,6 +195,13 @@ impl LearnerConfig {
             init: Init::Orthogonal,
             ciqle_chi2: Chi2Weighting::Squared,
             filter: FilterForm::Authors,
+            actor_polyak: 0.0,
+            actor_every: 1,
+            bc_weight: 0.0,
+            grad_penalty: 0.0,
+            policy_chi2: 0.0,
+            bounded_q: false,
+            obs_norm: false,
         }
     }
 
@@ -216,6 +255,11 @@ impl LearnerConfig {
         b::GAMMA.check(self.gamma)?;
         b::TAU.check(self.tau)?;
         b::LAMBDA_MIN.check(self.lambda_min)?;
+        b::ACTOR_POLYAK.check(self.actor_polyak)?;
+        b::ACTOR_EVERY.check(self.actor_every)?;
+        b::BC_WEIGHT.check(self.bc_weight)?;
+        b::GRAD_PENALTY.check(self.grad_penalty)?;
+        b::POLICY_CHI2.check(self.policy_chi2)?;
         let [low, high] = self.log_std_bounds;
         b::LOG_STD.check_as("log_std_bounds[0]", low)?;
         b::LOG_STD.check_as("log_std_bounds[1]", high)?;
@@ -262,11 +306,32 @@ pub struct UpdateMetrics {
     pub actor_loss: f64,
     pub alpha_ent: f64,
     /// L2 norms of the critic's and the actor's gradients in this update (0 in events
-    /// stored before they were reported).
+    /// stored before they were reported; the actor's is 0 in updates that do not step it).
     #[serde(default)]
     pub critic_grad_norm: f64,
     #[serde(default)]
     pub actor_grad_norm: f64,
+    /// Diagnostics (0 in events stored before they were reported): mean Q(s, a) of the
+    /// batch's own actions and the reward it implies, r = Q(s, a) - gamma V(s'), on the
+    /// expert and the agent half (the first Q network's); the policy's mean log std.
+    #[serde(default)]
+    pub q_expert: f64,
+    #[serde(default)]
+    pub q_agent: f64,
+    #[serde(default)]
+    pub reward_expert: f64,
+    #[serde(default)]
+    pub reward_agent: f64,
+    #[serde(default)]
+    pub log_std: f64,
+    /// The levers' terms (0 where off): the behaviour-cloning term before beta, the
+    /// gradient penalty and the chi-square term at the policy's actions with their weights.
+    #[serde(default)]
+    pub bc_term: f64,
+    #[serde(default)]
+    pub penalty_term: f64,
+    #[serde(default)]
+    pub policy_chi2_term: f64,
 }
 
 impl UpdateMetrics {
@@ -296,6 +361,10 @@ pub struct Learner {
     pub critic_params: Params,
     /// The critic's target copy (no gradients).
     pub target_params: Params,
+    /// The Polyak-averaged actor (no gradients), with `actor_polyak` > 0.
+    pub average_params: Option<Params>,
+    /// The observation normalisation, with `obs_norm` (set by [`Learner::set_obs_norm`]).
+    pub obs_norm: Option<ObsNorm>,
     actor_opt: Adam,
     critic_opt: Adam,
     /// log alpha_ent and its optimiser, when the temperature is learned.
@@ -304,8 +373,53 @@ pub struct Learner {
     pub noise: ChaCha8Rng,
     /// The confidence prior lambda for the algorithm (1 for IQ-Learn).
     pub lambda: f64,
+    /// Updates done (decides which updates step the actor with `actor_every` > 1).
+    updates_done: i64,
     obs_dim: i64,
     act_dim: i64,
+}
+
+/// Observations as the networks see them: (obs - mean) / std, the expert set's mean and
+/// standard deviation per observation number (a std below [`ObsNorm::STD_FLOOR`] counts as
+/// the floor, so constant numbers are centred, not blown up).
+#[derive(Debug)]
+pub struct ObsNorm {
+    pub mean: Tensor,
+    pub std: Tensor,
+}
+
+impl ObsNorm {
+    pub const STD_FLOOR: f64 = 1e-3;
+
+    /// From per-number means and standard deviations.
+    pub fn new(mean: &[f32], std: &[f32], device: Device) -> Self {
+        let row = |v: &[f32]| Tensor::from_slice(v).reshape([1, -1]).to_device(device);
+        Self { mean: row(mean), std: row(std).clamp_min(Self::STD_FLOOR) }
+    }
+
+    /// The mean and standard deviation of the rows of `obs` [N, O].
+    pub fn of(obs: &Tensor) -> Self {
+        let mean = obs.mean_dim(0, true, Kind::Float);
+        let std = obs.std_dim(0, false, true).clamp_min(Self::STD_FLOOR);
+        Self { mean, std }
+    }
+
+    pub fn apply(&self, obs: &Tensor) -> Tensor {
+        (obs - &self.mean) / &self.std
+    }
+
+    pub fn copy(&self) -> Self {
+        Self { mean: self.mean.copy(), std: self.std.copy() }
+    }
+
+    /// Named tensors (what a checkpoint stores).
+    pub fn named(&self) -> Vec<(String, Tensor)> {
+        vec![("mean".to_owned(), self.mean.copy()), ("std".to_owned(), self.std.copy())]
+    }
+
+    pub fn from_named(saved: &std::collections::HashMap<String, Tensor>) -> Option<Self> {
+        Some(Self { mean: saved.get("mean")?.copy(), std: saved.get("std")?.copy() })
+    }
 }
 
 impl Learner {
@@ -335,16 +449,19 @@ impl Learner {
         let (mut actor_reg, mut critic_reg, mut target_reg) =
             (Registry::new(&actor_vs), Registry::new(&critic_vs), Registry::new(&target_vs));
         let orthogonal = config.init == Init::Orthogonal;
+        let bound = config.bounded_q.then(|| 1.0 / (1.0 - config.gamma));
         let actor =
             Actor::new(&mut actor_reg, o, a, &config.hidden, config.log_std_bounds, orthogonal);
         let critic =
-            Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
+            Critic::new(&mut critic_reg, o, a, &config.hidden, config.twin_critic, orthogonal)
+                .bounded(bound);
         let _target =
             Critic::new(&mut target_reg, o, a, &config.hidden, config.twin_critic, orthogonal);
         let actor_params = actor_reg.into_params(true);
         let critic_params = critic_reg.into_params(true);
         let mut target_params = target_reg.into_params(false);
         target_params.copy_from(&critic_params);
+        let average_params = (config.actor_polyak > 0.0).then(|| actor_params.detached_copy());
         let actor_opt = Adam::new(&actor_params, config.actor_lr);
         let critic_opt = Adam::new(&critic_params, config.critic_lr);
         let temperature = if config.learn_temperature {
@@ -373,11 +490,14 @@ impl Learner {
             actor_params,
             critic_params,
             target_params,
+            average_params,
+            obs_norm: None,
             actor_opt,
             critic_opt,
             temperature,
             noise,
             lambda,
+            updates_done: 0,
             obs_dim: o,
             act_dim: a,
         })
@@ -387,6 +507,21 @@ impl Learner {
     pub fn with_precision(mut self, precision: Precision) -> Self {
         self.precision = precision;
         self
+    }
+
+    /// Sets the observation normalisation (with `obs_norm`; ignored without it).
+    pub fn set_obs_norm(&mut self, norm: ObsNorm) {
+        if self.config.obs_norm {
+            self.obs_norm = Some(norm);
+        }
+    }
+
+    /// `obs` as the networks see it.
+    fn normalise(&self, obs: &Tensor) -> Tensor {
+        match &self.obs_norm {
+            Some(n) => n.apply(obs),
+            None => obs.shallow_clone(),
+        }
     }
 
     pub fn obs_dim(&self) -> usize {
@@ -411,15 +546,16 @@ impl Learner {
         self.critic_opt.lr = self.config.critic_lr * factor;
     }
 
-    /// One update: critic, actor, temperature, target.
+    /// One update: critic, actor, temperature, target (the actor and the temperature on
+    /// every `actor_every`-th update only).
     pub fn update(&mut self, expert: &Batch, agent: &Batch) -> UpdateMetrics {
         let b = expert.obs.size()[0];
         let alpha = self.alpha_ent();
         let gamma = self.config.gamma;
         let kind = self.precision.kind();
-        let obs = Tensor::cat(&[&expert.obs, &agent.obs], 0);
+        let obs = self.normalise(&Tensor::cat(&[&expert.obs, &agent.obs], 0));
         let act = Tensor::cat(&[&expert.act, &agent.act], 0);
-        let next_obs = Tensor::cat(&[&expert.next_obs, &agent.next_obs], 0);
+        let next_obs = self.normalise(&Tensor::cat(&[&expert.next_obs, &agent.next_obs], 0));
         let done = Tensor::cat(&[&expert.done, &agent.done], 0);
 
         // The policy's actions at the current states, with their graph: detached they are
@@ -431,7 +567,8 @@ impl Learner {
         let current = self.actor.sample(&actor_w, &obs, &eps.narrow(0, 0, 2 * b));
         let (current_action, current_log_prob) =
             (current.action.detach(), current.log_prob.detach());
-        // y = (1 - done) gamma V_target(s'), under no-grad.
+        // y = (1 - done) gamma V_target(s'), under no-grad; V from the minimum of the
+        // target's Q networks (one network: its own).
         let y = tch::no_grad(|| {
             let next = self.actor.sample(&actor_w, &next_obs, &eps.narrow(0, 2 * b, 2 * b));
             let target_w = self.target_params.weights_detached(kind);
@@ -439,41 +576,72 @@ impl Learner {
             (done.ones_like() - &done) * next_v * gamma
         });
 
-        // The critic at (s, a) and (s, a'), the states projected once per Q network.
+        // The critic at (s, a) and (s, a'), the states projected once per Q network. V(s)
+        // is taken from the minimum over the networks, as V(s') is (clipped double Q).
         let critic_w = self.critic_params.weights(kind);
         let qs = self.critic.each_at(&critic_w, &obs, &[&act, &current_action]);
+        let v = value_at_policy(&qs, &current_log_prob, alpha);
         let (y_expert, y_agent) = (y.narrow(0, 0, b), y.narrow(0, b, b));
+        let (v_expert, v_agent) = (v.narrow(0, 0, b), v.narrow(0, b, b));
         let mut total = None;
         let mut terms = None;
+        let (mut policy_chi2, mut penalty) = (0.0, 0.0);
         for pair in &qs {
             let q = &pair[0];
-            let v = &pair[1] - &current_log_prob * alpha;
             let batch = CriticBatch {
                 q_expert: &q.narrow(0, 0, b),
                 q_agent: &q.narrow(0, b, b),
-                v_expert: &v.narrow(0, 0, b),
-                v_agent: &v.narrow(0, b, b),
+                v_expert: &v_expert,
+                v_agent: &v_agent,
                 y_expert: &y_expert,
                 y_agent: &y_agent,
                 w: &expert.w,
             };
             let loss =
                 critic_loss(self.config.algorithm, &batch, self.lambda, self.config.ciqle_chi2);
+            let mut net_loss = loss.loss.shallow_clone();
+            if self.config.policy_chi2 > 0.0 {
+                let term = policy_chi2_term(&pair[1], &y) * self.config.policy_chi2;
+                policy_chi2 += term.double_value(&[]);
+                net_loss += term;
+            }
             total = Some(match total {
-                None => loss.loss.shallow_clone(),
-                Some(t) => t + &loss.loss,
+                None => net_loss,
+                Some(t) => t + net_loss,
             });
             terms.get_or_insert(loss);
         }
-        let critic_total = total.expect("at least one Q network");
+        let mut critic_total = total.expect("at least one Q network");
+        if self.config.grad_penalty > 0.0 {
+            let u = uniform(&mut self.noise, b, self.device);
+            let term =
+                gradient_penalty(&self.critic, &self.critic_params, expert, agent, &u, |o| {
+                    self.normalise(o)
+                }) * self.config.grad_penalty;
+            penalty = term.double_value(&[]);
+            critic_total += term;
+        }
         let critic_grad_norm = self.critic_opt.backward_step(&critic_total);
         let terms = terms.expect("at least one Q network");
+        let diagnostics = {
+            let q = qs[0][0].detach();
+            let r = &q - &y;
+            let halves =
+                [q.narrow(0, 0, b), q.narrow(0, b, b), r.narrow(0, 0, b), r.narrow(0, b, b)];
+            let means: Vec<Tensor> = halves.iter().map(|t| t.mean(Kind::Float)).collect();
+            let log_std = current.log_std.detach().mean(Kind::Float);
+            let all = Tensor::stack(&[&means[0], &means[1], &means[2], &means[3], &log_std], 0);
+            Vec::<f64>::try_from(all.to_kind(Kind::Double)).expect("five diagnostics")
+        };
 
         // The actor, against the updated critic, whose weights it reads detached: the
         // gradient reaches the actions, not the critic's parameters.
+        self.updates_done += 1;
+        let actor_turn = (self.updates_done - 1) % self.config.actor_every as i64 == 0;
         let critic_w = self.critic_params.weights_detached(kind);
         let sample = current;
-        let inside = &sample.log_prob * alpha - self.critic.q(&critic_w, &obs, &sample.action);
+        let q_policy = self.critic.q(&critic_w, &obs, &sample.action);
+        let inside = &sample.log_prob * alpha - &q_policy;
         let actor_objective = actor_loss(
             self.config.algorithm,
             &inside.narrow(0, 0, b),
@@ -481,14 +649,33 @@ impl Learner {
             &expert.w,
             self.lambda,
         );
-        let actor_grad_norm = self.actor_opt.backward_step(&actor_objective);
+        let (actor_total, bc) = if self.config.bc_weight > 0.0 {
+            let w = match self.config.algorithm {
+                Algorithm::IqLearn => expert.w.ones_like(),
+                _ => expert.w.shallow_clone(),
+            };
+            let bc = bc_term(&sample.mean.narrow(0, 0, b), &expert.act, &w);
+            let scale = q_policy.detach().abs().mean(Kind::Float).clamp_min(1e-6);
+            (&actor_objective / scale + &bc * self.config.bc_weight, bc.double_value(&[]))
+        } else {
+            (actor_objective.shallow_clone(), 0.0)
+        };
+        let actor_grad_norm =
+            if actor_turn { self.actor_opt.backward_step(&actor_total) } else { 0.0 };
 
-        if let Some((log_alpha, opt)) = &mut self.temperature {
+        if let (true, Some((log_alpha, opt))) = (actor_turn, &mut self.temperature) {
             let target_entropy = -(self.act_dim as f64);
             let alpha_loss = -(log_alpha.flat().shallow_clone()
                 * (sample.log_prob.detach() + target_entropy))
                 .mean(Kind::Float);
             let _ = opt.backward_step(&alpha_loss);
+        }
+        // The actor's Polyak average: theta_avg <- theta_avg + rate (theta - theta_avg).
+        if let (true, Some(average)) = (actor_turn, &self.average_params) {
+            let rate = self.config.actor_polyak;
+            tch::no_grad(|| {
+                let _ = average.flat().shallow_clone().lerp_(self.actor_params.flat(), rate);
+            });
         }
 
         // Soft target update: theta' <- theta' + tau (theta - theta').
@@ -508,42 +695,71 @@ impl Learner {
             alpha_ent: alpha,
             critic_grad_norm,
             actor_grad_norm,
+            q_expert: diagnostics[0],
+            q_agent: diagnostics[1],
+            reward_expert: diagnostics[2],
+            reward_agent: diagnostics[3],
+            log_std: diagnostics[4],
+            bc_term: bc,
+            penalty_term: penalty,
+            policy_chi2_term: policy_chi2,
         }
     }
 
-    /// A copy of the policy as it is now, to act with on another thread (see [`Policy`]).
+    /// The weights the policy is evaluated and served with: the Polyak average where the
+    /// learner keeps one, else the actor's.
+    fn served_params(&self) -> &Params {
+        self.average_params.as_ref().unwrap_or(&self.actor_params)
+    }
+
+    /// A copy of the policy that is evaluated and served (the Polyak average where kept), to
+    /// act with on another thread (see [`Policy`]).
     pub fn policy(&self) -> Policy {
+        self.policy_of(self.served_params())
+    }
+
+    /// A copy of the actor itself, which collects the agent's experience while training.
+    pub fn behaviour_policy(&self) -> Policy {
+        self.policy_of(&self.actor_params)
+    }
+
+    fn policy_of(&self, params: &Params) -> Policy {
         Policy {
             actor: self.actor.clone(),
-            params: self.actor_params.detached_copy(),
+            params: params.detached_copy(),
+            norm: self.obs_norm.as_ref().map(ObsNorm::copy),
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
             device: self.device,
         }
     }
 
-    /// Brings `policy` (made by [`Learner::policy`]) up to the actor's current weights.
-    pub fn update_policy(&self, policy: &mut Policy) {
+    /// Brings `policy` (made by [`Learner::behaviour_policy`]) up to the actor's weights.
+    pub fn update_behaviour_policy(&self, policy: &mut Policy) {
         policy.params.copy_from(&self.actor_params);
     }
 
-    /// Q(s, a) of the critic, float32, no gradients.
+    /// Q(s, a) of the critic, float32, no gradients (raw observations).
     pub fn q_values(&self, obs: &Tensor, act: &Tensor) -> Tensor {
-        tch::no_grad(|| self.critic.q(&self.critic_params.weights_detached(Kind::Float), obs, act))
+        let obs = self.normalise(obs);
+        tch::no_grad(|| self.critic.q(&self.critic_params.weights_detached(Kind::Float), &obs, act))
     }
 
-    /// Actions sampled from the policy for given noise, float32, no gradients.
+    /// Actions of the served policy sampled for given noise, float32, no gradients (raw
+    /// observations).
     pub fn policy_sample(&self, obs: &Tensor, eps: &Tensor) -> Sample {
+        let obs = self.normalise(obs);
         tch::no_grad(|| {
-            self.actor.sample(&self.actor_params.weights_detached(Kind::Float), obs, eps)
+            self.actor.sample(&self.served_params().weights_detached(Kind::Float), &obs, eps)
         })
     }
 
-    /// The learner's own actor and weights, to act with.
+    /// The learner's served actor and weights, to act with.
     fn acting(&self) -> Acting<'_> {
         Acting {
             actor: &self.actor,
-            params: &self.actor_params,
+            params: self.served_params(),
+            norm: self.obs_norm.as_ref(),
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
             device: self.device,
@@ -559,7 +775,8 @@ impl Learner {
     pub fn act_sample(&mut self, observations: &[f32]) -> Vec<f32> {
         let acting = Acting {
             actor: &self.actor,
-            params: &self.actor_params,
+            params: self.average_params.as_ref().unwrap_or(&self.actor_params),
+            norm: self.obs_norm.as_ref(),
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
             device: self.device,
@@ -567,7 +784,8 @@ impl Learner {
         acting.sample(observations, &mut self.noise)
     }
 
-    /// Every tensor of the learner's state (weights, optimiser moments, temperature), named.
+    /// Every tensor of the learner's state (weights, optimiser moments, temperature, the
+    /// actor's average, the update count), named.
     pub fn state_tensors(&self) -> Vec<(String, Tensor)> {
         let mut out = Vec::new();
         for (prefix, params) in [
@@ -577,16 +795,21 @@ impl Learner {
         ] {
             out.extend(params.named().into_iter().map(|(n, t)| (format!("{prefix}.{n}"), t)));
         }
+        if let Some(average) = &self.average_params {
+            out.extend(average.named().into_iter().map(|(n, t)| (format!("average.{n}"), t)));
+        }
         out.extend(self.actor_opt.state("actor_opt"));
         out.extend(self.critic_opt.state("critic_opt"));
         if let Some((log_alpha, opt)) = &self.temperature {
             out.push(("log_alpha".to_owned(), log_alpha.flat().detach()));
             out.extend(opt.state("alpha_opt"));
         }
+        out.push(("updates_done".to_owned(), Tensor::from_slice(&[self.updates_done])));
         out
     }
 
-    /// Restores [`Learner::state_tensors`]; an error names what is missing.
+    /// Restores [`Learner::state_tensors`]; an error names what is missing. A state saved
+    /// before the update count was kept counts from the actor optimiser's steps.
     pub fn restore_state(
         &mut self,
         saved: &std::collections::HashMap<String, Tensor>,
@@ -594,11 +817,15 @@ impl Learner {
         let missing = |what: &str| {
             Error::FailedPrecondition(format!("the saved learner state has no {what}"))
         };
-        for (prefix, params) in [
+        let mut nets = vec![
             ("actor.", &self.actor_params),
             ("critic.", &self.critic_params),
             ("target.", &self.target_params),
-        ] {
+        ];
+        if let Some(average) = &self.average_params {
+            nets.push(("average.", average));
+        }
+        for (prefix, params) in nets {
             params.load(prefix, saved).map_err(|e| {
                 Error::FailedPrecondition(format!("the saved learner state does not fit: {e}"))
             })?;
@@ -615,8 +842,67 @@ impl Learner {
                 return Err(missing("temperature optimiser state"));
             }
         }
+        self.updates_done = match saved.get("updates_done") {
+            Some(t) => t.int64_value(&[0]),
+            None => self.actor_opt.step,
+        };
         Ok(())
     }
+}
+
+/// V(s) = min over the Q networks of Q(s, a') - alpha_ent log pi(a'|s), from each network's
+/// [Q(s, a), Q(s, a')] pair (one network: its own Q).
+pub fn value_at_policy(qs: &[Vec<Tensor>], log_prob: &Tensor, alpha: f64) -> Tensor {
+    let q_at_policy = qs.iter().map(|pair| pair[1].shallow_clone()).reduce(|a, b| a.minimum(&b));
+    q_at_policy.expect("at least one Q network") - log_prob * alpha
+}
+
+/// The confidence-weighted behaviour-cloning term on the expert half:
+/// mean_E(w |tanh(mu(s)) - a|^2), the squared distance summed over the action's numbers.
+/// `mean` is mu(s) before tanh [B, A], `act` the demonstrated actions [B, A], `w` [B, 1].
+pub fn bc_term(mean: &Tensor, act: &Tensor, w: &Tensor) -> Tensor {
+    let distance = (mean.tanh() - act).square().sum_dim_intlist(-1, true, Kind::Float);
+    (distance * w).mean(Kind::Float)
+}
+
+/// The gradient penalty on the critic, E[(|grad_x Q(x)|_2 - 1)^2] at x = u x_E + (1 - u) x_P,
+/// x = (s, a), the expert and agent rows paired and u [B, 1] uniform in [0, 1]; each Q
+/// network penalised, summed. Float32 weights (its double backward reaches the critic's
+/// parameters); `normalise` maps raw observations to what the critic reads.
+pub fn gradient_penalty(
+    critic: &Critic,
+    params: &Params,
+    expert: &Batch,
+    agent: &Batch,
+    u: &Tensor,
+    normalise: impl Fn(&Tensor) -> Tensor,
+) -> Tensor {
+    let mix = |e: &Tensor, p: &Tensor| (e * u + p * (u.ones_like() - u)).detach();
+    let obs = normalise(&mix(&expert.obs, &agent.obs)).detach().set_requires_grad(true);
+    let act = mix(&expert.act, &agent.act).set_requires_grad(true);
+    let w = params.weights(Kind::Float);
+    let per_net = critic.each_at(&w, &obs, &[&act]);
+    let mut total: Option<Tensor> = None;
+    for q in per_net {
+        let q = q[0].sum(Kind::Float);
+        let grads = Tensor::run_backward(&[&q], &[&obs, &act], true, true);
+        let norm = (grads[0].square().sum_dim_intlist(-1, true, Kind::Float)
+            + grads[1].square().sum_dim_intlist(-1, true, Kind::Float))
+        .sqrt();
+        let term = (norm - 1.0).square().mean(Kind::Float);
+        total = Some(match total {
+            None => term,
+            Some(t) => t + term,
+        });
+    }
+    total.expect("at least one Q network")
+}
+
+/// `n` numbers uniform in [0, 1) from `rng`, as a column [n, 1] on `device`.
+fn uniform(rng: &mut ChaCha8Rng, n: i64, device: Device) -> Tensor {
+    use rand::Rng;
+    let values: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();
+    Tensor::from_slice(&values).reshape([n, 1]).to_device(device)
 }
 
 /// The actor with a float32 copy of its weights, apart from the learner: the environment
@@ -624,6 +910,7 @@ impl Learner {
 pub struct Policy {
     actor: Actor,
     params: Params,
+    norm: Option<ObsNorm>,
     obs_dim: i64,
     act_dim: i64,
     device: Device,
@@ -638,6 +925,7 @@ impl Policy {
         Acting {
             actor: &self.actor,
             params: &self.params,
+            norm: self.norm.as_ref(),
             obs_dim: self.obs_dim,
             act_dim: self.act_dim,
             device: self.device,
@@ -656,10 +944,11 @@ impl Policy {
 }
 
 /// An actor and the weights it acts with (a learner's own or a [`Policy`]'s copy), float32,
-/// no gradients.
+/// no gradients; observations normalised where the learner normalises them.
 struct Acting<'a> {
     actor: &'a Actor,
     params: &'a Params,
+    norm: Option<&'a ObsNorm>,
     obs_dim: i64,
     act_dim: i64,
     device: Device,
@@ -668,7 +957,12 @@ struct Acting<'a> {
 impl Acting<'_> {
     fn rows(&self, observations: &[f32]) -> Tensor {
         let n = (observations.len() as i64) / self.obs_dim;
-        Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device)
+        let rows =
+            Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device);
+        match self.norm {
+            Some(norm) => norm.apply(&rows),
+            None => rows,
+        }
     }
 
     fn to_vec(t: Tensor) -> Vec<f32> {
@@ -707,7 +1001,299 @@ pub fn random_batch(b: usize, obs_dim: usize, act_dim: usize, device: Device) ->
 
 #[cfg(test)]
 mod tests {
+    use super::super::nets::Registry;
     use super::*;
+
+    fn column(v: &[f32]) -> Tensor {
+        Tensor::from_slice(v).reshape([v.len() as i64, 1])
+    }
+
+    fn close(a: f64, b: f64, what: &str) {
+        assert!((a - b).abs() <= 1e-5 * b.abs().max(1.0), "{what}: {a} against {b}");
+    }
+
+    fn small(config: LearnerConfig) -> LearnerConfig {
+        LearnerConfig { hidden: vec![16, 16], batch: 8, ..config }
+    }
+
+    /// The critic's output layer is float32 in every precision: at |Q| near 500 a bfloat16
+    /// output would move in steps of 2 (8 significant bits).
+    #[test]
+    fn bf16_and_fp32_q_agree_to_1e_3_relative_at_500() {
+        let config =
+            LearnerConfig { hidden: vec![256, 256], ..LearnerConfig::new(Algorithm::CiqlA) };
+        let learner = Learner::new(config, 50, 7, 0.6, Device::Cpu, 4).unwrap();
+        let (obs, act) = {
+            let b = random_batch(512, 50, 7, Device::Cpu);
+            (b.obs, b.act)
+        };
+        // The output row made positive and scaled so that Q averages 500: a critic that has
+        // learnt values of that size sums its last hidden units coherently.
+        let named: std::collections::HashMap<String, Tensor> =
+            learner.critic_params.named().into_iter().collect();
+        let mut out = named["q1.rest.l1.weight"].shallow_clone();
+        tch::no_grad(|| {
+            let _ = out.abs_();
+        });
+        let q = |kind: Kind| {
+            tch::no_grad(|| {
+                learner.critic.q(&learner.critic_params.weights_detached(kind), &obs, &act)
+            })
+        };
+        let scale = 500.0 / q(Kind::Float).abs().mean(Kind::Float).double_value(&[]);
+        tch::no_grad(|| {
+            let _ = out.g_mul_scalar_(scale);
+        });
+        let (q32, q16) = (q(Kind::Float), q(Kind::BFloat16));
+        assert_eq!(q16.kind(), Kind::Float);
+        // Relative, on average over the 512 states: the hidden layers' bfloat16 rounding
+        // (about 5e-4) stays inside 1e-3.
+        let relative =
+            |q: &Tensor| ((q - &q32).abs() / q32.abs()).mean(Kind::Float).double_value(&[]);
+        assert!(q32.abs().min().double_value(&[]) > 50.0);
+        let off = relative(&q16);
+        assert!(off < 1e-3, "bf16 Q off by {off} relative");
+        // The test can tell: Q itself rounded to bfloat16 (8 significant bits, steps of 2 in
+        // [256, 512)) is off by more.
+        let rounding = relative(&q32.to_kind(Kind::BFloat16).to_kind(Kind::Float));
+        assert!(rounding > 1e-3, "rounding {rounding}");
+    }
+
+    #[test]
+    fn v_is_taken_from_the_minimum_of_the_q_networks() {
+        // Net 1: Q(s, a') = [1, 5], net 2: [2, 3]; log pi = [0, 1], alpha 0.5.
+        let qs = vec![
+            vec![column(&[9.0, 9.0]), column(&[1.0, 5.0])],
+            vec![column(&[9.0, 9.0]), column(&[2.0, 3.0])],
+        ];
+        let v = value_at_policy(&qs, &column(&[0.0, 1.0]), 0.5);
+        assert_eq!(Vec::<f32>::try_from(v.view([-1])).unwrap(), [1.0, 2.5]);
+        let one = value_at_policy(&qs[1..], &column(&[0.0, 1.0]), 0.5);
+        assert_eq!(Vec::<f32>::try_from(one.view([-1])).unwrap(), [2.0, 2.5]);
+    }
+
+    #[test]
+    fn the_behaviour_cloning_term_by_hand() {
+        // Row 0: tanh(0) = 0 against (1, 0): distance 1; row 1: tanh(atanh 0.5) = 0.5 against
+        // (0.5, 1): distance 1. Weighted by w = (1, 0.5): mean(1, 0.5) = 0.75.
+        let mean = Tensor::from_slice(&[0.0f32, 0.0, 0.5f32.atanh(), 0.0]).reshape([2, 2]);
+        let act = Tensor::from_slice(&[1.0f32, 0.0, 0.5, 1.0]).reshape([2, 2]);
+        close(bc_term(&mean, &act, &column(&[1.0, 0.5])).double_value(&[]), 0.75, "bc");
+    }
+
+    #[test]
+    fn the_chi_square_term_at_the_policys_actions_by_hand() {
+        // Q(s, a') - y = [1, 3]: mean([1, 9]) / (4 sigma) = 5 / 2.
+        let term = policy_chi2_term(&column(&[2.0, 4.0]), &column(&[1.0, 1.0]));
+        close(term.double_value(&[]), 2.5, "policy chi2");
+    }
+
+    /// A one-unit critic Q = relu(3 s + 4 a + 10) (raw), whose gradient in (s, a) is (3, 4).
+    fn tiny_critic(bound: Option<f64>) -> (Critic, Params) {
+        let vs = nn::VarStore::new(Device::Cpu);
+        let mut reg = Registry::new(&vs);
+        let critic = Critic::new(&mut reg, 1, 1, &[1], false, false).bounded(bound);
+        let params = reg.into_params(true);
+        for (name, value) in [
+            ("q1.l0.weight", 3.0),
+            ("q1.l0.bias", 10.0),
+            ("q1.l0_action", 4.0),
+            ("q1.rest.l0.weight", 1.0),
+            ("q1.rest.l0.bias", 0.0),
+        ] {
+            let (_, mut t) = params.named().into_iter().find(|(n, _)| n == name).unwrap();
+            tch::no_grad(|| {
+                let _ = t.fill_(value);
+            });
+        }
+        (critic, params)
+    }
+
+    #[test]
+    fn the_gradient_penalty_by_hand_and_its_gradient_reaches_the_critic() {
+        let (critic, params) = tiny_critic(None);
+        let rows = |v: &[f32]| Batch {
+            obs: column(v),
+            act: column(v),
+            next_obs: column(v),
+            done: column(&[0.0, 0.0]),
+            w: column(&[1.0, 1.0]),
+        };
+        let (expert, agent) = (rows(&[0.5, 1.0]), rows(&[-0.5, 0.0]));
+        // |grad Q| = |(3, 4)| = 5 wherever the unit is active: (5 - 1)^2 = 16.
+        let u = column(&[0.25, 0.75]);
+        let penalty =
+            gradient_penalty(&critic, &params, &expert, &agent, &u, |o| o.shallow_clone());
+        close(penalty.double_value(&[]), 16.0, "penalty");
+        penalty.backward();
+        let grad = params.flat().grad();
+        // d/dw_s (sqrt(w_s^2 + w_a^2) - 1)^2 = 2 (5 - 1) 3 / 5 = 4.8, through the double backward.
+        let names: Vec<String> = params.named().into_iter().map(|(n, _)| n).collect();
+        let at = names.iter().position(|n| n == "q1.l0.weight").unwrap() as i64;
+        close(grad.double_value(&[at]), 4.8, "d penalty / d w_s");
+    }
+
+    #[test]
+    fn a_bounded_q_is_b_tanh_q_over_b() {
+        let (critic, params) = tiny_critic(Some(100.0));
+        let w = params.weights_detached(Kind::Float);
+        let q = critic.q(&w, &column(&[0.0, 100.0]), &column(&[0.0, 0.0]));
+        let q = Vec::<f32>::try_from(q.view([-1])).unwrap();
+        // Raw Q 10 and 310.
+        close(q[0].into(), 100.0 * (0.1f64).tanh(), "Q at 10");
+        close(q[1].into(), 100.0 * (3.1f64).tanh(), "Q at 310");
+    }
+
+    #[test]
+    fn the_actors_average_moves_by_its_rate_and_is_what_the_learner_serves() {
+        let config =
+            small(LearnerConfig { actor_polyak: 0.25, ..LearnerConfig::new(Algorithm::CiqlA) });
+        let mut learner = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0).unwrap();
+        let before = learner.actor_params.flat().copy();
+        learner.update(&random_batch(8, 50, 7, Device::Cpu), &random_batch(8, 50, 7, Device::Cpu));
+        let after = learner.actor_params.flat().copy();
+        let expected = &before + (&after - &before) * 0.25;
+        let average = learner.average_params.as_ref().unwrap().flat();
+        assert!(average.allclose(&expected, 1e-6, 1e-7, false));
+        assert!(!average.allclose(&after, 1e-6, 1e-7, false));
+        let obs: Vec<f32> = (0..50).map(|i| (i as f32 * 0.3).sin()).collect();
+        let served = learner.policy().act_mean(&obs);
+        assert_eq!(learner.act_mean(&obs), served);
+        assert_ne!(learner.behaviour_policy().act_mean(&obs), served);
+        // Saved and loaded, the checkpoint serves the average.
+        let dir = tempfile::tempdir().unwrap();
+        let manifest = super::super::checkpoint::Manifest {
+            learner: learner.config.clone(),
+            env: crate::sim::registry::spec("iiwa-lift-v1").unwrap(),
+            mean_confidence: 0.6,
+            updates: 1,
+            success_rate: None,
+            tested: None,
+        };
+        super::super::checkpoint::save(&learner, &manifest, &dir.path().join("c")).unwrap();
+        let (loaded, _) =
+            super::super::checkpoint::load(&dir.path().join("c"), Device::Cpu).unwrap();
+        assert_eq!(loaded.act_mean(&obs), served);
+    }
+
+    #[test]
+    fn the_actor_steps_every_k_updates() {
+        let config =
+            small(LearnerConfig { actor_every: 3, ..LearnerConfig::new(Algorithm::CiqlA) });
+        let mut learner = Learner::new(config, 4, 2, 0.6, Device::Cpu, 0).unwrap();
+        let mut moved = Vec::new();
+        for _ in 0..7 {
+            let before = learner.actor_params.flat().copy();
+            let m = learner
+                .update(&random_batch(8, 4, 2, Device::Cpu), &random_batch(8, 4, 2, Device::Cpu));
+            let changed = !learner.actor_params.flat().equal(&before);
+            assert_eq!(changed, m.actor_grad_norm > 0.0, "{m:?}");
+            moved.push(changed);
+        }
+        assert_eq!(moved, [true, false, false, true, false, false, true]);
+    }
+
+    #[test]
+    fn observations_are_normalised_by_the_expert_sets_mean_and_std() {
+        let obs = Tensor::from_slice(&[1.0f32, 10.0, 3.0, 10.0]).reshape([2, 2]);
+        let norm = ObsNorm::of(&obs);
+        // Mean (2, 10); std (1, 0 -> the floor).
+        let out = norm.apply(&Tensor::from_slice(&[4.0f32, 10.0]).reshape([1, 2]));
+        assert_eq!(Vec::<f32>::try_from(out.view([-1])).unwrap(), [2.0, 0.0]);
+        // A learner with it acts on (obs - mean) / std, and keeps it through a checkpoint.
+        let config =
+            small(LearnerConfig { obs_norm: true, ..LearnerConfig::new(Algorithm::CiqlA) });
+        let mut normalised = Learner::new(config.clone(), 2, 2, 0.6, Device::Cpu, 0).unwrap();
+        normalised.set_obs_norm(ObsNorm::new(&[2.0, 10.0], &[0.5, 4.0], Device::Cpu));
+        let plain =
+            Learner::new(LearnerConfig { obs_norm: false, ..config }, 2, 2, 0.6, Device::Cpu, 0)
+                .unwrap();
+        assert_eq!(normalised.act_mean(&[3.0, 14.0]), plain.act_mean(&[2.0, 1.0]));
+        let q = |l: &Learner, o: [f32; 2]| {
+            l.q_values(
+                &Tensor::from_slice(&o).reshape([1, 2]),
+                &Tensor::zeros([1, 2], (Kind::Float, Device::Cpu)),
+            )
+            .double_value(&[0, 0])
+        };
+        assert_eq!(q(&normalised, [3.0, 14.0]), q(&plain, [2.0, 1.0]));
+        // Saved and loaded (at the environment's sizes), the normalisation comes back.
+        let config =
+            small(LearnerConfig { obs_norm: true, ..LearnerConfig::new(Algorithm::CiqlA) });
+        let mut lift = Learner::new(config, 50, 7, 0.6, Device::Cpu, 0).unwrap();
+        let mean: Vec<f32> = (0..50).map(|i| i as f32 * 0.01).collect();
+        let std: Vec<f32> = (0..50).map(|i| 0.1 + i as f32 * 0.02).collect();
+        lift.set_obs_norm(ObsNorm::new(&mean, &std, Device::Cpu));
+        let dir = tempfile::tempdir().unwrap();
+        let manifest = super::super::checkpoint::Manifest {
+            learner: lift.config.clone(),
+            env: crate::sim::registry::spec("iiwa-lift-v1").unwrap(),
+            mean_confidence: 0.6,
+            updates: 0,
+            success_rate: None,
+            tested: None,
+        };
+        super::super::checkpoint::save(&lift, &manifest, &dir.path().join("c")).unwrap();
+        let (loaded, _) =
+            super::super::checkpoint::load(&dir.path().join("c"), Device::Cpu).unwrap();
+        let obs: Vec<f32> = (0..50).map(|i| (i as f32 * 0.7).cos()).collect();
+        assert!(loaded.obs_norm.is_some());
+        assert_eq!(loaded.act_mean(&obs), lift.act_mean(&obs));
+        assert_ne!(loaded.act_mean(&obs), plain_at(&lift, &obs), "the normalisation is applied");
+    }
+
+    /// The actions of `learner`'s weights without its normalisation.
+    fn plain_at(learner: &Learner, obs: &[f32]) -> Vec<f32> {
+        let acting = Acting {
+            actor: &learner.actor,
+            params: &learner.actor_params,
+            norm: None,
+            obs_dim: learner.obs_dim,
+            act_dim: learner.act_dim,
+            device: Device::Cpu,
+        };
+        acting.mean(obs)
+    }
+
+    /// Every update reports Q and the reward it implies on both halves, the policy's log std,
+    /// and the levers' terms where they are on, as computed from the learner before the step.
+    #[test]
+    fn updates_report_q_the_implied_reward_the_log_std_and_the_levers_terms() {
+        let config = small(LearnerConfig {
+            gamma: 0.0,
+            bc_weight: 0.5,
+            grad_penalty: 1.0,
+            policy_chi2: 0.5,
+            ..LearnerConfig::new(Algorithm::CiqlA)
+        });
+        let mut learner = Learner::new(config, 4, 2, 0.6, Device::Cpu, 0).unwrap();
+        let (expert, agent) =
+            (random_batch(8, 4, 2, Device::Cpu), random_batch(8, 4, 2, Device::Cpu));
+        let mean_q =
+            |b: &Batch| learner.q_values(&b.obs, &b.act).mean(Kind::Float).double_value(&[]);
+        let (q_expert, q_agent) = (mean_q(&expert), mean_q(&agent));
+        let eps = Tensor::zeros([8, 2], (Kind::Float, Device::Cpu));
+        let at_expert = learner.policy_sample(&expert.obs, &eps);
+        let log_std = (at_expert.log_std.mean(Kind::Float).double_value(&[])
+            + learner.policy_sample(&agent.obs, &eps).log_std.mean(Kind::Float).double_value(&[]))
+            / 2.0;
+        let bc = bc_term(&at_expert.mean, &expert.act, &expert.w).double_value(&[]);
+        let m = learner.update(&expert, &agent);
+        close(m.q_expert, q_expert, "q_expert");
+        close(m.q_agent, q_agent, "q_agent");
+        // gamma 0: y = 0, so the implied reward is Q itself.
+        close(m.reward_expert, q_expert, "reward_expert");
+        close(m.reward_agent, q_agent, "reward_agent");
+        close(m.log_std, log_std, "log_std");
+        close(m.bc_term, bc, "bc_term");
+        assert!(m.penalty_term > 0.0 && m.policy_chi2_term > 0.0, "{m:?}");
+        // Off, the levers report nothing and cost nothing.
+        let mut plain =
+            Learner::new(small(LearnerConfig::new(Algorithm::CiqlA)), 4, 2, 0.6, Device::Cpu, 0)
+                .unwrap();
+        let p = plain.update(&expert, &agent);
+        assert_eq!((p.bc_term, p.penalty_term, p.policy_chi2_term), (0.0, 0.0, 0.0));
+    }
 
     #[test]
     fn learners_made_at_once_on_several_threads_draw_their_own_seeds_weights() {

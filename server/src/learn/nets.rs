@@ -107,15 +107,22 @@ pub struct Params {
     entries: Vec<Entry>,
 }
 
-/// The parameters as one forward pass uses them, in its precision.
+/// The parameters as one forward pass uses them, in its precision, and as float32 views of
+/// the same parameters (for the critic's output layer, which is float32 in every precision).
 pub struct Weights {
     views: Vec<Tensor>,
+    float: Vec<Tensor>,
     kind: Kind,
 }
 
 impl Weights {
     pub(crate) fn get(&self, i: usize) -> &Tensor {
         &self.views[i]
+    }
+
+    /// The float32 parameter itself (the same tensor as [`Weights::get`] in float32 passes).
+    fn get_float(&self, i: usize) -> &Tensor {
+        &self.float[i]
     }
 
     /// An input layer, x W^T (+ b), on float32 inputs `x` that are not rounded to this pass's
@@ -150,14 +157,20 @@ impl Params {
 
     fn split(&self, flat: &Tensor, kind: Kind) -> Weights {
         let sizes: Vec<i64> = self.entries.iter().map(|e| e.numel).collect();
-        let views = flat
-            .to_kind(kind)
-            .split_with_sizes(sizes.as_slice(), 0)
-            .into_iter()
-            .zip(&self.entries)
-            .map(|(p, e)| p.view(e.shape.as_slice()))
-            .collect();
-        Weights { views, kind }
+        let views_of = |t: &Tensor| -> Vec<Tensor> {
+            t.split_with_sizes(sizes.as_slice(), 0)
+                .into_iter()
+                .zip(&self.entries)
+                .map(|(p, e)| p.view(e.shape.as_slice()))
+                .collect()
+        };
+        let float = views_of(flat);
+        let views = if kind == flat.kind() {
+            float.iter().map(Tensor::shallow_clone).collect()
+        } else {
+            views_of(&flat.to_kind(kind))
+        };
+        Weights { views, float, kind }
     }
 
     /// The flat float32 tensor (a leaf when trainable).
@@ -291,9 +304,12 @@ impl Mlp {
                 return if i < last { h.relu_() } else { h };
             }
             if i == last && weight.size()[0] == 1 {
-                // One output (Q): a matrix-vector product, whose bfloat16 kernels (and their
-                // backward) are about twice as fast as a one-column matmul's.
-                return h.mv(&weight.squeeze_dim(0)).unsqueeze(-1) + w.get(layer.bias);
+                // One output (Q): in float32 whatever the pass's precision, with the float32
+                // weights. A bfloat16 Q keeps 8 significant bits (steps of 2 at |Q| = 500),
+                // coarser than the rewards it is the discounted sum of; the layer is one
+                // matrix-vector product, a small share of the update.
+                let (weight, bias) = (w.get_float(layer.weight), w.get_float(layer.bias));
+                return h.to_kind(Kind::Float).mv(&weight.squeeze_dim(0)).unsqueeze(-1) + bias;
             }
             let mut h = h.linear(weight, Some(w.get(layer.bias)));
             // In place: the layer's backward keeps its input, not its output.
@@ -318,6 +334,10 @@ pub struct Sample {
     pub pre_tanh: Tensor,
     /// log pi(a|s), [B, 1], with the tanh change-of-variables correction.
     pub log_prob: Tensor,
+    /// mu(s), the Gaussian's mean before tanh, [B, act] (tanh(mu) is the served action).
+    pub mean: Tensor,
+    /// The Gaussian's log standard deviation, [B, act].
+    pub log_std: Tensor,
 }
 
 impl Actor {
@@ -353,7 +373,13 @@ impl Actor {
         let u = &mean + log_std.exp() * eps;
         let log_prob_u =
             (eps.square() * -0.5 - &log_std - HALF_LOG_2PI).sum_dim_intlist(-1, true, Kind::Float);
-        Sample { action: u.tanh(), log_prob: log_prob_u - tanh_log_det(&u), pre_tanh: u }
+        Sample {
+            action: u.tanh(),
+            log_prob: log_prob_u - tanh_log_det(&u),
+            pre_tanh: u,
+            mean,
+            log_std,
+        }
     }
 
     /// The deterministic action tanh(mu), for evaluation and serving.
@@ -445,10 +471,14 @@ impl QNet {
     }
 }
 
-/// Q(s, a): one network, or two whose minimum is used (twin, as an option).
+/// Q(s, a): one network, or two whose minimum is used (twin, as an option), optionally
+/// bounded.
 #[derive(Debug)]
 pub struct Critic {
     nets: Vec<QNet>,
+    /// With a bound B, Q = B tanh(q / B) for each network's raw output q: the identity for
+    /// |q| much below B, never past +-B.
+    bound: Option<f64>,
 }
 
 impl Critic {
@@ -465,19 +495,38 @@ impl Critic {
             nets: (0..count)
                 .map(|i| QNet::new(reg, &format!("q{}", i + 1), obs, act, hidden, orthogonal))
                 .collect(),
+            bound: None,
         }
+    }
+
+    /// The same critic with Q = bound tanh(q / bound).
+    pub fn bounded(self, bound: Option<f64>) -> Self {
+        Self { bound, ..self }
     }
 
     /// Per Q network, Q at each of `actions` (all taken at `obs`).
     pub fn each_at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Vec<Tensor>> {
-        self.nets.iter().map(|q| q.at(w, obs, actions)).collect()
+        let squash = |q: Tensor| match self.bound {
+            Some(b) => (q / b).tanh() * b,
+            None => q,
+        };
+        self.nets
+            .iter()
+            .map(|net| net.at(w, obs, actions).into_iter().map(squash).collect())
+            .collect()
+    }
+
+    /// Q at each of `actions`: the minimum over the networks.
+    pub fn min_at(&self, w: &Weights, obs: &Tensor, actions: &[&Tensor]) -> Vec<Tensor> {
+        let mut per_net = self.each_at(w, obs, actions).into_iter();
+        let first = per_net.next().expect("one or two Q networks");
+        per_net
+            .fold(first, |low, other| low.iter().zip(&other).map(|(a, b)| a.minimum(b)).collect())
     }
 
     /// Q(s, a): the minimum over the networks.
     pub fn q(&self, w: &Weights, obs: &Tensor, act: &Tensor) -> Tensor {
-        let mut qs = self.each_at(w, obs, &[act]).into_iter().map(|mut v| v.remove(0));
-        let first = qs.next().expect("one or two Q networks");
-        qs.fold(first, |a, b| a.minimum(&b))
+        self.min_at(w, obs, &[act]).remove(0)
     }
 }
 

@@ -199,6 +199,14 @@ fn finish(
     }
 }
 
+/// The chi-square term at the current policy's actions (a lever, off by default):
+/// 1/(4 sigma) mean_{E u P}((Q(s, a') - y)^2), a' ~ pi(.|s). The paper's chi-square term
+/// holds Q to the data only at the replayed actions; this holds it where the actor reads it.
+/// `q_policy` and `y` are [2B, 1], the expert half first.
+pub fn policy_chi2_term(q_policy: &Tensor, y: &Tensor) -> Tensor {
+    (q_policy - y).square().mean(tch::Kind::Float) * (1.0 / (4.0 * CHI2_SIGMA))
+}
+
 /// The SAC actor objective on both batches, E[alpha_ent log pi(a|s) - Q(s, a)], a ~ pi,
 /// with the expert half weighted by w / lambda for the confidence-based learners.
 pub fn actor_loss(

@@ -47,6 +47,13 @@ pub struct Overrides {
     pub lr_decay_updates: Option<usize>,
     pub precision: Option<PrecisionSetting>,
     pub overlap: Option<bool>,
+    pub actor_polyak: Option<f64>,
+    pub actor_every: Option<usize>,
+    pub bc_weight: Option<f64>,
+    pub grad_penalty: Option<f64>,
+    pub policy_chi2: Option<f64>,
+    pub bounded_q: Option<bool>,
+    pub obs_norm: Option<bool>,
 }
 
 impl Overrides {
@@ -78,6 +85,13 @@ impl Overrides {
         set(&mut l.init, &self.init);
         set(&mut l.ciqle_chi2, &self.ciqle_chi2);
         set(&mut l.filter, &self.filter);
+        set(&mut l.actor_polyak, &self.actor_polyak);
+        set(&mut l.actor_every, &self.actor_every);
+        set(&mut l.bc_weight, &self.bc_weight);
+        set(&mut l.grad_penalty, &self.grad_penalty);
+        set(&mut l.policy_chi2, &self.policy_chi2);
+        set(&mut l.bounded_q, &self.bounded_q);
+        set(&mut l.obs_norm, &self.obs_norm);
         set(&mut c.updates, &self.updates);
         set(&mut c.warmup_steps, &self.warmup_steps);
         set(&mut c.warmup_policy, &self.warmup_policy);

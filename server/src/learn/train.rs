@@ -572,13 +572,14 @@ pub fn train(
         config.seed,
     )?
     .with_precision(precision);
+    learner.set_obs_norm(expert.obs_norm());
     let mut collector = Collector {
         env: compiled
             .instance(EnvConfig { horizon: config.train_horizon, ..EnvConfig::default() })?,
         agent: ReplayBuffer::new(config.agent_buffer.max(1), compiled.spec.observation_size),
         obs: Vec::new(),
         episode_seed: config.seed.wrapping_mul(1_000_003),
-        policy: learner.policy(),
+        policy: learner.behaviour_policy(),
         noise: ChaCha8Rng::seed_from_u64(act_noise_seed(config.seed)),
     };
     let mut outcome = TrainOutcome {
@@ -608,7 +609,7 @@ pub fn train(
         }
         learner.restore_state(&tensors)?;
         learner.noise = state.noise;
-        learner.update_policy(&mut collector.policy);
+        learner.update_behaviour_policy(&mut collector.policy);
         if let Some(noise) = state.act_noise {
             collector.noise = noise;
         }
@@ -728,7 +729,7 @@ pub fn train(
                     "training diverged at update {step}: {what} is {value} (the networks cannot recover; check the dataset's numbers and the learning rates)"
                 )));
             }
-            learner.update_policy(&mut lock().policy);
+            learner.update_behaviour_policy(&mut lock().policy);
             outcome.updates = step;
             outcome.last_metrics = metrics;
             if !progress(&Progress::Update { step, metrics }) {
@@ -744,8 +745,9 @@ pub fn train(
                 // The batched forward of at most EVAL_SLOTS rows needs no libtorch team,
                 // whose spinning threads would slow the environments stepping beside it.
                 tch::set_num_threads(1);
+                // The served policy: the actor's average where the learner keeps one.
                 let evaluation = evaluate(
-                    &lock().policy,
+                    &learner.policy(),
                     compiled,
                     config.screen_episodes,
                     config.screen_horizon,
