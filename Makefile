@@ -35,8 +35,10 @@ demo: build
 # target/fuzz-corpus; crashes land in server/fuzz/artifacts/TARGET/.
 FUZZ_SECONDS ?= 60
 FUZZ_TARGETS := hdf5_file structured_trajectory job_request request_surface
+# The human Lift demonstrations (robosuite HDF5) that also seed hdf5_file, where present.
+HUMAN_DEMOS ?= ../shared/data/robosuite-lift-iiwa-human
 fuzz: deps
-	@scripts/fuzz.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
+	@CIQL_HUMAN_DEMOS=$(HUMAN_DEMOS) scripts/fuzz.sh $(FUZZ_SECONDS) $(FUZZ_TARGETS)
 
 clean-deps:
 	rm -rf .deps

@@ -14,7 +14,8 @@ if ! cargo fuzz --version >/dev/null 2>&1; then
 fi
 root=$PWD
 corpus=$root/target/fuzz-corpus
-shared=$root/../shared/data/robosuite-lift-iiwa-human
+# The human demonstrations that seed the HDF5 target, where the Makefile's HUMAN_DEMOS finds them.
+shared=${CIQL_HUMAN_DEMOS:-}
 # The fuzz binaries get no rpath (server/build.rs gives one to ciqld only).
 export LD_LIBRARY_PATH="$root/.deps/libtorch/lib:$root/.deps/mujoco/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
 export CIQL_ASSETS="$root/.deps/robosuite/assets"

@@ -78,8 +78,14 @@ enum Command {
         /// At most this many.
         #[arg(long, default_value_t = 50)]
         limit: u32,
+        /// Only these jobs (comma-separated ids), in this order: e.g. two settings on one
+        /// seed side by side in --plot.
+        #[arg(long, value_delimiter = ',')]
+        ids: Vec<i64>,
         /// Draw the listed jobs' learning curves into this PNG (at most 12 jobs): critic and
-        /// actor losses and success against updates, one colour per job.
+        /// actor losses, the diagnostics (Q and the implied reward on the expert and agent
+        /// halves, the policy's log std, gradient norms) and success against updates, one
+        /// colour per job.
         #[arg(long)]
         plot: Option<PathBuf>,
     },
@@ -87,7 +93,9 @@ enum Command {
     Job {
         id: i64,
         /// Draw the job's learning curves into this PNG: critic and actor losses, the terms
-        /// of the critic's objective, screening and re-test success with 95% intervals.
+        /// of the critic's objective, the diagnostics (Q and the implied reward on the expert
+        /// and agent halves, the policy's log std, gradient norms), screening and re-test
+        /// success with 95% intervals.
         #[arg(long)]
         plot: Option<PathBuf>,
     },
@@ -579,8 +587,9 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             datasets::generate(&conn, quality, count, seed, name).await
         }
         Command::Train(a) => jobs::train(&conn, &a).await,
-        Command::Jobs { state, algorithm, dataset, limit, plot } => {
-            jobs::list(&conn, &state, algorithm, dataset, limit, plot.as_deref()).await
+        Command::Jobs { state, algorithm, dataset, limit, ids, plot } => {
+            let filter = jobs::Filter { states: state, algorithm, dataset, limit, ids };
+            jobs::list(&conn, &filter, plot.as_deref()).await
         }
         Command::Job { id, plot } => jobs::show(&conn, id, plot.as_deref()).await,
         Command::Watch { id } => jobs::watch(&conn, id).await,

@@ -209,7 +209,15 @@ pub fn event_json(e: &pb::JobEvent) -> Value {
         ),
         Some(Body::Progress(p)) => {
             let l = p.losses.unwrap_or_default();
-            let losses = json!({ "critic_loss": l.critic_loss, "expert_term": l.expert_term, "value_term": l.value_term, "chi2_term": l.chi2_term, "noise_term": l.noise_term, "actor_loss": l.actor_loss, "alpha_ent": l.alpha_ent });
+            let losses = json!({
+                "critic_loss": l.critic_loss, "expert_term": l.expert_term, "value_term": l.value_term,
+                "chi2_term": l.chi2_term, "noise_term": l.noise_term, "actor_loss": l.actor_loss,
+                "alpha_ent": l.alpha_ent, "critic_grad_norm": l.critic_grad_norm,
+                "actor_grad_norm": l.actor_grad_norm, "q_expert": l.q_expert, "q_agent": l.q_agent,
+                "reward_expert": l.reward_expert, "reward_agent": l.reward_agent, "log_std": l.log_std,
+                "bc_term": l.bc_term, "penalty_term": l.penalty_term,
+                "policy_chi2_term": l.policy_chi2_term,
+            });
             (
                 "progress",
                 json!({ "step": p.step, "updates": p.updates, "losses": losses, "updates_per_sec": p.updates_per_sec, "eta_s": p.eta_s }),

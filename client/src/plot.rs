@@ -410,37 +410,11 @@ fn line_panel(
     x_max: u64,
     series: &[Series],
 ) -> anyhow::Result<()> {
-    let y = padded_range(
-        series.iter().flat_map(|s| s.2.iter().map(|p| p.1)),
-        |d| 0.05 * d.max(1e-6),
-        0.0..1.0,
-    );
-    let mut chart = ChartBuilder::on(area)
-        .caption(title, ("sans-serif", 20))
-        .margin(12)
-        .x_label_area_size(36)
-        .y_label_area_size(70)
-        .build_cartesian_2d(0f64..(x_max.max(1) as f64), y)
-        .map_err(err)?;
-    chart
-        .configure_mesh()
-        .x_desc("updates")
-        .x_label_formatter(&|x| format!("{x:.0}"))
-        .y_desc(y_desc)
-        .draw()
-        .map_err(err)?;
-    for (label, colour, points) in series {
-        let colour = *colour;
-        chart
-            .draw_series(LineSeries::new(points.iter().copied(), colour.stroke_width(2)))
-            .map_err(err)?
-            .label(label.as_str())
-            .legend(move |(x, y)| {
-                PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
-            });
-    }
-    legend(&mut chart)?;
-    Ok(())
+    let solid: Vec<DashedSeries> = series
+        .iter()
+        .map(|(label, colour, points)| (label.clone(), *colour, points.clone(), false))
+        .collect();
+    dashed_panel(area, title, y_desc, x_max, &solid)
 }
 
 /// Learning curves of one or more jobs in one PNG: the critic and actor losses, the named
@@ -449,7 +423,7 @@ fn line_panel(
 /// interval.
 pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Result<()> {
     let one = jobs.len() == 1;
-    let panels = 3;
+    let panels = 3 + DIAGNOSTIC_PANELS;
     render(path, (1200, 360 * panels as u32 + 50), |root| {
         let (top, body) = root.split_vertically(50);
         top.titled(title, ("sans-serif", 26)).map_err(err)?;
@@ -490,6 +464,7 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
             line_panel(&areas[0], "critic loss", "loss", x_max, &critic)?;
             line_panel(&areas[1], "actor loss", "loss", x_max, &actor)?;
         }
+        diagnostic_panels(&areas[2..2 + DIAGNOSTIC_PANELS], jobs, x_max)?;
         let area = &areas[panels - 1];
         let mut chart = ChartBuilder::on(area)
             .caption("success (95% Wilson intervals)", ("sans-serif", 20))
@@ -563,6 +538,100 @@ pub fn learning_curves(path: &Path, jobs: &[Curves], title: &str) -> anyhow::Res
         legend(&mut chart)?;
         Ok(())
     })
+}
+
+/// Panels of [`diagnostic_panels`].
+const DIAGNOSTIC_PANELS: usize = 4;
+
+/// The update's diagnostics against updates, one colour per job: Q on the expert and the
+/// agent half (the agent's dashed), the reward Q implies there, the policy's mean log std,
+/// and the critic's and actor's gradient norms (the actor's dashed).
+fn diagnostic_panels(
+    areas: &[DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>],
+    jobs: &[Curves],
+    x_max: u64,
+) -> anyhow::Result<()> {
+    type Pick = fn(&pb::UpdateLosses) -> f64;
+    type Panel = (&'static str, &'static str, [(&'static str, Option<Pick>); 2]);
+    let panels: [Panel; DIAGNOSTIC_PANELS] = [
+        (
+            "Q(s, a) of the batch's actions",
+            "Q",
+            [("expert", Some(|l| l.q_expert)), ("agent", Some(|l| l.q_agent))],
+        ),
+        (
+            "implied reward r = Q(s, a) - gamma V(s')",
+            "r",
+            [("expert", Some(|l| l.reward_expert)), ("agent", Some(|l| l.reward_agent))],
+        ),
+        ("the policy's mean log std", "log std", [("log std", Some(|l| l.log_std)), ("", None)]),
+        (
+            "gradient norms",
+            "L2 norm",
+            [("critic", Some(|l| l.critic_grad_norm)), ("actor", Some(|l| l.actor_grad_norm))],
+        ),
+    ];
+    let one = jobs.len() == 1;
+    for (area, (title, y_desc, picks)) in areas.iter().zip(panels) {
+        let mut series: Vec<DashedSeries> = Vec::new();
+        for (i, c) in jobs.iter().enumerate() {
+            for (k, (what, pick)) in picks.iter().enumerate() {
+                let Some(pick) = pick else { continue };
+                let points = c.losses.iter().map(|(s, l)| (*s as f64, pick(l))).collect();
+                let label = if one { (*what).to_owned() } else { format!("{} {what}", c.name) };
+                let colour = series_colour(if one { k } else { i });
+                series.push((label, colour, points, k == 1));
+            }
+        }
+        dashed_panel(area, title, y_desc, x_max, &series)?;
+    }
+    Ok(())
+}
+
+/// A [`Series`] and whether its line is dashed.
+type DashedSeries = (String, RGBColor, Vec<(f64, f64)>, bool);
+
+/// [`line_panel`] with some lines dashed (the fourth element).
+fn dashed_panel(
+    area: &DrawingArea<BitMapBackend<'_>, plotters::coord::Shift>,
+    title: &str,
+    y_desc: &str,
+    x_max: u64,
+    series: &[DashedSeries],
+) -> anyhow::Result<()> {
+    let y = padded_range(
+        series.iter().flat_map(|s| s.2.iter().map(|p| p.1)),
+        |d| 0.05 * d.max(1e-6),
+        0.0..1.0,
+    );
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 20))
+        .margin(12)
+        .x_label_area_size(36)
+        .y_label_area_size(70)
+        .build_cartesian_2d(0f64..(x_max.max(1) as f64), y)
+        .map_err(err)?;
+    chart
+        .configure_mesh()
+        .x_desc("updates")
+        .x_label_formatter(&|x| format!("{x:.0}"))
+        .y_desc(y_desc)
+        .draw()
+        .map_err(err)?;
+    for (label, colour, points, dashed) in series {
+        let style = colour.stroke_width(2);
+        let drawn = if *dashed {
+            chart.draw_series(DashedLineSeries::new(points.iter().copied(), 6, 4, style))
+        } else {
+            chart.draw_series(LineSeries::new(points.iter().copied(), style))
+        };
+        let colour = *colour;
+        drawn.map_err(err)?.label(label.as_str()).legend(move |(x, y)| {
+            PathElement::new(vec![(x, y), (x + 20, y)], colour.stroke_width(2))
+        });
+    }
+    legend(&mut chart)?;
+    Ok(())
 }
 
 /// One panel per job of a sweep (its cell and seed in the panel's title): screening lift
@@ -729,10 +798,16 @@ mod tests {
         assert_eq!((c.screenings.len(), c.tests.len(), c.last_step()), (2, 1, 1000));
         let dir = tempfile::tempdir().unwrap();
         learning_curves(&dir.path().join("one.png"), std::slice::from_ref(&c), "job 1").unwrap();
-        assert_eq!(png_size(&dir.path().join("one.png")), (1200, 3 * 360 + 50));
+        assert_eq!(
+            png_size(&dir.path().join("one.png")),
+            (1200, (3 + DIAGNOSTIC_PANELS as u32) * 360 + 50)
+        );
         let other = Curves { name: "job-2".into(), ..c.clone() };
         learning_curves(&dir.path().join("two.png"), &[c.clone(), other.clone()], "jobs").unwrap();
-        assert_eq!(png_size(&dir.path().join("two.png")), (1200, 3 * 360 + 50));
+        assert_eq!(
+            png_size(&dir.path().join("two.png")),
+            (1200, (3 + DIAGNOSTIC_PANELS as u32) * 360 + 50)
+        );
         // Five cells: a grid of 3 x 2 panels.
         let cells = vec![c.clone(), other, c.clone(), c.clone(), Curves::default()];
         success_by_cell(&dir.path().join("cells.png"), &cells, "sweep").unwrap();

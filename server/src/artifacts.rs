@@ -205,7 +205,7 @@ impl Artifacts {
     }
 
     /// Before a job runs here: its local folder becomes the bucket's copy (whatever an
-    /// earlier attempt on this machine left is replaced). Returns what the bucket holds.
+    /// earlier attempt in this folder left is replaced). Returns what the bucket holds.
     /// Nothing to do for a folder.
     pub fn fetch_job(&self, id: i64) -> Result<Published> {
         let Some(bucket) = &self.bucket else { return Ok(Published::default()) };

@@ -127,25 +127,43 @@ fn job_rows(jobs: &[pb::Job]) -> Vec<Vec<String>> {
         .collect()
 }
 
-pub async fn list(
-    conn: &Conn,
-    states: &[String],
-    algorithm: Option<String>,
-    dataset: Option<i64>,
-    limit: u32,
-    plot: Option<&Path>,
-) -> anyhow::Result<ExitCode> {
-    let states = states
+/// Which jobs `ciql jobs` lists.
+pub struct Filter {
+    pub states: Vec<String>,
+    pub algorithm: Option<String>,
+    pub dataset: Option<i64>,
+    pub limit: u32,
+    /// Only these jobs, in this order (the other filters then apply to them).
+    pub ids: Vec<i64>,
+}
+
+pub async fn list(conn: &Conn, f: &Filter, plot: Option<&Path>) -> anyhow::Result<ExitCode> {
+    let states = f
+        .states
         .iter()
         .map(|s| state_from_name(s).map(i32::from))
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let request = pb::ListJobsRequest {
-        states,
-        algorithm: algorithm.unwrap_or_default(),
-        dataset_id: dataset.unwrap_or(0),
-        limit,
+    let jobs = if f.ids.is_empty() {
+        let request = pb::ListJobsRequest {
+            states,
+            algorithm: f.algorithm.clone().unwrap_or_default(),
+            dataset_id: f.dataset.unwrap_or(0),
+            limit: f.limit,
+        };
+        client(conn).list(conn.request(request)?).await?.into_inner().jobs
+    } else {
+        let mut jobs = Vec::with_capacity(f.ids.len());
+        for &id in &f.ids {
+            let j = client(conn).get(conn.request(pb::GetJobRequest { id })?).await?.into_inner();
+            let wanted = (states.is_empty() || states.contains(&j.state))
+                && f.algorithm.as_ref().is_none_or(|a| *a == j.algorithm)
+                && f.dataset.is_none_or(|d| j.dataset_ids.contains(&d));
+            if wanted {
+                jobs.push(j);
+            }
+        }
+        jobs
     };
-    let jobs = client(conn).list(conn.request(request)?).await?.into_inner().jobs;
     if let Some(path) = plot {
         if jobs.len() > MAX_PLOTTED_JOBS {
             anyhow::bail!(
@@ -343,9 +361,14 @@ pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
                 bar.set_position(p.step);
                 let l = p.losses.unwrap_or_default();
                 let line = format!(
-                    "critic {:.3} actor {:.3} | {:.0} updates/s, {} left | success {last_success}",
+                    "critic {:.3} actor {:.3} | Q {:.1}/{:.1} r {:.2}/{:.2} log std {:.2} (expert/agent) | {:.0} updates/s, {} left | success {last_success}",
                     l.critic_loss,
                     l.actor_loss,
+                    l.q_expert,
+                    l.q_agent,
+                    l.reward_expert,
+                    l.reward_agent,
+                    l.log_std,
                     p.updates_per_sec,
                     output::duration(p.eta_s)
                 );

@@ -1,4 +1,4 @@
-//! The reports of a sweep (../shared/ref/CIQL.md: Table I, Figure 4, the alignment figure,
+//! The reports of a sweep (docs/method.md section 12: Table I, Figure 4, the alignment figure,
 //! completion time and table touches), aggregated over the jobs that succeeded. [`gather`]
 //! reads what the finished jobs left (their re-tested best, and the returns their policies
 //! recover over their own demonstrations); the rest is pure: tables and markdown.

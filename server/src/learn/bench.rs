@@ -1,6 +1,6 @@
 //! `ciqld bench update`: updates per second of one full CIQL-A update (critic, actor,
-//! target) on random batches of the Lift sizes, for timing beside
-//! ../shared/bench/torch_ciql_update.py with the same batch, width and threads.
+//! target) on random batches of the Lift sizes, for timing beside an eager PyTorch script
+//! of the same update with the same batch, width and threads (docs/study.md).
 //! `ciqld bench train`: a real training run's loop, evaluation included.
 use std::time::Instant;
 

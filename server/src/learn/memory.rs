@@ -4,8 +4,8 @@
 //!
 //! With the `mimalloc` feature (the default) mimalloc replaces malloc for the whole process
 //! (libmimalloc-sys's `override`: libtorch's C++ allocations included). Measured with
-//! `ciqld bench update --batch 256 --hidden 256 --threads 1 --precision bf16` on the 2-core
-//! reference machine: glibc 140-159 updates/s, glibc with the thresholds below the same,
+//! `ciqld bench update --batch 256 --hidden 256 --threads 1 --precision bf16` on 2 cores of
+//! an x86-64 CPU with AMX-BF16: glibc 140-159 updates/s, glibc with the thresholds below the same,
 //! mimalloc (LD_PRELOAD of Debian's libmimalloc 2.0, same run) 165-176; perf had shown 13%
 //! of the time in glibc's malloc, free and malloc_consolidate.
 //!

@@ -1,5 +1,5 @@
 //! The critic objectives of the four learners and the shared actor objective, each written
-//! once, term by term, in the paper's order (../shared/ref/CIQL.md). Inputs are batches of
+//! once, term by term, in the paper's order (docs/method.md). Inputs are batches of
 //! equal size from the expert set E and the agent's own experience P:
 //!
 //! - `q_*`: Q(s, a) of the batch's own actions (gradient flows to the critic);

@@ -1,5 +1,5 @@
-//! How a run chooses the checkpoint it serves, as the authors' runs did (../shared/ref/
-//! CIQL.md, "What the authors' runs did"): screening scores rank checkpoints during
+//! How a run chooses the checkpoint it serves, as the authors' runs did (docs/method.md,
+//! section 10): screening scores rank checkpoints during
 //! training, the best few are kept on disk, and at the end each kept one and the last are
 //! re-tested on held-out episodes. A screening score is the maximum of many noisy 10-episode
 //! draws, so it overstates its checkpoint; the re-test, on other episodes, does not.

@@ -4,7 +4,7 @@
 //! actuators' control ranges (robosuite `Robotiq140Gripper.format_action`, `grip_action`).
 
 /// Target increment per physics step in robosuite 1.2.0, the version the human data were
-/// recorded with (1.5.2 uses 0.2; see ../shared/ref/LIFT-ENV.md).
+/// recorded with (1.5.2 uses 0.2; see docs/method.md, section 8).
 pub const SPEED_ROBOSUITE_1_2: f64 = 0.01;
 
 /// The gripper's command state, which MuJoCo's state vector does not hold.

@@ -1,5 +1,5 @@
 //! The Lift task (robosuite `Lift`, reward shaping on, reward scale 1): lift the cube 4 cm
-//! above the table. Facts: ../shared/ref/LIFT-ENV.md.
+//! above the table. Facts: docs/method.md, section 8.
 use std::sync::Arc;
 
 use mujoco_rs::prelude::*;

@@ -1,6 +1,6 @@
 //! OSC_POSE, the operational-space pose controller the human data were recorded with
-//! (robosuite 1.2 `OperationalSpaceController`, numbers from the recorded `env_args` and
-//! ../shared/ref/LIFT-ENV.md). Pure math on one [`ArmState`]; reading MuJoCo is the caller's job.
+//! (robosuite 1.2 `OperationalSpaceController`, numbers from the recorded `env_args`; the
+//! task's facts in docs/method.md, section 8). Pure math on one [`ArmState`]; reading MuJoCo is the caller's job.
 //!
 //! Per action, [`Osc::set_goal`] turns the 6 delta numbers into a goal pose; per physics step,
 //! [`Osc::torques`] maps the pose error through the task-space inertia, position and

@@ -1,7 +1,7 @@
 //! Parity with recorded robosuite data: does our environment see what robosuite saw
 //! (observations from recorded MuJoCo states), and does our controller move the arm as
 //! robosuite's did (recorded actions replayed open loop from the first recorded state)?
-//! Run by `ciqld env parity` and by the tests on ../shared's human demonstrations.
+//! Run by `ciqld env parity` and by the tests on the human Lift demonstrations.
 use std::collections::BTreeMap;
 use std::path::Path;
 use std::sync::Arc;

@@ -165,7 +165,7 @@ impl Renderer {
             .build(model)
             .map_err(|e| {
                 Error::FailedPrecondition(format!(
-                    "rendering is not available on this machine: no EGL device opened an \
+                    "rendering is not available on this host: no EGL device opened an \
                      OpenGL context ({e}); install Debian's libegl1, libegl-mesa0 and \
                      libgl1-mesa-dri (Mesa's software renderer needs no GPU)"
                 ))
