@@ -47,12 +47,14 @@ fn a_few_hundred_updates_stay_finite_and_checkpoints_reload_to_identical_actions
         let dir = out.path().join(algorithm.name());
         let mut updates_seen = 0;
         let outcome = train::train(
-            &compiled,
-            &demos,
-            &config,
-            Compute { device: tch::Device::Cpu, threads: 1 },
-            &dir,
-            false,
+            train::Run {
+                compiled: &compiled,
+                demos: &demos,
+                config: &config,
+                compute: Compute { device: tch::Device::Cpu, threads: 1 },
+                out: &dir,
+                resume: false,
+            },
             |p| {
                 if let Progress::Update { metrics, .. } = p {
                     updates_seen += 1;
@@ -121,12 +123,14 @@ fn cancelling_stops_at_the_next_update() {
     };
     let out = tempfile::tempdir().unwrap();
     let outcome = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        out.path(),
-        false,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: out.path(),
+            resume: false,
+        },
         |p| !matches!(p, Progress::Update { step: 25, .. }),
     )
     .unwrap();
@@ -163,12 +167,14 @@ fn patience_ends_the_updates_and_a_run_resumed_after_it_only_re_tests() {
     let mut seen = Vec::new();
     // Stopped at its first re-test: saved where the updates ended, with no test done.
     let cut = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        out.path(),
-        false,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: out.path(),
+            resume: false,
+        },
         |p| {
             match p {
                 Progress::Update { .. } | Progress::Testing => {}
@@ -188,12 +194,14 @@ fn patience_ends_the_updates_and_a_run_resumed_after_it_only_re_tests() {
     // Resumed, it runs no update: it re-tests the kept checkpoints and the last, at 40.
     let mut updates_after = 0;
     let resumed = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        out.path(),
-        true,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: out.path(),
+            resume: true,
+        },
         |p| {
             updates_after += usize::from(matches!(p, Progress::Update { .. }));
             true
@@ -234,33 +242,39 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     };
     let (straight, stopped) = (tempfile::tempdir().unwrap(), tempfile::tempdir().unwrap());
     let a = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        straight.path(),
-        false,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: straight.path(),
+            resume: false,
+        },
         |_| true,
     )
     .unwrap();
     let cut = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        stopped.path(),
-        false,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: stopped.path(),
+            resume: false,
+        },
         |p| !matches!(p, Progress::Update { step: 33, .. }),
     )
     .unwrap();
     assert!(cut.cancelled && cut.updates == 33);
     let b = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        stopped.path(),
-        true,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: stopped.path(),
+            resume: true,
+        },
         |_| true,
     )
     .unwrap();
@@ -291,12 +305,14 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     let retest = tempfile::tempdir().unwrap();
     let mut tested = 0;
     let cut = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        retest.path(),
-        false,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: retest.path(),
+            resume: false,
+        },
         |p| {
             tested += usize::from(matches!(p, Progress::Tested(_)));
             !(tested == 1 && matches!(p, Progress::Testing))
@@ -307,12 +323,14 @@ fn a_run_stopped_and_resumed_ends_bit_identical_to_one_run_straight() {
     assert_eq!(train::saved_run_step(retest.path()), Some(60));
     let mut updates_after = 0;
     let c = train::train(
-        &compiled,
-        &demos,
-        &config,
-        Compute { device: tch::Device::Cpu, threads: 1 },
-        retest.path(),
-        true,
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: Compute { device: tch::Device::Cpu, threads: 1 },
+            out: retest.path(),
+            resume: true,
+        },
         |p| {
             updates_after += usize::from(matches!(p, Progress::Update { .. }));
             true
@@ -360,7 +378,18 @@ fn ciqld_eval_writes_one_playable_video_per_episode_in_which_the_arm_moves() {
     };
     let run = out.path().join("run");
     let compute = Compute { device: tch::Device::Cpu, threads: 1 };
-    train::train(&compiled, &demos, &config, compute, &run, false, |_| true).unwrap();
+    train::train(
+        train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute,
+            out: &run,
+            resume: false,
+        },
+        |_| true,
+    )
+    .unwrap();
 
     let videos = out.path().join("videos");
     let eval = std::process::Command::new(env!("CARGO_BIN_EXE_ciqld"))

@@ -232,12 +232,14 @@ pub fn run(args: &TrainArgs) -> anyhow::Result<()> {
         if config.overlap { "stepping beside them" } else { "stepping between them" }
     );
     let outcome = learn_train::train(
-        &compiled,
-        &demos,
-        &config,
-        learn_train::Compute { device, threads },
-        &args.out,
-        args.resume,
+        learn_train::Run {
+            compiled: &compiled,
+            demos: &demos,
+            config: &config,
+            compute: learn_train::Compute { device, threads },
+            out: &args.out,
+            resume: args.resume,
+        },
         |progress| {
             let keep = match progress {
                 learn_train::Progress::Update { step, .. } => step % 100 == 0,

@@ -570,12 +570,14 @@ async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
         let first = resumed_from_step;
         let mut best_screened = job2.best_success;
         let outcome = train::train(
-            &compiled,
-            &demos,
-            &config,
-            train::Compute { device, threads },
-            &out2,
-            true,
+            train::Run {
+                compiled: &compiled,
+                demos: &demos,
+                config: &config,
+                compute: train::Compute { device, threads },
+                out: &out2,
+                resume: true,
+            },
             |progress| {
                 let keep_going = || {
                     !(claim2.cancel.load(Ordering::SeqCst)

@@ -112,12 +112,14 @@ pub fn train(
         (None, None, None, None, None);
     let mut screening = std::time::Duration::ZERO;
     let outcome = super::train::train(
-        compiled,
-        demos,
-        &config,
-        Compute { device, threads },
-        out.path(),
-        false,
+        super::train::Run {
+            compiled,
+            demos,
+            config: &config,
+            compute: Compute { device, threads },
+            out: out.path(),
+            resume: false,
+        },
         |progress| {
             let now = Instant::now();
             match progress {

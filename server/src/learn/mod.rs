@@ -23,7 +23,9 @@ pub mod adam;
 pub mod bench;
 pub mod buffer;
 pub mod checkpoint;
+mod collect;
 pub mod confidence;
+pub mod config;
 pub mod evaluate;
 pub mod learner;
 pub mod memory;
@@ -33,6 +35,7 @@ pub mod overrides;
 pub mod precision;
 pub mod protocol;
 pub mod reward;
+mod run_state;
 pub mod train;
 
 /// A device by name: `cpu`, `cuda` or `cuda:N` (CUDA only where libtorch sees a GPU).

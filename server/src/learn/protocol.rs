@@ -7,7 +7,13 @@ use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
-use super::evaluate::Evaluation;
+use super::checkpoint;
+use super::config::TrainConfig;
+use super::evaluate::{Evaluation, evaluate_until};
+use super::train::TrainOutcome;
+use crate::error::Result;
+use crate::sim::registry::CompiledEnv;
+use tch::Device;
 
 /// First episode seed of the screening evaluations (the same episodes every time), far from
 /// the training episodes' seeds (`seed * 1 000 003 + k`) and from the test's.
@@ -102,6 +108,94 @@ pub fn best_test(tests: &[Test]) -> Option<&Test> {
             std::cmp::Reverse(b.step),
         ))
     })
+}
+
+/// Re-tests each kept checkpoint (oldest first) and the last, skipping those `outcome`
+/// already holds; `report` is given each test once `outcome` holds it. False when `stop` or
+/// `report` asked to stop.
+pub(crate) fn run_tests(
+    compiled: &CompiledEnv,
+    config: &TrainConfig,
+    out: &Path,
+    outcome: &mut TrainOutcome,
+    threads: usize,
+    stop: &dyn Fn() -> bool,
+    report: &mut dyn FnMut(&Test, &TrainOutcome) -> Result<bool>,
+) -> Result<bool> {
+    if config.test_episodes == 0 {
+        return Ok(true);
+    }
+    let mut todo: Vec<(usize, bool)> = outcome
+        .kept
+        .iter()
+        .filter(|(s, _)| *s != outcome.updates)
+        .map(|(s, _)| (*s, false))
+        .collect();
+    todo.sort_unstable();
+    todo.push((outcome.updates, true));
+    // One observation row per episode: no libtorch team (see the screening).
+    tch::set_num_threads(1);
+    for (step, last) in todo {
+        if outcome.tests.iter().any(|t| t.step == step && t.last == last) {
+            continue;
+        }
+        let dir = if last { out.join("last") } else { screened_dir(out, step) };
+        let (learner, _) = checkpoint::load(&dir, Device::Cpu)?;
+        let policy = learner.policy();
+        let mut seeds = Vec::with_capacity(config.test_seeds);
+        for s in 0..config.test_seeds {
+            match evaluate_until(
+                &policy,
+                compiled,
+                config.test_episodes,
+                config.test_horizon,
+                test_seed_base(s),
+                threads,
+                stop,
+            ) {
+                Ok(e) => seeds.push(e),
+                Err(crate::error::Error::Cancelled) => return Ok(false),
+                Err(e) => return Err(e),
+            }
+        }
+        let test = Test { step, last, evaluation: Evaluation::pooled(&seeds), seeds };
+        outcome.tests.push(test.clone());
+        if !report(&test, outcome)? {
+            return Ok(false);
+        }
+    }
+    Ok(true)
+}
+
+/// Writes `out/best`: the best re-tested checkpoint, or without a re-test the best screened
+/// one (else the last); returns its update.
+pub(crate) fn choose_best(out: &Path, outcome: &mut TrainOutcome) -> Result<usize> {
+    let (step, last, rate, tested) = match best_test(&outcome.tests) {
+        Some(t) => (t.step, t.last, Some(t.evaluation.grasp_success_rate), Some(t.evaluation)),
+        None => match outcome.kept.first() {
+            Some((step, e)) => (*step, *step == outcome.updates, Some(e.grasp_success_rate), None),
+            None => (outcome.updates, true, None, None),
+        },
+    };
+    let source = if last { out.join("last") } else { screened_dir(out, step) };
+    let best = checkpoint::copy_as(&source, &out.join("best"), |m| {
+        m.success_rate = rate;
+        m.tested = tested;
+    })?;
+    outcome.checkpoints.insert(0, ("best", best));
+    // The last checkpoint's manifest carries its own re-test.
+    if let Some(t) = outcome.tests.iter().find(|t| t.last) {
+        let e = t.evaluation;
+        let last = checkpoint::annotate(&out.join("last"), |m| {
+            m.success_rate = Some(e.grasp_success_rate);
+            m.tested = Some(e);
+        })?;
+        outcome.checkpoints.retain(|(kind, _)| *kind != "last");
+        outcome.checkpoints.push(("last", last));
+    }
+    outcome.best_step = Some(step);
+    outcome.best_grasp_success_rate = rate;
+    Ok(step)
 }
 
 #[cfg(test)]
