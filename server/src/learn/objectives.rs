@@ -8,8 +8,12 @@
 //! - `w`: the expert transitions' confidence; `lambda` the confidence prior (see below).
 //!
 //! Minimising the returned loss maximises the paper's J. chi-square phi, sigma = 0.5.
+use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
-use tch::Tensor;
+use tch::{Device, Kind, Tensor};
+
+use super::learner::Batch;
+use super::nets::{Critic, Params};
 
 /// sigma of the chi-square divergence phi(x) = x - x^2 / (4 sigma) (IQ-Learn's choice).
 pub const CHI2_SIGMA: f64 = 0.5;
@@ -220,6 +224,61 @@ pub fn actor_loss(
         Algorithm::IqLearn => ((inside_expert + inside_agent) / 2.0).mean(tch::Kind::Float),
         _ => ((inside_expert * (w / lambda) + inside_agent) / 2.0).mean(tch::Kind::Float),
     }
+}
+
+/// V(s) = min over the Q networks of Q(s, a') - alpha_ent log pi(a'|s), from each network's
+/// [Q(s, a), Q(s, a')] pair (one network: its own Q).
+pub fn value_at_policy(qs: &[Vec<Tensor>], log_prob: &Tensor, alpha: f64) -> Tensor {
+    let q_at_policy = qs.iter().map(|pair| pair[1].shallow_clone()).reduce(|a, b| a.minimum(&b));
+    q_at_policy.expect("at least one Q network") - log_prob * alpha
+}
+
+/// The confidence-weighted behaviour-cloning term on the expert half:
+/// mean_E(w |tanh(mu(s)) - a|^2), the squared distance summed over the action's numbers.
+/// `mean` is mu(s) before tanh [B, A], `act` the demonstrated actions [B, A], `w` [B, 1].
+pub fn bc_term(mean: &Tensor, act: &Tensor, w: &Tensor) -> Tensor {
+    let distance = (mean.tanh() - act).square().sum_dim_intlist(-1, true, Kind::Float);
+    (distance * w).mean(Kind::Float)
+}
+
+/// The gradient penalty on the critic, E[(|grad_x Q(x)|_2 - 1)^2] at x = u x_E + (1 - u) x_P,
+/// x = (s, a), the expert and agent rows paired and u [B, 1] uniform in [0, 1]; each Q
+/// network penalised, summed. Float32 weights (its double backward reaches the critic's
+/// parameters); `normalise` maps raw observations to what the critic reads.
+pub fn gradient_penalty(
+    critic: &Critic,
+    params: &Params,
+    expert: &Batch,
+    agent: &Batch,
+    u: &Tensor,
+    normalise: impl Fn(&Tensor) -> Tensor,
+) -> Tensor {
+    let mix = |e: &Tensor, p: &Tensor| (e * u + p * (u.ones_like() - u)).detach();
+    let obs = normalise(&mix(&expert.obs, &agent.obs)).detach().set_requires_grad(true);
+    let act = mix(&expert.act, &agent.act).set_requires_grad(true);
+    let w = params.weights(Kind::Float);
+    let per_net = critic.each_at(&w, &obs, &[&act]);
+    let mut total: Option<Tensor> = None;
+    for q in per_net {
+        let q = q[0].sum(Kind::Float);
+        let grads = Tensor::run_backward(&[&q], &[&obs, &act], true, true);
+        let norm = (grads[0].square().sum_dim_intlist(-1, true, Kind::Float)
+            + grads[1].square().sum_dim_intlist(-1, true, Kind::Float))
+        .sqrt();
+        let term = (norm - 1.0).square().mean(Kind::Float);
+        total = Some(match total {
+            None => term,
+            Some(t) => t + term,
+        });
+    }
+    total.expect("at least one Q network")
+}
+
+/// `n` numbers uniform in [0, 1) from `rng`, as a column [n, 1] on `device`.
+pub fn uniform(rng: &mut ChaCha8Rng, n: i64, device: Device) -> Tensor {
+    use rand::Rng;
+    let values: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();
+    Tensor::from_slice(&values).reshape([n, 1]).to_device(device)
 }
 
 #[cfg(test)]

@@ -7,283 +7,21 @@ use serde::{Deserialize, Serialize};
 use tch::nn;
 use tch::{Device, Kind, Tensor};
 
+mod config;
+mod policy;
+
+pub use config::{FilterForm, Init, LearnerConfig, PRESETS};
+use policy::Acting;
+pub use policy::{ObsNorm, Policy};
+
 use super::adam::Adam;
 use super::nets::{Actor, Critic, Params, Registry, Sample, standard_normal};
 use super::objectives::{
-    Algorithm, Chi2Weighting, CriticBatch, actor_loss, critic_loss, policy_chi2_term,
+    Algorithm, CriticBatch, actor_loss, critic_loss, policy_chi2_term, uniform,
 };
+pub use super::objectives::{bc_term, gradient_penalty, value_at_policy};
 use super::precision::Precision;
 use crate::error::{Error, Result};
-
-/// Learner settings. Defaults: the paper's objectives and temperature with a smaller batch
-/// and faster learning rates, measured to reach the paper's success on the human Lift data
-/// sooner (see [`LearnerConfig::new`]); [`LearnerConfig::paper`] holds the paper's runs and
-/// [`LearnerConfig::iq_learn`] IQ-Learn's own MuJoCo settings.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct LearnerConfig {
-    pub algorithm: Algorithm,
-    /// Hidden layer widths of the actor and the critic. Default [256, 256].
-    pub hidden: Vec<i64>,
-    /// Transitions per batch, expert and agent each. Default 256.
-    pub batch: usize,
-    /// Critic learning rate (Adam). Default 3e-5.
-    pub critic_lr: f64,
-    /// Actor learning rate (Adam). Default 3e-5.
-    pub actor_lr: f64,
-    /// Discount. Default 0.99.
-    pub gamma: f64,
-    /// Soft target update rate per update. Default 0.005.
-    pub tau: f64,
-    /// Entropy temperature alpha_ent (initial value when learned). Default 1e-3.
-    pub alpha_ent: f64,
-    /// Learn the temperature toward entropy -|A| (SAC); default false (fixed, as the paper).
-    pub learn_temperature: bool,
-    /// Two Q networks, minimum of both; default false (one, as the paper).
-    pub twin_critic: bool,
-    /// Bounds of the actor's log standard deviation. Default [-5, 2].
-    pub log_std_bounds: [f64; 2],
-    /// CIQL-A's floor on lambda = mean confidence. Default 0.1.
-    pub lambda_min: f64,
-    /// How the networks' weights start. Default orthogonal with zero biases (the authors'
-    /// runs); absent from settings stored before it existed, which ran libtorch's default.
-    #[serde(default = "Init::legacy")]
-    pub init: Init,
-    /// CIQL-E's chi-square term (and IQ-Learn(filter)'s, the same code path). Default
-    /// squared (the authors' runs); absent from older settings, which ran linear.
-    #[serde(default = "Chi2Weighting::legacy")]
-    pub ciqle_chi2: Chi2Weighting,
-    /// IQ-Learn(filter)'s weights and lambda. Default authors; absent from older settings,
-    /// which ran binary.
-    #[serde(default = "FilterForm::legacy")]
-    pub filter: FilterForm,
-    /// The levers against the late collapse (docs/study.md); each off by default, and absent
-    /// from settings stored before they existed, which ran without them.
-    /// Rate of a Polyak-averaged copy of the actor per actor step; 0: none. With it, the
-    /// policy that is evaluated and served is the average ([`Learner::policy`]).
-    #[serde(default)]
-    pub actor_polyak: f64,
-    /// The actor (and a learned temperature) steps once every `actor_every` updates.
-    #[serde(default = "one_update")]
-    pub actor_every: usize,
-    /// beta of the confidence-weighted behaviour-cloning term on the actor (TD3+BC's form,
-    /// [`bc_term`]); 0: none.
-    #[serde(default)]
-    pub bc_weight: f64,
-    /// lambda of the gradient penalty on the critic ([`gradient_penalty`]); 0: none.
-    #[serde(default)]
-    pub grad_penalty: f64,
-    /// Weight of the chi-square term at the current policy's actions
-    /// ([`super::objectives::policy_chi2_term`]); 0: none.
-    #[serde(default)]
-    pub policy_chi2: f64,
-    /// Q = B tanh(q / B), B = 1 / (1 - gamma) ([`Critic::bounded`]).
-    #[serde(default)]
-    pub bounded_q: bool,
-    /// Observations normalised by the expert set's mean and standard deviation ([`ObsNorm`]).
-    #[serde(default)]
-    pub obs_norm: bool,
-}
-
-fn one_update() -> usize {
-    1
-}
-
-/// Initial weights of every linear layer.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum Init {
-    /// Orthogonal weights (gain 1), zero biases: the authors' runs. The critic's first layer,
-    /// split into state and action columns, is one orthogonal matrix over both.
-    Orthogonal,
-    /// libtorch's `nn::linear` default: Kaiming-uniform weights, uniform biases in
-    /// +-1/sqrt(fan_in).
-    TorchDefault,
-}
-
-/// IQ-Learn(filter)'s weights and prior.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "kebab-case")]
-pub enum FilterForm {
-    /// The authors' runs: lambda = 1; w = 0 beyond theta_n, 1 within, and the actuator
-    /// stage's weight kept (1.5 while grasping, not clipped to 1).
-    Authors,
-    /// w = 1 wherever the confidence is above 0, else 0; lambda = mean w (ciql before the
-    /// authors' runs were read).
-    Binary,
-}
-
-impl Init {
-    fn legacy() -> Self {
-        Self::TorchDefault
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Orthogonal => "orthogonal",
-            Self::TorchDefault => "torch-default",
-        }
-    }
-
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "orthogonal" => Ok(Self::Orthogonal),
-            "torch-default" => Ok(Self::TorchDefault),
-            other => Err(Error::invalid(
-                "init",
-                format!("{} is not one of orthogonal, torch-default", crate::error::quote(other)),
-            )),
-        }
-    }
-}
-
-impl FilterForm {
-    fn legacy() -> Self {
-        Self::Binary
-    }
-
-    pub fn name(self) -> &'static str {
-        match self {
-            Self::Authors => "authors",
-            Self::Binary => "binary",
-        }
-    }
-
-    pub fn parse(s: &str) -> Result<Self> {
-        match s {
-            "authors" => Ok(Self::Authors),
-            "binary" => Ok(Self::Binary),
-            other => Err(Error::invalid(
-                "filter",
-                format!("{} is not one of authors, binary", crate::error::quote(other)),
-            )),
-        }
-    }
-
-    /// The hard weight of a transition whose confidence is `w`.
-    pub fn hard_weight(self, w: f64) -> f64 {
-        match self {
-            Self::Authors if w > 1.0 => w,
-            _ if w > 0.0 => 1.0,
-            _ => 0.0,
-        }
-    }
-}
-
-/// The named presets, as [`LearnerConfig::preset`] takes them.
-pub const PRESETS: [&str; 3] = ["default", "paper", "iq-learn"];
-
-impl LearnerConfig {
-    /// The default preset: batch 256 + 256, critic and actor lr 3e-5, alpha_ent 1e-3. On
-    /// the shared human Better(30) data (CIQL-A, seed 0) it grasped in 7 of 10 evaluation
-    /// episodes after 30 000 updates, where IQ-Learn's MuJoCo settings ([`Self::iq_learn`])
-    /// grasped in none after 60 000 and their critic's Bellman residual grew (chi-square
-    /// term 15); the paper's runs ([`Self::paper`]) take 500 000 updates at lr 5e-6.
-    pub fn new(algorithm: Algorithm) -> Self {
-        Self {
-            algorithm,
-            hidden: vec![256, 256],
-            batch: 256,
-            critic_lr: 3e-5,
-            actor_lr: 3e-5,
-            gamma: 0.99,
-            tau: 0.005,
-            alpha_ent: 1e-3,
-            learn_temperature: false,
-            twin_critic: false,
-            log_std_bounds: [-5.0, 2.0],
-            lambda_min: 0.1,
-            init: Init::Orthogonal,
-            ciqle_chi2: Chi2Weighting::Squared,
-            filter: FilterForm::Authors,
-            actor_polyak: 0.0,
-            actor_every: 1,
-            bc_weight: 0.0,
-            grad_penalty: 0.0,
-            policy_chi2: 0.0,
-            bounded_q: false,
-            obs_norm: false,
-        }
-    }
-
-    /// The paper's runs: batch 1024 + 1024, both learning rates 5e-6, alpha_ent 1e-3, one Q
-    /// network, orthogonal initialisation, the squared CIQL-E term, the authors' filter.
-    pub fn paper(algorithm: Algorithm) -> Self {
-        Self {
-            batch: 1024,
-            critic_lr: 5e-6,
-            actor_lr: 5e-6,
-            alpha_ent: 1e-3,
-            ..Self::new(algorithm)
-        }
-    }
-
-    /// IQ-Learn's own MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha_ent 1e-2.
-    pub fn iq_learn(algorithm: Algorithm) -> Self {
-        Self {
-            batch: 256,
-            critic_lr: 3e-4,
-            actor_lr: 3e-5,
-            alpha_ent: 1e-2,
-            ..Self::new(algorithm)
-        }
-    }
-
-    /// A preset by name (one of [`PRESETS`]; empty means `default`).
-    pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
-        match name {
-            "" | "default" => Ok(Self::new(algorithm)),
-            "paper" => Ok(Self::paper(algorithm)),
-            "iq-learn" => Ok(Self::iq_learn(algorithm)),
-            other => Err(Error::invalid(
-                "preset",
-                format!("{} is not one of {}", crate::error::quote(other), PRESETS.join(", ")),
-            )),
-        }
-    }
-
-    /// Checks every setting against its bound in [`crate::bounds::train`].
-    pub fn validate(&self) -> Result<()> {
-        use crate::bounds::train as b;
-        b::BATCH.check(self.batch)?;
-        b::HIDDEN_LAYERS.check(self.hidden.len())?;
-        for (i, &h) in self.hidden.iter().enumerate() {
-            b::HIDDEN_WIDTH.check_as(&format!("hidden[{i}]"), h)?;
-        }
-        b::CRITIC_LR.check(self.critic_lr)?;
-        b::ACTOR_LR.check(self.actor_lr)?;
-        b::ALPHA_ENT.check(self.alpha_ent)?;
-        b::GAMMA.check(self.gamma)?;
-        b::TAU.check(self.tau)?;
-        b::LAMBDA_MIN.check(self.lambda_min)?;
-        b::ACTOR_POLYAK.check(self.actor_polyak)?;
-        b::ACTOR_EVERY.check(self.actor_every)?;
-        b::BC_WEIGHT.check(self.bc_weight)?;
-        b::GRAD_PENALTY.check(self.grad_penalty)?;
-        b::POLICY_CHI2.check(self.policy_chi2)?;
-        let [low, high] = self.log_std_bounds;
-        b::LOG_STD.check_as("log_std_bounds[0]", low)?;
-        b::LOG_STD.check_as("log_std_bounds[1]", high)?;
-        if low >= high {
-            return Err(Error::invalid(
-                "log_std_bounds",
-                format!("[{low}, {high}]: the lower end must be below the upper"),
-            ));
-        }
-        Ok(())
-    }
-
-    /// Weights of the actor and the critic (and the critic's twin), float32 numbers.
-    pub fn parameter_count(&self, obs: usize, act: usize) -> u64 {
-        let mlp = |input: usize, output: usize| {
-            let mut widths = vec![input as u64];
-            widths.extend(self.hidden.iter().map(|&h| h.max(0) as u64));
-            widths.push(output as u64);
-            widths.windows(2).map(|w| w[0] * w[1] + w[1]).sum::<u64>()
-        };
-        let critics = if self.twin_critic { 2 } else { 1 };
-        mlp(obs, 2 * act) + critics * mlp(obs + act, 1)
-    }
-}
 
 /// A batch of transitions on the learner's device, float32: obs [B, O], act [B, A],
 /// next_obs [B, O], done [B, 1], w [B, 1] (confidence; 1 for agent data).
@@ -377,49 +115,6 @@ pub struct Learner {
     updates_done: i64,
     obs_dim: i64,
     act_dim: i64,
-}
-
-/// Observations as the networks see them: (obs - mean) / std, the expert set's mean and
-/// standard deviation per observation number (a std below [`ObsNorm::STD_FLOOR`] counts as
-/// the floor, so constant numbers are centred, not blown up).
-#[derive(Debug)]
-pub struct ObsNorm {
-    pub mean: Tensor,
-    pub std: Tensor,
-}
-
-impl ObsNorm {
-    pub const STD_FLOOR: f64 = 1e-3;
-
-    /// From per-number means and standard deviations.
-    pub fn new(mean: &[f32], std: &[f32], device: Device) -> Self {
-        let row = |v: &[f32]| Tensor::from_slice(v).reshape([1, -1]).to_device(device);
-        Self { mean: row(mean), std: row(std).clamp_min(Self::STD_FLOOR) }
-    }
-
-    /// The mean and standard deviation of the rows of `obs` [N, O].
-    pub fn of(obs: &Tensor) -> Self {
-        let mean = obs.mean_dim(0, true, Kind::Float);
-        let std = obs.std_dim(0, false, true).clamp_min(Self::STD_FLOOR);
-        Self { mean, std }
-    }
-
-    pub fn apply(&self, obs: &Tensor) -> Tensor {
-        (obs - &self.mean) / &self.std
-    }
-
-    pub fn copy(&self) -> Self {
-        Self { mean: self.mean.copy(), std: self.std.copy() }
-    }
-
-    /// Named tensors (what a checkpoint stores).
-    pub fn named(&self) -> Vec<(String, Tensor)> {
-        vec![("mean".to_owned(), self.mean.copy()), ("std".to_owned(), self.std.copy())]
-    }
-
-    pub fn from_named(saved: &std::collections::HashMap<String, Tensor>) -> Option<Self> {
-        Some(Self { mean: saved.get("mean")?.copy(), std: saved.get("std")?.copy() })
-    }
 }
 
 impl Learner {
@@ -551,7 +246,6 @@ impl Learner {
     pub fn update(&mut self, expert: &Batch, agent: &Batch) -> UpdateMetrics {
         let b = expert.obs.size()[0];
         let alpha = self.alpha_ent();
-        let gamma = self.config.gamma;
         let kind = self.precision.kind();
         let obs = self.normalise(&Tensor::cat(&[&expert.obs, &agent.obs], 0));
         let act = Tensor::cat(&[&expert.act, &agent.act], 0);
@@ -565,23 +259,44 @@ impl Learner {
         let actor_w = self.actor_params.weights(kind);
         let eps = standard_normal(&mut self.noise, 4 * b, self.act_dim, self.device);
         let current = self.actor.sample(&actor_w, &obs, &eps.narrow(0, 0, 2 * b));
-        let (current_action, current_log_prob) =
-            (current.action.detach(), current.log_prob.detach());
         // y = (1 - done) gamma V_target(s'), under no-grad; V from the minimum of the
         // target's Q networks (one network: its own).
         let y = tch::no_grad(|| {
             let next = self.actor.sample(&actor_w, &next_obs, &eps.narrow(0, 2 * b, 2 * b));
             let target_w = self.target_params.weights_detached(kind);
             let next_v = self.critic.q(&target_w, &next_obs, &next.action) - next.log_prob * alpha;
-            (done.ones_like() - &done) * next_v * gamma
+            (done.ones_like() - &done) * next_v * self.config.gamma
         });
+        let step = CriticStep { obs: &obs, act: &act, y: &y, current: &current, alpha };
+        let mut metrics = self.critic_step(&step, expert, agent);
+        let (actor_loss, bc_term, actor_grad_norm) = self.actor_step(&obs, current, expert, alpha);
+        metrics.actor_loss = actor_loss;
+        metrics.bc_term = bc_term;
+        metrics.actor_grad_norm = actor_grad_norm;
 
+        // Soft target update: theta' <- theta' + tau (theta - theta').
+        let tau = self.config.tau;
+        tch::no_grad(|| {
+            let mut target = self.target_params.flat().shallow_clone();
+            let _ = target.lerp_(self.critic_params.flat(), tau);
+        });
+        metrics
+    }
+
+    /// The critic's step: its loss on both batches (the levers' terms included), one Adam
+    /// step, and the diagnostics read from the same forward pass. The actor's numbers are
+    /// filled in by [`Learner::update`].
+    fn critic_step(&mut self, c: &CriticStep<'_>, expert: &Batch, agent: &Batch) -> UpdateMetrics {
+        let b = expert.obs.size()[0];
+        let kind = self.precision.kind();
+        let (current_action, current_log_prob) =
+            (c.current.action.detach(), c.current.log_prob.detach());
         // The critic at (s, a) and (s, a'), the states projected once per Q network. V(s)
         // is taken from the minimum over the networks, as V(s') is (clipped double Q).
         let critic_w = self.critic_params.weights(kind);
-        let qs = self.critic.each_at(&critic_w, &obs, &[&act, &current_action]);
-        let v = value_at_policy(&qs, &current_log_prob, alpha);
-        let (y_expert, y_agent) = (y.narrow(0, 0, b), y.narrow(0, b, b));
+        let qs = self.critic.each_at(&critic_w, c.obs, &[c.act, &current_action]);
+        let v = value_at_policy(&qs, &current_log_prob, c.alpha);
+        let (y_expert, y_agent) = (c.y.narrow(0, 0, b), c.y.narrow(0, b, b));
         let (v_expert, v_agent) = (v.narrow(0, 0, b), v.narrow(0, b, b));
         let mut total = None;
         let mut terms = None;
@@ -601,7 +316,7 @@ impl Learner {
                 critic_loss(self.config.algorithm, &batch, self.lambda, self.config.ciqle_chi2);
             let mut net_loss = loss.loss.shallow_clone();
             if self.config.policy_chi2 > 0.0 {
-                let term = policy_chi2_term(&pair[1], &y) * self.config.policy_chi2;
+                let term = policy_chi2_term(&pair[1], c.y) * self.config.policy_chi2;
                 policy_chi2 += term.double_value(&[]);
                 net_loss += term;
             }
@@ -623,24 +338,43 @@ impl Learner {
         }
         let critic_grad_norm = self.critic_opt.backward_step(&critic_total);
         let terms = terms.expect("at least one Q network");
-        let diagnostics = {
-            let q = qs[0][0].detach();
-            let r = &q - &y;
-            let halves =
-                [q.narrow(0, 0, b), q.narrow(0, b, b), r.narrow(0, 0, b), r.narrow(0, b, b)];
-            let means: Vec<Tensor> = halves.iter().map(|t| t.mean(Kind::Float)).collect();
-            let log_std = current.log_std.detach().mean(Kind::Float);
-            let all = Tensor::stack(&[&means[0], &means[1], &means[2], &means[3], &log_std], 0);
-            Vec::<f64>::try_from(all.to_kind(Kind::Double)).expect("five diagnostics")
-        };
+        let d = diagnostics(&qs[0][0], c.y, &c.current.log_std, b);
+        UpdateMetrics {
+            critic_loss: critic_total.double_value(&[]),
+            expert_term: terms.expert_term,
+            value_term: terms.value_term,
+            chi2_term: terms.chi2_term,
+            noise_term: terms.noise_term,
+            alpha_ent: c.alpha,
+            critic_grad_norm,
+            q_expert: d[0],
+            q_agent: d[1],
+            reward_expert: d[2],
+            reward_agent: d[3],
+            log_std: d[4],
+            penalty_term: penalty,
+            policy_chi2_term: policy_chi2,
+            ..UpdateMetrics::default()
+        }
+    }
 
-        // The actor, against the updated critic, whose weights it reads detached: the
-        // gradient reaches the actions, not the critic's parameters.
+    /// The actor's step against the updated critic (whose weights it reads detached: the
+    /// gradient reaches the actions, not the critic's parameters), on every `actor_every`-th
+    /// update, with the temperature's step and the Polyak average's move. Returns the SAC
+    /// objective, the behaviour-cloning term (0 without it) and the gradient's norm (0 when
+    /// the actor did not step).
+    fn actor_step(
+        &mut self,
+        obs: &Tensor,
+        sample: Sample,
+        expert: &Batch,
+        alpha: f64,
+    ) -> (f64, f64, f64) {
+        let b = expert.obs.size()[0];
         self.updates_done += 1;
         let actor_turn = (self.updates_done - 1) % self.config.actor_every as i64 == 0;
-        let critic_w = self.critic_params.weights_detached(kind);
-        let sample = current;
-        let q_policy = self.critic.q(&critic_w, &obs, &sample.action);
+        let critic_w = self.critic_params.weights_detached(self.precision.kind());
+        let q_policy = self.critic.q(&critic_w, obs, &sample.action);
         let inside = &sample.log_prob * alpha - &q_policy;
         let actor_objective = actor_loss(
             self.config.algorithm,
@@ -655,14 +389,13 @@ impl Learner {
                 _ => expert.w.shallow_clone(),
             };
             let bc = bc_term(&sample.mean.narrow(0, 0, b), &expert.act, &w);
+            // TD3+BC's normalisation: the Q term divided by mean |Q| at the policy's actions.
             let scale = q_policy.detach().abs().mean(Kind::Float).clamp_min(1e-6);
             (&actor_objective / scale + &bc * self.config.bc_weight, bc.double_value(&[]))
         } else {
             (actor_objective.shallow_clone(), 0.0)
         };
-        let actor_grad_norm =
-            if actor_turn { self.actor_opt.backward_step(&actor_total) } else { 0.0 };
-
+        let grad_norm = if actor_turn { self.actor_opt.backward_step(&actor_total) } else { 0.0 };
         if let (true, Some((log_alpha, opt))) = (actor_turn, &mut self.temperature) {
             let target_entropy = -(self.act_dim as f64);
             let alpha_loss = -(log_alpha.flat().shallow_clone()
@@ -677,33 +410,7 @@ impl Learner {
                 let _ = average.flat().shallow_clone().lerp_(self.actor_params.flat(), rate);
             });
         }
-
-        // Soft target update: theta' <- theta' + tau (theta - theta').
-        let tau = self.config.tau;
-        tch::no_grad(|| {
-            let mut target = self.target_params.flat().shallow_clone();
-            let _ = target.lerp_(self.critic_params.flat(), tau);
-        });
-
-        UpdateMetrics {
-            critic_loss: critic_total.double_value(&[]),
-            expert_term: terms.expert_term,
-            value_term: terms.value_term,
-            chi2_term: terms.chi2_term,
-            noise_term: terms.noise_term,
-            actor_loss: actor_objective.double_value(&[]),
-            alpha_ent: alpha,
-            critic_grad_norm,
-            actor_grad_norm,
-            q_expert: diagnostics[0],
-            q_agent: diagnostics[1],
-            reward_expert: diagnostics[2],
-            reward_agent: diagnostics[3],
-            log_std: diagnostics[4],
-            bc_term: bc,
-            penalty_term: penalty,
-            policy_chi2_term: policy_chi2,
-        }
+        (actor_objective.double_value(&[]), bc, grad_norm)
     }
 
     /// The weights the policy is evaluated and served with: the Polyak average where the
@@ -850,140 +557,25 @@ impl Learner {
     }
 }
 
-/// V(s) = min over the Q networks of Q(s, a') - alpha_ent log pi(a'|s), from each network's
-/// [Q(s, a), Q(s, a')] pair (one network: its own Q).
-pub fn value_at_policy(qs: &[Vec<Tensor>], log_prob: &Tensor, alpha: f64) -> Tensor {
-    let q_at_policy = qs.iter().map(|pair| pair[1].shallow_clone()).reduce(|a, b| a.minimum(&b));
-    q_at_policy.expect("at least one Q network") - log_prob * alpha
+/// What the critic's step reads from the update: the batches' states and actions (states
+/// normalised), the target y, the policy's sample at the states and the temperature.
+struct CriticStep<'a> {
+    obs: &'a Tensor,
+    act: &'a Tensor,
+    y: &'a Tensor,
+    current: &'a Sample,
+    alpha: f64,
 }
 
-/// The confidence-weighted behaviour-cloning term on the expert half:
-/// mean_E(w |tanh(mu(s)) - a|^2), the squared distance summed over the action's numbers.
-/// `mean` is mu(s) before tanh [B, A], `act` the demonstrated actions [B, A], `w` [B, 1].
-pub fn bc_term(mean: &Tensor, act: &Tensor, w: &Tensor) -> Tensor {
-    let distance = (mean.tanh() - act).square().sum_dim_intlist(-1, true, Kind::Float);
-    (distance * w).mean(Kind::Float)
-}
-
-/// The gradient penalty on the critic, E[(|grad_x Q(x)|_2 - 1)^2] at x = u x_E + (1 - u) x_P,
-/// x = (s, a), the expert and agent rows paired and u [B, 1] uniform in [0, 1]; each Q
-/// network penalised, summed. Float32 weights (its double backward reaches the critic's
-/// parameters); `normalise` maps raw observations to what the critic reads.
-pub fn gradient_penalty(
-    critic: &Critic,
-    params: &Params,
-    expert: &Batch,
-    agent: &Batch,
-    u: &Tensor,
-    normalise: impl Fn(&Tensor) -> Tensor,
-) -> Tensor {
-    let mix = |e: &Tensor, p: &Tensor| (e * u + p * (u.ones_like() - u)).detach();
-    let obs = normalise(&mix(&expert.obs, &agent.obs)).detach().set_requires_grad(true);
-    let act = mix(&expert.act, &agent.act).set_requires_grad(true);
-    let w = params.weights(Kind::Float);
-    let per_net = critic.each_at(&w, &obs, &[&act]);
-    let mut total: Option<Tensor> = None;
-    for q in per_net {
-        let q = q[0].sum(Kind::Float);
-        let grads = Tensor::run_backward(&[&q], &[&obs, &act], true, true);
-        let norm = (grads[0].square().sum_dim_intlist(-1, true, Kind::Float)
-            + grads[1].square().sum_dim_intlist(-1, true, Kind::Float))
-        .sqrt();
-        let term = (norm - 1.0).square().mean(Kind::Float);
-        total = Some(match total {
-            None => term,
-            Some(t) => t + term,
-        });
-    }
-    total.expect("at least one Q network")
-}
-
-/// `n` numbers uniform in [0, 1) from `rng`, as a column [n, 1] on `device`.
-fn uniform(rng: &mut ChaCha8Rng, n: i64, device: Device) -> Tensor {
-    use rand::Rng;
-    let values: Vec<f32> = (0..n).map(|_| rng.random::<f32>()).collect();
-    Tensor::from_slice(&values).reshape([n, 1]).to_device(device)
-}
-
-/// The actor with a float32 copy of its weights, apart from the learner: the environment
-/// acts with it on its own thread while the learner updates (and evaluations run with it).
-pub struct Policy {
-    actor: Actor,
-    params: Params,
-    norm: Option<ObsNorm>,
-    obs_dim: i64,
-    act_dim: i64,
-    device: Device,
-}
-
-impl Policy {
-    pub fn act_dim(&self) -> usize {
-        self.act_dim as usize
-    }
-
-    fn acting(&self) -> Acting<'_> {
-        Acting {
-            actor: &self.actor,
-            params: &self.params,
-            norm: self.norm.as_ref(),
-            obs_dim: self.obs_dim,
-            act_dim: self.act_dim,
-            device: self.device,
-        }
-    }
-
-    /// The mean actions tanh(mu) for a batch of observations (row-major [n, obs]).
-    pub fn act_mean(&self, observations: &[f32]) -> Vec<f32> {
-        self.acting().mean(observations)
-    }
-
-    /// Actions sampled from the policy with noise from `noise`.
-    pub fn act_sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
-        self.acting().sample(observations, noise)
-    }
-}
-
-/// An actor and the weights it acts with (a learner's own or a [`Policy`]'s copy), float32,
-/// no gradients; observations normalised where the learner normalises them.
-struct Acting<'a> {
-    actor: &'a Actor,
-    params: &'a Params,
-    norm: Option<&'a ObsNorm>,
-    obs_dim: i64,
-    act_dim: i64,
-    device: Device,
-}
-
-impl Acting<'_> {
-    fn rows(&self, observations: &[f32]) -> Tensor {
-        let n = (observations.len() as i64) / self.obs_dim;
-        let rows =
-            Tensor::from_slice(observations).reshape([n, self.obs_dim]).to_device(self.device);
-        match self.norm {
-            Some(norm) => norm.apply(&rows),
-            None => rows,
-        }
-    }
-
-    fn to_vec(t: Tensor) -> Vec<f32> {
-        Vec::<f32>::try_from(&t.to_device(Device::Cpu).contiguous().view([-1]))
-            .expect("float actions")
-    }
-
-    fn mean(&self, observations: &[f32]) -> Vec<f32> {
-        let obs = self.rows(observations);
-        Self::to_vec(tch::no_grad(|| {
-            self.actor.mean_action(&self.params.weights_detached(Kind::Float), &obs)
-        }))
-    }
-
-    fn sample(&self, observations: &[f32], noise: &mut ChaCha8Rng) -> Vec<f32> {
-        let obs = self.rows(observations);
-        let eps = standard_normal(noise, obs.size()[0], self.act_dim, self.device);
-        Self::to_vec(tch::no_grad(|| {
-            self.actor.sample(&self.params.weights_detached(Kind::Float), &obs, &eps).action
-        }))
-    }
+/// Mean Q and mean r = Q - y on the expert half (the first `b` rows) and the agent half, and
+/// the policy's mean log std: the update's diagnostics, read in one go.
+fn diagnostics(q: &Tensor, y: &Tensor, log_std: &Tensor, b: i64) -> Vec<f64> {
+    let q = q.detach();
+    let r = &q - y;
+    let halves = [q.narrow(0, 0, b), q.narrow(0, b, b), r.narrow(0, 0, b), r.narrow(0, b, b)];
+    let mut means: Vec<Tensor> = halves.iter().map(|t| t.mean(Kind::Float)).collect();
+    means.push(log_std.detach().mean(Kind::Float));
+    Vec::<f64>::try_from(Tensor::stack(&means, 0).to_kind(Kind::Double)).expect("five numbers")
 }
 
 /// Random batches shaped like real ones (for the update benchmark and smoke tests).
