@@ -14,13 +14,15 @@
 //!   and `migrations/postgres/`, applied at start-up and pinned by checksum once landed.
 //! - [`artifacts`]: where checkpoints and saved runs live, a folder or an S3-compatible
 //!   bucket (`object_store`; one object per saved folder, one PUT, its sha256 checked).
-//! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller, the tasks,
-//!   and parity checks against recorded robosuite data.
-//! - [`demos`] (domain): the in-memory [`demos::Trajectory`] (T + 1 observations around T
-//!   actions) and the file formats demonstrations arrive in.
+//! - [`trajectory`] (domain): the in-memory [`trajectory::Trajectory`] (T + 1 observations
+//!   around T actions), below both the demonstrations and the learners.
+//! - [`sim`] (domain): the MuJoCo IIWA environments, the OSC_POSE controller and the tasks.
+//! - [`demos`] (domain): the file formats demonstrations arrive in, the scripted
+//!   demonstrator, and parity checks of the simulation against recorded robosuite data.
 //! - [`learn`] (domain): confidence scoring, the learners (IQ-Learn, CIQL), presets and the
 //!   one override type over them ([`learn::overrides::Overrides`]), training.
-//! - [`jobs`] (domain): job states and events, planning a job and a sweep's grid, the
+//! - [`jobs`] (orchestration: store and domain): job states and events, scoring a stored
+//!   dataset, planning a job and a sweep's grid, the
 //!   scheduler (claims under leases renewed by a heartbeat, takeover of expired ones), the
 //!   per-job live event hub that job and sweep Watch follow (fed by this process's jobs and,
 //!   on PostgreSQL, by other processes' through LISTEN/NOTIFY), and the sweep reports.
@@ -49,6 +51,7 @@ pub mod learn;
 pub mod serving;
 pub mod sim;
 pub mod store;
+pub mod trajectory;
 pub mod video;
 
 pub use daemon::{Server, serve};

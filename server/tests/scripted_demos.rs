@@ -1,9 +1,10 @@
 //! The scripted demonstrator: its files import back the way the human data do, its kinds
 //! have their lengths, Better succeeds, Failed never lifts, labels mark the noise.
+use ciql_server::demos::parity;
 use ciql_server::demos::robosuite_hdf5::{self, RecordedFile};
 use ciql_server::demos::scripted::{self, Quality};
 use ciql_server::sim::registry::CompiledEnv;
-use ciql_server::sim::{parity, scene};
+use ciql_server::sim::scene;
 
 fn write_pair(
     dir: &std::path::Path,

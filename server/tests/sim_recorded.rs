@@ -4,10 +4,11 @@
 use std::path::PathBuf;
 use std::sync::Arc;
 
+use ciql_server::demos::parity;
 use ciql_server::demos::robosuite_hdf5;
 use ciql_server::sim::env::{Env, EnvConfig};
 use ciql_server::sim::lift::LiftTask;
-use ciql_server::sim::{parity, scene};
+use ciql_server::sim::scene;
 
 fn shared_data() -> PathBuf {
     let dir = PathBuf::from(env!("CARGO_MANIFEST_DIR"))

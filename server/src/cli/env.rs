@@ -31,7 +31,7 @@ impl EnvCommand {
 
 fn parity(obs: &Path, sim: &Path, json: bool) -> anyhow::Result<()> {
     let (report, demos) =
-        crate::sim::parity::check_files(obs, sim, &crate::sim::scene::assets_dir())?;
+        crate::demos::parity::check_files(obs, sim, &crate::sim::scene::assets_dir())?;
     if json {
         println!("{}", serde_json::to_string(&report)?);
         return Ok(());

@@ -6,20 +6,21 @@
 //! - [`hdf5`]: reading untrusted HDF5: every array's shape checked before it is read.
 //! - [`robomimic_hdf5`]: robomimic's HDF5 layout (observations split by key).
 //! - [`robosuite_hdf5`]: robosuite's (and robomimic's) HDF5 layout of recorded demos.
-//! - [`scoring`]: a stored dataset's confidence, scored a page at a time, and its weights.
 //! - [`scripted`]: a scripted imperfect demonstrator (Better, Worse, Failed) with labels.
-//! - [`trajectory`]: a demonstration in memory, T + 1 observations around T actions.
+//! - [`parity`]: checks of the simulation against recorded robosuite data (observations,
+//!   action replay).
+//!
+//! Trajectory (a demonstration in memory) is [`crate::trajectory`], below this module.
 
 pub mod combine;
 pub mod dataset;
 pub mod hdf5;
+pub mod parity;
 pub mod robomimic_hdf5;
 pub mod robosuite_hdf5;
-pub mod scoring;
 pub mod scripted;
-pub mod trajectory;
 
-pub use trajectory::Trajectory;
+pub use crate::trajectory::Trajectory;
 
 /// Reads an HDF5 file of recorded demonstrations in either layout: robomimic's (its
 /// observations split by key, assembled into `spec`'s observation) or robosuite's. Every

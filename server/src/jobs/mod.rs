@@ -13,6 +13,7 @@ pub mod plan;
 mod progress;
 pub mod report;
 mod scheduler;
+pub mod scoring;
 mod state;
 pub mod sweep;
 

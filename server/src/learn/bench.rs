@@ -11,9 +11,9 @@ use super::learner::{Learner, LearnerConfig, random_batch};
 use super::objectives::Algorithm;
 use super::precision::{PrecisionSetting, cpu_has_bf16};
 use super::train::{Compute, Progress, TrainConfig};
-use crate::demos::Trajectory;
 use crate::error::Result;
 use crate::sim::registry::CompiledEnv;
+use crate::trajectory::Trajectory;
 
 /// The `ciqld bench update --json` object.
 #[derive(Debug, Clone, Serialize)]

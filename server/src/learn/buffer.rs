@@ -6,8 +6,8 @@ use rand_chacha::ChaCha8Rng;
 use tch::{Device, Kind, Tensor};
 
 use super::learner::Batch;
-use crate::demos::Trajectory;
 use crate::error::{Error, Result};
+use crate::trajectory::Trajectory;
 
 fn rows(values: &[f32], n: usize, width: usize, device: Device) -> Tensor {
     Tensor::from_slice(values).reshape([n as i64, width as i64]).to_device(device)

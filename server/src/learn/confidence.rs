@@ -8,9 +8,9 @@
 //! configured weight in [1, 2]; alpha = mean w.
 use serde::{Deserialize, Serialize};
 
-use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::sim::registry::EnvSpec;
+use crate::trajectory::Trajectory;
 
 /// Motion shorter than this counts as no motion, metres (a robosuite end-effector step at
 /// 20 Hz is millimetres; 1e-6 m is numerical rest).

@@ -6,7 +6,7 @@ use serde::{Deserialize, Serialize};
 use tch::{Kind, Tensor};
 
 use super::learner::Learner;
-use crate::demos::Trajectory;
+use crate::trajectory::Trajectory;
 
 /// Policy samples averaged to estimate V(s).
 pub const VALUE_SAMPLES: i64 = 16;

@@ -30,10 +30,10 @@ use super::precision::Precision;
 use super::protocol::{self, Test, choose_best, run_tests};
 use super::run_state::{RUN_STATE, RunState, load_run, save_run};
 pub use super::run_state::{remove_partial_saves_of, saved_run_step};
-use crate::demos::Trajectory;
 use crate::error::Result;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
+use crate::trajectory::Trajectory;
 
 /// Progress reported while training; the callback returns false to stop (cancellation)
 /// after an update and while re-testing.

@@ -9,7 +9,6 @@
 //! - [`env`]: the base (stepping, frame skip, control rate) and the [`env::Task`] trait.
 //! - [`lift`], [`stack`]: the tasks, one file each.
 //! - [`registry`]: environments by name and version, and the spec the rest of the system reads.
-//! - [`parity`]: checks against recorded robosuite data (observations, action replay).
 //! - [`pool`]: several environments stepping in parallel over one compiled model.
 //! - [`bench`]: environment steps per second, single and parallel.
 
@@ -18,7 +17,6 @@ pub mod env;
 pub mod gripper;
 pub mod lift;
 pub mod osc;
-pub mod parity;
 pub mod pool;
 pub mod registry;
 pub mod robot;

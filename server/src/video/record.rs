@@ -6,12 +6,12 @@
 use super::caption::{Captioner, ReplayCaption, RolloutCaption};
 use super::mp4::Mp4Encoder;
 use super::render::Renderer;
-use crate::demos::Trajectory;
 use crate::error::{Error, Result};
 use crate::learn::evaluate::{is_grasp, to_action, to_f32};
 use crate::learn::learner::Policy;
 use crate::sim::env::EnvConfig;
 use crate::sim::registry::CompiledEnv;
+use crate::trajectory::Trajectory;
 
 /// One finished video.
 #[derive(Debug, Clone, PartialEq)]

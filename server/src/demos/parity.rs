@@ -8,11 +8,11 @@ use std::sync::Arc;
 
 use serde::Serialize;
 
-use super::env::{Env, EnvConfig};
-use super::lift::{LiftTask, OBSERVATION_SIZE};
-use super::scene;
 use crate::demos::{Trajectory, robosuite_hdf5};
 use crate::error::{Error, Result};
+use crate::sim::env::{Env, EnvConfig};
+use crate::sim::lift::{LiftTask, OBSERVATION_SIZE};
+use crate::sim::scene;
 
 /// Replay horizons, in actions, at which the end-effector error is reported.
 pub const REPLAY_HORIZONS: [usize; 3] = [5, 20, 50];
