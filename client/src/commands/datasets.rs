@@ -1,4 +1,5 @@
 //! upload, datasets list|show|delete|combine, score, demos generate.
+use clap::{Args, Subcommand};
 use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
@@ -7,8 +8,117 @@ use ciql_proto::v1::{self as pb, datasets_client::DatasetsClient};
 use serde_json::json;
 use tokio::io::AsyncReadExt as _;
 
+use crate::Conn;
 use crate::output::{dataset_json, format_name, histogram_json, table};
-use crate::{ConfidenceArgs, Conn};
+
+#[derive(Debug, Args)]
+pub struct UploadArgs {
+    /// HDF5 files of demonstrations.
+    #[arg(required = true)]
+    pub files: Vec<PathBuf>,
+    /// Dataset name (one file only); default: the file name without .hdf5 and .obs.
+    #[arg(long)]
+    pub name: Option<String>,
+    /// The environment they were recorded in.
+    #[arg(long, default_value = "iiwa-lift-v1")]
+    pub env: String,
+    #[arg(long, default_value = "")]
+    pub description: String,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DatasetsCommand {
+    /// Every dataset (of --env, when given).
+    List {
+        #[arg(long)]
+        env: Option<String>,
+    },
+    /// One dataset by id or name, with its length histogram.
+    Show {
+        dataset: String,
+        /// Replay trajectories in the simulator into this folder, one video each, with each
+        /// transition's confidence (the default noise-angle parameters) as a coloured bar.
+        #[arg(long, value_name = "OUT_DIR")]
+        video: Option<PathBuf>,
+        /// Positions of the trajectories to replay (default the first), e.g. 0,1.
+        #[arg(long, value_delimiter = ',', requires = "video")]
+        trajectories: Vec<u32>,
+        /// The videos' cameras (repeat for a second view): frontview (default), sideview,
+        /// birdview, agentview.
+        #[arg(long = "camera", value_name = "NAME", requires = "video")]
+        cameras: Vec<String>,
+    },
+    /// Delete a dataset (refused while an unfinished job uses it).
+    Delete { id: i64 },
+    /// A named combination, e.g. Better-Worse-Failed(60): TOTAL trajectories split evenly.
+    Combine {
+        /// The new dataset's name.
+        #[arg(long)]
+        name: String,
+        /// Dataset ids, in order.
+        #[arg(required = true)]
+        datasets: Vec<i64>,
+        /// Trajectories in all (0: every trajectory of each).
+        #[arg(long, default_value_t = 0)]
+        total: u32,
+        /// Sample each part's trajectories with this seed (default: the first ones).
+        #[arg(long)]
+        seed: Option<u64>,
+        #[arg(long, default_value = "")]
+        description: String,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct ConfidenceArgs {
+    /// Sigmoid sharpness mu; default 10.
+    #[arg(long, conflicts_with = "epsilon")]
+    pub mu: Option<f64>,
+    /// The paper's epsilon = Sigmoid(mu / 2), in (0.5, 1).
+    #[arg(long)]
+    pub epsilon: Option<f64>,
+    /// Actuator-stage rule: paper, distance or none.
+    #[arg(long, default_value = "paper")]
+    pub actuator: String,
+    /// Weight of actuator-stage transitions, in [1, 2]; default 1.5.
+    #[arg(long)]
+    pub actuator_weight: Option<f64>,
+}
+
+#[derive(Debug, Args)]
+pub struct ScoreArgs {
+    /// Dataset id.
+    pub dataset: i64,
+    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
+    #[arg(long)]
+    pub theta_n: Option<f64>,
+    #[command(flatten)]
+    pub confidence: ConfidenceArgs,
+    /// Write confidence_histogram.png and confidence_trajectories.png into this folder.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+    /// Print (or with --json, include) the weights of every transition.
+    #[arg(long)]
+    pub weights: bool,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum DemosCommand {
+    /// Run the scripted imperfect demonstrator on the server and store its trajectories
+    /// (with ground-truth labels) as a dataset.
+    Generate {
+        /// better (100-150 actions), worse (200-400) or failed (500, never lifts).
+        #[arg(long)]
+        quality: String,
+        #[arg(long, default_value_t = 30)]
+        count: u32,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Dataset name; default QUALITY-COUNT-sSEED.
+        #[arg(long)]
+        name: Option<String>,
+    },
+}
 
 /// HDF5's signature, the first 8 bytes of every HDF5 file.
 const HDF5_MAGIC: &[u8; 8] = b"\x89HDF\r\n\x1a\n";

@@ -1,15 +1,165 @@
 //! train, jobs, job, watch, cancel, hold, release.
+use clap::Args;
 use std::path::Path;
 use std::process::ExitCode;
 
 use ciql_proto::v1::{self as pb, jobs_client::JobsClient};
 use pb::job_event::Body;
 
+use super::datasets::ConfidenceArgs;
 use super::datasets::confidence_params;
-use crate::output::{self, event_json, job_json, percent, state_from_name, state_name, table};
-use crate::{Conn, SettingsArgs, TrainArgs, plot};
+use crate::output::{self, job_json, percent, state_from_name, state_name, table};
+use crate::{Conn, plot};
 
-fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
+#[derive(Debug, Args)]
+pub struct TrainArgs {
+    /// iq-learn, iq-learn-filter, ciql-e or ciql-a.
+    #[arg(long)]
+    pub algorithm: String,
+    /// Dataset ids, concatenated in order.
+    #[arg(long = "dataset", required = true)]
+    pub datasets: Vec<i64>,
+    /// Job name; default: the algorithm (with -sSEED for several seeds).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Seeds, one job each (comma-separated).
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seeds: Vec<u64>,
+    /// Noise angle theta_n, degrees, in (0, 180]; default 60.
+    #[arg(long)]
+    pub theta_n: Option<f64>,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+    /// Follow the (first) job to its end.
+    #[arg(long)]
+    pub watch: bool,
+}
+
+/// Training settings shared by `train` and `sweep create`; unset ones take the preset's.
+#[derive(Debug, Args)]
+pub struct SettingsArgs {
+    /// The environment; default: the datasets'.
+    #[arg(long)]
+    pub env: Option<String>,
+    /// default (batch 256, lr 3e-5 falling linearly to 3e-6 over the run, alpha 1e-3), paper (all the authors' run settings: batch
+    /// 1024, lr 5e-6, 500 000 updates, re-test on 10 test seeds) or iq-learn (IQ-Learn's
+    /// MuJoCo settings: critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    #[arg(long, default_value = "default")]
+    pub preset: String,
+    /// Updates (the budget).
+    #[arg(long)]
+    pub updates: Option<u64>,
+    /// Expert and agent batch size each.
+    #[arg(long)]
+    pub batch: Option<u32>,
+    /// Hidden layer widths, comma-separated.
+    #[arg(long, value_delimiter = ',')]
+    pub hidden: Vec<u32>,
+    #[arg(long)]
+    pub critic_lr: Option<f64>,
+    #[arg(long)]
+    pub actor_lr: Option<f64>,
+    /// Two Q networks, V(s) and V(s') from their minimum (default: one, as the paper).
+    #[arg(long)]
+    pub twin_critic: bool,
+    /// The entropy temperature alpha_ent.
+    #[arg(long)]
+    pub alpha_ent: Option<f64>,
+    /// The rate of a Polyak-averaged copy of the actor (0: none); with it, screening, the
+    /// re-test and serving act with the average.
+    #[arg(long)]
+    pub actor_polyak: Option<f64>,
+    /// The actor steps once every N critic updates (default 1).
+    #[arg(long)]
+    pub actor_every: Option<u32>,
+    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form).
+    #[arg(long)]
+    pub bc_weight: Option<f64>,
+    /// lambda of a gradient penalty on the critic between expert and agent samples.
+    #[arg(long)]
+    pub grad_penalty: Option<f64>,
+    /// Weight of a chi-square term at the current policy's actions.
+    #[arg(long)]
+    pub policy_chi2: Option<f64>,
+    /// Bound Q to +-1/(1-gamma): Q = B tanh(q / B).
+    #[arg(long)]
+    pub bounded_q: bool,
+    /// Normalise observations by the expert set's mean and std (stored with checkpoints).
+    #[arg(long)]
+    pub obs_norm: bool,
+    /// Both learning rates fall linearly to this fraction of theirs (1: constant; default 0.1)
+    /// by update --lr-decay-updates.
+    #[arg(long)]
+    pub lr_end_factor: Option<f64>,
+    /// The update by which the rates reach --lr-end-factor and stay there, or the last where
+    /// the run is shorter (0: the last update; default preset 60000, the others 0).
+    #[arg(long)]
+    pub lr_decay_updates: Option<u64>,
+    /// Environment steps before the first update.
+    #[arg(long)]
+    pub warmup: Option<u64>,
+    /// Who takes the warm-up steps: initial (the untrained policy; default) or random.
+    #[arg(long)]
+    pub warmup_policy: Option<String>,
+    /// Draw agent batches with replacement (default: without, as the authors' runs).
+    #[arg(long)]
+    pub agent_batches_with_replacement: bool,
+    /// Initial weights: orthogonal (default) or torch-default.
+    #[arg(long)]
+    pub init: Option<String>,
+    /// CIQL-E's chi-square term: squared (default, the authors' code) or linear (Eq. 9).
+    #[arg(long)]
+    pub ciqle_chi2: Option<String>,
+    /// IQ-Learn(filter): authors (default: lambda 1, weights 0 / 1 / actuator) or binary.
+    #[arg(long)]
+    pub filter: Option<String>,
+    /// Screen every N updates (default 1000; 0: never): a 10-episode evaluation that ranks
+    /// checkpoints for the re-test.
+    #[arg(long)]
+    pub screen_every: Option<u64>,
+    /// Screening episodes (default 10).
+    #[arg(long)]
+    pub screen_episodes: Option<u32>,
+    /// Screening episode length (default 200).
+    #[arg(long)]
+    pub screen_horizon: Option<u32>,
+    /// Screened checkpoints kept for the re-test (default 5).
+    #[arg(long)]
+    pub keep_top: Option<u32>,
+    /// Stop the updates once N have passed without a better screening (by lift, then
+    /// grasp), then re-test as at the end of the budget (default 0: run every update).
+    #[arg(long)]
+    pub patience: Option<u64>,
+    /// Re-test episodes per test seed at the end (default 100; 0: no re-test).
+    #[arg(long)]
+    pub test_episodes: Option<u32>,
+    /// Test seeds of the re-test (default 2; the paper: 10).
+    #[arg(long)]
+    pub test_seeds: Option<u32>,
+    /// Re-test episode length (default 500).
+    #[arg(long)]
+    pub test_horizon: Option<u32>,
+    /// Save the whole run every N updates (for resuming after a restart).
+    #[arg(long)]
+    pub checkpoint_every: Option<u64>,
+    /// A progress event every N updates.
+    #[arg(long)]
+    pub report_every: Option<u64>,
+    /// The update's matmuls: auto (bf16 where the server's CPU has AMX-BF16 or AVX512-BF16),
+    /// fp32 or bf16.
+    #[arg(long)]
+    pub precision: Option<String>,
+    /// Step the environment after each update instead of beside it.
+    #[arg(long)]
+    pub no_overlap: bool,
+    #[command(flatten)]
+    pub confidence: ConfidenceArgs,
+    /// cpu or cuda.
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+}
+
+pub(super) fn client(conn: &Conn) -> JobsClient<tonic::transport::Channel> {
     JobsClient::new(conn.channel.clone())
 }
 
@@ -78,7 +228,7 @@ pub async fn train(conn: &Conn, a: &TrainArgs) -> anyhow::Result<ExitCode> {
         }
     }
     match (a.watch, jobs.first()) {
-        (true, Some(first)) => watch(conn, first.id).await,
+        (true, Some(first)) => super::watch::watch(conn, first.id).await,
         _ => Ok(ExitCode::SUCCESS),
     }
 }
@@ -282,222 +432,4 @@ pub async fn release(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
         println!("job {id} released: back in the queue, it resumes from its saved run");
     }
     Ok(ExitCode::SUCCESS)
-}
-
-/// A line above the progress bar, or on stdout where there is no bar (not a terminal).
-fn say(bar: &indicatif::ProgressBar, json: bool, line: String) {
-    if json {
-        return;
-    }
-    if bar.is_hidden() {
-        println!("{line}");
-    } else {
-        bar.println(line);
-    }
-}
-
-/// Follows job `id` until it ends, reconnecting (from the last event seen) if the server
-/// goes away for a while. Ctrl-C detaches.
-pub async fn watch(conn: &Conn, id: i64) -> anyhow::Result<ExitCode> {
-    let bar =
-        if conn.json { indicatif::ProgressBar::hidden() } else { indicatif::ProgressBar::new(0) };
-    let mut reported_tenth = None;
-    bar.set_style(
-        indicatif::ProgressStyle::with_template("{prefix} [{bar:30}] {pos}/{len} {msg}")
-            .expect("template")
-            .progress_chars("=> "),
-    );
-    bar.set_prefix(format!("job {id}"));
-    let last_seq = std::cell::Cell::new(0i64);
-    let mut last_success = String::from("-");
-    let open = || {
-        let request = conn.request(pb::WatchJobRequest { id, after_seq: last_seq.get() });
-        async move { Ok(client(conn).watch(request?).await?.into_inner()) }
-    };
-    let handle = |event: pb::JobEvent| {
-        if event.seq > 0 {
-            last_seq.set(event.seq);
-        }
-        if conn.json {
-            println!("{}", event_json(&event));
-        }
-        match &event.body {
-            Some(Body::Snapshot(j)) => {
-                bar.set_length(j.stopped_early_at.unwrap_or(j.updates));
-                bar.set_position(j.step);
-                if let Some(e) = &j.last_evaluation {
-                    last_success = percent(e.grasp_success_rate);
-                }
-                bar.set_message(output::state_label(j.state, j.held));
-            }
-            Some(Body::Started(s)) => {
-                let on =
-                    if s.worker.is_empty() { String::new() } else { format!(" on {}", s.worker) };
-                let how = if s.precision.is_empty() {
-                    on
-                } else {
-                    format!(
-                        "{on} ({}, {} libtorch threads{})",
-                        s.precision,
-                        s.threads,
-                        if s.overlap { ", env beside the update" } else { "" }
-                    )
-                };
-                if s.resumed_from_step > 0 {
-                    say(
-                        &bar,
-                        conn.json,
-                        format!(
-                            "attempt {}: resumed from update {}{how}",
-                            s.attempt, s.resumed_from_step
-                        ),
-                    );
-                } else if !how.is_empty() {
-                    say(&bar, conn.json, format!("attempt {}: started{how}", s.attempt));
-                }
-            }
-            Some(Body::Progress(p)) => {
-                bar.set_length(p.updates);
-                bar.set_position(p.step);
-                let l = p.losses.unwrap_or_default();
-                let line = format!(
-                    "critic {:.3} actor {:.3} | Q {:.1}/{:.1} r {:.2}/{:.2} log std {:.2} (expert/agent) | {:.0} updates/s, {} left | success {last_success}",
-                    l.critic_loss,
-                    l.actor_loss,
-                    l.q_expert,
-                    l.q_agent,
-                    l.reward_expert,
-                    l.reward_agent,
-                    l.log_std,
-                    p.updates_per_sec,
-                    output::duration(p.eta_s)
-                );
-                // Without a terminal, one line per tenth of the budget.
-                let tenth = 10 * p.step / p.updates.max(1);
-                if bar.is_hidden() && reported_tenth != Some(tenth) {
-                    reported_tenth = Some(tenth);
-                    say(
-                        &bar,
-                        conn.json,
-                        format!("job {id} update {}/{}: {line}", p.step, p.updates),
-                    );
-                }
-                bar.set_message(line);
-            }
-            Some(Body::Evaluated(v)) => {
-                let e = v.evaluation.unwrap_or_default();
-                last_success = percent(e.grasp_success_rate);
-                say(
-                    &bar,
-                    conn.json,
-                    format!(
-                        "update {}: grasp success {}, lift {}, mean length {:.0}, table touches {:.1}",
-                        v.step,
-                        output::grasp(&e),
-                        output::lift(&e),
-                        e.mean_episode_length,
-                        e.mean_table_touches
-                    ),
-                );
-            }
-            Some(Body::Screened(v)) => {
-                let e = v.evaluation.unwrap_or_default();
-                last_success = format!("screened {}", percent(e.lift_success_rate));
-                if v.kept {
-                    say(
-                        &bar,
-                        conn.json,
-                        format!(
-                            "update {}: screening lift {}, grasp {}: kept",
-                            v.step,
-                            output::lift(&e),
-                            output::grasp(&e)
-                        ),
-                    );
-                }
-            }
-            Some(Body::Tested(t)) => {
-                let e = t.evaluation.unwrap_or_default();
-                let seeds: Vec<String> =
-                    t.seeds.iter().map(|s| percent(s.grasp_success_rate)).collect();
-                say(
-                    &bar,
-                    conn.json,
-                    format!(
-                        "re-test of update {}{}: grasp {}, lift {}, mean length {:.0}, table touches {:.1} (grasp per test seed: {})",
-                        t.step,
-                        if t.last { " (last)" } else { "" },
-                        output::grasp(&e),
-                        output::lift(&e),
-                        e.mean_episode_length,
-                        e.mean_table_touches,
-                        seeds.join(", ")
-                    ),
-                );
-            }
-            Some(Body::StoppedEarly(s)) => {
-                bar.set_length(s.step);
-                say(&bar, conn.json, output::stopped_early(s));
-            }
-            Some(Body::Checkpoint(c)) if c.kind == "best" => {
-                say(&bar, conn.json, format!("best: the checkpoint of update {}", c.step))
-            }
-            Some(Body::Checkpoint(_)) => {}
-            Some(Body::Held(h)) => {
-                let line = format!(
-                    "held at update {} (its run is saved): it waits until `ciql release {id}`",
-                    h.step
-                );
-                bar.set_message("held");
-                say(&bar, conn.json, line);
-            }
-            Some(Body::Unreadable(u)) => {
-                say(&bar, conn.json, format!("event {} cannot be read: {}", event.seq, u.reason))
-            }
-            Some(Body::Released(_)) => {
-                bar.set_message("queued");
-                say(&bar, conn.json, "released: back in the queue".to_owned());
-            }
-            Some(Body::Finished(f)) => {
-                bar.finish_and_clear();
-                let state = state_name(f.state);
-                if !conn.json {
-                    let policy = if f.policy_id > 0 {
-                        format!("; policy {}", f.policy_id)
-                    } else {
-                        String::new()
-                    };
-                    let why = if f.message.is_empty() {
-                        String::new()
-                    } else {
-                        format!(": {}", f.message)
-                    };
-                    println!("job {id} {state}{why}{policy}");
-                }
-                return Some(if f.state == i32::from(pb::JobState::Succeeded) {
-                    ExitCode::SUCCESS
-                } else {
-                    ExitCode::FAILURE
-                });
-            }
-            None => {}
-        }
-        None
-    };
-    let lost = |s: &tonic::Status| {
-        say(
-            &bar,
-            conn.json,
-            format!(
-                "connection to ciqld lost ({}); reconnecting from event {}",
-                s.message(),
-                last_seq.get()
-            ),
-        )
-    };
-    let detached = || {
-        bar.abandon();
-        eprintln!("detached from job {id}; it keeps running (ciql watch {id} follows it again)");
-    };
-    super::follow(open, handle, lost, detached).await
 }

@@ -11,6 +11,7 @@ pub mod policies;
 pub mod sweeps;
 pub mod system;
 pub mod video;
+pub mod watch;
 
 impl Conn {
     /// Wraps a request message, adding the bearer token when one is configured.

@@ -1,5 +1,6 @@
 //! policies, act, reward, eval.
-use std::path::Path;
+use clap::Args;
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context as _;
@@ -8,6 +9,63 @@ use serde_json::json;
 
 use crate::Conn;
 use crate::output::{self, evaluation_json, percent, policy_json, table};
+
+#[derive(Debug, Args)]
+pub struct ActArgs {
+    /// Policy id.
+    pub policy: i64,
+    /// One observation: comma-separated numbers.
+    #[arg(long, conflicts_with = "obs_file", required_unless_present = "obs_file")]
+    pub obs: Option<String>,
+    /// Observations, one per line (numbers separated by commas or spaces), or a JSON array.
+    #[arg(long)]
+    pub obs_file: Option<PathBuf>,
+    /// best (default) or last.
+    #[arg(long, default_value = "")]
+    pub checkpoint: String,
+    /// Sample from the policy instead of taking its mean.
+    #[arg(long)]
+    pub sample: bool,
+}
+
+#[derive(Debug, Args)]
+pub struct RewardArgs {
+    /// Policy id.
+    pub policy: i64,
+    /// Dataset id whose trajectories get their rewards recovered.
+    #[arg(long)]
+    pub dataset: i64,
+    #[arg(long, default_value = "")]
+    pub checkpoint: String,
+    /// Write return against trajectory length (the paper's alignment figure) to this PNG.
+    #[arg(long)]
+    pub plot: Option<PathBuf>,
+}
+
+#[derive(Debug, Args)]
+pub struct EvalArgs {
+    /// Policy id.
+    pub policy: i64,
+    #[arg(long, default_value_t = 10)]
+    pub episodes: u32,
+    /// First episode seed; default 2^40 (the screening episodes of training; 2000000.. are held out).
+    #[arg(long)]
+    pub seed: Option<u64>,
+    /// Actions per episode; default the env's horizon.
+    #[arg(long, default_value_t = 0)]
+    pub horizon: u32,
+    #[arg(long, default_value = "")]
+    pub checkpoint: String,
+    /// Also record a video of each episode (at most 20) into this folder: the server
+    /// renders them (H.264 MP4, each frame captioned with the step, the shaped reward, grasp
+    /// and lift) and streams them here.
+    #[arg(long, value_name = "OUT_DIR")]
+    pub video: Option<PathBuf>,
+    /// The videos' cameras, side by side (repeat for a second view): frontview (default),
+    /// sideview, birdview, agentview.
+    #[arg(long = "camera", value_name = "NAME")]
+    pub cameras: Vec<String>,
+}
 
 fn client(conn: &Conn) -> PoliciesClient<tonic::transport::Channel> {
     PoliciesClient::new(conn.channel.clone())

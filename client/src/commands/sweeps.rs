@@ -1,5 +1,6 @@
 //! sweep create|list|show|watch|hold|release|cancel|report.
-use std::path::Path;
+use clap::{Args, Subcommand};
+use std::path::{Path, PathBuf};
 use std::process::ExitCode;
 
 use anyhow::Context as _;
@@ -8,9 +9,64 @@ use serde_json::{Value, json};
 
 use super::datasets::confidence_params;
 use super::follow;
-use super::jobs::{events, settings};
+use super::jobs::{SettingsArgs, events, settings};
+use crate::Conn;
 use crate::output::{self, evaluation_json, percent, state_name, table};
-use crate::{Conn, SweepArgs};
+
+#[derive(Debug, Subcommand)]
+pub enum SweepCommand {
+    /// A grid of jobs: algorithms x datasets x noise angles x seeds.
+    Create(Box<SweepArgs>),
+    /// Every sweep, newest first.
+    List,
+    /// One sweep and its jobs.
+    Show { id: i64 },
+    /// Follow a sweep until every job has ended (Ctrl-C detaches).
+    Watch { id: i64 },
+    /// Put every job of the sweep that has not ended on hold: queued ones wait, running ones
+    /// stop at their next update with their run saved (`ciql hold` for each).
+    Hold { id: i64 },
+    /// Release the sweep's held jobs: each resumes from its saved run.
+    Release { id: i64 },
+    /// Cancel every job of the sweep that has not ended.
+    Cancel { id: i64 },
+    /// The paper's reports over the sweep: Table I, success against theta_n, alignment,
+    /// completion time and table touches; writes report.md and the figures into --out.
+    /// Several sweeps run with the same settings (a study extended by later sweeps with more
+    /// seeds, datasets or learners) report as one: `ciql sweep report 2 3 5`.
+    Report {
+        /// One or more sweeps (at most 20) whose jobs ran alike; no cell may be in two of
+        /// them, except as a failed or cancelled job.
+        #[arg(required = true)]
+        ids: Vec<i64>,
+        /// Folder for report.md, success_vs_theta.png and alignment.png.
+        #[arg(long)]
+        out: Option<PathBuf>,
+    },
+}
+
+#[derive(Debug, Args)]
+pub struct SweepArgs {
+    #[arg(long)]
+    pub name: String,
+    /// Algorithms, comma-separated.
+    #[arg(long = "algorithms", value_delimiter = ',', required = true)]
+    pub algorithms: Vec<String>,
+    /// Dataset (or combination) ids, comma-separated: one job each.
+    #[arg(long = "datasets", value_delimiter = ',', required = true)]
+    pub datasets: Vec<i64>,
+    /// Noise angles in degrees, comma-separated; default 60.
+    #[arg(long = "theta-n", value_delimiter = ',')]
+    pub theta_n: Vec<f64>,
+    /// Seeds, comma-separated.
+    #[arg(long, value_delimiter = ',', default_value = "0")]
+    pub seeds: Vec<u64>,
+    #[command(flatten)]
+    pub settings: SettingsArgs,
+    /// Follow the sweep to its end.
+    #[arg(long)]
+    pub watch: bool,
+}
 
 fn client(conn: &Conn) -> SweepsClient<tonic::transport::Channel> {
     SweepsClient::new(conn.channel.clone()).max_decoding_message_size(64 << 20)
