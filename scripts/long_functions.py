@@ -4,7 +4,9 @@
 A function's length is counted from the line of its `fn` keyword to the line of the brace
 that closes its body, inclusive (doc comments and attributes above it are not counted).
 Braces inside string and char literals and comments are skipped. Tests (`#[cfg(test)]`
-modules and files under tests/) are left out: `--tests` counts them too.
+modules, inline or in their own file, `#[cfg(test)] mod both;`) are left out: `--tests`
+counts them too. A file's length outside tests is its lines before its `#[cfg(test)]`
+module.
 
     scripts/long_functions.py [--limit 120] [--file-limit 600] [--tests] server/src client/src
 """
@@ -83,6 +85,21 @@ def functions(path, tests):
     return found, len(lines)
 
 
+def test_module_files(roots):
+    """Files that are `#[cfg(test)] mod name;` modules of another file."""
+    found = set()
+    for root in roots:
+        for path in pathlib.Path(root).rglob("*.rs"):
+            lines = path.read_text().splitlines()
+            for prev, line in zip(lines, lines[1:]):
+                m = re.match(r"^\s*mod (\w+);", line)
+                if m and re.match(r"^\s*#\[cfg\(test\)\]", prev):
+                    base = path.parent if path.name in ("mod.rs", "lib.rs", "main.rs") else path.with_suffix("")
+                    for candidate in (base / f"{m.group(1)}.rs", base / m.group(1) / "mod.rs"):
+                        found.add(candidate.resolve())
+    return found
+
+
 def main():
     p = argparse.ArgumentParser()
     p.add_argument("--limit", type=int, default=120)
@@ -91,8 +108,11 @@ def main():
     p.add_argument("roots", nargs="+")
     a = p.parse_args()
     long_fns, long_files = [], []
+    test_files = set() if a.tests else test_module_files(a.roots)
     for root in a.roots:
         for path in sorted(pathlib.Path(root).rglob("*.rs")):
+            if path.resolve() in test_files:
+                continue
             found, total = functions(path, a.tests)
             long_fns += [(n, path, name, start) for name, start, n in found if n > a.limit]
             code = total

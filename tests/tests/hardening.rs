@@ -674,30 +674,13 @@ async fn a_job_whose_save_cannot_be_written_goes_back_to_the_queue_and_resumes_w
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c
-        .upload_trajectories("d", "iiwa-lift-v1", vec![trajectory(40, 0)])
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
+    let d = c.dataset("d", vec![trajectory(40, 0)]).await;
     let settings = pb::TrainSettings {
         checkpoint_every: Some(100),
         report_every: Some(10),
         ..quick_settings(1_000_000)
     };
-    let job = c
-        .jobs
-        .create(pb::CreateJobRequest {
-            algorithm: "ciql-a".into(),
-            dataset_ids: vec![d.id],
-            settings: Some(settings),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
+    let job = c.job(d.id, settings).await;
     let mut stream =
         c.jobs.watch(pb::WatchJobRequest { id: job.id, after_seq: 0 }).await.unwrap().into_inner();
     while !matches!(stream.message().await.unwrap().unwrap().body, Some(Body::Checkpoint(_))) {}

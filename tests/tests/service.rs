@@ -420,34 +420,13 @@ async fn a_server_killed_during_a_job_resumes_it_and_the_events_have_no_gap_with
     let dir = tempfile::tempdir().unwrap();
     let mut server = db.start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let d = c
-        .upload_trajectories(
-            "synthetic",
-            "iiwa-lift-v1",
-            (0..4).map(|i| trajectory(60, i)).collect(),
-        )
-        .await
-        .unwrap()
-        .dataset
-        .unwrap();
+    let d = c.dataset("synthetic", (0..4).map(|i| trajectory(60, i)).collect()).await;
     let settings = pb::TrainSettings {
         checkpoint_every: Some(300),
         report_every: Some(100),
         ..quick_settings(2000)
     };
-    let job = c
-        .jobs
-        .create(pb::CreateJobRequest {
-            algorithm: "ciql-a".into(),
-            dataset_ids: vec![d.id],
-            settings: Some(settings),
-            ..Default::default()
-        })
-        .await
-        .unwrap()
-        .into_inner()
-        .jobs
-        .remove(0);
+    let job = c.job(d.id, settings).await;
 
     // Follow the job until its whole run is saved once, then kill the server outright.
     let mut stream =
