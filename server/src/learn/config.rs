@@ -10,15 +10,16 @@ use super::precision::{Precision, PrecisionSetting, cpu_has_bf16};
 use crate::error::Result;
 
 /// The default preset's learning rates fall linearly to this fraction of theirs by
-/// [`DEFAULT_LR_DECAY_UPDATES`] (the last update of a shorter run). Measured on human Better(30), CIQL-A, 60 000 updates, the authors' protocol
-/// (docs/results.md, 2026-12-17): re-tested best 50.5% and 70.5% on training seeds 1 and 2
+/// [`DEFAULT_LR_DECAY_UPDATES`] (the last update of a shorter run). Measured on human
+/// Better(30), CIQL-A, 60 000 updates, the authors' protocol (docs/study.md, section 4.2):
+/// re-tested best 50.5% and 70.5% on training seeds 1 and 2
 /// against 47.0% and 45.5% at a constant rate in the same wall time, and better last
 /// checkpoints (38.5% and 70.5% against 14.0% and 41.0%).
 pub const DEFAULT_LR_END_FACTOR: f64 = 0.1;
 
 /// The default preset's decay ends here and holds its floor after it in a longer run.
-/// Measured on human data, CIQL-A, 250 000 updates, the authors' protocol (docs/results.md,
-/// 2026-12-17/18), against the decay over the whole run on the same seed: Better(30)
+/// Measured on human data, CIQL-A, 250 000 updates, the authors' protocol (docs/study.md,
+/// section 4.2), against the decay over the whole run on the same seed: Better(30)
 /// 71.5% against 38.5% (seed 0) and 56.5% against 48.5% (seed 1), Better-Worse(30) 71.0%
 /// against 55.0%, Worse(30) 53.5% against 71.0%: higher on three cells of four, by 10
 /// points on the mean.
@@ -495,7 +496,7 @@ mod tests {
         );
         let d = TrainConfig::preset("default", Algorithm::CiqlA).unwrap();
         assert_eq!((d.learner.batch, d.updates, d.test_seeds), (256, 50_000, 2));
-        // Only the default decays its learning rates (docs/results.md measured it).
+        // Only the default decays its learning rates (docs/study.md, section 4.2, measured it).
         assert_eq!(d.lr_end_factor, DEFAULT_LR_END_FACTOR);
         assert_eq!((d.lr_decay_updates, p.lr_decay_updates), (DEFAULT_LR_DECAY_UPDATES, 0));
         assert_eq!(TrainConfig::preset("", Algorithm::CiqlA).unwrap(), d);

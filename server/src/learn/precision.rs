@@ -3,7 +3,7 @@
 //! 512x256x256 matmul 4.6 times faster than in float32 on this project's machine.
 //!
 //! What bfloat16 covers, and what stays float32 (measured: see `bf16_and_fp32_updates_agree`
-//! in learner.rs and the learning comparison in docs/results.md):
+//! in learner/ and the learning comparison in docs/study.md, section 4.3):
 //! - bfloat16: the weights as the matmuls read them (a cast of each network's flat float32
 //!   tensor, once per use per update), the layer inputs and the activations between layers.
 //!   The matmuls accumulate in float32 inside the kernel.
