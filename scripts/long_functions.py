@@ -118,7 +118,11 @@ def main():
             code = total
             if not a.tests:
                 text = path.read_text().splitlines()
-                cut = next((i for i, l in enumerate(text) if re.match(r"^#\[cfg\(test\)\]", l)), None)
+                cut = next(
+                    (i for i, (l, n) in enumerate(zip(text, text[1:] + [""]))
+                     if re.match(r"^#\[cfg\(test\)\]", l) and re.match(r"^mod \w+ \{", n)),
+                    None,
+                )
                 code = cut if cut is not None else total
             if code > a.file_limit:
                 long_files.append((code, path))
