@@ -163,6 +163,9 @@ struct Running<'a> {
     rng: ChaCha8Rng,
     outcome: TrainOutcome,
     first_step: usize,
+    /// The last update this call runs: the budget, or where a saved run that stopped early
+    /// (resumed into its re-test) stopped. Decided once the run is started or resumed.
+    last_update: usize,
 }
 
 impl<'a> Running<'a> {
@@ -223,6 +226,7 @@ impl<'a> Running<'a> {
             learner,
             rng: ChaCha8Rng::seed_from_u64(config.seed),
             first_step: 1,
+            last_update: config.updates,
         };
         let resume_dir = run.out.join("resume");
         if run.resume && resume_dir.join(RUN_STATE).exists() {
@@ -235,6 +239,10 @@ impl<'a> Running<'a> {
                     WarmupPolicy::Random => collector.step_random(&mut running.rng),
                 }
             }
+        }
+        // A run that stopped early and was saved (resumed into its re-test) runs no more.
+        if running.outcome.stopped_early {
+            running.last_update = running.outcome.updates;
         }
         // Screened checkpoints that the saved run no longer keeps (or, fresh, any left over).
         protocol::prune_screened(run.out, &running.outcome.kept);
@@ -317,9 +325,6 @@ impl<'a> Running<'a> {
     /// steps, a screening every `screen_every`, a save every `checkpoint_every`.
     fn updates(&mut self, collector: &Mutex<Collector>, progress: &mut Report<'_>) -> Result<()> {
         let config = self.run.config;
-        // A run that stopped early and was saved (resumed into its re-test) runs no more.
-        let last_update =
-            if self.outcome.stopped_early { self.outcome.updates } else { config.updates };
         // Given one core, overlap keeps its order of work (batches sampled before the step)
         // but takes the steps on this thread: a second thread would only contend for it.
         let threaded = config.overlap && self.threads > 1;
@@ -346,7 +351,7 @@ impl<'a> Running<'a> {
                 });
             }
             let beside = threaded.then_some((&go, &done));
-            for step in self.first_step..=last_update {
+            for step in self.first_step..=self.last_update {
                 let metrics = self.update(step, collector, beside);
                 if let Some((what, value)) = metrics.non_finite() {
                     return Err(crate::error::Error::Diverged(format!(
@@ -480,9 +485,7 @@ impl<'a> Running<'a> {
         // re-test, so that a server killed while re-testing resumes at the re-tests left, not
         // at the last periodic save (up to `checkpoint_every` updates and every re-test again).
         let saves = config.checkpoint_every > 0 && config.test_episodes > 0;
-        let last_update =
-            if self.outcome.stopped_early { self.outcome.updates } else { config.updates };
-        if saves && self.first_step <= last_update {
+        if saves && self.first_step <= self.last_update {
             self.save(updates, &collector, progress)?;
         }
         let progress = std::cell::RefCell::new(progress);
