@@ -6,6 +6,7 @@ use std::path::PathBuf;
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let protos = [
         "ciql/v1/system.proto",
+        "ciql/v1/envs.proto",
         "ciql/v1/datasets.proto",
         "ciql/v1/jobs.proto",
         "ciql/v1/policies.proto",

@@ -26,7 +26,7 @@ mod tests {
             .filter(|f| f.package() == "ciql.v1")
             .flat_map(|f| f.service.iter().map(|s| format!("ciql.v1.{}", s.name())))
             .collect();
-        for name in ["System", "Datasets", "Jobs", "Policies", "Sweeps"] {
+        for name in ["System", "Envs", "Datasets", "Jobs", "Policies", "Sweeps"] {
             assert!(services.contains(&format!("ciql.v1.{name}")), "{services:?}");
         }
     }

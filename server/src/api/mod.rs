@@ -8,8 +8,8 @@ use std::sync::{Arc, Mutex};
 use std::time::Instant;
 
 use ciql_proto::v1::{
-    datasets_server::DatasetsServer, jobs_server::JobsServer, policies_server::PoliciesServer,
-    sweeps_server::SweepsServer, system_server::SystemServer,
+    datasets_server::DatasetsServer, envs_server::EnvsServer, jobs_server::JobsServer,
+    policies_server::PoliciesServer, sweeps_server::SweepsServer, system_server::SystemServer,
 };
 use tokio::net::TcpListener;
 use tokio_util::sync::CancellationToken;
@@ -26,6 +26,7 @@ mod auth;
 pub mod bench;
 pub mod convert;
 mod datasets;
+mod envs;
 mod jobs;
 mod policies;
 pub mod status;
@@ -195,6 +196,10 @@ pub struct Tls {
 /// Serves gRPC on `listener` until `shutdown` completes, then stops accepting, lets running
 /// calls finish, and returns. Health reports NOT_SERVING as soon as shutdown begins, so a
 /// load balancer stops sending new calls. Every service but health asks `auth`.
+/// The services health reports on by name (System is the server's own entry).
+const SERVICES: [&str; 5] =
+    ["ciql.v1.Envs", "ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"];
+
 pub async fn run(
     listener: TcpListener,
     ctx: Context,
@@ -204,7 +209,7 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     let (health, health_service) = tonic_health::server::health_reporter();
     health.set_serving::<SystemServer<system::SystemApi>>().await;
-    for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"] {
+    for name in SERVICES {
         health.set_service_status(name, ServingStatus::Serving).await;
     }
 
@@ -229,7 +234,7 @@ pub async fn run(
             stopping.cancel();
             health.set_service_status("", ServingStatus::NotServing).await;
             health.set_not_serving::<SystemServer<system::SystemApi>>().await;
-            for name in ["ciql.v1.Datasets", "ciql.v1.Jobs", "ciql.v1.Policies", "ciql.v1.Sweeps"] {
+            for name in SERVICES {
                 health.set_service_status(name, ServingStatus::NotServing).await;
             }
         }
@@ -251,6 +256,7 @@ pub async fn run(
             SystemServer::new(system::SystemApi::new(ctx.clone())).max_decoding_message_size(limit),
             auth.clone(),
         ))
+        .add_service(InterceptedService::new(EnvsServer::new(envs::EnvsApi), auth.clone()))
         .add_service(InterceptedService::new(
             DatasetsServer::new(datasets::DatasetsApi::new(ctx.clone()))
                 .max_decoding_message_size(limit),

@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::sim::registry;
 
 /// Every method, by its full name, in the order [`check`] takes them.
-pub const METHODS: [&str; 31] = [
+pub const METHODS: [&str; 33] = [
     "Datasets/Upload",
     "Datasets/List",
     "Datasets/Get",
@@ -44,6 +44,8 @@ pub const METHODS: [&str; 31] = [
     "Sweeps/Release",
     "Sweeps/Report",
     "System/GetInfo",
+    "Envs/List",
+    "Envs/Get",
 ];
 
 /// The codes a refused request may answer with.
@@ -162,6 +164,10 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
             decoded::<pb::GetSweepRequest>(bytes)?
         }
         "System/GetInfo" => decoded::<pb::GetInfoRequest>(bytes)?,
+        "Envs/List" => decoded::<pb::ListEnvsRequest>(bytes)?,
+        "Envs/Get" => {
+            convert::known_env(&decode::<pb::GetEnvRequest>(bytes)?.id)?;
+        }
         other => unreachable!("{other} is in METHODS"),
     }
     Ok(())

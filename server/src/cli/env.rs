@@ -1,10 +1,21 @@
-//! `ciqld env`: checks of the simulation against recorded robosuite data.
+//! `ciqld env`: what each environment is (the README's tables), and checks of the
+//! simulation against recorded robosuite data.
 use std::path::{Path, PathBuf};
 
 use clap::Subcommand;
 
 #[derive(Debug, Subcommand)]
 pub enum EnvCommand {
+    /// Describes environments: each observation slice's meaning, frame, unit and robosuite
+    /// key, each action number's scale, the controller and the robosuite conventions (what
+    /// `ciql.v1.Envs` answers). `--markdown` prints the README's section.
+    Describe {
+        /// Only this environment (default: every one).
+        id: Option<String>,
+        /// Markdown tables (the README's "Environments" section) instead of JSON.
+        #[arg(long)]
+        markdown: bool,
+    },
     /// Compares the environment with recorded robosuite demonstrations: observations
     /// recomputed from each recorded MuJoCo state, and the end effector when the recorded
     /// actions are replayed open loop from the first state (error after 5, 20, 50 actions).
@@ -24,9 +35,24 @@ pub enum EnvCommand {
 impl EnvCommand {
     pub fn run(self) -> anyhow::Result<()> {
         match self {
+            EnvCommand::Describe { id, markdown } => describe(id.as_deref(), markdown),
             EnvCommand::Parity { obs, sim, json } => parity(&obs, &sim, json),
         }
     }
+}
+
+fn describe(id: Option<&str>, markdown: bool) -> anyhow::Result<()> {
+    use crate::sim::registry;
+    let specs = match id {
+        Some(id) => vec![registry::spec(id)?],
+        None => registry::ENV_IDS.iter().map(|id| registry::spec(id)).collect::<Result<_, _>>()?,
+    };
+    if markdown {
+        print!("{}", registry::markdown_all(&specs));
+    } else {
+        println!("{}", serde_json::to_string_pretty(&specs)?);
+    }
+    Ok(())
 }
 
 fn parity(obs: &Path, sim: &Path, json: bool) -> anyhow::Result<()> {

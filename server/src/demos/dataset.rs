@@ -102,11 +102,7 @@ type Names = Vec<(String, usize)>;
 /// The names of the observation's and the action's numbers, slice by slice.
 fn names(spec: &EnvSpec) -> (Names, Names) {
     let obs = spec.observation_slices.iter().map(|s| (s.name.clone(), s.len)).collect();
-    let act = spec
-        .action_meaning
-        .iter()
-        .map(|m| (m.split(':').next().unwrap_or(m).trim().to_owned(), 1))
-        .collect();
+    let act = spec.actions.iter().map(|a| (a.name.clone(), 1)).collect();
     (obs, act)
 }
 

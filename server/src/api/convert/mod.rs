@@ -6,11 +6,13 @@ use crate::error::{Error, Result};
 use crate::sim::registry;
 
 mod datasets;
+mod envs;
 mod jobs;
 mod policies;
 mod sweeps;
 
 pub use datasets::*;
+pub use envs::*;
 pub use jobs::*;
 pub use policies::*;
 pub use sweeps::*;
