@@ -7,20 +7,26 @@ CARGO ?= cargo
 
 deps:
 	@scripts/deps.sh
+	@scripts/deps_python.sh
 
 # Release binaries into target/release (ciqld, ciql).
 build: deps
 	$(CARGO) build --release --locked --bins
 
 # Every crate's tests, after the formatting and lint checks (rustfmt.toml; clippy with every
-# warning an error). The end-to-end tests run the real binaries, so they are built first.
+# warning an error), then the Python SDK's (mypy --strict and pytest against a real ciqld).
+# The end-to-end tests run the real binaries, so they are built first. Both halves run
+# whatever the first gives; the target fails if either failed.
 test: deps lint
 	$(CARGO) build --locked --bins
-	@if $(CARGO) nextest --version >/dev/null 2>&1; then \
-	  $(CARGO) nextest run --workspace --locked --no-fail-fast; \
+	@rust=0; \
+	if $(CARGO) nextest --version >/dev/null 2>&1; then \
+	  $(CARGO) nextest run --workspace --locked --no-fail-fast || rust=$$?; \
 	else \
-	  $(CARGO) test --workspace --locked --no-fail-fast; \
-	fi
+	  $(CARGO) test --workspace --locked --no-fail-fast || rust=$$?; \
+	fi; \
+	scripts/test_python.sh || { echo "make test: the Python SDK's tests failed" >&2; exit 1; }; \
+	if [ $$rust != 0 ]; then echo "make test: the Rust tests failed" >&2; exit $$rust; fi
 
 lint: deps
 	$(CARGO) fmt --all --check
