@@ -38,6 +38,7 @@ def rate(k: int, n: int) -> str:
 print(f"robosuite 1.5 Lift: grasp {rate(sum(e.grasped for e in episodes), len(episodes))}, "
       f"lift {rate(sum(e.lifted for e in episodes), len(episodes))}; "
       f"Act round trip p50 {np.percentile(ms, 50):.2f} ms, p99 {np.percentile(ms, 99):.2f} ms")
-own = client.policies.evaluate(a.policy, episodes=a.episodes, horizon=a.horizon).evaluation
+# Episodes neither screening (seeds from 2^40) nor the re-test (from 2^41) chose the checkpoint on.
+own = client.policies.evaluate(a.policy, episodes=a.episodes, seed=2**42, horizon=a.horizon).evaluation
 print(f"ciqld's own env:    grasp {rate(round(own.grasp_success_rate * own.episodes), own.episodes)}, "
       f"lift {rate(round(own.lift_success_rate * own.episodes), own.episodes)}")

@@ -131,3 +131,10 @@ def test_uploaded_arrays_become_a_dataset(client: ciql.Client) -> None:
     stored = client.datasets.upload_trajectories("arrays", trajectories)
     assert stored.dataset.trajectories == 3 and stored.dataset.transitions == 30
     assert client.datasets.get(name="arrays").id == stored.dataset.id
+
+
+def test_calls_as_long_as_their_work_have_no_deadline(server: Server, trained: int) -> None:
+    # A 50 ms deadline for ordinary calls; an evaluation takes longer and must not inherit it.
+    with ciql.connect(server.addr, token=TOKEN, timeout_s=0.05) as hurried:
+        result = hurried.policies.evaluate(trained, episodes=3, horizon=100)
+        assert result.evaluation.episodes == 3 and result.seconds > 0.05

@@ -49,18 +49,19 @@ class Rpc:
         )
         self.timeout_s = timeout_s
 
-    def unary(self, method: Callable[..., T], request: object, timeout_s: float | None = None) -> T:
+    def unary(self, method: Callable[..., T], request: object, deadline: bool = True) -> T:
+        """One call; ``deadline=False`` for calls as long as their work (an upload, an
+        evaluation), which have none."""
         try:
-            return method(request, metadata=self.metadata, timeout=timeout_s or self.timeout_s)
+            return method(request, metadata=self.metadata, timeout=self.timeout_s if deadline else None)
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None
 
-    def stream(
-        self, method: Callable[..., Iterator[T]], request: object, timeout_s: float | None = None
-    ) -> Iterator[T]:
-        """A server stream: its messages, then the end; an error mid-stream raises."""
+    def stream(self, method: Callable[..., Iterator[T]], request: object) -> Iterator[T]:
+        """A server stream (no deadline): its messages, then the end; an error mid-stream
+        raises."""
         try:
-            for message in method(request, metadata=self.metadata, timeout=timeout_s):
+            for message in method(request, metadata=self.metadata):
                 yield message
         except grpc.RpcError as e:
             raise from_rpc_error(e) from None

@@ -55,7 +55,7 @@ def connect(
     """A client of the ciqld at ``addr`` (``host:port``, ``http://`` or ``https://``).
     ``token``: ciqld's bearer token, sent on every call; ``ca_cert``: a PEM file to trust for
     TLS (e.g. ciqld's self-signed certificate); ``timeout_s``: the deadline of each unary
-    call (streams have none). Fails with :class:`ciql.errors.Unavailable` when nothing
+    call (streams, uploads, evaluations and reward recovery over a dataset have none). Fails with :class:`ciql.errors.Unavailable` when nothing
     answers within 10 s."""
     chan = channel(addr, ca_cert)
     try:
@@ -150,7 +150,7 @@ class Datasets:
                 while chunk := f.read(_CHUNK):
                     yield dpb.UploadRequest(chunk=chunk)
 
-        return self._rpc.unary(self._stub.Upload, messages(), timeout_s=None)
+        return self._rpc.unary(self._stub.Upload, messages(), deadline=False)
 
     def upload_trajectories(
         self,
@@ -179,7 +179,7 @@ class Datasets:
                     )
                 )
 
-        return self._rpc.unary(self._stub.Upload, messages(), timeout_s=None)
+        return self._rpc.unary(self._stub.Upload, messages(), deadline=False)
 
     def list(self, env: str = "") -> list[dpb.Dataset]:
         return list(self._rpc.unary(self._stub.List, dpb.ListDatasetsRequest(env=env)).datasets)
@@ -408,7 +408,7 @@ class Policies:
         )
         if seed is not None:
             request.seed = seed
-        return self._rpc.unary(self._stub.Evaluate, request, timeout_s=None)
+        return self._rpc.unary(self._stub.Evaluate, request, deadline=False)
 
     def reward(
         self,
@@ -436,7 +436,7 @@ class Policies:
         request = ppb.RecoverRewardRequest(
             policy_id=policy_id, checkpoint=checkpoint, dataset_id=dataset_id
         )
-        return self._rpc.unary(self._stub.RecoverReward, request, timeout_s=None)
+        return self._rpc.unary(self._stub.RecoverReward, request, deadline=False)
 
     def render(
         self,

@@ -7,8 +7,8 @@ notices; each was measured against the recorded MuJoCo states (tests/test_robosu
 Observation (:func:`observation` undoes each; every slice then matches to 1e-8):
   - ``gripper_to_cube_pos`` is cube minus grip site in 1.5, grip site minus cube in 1.2.0.
   - The IIWA model of 1.5 turns body ``robot0_right_hand`` a half turn about its z axis
-    (``quat="0 0 0 1"``), so ``robot0_eef_quat`` is q_1.5 = q_1.2 * k: (x, y, z, w) of 1.2.0
-    is (-y, x, -w, z) of 1.5.
+    (``quat="0 0 0 1"``): where 1.5 reports ``robot0_eef_quat`` (x, y, z, w), 1.2.0 reports
+    (-y, x, -w, z).
   - The same half turn turns the Robotiq 140 round: 1.5's left finger stands where 1.2.0's
     right one stood. 1.2.0's six gripper joints are 1.5's [right_outer_knuckle,
     right_inner_finger, right_inner_knuckle, finger_joint, left_inner_finger,

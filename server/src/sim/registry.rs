@@ -225,11 +225,25 @@ fn conventions(object: &str) -> Vec<String> {
              kinematics of the state one physics step earlier than the joint slices'."
         ),
         "Quaternions are x y z w (robosuite's order), not MuJoCo's w x y z.".to_owned(),
-        "robosuite 1.5 reports eef_quat a half turn about the hand's z axis from 1.2.0's \
-         (about (1, 0, 0, 0) at reset where 1.2.0 reads about (0, 1, 0, 0))."
+        "robosuite 1.5's IIWA model turns body robot0_right_hand a half turn about its z axis \
+         (quat 0 0 0 1): where 1.5 reports eef_quat (x, y, z, w), 1.2.0 and this environment \
+         report (-y, x, -w, z)."
             .to_owned(),
-        "robosuite 1.5's default gripper speed is 0.2 per physics step; the recordings' \
-         robosuite 1.2.0 moved it 0.01 (this environment's grip scale)."
+        "The same half turn turns robosuite 1.5's Robotiq 140 round, left finger for right: \
+         gripper_qpos here is 1.5's [right_outer_knuckle, right_inner_finger, \
+         right_inner_knuckle, finger_joint, left_inner_finger, left_inner_knuckle] with both \
+         outer knuckles negated (gripper_qvel alike)."
+            .to_owned(),
+        "Controller: robosuite 1.5 takes OSC_POSE deltas in the robot base's frame by default \
+         (input_ref_frame base), re-aims the orientation goal at every action, and damps the \
+         velocity relative to the base; 1.2.0 (and this environment) take world-frame deltas \
+         and keep the orientation goal while an action's rotation part is zero."
+            .to_owned(),
+        "Gripper: 1.2.0 (and this environment) move the target 0.01 at every physics step, \
+         0.25 an action; robosuite 1.5 moves it once per action by its gripper's speed \
+         (0.2 for the Robotiq 140). The Python SDK's ciql.robosuite.make_env restores 1.2.0's \
+         controller and gripper in robosuite 1.5 and ciql.robosuite.observation maps 1.5's \
+         observation onto this one."
             .to_owned(),
     ];
     if object == "cube" {
