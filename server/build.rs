@@ -4,6 +4,14 @@
 use std::path::PathBuf;
 
 fn main() {
+    // ONNX's own message definitions, pinned (ONNX 1.17.0's onnx.proto, Apache-2.0, vendored
+    // with its licence), compiled by protox (no system protoc) into prost types: the writer
+    // of `ciqld export` builds graphs with them.
+    let onnx = "../proto/third_party/onnx";
+    println!("cargo:rerun-if-changed={onnx}/onnx.proto");
+    let fds = protox::compile(["onnx.proto"], [onnx]).expect("compiling onnx.proto");
+    prost_build::Config::new().compile_fds(fds).expect("generating ONNX's prost types");
+
     println!("cargo:rerun-if-env-changed=LIBTORCH");
     println!("cargo:rerun-if-env-changed=MUJOCO_DYNAMIC_LINK_DIR");
     let libtorch = std::env::var("LIBTORCH").map(PathBuf::from);

@@ -114,11 +114,15 @@ enum Command {
     Hold { id: i64 },
     /// Release a held job: back in the queue, it resumes from its saved run.
     Release { id: i64 },
-    /// List trained policies with their checkpoints and metrics.
+    /// List trained policies with their checkpoints and metrics (`ciql policies export`
+    /// writes one as files that run without ciqld).
+    #[command(args_conflicts_with_subcommands = true)]
     Policies {
         /// Only the policy of this job.
         #[arg(long)]
         job: Option<i64>,
+        #[command(subcommand)]
+        command: Option<PoliciesCommand>,
     },
     /// Actions of a policy for observations given on the command line or in a file.
     Act(ActArgs),
@@ -134,6 +138,15 @@ enum Command {
     /// reports.
     #[command(subcommand)]
     Sweep(SweepCommand),
+}
+
+#[derive(Debug, clap::Subcommand)]
+pub enum PoliciesCommand {
+    /// Export a policy's checkpoint into a new folder: the actor as ONNX (actor.onnx:
+    /// observation in, the deterministic action out, as Act answers; actor_sampled.onnx with
+    /// a noise input), with --reward the critic (critic.onnx: Q(s, a)), the same weights as
+    /// safetensors, and policy.json (the spaces, the settings, every file's sha256).
+    Export(commands::policies::ExportArgs),
 }
 
 /// How a command connects: shared by every command module.
@@ -232,7 +245,10 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         Command::Cancel { id } => jobs::cancel(&conn, id).await,
         Command::Hold { id } => jobs::hold(&conn, id).await,
         Command::Release { id } => jobs::release(&conn, id).await,
-        Command::Policies { job } => policies::list(&conn, job).await,
+        Command::Policies { command: Some(PoliciesCommand::Export(a)), .. } => {
+            policies::export(&conn, a).await
+        }
+        Command::Policies { job, command: None } => policies::list(&conn, job).await,
         Command::Act(a) => {
             policies::act(
                 &conn,

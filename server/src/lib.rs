@@ -46,6 +46,7 @@ pub mod config;
 pub mod daemon;
 pub mod demos;
 pub mod error;
+pub mod export;
 pub mod jobs;
 pub mod learn;
 pub mod serving;

@@ -239,6 +239,39 @@ fn every_command_works_against_a_real_server() {
         assert!(is_mp4(&path, v["bytes"].as_u64().unwrap()), "{}", path.display());
     }
 
+    // Exported as files that run without ciqld; an existing folder is refused, nothing
+    // half written stays behind a refused format.
+    let exported = dir.path().join("exported");
+    let files = json(&ciql(&[
+        "policies",
+        "export",
+        &policy,
+        "--reward",
+        "--out",
+        exported.to_str().unwrap(),
+        "--json",
+    ]));
+    let names: Vec<&str> =
+        files["files"].as_array().unwrap().iter().map(|f| f["name"].as_str().unwrap()).collect();
+    for name in ["actor.onnx", "actor_sampled.onnx", "critic.onnx", "policy.json"] {
+        assert!(names.contains(&name) && exported.join(name).exists(), "{files}");
+    }
+    let again = ciql(&["policies", "export", &policy, "--out", exported.to_str().unwrap()]);
+    assert!(!again.status.success());
+    assert!(String::from_utf8_lossy(&again.stderr).contains("exists"), "{again:?}");
+    let other = dir.path().join("other");
+    let refused = ciql(&[
+        "policies",
+        "export",
+        &policy,
+        "--format",
+        "tflite",
+        "--out",
+        other.to_str().unwrap(),
+    ]);
+    assert!(String::from_utf8_lossy(&refused.stderr).contains("format"), "{refused:?}");
+    assert!(!other.exists() && !dir.path().join("other.partial").exists());
+
     // A long job cancelled, then watched to its end.
     let mut args =
         vec!["train", "--algorithm", "iq-learn", "--dataset", &u, "--updates", "1000000", "--json"];

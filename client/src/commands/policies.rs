@@ -67,6 +67,25 @@ pub struct EvalArgs {
     pub cameras: Vec<String>,
 }
 
+#[derive(Debug, Args)]
+pub struct ExportArgs {
+    /// Policy id.
+    pub policy: i64,
+    /// best (default) or last.
+    #[arg(long, default_value = "")]
+    pub checkpoint: String,
+    /// onnx (the graphs and the weights) or safetensors (the weights alone).
+    #[arg(long, default_value = "onnx")]
+    pub format: String,
+    /// The critic too, for the recovered reward r = Q(s, a) - gamma V(s').
+    #[arg(long)]
+    pub reward: bool,
+    /// The new folder to write (refused where it exists). Files arrive into OUT.partial,
+    /// each checked against its sha256; the folder is renamed into place when whole.
+    #[arg(long)]
+    pub out: PathBuf,
+}
+
 fn client(conn: &Conn) -> PoliciesClient<tonic::transport::Channel> {
     PoliciesClient::new(conn.channel.clone())
 }
@@ -230,6 +249,77 @@ pub async fn reward(
     }
     if let Some(path) = plot {
         println!("wrote {}", path.display());
+    }
+    Ok(ExitCode::SUCCESS)
+}
+
+pub async fn export(conn: &Conn, a: ExportArgs) -> anyhow::Result<ExitCode> {
+    use sha2::Digest as _;
+    use tokio_stream::StreamExt as _;
+    if a.out.exists() {
+        anyhow::bail!("--out {}: exists; export writes a new folder", a.out.display());
+    }
+    let partial = a.out.with_extension("partial");
+    let _ = std::fs::remove_dir_all(&partial);
+    let request = pb::ExportPolicyRequest {
+        policy_id: a.policy,
+        checkpoint: a.checkpoint,
+        format: a.format,
+        reward: a.reward,
+    };
+    let written = async {
+        let mut stream = client(conn).export(conn.request(request)?).await?.into_inner();
+        std::fs::create_dir_all(&partial)
+            .with_context(|| format!("creating {}", partial.display()))?;
+        let (mut files, mut current) = (Vec::new(), None::<(String, Vec<u8>)>);
+        while let Some(chunk) = stream.next().await {
+            let chunk = chunk?;
+            if chunk.name.is_empty()
+                || chunk.name.contains(['/', '\\'])
+                || chunk.name.starts_with('.')
+            {
+                anyhow::bail!("the server sent a file named {:?}", chunk.name);
+            }
+            let (name, mut data) = match current.take() {
+                Some((name, data)) if name == chunk.name => (name, data),
+                Some((name, _)) => anyhow::bail!("{name} ended without its last chunk"),
+                None => (chunk.name.clone(), Vec::new()),
+            };
+            data.extend_from_slice(&chunk.data);
+            if !chunk.last {
+                current = Some((name, data));
+                continue;
+            }
+            let sha = hex::encode(sha2::Sha256::digest(&data));
+            if sha != chunk.sha256 || data.len() as u64 != chunk.bytes {
+                anyhow::bail!("{name} arrived altered ({} bytes, sha256 {sha})", data.len());
+            }
+            std::fs::write(partial.join(&name), &data)
+                .with_context(|| format!("writing {}", partial.join(&name).display()))?;
+            files.push((name, data.len()));
+        }
+        if let Some((name, _)) = current {
+            anyhow::bail!("{name} ended without its last chunk");
+        }
+        std::fs::rename(&partial, &a.out)
+            .with_context(|| format!("renaming {} to {}", partial.display(), a.out.display()))?;
+        Ok(files)
+    }
+    .await;
+    let files = match written {
+        Ok(files) => files,
+        Err(e) => {
+            let _ = std::fs::remove_dir_all(&partial);
+            return Err(e);
+        }
+    };
+    if conn.json {
+        let list: Vec<_> = files.iter().map(|(n, b)| json!({ "name": n, "bytes": b })).collect();
+        println!("{}", json!({ "policy_id": a.policy, "out": a.out, "files": list }));
+    } else {
+        for (name, bytes) in &files {
+            println!("{:>10}  {}", bytes, a.out.join(name).display());
+        }
     }
     Ok(ExitCode::SUCCESS)
 }

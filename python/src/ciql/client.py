@@ -438,6 +438,51 @@ class Policies:
         )
         return self._rpc.unary(self._stub.RecoverReward, request, deadline=False)
 
+    def export(
+        self,
+        policy_id: int,
+        out_dir: str | Path,
+        format: str = "onnx",
+        reward: bool = False,
+        checkpoint: str = "best",
+    ) -> Path:
+        """Writes the checkpoint as files that run without ciqld into the new folder
+        ``out_dir`` (refused where it exists): actor.onnx, actor_sampled.onnx, with
+        ``reward`` critic.onnx, the weights as safetensors, policy.json. The files arrive
+        into ``out_dir.partial``, each checked against its sha256, and the folder is renamed
+        into place when whole. Load it with :func:`ciql.exported.load`."""
+        import hashlib
+        import shutil
+
+        out = Path(out_dir)
+        if out.exists():
+            raise FileExistsError(f"out_dir: {out} exists; export writes a new folder")
+        partial = out.with_name(out.name + ".partial")
+        shutil.rmtree(partial, ignore_errors=True)
+        request = ppb.ExportPolicyRequest(policy_id=policy_id, checkpoint=checkpoint, format=format, reward=reward)
+        try:
+            partial.mkdir(parents=True)
+            name, data = "", bytearray()
+            for chunk in self._rpc.stream(self._stub.Export, request):
+                if not chunk.name or "/" in chunk.name or chunk.name.startswith("."):
+                    raise errors.DataLoss(f"ciqld sent a file named {chunk.name!r}")
+                if chunk.name != name and data:
+                    raise errors.DataLoss(f"{name} ended without its last chunk")
+                name = chunk.name
+                data += chunk.data
+                if chunk.last:
+                    if hashlib.sha256(data).hexdigest() != chunk.sha256 or len(data) != chunk.bytes:
+                        raise errors.DataLoss(f"{name} arrived altered")
+                    (partial / name).write_bytes(bytes(data))
+                    name, data = "", bytearray()
+            if data:
+                raise errors.DataLoss(f"{name} ended without its last chunk")
+            partial.rename(out)
+        except BaseException:
+            shutil.rmtree(partial, ignore_errors=True)
+            raise
+        return out
+
     def render(
         self,
         policy_id: int,

@@ -3,6 +3,7 @@ policy's (``ciql.robosuite.LiftEnv``, or the user's own env built to the policy'
 
 from __future__ import annotations
 
+import time
 from dataclasses import dataclass
 from typing import Any
 
@@ -10,26 +11,31 @@ import gymnasium
 import numpy as np
 
 from . import errors
+from .exported import ExportedPolicy
 from .policy import RemotePolicy
+
+Policy = RemotePolicy | ExportedPolicy
+
+
+def _sizes(policy: Policy) -> tuple[str, int, int]:
+    if isinstance(policy, RemotePolicy):
+        return policy.spec.env, policy.spec.observation_size, policy.spec.action_size
+    return policy.meta["env"]["id"], policy.observation_size, policy.action_size
 
 
 class PolicySpaces(gymnasium.Wrapper[Any, Any, Any, Any]):
-    """Checks that ``env`` observes and acts as ``policy.spec`` says (shapes), and clips
-    every action to the policy's bounds [-1, 1] before the env sees it."""
+    """Checks that ``env`` observes and acts as the policy's environment does (shapes), and
+    clips every action to the policy's bounds [-1, 1] before the env sees it."""
 
-    def __init__(self, env: gymnasium.Env[Any, Any], policy: RemotePolicy) -> None:
+    def __init__(self, env: gymnasium.Env[Any, Any], policy: Policy) -> None:
         super().__init__(env)
-        spec = policy.spec
+        name, n_obs, n_act = _sizes(policy)
         obs, act = env.observation_space.shape, env.action_space.shape
-        if obs != (spec.observation_size,):
-            raise errors.InvalidArgument(
-                f"observation_space: shape {obs}, but {spec.env} observes ({spec.observation_size},)"
-            )
-        if act != (spec.action_size,):
-            raise errors.InvalidArgument(
-                f"action_space: shape {act}, but {spec.env} acts with ({spec.action_size},)"
-            )
-        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (spec.action_size,), np.float64)
+        if obs != (n_obs,):
+            raise errors.InvalidArgument(f"observation_space: shape {obs}, but {name} observes ({n_obs},)")
+        if act != (n_act,):
+            raise errors.InvalidArgument(f"action_space: shape {act}, but {name} acts with ({n_act},)")
+        self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (n_act,), np.float64)
 
     def step(self, action: Any) -> Any:
         return self.env.step(np.clip(np.asarray(action, dtype=np.float64), -1.0, 1.0))
@@ -45,30 +51,35 @@ class Episode:
     act_s: tuple[float, ...]
 
 
-def rollout(env: gymnasium.Env[Any, Any], policy: RemotePolicy, episodes: int, seed: int = 0) -> list[Episode]:
-    """Runs ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...) with the policy's
-    actions, one Control stream for each; ``grasped``/``lifted`` are read from ``info`` where
-    the env reports them. ``act_s`` is each step's round trip to ciqld, seconds."""
-    import time
+def _episode(env: gymnasium.Env[Any, Any], act: Any, seed: int) -> Episode:
+    obs, info = env.reset(seed=seed)
+    ret, steps, times = 0.0, 0, []
+    while True:
+        t = time.perf_counter()
+        action = act(obs)
+        times.append(time.perf_counter() - t)
+        obs, reward, terminated, truncated, info = env.step(action)
+        ret += float(reward)
+        steps += 1
+        if terminated or truncated:
+            break
+    return Episode(seed, steps, ret, bool(info.get("grasped", False)), bool(info.get("lifted", False)), tuple(times))
 
-    env = PolicySpaces(env, policy)
+
+def rollout(env: gymnasium.Env[Any, Any], policy: Policy, episodes: int, seed: int = 0) -> list[Episode]:
+    """Runs ``episodes`` episodes (seeds ``seed``, ``seed + 1``, ...) with the policy's
+    deterministic actions: a served policy over one Control stream per episode, an exported
+    one in process. ``grasped``/``lifted`` are read from ``info`` where the env reports
+    them; ``act_s`` is each step's time to the action (for a served policy the round trip
+    to ciqld), seconds."""
+    wrapped = PolicySpaces(env, policy)
     out = []
     for i in range(episodes):
-        obs, info = env.reset(seed=seed + i)
-        ret, steps, times = 0.0, 0, []
-        with policy.control() as loop:
-            while True:
-                t = time.perf_counter()
-                action = loop.step(obs)
-                times.append(time.perf_counter() - t)
-                obs, reward, terminated, truncated, info = env.step(action)
-                ret += float(reward)
-                steps += 1
-                if terminated or truncated:
-                    break
-        out.append(
-            Episode(seed + i, steps, ret, bool(info.get("grasped", False)), bool(info.get("lifted", False)), tuple(times))
-        )
+        if isinstance(policy, RemotePolicy):
+            with policy.control() as loop:
+                out.append(_episode(wrapped, loop.step, seed + i))
+        else:
+            out.append(_episode(wrapped, policy.act, seed + i))
     return out
 
 

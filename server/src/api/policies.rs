@@ -132,6 +132,84 @@ impl PoliciesApi {
 }
 
 type ControlStream = Pin<Box<dyn Stream<Item = Result<pb::ControlResponse, Status>> + Send>>;
+type ExportStream = Pin<Box<dyn Stream<Item = Result<pb::ExportChunk, Status>> + Send>>;
+
+/// Bytes of a file per ExportChunk.
+const EXPORT_CHUNK: usize = 1 << 20;
+
+/// An export request's own checks: the format (default onnx).
+pub(crate) fn export_format(format: &str) -> Result<String> {
+    let format = if format.is_empty() { "onnx" } else { format };
+    if !crate::export::FORMATS.contains(&format) {
+        return Err(Error::invalid(
+            "format",
+            format!(
+                "{}: the formats written are {}",
+                crate::error::quote(format),
+                crate::export::FORMATS.join(", ")
+            ),
+        ));
+    }
+    Ok(format.to_owned())
+}
+
+impl PoliciesApi {
+    /// Exports into a temporary folder of the data folder, reads every file into chunks (a
+    /// few MB), removes the folder, and streams the chunks.
+    async fn export(&self, r: pb::ExportPolicyRequest) -> Result<ExportStream> {
+        let format = export_format(&r.format)?;
+        let (policy, checkpoint) = self.ctx.policies.checkpoint(r.policy_id, &r.checkpoint).await?;
+        let mut provenance = crate::export::Provenance {
+            policy_id: Some(policy.id),
+            job_id: policy.job_id,
+            checkpoint: Some(checkpoint.kind.clone()),
+            dataset_sha256: Vec::new(),
+        };
+        if let Some(job) = policy.job_id {
+            for id in self.ctx.store.job(job).await?.dataset_ids {
+                provenance.dataset_sha256.push(self.ctx.store.dataset(id).await?.content_sha256);
+            }
+        }
+        let options = crate::export::Options { format, reward: r.reward, provenance };
+        let (cache, tmp) = (self.ctx.policies.clone(), self.ctx.data_dir.join("tmp"));
+        let chunks = off_executor(move || {
+            std::fs::create_dir_all(&tmp).map_err(|e| Error::io("creating the tmp folder", e))?;
+            let scratch = tempfile::Builder::new()
+                .prefix("export-")
+                .tempdir_in(&tmp)
+                .map_err(|e| Error::io("creating an export folder", e))?;
+            let out = scratch.path().join("policy");
+            crate::export::export(&cache.checked_out(&policy, &checkpoint)?, &out, &options)?;
+            let mut names: Vec<String> = std::fs::read_dir(&out)
+                .map_err(|e| Error::io("reading the export", e))?
+                .filter_map(|e| e.ok().and_then(|e| e.file_name().into_string().ok()))
+                .collect();
+            names.sort();
+            let mut chunks = Vec::new();
+            for name in names {
+                let data = std::fs::read(out.join(&name))
+                    .map_err(|e| Error::io("reading the export", e))?;
+                let sha256 = hex::encode(<sha2::Sha256 as sha2::Digest>::digest(&data));
+                let pieces: Vec<&[u8]> =
+                    if data.is_empty() { vec![&[]] } else { data.chunks(EXPORT_CHUNK).collect() };
+                let count = pieces.len();
+                for (i, piece) in pieces.into_iter().enumerate() {
+                    let last = i + 1 == count;
+                    chunks.push(pb::ExportChunk {
+                        name: name.clone(),
+                        data: piece.to_vec(),
+                        last,
+                        bytes: if last { data.len() as u64 } else { 0 },
+                        sha256: if last { sha256.clone() } else { String::new() },
+                    });
+                }
+            }
+            Ok(chunks)
+        })
+        .await?;
+        Ok(Box::pin(tokio_stream::iter(chunks.into_iter().map(Ok))))
+    }
+}
 
 #[tonic::async_trait]
 impl Policies for PoliciesApi {
@@ -244,5 +322,14 @@ impl Policies for PoliciesApi {
         request: Request<pb::RenderPolicyRequest>,
     ) -> Result<Response<VideoStream>, Status> {
         Ok(Response::new(self.render(request.into_inner()).await?))
+    }
+
+    type ExportStream = ExportStream;
+
+    async fn export(
+        &self,
+        request: Request<pb::ExportPolicyRequest>,
+    ) -> Result<Response<ExportStream>, Status> {
+        Ok(Response::new(self.export(request.into_inner()).await?))
     }
 }

@@ -12,7 +12,7 @@ use crate::error::{Error, Result};
 use crate::sim::registry;
 
 /// Every method, by its full name, in the order [`check`] takes them.
-pub const METHODS: [&str; 33] = [
+pub const METHODS: [&str; 34] = [
     "Datasets/Upload",
     "Datasets/List",
     "Datasets/Get",
@@ -46,6 +46,7 @@ pub const METHODS: [&str; 33] = [
     "System/GetInfo",
     "Envs/List",
     "Envs/Get",
+    "Policies/Export",
 ];
 
 /// The codes a refused request may answer with.
@@ -165,6 +166,9 @@ fn checked(name: &str, bytes: &[u8]) -> Result<()> {
         }
         "System/GetInfo" => decoded::<pb::GetInfoRequest>(bytes)?,
         "Envs/List" => decoded::<pb::ListEnvsRequest>(bytes)?,
+        "Policies/Export" => {
+            super::policies::export_format(&decode::<pb::ExportPolicyRequest>(bytes)?.format)?;
+        }
         "Envs/Get" => {
             convert::known_env(&decode::<pb::GetEnvRequest>(bytes)?.id)?;
         }

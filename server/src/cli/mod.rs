@@ -14,6 +14,7 @@ mod bench;
 mod demos;
 mod env;
 mod eval;
+mod export;
 mod frame;
 mod train;
 
@@ -43,6 +44,8 @@ pub enum Command {
     /// Evaluates a saved checkpoint offline (a training's DIR/best or DIR/last): grasp and
     /// lift success over episodes with deterministic actions, mean length, table touches.
     Eval(eval::EvalArgs),
+    /// Exports a checkpoint as ONNX graphs and safetensors weights that run without ciqld.
+    Export(export::ExportArgs),
     /// Writes one frame of a video (`ciqld eval --video`, `ciql ... --video`) to a PNG.
     Frame(frame::FrameArgs),
     /// Demonstrations: the scripted demonstrator.
@@ -86,6 +89,7 @@ impl Cli {
             Command::Env(command) => command.run(),
             Command::Train(args) => train::run(&args),
             Command::Eval(args) => args.run(),
+            Command::Export(args) => export::run(args),
             Command::Frame(args) => args.run(),
             Command::Demos(command) => command.run(),
             Command::Bench(command) => command.run(),

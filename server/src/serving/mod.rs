@@ -3,7 +3,7 @@
 //! Act calls that arrive while a forward pass runs are batched into the next one, so many
 //! concurrent callers cost one forward pass each round instead of one each.
 use std::collections::HashMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::atomic::{AtomicUsize, Ordering};
 use std::sync::{Arc, Mutex, mpsc};
 
@@ -219,6 +219,12 @@ impl PolicyCache {
     /// copy is missing or stale), its files checked against the recorded sha256. Blocks:
     /// call it off the executor.
     pub fn load_learner(&self, policy: &PolicyRow, checkpoint: &CheckpointRow) -> Result<Learner> {
+        Ok(checkpoint::load(&self.checked_out(policy, checkpoint)?, tch::Device::Cpu)?.0)
+    }
+
+    /// The local folder of a checkpoint (fetched from the bucket when missing or stale), its
+    /// files checked against the recorded sha256. Blocks: call it off the executor.
+    pub fn checked_out(&self, policy: &PolicyRow, checkpoint: &CheckpointRow) -> Result<PathBuf> {
         let current =
             |dir: &Path| checkpoint::digest(dir).is_ok_and(|(sha, _)| sha == checkpoint.sha256);
         let dir = self.artifacts.checkout(&checkpoint.path, current)?;
@@ -229,7 +235,7 @@ impl PolicyCache {
                 checkpoint.kind, policy.id
             )));
         }
-        Ok(checkpoint::load(&dir, tch::Device::Cpu)?.0)
+        Ok(dir)
     }
 
     /// The rewards a checkpoint recovers for N transitions (row-major float32: observations
