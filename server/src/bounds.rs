@@ -425,6 +425,8 @@ pub mod requests {
         one("ciql.v1.EvaluateRequest.episodes", U32(policies::EVAL_EPISODES)),
         one("ciql.v1.EvaluateRequest.seed", U64(policies::EVAL_SEED)),
         one("ciql.v1.EvaluateRequest.horizon", U32(policies::EVAL_HORIZON)),
+        one("ciql.v1.ExportPolicyRequest.policy_id", Id),
+        one("ciql.v1.ExportPolicyRequest.reward", Flag),
         one("ciql.v1.RenderPolicyRequest.policy_id", Id),
         one("ciql.v1.RenderPolicyRequest.episodes", U32(video::EPISODES)),
         one("ciql.v1.RenderPolicyRequest.seed", U64(policies::EVAL_SEED)),
