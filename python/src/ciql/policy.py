@@ -9,6 +9,7 @@ import time
 from collections.abc import Iterator
 from typing import Any
 
+import grpc
 import numpy as np
 import numpy.typing as npt
 
@@ -130,12 +131,8 @@ class Control:
                 response = next(self._responses)
             except StopIteration:
                 raise errors.Cancelled("ciqld ended the Control stream") from None
-            except Exception as e:  # grpc.RpcError, raised by the stream's iterator
-                import grpc
-
-                if isinstance(e, grpc.RpcError):
-                    raise errors.from_rpc_error(e) from None
-                raise
+            except grpc.RpcError as e:  # raised by the stream's iterator
+                raise errors.from_rpc_error(e) from None
             self.latencies_s.append(time.perf_counter() - start)
         if response.tick != self._tick:
             raise errors.DataLoss(f"Control answered tick {response.tick} for tick {self._tick}")

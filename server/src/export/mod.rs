@@ -93,6 +93,31 @@ fn hex_sha256(data: &[u8]) -> String {
     hex::encode(Sha256::digest(data))
 }
 
+/// Writes `data` as the file `name` of the folder `dir`, recording its sha256 in `files`.
+fn put(dir: &Path, files: &mut BTreeMap<String, String>, name: &str, data: &[u8]) -> Result<()> {
+    std::fs::write(dir.join(name), data)
+        .map_err(|e| Error::io(format_args!("export {}", dir.display()), e))?;
+    files.insert(name.to_owned(), hex_sha256(data));
+    Ok(())
+}
+
+/// Writes `tensors` as the safetensors file `name` of `dir` (libtorch's writer), recording
+/// its sha256 in `files`.
+fn put_safetensors(
+    dir: &Path,
+    files: &mut BTreeMap<String, String>,
+    name: &str,
+    tensors: &[(String, tch::Tensor)],
+) -> Result<()> {
+    let path = dir.join(name);
+    tch::Tensor::write_safetensors(tensors, &path)
+        .map_err(|e| Error::native(format_args!("export {}", path.display()), e))?;
+    let data = std::fs::read(&path)
+        .map_err(|e| Error::io(format_args!("export {}", path.display()), e))?;
+    files.insert(name.to_owned(), hex_sha256(&data));
+    Ok(())
+}
+
 /// Exports the checkpoint in `checkpoint_dir` into the new folder `out` (refused, naming
 /// `out`, where it exists).
 pub fn export(checkpoint_dir: &Path, out: &Path, options: &Options) -> Result<()> {
@@ -142,41 +167,28 @@ pub fn export(checkpoint_dir: &Path, out: &Path, options: &Options) -> Result<()
     let env = registry::spec(&manifest.env.id).unwrap_or_else(|_| manifest.env.clone());
     checkpoint::write_folder(out, "export", |dir| {
         let mut files = BTreeMap::new();
-        let mut write = |name: &str, data: &[u8]| -> Result<()> {
-            std::fs::write(dir.join(name), data)
-                .map_err(|e| Error::io(format_args!("export {}", dir.display()), e))?;
-            files.insert(name.to_owned(), hex_sha256(data));
-            Ok(())
-        };
-        let safetensors = |name: &str, tensors: &[(String, tch::Tensor)]| -> Result<Vec<u8>> {
-            let path = dir.join(name);
-            tch::Tensor::write_safetensors(tensors, &path)
-                .map_err(|e| Error::native(format_args!("export {}", path.display()), e))?;
-            std::fs::read(&path)
-                .map_err(|e| Error::io(format_args!("export {}", path.display()), e))
-        };
-        let actor_bytes = safetensors("actor.safetensors", &actor_named)?;
-        write("actor.safetensors", &actor_bytes)?;
+        put_safetensors(dir, &mut files, "actor.safetensors", &actor_named)?;
         if options.reward {
-            let bytes = safetensors("critic.safetensors", &critic_named)?;
-            write("critic.safetensors", &bytes)?;
+            put_safetensors(dir, &mut files, "critic.safetensors", &critic_named)?;
         }
         if let Some(t) = &norm {
-            let bytes = safetensors("obs_norm.safetensors", t)?;
-            write("obs_norm.safetensors", &bytes)?;
+            put_safetensors(dir, &mut files, "obs_norm.safetensors", t)?;
         }
         let (mut inputs, mut outputs) = (BTreeMap::new(), BTreeMap::new());
         if onnx {
             let actor = named(&actor_named)?;
-            write("actor.onnx", &graph::actor(&shape, &actor, norm_rows.as_ref(), false)?)?;
-            write("actor_sampled.onnx", &graph::actor(&shape, &actor, norm_rows.as_ref(), true)?)?;
+            let deterministic = graph::actor(&shape, &actor, norm_rows.as_ref(), false)?;
+            put(dir, &mut files, "actor.onnx", &deterministic)?;
+            let sampled = graph::actor(&shape, &actor, norm_rows.as_ref(), true)?;
+            put(dir, &mut files, "actor_sampled.onnx", &sampled)?;
             inputs.insert("observation", format!("float32 [batch, {}]", shape.obs));
             inputs.insert("noise", format!("float32 [batch, {}] (actor_sampled.onnx)", shape.act));
             outputs.insert("action", format!("float32 [batch, {}] in [-1, 1]", shape.act));
             if options.reward {
                 let nets = if config.twin_critic { 2 } else { 1 };
                 let critic = named(&critic_named)?;
-                write("critic.onnx", &graph::critic(&shape, &critic, norm_rows.as_ref(), nets)?)?;
+                let graph = graph::critic(&shape, &critic, norm_rows.as_ref(), nets)?;
+                put(dir, &mut files, "critic.onnx", &graph)?;
                 inputs.insert("action", format!("float32 [batch, {}] (critic.onnx)", shape.act));
                 outputs.insert("q", "float32 [batch, 1] (critic.onnx)".to_owned());
             }
