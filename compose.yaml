@@ -29,6 +29,23 @@ services:
     # SIGTERM saves running jobs' runs; they resume at the next start.
     stop_grace_period: 90s
 
+  # The web dashboard (`ciql ui`) of the ciqld above, on http://127.0.0.1:8080: each browser
+  # logs in with CIQL_TOKEN. For the cluster profile's API: CIQL_UI_ADDR=http://api:50051.
+  ui:
+    image: ciql:0.1.0
+    entrypoint: ["/opt/ciql/bin/ciql"]
+    command: ["ui", "--listen", "0.0.0.0:8080"]
+    ports:
+      - "127.0.0.1:8080:8080"
+    environment:
+      CIQL_ADDR: ${CIQL_UI_ADDR:-http://ciqld:50051}
+    # The image's own check asks gRPC health of a ciqld; the dashboard answers HTTP.
+    healthcheck:
+      test: ["CMD", "bash", "-c", "exec 3<>/dev/tcp/127.0.0.1/8080 && printf 'GET /login HTTP/1.0\\r\\n\\r\\n' >&3 && head -1 <&3 | grep -q ' 200 '"]
+      interval: 30s
+      timeout: 5s
+    restart: unless-stopped
+
   postgres:
     profiles: ["cluster"]
     image: postgres:15-bookworm

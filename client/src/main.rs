@@ -10,6 +10,7 @@ use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint};
 mod commands;
 mod output;
 mod plot;
+mod ui;
 
 use commands::datasets::{DatasetsCommand, DemosCommand, ScoreArgs, UploadArgs};
 use commands::jobs::TrainArgs;
@@ -138,6 +139,10 @@ enum Command {
     /// reports.
     #[command(subcommand)]
     Sweep(SweepCommand),
+    /// Serve a web dashboard of this ciqld on --listen (default 127.0.0.1:8080): jobs live,
+    /// learning curves, videos, datasets with their confidence, sweeps' Table I, policies.
+    /// Each browser logs in with ciqld's token (or sends it as a bearer header).
+    Ui(ui::UiArgs),
 }
 
 #[derive(Debug, clap::Subcommand)]
@@ -181,7 +186,7 @@ fn main() -> ExitCode {
     }
 }
 
-async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
+fn endpoint(cli: &Cli) -> anyhow::Result<Endpoint> {
     let mut endpoint = Endpoint::from_shared(cli.addr.clone())
         .with_context(|| format!("--addr {:?} is not a valid URI", cli.addr))?
         .connect_timeout(std::time::Duration::from_secs_f64(cli.connect_timeout))
@@ -195,10 +200,28 @@ async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
         }
         endpoint = endpoint.tls_config(tls)?;
     }
+    Ok(endpoint)
+}
+
+async fn connect(cli: &Cli) -> anyhow::Result<Channel> {
+    let endpoint = endpoint(cli)?;
     endpoint.connect().await.with_context(|| format!("cannot connect to ciqld at {}", cli.addr))
 }
 
 async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
+    if let Command::Ui(args) = &cli.command {
+        if cli.token.is_some() {
+            eprintln!(
+                "ciql ui: --token (CIQL_TOKEN) is not used: each browser or script presents \
+                 ciqld's token itself, so the dashboard never acts with one of its own"
+            );
+        }
+        // The dashboard connects when a page first asks, and again whenever ciqld comes
+        // back: it outlives a restarted server.
+        let channel = endpoint(&cli)?.connect_lazy();
+        ui::serve(channel, cli.addr.clone(), args).await?;
+        return Ok(ExitCode::SUCCESS);
+    }
     let channel = connect(&cli).await?;
     let conn = Conn { channel, token: cli.token, json: cli.json, addr: cli.addr };
     use commands::{datasets, jobs, policies, sweeps, system, watch};
@@ -280,5 +303,6 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
             sweeps::report(&conn, &ids, out.as_deref()).await
         }
         Command::Eval(a) => policies::eval(&conn, a).await,
+        Command::Ui(_) => unreachable!("served above"),
     }
 }

@@ -245,3 +245,27 @@ fn the_cluster_profile_runs_postgres_an_api_that_trains_nothing_and_two_workers_
     assert_eq!(names.len(), 3, "every process has its own worker name");
     assert!(!compose["volumes"]["ciql-pg"].is_badvalue());
 }
+
+#[test]
+fn the_compose_dashboard_runs_ciql_ui_with_flags_and_variables_it_reads() {
+    let docs = YamlLoader::load_from_str(&read("compose.yaml")).expect("compose.yaml is YAML");
+    let ui = &docs[0]["services"]["ui"];
+    let entrypoint: Vec<&str> =
+        ui["entrypoint"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+    assert_eq!(entrypoint, ["/opt/ciql/bin/ciql"], "the thin client serves the dashboard");
+    assert!(read("Dockerfile").contains("target/release/ciql /opt/ciql/bin/"));
+    let command: Vec<&str> =
+        ui["command"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+    assert_eq!(command[0], "ui");
+    let help = stdout(&run("ciql", &["ui", "--help"]));
+    for flag in command.iter().filter(|a| a.starts_with("--")) {
+        assert!(help.contains(flag), "ciql ui has no {flag}");
+    }
+    for (k, _) in ui["environment"].as_hash().unwrap() {
+        let k = k.as_str().unwrap();
+        assert!(help.contains(k), "ciql ui does not read {k}");
+    }
+    let port = ui["ports"][0].as_str().unwrap();
+    assert!(port.starts_with("127.0.0.1:"), "the dashboard is published on loopback only: {port}");
+    assert!(command.join(" ").contains(&format!("0.0.0.0:{}", port.rsplit(':').next().unwrap())));
+}
