@@ -216,6 +216,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
                  ciqld's token itself, so the dashboard never acts with one of its own"
             );
         }
+        // A server outlives its clients: a browser that closes a tab (an event stream, a
+        // video's range request) must cost one connection, not the process. hyper writes
+        // with writev, which raises SIGPIPE where the default disposition kills.
+        // SAFETY: setting one signal's disposition before the server starts.
+        unsafe {
+            libc::signal(libc::SIGPIPE, libc::SIG_IGN);
+        }
         // The dashboard connects when a page first asks, and again whenever ciqld comes
         // back: it outlives a restarted server.
         let channel = endpoint(&cli)?.connect_lazy();

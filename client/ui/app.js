@@ -62,6 +62,33 @@ function updateRow(tr, html) {
   });
 }
 
+// An event stream that is opened again when the browser gives up on it (EventSource
+// retries a dropped connection by itself, but not a refused one, e.g. while ciqld is down):
+// `url()` says where to resume; `handlers` maps event names to functions.
+function follow(url, handlers) {
+  let source = null;
+  let wait = 1000;
+  const open = () => {
+    source = new EventSource(url());
+    source.addEventListener("open", () => {
+      wait = 1000;
+      liveStatus("live");
+    });
+    source.addEventListener("error", () => {
+      liveStatus("reconnecting…");
+      if (source.readyState === EventSource.CLOSED) {
+        setTimeout(open, wait);
+        wait = Math.min(wait * 2, 30000);
+      }
+    });
+    source.addEventListener("trouble", (e) => liveStatus(e.data));
+    for (const [name, f] of Object.entries(handlers)) {
+      source.addEventListener(name, (e) => f(e, source));
+    }
+  };
+  open();
+}
+
 // ----- buttons that change a job (jobs page and job page) -----
 
 document.addEventListener("click", async (ev) => {
@@ -86,21 +113,25 @@ function jobsPage() {
   if (!table) return;
   const params = new URLSearchParams({ limit: table.dataset.limit });
   if (table.dataset.state) params.set("state", table.dataset.state);
-  const source = new EventSource(`/jobs/events?${params}`);
-  source.addEventListener("open", () => liveStatus("live"));
-  source.addEventListener("error", () => liveStatus("reconnecting…"));
-  source.addEventListener("trouble", (e) => liveStatus(e.data));
-  source.addEventListener("rows", (e) => {
-    liveStatus("live");
-    const body = $("tbody", table);
-    for (const row of JSON.parse(e.data)) {
-      const tr = document.getElementById(`job-${row.id}`);
-      if (tr) {
-        updateRow(tr, row.html);
-      } else {
-        body.insertAdjacentHTML("afterbegin", row.html);
+  follow(() => `/jobs/events?${params}`, {
+    rows: (e) => {
+      liveStatus("live");
+      const body = $("tbody", table);
+      const update = JSON.parse(e.data);
+      for (const row of update.changed) {
+        const tr = document.getElementById(`job-${row.id}`);
+        if (tr) {
+          updateRow(tr, row.html);
+        } else {
+          body.insertAdjacentHTML("afterbegin", row.html);
+        }
       }
-    }
+      // Jobs no longer listed (another state now, or older than the newest `limit`).
+      const listed = new Set(update.ids.map(String));
+      for (const tr of $$("tr[data-job]", body)) {
+        if (!listed.has(tr.dataset.job)) tr.remove();
+      }
+    },
   });
 }
 
@@ -166,7 +197,7 @@ class JobCurves {
         box.className = "chart-box";
         this.el.appendChild(box);
         const used = this.usedNames(names);
-        this.charts.push({ names: used, plot: lineChart(box, title, used, this.lossData(used)) });
+        this.charts.push({ title, box, all: names, names: used, plot: lineChart(box, title, used, this.lossData(used)) });
       }
       const box = document.createElement("div");
       box.className = "chart-box";
@@ -192,7 +223,17 @@ class JobCurves {
       );
       return;
     }
-    for (const c of this.charts) c.plot.setData(this.lossData(c.names));
+    for (const c of this.charts) {
+      // A lever's term that was 0 (or no progress yet) may be in use now: redraw with it.
+      const used = this.usedNames(c.all);
+      if (used.join() !== c.names.join()) {
+        c.plot.destroy();
+        c.names = used;
+        c.plot = lineChart(c.box, c.title, used, this.lossData(used));
+      } else {
+        c.plot.setData(this.lossData(c.names));
+      }
+    }
     this.success.setData(this.successData());
   }
 }
@@ -215,12 +256,11 @@ async function jobPage() {
     return;
   }
   const events = $("#events tbody");
-  const source = new EventSource(`/jobs/${id}/events?after=${data.last_seq}`);
-  source.addEventListener("open", () => liveStatus("live"));
-  source.addEventListener("error", () => liveStatus("reconnecting…"));
-  source.addEventListener("trouble", (e) => liveStatus(e.data));
-  source.addEventListener("job", (m) => {
+  let seen = data.last_seq;
+  follow(() => `/jobs/${id}/events?after=${seen}`, {
+    job: (m) => {
     const e = JSON.parse(m.data);
+    seen = Math.max(seen, e.seq);
     if (curves.add(e)) curves.draw();
     if (events) {
       const tr = document.createElement("tr");
@@ -231,13 +271,14 @@ async function jobPage() {
       }
       events.insertBefore(tr, events.firstChild);
     }
-  });
-  source.addEventListener("summary", (m) => {
-    $("#job-summary").innerHTML = m.data;
-  });
-  source.addEventListener("end", () => {
-    liveStatus("ended");
-    source.close();
+    },
+    summary: (m) => {
+      $("#job-summary").innerHTML = m.data;
+    },
+    end: (_, source) => {
+      liveStatus("ended");
+      source.close();
+    },
   });
 }
 

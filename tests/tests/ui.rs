@@ -321,8 +321,9 @@ async fn a_browser_follows_a_job_live_plays_its_video_and_cancels_it() {
     assert_eq!(script(&b, "return window.__sameDocument === true;").await, json!(true));
     eprintln!("job page: {before} then {after} progress points");
 
-    // A cancel from the jobs page ends the job, as the store says.
-    b.goto(&format!("{}/jobs", ui.url)).await.unwrap();
+    // A cancel from the page of running jobs ends the job, as the store says, and the row
+    // leaves that page by itself once the job is no longer running.
+    b.goto(&format!("{}/jobs?state=running", ui.url)).await.unwrap();
     let cancel = format!("#job-{} button[data-action=cancel]", job.id);
     b.wait().for_element(Locator::Css(&cancel)).await.unwrap().click().await.unwrap();
     let events = c.watch_to_end(job.id, 0).await;
@@ -343,6 +344,14 @@ async fn a_browser_follows_a_job_live_plays_its_video_and_cancels_it() {
             .await
             .unwrap();
     assert_eq!((state.as_str(), requested), ("cancelled", 1));
+    let row = format!("#job-{}", job.id);
+    wait_for(
+        "the cancelled job to leave the running jobs' page",
+        Duration::from_secs(10),
+        async || b.find(Locator::Css(&row)).await.is_err().then_some(()),
+    )
+    .await;
+    b.goto(&format!("{}/jobs", ui.url)).await.unwrap();
     wait_for("the row to say cancelled", Duration::from_secs(10), async || {
         (text(&b, &format!("#job-{} .state", job.id)).await? == "cancelled").then_some(())
     })
@@ -387,4 +396,77 @@ async fn a_browser_follows_a_job_live_plays_its_video_and_cancels_it() {
     b.goto(&format!("{}/policies", ui.url)).await.unwrap();
     assert_eq!(b.current_url().await.unwrap().path(), "/login");
     b.close().await.unwrap();
+}
+
+#[tokio::test]
+async fn a_queued_job_and_its_sweep_have_pages_and_strangers_hosts_and_dropped_sockets_are_survived()
+ {
+    let dir = tempfile::tempdir().unwrap();
+    // Nothing runs: the jobs stay queued with no event at all.
+    let server = Server::start(dir.path(), &["--max-concurrent-jobs", "0"]);
+    let mut c = Clients::new(server.channel().await, None);
+    let d = c.dataset("d", vec![trajectory(30, 0)]).await;
+    let mut sweeps = pb::sweeps_client::SweepsClient::new(server.channel().await);
+    let sweep = sweeps
+        .create(pb::CreateSweepRequest {
+            name: "queued".into(),
+            algorithms: vec!["ciql-a".into()],
+            dataset_ids: vec![d.id],
+            seeds: vec![0, 1],
+            ..Default::default()
+        })
+        .await
+        .unwrap()
+        .into_inner();
+    let job = sweep.jobs[0].job_id;
+    let ui = Dashboard::start(&server);
+    let host = ui.host().to_owned();
+    for path in [
+        format!("/jobs/{job}"),
+        format!("/jobs/{job}/curves.json"),
+        format!("/sweeps/{}", sweep.id),
+        format!("/sweeps/{}/curves.json", sweep.id),
+    ] {
+        let h = host.clone();
+        let started = Instant::now();
+        let (status, head, body) =
+            tokio::task::spawn_blocking(move || http(&h, "GET", &path, &[], "")).await.unwrap();
+        assert_eq!(status, 200, "{head}\n{body}");
+        assert!(started.elapsed() < Duration::from_secs(5), "{:?}", started.elapsed());
+    }
+    // A page of another site whose DNS name now points here sends its own name as Host.
+    let evil = [("Host", "evil.example:8080"), ("Origin", "http://evil.example:8080")];
+    let raw = |method: &str, path: &str| {
+        let mut s = TcpStream::connect(&host).unwrap();
+        let mut req =
+            format!("{method} {path} HTTP/1.1\r\nConnection: close\r\nContent-Length: 0\r\n");
+        for (k, v) in evil {
+            req.push_str(&format!("{k}: {v}\r\n"));
+        }
+        req.push_str("\r\n");
+        s.write_all(req.as_bytes()).unwrap();
+        let mut answer = String::new();
+        s.read_to_string(&mut answer).unwrap();
+        answer
+    };
+    for (method, path) in
+        [("GET", "/jobs"), ("POST", &*format!("/jobs/{job}/cancel")), ("POST", "/login")]
+    {
+        let answer = raw(method, path);
+        assert!(answer.starts_with("HTTP/1.1 421"), "{method} {path}: {answer}");
+        assert!(answer.contains("--public-host"), "{answer}");
+    }
+    // Browsers that go away mid-answer (a closed tab, an aborted range request) cost their
+    // connection only.
+    for _ in 0..20 {
+        // Ten answers asked for at once and none read: the later writes meet a closed peer.
+        let mut s = TcpStream::connect(&host).unwrap();
+        let one = format!("GET /assets/uPlot.iife.min.js HTTP/1.1\r\nHost: {host}\r\n\r\n");
+        s.write_all(one.repeat(10).as_bytes()).unwrap();
+        drop(s);
+    }
+    std::thread::sleep(Duration::from_millis(500));
+    assert_eq!(http(&host, "GET", "/jobs", &[], "").0, 200, "the dashboard is still up");
+    let mut ui = ui;
+    assert!(ui.child.try_wait().unwrap().is_none(), "ciql ui exited");
 }

@@ -119,7 +119,7 @@ fn wants_page(request: &Request) -> bool {
 /// request's token (or need none); a request that changes something must come from the
 /// dashboard's own pages (its Origin, when sent, names this host).
 pub async fn require(State(ui): State<Ui>, request: Request, next: Next) -> Response {
-    if request.method() != Method::GET && !same_origin(request.headers()) {
+    if request.method() != Method::GET && !same_origin(request.headers(), &ui.inner.hosts) {
         return (StatusCode::FORBIDDEN, "a request from another site's page is refused")
             .into_response();
     }
@@ -143,12 +143,53 @@ pub async fn require(State(ui): State<Ui>, request: Request, next: Next) -> Resp
     }
 }
 
-fn same_origin(headers: &HeaderMap) -> bool {
+/// The Host values the dashboard listening on `local` answers to: that address, localhost's
+/// names where it listens on loopback or on every interface, and `public` (lowercase).
+pub fn hosts(local: std::net::SocketAddr, public: &[String]) -> Vec<String> {
+    let port = local.port();
+    let mut hosts = vec![local.to_string()];
+    if local.ip().is_loopback() || local.ip().is_unspecified() {
+        hosts.extend([
+            format!("localhost:{port}"),
+            format!("127.0.0.1:{port}"),
+            format!("[::1]:{port}"),
+        ]);
+    }
+    hosts.extend(public.iter().map(|h| h.trim().to_ascii_lowercase()).filter(|h| !h.is_empty()));
+    hosts.sort();
+    hosts.dedup();
+    hosts
+}
+
+/// The outermost middleware: a request must name one of the dashboard's own hosts. A page
+/// of another site that rebinds its DNS name to this address sends its own name as Host,
+/// and is refused before anything else happens.
+pub async fn known_host(State(ui): State<Ui>, request: Request, next: Next) -> Response {
+    let host = request.headers().get(header::HOST).and_then(|v| v.to_str().ok()).unwrap_or("");
+    if !ui.inner.hosts.iter().any(|h| h.eq_ignore_ascii_case(host)) {
+        return (
+            StatusCode::MISDIRECTED_REQUEST,
+            format!(
+                "this dashboard does not answer to Host {host:?}: it answers to {} (ciql ui \
+                 --public-host adds a name)",
+                ui.inner.hosts.join(", ")
+            ),
+        )
+            .into_response();
+    }
+    next.run(request).await
+}
+
+/// Whether a request that changes something comes from the dashboard's own pages: its
+/// Origin, when the browser sends one, names one of the dashboard's hosts (a proxy may
+/// rewrite Host, so not Host itself).
+fn same_origin(headers: &HeaderMap, hosts: &[String]) -> bool {
     let Some(origin) = headers.get(header::ORIGIN).and_then(|v| v.to_str().ok()) else {
         return true;
     };
-    let host = headers.get(header::HOST).and_then(|v| v.to_str().ok()).unwrap_or("");
-    origin.split_once("://").is_some_and(|(_, rest)| rest == host)
+    origin
+        .split_once("://")
+        .is_some_and(|(_, authority)| hosts.iter().any(|h| h.eq_ignore_ascii_case(authority)))
 }
 
 pub async fn login_page() -> Html<String> {
@@ -168,7 +209,7 @@ pub async fn login(
     headers: HeaderMap,
     axum::Form(form): axum::Form<LoginForm>,
 ) -> Response {
-    if !same_origin(&headers) {
+    if !same_origin(&headers, &ui.inner.hosts) {
         return (StatusCode::FORBIDDEN, "a login from another site's page is refused")
             .into_response();
     }
@@ -258,16 +299,29 @@ mod tests {
 
     #[test]
     fn a_change_from_another_sites_page_is_told_apart_by_its_origin() {
+        let allowed = hosts("127.0.0.1:8080".parse().unwrap(), &["ciql.lab.example".into()]);
         let h = |origin: Option<&str>| {
-            let mut pairs: Vec<(&'static str, &str)> = vec![("host", "127.0.0.1:8080")];
-            pairs.extend(origin.map(|o| ("origin", o)));
-            same_origin(&headers(&pairs))
+            let pairs: Vec<(&'static str, &str)> =
+                origin.map(|o| ("origin", o)).into_iter().collect();
+            same_origin(&headers(&pairs), &allowed)
         };
         assert!(h(None), "no Origin: a script or an old browser");
         assert!(h(Some("http://127.0.0.1:8080")));
+        assert!(h(Some("http://localhost:8080")));
+        assert!(h(Some("https://ciql.lab.example")), "behind a proxy by its public name");
         assert!(!h(Some("http://evil.example")));
         assert!(!h(Some("http://127.0.0.1:8081")));
         assert!(!h(Some("null")));
+    }
+
+    #[test]
+    fn the_hosts_are_the_listen_address_localhost_on_loopback_and_the_public_names() {
+        let on = |addr: &str, public: &[&str]| {
+            hosts(addr.parse().unwrap(), &public.iter().map(|s| s.to_string()).collect::<Vec<_>>())
+        };
+        assert_eq!(on("127.0.0.1:8080", &[]), ["127.0.0.1:8080", "[::1]:8080", "localhost:8080"]);
+        assert!(on("0.0.0.0:8080", &[]).contains(&"localhost:8080".to_owned()));
+        assert_eq!(on("10.0.0.5:8080", &["Ciql.Lab"]), ["10.0.0.5:8080", "ciql.lab"]);
     }
 
     #[test]

@@ -23,6 +23,10 @@ use crate::output;
 /// open page within this (plus a render) of ciqld storing it.
 const JOBS_POLL: Duration = Duration::from_millis(500);
 
+/// How often a job's live stream reads the job again for its summary while only progress
+/// arrives.
+const SUMMARY_EVERY: Duration = Duration::from_secs(2);
+
 type EventStream =
     Sse<axum::response::sse::KeepAliveStream<ReceiverStream<Result<Event, Infallible>>>>;
 
@@ -31,7 +35,8 @@ fn sse(rx: mpsc::Receiver<Result<Event, Infallible>>) -> EventStream {
 }
 
 /// The jobs table, live: every `JOBS_POLL` the listed jobs (as the page's filter) are read
-/// again and each row that changed (or appeared) is sent rendered, as `{id, html}`.
+/// again and each row that changed (or appeared) is sent rendered, as `{id, html}` in
+/// `changed`, with the ids of every listed job in `ids`.
 pub async fn jobs(
     State(ui): State<Ui>,
     token: Token,
@@ -49,16 +54,24 @@ pub async fn jobs(
             };
             let event = match answer {
                 Ok(list) => {
+                    let jobs = list.into_inner().jobs;
                     let mut changed = Vec::new();
-                    for j in list.into_inner().jobs.iter().rev() {
+                    for j in jobs.iter().rev() {
                         let html = pages::markup_string(pages::job_row(j));
                         if shown.get(&j.id) != Some(&html) {
                             shown.insert(j.id, html.clone());
                             changed.push(json!({ "id": j.id, "html": html }));
                         }
                     }
-                    (!changed.is_empty()).then(|| {
-                        Event::default().event("rows").data(Value::from(changed).to_string())
+                    // A job that left the list (another state now, or older than the newest
+                    // `limit`) leaves the page too: `ids` is the whole list, newest first.
+                    let before = shown.len();
+                    shown.retain(|id, _| jobs.iter().any(|j| j.id == *id));
+                    let dropped = shown.len() != before;
+                    (!changed.is_empty() || dropped).then(|| {
+                        let ids: Vec<i64> = jobs.iter().map(|j| j.id).collect();
+                        let data = json!({ "ids": ids, "changed": changed });
+                        Event::default().event("rows").data(data.to_string())
                     })
                 }
                 Err(s) => Some(Event::default().event("trouble").data(format!(
@@ -100,7 +113,8 @@ pub async fn events_so_far(
         }
     };
     let mut events = Vec::new();
-    while events.last().is_none_or(|e: &pb::JobEvent| e.seq < job.last_seq) {
+    // A job with no event yet (queued, last_seq 0) has nothing to wait for.
+    while events.last().map_or(0, |e: &pb::JobEvent| e.seq) < job.last_seq {
         match stream.message().await? {
             Some(e) => events.push(e),
             None => break,
@@ -155,6 +169,9 @@ pub async fn job_events(
             let tx = tx.clone();
             async move { tx.send(Ok(e)).await.is_ok() }
         };
+        // The summary is read again for events that change it, and for progress at most
+        // every SUMMARY_EVERY (a catching-up stream sends hundreds at once).
+        let mut summarised: Option<std::time::Instant> = None;
         loop {
             let message = tokio::select! {
                 m = stream.message() => m,
@@ -162,13 +179,19 @@ pub async fn job_events(
             };
             match message {
                 Ok(Some(e)) => {
+                    let due = !matches!(e.body, Some(pb::job_event::Body::Progress(_)))
+                        || summarised.is_none_or(|at| at.elapsed() >= SUMMARY_EVERY);
                     let summary = match &e.body {
                         Some(pb::job_event::Body::Snapshot(j)) => Some(j.clone()),
-                        _ => match token.request(pb::GetJobRequest { id }) {
+                        _ if due => match token.request(pb::GetJobRequest { id }) {
                             Ok(r) => client.get(r).await.ok().map(|r| r.into_inner()),
                             Err(_) => None,
                         },
+                        _ => None,
                     };
+                    if summary.is_some() {
+                        summarised = Some(std::time::Instant::now());
+                    }
                     if e.seq > 0 {
                         let event = Event::default()
                             .event("job")

@@ -1,10 +1,13 @@
 //! Videos on demand: ciqld renders (Policies/Render, Datasets/Render), the dashboard writes
 //! the MP4 into its own temporary folder (under a temporary name, renamed once whole) and
 //! serves the file with range requests, as a browser's video element asks. The last
-//! `--video-cache` videos are kept, so replaying one does not render it again.
-use std::collections::VecDeque;
+//! `--video-cache` videos are kept, so replaying one does not render it again; two requests
+//! for one video share one render; a refusal is remembered for half a minute.
+use std::collections::{HashMap, VecDeque};
 use std::io::Write as _;
 use std::path::PathBuf;
+use std::sync::Arc;
+use std::time::{Duration, Instant};
 
 use axum::body::Body;
 use axum::extract::{Path, Query, Request, State};
@@ -20,7 +23,15 @@ pub struct Videos {
     dir: tempfile::TempDir,
     capacity: usize,
     kept: Mutex<VecDeque<String>>,
+    /// One render per video at a time: a second request for it waits, then finds it kept.
+    renders: Mutex<HashMap<String, Arc<Mutex<()>>>>,
+    /// Videos ciqld refused lately, with its answer: a browser asking again (a video
+    /// element retries, the page asks why it failed) hears it without another render.
+    failed: Mutex<HashMap<String, (Instant, tonic::Code, String)>>,
 }
+
+/// How long a refusal is answered from memory.
+const FAILED_FOR: Duration = Duration::from_secs(30);
 
 impl Videos {
     pub fn new(capacity: usize) -> anyhow::Result<Self> {
@@ -28,7 +39,13 @@ impl Videos {
             .prefix("ciql-ui-videos-")
             .tempdir()
             .map_err(|e| anyhow::anyhow!("creating the video folder: {e}"))?;
-        Ok(Self { dir, capacity: capacity.max(1), kept: Mutex::new(VecDeque::new()) })
+        Ok(Self {
+            dir,
+            capacity: capacity.max(1),
+            kept: Mutex::new(VecDeque::new()),
+            renders: Mutex::new(HashMap::new()),
+            failed: Mutex::new(HashMap::new()),
+        })
     }
 
     fn path(&self, key: &str) -> PathBuf {
@@ -41,32 +58,55 @@ impl Videos {
         key: &str,
         stream: impl std::future::Future<Output = UiResult<tonic::Streaming<pb::VideoChunk>>>,
     ) -> UiResult<PathBuf> {
+        let turn = self.renders.lock().await.entry(key.to_owned()).or_default().clone();
+        let result = {
+            let _mine = turn.lock().await;
+            self.get_alone(key, stream).await
+        };
+        let mut renders = self.renders.lock().await;
+        // The map's own reference and ours: nobody else waits for this key.
+        if Arc::strong_count(&turn) <= 2 {
+            renders.remove(key);
+        }
+        result
+    }
+
+    async fn get_alone(
+        &self,
+        key: &str,
+        stream: impl std::future::Future<Output = UiResult<tonic::Streaming<pb::VideoChunk>>>,
+    ) -> UiResult<PathBuf> {
         let path = self.path(key);
         if self.kept.lock().await.iter().any(|k| k == key) && path.exists() {
             return Ok(path);
         }
-        let mut stream = stream.await?;
-        let mut file = tempfile::NamedTempFile::new_in(self.dir.path())
-            .map_err(|e| UiError::Internal(anyhow::anyhow!("creating a video file: {e}")))?;
-        let mut whole = false;
-        while let Some(chunk) = stream.message().await? {
-            if chunk.index != 0 {
-                break;
-            }
-            file.write_all(&chunk.data)
-                .map_err(|e| UiError::Internal(anyhow::anyhow!("writing a video: {e}")))?;
-            if chunk.summary.is_some() {
-                whole = true;
-                break;
+        {
+            let mut failed = self.failed.lock().await;
+            failed.retain(|_, (at, _, _)| at.elapsed() < FAILED_FOR);
+            if let Some((_, code, message)) = failed.get(key) {
+                return Err(UiError::Status(tonic::Status::new(*code, message.clone())));
             }
         }
-        if !whole {
-            return Err(UiError::Internal(anyhow::anyhow!(
-                "ciqld's video ended before its last chunk"
-            )));
-        }
-        file.persist(&path)
-            .map_err(|e| UiError::Internal(anyhow::anyhow!("keeping a video: {e}")))?;
+        let bytes = match read_video(stream).await {
+            Ok(bytes) => bytes,
+            Err(UiError::Status(s)) => {
+                let entry = (Instant::now(), s.code(), s.message().to_owned());
+                self.failed.lock().await.insert(key.to_owned(), entry);
+                return Err(UiError::Status(s));
+            }
+            Err(e) => return Err(e),
+        };
+        // Written under a temporary name and renamed once whole, off the async thread.
+        let (dir, target) = (self.dir.path().to_path_buf(), path.clone());
+        tokio::task::spawn_blocking(move || -> std::io::Result<()> {
+            let mut file = tempfile::NamedTempFile::new_in(dir)?;
+            file.write_all(&bytes)?;
+            file.persist(&target).map_err(|e| e.error)?;
+            Ok(())
+        })
+        .await
+        .map_err(|e| UiError::Internal(anyhow::anyhow!("writing a video: {e}")))?
+        .map_err(|e| UiError::Internal(anyhow::anyhow!("writing a video: {e}")))?;
         let mut kept = self.kept.lock().await;
         kept.retain(|k| k != key);
         kept.push_back(key.to_owned());
@@ -77,6 +117,24 @@ impl Videos {
         }
         Ok(path)
     }
+}
+
+/// The first video of a render stream, whole (its last chunk carries the summary).
+async fn read_video(
+    stream: impl std::future::Future<Output = UiResult<tonic::Streaming<pb::VideoChunk>>>,
+) -> UiResult<Vec<u8>> {
+    let mut stream = stream.await?;
+    let mut bytes = Vec::new();
+    while let Some(chunk) = stream.message().await? {
+        if chunk.index != 0 {
+            break;
+        }
+        bytes.extend_from_slice(&chunk.data);
+        if chunk.summary.is_some() {
+            return Ok(bytes);
+        }
+    }
+    Err(UiError::Internal(anyhow::anyhow!("ciqld's video ended before its last chunk")))
 }
 
 async fn serve(path: PathBuf, request: Request) -> Response {

@@ -31,6 +31,13 @@ pub struct UiArgs {
     /// proxy with TLS: the token travels in every request.
     #[arg(long, env = "CIQL_UI_LISTEN", default_value = "127.0.0.1:8080")]
     pub listen: SocketAddr,
+    /// Other names browsers reach the dashboard by, as HOST or HOST:PORT (a proxy's public
+    /// name; repeat or separate with commas). Requests for any other Host are refused, so a
+    /// page of another site cannot reach the dashboard through a rebound DNS name. The
+    /// listen address, and localhost where it listens on loopback or every interface, are
+    /// always allowed.
+    #[arg(long, env = "CIQL_UI_PUBLIC_HOST", value_delimiter = ',')]
+    pub public_host: Vec<String>,
     /// Rendered videos kept (on disk, in a temporary folder) for replaying without
     /// rendering again; the oldest is dropped first.
     #[arg(long, default_value_t = 32)]
@@ -47,6 +54,8 @@ struct Inner {
     channel: Channel,
     addr: String,
     auth: auth::Checked,
+    /// The Host values (and Origin authorities) this dashboard answers to, lowercase.
+    hosts: Vec<String>,
     videos: media::Videos,
     scores: live::Scores,
 }
@@ -132,25 +141,27 @@ fn router(ui: Ui) -> Router {
         .route("/logout", get(auth::logout))
         .layer(axum::middleware::from_fn_with_state(ui.clone(), auth::require))
         .route("/login", get(auth::login_page).post(auth::login))
+        .layer(axum::middleware::from_fn_with_state(ui.clone(), auth::known_host))
         .with_state(ui)
 }
 
 /// Serves the dashboard on `args.listen` until Ctrl-C or SIGTERM; prints the address it
 /// listens on first (`ciql ui: listening on http://ADDR`, port 0 resolved).
 pub async fn serve(channel: Channel, addr: String, args: &UiArgs) -> anyhow::Result<()> {
+    let listener = tokio::net::TcpListener::bind(args.listen)
+        .await
+        .map_err(|e| anyhow::anyhow!("--listen {}: {e}", args.listen))?;
+    let local = listener.local_addr()?;
     let ui = Ui {
         inner: Arc::new(Inner {
             channel,
             addr,
             auth: auth::Checked::default(),
+            hosts: auth::hosts(local, &args.public_host),
             videos: media::Videos::new(args.video_cache)?,
             scores: live::Scores::default(),
         }),
     };
-    let listener = tokio::net::TcpListener::bind(args.listen)
-        .await
-        .map_err(|e| anyhow::anyhow!("--listen {}: {e}", args.listen))?;
-    let local = listener.local_addr()?;
     println!("ciql ui: listening on http://{local} (ciqld at {})", ui.inner.addr);
     use std::io::Write as _;
     std::io::stdout().flush()?;
