@@ -23,6 +23,9 @@ use crate::output;
 /// open page within this (plus a render) of ciqld storing it.
 const JOBS_POLL: Duration = Duration::from_millis(500);
 
+/// Jobs' events a sweep's curves read at once.
+const SWEEP_READS: usize = 8;
+
 /// How often a job's live stream reads the job again for its summary while only progress
 /// arrives.
 const SUMMARY_EVERY: Duration = Duration::from_secs(2);
@@ -315,32 +318,88 @@ pub async fn sweep_curves(
 ) -> UiResult<Json<Value>> {
     let mut sweeps = pb::sweeps_client::SweepsClient::new(ui.channel());
     let sweep = sweeps.get(token.request(pb::GetSweepRequest { id })?).await?.into_inner();
+    // The jobs' events are read SWEEP_READS at a time: a sweep of a hundred jobs is a
+    // hundred Watch calls, and ciqld answers them side by side.
+    // A finished job's events never change: its curves are kept (the newest CURVES_KEPT).
+    let limit = Arc::new(tokio::sync::Semaphore::new(SWEEP_READS));
+    let mut reads = tokio::task::JoinSet::new();
+    let mut read: Vec<Option<Arc<CellCurves>>> = vec![None; sweep.jobs.len()];
+    {
+        let kept = ui.inner.curves.0.lock().await;
+        for (i, j) in sweep.jobs.iter().enumerate() {
+            if let Some(c) = kept.get(&j.job_id) {
+                read[i] = Some(c.clone());
+                continue;
+            }
+            let (ui, token, limit, id) = (ui.clone(), token.clone(), limit.clone(), j.job_id);
+            reads.spawn(async move {
+                let _turn = limit.acquire_owned().await.expect("the semaphore is never closed");
+                let (job, events) = events_so_far(&ui, &token, id).await?;
+                Ok::<_, UiError>((i, finished(job.state), Arc::new(cell_curves(&events))))
+            });
+        }
+    }
+    while let Some(done) = reads.join_next().await {
+        let (i, done, curves) = done.map_err(|e| UiError::Internal(anyhow::anyhow!("{e}")))??;
+        if done {
+            let mut kept = ui.inner.curves.0.lock().await;
+            if kept.len() >= CURVES_KEPT {
+                kept.clear();
+            }
+            kept.insert(sweep.jobs[i].job_id, curves.clone());
+        }
+        read[i] = Some(curves);
+    }
     let mut cells = Vec::new();
-    for j in &sweep.jobs {
-        let (_, events) = events_so_far(&ui, &token, j.job_id).await?;
-        let curves = crate::plot::Curves::from_events("", &events);
-        let screen: Vec<Value> = curves
-            .screenings
-            .iter()
-            .map(|(s, e)| json!([s, e.lift_success_rate, e.grasp_success_rate]))
-            .collect();
-        let tests: Vec<Value> = curves
-            .tests
-            .iter()
-            .map(|(s, e)| {
-                json!([s, e.grasp_success_rate, e.grasp_ci95_low, e.grasp_ci95_high, e.episodes])
-            })
-            .collect();
+    for (j, curves) in sweep.jobs.iter().zip(read) {
+        let curves = curves.expect("every job read or kept");
         cells.push(json!({
             "job_id": j.job_id,
             "label": format!("{} d{} θ{} s{}", j.algorithm, j.dataset_id, j.theta_n_deg, j.seed),
             "state": output::state_name(j.state),
-            "screen": screen,
-            "tests": tests,
+            "screen": curves.screen,
+            "tests": curves.tests,
         }));
     }
     Ok(Json(json!({ "cells": cells })))
 }
+
+/// One job's screenings and re-tests, as a sweep's curves draw them.
+pub struct CellCurves {
+    screen: Vec<Value>,
+    tests: Vec<Value>,
+}
+
+fn cell_curves(events: &[pb::JobEvent]) -> CellCurves {
+    let curves = crate::plot::Curves::from_events("", events);
+    let screen = curves
+        .screenings
+        .iter()
+        .map(|(s, e)| json!([s, e.lift_success_rate, e.grasp_success_rate]))
+        .collect();
+    let tests = curves
+        .tests
+        .iter()
+        .map(|(s, e)| {
+            json!([s, e.grasp_success_rate, e.grasp_ci95_low, e.grasp_ci95_high, e.episodes])
+        })
+        .collect();
+    CellCurves { screen, tests }
+}
+
+fn finished(state: i32) -> bool {
+    matches!(
+        pb::JobState::try_from(state),
+        Ok(pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
+    )
+}
+
+/// Finished jobs' curves, by job id.
+#[derive(Default)]
+pub struct KeptCurves(Mutex<HashMap<i64, Arc<CellCurves>>>);
+
+/// Finished jobs whose curves are kept; past it the whole map starts again.
+const CURVES_KEPT: usize = 10_000;
 
 #[derive(serde::Deserialize)]
 pub struct ActForm {

@@ -58,6 +58,7 @@ struct Inner {
     hosts: Vec<String>,
     videos: media::Videos,
     scores: live::Scores,
+    curves: live::KeptCurves,
 }
 
 impl Ui {
@@ -160,6 +161,7 @@ pub async fn serve(channel: Channel, addr: String, args: &UiArgs) -> anyhow::Res
             hosts: auth::hosts(local, &args.public_host),
             videos: media::Videos::new(args.video_cache)?,
             scores: live::Scores::default(),
+            curves: live::KeptCurves::default(),
         }),
     };
     println!("ciql ui: listening on http://{local} (ciqld at {})", ui.inner.addr);

@@ -65,30 +65,39 @@ impl Store {
     }
 
     pub async fn sweep(&self, id: i64) -> Result<SweepRow> {
-        let ((name, Json(spec), created_at), cells): (SweepHead, Vec<StoredCell>) = on_pool!(
-            self,
-            |p, d| {
-                let head =
-                    sqlx::query_as("SELECT name, spec, created_at FROM sweeps WHERE id = $1")
-                        .bind(id)
-                        .fetch_optional(p)
-                        .await?
-                        .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
-                let cells = sqlx::query_as(
+        // Three queries whatever the sweep's size (not one per job: a list of sweeps of a
+        // thousand jobs would be a thousand round trips).
+        let ((name, Json(spec), created_at), cells, rows): (
+            SweepHead,
+            Vec<StoredCell>,
+            Vec<JobRow>,
+        ) = on_pool!(self, |p, d| {
+            let head = sqlx::query_as("SELECT name, spec, created_at FROM sweeps WHERE id = $1")
+                .bind(id)
+                .fetch_optional(p)
+                .await?
+                .ok_or_else(|| Error::NotFound(format!("sweep {id}")))?;
+            let cells = sqlx::query_as(
                 "SELECT job_id, algorithm, dataset_id, theta_n_deg, seed FROM sweep_jobs WHERE sweep_id = $1 ORDER BY job_id",
             )
             .bind(id)
             .fetch_all(p)
             .await?;
-                (head, cells)
-            }
-        );
+            let rows = sqlx::query_as(sqlx::AssertSqlSafe(format!(
+                    "SELECT {} FROM jobs j WHERE j.id IN (SELECT job_id FROM sweep_jobs WHERE sweep_id = $1) ORDER BY j.id",
+                    super::jobs::job_columns(d)
+                )))
+                .bind(id)
+                .fetch_all(p)
+                .await?;
+            (head, cells, rows)
+        });
+        let mut rows: std::collections::HashMap<i64, JobRow> =
+            rows.into_iter().map(|r| (r.id, r)).collect();
         let mut jobs = Vec::with_capacity(cells.len());
         for (job, algorithm, dataset_id, theta_n_deg, seed) in cells {
-            jobs.push((
-                SweepCell { algorithm, dataset_id, theta_n_deg, seed: seed as u64 },
-                self.job(job).await?,
-            ));
+            let row = rows.remove(&job).ok_or_else(|| Error::NotFound(format!("job {job}")))?;
+            jobs.push((SweepCell { algorithm, dataset_id, theta_n_deg, seed: seed as u64 }, row));
         }
         Ok(SweepRow { id, name, spec, created_at, jobs })
     }

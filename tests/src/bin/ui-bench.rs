@@ -9,7 +9,8 @@
 //! The jobs are made through ciqld (Sweeps/Create on a `--max-concurrent-jobs 0` server, so
 //! none runs); their events and results are then written into its SQLite file as a finished
 //! study would have left them, and ciqld is started again over it. Each page is asked for
-//! `--rounds` times over a fresh HTTP/1.1 connection, after one warm-up request.
+//! `--rounds` times over a fresh HTTP/1.1 connection after a first request (its time is
+//! printed too: it fills what the dashboard keeps, e.g. finished jobs' curves).
 use std::io::{Read as _, Write as _};
 use std::net::TcpStream;
 use std::time::{Duration, Instant};
@@ -147,23 +148,27 @@ async fn main() {
     println!(
         "ciql ui over {jobs} jobs and {events} events; {rounds} requests per page after one warm-up"
     );
-    println!("{:<28} {:>6} {:>10} {:>9} {:>9}", "page", "status", "bytes", "p50 ms", "max ms");
+    println!(
+        "{:<28} {:>6} {:>10} {:>9} {:>9} {:>9}",
+        "page", "status", "bytes", "first ms", "p50 ms", "max ms"
+    );
     let mut worst = Duration::ZERO;
     for page in &pages {
         let host = host.clone();
         let page2 = page.clone();
-        let (status, bytes, mut times) = tokio::task::spawn_blocking(move || {
-            let (status, bytes, _) = get(&host, &page2);
+        let (status, bytes, first, mut times) = tokio::task::spawn_blocking(move || {
+            let (status, bytes, first) = get(&host, &page2);
             let times: Vec<Duration> = (0..rounds).map(|_| get(&host, &page2).2).collect();
-            (status, bytes, times)
+            (status, bytes, first, times)
         })
         .await
         .unwrap();
         times.sort();
         let (p50, max) = (times[times.len() / 2], *times.last().unwrap());
-        worst = worst.max(max);
+        worst = worst.max(max).max(first);
         println!(
-            "{page:<28} {status:>6} {bytes:>10} {:>9.1} {:>9.1}",
+            "{page:<28} {status:>6} {bytes:>10} {:>9.1} {:>9.1} {:>9.1}",
+            first.as_secs_f64() * 1e3,
             p50.as_secs_f64() * 1e3,
             max.as_secs_f64() * 1e3
         );

@@ -213,7 +213,7 @@ fn finished_verb(state: JobState) -> &'static str {
 }
 
 /// The columns of a [`JobRow`], from `jobs j`; the job's dataset ids as a JSON array.
-fn job_columns(d: Dialect) -> &'static str {
+pub(super) fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
