@@ -335,7 +335,7 @@ pub async fn sweep_curves(
             reads.spawn(async move {
                 let _turn = limit.acquire_owned().await.expect("the semaphore is never closed");
                 let (job, events) = events_so_far(&ui, &token, id).await?;
-                Ok::<_, UiError>((i, finished(job.state), Arc::new(cell_curves(&events))))
+                Ok::<_, UiError>((i, pages::finished(job.state), Arc::new(cell_curves(&events))))
             });
         }
     }
@@ -385,13 +385,6 @@ fn cell_curves(events: &[pb::JobEvent]) -> CellCurves {
         })
         .collect();
     CellCurves { screen, tests }
-}
-
-fn finished(state: i32) -> bool {
-    matches!(
-        pb::JobState::try_from(state),
-        Ok(pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
-    )
 }
 
 /// Finished jobs' curves, by job id.

@@ -133,7 +133,8 @@ pub async fn jobs(
     ))
 }
 
-fn finished(state: i32) -> bool {
+/// Whether a job in `state` has ended (its events no longer change).
+pub fn finished(state: i32) -> bool {
     matches!(
         pb::JobState::try_from(state),
         Ok(pb::JobState::Succeeded | pb::JobState::Failed | pb::JobState::Cancelled)
