@@ -23,6 +23,8 @@ services:
     environment:
       CIQL_TOKEN: ${CIQL_TOKEN:?set CIQL_TOKEN, e.g. export CIQL_TOKEN=$(openssl rand -hex 16)}
       CIQL_LOG: info
+      # Prometheus metrics, reached on compose's network only (not published).
+      CIQL_METRICS_ADDR: 0.0.0.0:9464
     volumes:
       - ciql-data:/var/lib/ciql
     restart: unless-stopped
@@ -72,6 +74,7 @@ services:
       CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
+      CIQL_METRICS_ADDR: 0.0.0.0:9464
     volumes:
       - ciql-artifacts:/var/lib/ciql-artifacts
     depends_on:
@@ -88,6 +91,7 @@ services:
       CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
+      CIQL_METRICS_ADDR: 0.0.0.0:9464
     volumes:
       - ciql-artifacts:/var/lib/ciql-artifacts
     depends_on:
@@ -105,6 +109,7 @@ services:
       CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
+      CIQL_METRICS_ADDR: 0.0.0.0:9464
     volumes:
       - ciql-artifacts:/var/lib/ciql-artifacts
     depends_on:
@@ -113,7 +118,41 @@ services:
     restart: unless-stopped
     stop_grace_period: 90s
 
+  # The `observability` profile: Prometheus scraping every ciqld process above (whichever
+  # profile runs them) and Grafana with the ciql board (deploy/grafana), on loopback:
+  #   export CIQL_GRAFANA_PASSWORD=$(openssl rand -hex 16)
+  #   docker compose --profile observability up -d prometheus grafana
+  #   open http://127.0.0.1:3000 (admin / $CIQL_GRAFANA_PASSWORD), board "ciql"
+  prometheus:
+    profiles: ["observability"]
+    image: prom/prometheus:v2.55.1
+    command: ["--config.file=/etc/prometheus/prometheus.yml", "--storage.tsdb.path=/prometheus", "--storage.tsdb.retention.time=15d"]
+    ports:
+      - "127.0.0.1:9090:9090"
+    volumes:
+      - ./deploy/prometheus/prometheus.yml:/etc/prometheus/prometheus.yml:ro
+      - ciql-prometheus:/prometheus
+    restart: unless-stopped
+
+  grafana:
+    profiles: ["observability"]
+    image: grafana/grafana-oss:11.4.0
+    ports:
+      - "127.0.0.1:3000:3000"
+    environment:
+      GF_SECURITY_ADMIN_PASSWORD: ${CIQL_GRAFANA_PASSWORD:?set CIQL_GRAFANA_PASSWORD, e.g. export CIQL_GRAFANA_PASSWORD=$(openssl rand -hex 16)}
+      GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/ciql.json
+    volumes:
+      - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro
+      - ./deploy/grafana/dashboards:/var/lib/grafana/dashboards:ro
+      - ciql-grafana:/var/lib/grafana
+    depends_on:
+      - prometheus
+    restart: unless-stopped
+
 volumes:
   ciql-data: {}
   ciql-pg: {}
   ciql-artifacts: {}
+  ciql-prometheus: {}
+  ciql-grafana: {}

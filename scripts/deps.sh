@@ -73,6 +73,21 @@ if ! have_chromium; then
   fi
 fi
 
+# Prometheus (Debian's prometheus, for its promtool): the metrics tests (tests/tests/telemetry.rs)
+# check ciqld's /metrics with `promtool check metrics`, and the dashboard's queries against a
+# real Prometheus scraping ciqld. Installed here when missing and this is root with apt-get
+# (CI); else named. ciqld itself needs neither.
+if ! command -v promtool >/dev/null 2>&1 || ! command -v prometheus >/dev/null 2>&1; then
+  if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
+    echo "deps: installing prometheus (the metrics tests parse /metrics with its promtool)"
+    DEBIAN_FRONTEND=noninteractive apt-get update -qq
+    DEBIAN_FRONTEND=noninteractive apt-get install -y -qq --no-install-recommends prometheus >/dev/null
+  fi
+  if ! command -v promtool >/dev/null 2>&1; then
+    echo "deps: promtool is missing; the metrics tests need it: apt-get install prometheus" >&2
+  fi
+fi
+
 # The stamp names everything that decides the contents of .deps.
 want=$(cat "${BASH_SOURCE[0]}" "$root/scripts/extract_wheels.py" "${locks[@]}" | sha256sum | cut -d' ' -f1)-$variant
 if [ -f "$deps/.stamp" ] && [ "$(cat "$deps/.stamp")" = "$want" ] \

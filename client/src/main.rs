@@ -40,6 +40,11 @@ struct Cli {
     #[arg(long, global = true)]
     json: bool,
 
+    /// A W3C trace context (00-TRACE_ID-SPAN_ID-FLAGS) sent as `traceparent` on every call,
+    /// so that ciqld's spans (traces on) join the caller's trace, a job's training included.
+    #[arg(long, global = true, env = "TRACEPARENT", value_parser = commands::parse_traceparent)]
+    traceparent: Option<String>,
+
     /// Seconds to wait for the connection to ciqld.
     #[arg(long, global = true, default_value_t = 5.0)]
     connect_timeout: f64,
@@ -160,6 +165,8 @@ pub struct Conn {
     pub token: Option<String>,
     pub json: bool,
     pub addr: String,
+    /// Sent as `traceparent` on every call (`--traceparent`).
+    pub traceparent: Option<String>,
 }
 
 fn main() -> ExitCode {
@@ -230,7 +237,13 @@ async fn run(cli: Cli) -> anyhow::Result<ExitCode> {
         return Ok(ExitCode::SUCCESS);
     }
     let channel = connect(&cli).await?;
-    let conn = Conn { channel, token: cli.token, json: cli.json, addr: cli.addr };
+    let conn = Conn {
+        channel,
+        token: cli.token,
+        json: cli.json,
+        addr: cli.addr,
+        traceparent: cli.traceparent,
+    };
     use commands::{datasets, jobs, policies, sweeps, system, watch};
     match cli.command {
         Command::Health { service } => system::health(&conn, service).await,

@@ -211,6 +211,7 @@ impl Artifacts {
         let Some(bucket) = &self.bucket else { return Ok(Published::default()) };
         let dir = self.job_dir(id);
         let job_prefix = bucket.key(&format!("jobs/{id}"));
+        let started = std::time::Instant::now();
         let listed = bucket
             .runtime
             .block_on(async {
@@ -218,10 +219,11 @@ impl Artifacts {
                 bucket.store.list(Some(&job_prefix)).collect::<Vec<_>>().await
             })
             .into_iter()
-            .collect::<Result<Vec<_>, _>>()
-            .map_err(|e| {
-                unreachable(format_args!("listing job {id} in {}", bucket.described), e)
-            })?;
+            .collect::<Result<Vec<_>, _>>();
+        crate::telemetry::artifact_op("list", started, &listed);
+        let listed = listed.map_err(|e| {
+            unreachable(format_args!("listing job {id} in {}", bucket.described), e)
+        })?;
         if dir.exists() {
             std::fs::remove_dir_all(&dir)
                 .map_err(|e| Error::io(format_args!("clearing {}", dir.display()), e))?;
@@ -266,7 +268,10 @@ impl Artifacts {
             published.0.keys().filter(|n| !saves.contains(n)).cloned().collect();
         for name in gone {
             let key = bucket.key(&format!("jobs/{id}/{name}.tar"));
-            match bucket.runtime.block_on(bucket.store.delete(&key)) {
+            let started = std::time::Instant::now();
+            let deleted = bucket.runtime.block_on(bucket.store.delete(&key));
+            crate::telemetry::artifact_op("delete", started, &deleted);
+            match deleted {
                 Ok(()) | Err(object_store::Error::NotFound { .. }) => {
                     published.0.remove(&name);
                 }
@@ -325,9 +330,13 @@ impl Bucket {
         let mut attributes = Attributes::new();
         attributes.insert(Attribute::Metadata(SHA256.into()), AttributeValue::from(sha.to_owned()));
         let options = PutOptions { attributes, ..PutOptions::default() };
-        self.runtime
-            .block_on(self.store.put_opts(key, PutPayload::from(bytes), options))
-            .map(drop)
+        let (started, size) = (std::time::Instant::now(), bytes.len() as u64);
+        let put = self.runtime.block_on(self.store.put_opts(key, PutPayload::from(bytes), options));
+        crate::telemetry::artifact_op("put", started, &put);
+        if put.is_ok() {
+            metrics::counter!(crate::telemetry::ARTIFACT_PUBLISHED_BYTES).increment(size);
+        }
+        put.map(drop)
             .map_err(|e| unreachable(format_args!("writing {key} to {}", self.described), e))
     }
 
@@ -335,19 +344,19 @@ impl Bucket {
     /// whole). Returns the sha256.
     fn download(&self, key: &Key, dir: &Path) -> Result<String> {
         let what = || format!("reading {key} from {}", self.described);
-        let (bytes, attributes) = self
-            .runtime
-            .block_on(async {
-                let got = self.store.get(key).await?;
-                let attributes = got.attributes.clone();
-                Ok::<_, object_store::Error>((got.bytes().await?, attributes))
-            })
-            .map_err(|e| match e {
-                object_store::Error::NotFound { .. } => {
-                    Error::NotFound(format!("{key} in the artifact store {}", self.described))
-                }
-                e => unreachable(what(), e),
-            })?;
+        let started = std::time::Instant::now();
+        let got = self.runtime.block_on(async {
+            let got = self.store.get(key).await?;
+            let attributes = got.attributes.clone();
+            Ok::<_, object_store::Error>((got.bytes().await?, attributes))
+        });
+        crate::telemetry::artifact_op("get", started, &got);
+        let (bytes, attributes) = got.map_err(|e| match e {
+            object_store::Error::NotFound { .. } => {
+                Error::NotFound(format!("{key} in the artifact store {}", self.described))
+            }
+            e => unreachable(what(), e),
+        })?;
         let sha = hex::encode(Sha256::digest(&bytes));
         let recorded = attributes.get(&Attribute::Metadata(SHA256.into())).map(|v| v.as_ref());
         if recorded != Some(sha.as_str()) {

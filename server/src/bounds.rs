@@ -196,6 +196,8 @@ pub mod policies {
     /// Numbers of each of its arrays.
     pub const REWARD_VALUES: Bound<usize> =
         Bound::closed("transitions.observations", 1, 65_536 * 512);
+    /// A Control stream's declared rate, ticks a second (0: not given).
+    pub const CONTROL_RATE: Bound<f64> = Bound::closed("open.rate_hz", 0.0, 10_000.0);
     /// A Control stream's tick counter (echoed back).
     pub const TICK: Bound<u64> = Bound::closed("tick", 0, super::STORED_U64_MAX);
 }
@@ -402,6 +404,7 @@ pub mod requests {
         one("ciql.v1.ActRequest.sample", Flag),
         one("ciql.v1.ControlOpen.policy_id", Id),
         one("ciql.v1.ControlOpen.sample", Flag),
+        one("ciql.v1.ControlOpen.rate_hz", F64(policies::CONTROL_RATE)),
         one("ciql.v1.ControlObservation.tick", U64(policies::TICK)),
         many(
             "ciql.v1.ControlObservation.values",

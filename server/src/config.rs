@@ -95,6 +95,11 @@ pub struct ServeConfig {
     /// Jobs waiting in the queue, at most.
     #[arg(long, env = "CIQL_MAX_QUEUED_JOBS", default_value_t = 1000)]
     pub max_queued_jobs: usize,
+
+    /// Serve Prometheus metrics (text format) on this address, e.g. 127.0.0.1:9464; off
+    /// unless set. Every path answers with the metrics; see the README's table.
+    #[arg(long, env = "CIQL_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 impl ServeConfig {
@@ -233,6 +238,11 @@ pub struct WorkerConfig {
     /// --max-concurrent-jobs. Set it where several workers share one machine.
     #[arg(long, env = "CIQL_JOB_THREADS", value_parser = clap::value_parser!(u32).range(1..=256))]
     pub job_threads: Option<u32>,
+
+    /// Serve Prometheus metrics (text format) on this address, e.g. 127.0.0.1:9464; off
+    /// unless set. Every path answers with the metrics; see the README's table.
+    #[arg(long, env = "CIQL_METRICS_ADDR")]
+    pub metrics_addr: Option<SocketAddr>,
 }
 
 /// One job per two cores (at least one) where not set.

@@ -79,6 +79,9 @@ impl Server {
         let listener = TcpListener::bind(config.addr)
             .await
             .with_context(|| format!("binding {}", config.addr))?;
+        if let Some(addr) = config.metrics_addr {
+            crate::telemetry::serve_metrics(addr)?;
+        }
         Ok(Server { config, token, tls, _lock: lock, store, start_id, listener })
     }
 
@@ -130,14 +133,22 @@ impl Server {
                 ..Default::default()
             },
         };
-        let ctx = Context::new(
+        let ctx = std::sync::Arc::new(Context::new(
             store.clone(),
             scheduler.clone(),
             config.data_dir.clone(),
             artifacts.clone(),
             assets,
             limits,
-        );
+        ));
+        if crate::telemetry::metrics_on() {
+            crate::telemetry::sampler::spawn(
+                crate::telemetry::Role::Serve,
+                store.clone(),
+                scheduler.clone(),
+                Some(ctx.clone()),
+            );
+        }
         tracing::info!(%addr, data_dir = %config.data_dir.display(), database = %config.database().describe(), artifacts = %artifacts.describe(), worker = %config.worker.name(), start_id, tls = tls.is_some(), token = token.is_some(), jobs = config.concurrent_jobs(), "ciqld serving");
 
         let (stop, stopping) = tokio::sync::watch::channel(false);
@@ -192,6 +203,9 @@ pub async fn work(
         .clone()
         .unwrap_or_else(|| std::env::temp_dir().join(format!("ciql-artifacts-{name}")));
     let artifacts = Artifacts::open(&config.artifacts, &cache)?;
+    if let Some(addr) = config.metrics_addr {
+        crate::telemetry::serve_metrics(addr)?;
+    }
     let store = Store::connect(&config.database).await?;
     let start_id = store.record_start(crate::VERSION, std::process::id()).await?;
     let jobs = crate::config::concurrent_jobs(config.max_concurrent_jobs);
@@ -213,6 +227,10 @@ pub async fn work(
     )
     .await?;
     scheduler.follow_other_processes().await?;
+    if crate::telemetry::metrics_on() {
+        let role = crate::telemetry::Role::Worker;
+        crate::telemetry::sampler::spawn(role, store.clone(), scheduler.clone(), None);
+    }
     tracing::info!(worker = %name, database = %config.database.describe(), artifacts = %artifacts.describe(), jobs, start_id, "ciqld worker running");
     shutdown.await;
     tracing::info!(worker = %name, "stopping: running jobs save their run and return to the queue");

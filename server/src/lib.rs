@@ -52,6 +52,7 @@ pub mod learn;
 pub mod serving;
 pub mod sim;
 pub mod store;
+pub mod telemetry;
 pub mod trajectory;
 pub mod video;
 

@@ -288,25 +288,35 @@ pub struct Cluster {
 impl Cluster {
     /// The artifacts in a shared folder.
     pub fn start() -> Cluster {
-        Self::start_sharing(None)
+        Self::start_sharing(None, &[], &[])
+    }
+
+    /// The artifacts in a shared folder, the API process started with `extra` flags and the
+    /// variables `env` too.
+    pub fn start_with(extra: &[&str], env: &[(String, String)]) -> Cluster {
+        Self::start_sharing(None, extra, env)
     }
 
     /// The artifacts in `s3://ciql/lab/artifacts` on a real S3-compatible server.
     pub fn start_with_bucket() -> Cluster {
-        Self::start_sharing(Some(crate::s3::S3::start(&[BUCKET])))
+        Self::start_sharing(Some(crate::s3::S3::start(&[BUCKET])), &[], &[])
     }
 
-    fn start_sharing(s3: Option<crate::s3::S3>) -> Cluster {
+    fn start_sharing(
+        s3: Option<crate::s3::S3>,
+        extra: &[&str],
+        more_env: &[(String, String)],
+    ) -> Cluster {
         let pg = Postgres::start();
         let url = pg.database();
         let dir = tempfile::tempdir().expect("a temp folder");
         let artifacts = Self::location(dir.path(), s3.is_some());
-        let env = s3.as_ref().map(|s| s.env()).unwrap_or_default();
-        let server = crate::Server::start_with_env(
-            &dir.path().join("api"),
-            &["--database", &url, "--artifacts", &artifacts, "--max-concurrent-jobs", "0"],
-            &env,
-        );
+        let mut env = s3.as_ref().map(|s| s.env()).unwrap_or_default();
+        env.extend_from_slice(more_env);
+        let mut flags =
+            vec!["--database", &url, "--artifacts", &artifacts, "--max-concurrent-jobs", "0"];
+        flags.extend_from_slice(extra);
+        let server = crate::Server::start_with_env(&dir.path().join("api"), &flags, &env);
         Cluster { _pg: pg, url, dir, server, s3 }
     }
 
@@ -335,6 +345,11 @@ impl Cluster {
     /// `ciqld worker --name NAME` on the cluster's database and artifacts, with `extra`
     /// flags; its log is [`Cluster::log`].
     pub fn worker(&self, name: &str, extra: &[&str]) -> Worker {
+        self.worker_with_env(name, extra, &[])
+    }
+
+    /// As [`Cluster::worker`], with the variables `env` set too.
+    pub fn worker_with_env(&self, name: &str, extra: &[&str], env: &[(String, String)]) -> Worker {
         let cache = self.local_artifacts(name);
         let mut flags: Vec<&str> = extra.to_vec();
         if self.s3.is_some() {
@@ -345,7 +360,7 @@ impl Cluster {
             &self.artifacts(),
             name,
             &flags,
-            &self.s3.as_ref().map(|s| s.env()).unwrap_or_default(),
+            &[self.s3.as_ref().map(|s| s.env()).unwrap_or_default(), env.to_vec()].concat(),
             &self.dir.path().join(format!("{name}.log")),
         )
     }

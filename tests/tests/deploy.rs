@@ -269,3 +269,118 @@ fn the_compose_dashboard_runs_ciql_ui_with_flags_and_variables_it_reads() {
     assert!(port.starts_with("127.0.0.1:"), "the dashboard is published on loopback only: {port}");
     assert!(command.join(" ").contains(&format!("0.0.0.0:{}", port.rsplit(':').next().unwrap())));
 }
+
+/// The metric names the README's table lists (rows starting "| `ciql_...` |").
+fn documented_metrics() -> Vec<String> {
+    read("README.md")
+        .lines()
+        .filter_map(|l| l.strip_prefix("| `ciql_"))
+        .filter_map(|l| l.split_once('`'))
+        .map(|(name, _)| format!("ciql_{name}"))
+        .collect()
+}
+
+/// The metric names a PromQL expression reads (identifiers starting `ciql_`), with the
+/// suffixes a histogram's series carry taken off.
+fn metrics_in(expr: &str) -> Vec<String> {
+    let mut names = Vec::new();
+    let mut rest = expr;
+    while let Some(at) = rest.find("ciql_") {
+        let tail = &rest[at..];
+        let end =
+            tail.find(|c: char| !(c.is_ascii_alphanumeric() || c == '_')).unwrap_or(tail.len());
+        let name = &tail[..end];
+        let base =
+            ["_bucket", "_sum", "_count"].iter().find_map(|s| name.strip_suffix(s)).unwrap_or(name);
+        names.push(base.to_owned());
+        rest = &tail[end..];
+    }
+    names
+}
+
+#[test]
+fn the_observability_profile_scrapes_every_ciqld_and_its_board_reads_only_documented_metrics() {
+    let docs = YamlLoader::load_from_str(&read("compose.yaml")).expect("compose.yaml is YAML");
+    let services = &docs[0]["services"];
+    // Every service that runs ciqld serves metrics, and Prometheus scrapes each at that port.
+    let config = read("deploy/prometheus/prometheus.yml");
+    let prometheus = &YamlLoader::load_from_str(&config).unwrap()[0];
+    let targets: Vec<String> = prometheus["scrape_configs"][0]["static_configs"]
+        .as_vec()
+        .unwrap()
+        .iter()
+        .flat_map(|c| c["targets"].as_vec().unwrap().iter().map(|t| t.as_str().unwrap().to_owned()))
+        .collect();
+    let mut ciqld = Vec::new();
+    for (name, service) in services.as_hash().unwrap() {
+        let name = name.as_str().unwrap();
+        let runs_ciqld =
+            service["image"].as_str() == Some("ciql:0.1.0") && service["entrypoint"].is_badvalue();
+        if !runs_ciqld {
+            continue;
+        }
+        let addr = service["environment"]["CIQL_METRICS_ADDR"]
+            .as_str()
+            .unwrap_or_else(|| panic!("{name} runs ciqld without CIQL_METRICS_ADDR"));
+        let port = addr.rsplit(':').next().unwrap();
+        assert!(
+            targets.contains(&format!("{name}:{port}")),
+            "Prometheus does not scrape {name}:{port}"
+        );
+        ciqld.push(name.to_owned());
+    }
+    assert_eq!(targets.len(), ciqld.len(), "{targets:?} against {ciqld:?}");
+    let help = stdout(&run("ciqld", &["serve", "--help"]));
+    assert!(help.contains("--metrics-addr") && help.contains("CIQL_METRICS_ADDR"));
+    let help = stdout(&run("ciqld", &["worker", "--help"]));
+    assert!(help.contains("--metrics-addr") && help.contains("CIQL_METRICS_ADDR"));
+
+    // Prometheus and Grafana mount files of the repository, published on loopback only.
+    for name in ["prometheus", "grafana"] {
+        let service = &services[name];
+        let profiles: Vec<&str> =
+            service["profiles"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+        assert_eq!(profiles, ["observability"], "{name}");
+        assert!(service["ports"][0].as_str().unwrap().starts_with("127.0.0.1:"), "{name}");
+        for volume in service["volumes"].as_vec().unwrap() {
+            let from = volume.as_str().unwrap().split(':').next().unwrap();
+            if let Some(path) = from.strip_prefix("./") {
+                assert!(checkout().join(path).exists(), "{name} mounts missing {path}");
+            } else {
+                assert!(!docs[0]["volumes"][from].is_badvalue(), "volume {from} is declared");
+            }
+        }
+    }
+    // The board reads the provisioned data source, and only metrics ciqld exports.
+    let datasource = read("deploy/grafana/provisioning/datasources/prometheus.yml");
+    let uid = YamlLoader::load_from_str(&datasource).unwrap()[0]["datasources"][0]["uid"]
+        .as_str()
+        .unwrap()
+        .to_owned();
+    let board: serde_json::Value =
+        serde_json::from_str(&read("deploy/grafana/dashboards/ciql.json"))
+            .expect("the board is JSON");
+    let documented = documented_metrics();
+    assert!(documented.len() > 30, "{documented:?}");
+    let panels = board["panels"].as_array().unwrap();
+    assert!(panels.len() >= 4);
+    for panel in panels {
+        assert_eq!(panel["datasource"]["uid"], uid.as_str(), "{}", panel["title"]);
+        for target in panel["targets"].as_array().unwrap() {
+            let expr = target["expr"].as_str().unwrap();
+            let used = metrics_in(expr);
+            assert!(!used.is_empty(), "{expr}");
+            for m in used {
+                assert!(
+                    documented.contains(&m),
+                    "{} reads {m}, which the README does not list",
+                    panel["title"]
+                );
+            }
+        }
+    }
+    let titles: Vec<&str> = panels.iter().filter_map(|p| p["title"].as_str()).collect();
+    for wanted in ["Act latency", "Jobs by state", "Updates per second, by job", "Worker leases"] {
+        assert!(titles.contains(&wanted), "the board has no panel {wanted:?}: {titles:?}");
+    }
+}

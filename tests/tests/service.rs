@@ -314,6 +314,7 @@ async fn upload_score_train_watch_act_reward_evaluate_with(db: &Db) {
             policy_id: policy.id,
             checkpoint: String::new(),
             sample: false,
+            rate_hz: 0.0,
         })),
     })
     .await

@@ -22,7 +22,36 @@ impl Conn {
                 .map_err(|_| anyhow::anyhow!("--token holds characters not allowed in a header"))?;
             request.metadata_mut().insert("authorization", value);
         }
+        if let Some(parent) = &self.traceparent {
+            let value = MetadataValue::try_from(parent.as_str()).map_err(|_| {
+                anyhow::anyhow!("--traceparent holds characters not allowed in a header")
+            })?;
+            request.metadata_mut().insert("traceparent", value);
+        }
         Ok(request)
+    }
+}
+
+/// `--traceparent`: W3C Trace Context's `traceparent`, version 00: 00-TRACE_ID-SPAN_ID-FLAGS
+/// in lowercase hex (32, 16 and 2 digits), neither id all zeros.
+pub fn parse_traceparent(s: &str) -> Result<String, String> {
+    let parts: Vec<&str> = s.split('-').collect();
+    let hex = |p: &str, n: usize| {
+        p.len() == n && p.bytes().all(|b| b.is_ascii_digit() || (b'a'..=b'f').contains(&b))
+    };
+    let ok = parts.len() == 4
+        && parts[0] == "00"
+        && hex(parts[1], 32)
+        && hex(parts[2], 16)
+        && hex(parts[3], 2)
+        && parts[1].bytes().any(|b| b != b'0')
+        && parts[2].bytes().any(|b| b != b'0');
+    if ok {
+        Ok(s.to_owned())
+    } else {
+        Err(format!(
+            "{s:?} is not a W3C traceparent (00-<32 hex trace id>-<16 hex span id>-<2 hex flags>, lowercase, ids not all zeros)"
+        ))
     }
 }
 
@@ -115,7 +144,39 @@ mod tests {
     fn conn(token: Option<&str>) -> Conn {
         // A lazy channel never connects, so no server is needed to build requests.
         let channel = tonic::transport::Endpoint::from_static("http://127.0.0.1:1").connect_lazy();
-        Conn { channel, token: token.map(str::to_owned), json: false, addr: String::new() }
+        Conn {
+            channel,
+            token: token.map(str::to_owned),
+            json: false,
+            addr: String::new(),
+            traceparent: None,
+        }
+    }
+
+    #[test]
+    fn a_traceparent_must_be_w3c_version_00() {
+        let good = "00-4bf92f3577b34da6a3ce929d0e0e4736-00f067aa0ba902b7-01";
+        assert_eq!(parse_traceparent(good).unwrap(), good);
+        for bad in [
+            "",
+            "01-4bf92f3577b34da6a3ce929d0e0e4736-00f067aa0ba902b7-01",
+            "00-4BF92F3577B34DA6A3CE929D0E0E4736-00f067aa0ba902b7-01",
+            "00-00000000000000000000000000000000-00f067aa0ba902b7-01",
+            "00-4bf92f3577b34da6a3ce929d0e0e4736-0000000000000000-01",
+            "00-4bf92f3577b34da6a3ce929d0e0e4736-00f067aa0ba902b7",
+            "00-4bf92f3577b34da6a3ce929d0e0e473-00f067aa0ba902b7-01",
+        ] {
+            assert!(parse_traceparent(bad).is_err(), "{bad}");
+        }
+    }
+
+    #[tokio::test]
+    async fn a_traceparent_travels_on_every_call() {
+        let mut c = conn(None);
+        let parent = "00-4bf92f3577b34da6a3ce929d0e0e4736-00f067aa0ba902b7-01";
+        c.traceparent = Some(parent.into());
+        assert_eq!(c.request(()).unwrap().metadata().get("traceparent").unwrap(), parent);
+        assert!(conn(None).request(()).unwrap().metadata().get("traceparent").is_none());
     }
 
     #[tokio::test]

@@ -77,6 +77,7 @@ class Control:
 
     def __init__(self, policy: RemotePolicy, rate_hz: float | None) -> None:
         self._policy = policy
+        self._rate_hz = rate_hz
         self._period = None if rate_hz is None else 1.0 / rate_hz
         self._requests: queue.Queue[ppb.ControlRequest | None] = queue.Queue()
         self._responses: Iterator[ppb.ControlResponse] | None = None
@@ -95,7 +96,13 @@ class Control:
         p = self._policy
         self._requests.put(
             ppb.ControlRequest(
-                open=ppb.ControlOpen(policy_id=p.id, checkpoint=p.checkpoint, sample=p.sample)
+                # The rate also tells ciqld which answers were late (its metrics).
+                open=ppb.ControlOpen(
+                    policy_id=p.id,
+                    checkpoint=p.checkpoint,
+                    sample=p.sample,
+                    rate_hz=self._rate_hz or 0.0,
+                )
             )
         )
         self._call = p._stub.Control(self._messages(), metadata=p._rpc.metadata)

@@ -125,9 +125,15 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
     let listener = TcpListener::bind("127.0.0.1:0").await?;
     let addr = listener.local_addr()?;
     let (stop, stopped) = tokio::sync::oneshot::channel::<()>();
-    let server = tokio::spawn(super::run(listener, ctx, Auth::new(None), None, async move {
-        let _ = stopped.await;
-    }));
+    let server = tokio::spawn(super::run(
+        listener,
+        std::sync::Arc::new(ctx),
+        Auth::new(None),
+        None,
+        async move {
+            let _ = stopped.await;
+        },
+    ));
     let bench_params = Params {
         callers: bench.callers,
         connections: bench.connections,

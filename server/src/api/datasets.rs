@@ -346,6 +346,18 @@ impl DatasetsApi {
     }
 }
 
+/// Why an upload was refused, for the metrics: the in-flight budget was held by others, the
+/// upload or one message was over its limit, or what was sent is not a valid dataset. None
+/// for failures that are not the caller's (storage, the server stopping).
+fn refusal_reason(e: &Error) -> Option<&'static str> {
+    match e {
+        Error::ResourceExhausted(m) if m.contains("--max-inflight-upload-bytes") => Some("budget"),
+        Error::ResourceExhausted(_) => Some("too_large"),
+        Error::InvalidArgument { .. } | Error::FailedPrecondition(_) => Some("invalid"),
+        _ => None,
+    }
+}
+
 /// A stream that broke before its end (the caller went away or sent garbage).
 /// What a broken upload stream means: a message over the size limit (RESOURCE_EXHAUSTED)
 /// or that does not decode (INVALID_ARGUMENT, naming `stream`) as every call reports them;
@@ -374,7 +386,13 @@ impl Datasets for DatasetsApi {
         &self,
         request: Request<Streaming<pb::UploadRequest>>,
     ) -> Result<Response<pb::UploadResponse>, Status> {
-        Ok(Response::new(self.upload(request.into_inner()).await?))
+        let uploaded = self.upload(request.into_inner()).await;
+        if let Err(e) = &uploaded
+            && let Some(reason) = refusal_reason(e)
+        {
+            metrics::counter!(crate::telemetry::UPLOAD_REFUSALS, "reason" => reason).increment(1);
+        }
+        Ok(Response::new(uploaded?))
     }
 
     async fn list(

@@ -202,7 +202,7 @@ const SERVICES: [&str; 5] =
 
 pub async fn run(
     listener: TcpListener,
-    ctx: Context,
+    ctx: Arc<Context>,
     auth: Auth,
     tls: Option<Tls>,
     shutdown: impl Future<Output = ()> + Send + 'static,
@@ -224,7 +224,6 @@ pub async fn run(
         .build_v1alpha()?;
 
     let limit = ctx.limits.max_message_bytes;
-    let ctx = Arc::new(ctx);
     let draining = {
         let health = health.clone();
         let stopping = ctx.stopping.clone();
@@ -240,7 +239,10 @@ pub async fn run(
         }
     };
 
-    let mut builder = tonic::transport::Server::builder().layer(status::CodesLayer);
+    // Outermost, the metrics and trace layer sees every call with the code it ends with.
+    let mut builder = tonic::transport::Server::builder()
+        .layer(crate::telemetry::grpc::TelemetryLayer::new())
+        .layer(status::CodesLayer);
     if let Some(tls) = tls {
         let identity = tonic::transport::Identity::from_pem(tls.cert, tls.key);
         builder =

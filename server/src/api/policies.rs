@@ -265,10 +265,21 @@ impl Policies for PoliciesApi {
                 .into());
             }
         };
+        crate::bounds::policies::CONTROL_RATE.check(open.rate_hz)?;
+        // The period an answer must come within to be on time (none without a rate).
+        let period =
+            (open.rate_hz > 0.0).then(|| std::time::Duration::from_secs_f64(1.0 / open.rate_hz));
         let loaded = self.ctx.policies.get(open.policy_id, &open.checkpoint).await?;
         let (tx, rx) = tokio::sync::mpsc::channel(16);
         let stopping = self.ctx.stopping.clone();
+        let (ticks, late) = (
+            metrics::counter!(crate::telemetry::CONTROL_TICKS),
+            metrics::counter!(crate::telemetry::CONTROL_TICKS_LATE),
+        );
+        let counted = crate::telemetry::sampler::ControlStream::opened();
         tokio::spawn(async move {
+            // Counted open until the session ends, however it ends.
+            let _counted = counted;
             // Once the server stops, the session ends (the response stream says UNAVAILABLE)
             // and the request stream is dropped here, so that the connection can close.
             while let Some(message) = tokio::select! {
@@ -278,8 +289,13 @@ impl Policies for PoliciesApi {
                 let reply = async {
                     match message.map_err(super::status::inbound)?.item {
                         Some(pb::control_request::Item::Observation(o)) => {
+                            let arrived = Instant::now();
                             convert::control_observation(&o, loaded.policy.observation_size)?;
                             let action = loaded.act(o.values, 1, open.sample).await?;
+                            ticks.increment(1);
+                            if period.is_some_and(|p| arrived.elapsed() > p) {
+                                late.increment(1);
+                            }
                             Ok(pb::ControlResponse { tick: o.tick, action })
                         }
                         _ => Err(Status::from(Error::invalid(

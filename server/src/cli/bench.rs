@@ -100,6 +100,10 @@ pub enum BenchCommand {
         /// A trained checkpoint folder (best/ or last/ of a job) instead.
         #[arg(long)]
         checkpoint: Option<PathBuf>,
+        /// Record and serve metrics on this address while measuring, as `ciqld serve
+        /// --metrics-addr` does (compare a run with and one without).
+        #[arg(long)]
+        metrics_addr: Option<std::net::SocketAddr>,
         /// Print one JSON object.
         #[arg(long)]
         json: bool,
@@ -172,10 +176,15 @@ impl BenchCommand {
                 seconds,
                 hidden,
                 checkpoint,
+                metrics_addr,
                 json,
             } => {
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                if let Some(addr) = metrics_addr {
+                    let _in = runtime.enter();
+                    crate::telemetry::serve_metrics(addr)?;
+                }
                 let bench = crate::api::bench::ServeBench {
                     callers,
                     connections,

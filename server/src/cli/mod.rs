@@ -59,10 +59,17 @@ pub enum Command {
 impl Cli {
     /// Runs the command.
     pub fn run(self) -> anyhow::Result<()> {
+        if !matches!(self.command, Command::Serve(_) | Command::Worker(_)) {
+            crate::telemetry::init_logging(None)?;
+        }
         match self.command {
             Command::Serve(config) => {
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                let traces = {
+                    let _in = runtime.enter();
+                    crate::telemetry::init_logging(Some(crate::telemetry::Role::Serve))?
+                };
                 let served = runtime.block_on(async {
                     let server = Server::bind(*config).await?;
                     // The first line on stdout is the contract with scripts and tests that
@@ -73,16 +80,22 @@ impl Cli {
                 });
                 // Blocking work still running now (a parse or an evaluation that has not yet
                 // seen its cancellation) must not hold the process: jobs have saved by now.
+                flush(traces);
                 runtime.shutdown_timeout(std::time::Duration::from_secs(2));
                 served
             }
             Command::Worker(config) => {
                 let runtime =
                     tokio::runtime::Runtime::new().context("starting the async runtime")?;
+                let traces = {
+                    let _in = runtime.enter();
+                    crate::telemetry::init_logging(Some(crate::telemetry::Role::Worker))?
+                };
                 let worked = runtime.block_on(async {
                     let stop = shutdown_signal()?;
                     crate::daemon::work(config, stop).await
                 });
+                flush(traces);
                 runtime.shutdown_timeout(std::time::Duration::from_secs(2));
                 worked
             }
@@ -94,6 +107,15 @@ impl Cli {
             Command::Demos(command) => command.run(),
             Command::Bench(command) => command.run(),
         }
+    }
+}
+
+/// Sends the spans not yet exported (traces on) before the process ends.
+fn flush(traces: Option<opentelemetry_sdk::trace::SdkTracerProvider>) {
+    if let Some(provider) = traces
+        && let Err(e) = provider.shutdown()
+    {
+        tracing::warn!(error = %e, "sending the last spans");
     }
 }
 

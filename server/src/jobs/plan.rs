@@ -71,6 +71,7 @@ pub async fn plan(store: &Store, max_job_memory_bytes: u64, r: &JobRequest) -> R
             config: TrainConfig { seed, ..config.clone() },
             report_every: r.report_every,
             dataset_ids: r.dataset_ids.clone(),
+            trace_parent: crate::telemetry::traces::current_traceparent(),
         })
         .collect())
 }

@@ -119,6 +119,7 @@ impl Scheduler {
                 state = state.as_str(),
                 "job interrupted by the last shutdown"
             );
+            metrics::counter!(crate::telemetry::JOB_CRASHES).increment(1);
         }
         let inner = Arc::new(Inner {
             store,
@@ -135,6 +136,11 @@ impl Scheduler {
         tokio::spawn(heartbeat(inner.clone()));
         inner.wake.notify_one();
         Ok(Self { inner })
+    }
+
+    /// Jobs this process runs now (the leases it holds).
+    pub fn running_count(&self) -> usize {
+        self.inner.running.lock().expect("running jobs").len()
     }
 
     pub fn config(&self) -> &SchedulerConfig {
@@ -183,6 +189,7 @@ impl Scheduler {
     /// its run saved, back to the queue on hold.
     pub async fn hold(&self, id: i64) -> Result<JobRow> {
         let (state, held) = self.inner.store.request_hold(id).await?;
+        metrics::counter!(crate::telemetry::JOB_HOLDS).increment(1);
         if let Some(event) = &held {
             self.inner.hub.publish(event);
         }
@@ -260,6 +267,7 @@ async fn schedule(inner: Arc<Inner>) {
             let lease_s = inner.config.lease.as_secs_f64();
             match inner.store.claim_next_job(inner.start_id, &inner.config.worker, lease_s).await {
                 Ok(Some(job)) => {
+                    metrics::counter!(crate::telemetry::WORKER_CLAIMS).increment(1);
                     let claim = Arc::new(Claim {
                         lease: Lease::of(&job, &inner.config.worker),
                         cancel: AtomicBool::new(job.cancel_requested),
@@ -355,6 +363,8 @@ async fn take_back_expired(inner: &Inner) {
                     state = state.as_str(),
                     "a job's lease ran out: its worker is gone"
                 );
+                metrics::counter!(crate::telemetry::WORKER_TAKEOVERS).increment(1);
+                metrics::counter!(crate::telemetry::JOB_CRASHES).increment(1);
             }
         }
         Err(e) => tracing::error!(error = %e, "taking back jobs whose lease ran out"),
@@ -381,7 +391,10 @@ async fn heartbeat(inner: Arc<Inner>) {
         let renewed =
             inner.store.renew_leases(&inner.config.worker, inner.config.lease.as_secs_f64()).await;
         let renewed: HashMap<i64, Renewed> = match renewed {
-            Ok(rows) => rows.into_iter().map(|r| (r.id, r)).collect(),
+            Ok(rows) => {
+                metrics::counter!(crate::telemetry::WORKER_RENEWALS).increment(rows.len() as u64);
+                rows.into_iter().map(|r| (r.id, r)).collect()
+            }
             Err(e) => {
                 // The lease runs on; the next beat tries again.
                 tracing::warn!(error = %e, "renewing the job leases");
@@ -399,6 +412,7 @@ async fn heartbeat(inner: Arc<Inner>) {
                 }
                 None => {
                     if !claim.lost.swap(true, Ordering::SeqCst) {
+                        metrics::counter!(crate::telemetry::WORKER_LEASES_LOST).increment(1);
                         tracing::warn!(
                             job = id,
                             "this worker lost the job's lease: another worker took it over; stopping it"
@@ -416,7 +430,9 @@ impl Inner {
             Ok(stored) => self.hub.publish(&stored),
             Err(Error::LeaseLost(id)) => {
                 tracing::warn!(job = id, "the job's lease passed to another worker; stopping it");
-                claim.lost.store(true, Ordering::SeqCst);
+                if !claim.lost.swap(true, Ordering::SeqCst) {
+                    metrics::counter!(crate::telemetry::WORKER_LEASES_LOST).increment(1);
+                }
             }
             Err(e) => tracing::error!(job = claim.lease.job_id, error = %e, "storing a job event"),
         }
@@ -434,6 +450,8 @@ impl Inner {
         match self.store.finish_job(&claim.lease, state, &message, body, policy.as_ref()).await {
             Ok((policy_id, stored)) => {
                 self.hub.publish(&stored);
+                metrics::counter!(crate::telemetry::JOBS_FINISHED, "state" => state.as_str())
+                    .increment(1);
                 tracing::info!(
                     job = id,
                     state = state.as_str(),

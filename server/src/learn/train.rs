@@ -171,6 +171,7 @@ struct Running<'a> {
 impl<'a> Running<'a> {
     /// The learner and the collector, fresh (warmed up) or resumed from `out/resume`.
     fn start(run: &Run<'a>) -> Result<(Self, Collector)> {
+        let _phase = crate::telemetry::traces::phase("warm-up").entered();
         let (config, compiled, device) = (run.config, run.compiled, run.compute.device);
         let threads = run.compute.threads.max(1);
         let precision = config.resolved_precision(device);
@@ -324,6 +325,7 @@ impl<'a> Running<'a> {
     /// The updates from the first to the budget (or to a stop): each with its environment
     /// steps, a screening every `screen_every`, a save every `checkpoint_every`.
     fn updates(&mut self, collector: &Mutex<Collector>, progress: &mut Report<'_>) -> Result<()> {
+        let _phase = crate::telemetry::traces::phase("updates").entered();
         let config = self.run.config;
         // Given one core, overlap keeps its order of work (batches sampled before the step)
         // but takes the steps on this thread: a second thread would only contend for it.
@@ -435,6 +437,9 @@ impl<'a> Running<'a> {
         {
             return Ok(false);
         }
+        let phase = crate::telemetry::traces::phase("screening");
+        phase.record("ciql.step", step);
+        let _phase = phase.entered();
         // The batched forward of at most EVAL_SLOTS rows needs no libtorch team, whose
         // spinning threads would slow the environments stepping beside it.
         tch::set_num_threads(1);
@@ -491,26 +496,29 @@ impl<'a> Running<'a> {
         let progress = std::cell::RefCell::new(progress);
         let stop = || !(progress.borrow_mut())(&Progress::Testing);
         let mut outcome = self.outcome.clone();
-        let finished = run_tests(
-            self.run.compiled,
-            config,
-            out,
-            &mut outcome,
-            self.threads,
-            &stop,
-            &mut |test, outcome| {
-                // Reported first: killed between the two, the test runs again (and is
-                // reported twice) rather than being kept without its event.
-                if !(progress.borrow_mut())(&Progress::Tested(test.clone())) {
-                    return Ok(false);
-                }
-                if saves {
-                    let mut report = progress.borrow_mut();
-                    self.save_with(outcome.updates, outcome, &collector, &mut **report)?;
-                }
-                Ok(true)
-            },
-        )?;
+        let phase = crate::telemetry::traces::phase("re-test");
+        let finished = phase.in_scope(|| {
+            run_tests(
+                self.run.compiled,
+                config,
+                out,
+                &mut outcome,
+                self.threads,
+                &stop,
+                &mut |test, outcome| {
+                    // Reported first: killed between the two, the test runs again (and is
+                    // reported twice) rather than being kept without its event.
+                    if !(progress.borrow_mut())(&Progress::Tested(test.clone())) {
+                        return Ok(false);
+                    }
+                    if saves {
+                        let mut report = progress.borrow_mut();
+                        self.save_with(outcome.updates, outcome, &collector, &mut **report)?;
+                    }
+                    Ok(true)
+                },
+            )
+        })?;
         self.outcome = outcome;
         if !finished {
             // Stopped while re-testing: the whole run is saved at its last update, with the

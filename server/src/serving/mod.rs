@@ -36,6 +36,8 @@ struct Request {
     rows: usize,
     sample: bool,
     reply: oneshot::Sender<Vec<f32>>,
+    /// When it was sent to the inference thread.
+    sent: std::time::Instant,
 }
 
 /// One loaded checkpoint and the thread that runs it.
@@ -49,7 +51,8 @@ impl Loaded {
     /// Actions for `rows` observations (row-major), the mean of the policy or a sample.
     pub async fn act(&self, observations: Vec<f32>, rows: usize, sample: bool) -> Result<Vec<f32>> {
         let (reply, answer) = oneshot::channel();
-        self.requests.try_send(Request { observations, rows, sample, reply }).map_err(
+        let sent = std::time::Instant::now();
+        self.requests.try_send(Request { observations, rows, sample, reply, sent }).map_err(
             |e| match e {
                 mpsc::TrySendError::Full(_) => Error::ResourceExhausted(format!(
                     "policy {} has {MAX_QUEUED_REQUESTS} act requests waiting; retry shortly",
@@ -111,6 +114,11 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
     // the cores.
     tch::set_num_threads(1);
     let act_dim = learner.act_dim();
+    use crate::telemetry as t;
+    let (queue_seconds, compute_seconds) =
+        (metrics::histogram!(t::ACT_QUEUE_SECONDS), metrics::histogram!(t::ACT_COMPUTE_SECONDS));
+    let (batch_rows, batch_requests) =
+        (metrics::histogram!(t::ACT_BATCH_ROWS), metrics::histogram!(t::ACT_BATCH_REQUESTS));
     while let Some(first) = next_request(&requests) {
         let mut rows = first.rows;
         let mut batch = vec![first];
@@ -128,6 +136,12 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
             if group.is_empty() {
                 continue;
             }
+            let computing = std::time::Instant::now();
+            for r in &group {
+                queue_seconds.record(computing.duration_since(r.sent).as_secs_f64());
+            }
+            batch_requests.record(group.len() as f64);
+            batch_rows.record(group.iter().map(|r| r.rows).sum::<usize>() as f64);
             let observations: Vec<f32> = if group.len() == 1 {
                 group[0].observations.clone()
             } else {
@@ -138,6 +152,7 @@ fn infer(mut learner: Learner, requests: mpsc::Receiver<Request>) {
             } else {
                 learner.act_mean(&observations)
             };
+            compute_seconds.record(computing.elapsed().as_secs_f64());
             let mut at = 0;
             for r in group {
                 let n = r.rows * act_dim;
@@ -163,6 +178,8 @@ pub struct PolicyCache {
     /// One gate per checkpoint being loaded: concurrent first calls wait for one load.
     loading: Mutex<Gates>,
     loads: AtomicUsize,
+    /// [`crate::telemetry::POLICY_CACHE_HITS`], its handle taken once.
+    hits: metrics::Counter,
 }
 
 impl std::fmt::Debug for PolicyCache {
@@ -179,6 +196,7 @@ impl PolicyCache {
             loaded: Mutex::new((HashMap::new(), 0)),
             loading: Mutex::new(HashMap::new()),
             loads: AtomicUsize::new(0),
+            hits: metrics::counter!(crate::telemetry::POLICY_CACHE_HITS),
         }
     }
 
@@ -278,6 +296,11 @@ impl PolicyCache {
         .await
     }
 
+    /// Names (policy, kind) held in the cache now.
+    pub fn entries(&self) -> usize {
+        self.loaded.lock().expect("policy cache").0.len()
+    }
+
     /// The cached checkpoint under `key`, marked as just used.
     fn lookup(&self, key: &(i64, String)) -> Option<Arc<Loaded>> {
         let mut guard = self.loaded.lock().expect("policy cache");
@@ -301,6 +324,7 @@ impl PolicyCache {
                 break;
             };
             map.remove(&oldest);
+            metrics::counter!(crate::telemetry::POLICY_CACHE_EVICTIONS).increment(1);
         }
         for key in keys {
             map.insert(key.clone(), (*clock, loaded.clone()));
@@ -312,6 +336,7 @@ impl PolicyCache {
     pub async fn get(self: &Arc<Self>, policy_id: i64, kind: &str) -> Result<Arc<Loaded>> {
         let asked = (policy_id, kind.to_owned());
         if let Some(hit) = self.lookup(&asked) {
+            self.hits.increment(1);
             return Ok(hit);
         }
         let (policy, checkpoint) = self.checkpoint(policy_id, kind).await?;
@@ -330,7 +355,11 @@ impl PolicyCache {
             self.insert(&[asked], &hit);
             return Ok(hit);
         }
+        let loading = std::time::Instant::now();
         let loaded = self.load(policy, checkpoint).await;
+        let result = if loaded.is_ok() { "ok" } else { "error" };
+        metrics::counter!(crate::telemetry::POLICY_CACHE_LOADS, "result" => result).increment(1);
+        crate::telemetry::observe_seconds(crate::telemetry::POLICY_LOAD_SECONDS, loading);
         self.loading.lock().expect("policy cache loads").remove(&resolved);
         let loaded = loaded?;
         let keys = if asked == resolved { vec![resolved] } else { vec![asked, resolved] };
@@ -467,7 +496,13 @@ mod tests {
         let mut waiting = Vec::new();
         for _ in 0..MAX_QUEUED_REQUESTS {
             let (reply, answer) = oneshot::channel();
-            let r = Request { observations: vec![0.0; 50], rows: 1, sample: false, reply };
+            let r = Request {
+                observations: vec![0.0; 50],
+                rows: 1,
+                sample: false,
+                reply,
+                sent: std::time::Instant::now(),
+            };
             loaded.requests.try_send(r).map_err(|_| ()).unwrap();
             waiting.push(answer);
         }

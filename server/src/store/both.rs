@@ -12,6 +12,9 @@ use crate::learn::evaluate::Evaluation;
 use crate::learn::objectives::Algorithm;
 use crate::learn::train::TrainConfig;
 
+/// A W3C traceparent stored with a job.
+const TRACE_PARENT: &str = "00-4bf92f3577b34da6a3ce929d0e0e4736-00f067aa0ba902b7-01";
+
 /// (table, column, NOT NULL) of every table but sqlx's own.
 async fn sqlite_columns(store: &Store) -> BTreeSet<(String, String, bool)> {
     let Pool::Sqlite(p) = &store.pool else { unreachable!() };
@@ -150,6 +153,7 @@ async fn scenario(store: &Store) -> Seen {
         report_every: 100,
         updates: 1000,
         dataset_ids: datasets,
+        trace_parent: Some(TRACE_PARENT.into()),
     };
     let ids = store
         .insert_jobs(&[job("j1", vec![c.id, first.id]), job("j2", vec![b.id])], 10)
@@ -162,6 +166,7 @@ async fn scenario(store: &Store) -> Seen {
     let lease = Lease::of(&claimed, "w1");
     assert_eq!(claimed.worker.as_deref(), Some("w1"));
     assert_eq!(claimed.id, ids[0]);
+    assert_eq!(claimed.trace_parent.as_deref(), Some(TRACE_PARENT), "kept for the worker");
     let started = Event::Started {
         worker: Some("w1".into()),
         attempt: 1,

@@ -311,7 +311,24 @@ pub struct Store {
     pool: Pool,
 }
 
+/// The connection pool's state: connections open, of them idle, and the pool's limit.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PoolStats {
+    pub open: u32,
+    pub idle: u32,
+    pub max: u32,
+}
+
 impl Store {
+    /// The pool's connections now.
+    pub fn pool_stats(&self) -> PoolStats {
+        on_pool!(self, |p, d| PoolStats {
+            open: p.size(),
+            idle: p.num_idle() as u32,
+            max: p.options().get_max_connections(),
+        })
+    }
+
     /// Opens `data_dir/ciql.db`, creating the folder and the database when missing, and
     /// applies every pending migration.
     pub async fn open(data_dir: &Path) -> Result<Self> {

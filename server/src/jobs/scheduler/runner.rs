@@ -14,9 +14,18 @@ use crate::error::{Error, Result};
 use crate::learn::{parse_device, train};
 use crate::sim::registry::CompiledEnv;
 use crate::store::{JobChange, JobRow};
+use crate::telemetry::traces;
+use tracing::Instrument as _;
 
-/// Runs one claimed job to its end (or back to the queue when the server stops).
+/// Runs one claimed job to its end (or back to the queue when the server stops), in the
+/// attempt's span (traces on), which continues the trace of the call that created the job.
 pub(super) async fn run(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
+    let worker = &inner.config.worker;
+    let span = traces::attempt_span(job.id, job.attempts, worker, job.trace_parent.as_deref());
+    attempt(inner, job, claim).instrument(span).await;
+}
+
+async fn attempt(inner: &Arc<Inner>, job: JobRow, claim: &Arc<Claim>) {
     let Some(attempt) = Attempt::prepare(inner, &job, claim).await else { return };
     let published = attempt.published.clone();
     let trained = attempt.train(inner, &job, claim).await;
@@ -59,6 +68,7 @@ impl Attempt {
             train::remove_partial_saves_of(&out2);
             Ok(published)
         })
+        .instrument(traces::phase("fetch"))
         .await;
         let published = match fetched {
             Ok(published) => Arc::new(Mutex::new(published)),
@@ -118,7 +128,15 @@ impl Attempt {
     ) -> std::result::Result<Result<train::TrainOutcome>, tokio::task::JoinError> {
         let handle = tokio::runtime::Handle::current();
         let (inner, job, claim) = (inner.clone(), job.clone(), claim.clone());
+        let span = tracing::Span::current();
+        let (updates, screenings, retests) = (
+            metrics::counter!(crate::telemetry::JOB_UPDATES),
+            metrics::counter!(crate::telemetry::JOB_SCREENINGS),
+            metrics::counter!(crate::telemetry::JOB_RETESTS),
+        );
         tokio::task::spawn_blocking(move || {
+            // The attempt's span goes on over the training thread's phases.
+            let _attempt = span.enter();
             let compiled = CompiledEnv::build(&job.env, job.seed, &inner.config.assets)?;
             std::fs::create_dir_all(&self.out)
                 .map_err(|e| Error::io(format_args!("creating {}", self.out.display()), e))?;
@@ -146,6 +164,12 @@ impl Attempt {
                     resume: true,
                 },
                 |progress| {
+                    match progress {
+                        train::Progress::Update { .. } => updates.increment(1),
+                        train::Progress::Screened { .. } => screenings.increment(1),
+                        train::Progress::Tested(_) => retests.increment(1),
+                        _ => {}
+                    }
                     let mapped = map.map(progress, started.elapsed().as_secs_f64());
                     if mapped.publish {
                         publish(&inner, &claim, &self.published);
@@ -205,8 +229,9 @@ async fn conclude(
     let name = if job.name.is_empty() { format!("job-{}", job.id) } else { job.name.clone() };
     // The policy's files reach the artifact store before the policy is registered.
     let (inner2, claim2, published2) = (inner.clone(), claim.clone(), published.clone());
-    let sent =
-        crate::serving::off_executor(move || publish_or_fail(&inner2, &claim2, &published2)).await;
+    let sent = crate::serving::off_executor(move || publish_or_fail(&inner2, &claim2, &published2))
+        .instrument(traces::phase("publish"))
+        .await;
     if let Err(e) = sent {
         return inner.back_to_queue_or_fail(claim, e).await;
     }

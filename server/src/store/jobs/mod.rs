@@ -56,6 +56,8 @@ pub struct JobRow {
     /// The last update where the updates stopped before the budget (`patience`).
     #[sqlx(try_from = "super::NullableBigint")]
     pub stopped_early_at: Option<u64>,
+    /// The `traceparent` of the call that created it (traces on).
+    pub trace_parent: Option<String>,
 }
 
 impl JobRow {
@@ -101,6 +103,7 @@ impl JobRow {
             worker: None,
             updates_per_sec: None,
             stopped_early_at: None,
+            trace_parent: None,
         }
     }
 }
@@ -117,6 +120,8 @@ pub struct NewJob {
     pub report_every: u64,
     pub updates: u64,
     pub dataset_ids: Vec<i64>,
+    /// The creating call's `traceparent` (traces on).
+    pub trace_parent: Option<String>,
 }
 
 /// One stored event.
@@ -217,7 +222,7 @@ pub(super) fn job_columns(d: Dialect) -> &'static str {
     match d {
         Dialect::Sqlite => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at, j.trace_parent,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -225,7 +230,7 @@ pub(super) fn job_columns(d: Dialect) -> &'static str {
         ),
         Dialect::Postgres => concat!(
             "j.id, j.name, j.state, j.algorithm, j.env, j.seed, j.device, j.config, j.report_every, j.updates, j.step, j.attempts,
-    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at,
+    j.cancel_requested, j.held, j.last_evaluation, j.best_success, j.best_step, j.best_tested, j.message, j.created_at, j.started_at, j.finished_at, j.worker, j.updates_per_sec, j.stopped_early_at, j.trace_parent,
     (SELECT p.id FROM policies p WHERE p.job_id = j.id) AS policy_id,
     (SELECT COALESCE(MAX(e.seq), 0) FROM job_events e WHERE e.job_id = j.id) AS last_seq,",
             "
@@ -306,7 +311,7 @@ macro_rules! insert_jobs {
         let mut ids = Vec::with_capacity(jobs.len());
         for job in jobs {
             let id: i64 = sqlx::query_scalar(
-                "INSERT INTO jobs (name, state, algorithm, env, seed, device, config, report_every, updates) VALUES ($1, 'queued', $2, $3, $4, $5, $6, $7, $8) RETURNING id",
+                "INSERT INTO jobs (name, state, algorithm, env, seed, device, config, report_every, updates, trace_parent) VALUES ($1, 'queued', $2, $3, $4, $5, $6, $7, $8, $9) RETURNING id",
             )
             .bind(&job.name)
             .bind(&job.algorithm)
@@ -316,6 +321,7 @@ macro_rules! insert_jobs {
             .bind(sqlx::types::Json(&job.config))
             .bind(job.report_every as i64)
             .bind(job.updates as i64)
+            .bind(&job.trace_parent)
             .fetch_one(&mut *$tx)
             .await?;
             for (position, dataset) in job.dataset_ids.iter().enumerate() {
@@ -385,6 +391,17 @@ impl Store {
         .bind(limit)
         .fetch_all(p)
         .await?)
+        })
+    }
+
+    /// How many jobs are in each (state, held) pair, for the metrics.
+    pub async fn job_counts(&self) -> Result<Vec<(String, bool, i64)>> {
+        on_pool!(self, |p, d| {
+            Ok(sqlx::query_as(
+                "SELECT state, held, COUNT(*) FROM jobs GROUP BY state, held ORDER BY state, held",
+            )
+            .fetch_all(p)
+            .await?)
         })
     }
 
