@@ -3,7 +3,7 @@
 SHELL := bash
 CARGO ?= cargo
 
-.PHONY: deps build lint test demo fuzz clean-deps
+.PHONY: deps build lint test demo soak fuzz clean-deps
 
 deps:
 	@scripts/deps.sh
@@ -34,6 +34,14 @@ lint: deps
 
 demo: build
 	@scripts/demo.sh
+
+# Not part of `test`: ciqld for SOAK_MINUTES (default 30) per backend under load with faults
+# mixed in, PostgreSQL with two workers and a bucket, then SQLite; reports in docs/soak/.
+SOAK_MINUTES ?= 30
+soak: deps
+	$(CARGO) build --locked --release --bins
+	SOAK_MINUTES=$(SOAK_MINUTES) target/release/soak --backend postgres --out docs/soak
+	SOAK_MINUTES=$(SOAK_MINUTES) target/release/soak --backend sqlite --out docs/soak
 
 # Fuzzing (nightly and cargo-fuzz; not part of `make test`): every target in server/fuzz for
 # FUZZ_SECONDS each, from the seeds in server/fuzz/seeds (plus the shared human

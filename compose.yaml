@@ -92,6 +92,14 @@ services:
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
       CIQL_METRICS_ADDR: 0.0.0.0:9464
+      CIQL_HEALTH_FILE: /tmp/ciql-health.json
+    # A worker serves no gRPC: the image's check would fail for ever. Healthy is its own
+    # heartbeat within the lease (30 s) and the database answering it.
+    healthcheck:
+      test: ["CMD", "/opt/ciql/bin/ciqld", "health"]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
     volumes:
       - ciql-artifacts:/var/lib/ciql-artifacts
     depends_on:
@@ -110,6 +118,14 @@ services:
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
       CIQL_METRICS_ADDR: 0.0.0.0:9464
+      CIQL_HEALTH_FILE: /tmp/ciql-health.json
+    # A worker serves no gRPC: the image's check would fail for ever. Healthy is its own
+    # heartbeat within the lease (30 s) and the database answering it.
+    healthcheck:
+      test: ["CMD", "/opt/ciql/bin/ciqld", "health"]
+      interval: 10s
+      timeout: 5s
+      start_period: 30s
     volumes:
       - ciql-artifacts:/var/lib/ciql-artifacts
     depends_on:

@@ -239,6 +239,12 @@ pub struct WorkerConfig {
     #[arg(long, env = "CIQL_JOB_THREADS", value_parser = clap::value_parser!(u32).range(1..=256))]
     pub job_threads: Option<u32>,
 
+    /// Write this worker's health at every heartbeat to this file (JSON: the beat's time, the
+    /// last time the database answered, the leases held), for `ciqld health --file` in a
+    /// container's health check.
+    #[arg(long, env = "CIQL_HEALTH_FILE")]
+    pub health_file: Option<PathBuf>,
+
     /// Serve Prometheus metrics (text format) on this address, e.g. 127.0.0.1:9464; off
     /// unless set. Every path answers with the metrics; see the README's table.
     #[arg(long, env = "CIQL_METRICS_ADDR")]

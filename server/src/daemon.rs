@@ -117,6 +117,7 @@ impl Server {
                 heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
                 takeover: store.kind() == "postgres",
                 job_threads: None,
+                health_file: None,
             },
             start_id,
         )
@@ -222,6 +223,7 @@ pub async fn work(
             heartbeat: Duration::from_secs_f64(config.worker.heartbeat_seconds),
             takeover: store.kind() == "postgres",
             job_threads: config.job_threads.map(|t| t as usize),
+            health_file: config.health_file.clone(),
         },
         start_id,
     )

@@ -143,6 +143,27 @@ impl Postgres {
         unreachable!()
     }
 
+    /// `pg_ctl restart -m immediate`: every connection dropped at once, no checkpoint (as a
+    /// crash does), the server back on the same port once it has recovered.
+    pub fn restart_immediate(&self) {
+        run(
+            {
+                let mut c = as_owner(&self.bin.join("pg_ctl"));
+                c.arg("-D").arg(self.dir.path().join("data")).args([
+                    "-m",
+                    "immediate",
+                    "-w",
+                    "-t",
+                    "60",
+                    "-l",
+                ]);
+                c.arg(self.dir.path().join("server.log")).arg("restart");
+                c
+            },
+            "pg_ctl restart -m immediate",
+        );
+    }
+
     /// The port it listens on (127.0.0.1).
     pub fn port(&self) -> u16 {
         self.port

@@ -38,6 +38,33 @@ impl S3 {
         S3 { dir, port, stop: Some(stop), thread: Some(thread) }
     }
 
+    /// Stops serving (the port closes; its objects stay): an outage of the bucket.
+    pub fn stop(&mut self) {
+        if let Some(stop) = self.stop.take() {
+            let _ = stop.send(());
+        }
+        if let Some(thread) = self.thread.take() {
+            let _ = thread.join();
+        }
+    }
+
+    /// Serves again after [`S3::stop`], on the same port and objects.
+    pub fn restart(&mut self) {
+        if self.thread.is_some() {
+            return;
+        }
+        let listener = std::net::TcpListener::bind(("127.0.0.1", self.port))
+            .expect("binding the bucket's port again");
+        listener.set_nonblocking(true).expect("a non-blocking listener");
+        let root = self.dir.path().to_owned();
+        let (stop, stopped) = tokio::sync::oneshot::channel();
+        let thread = std::thread::Builder::new()
+            .name("s3s-fs".into())
+            .spawn(move || serve(&root, listener, stopped))
+            .expect("spawning the S3 server's thread");
+        (self.stop, self.thread) = (Some(stop), Some(thread));
+    }
+
     /// `http://127.0.0.1:PORT`.
     pub fn endpoint(&self) -> String {
         format!("http://127.0.0.1:{}", self.port)

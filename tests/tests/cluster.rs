@@ -383,3 +383,58 @@ async fn workers_that_share_only_a_bucket_resume_each_others_jobs_and_serve_thei
     assert_eq!(err.code(), tonic::Code::FailedPrecondition, "{err:?}");
     assert!(err.message().contains("does not match its recorded sha256"), "{}", err.message());
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn a_workers_health_check_follows_its_heartbeat_and_reports_a_stopped_worker() {
+    let cluster = Cluster::start();
+    // Outside the cluster's folder, which goes with it below.
+    let beats = tempfile::tempdir().unwrap();
+    let file = beats.path().join("worker-h.health.json");
+    let file_arg = file.to_str().unwrap();
+    let mut flags = vec!["--health-file", file_arg];
+    flags.extend_from_slice(&LEASE);
+    let worker = cluster.worker("worker-h", &flags);
+    let health =
+        || ciql_tests::command("ciqld").args(["health", "--file", file_arg]).output().unwrap();
+    let deadline = Instant::now() + Duration::from_secs(30);
+    loop {
+        let out = health();
+        if out.status.success() {
+            let line = String::from_utf8_lossy(&out.stdout).into_owned();
+            assert!(line.contains("worker worker-h: healthy"), "{line}");
+            break;
+        }
+        assert!(
+            Instant::now() < deadline,
+            "never healthy: {}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // Stopped past its lease (3 s), it is unhealthy, saying why; resumed, healthy again.
+    worker.signal(libc::SIGSTOP);
+    tokio::time::sleep(Duration::from_secs(4)).await;
+    let out = health();
+    assert_eq!(out.status.code(), Some(1));
+    let why = String::from_utf8_lossy(&out.stderr).into_owned();
+    assert!(why.contains("last heartbeat") && why.contains("stopped, hung or gone"), "{why}");
+    worker.signal(libc::SIGCONT);
+    let deadline = Instant::now() + Duration::from_secs(10);
+    while !health().status.success() {
+        assert!(Instant::now() < deadline, "not healthy again after SIGCONT");
+        tokio::time::sleep(Duration::from_millis(200)).await;
+    }
+    // A worker whose database is gone beats on, and says it is cut off.
+    drop(cluster);
+    let deadline = Instant::now() + Duration::from_secs(15);
+    let why = loop {
+        let out = health();
+        if !out.status.success() {
+            break String::from_utf8_lossy(&out.stderr).into_owned();
+        }
+        assert!(Instant::now() < deadline, "still healthy 15 s after its database stopped");
+        tokio::time::sleep(Duration::from_millis(250)).await;
+    };
+    assert!(why.contains("the database last answered"), "{why}");
+    drop(worker);
+}

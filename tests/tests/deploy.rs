@@ -240,6 +240,18 @@ fn the_cluster_profile_runs_postgres_an_api_that_trains_nothing_and_two_workers_
         assert_eq!(s["depends_on"]["postgres"]["condition"].as_str(), Some("service_healthy"));
     }
     assert_eq!(services["api"]["command"][2].as_str(), Some("0"), "the API process trains nothing");
+    // A worker serves no gRPC, so the image's health check (gRPC health) cannot speak for it:
+    // its own is the health file its heartbeat writes, read by `ciqld health`.
+    let health_help = stdout(&run("ciqld", &["health", "--help"]));
+    for name in ["worker-1", "worker-2"] {
+        let s = &services[name];
+        let test: Vec<&str> =
+            s["healthcheck"]["test"].as_vec().unwrap().iter().filter_map(Yaml::as_str).collect();
+        assert_eq!(test, ["CMD", "/opt/ciql/bin/ciqld", "health"], "{name}");
+        let file = s["environment"]["CIQL_HEALTH_FILE"].as_str().expect("CIQL_HEALTH_FILE");
+        assert!(file.starts_with("/tmp/"), "{name} writes its health where its user may");
+        assert!(health_help.contains("CIQL_HEALTH_FILE"));
+    }
     names.sort();
     names.dedup();
     assert_eq!(names.len(), 3, "every process has its own worker name");

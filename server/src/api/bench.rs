@@ -109,6 +109,7 @@ pub async fn run(bench: ServeBench) -> anyhow::Result<ServeReport> {
             heartbeat: std::time::Duration::from_secs(5),
             takeover: false,
             job_threads: None,
+            health_file: None,
         },
         start_id,
     )

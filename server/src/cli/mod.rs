@@ -54,6 +54,20 @@ pub enum Command {
     /// Benchmarks that print figures (speed targets are measured here, not in tests).
     #[command(subcommand)]
     Bench(bench::BenchCommand),
+    /// Checks a worker's health file (`ciqld worker --health-file`): exits 0 when its last
+    /// heartbeat and the database's last answer are recent, 1 otherwise, saying why.
+    Health(HealthArgs),
+}
+
+#[derive(Debug, clap::Args)]
+pub struct HealthArgs {
+    /// The worker's --health-file.
+    #[arg(long, env = "CIQL_HEALTH_FILE")]
+    file: std::path::PathBuf,
+    /// Seconds a heartbeat (and the database's answer) may be old; default the worker's
+    /// lease, after which other workers may take its jobs over.
+    #[arg(long)]
+    max_age: Option<f64>,
 }
 
 impl Cli {
@@ -106,6 +120,29 @@ impl Cli {
             Command::Frame(args) => args.run(),
             Command::Demos(command) => command.run(),
             Command::Bench(command) => command.run(),
+            Command::Health(args) => {
+                let max_age = match args.max_age {
+                    Some(s) if s.is_finite() && s > 0.0 => {
+                        Some(std::time::Duration::from_secs_f64(s))
+                    }
+                    Some(s) => anyhow::bail!("--max-age: {s} is not a positive number of seconds"),
+                    None => None,
+                };
+                match crate::jobs::health::check(
+                    &args.file,
+                    max_age,
+                    crate::jobs::health::now_unix_ms(),
+                ) {
+                    Ok(line) => {
+                        println!("{line}");
+                        Ok(())
+                    }
+                    Err(why) => {
+                        eprintln!("ciqld health: {why}");
+                        std::process::exit(1);
+                    }
+                }
+            }
         }
     }
 }

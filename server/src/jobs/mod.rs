@@ -7,6 +7,7 @@
 
 mod events;
 pub mod follow;
+pub mod health;
 pub mod hub;
 pub mod pace;
 pub mod plan;

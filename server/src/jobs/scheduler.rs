@@ -51,6 +51,8 @@ pub struct SchedulerConfig {
     /// Take over running jobs whose lease ran out (other processes share the database);
     /// off for a SQLite file, which one process holds.
     pub takeover: bool,
+    /// Where each heartbeat writes this process's health ([`super::health`]); None: nowhere.
+    pub health_file: Option<PathBuf>,
 }
 
 /// A claimed job's lease and its flags: cancel and hold (asked by a caller), lost (another
@@ -77,6 +79,8 @@ struct Inner {
     running: Mutex<HashMap<i64, Arc<Claim>>>,
     /// Set when the server stops: running jobs save their run and go back to the queue.
     stopping: AtomicBool,
+    /// When the database last answered a claim or a renewal, ms since the epoch.
+    database_ok_ms: std::sync::atomic::AtomicU64,
     /// Every stored event, live, to the watchers of its job.
     hub: EventHub,
     idle: Notify,
@@ -128,6 +132,7 @@ impl Scheduler {
             wake: Notify::new(),
             running: Mutex::new(HashMap::new()),
             stopping: AtomicBool::new(false),
+            database_ok_ms: std::sync::atomic::AtomicU64::new(0),
             hub: EventHub::default(),
             idle: Notify::new(),
             paused_until: Mutex::new(None),
@@ -265,7 +270,12 @@ async fn schedule(inner: Arc<Inner>) {
         }
         while inner.running.lock().expect("running jobs").len() < inner.config.max_concurrent {
             let lease_s = inner.config.lease.as_secs_f64();
-            match inner.store.claim_next_job(inner.start_id, &inner.config.worker, lease_s).await {
+            let claimed =
+                inner.store.claim_next_job(inner.start_id, &inner.config.worker, lease_s).await;
+            if claimed.is_ok() {
+                inner.database_answered();
+            }
+            match claimed {
                 Ok(Some(job)) => {
                     metrics::counter!(crate::telemetry::WORKER_CLAIMS).increment(1);
                     let claim = Arc::new(Claim {
@@ -382,6 +392,7 @@ async fn heartbeat(inner: Arc<Inner>) {
         {
             return;
         }
+        inner.write_health();
         // Only jobs claimed before the renewal are judged by it.
         let before: Vec<i64> =
             inner.running.lock().expect("running jobs").keys().copied().collect();
@@ -392,6 +403,7 @@ async fn heartbeat(inner: Arc<Inner>) {
             inner.store.renew_leases(&inner.config.worker, inner.config.lease.as_secs_f64()).await;
         let renewed: HashMap<i64, Renewed> = match renewed {
             Ok(rows) => {
+                inner.database_answered();
                 metrics::counter!(crate::telemetry::WORKER_RENEWALS).increment(rows.len() as u64);
                 rows.into_iter().map(|r| (r.id, r)).collect()
             }
@@ -425,6 +437,26 @@ async fn heartbeat(inner: Arc<Inner>) {
 }
 
 impl Inner {
+    fn database_answered(&self) {
+        self.database_ok_ms.store(super::health::now_unix_ms(), Ordering::Relaxed);
+    }
+
+    /// This beat's health, to `--health-file` where set.
+    fn write_health(&self) {
+        let Some(path) = &self.config.health_file else { return };
+        let beat = super::health::Beat {
+            worker: self.config.worker.clone(),
+            at_unix_ms: super::health::now_unix_ms(),
+            database_ok_unix_ms: self.database_ok_ms.load(Ordering::Relaxed),
+            leases: self.running.lock().expect("running jobs").len(),
+            heartbeat_seconds: self.config.heartbeat.as_secs_f64(),
+            lease_seconds: self.config.lease.as_secs_f64(),
+        };
+        if let Err(e) = super::health::write(path, &beat) {
+            tracing::warn!(path = %path.display(), error = %e, "writing the health file");
+        }
+    }
+
     async fn record(&self, claim: &Claim, event: &Event, change: &JobChange) {
         match self.store.append_job_event(&claim.lease, event, change).await {
             Ok(stored) => self.hub.publish(&stored),
