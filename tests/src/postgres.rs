@@ -81,8 +81,19 @@ fn free_port() -> u16 {
 }
 
 impl Postgres {
-    /// initdb, then start the server and wait until it accepts connections.
+    /// initdb, then start the server and wait until it accepts connections. Commits are not
+    /// flushed (fsync off): fast, and a test's server never crashes.
     pub fn start() -> Postgres {
+        Self::start_with("-c fsync=off -c synchronous_commit=off -c full_page_writes=off")
+    }
+
+    /// As [`Postgres::start`], every commit durable (PostgreSQL's defaults): for crashing it
+    /// on purpose ([`Postgres::restart_immediate`]), as the soak does.
+    pub fn start_durable() -> Postgres {
+        Self::start_with("")
+    }
+
+    fn start_with(durability: &str) -> Postgres {
         let bin = bin_dir();
         let dir = tempfile::Builder::new().prefix("ciql-pg-").tempdir().expect("a temp folder");
         if is_root() {
@@ -123,7 +134,7 @@ impl Postgres {
                 "60",
                 "-o",
                 &format!(
-                    "-p {port} -c listen_addresses=127.0.0.1 -k {} -c fsync=off -c synchronous_commit=off -c full_page_writes=off -c max_connections=200",
+                    "-p {port} -c listen_addresses=127.0.0.1 -k {} {durability} -c max_connections=200",
                     dir.path().display()
                 ),
                 "start",

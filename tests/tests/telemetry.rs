@@ -425,7 +425,9 @@ async fn one_ciql_train_is_one_trace_from_the_call_through_the_workers_attempt_a
             .cloned()
             .collect();
         let names: Vec<&str> = spans.iter().map(|(_, s)| s.name.as_str()).collect();
-        if wanted.iter().all(|w| names.contains(w)) {
+        // The attempt ends after its phases, and may come in a later export.
+        let attempt = names.iter().any(|n| n.starts_with("job ") && n.ends_with(" attempt 1"));
+        if attempt && wanted.iter().all(|w| names.contains(w)) {
             break spans;
         }
         assert!(Instant::now() < deadline, "after 30 s the trace holds only {names:?}");

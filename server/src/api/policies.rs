@@ -86,7 +86,8 @@ impl PoliciesApi {
         let cache = self.ctx.policies.clone();
         let started = Instant::now();
         let (token, _cancel_on_drop) = self.ctx.call_token();
-        let evaluation = off_executor(move || {
+        // At the background priority, as videos: robots' Act and Control calls come first.
+        let evaluation = crate::serving::in_background("evaluate", move || {
             let learner = cache.load_learner(&policy, &checkpoint)?;
             // The episodes' environments step on every core (no spin-waiting threads: a
             // training job beside it only shares the cores).

@@ -31,6 +31,51 @@ pub async fn off_executor<T: Send + 'static>(
     tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))?
 }
 
+/// The nice value of background work in a serving process (videos, evaluations): Act and
+/// Control answer robots in real time, so CPU-bound work a user asked for yields the cores to
+/// them (a weight of about a tenth against a normal thread's).
+pub const BACKGROUND_NICE: libc::c_int = 10;
+
+/// Lowers the calling thread's priority to [`BACKGROUND_NICE`]; the threads it starts
+/// afterwards (an evaluation's environment threads, Mesa's rendering threads) inherit it.
+/// Call it only on a thread of the work's own: a thread's nice cannot be raised back without
+/// privileges.
+pub fn lower_this_threads_priority() {
+    // Never raised: a process already started at a lower priority keeps it.
+    // SAFETY: gettid, getpriority and setpriority on this thread's own id; no memory is
+    // shared.
+    let rc = unsafe {
+        let tid = libc::gettid() as libc::id_t;
+        let now = libc::getpriority(libc::PRIO_PROCESS, tid);
+        if now >= BACKGROUND_NICE {
+            0
+        } else {
+            libc::setpriority(libc::PRIO_PROCESS, tid, BACKGROUND_NICE)
+        }
+    };
+    if rc != 0 {
+        tracing::debug!(error = %std::io::Error::last_os_error(), "lowering a background thread's priority");
+    }
+}
+
+/// Runs blocking background work (an evaluation) on a thread of its own named `name` at
+/// [`BACKGROUND_NICE`], off the executor.
+pub async fn in_background<T: Send + 'static>(
+    name: &str,
+    f: impl FnOnce() -> Result<T> + Send + 'static,
+) -> Result<T> {
+    let (tx, rx) = oneshot::channel();
+    std::thread::Builder::new()
+        .name(name.to_owned())
+        .spawn(move || {
+            lower_this_threads_priority();
+            let _ = tx.send(f());
+        })
+        .map_err(|e| Error::Internal(e.into()))?;
+    let name = name.to_owned();
+    rx.await.map_err(|_| Error::Internal(anyhow::anyhow!("the {name} thread panicked")))?
+}
+
 struct Request {
     observations: Vec<f32>,
     rows: usize,
@@ -482,6 +527,34 @@ mod tests {
         // A missing policy is an error for every caller and loads nothing.
         assert!(matches!(cache.get(id + 1, "").await, Err(Error::NotFound(_))));
         assert_eq!(cache.loads(), 1);
+    }
+
+    fn this_threads_nice() -> libc::c_int {
+        // SAFETY: getpriority on this thread's own id.
+        unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
+    }
+
+    /// Found by the soak: videos rendered in software and evaluations at the priority of the
+    /// inference threads raised Act's p99 (11.2 ms against 8.0 ms at nice 10, on 2 cores);
+    /// they run at a lower one, and so do the threads they start.
+    #[tokio::test]
+    async fn background_work_and_the_threads_it_starts_yield_to_serving() {
+        let base = this_threads_nice();
+        let (own, child) = in_background("evaluate", || {
+            let child = std::thread::spawn(this_threads_nice).join().unwrap();
+            Ok((this_threads_nice(), child))
+        })
+        .await
+        .unwrap();
+        assert_eq!((own, child), (BACKGROUND_NICE.max(base), BACKGROUND_NICE.max(base)));
+        let rendered = crate::video::record::spawn(|| Ok(this_threads_nice()))
+            .unwrap()
+            .join()
+            .unwrap()
+            .unwrap();
+        assert_eq!(rendered, BACKGROUND_NICE.max(base));
+        // The caller's own thread keeps its priority.
+        assert_eq!(this_threads_nice(), base);
     }
 
     #[tokio::test]

@@ -468,6 +468,7 @@ mod tests {
             (9, "8345b3f96f8ffa32e77889bb"),
             (10, "c52eaebd0d6aa6a1c2f3b522"),
             (11, "d6fc50558f32ebc41d208077"),
+            (12, "177c36b5fa5565c5bcada213"),
         ];
         let postgres = [
             (1, "1952dfa39e1e546c6377dfd0"),
@@ -475,6 +476,7 @@ mod tests {
             (3, "be076a2289be6b27d48e6037"),
             (4, "fb4b44d10a937b7b32190efd"),
             (5, "3ec62b7940ff2f78e27ede41"),
+            (6, "c3c5bb4da85bed42fb6d636e"),
         ];
         for (migrator, pinned, folder) in
             [(&MIGRATOR, &sqlite[..], "sqlite"), (&PG_MIGRATOR, &postgres[..], "postgres")]

@@ -187,20 +187,22 @@ pub fn metrics_on() -> bool {
 pub fn init_logging(
     role: Option<Role>,
 ) -> anyhow::Result<Option<opentelemetry_sdk::trace::SdkTracerProvider>> {
-    use tracing_subscriber::Layer as _;
     use tracing_subscriber::layer::SubscriberExt as _;
     use tracing_subscriber::util::SubscriberInitExt as _;
-    let filter =
+    let mut filter =
         tracing_subscriber::EnvFilter::try_from_env("CIQL_LOG").unwrap_or_else(|_| "info".into());
-    let logs = tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_filter(filter);
     let provider = match role {
         Some(role) if traces::asked() => Some(traces::provider(role)?),
         _ => None,
     };
-    let spans = provider
-        .as_ref()
-        .map(|p| traces::layer(p).with_filter(tracing_subscriber::filter::LevelFilter::INFO));
-    tracing_subscriber::registry().with(logs).with(spans).try_init()?;
+    // One global filter, as before traces: with traces on, our own spans pass it whatever
+    // CIQL_LOG says; the logs stay as CIQL_LOG asks.
+    if provider.is_some() {
+        filter = filter.add_directive("ciql_server::telemetry::traces=info".parse()?);
+    }
+    let logs = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
+    let spans = provider.as_ref().map(|p| traces::layer(p));
+    tracing_subscriber::registry().with(filter).with(logs).with(spans).try_init()?;
     Ok(provider)
 }
 

@@ -192,13 +192,19 @@ pub fn replays(
     Ok(())
 }
 
-/// Runs `work` on a thread of its own (named `render`), returning its result through the
-/// join handle: the thread that makes a renderer's EGL context is the one that uses it.
+/// Runs `work` on a thread of its own (named `render`, at the background priority
+/// [`crate::serving::BACKGROUND_NICE`]), returning its result through the join handle: the
+/// thread that makes a renderer's EGL context is the one that uses it.
 pub fn spawn<T: Send + 'static>(
     work: impl FnOnce() -> Result<T> + Send + 'static,
 ) -> Result<std::thread::JoinHandle<Result<T>>> {
     std::thread::Builder::new()
         .name("render".to_owned())
-        .spawn(work)
+        .spawn(move || {
+            // Rendering is in software (Mesa's llvmpipe): it yields the cores to Act and
+            // Control, and so do the rendering threads Mesa starts from this one.
+            crate::serving::lower_this_threads_priority();
+            work()
+        })
         .map_err(|e| Error::Internal(anyhow::Error::new(e).context("starting a render thread")))
 }

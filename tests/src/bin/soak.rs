@@ -50,14 +50,21 @@ enum Backend {
 struct Args {
     backend: Backend,
     minutes: f64,
+    /// Seconds between faults, on average.
+    fault_gap: f64,
     out: PathBuf,
     seed: u64,
 }
 
 fn parse() -> Args {
     let minutes = std::env::var("SOAK_MINUTES").ok().and_then(|m| m.parse().ok()).unwrap_or(30.0);
-    let mut args =
-        Args { backend: Backend::Postgres, minutes, out: PathBuf::from("soak-report"), seed: 1 };
+    let mut args = Args {
+        backend: Backend::Postgres,
+        minutes,
+        fault_gap: 150.0,
+        out: PathBuf::from("soak-report"),
+        seed: 1,
+    };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
         let mut value = || it.next().unwrap_or_else(|| panic!("{flag} needs a value"));
@@ -70,11 +77,12 @@ fn parse() -> Args {
                 }
             }
             "--minutes" => args.minutes = value().parse().expect("--minutes M"),
+            "--fault-gap" => args.fault_gap = value().parse().expect("--fault-gap SECONDS"),
             "--out" => args.out = PathBuf::from(value()),
             "--seed" => args.seed = value().parse().expect("--seed N"),
             "-h" | "--help" => {
                 println!(
-                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--out DIR] [--seed N]"
+                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--fault-gap S (150)] [--out DIR] [--seed N]"
                 );
                 std::process::exit(0);
             }
@@ -106,6 +114,9 @@ impl Rng {
 /// A ciqld process the soak starts, kills and restarts, logging into one file.
 struct Proc {
     name: String,
+    /// Run as batch work (`chrt --idle 0`: the trainers, so that the API keeps the cores for
+    /// the robots).
+    nice: bool,
     args: Vec<String>,
     env: Vec<(String, String)>,
     log: PathBuf,
@@ -117,6 +128,7 @@ impl Proc {
     fn new(name: &str, args: Vec<String>, env: Vec<(String, String)>, dir: &Path) -> Proc {
         Proc {
             name: name.into(),
+            nice: false,
             args,
             env,
             log: dir.join(format!("{name}.log")),
@@ -127,7 +139,16 @@ impl Proc {
 
     fn spawn(&mut self) {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(&self.log).unwrap();
-        let child = ciql_tests::command("ciqld")
+        let mut command = if self.nice {
+            // Batch work: it runs when no serving thread wants the core (SCHED_IDLE), as an
+            // operator runs training beside a server that drives robots.
+            let mut c = std::process::Command::new("chrt");
+            c.args(["--idle", "0"]).arg(ciql_tests::bin("ciqld")).env_remove("LD_LIBRARY_PATH");
+            c
+        } else {
+            ciql_tests::command("ciqld")
+        };
+        let child = command
             .args(&self.args)
             .envs(self.env.iter().map(|(k, v)| (k, v)))
             .env("CIQL_LOG", "info")
@@ -206,6 +227,9 @@ struct Tally {
     violations: Vec<String>,
     datasets: Vec<(i64, String)>,
     jobs: Vec<i64>,
+    /// The jobs at the end: by state, and the failed ones' messages.
+    jobs_at_end: BTreeMap<String, u64>,
+    failures: BTreeMap<String, u64>,
 }
 
 struct Shared {
@@ -416,9 +440,38 @@ async fn control_loop(shared: Arc<Shared>, index: usize) {
     }
 }
 
+/// The next event of a Watch within `wait`, which must follow `last` without a gap (a
+/// violation is recorded otherwise); false once the stream ends or stays quiet.
+async fn follow(
+    shared: &Shared,
+    stream: &mut tonic::Streaming<pb::JobEvent>,
+    id: i64,
+    last: &mut i64,
+    wait: Duration,
+) -> Result<bool, tonic::Status> {
+    match tokio::time::timeout(wait, stream.message()).await {
+        Ok(Ok(Some(e))) => {
+            // seq 0 is the snapshot a Watch starts with.
+            if e.seq != 0 {
+                if e.seq != *last + 1 {
+                    let gap = format!("job {id}: event {} after {}", e.seq, *last);
+                    shared.tally.lock().unwrap().violations.push(gap);
+                }
+                *last = e.seq;
+            }
+            Ok(true)
+        }
+        Ok(Ok(None)) | Err(_) => Ok(false),
+        Ok(Err(s)) => Err(s),
+    }
+}
+
 struct User {
     shared: Arc<Shared>,
     rng: Rng,
+    /// This user's number, and how many names it has made (names never collide).
+    index: u64,
+    names: u64,
     datasets: DatasetsClient<Channel>,
     jobs: JobsClient<Channel>,
     policies: PoliciesClient<Channel>,
@@ -434,6 +487,11 @@ fn short_job(updates: u64) -> pb::TrainSettings {
 }
 
 impl User {
+    fn name(&mut self, what: &str) -> String {
+        self.names += 1;
+        format!("soak-{what}-u{}-{}", self.index, self.names)
+    }
+
     fn dataset_ids(&self) -> Vec<i64> {
         self.shared.tally.lock().unwrap().datasets.iter().map(|d| d.0).collect()
     }
@@ -459,7 +517,7 @@ impl User {
             }
         }
         let messages = vec![
-            header(&format!("soak-{seed}"), "iiwa-lift-v1", pb::DatasetFormat::Trajectories),
+            header(&self.name("upload"), "iiwa-lift-v1", pb::DatasetFormat::Trajectories),
             pb::UploadRequest { item: Some(pb::upload_request::Item::Trajectory(t)) },
         ];
         let answer = self.datasets.upload(tokio_stream::iter(messages)).await;
@@ -485,8 +543,11 @@ impl User {
     async fn combine(&mut self) {
         let ids = self.dataset_ids();
         let (Some(a), Some(b)) = (self.pick(&ids), self.pick(&ids)) else { return };
+        if a == b {
+            return;
+        }
         let r = pb::CombineRequest {
-            name: "soak-mix".into(),
+            name: self.name("mix"),
             dataset_ids: vec![a, b],
             ..Default::default()
         };
@@ -494,6 +555,9 @@ impl User {
         if let Ok(d) = &answer {
             let d = d.get_ref();
             self.shared.tally.lock().unwrap().datasets.push((d.id, d.sha256.clone()));
+        }
+        if let Err(s) = &answer {
+            eprintln!("soak: combining {a} and {b}: {s:?}");
         }
         self.shared.record("Datasets/Combine", &answer.map(drop), &[Code::FailedPrecondition]);
     }
@@ -535,7 +599,7 @@ impl User {
         let ids = self.dataset_ids();
         let Some(id) = self.pick(&ids) else { return };
         let r = pb::CreateSweepRequest {
-            name: "soak-sweep".into(),
+            name: self.name("sweep"),
             algorithms: vec!["ciql-a".into(), "iq-learn".into()],
             dataset_ids: vec![id],
             seeds: vec![0],
@@ -564,22 +628,9 @@ impl User {
                 self.jobs.watch(pb::WatchJobRequest { id, after_seq: 0 }).await?.into_inner();
             let mut last = 0;
             for _ in 0..(2 + self.rng.below(6)) {
-                match tokio::time::timeout(Duration::from_secs(5), stream.message()).await {
-                    Ok(Ok(Some(e))) => {
-                        if e.seq != 0 && e.seq != last + 1 {
-                            self.shared
-                                .tally
-                                .lock()
-                                .unwrap()
-                                .violations
-                                .push(format!("job {id}: event {} after {last}", e.seq));
-                        }
-                        if e.seq != 0 {
-                            last = e.seq;
-                        }
-                    }
-                    Ok(Ok(None)) | Err(_) => break,
-                    Ok(Err(s)) => return Err(s),
+                if !follow(&self.shared, &mut stream, id, &mut last, Duration::from_secs(5)).await?
+                {
+                    break;
                 }
             }
             drop(stream);
@@ -587,22 +638,9 @@ impl User {
                 self.jobs.watch(pb::WatchJobRequest { id, after_seq: last }).await?.into_inner();
             let until = Instant::now() + Duration::from_secs(5);
             while Instant::now() < until {
-                match tokio::time::timeout(Duration::from_secs(2), stream.message()).await {
-                    Ok(Ok(Some(e))) => {
-                        if e.seq != 0 && e.seq != last + 1 {
-                            self.shared
-                                .tally
-                                .lock()
-                                .unwrap()
-                                .violations
-                                .push(format!("job {id}: resumed at {last}, got {}", e.seq));
-                        }
-                        if e.seq != 0 {
-                            last = e.seq;
-                        }
-                    }
-                    Ok(Ok(None)) | Err(_) => break,
-                    Ok(Err(s)) => return Err(s),
+                if !follow(&self.shared, &mut stream, id, &mut last, Duration::from_secs(2)).await?
+                {
+                    break;
                 }
             }
             Ok(())
@@ -859,7 +897,8 @@ async fn soak(args: Args) -> i32 {
     let mut disk: Option<PathBuf> = None;
     match args.backend {
         Backend::Postgres => {
-            let server = ciql_tests::postgres::Postgres::start();
+            // Durable commits: the soak crashes it, and a commit it answered must survive.
+            let server = ciql_tests::postgres::Postgres::start_durable();
             let db = server.database();
             let bucket = ciql_tests::s3::S3::start(&[BUCKET]);
             let env = bucket.env();
@@ -911,7 +950,9 @@ async fn soak(args: Args) -> i32 {
                 .iter()
                 .map(|s| s.to_string())
                 .collect();
-                procs.push(Proc::new(name, worker_args, env.clone(), &logs));
+                let mut worker = Proc::new(name, worker_args, env.clone(), &logs);
+                worker.nice = true;
+                procs.push(worker);
                 health_files.push(health);
             }
             pg = Some(server);
@@ -960,6 +1001,8 @@ async fn soak(args: Args) -> i32 {
         let user = User {
             shared: shared.clone(),
             rng: Rng(args.seed.wrapping_add(u + 1).wrapping_mul(0x9e37_79b9_7f4a_7c15) | 1),
+            index: u,
+            names: 0,
             datasets: DatasetsClient::new(ch.clone()),
             jobs: JobsClient::new(ch.clone()),
             policies: PoliciesClient::new(ch.clone()),
@@ -981,7 +1024,7 @@ async fn soak(args: Args) -> i32 {
         ],
         Backend::Sqlite => vec!["kill-api", "disk-full"],
     };
-    let rounds = (total.as_secs_f64() / 150.0).floor().max(1.0) as usize;
+    let rounds = (total.as_secs_f64() / args.fault_gap.max(40.0)).floor().max(1.0) as usize;
     let mut schedule: Vec<&'static str> = Vec::new();
     while schedule.len() < rounds {
         let mut round = kinds.clone();
@@ -994,7 +1037,30 @@ async fn soak(args: Args) -> i32 {
     let gap = total.as_secs_f64() / (schedule.len() as f64 + 1.0);
     let mut next_fault = gap * (0.8 + 0.4 * rng.unit());
     let mut faults: Vec<Fault> = Vec::new();
-    let mut samples: Vec<(f64, String, u64, u64)> = Vec::new();
+    // RSS and open files of every process every 5 s, on a task of its own (faults block
+    // this loop for up to a minute).
+    type Pids = Arc<Mutex<Vec<(String, Option<u32>)>>>;
+    let pids: Pids = Arc::new(Mutex::new(Vec::new()));
+    let refresh = |procs: &[Proc], pids: &Pids| {
+        *pids.lock().unwrap() = procs.iter().map(|p| (p.name.clone(), p.pid())).collect();
+    };
+    refresh(&procs, &pids);
+    let sampled: Arc<Mutex<Vec<(f64, String, u64, u64)>>> = Arc::new(Mutex::new(Vec::new()));
+    let sampler = {
+        let (pids, sampled, shared) = (pids.clone(), sampled.clone(), shared.clone());
+        tokio::spawn(async move {
+            while !shared.stopping() {
+                let t = shared.now();
+                let now: Vec<(String, Option<u32>)> = pids.lock().unwrap().clone();
+                for (name, pid) in now {
+                    if let Some((rss, files)) = pid.and_then(resources) {
+                        sampled.lock().unwrap().push((t, name, rss, files));
+                    }
+                }
+                tokio::time::sleep(Duration::from_secs(5)).await;
+            }
+        })
+    };
     let mut stayed_down = Vec::new();
     let mut worker_turn = 0usize;
     let mut last_sample = -10.0;
@@ -1008,10 +1074,8 @@ async fn soak(args: Args) -> i32 {
                     stayed_down.push(format!("{} exited by itself at {t:.0} s: {status}", p.name));
                     p.spawn();
                 }
-                if let Some((rss, files)) = p.pid().and_then(resources) {
-                    samples.push((t, p.name.clone(), rss, files));
-                }
             }
+            refresh(&procs, &pids);
         }
         if t >= next_fault && !schedule.is_empty() {
             let kind = schedule.remove(0);
@@ -1066,6 +1130,7 @@ async fn soak(args: Args) -> i32 {
                 _ => unreachable!(),
             }
             let held_s = held_start.elapsed().as_secs_f64();
+            refresh(&procs, &pids);
             let url = url.clone();
             let files = health_files.clone();
             let recovered = until_ok(Duration::from_secs(120), || {
@@ -1098,6 +1163,8 @@ async fn soak(args: Args) -> i32 {
         tokio::time::sleep(Duration::from_millis(250)).await;
     }
     shared.stop.store(true, Ordering::Relaxed);
+    let _ = sampler.await;
+    let samples = sampled.lock().unwrap().clone();
     for task in tasks {
         let _ = tokio::time::timeout(Duration::from_secs(30), task).await;
     }
@@ -1203,7 +1270,9 @@ async fn check_invariants(
         for e in &events {
             match &e.body {
                 Some(Body::Started(s)) => {
-                    if s.attempt as usize != attempt + 1 && s.attempt != 0 {
+                    // Strictly increasing: a claim that failed before its start (the bucket
+                    // unreachable while fetching) counts an attempt without a Started event.
+                    if s.attempt as usize <= attempt {
                         twice
                             .push(format!("job {}: attempt {} after {attempt}", job.id, s.attempt));
                     }
@@ -1251,6 +1320,15 @@ async fn check_invariants(
         "every job was run by one worker at a time (attempts in order, progress never back)".into(),
         twice,
     ));
+    {
+        let mut t = shared.tally.lock().unwrap();
+        for job in &all {
+            *t.jobs_at_end.entry(format!("{:?}", job.state()).to_lowercase()).or_default() += 1;
+            if job.state() == pb::JobState::Failed {
+                *t.failures.entry(job.message.clone()).or_default() += 1;
+            }
+        }
+    }
     let succeeded = all.iter().filter(|j| j.state() == pb::JobState::Succeeded).count();
     out.push((format!("every succeeded job's policy ({succeeded}) loads (its checkpoint digest checked on load) and acts"), policy_bad));
     let mut spools = Vec::new();
@@ -1456,6 +1534,16 @@ fn report(
         r,
         "\n\"Serving again\": an Act and a job listing answer through the API and every worker's health check passes.\n"
     );
+
+    // Jobs.
+    let _ = writeln!(r, "## Jobs at the end\n\n| state | jobs |\n|---|---|");
+    for (state, n) in &t.jobs_at_end {
+        let _ = writeln!(r, "| {state} | {n} |");
+    }
+    for (why, n) in &t.failures {
+        let _ = writeln!(r, "\nFailed ({n}): {why}");
+    }
+    let _ = writeln!(r);
 
     // Calls.
     let _ = writeln!(r, "## Calls by method and code\n\n| method | code | calls |\n|---|---|---|");
