@@ -201,7 +201,7 @@ pub fn init_logging(
         filter = filter.add_directive("ciql_server::telemetry::traces=info".parse()?);
     }
     let logs = tracing_subscriber::fmt::layer().with_writer(std::io::stderr);
-    let spans = provider.as_ref().map(|p| traces::layer(p));
+    let spans = provider.as_ref().map(traces::layer);
     tracing_subscriber::registry().with(filter).with(logs).with(spans).try_init()?;
     Ok(provider)
 }

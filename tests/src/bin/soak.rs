@@ -403,7 +403,7 @@ async fn control_loop(shared: Arc<Shared>, index: usize) {
                 break Ok(());
             }
             n += 1;
-            let values = if n % 2 == 0 {
+            let values = if n.is_multiple_of(2) {
                 reference.observation.clone()
             } else {
                 vec![0.05 * (n % 9) as f32; reference.observation.len()]
@@ -1045,7 +1045,8 @@ async fn soak(args: Args) -> i32 {
         *pids.lock().unwrap() = procs.iter().map(|p| (p.name.clone(), p.pid())).collect();
     };
     refresh(&procs, &pids);
-    let sampled: Arc<Mutex<Vec<(f64, String, u64, u64)>>> = Arc::new(Mutex::new(Vec::new()));
+    type Samples = Arc<Mutex<Vec<(f64, String, u64, u64)>>>;
+    let sampled: Samples = Arc::new(Mutex::new(Vec::new()));
     let sampler = {
         let (pids, sampled, shared) = (pids.clone(), sampled.clone(), shared.clone());
         tokio::spawn(async move {
@@ -1253,11 +1254,10 @@ async fn check_invariants(
             }
         };
         let mut events = Vec::new();
-        loop {
-            match tokio::time::timeout(Duration::from_secs(3), stream.message()).await {
-                Ok(Ok(Some(e))) => events.push(e),
-                _ => break,
-            }
+        while let Ok(Ok(Some(e))) =
+            tokio::time::timeout(Duration::from_secs(3), stream.message()).await
+        {
+            events.push(e);
         }
         let seqs: Vec<i64> = events.iter().map(|e| e.seq).filter(|&s| s > 0).collect();
         if seqs != (1..=seqs.len() as i64).collect::<Vec<_>>() {
@@ -1448,7 +1448,7 @@ fn report(
         all.sort_by(f64::total_cmp);
         calm.sort_by(f64::total_cmp);
         let p99 = percentile(&calm, 0.99);
-        if kind == "act" && !(p99 < 5.0) {
+        if kind == "act" && (p99.is_nan() || p99 >= 5.0) {
             act_ok = false;
         }
         let _ = writeln!(
