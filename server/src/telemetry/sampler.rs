@@ -15,34 +15,24 @@ use crate::store::Store;
 /// How often the gauges are set.
 pub const EVERY: Duration = Duration::from_secs(5);
 
-/// Process-wide figures kept where they change, read by the sampler.
-#[derive(Debug, Default)]
-pub struct Live {
-    /// Control streams open.
-    pub control_streams: AtomicI64,
-}
+/// Control streams open in this process ([`ControlStream`]), read by the sampler.
+static CONTROL_STREAMS_OPEN: AtomicI64 = AtomicI64::new(0);
 
-/// One open Control stream, counted in [`Live::control_streams`] until dropped.
+/// One open Control stream, counted in [`CONTROL_STREAMS_OPEN`] until dropped.
 #[derive(Debug)]
 pub struct ControlStream(());
 
 impl ControlStream {
     pub fn opened() -> Self {
-        live().control_streams.fetch_add(1, Ordering::Relaxed);
+        CONTROL_STREAMS_OPEN.fetch_add(1, Ordering::Relaxed);
         Self(())
     }
 }
 
 impl Drop for ControlStream {
     fn drop(&mut self) {
-        live().control_streams.fetch_sub(1, Ordering::Relaxed);
+        CONTROL_STREAMS_OPEN.fetch_sub(1, Ordering::Relaxed);
     }
-}
-
-/// This process's [`Live`] figures.
-pub fn live() -> &'static Live {
-    static LIVE: std::sync::OnceLock<Live> = std::sync::OnceLock::new();
-    LIVE.get_or_init(Live::default)
 }
 
 /// Sets the gauges every [`EVERY`] until the runtime ends; `api` is `serve`'s handlers'
@@ -77,7 +67,7 @@ async fn sample(
     gauge!(super::DB_MAX_CONNECTIONS).set(f64::from(pool.max));
     gauge!(super::WORKER_LEASES).set(scheduler.running_count() as f64);
     let Some(ctx) = api else { return };
-    gauge!(super::CONTROL_STREAMS).set(live().control_streams.load(Ordering::Relaxed) as f64);
+    gauge!(super::CONTROL_STREAMS).set(CONTROL_STREAMS_OPEN.load(Ordering::Relaxed) as f64);
     gauge!(super::POLICY_CACHE_ENTRIES).set(ctx.policies.entries() as f64);
     let budget =
         ctx.limits.max_inflight_upload_bytes.min(tokio::sync::Semaphore::MAX_PERMITS as u64);
