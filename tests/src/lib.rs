@@ -220,6 +220,34 @@ pub mod hostile {
         status_kb(server, "VmRSS:") * 1024
     }
 
+    /// Waits until none of the server's threads is named `name` (a background evaluation or
+    /// render winding down after its caller went away), at most `timeout`; how long it took.
+    pub fn wait_for_threads_to_end(
+        server: &Server,
+        name: &str,
+        timeout: std::time::Duration,
+    ) -> std::time::Duration {
+        let started = std::time::Instant::now();
+        let named = || {
+            std::fs::read_dir(format!("/proc/{}/task", server.child.id()))
+                .map(|tasks| {
+                    tasks.flatten().any(|t| {
+                        std::fs::read_to_string(t.path().join("comm"))
+                            .is_ok_and(|comm| comm.trim_end() == name)
+                    })
+                })
+                .unwrap_or(false)
+        };
+        while named() {
+            assert!(
+                started.elapsed() < timeout,
+                "a thread named {name:?} still runs after {timeout:?}"
+            );
+            std::thread::sleep(std::time::Duration::from_millis(20));
+        }
+        started.elapsed()
+    }
+
     /// The call failed with `code`, its message naming `field`; the status, for more checks.
     pub fn expect<T: std::fmt::Debug>(
         result: Result<T, tonic::Status>,

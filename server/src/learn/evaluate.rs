@@ -150,7 +150,8 @@ struct Episode {
     touches: u32,
 }
 
-/// [`evaluate`], asking `stop` every 50 steps: when it says so the evaluation ends with
+/// [`evaluate`], asking `stop` before every step (one step of [`EVAL_SLOTS`] environments is
+/// milliseconds; the question is an atomic load): when it says so the evaluation ends with
 /// CANCELLED (a caller that went away must not keep a core busy).
 pub fn evaluate_until(
     policy: &Policy,
@@ -161,6 +162,10 @@ pub fn evaluate_until(
     threads: usize,
     stop: &dyn Fn() -> bool,
 ) -> Result<Evaluation> {
+    // Before building the environments too: a caller gone while the policy loaded.
+    if stop() {
+        return Err(crate::error::Error::Cancelled);
+    }
     let slots = episodes.clamp(1, EVAL_SLOTS);
     let mut pool =
         EnvPool::new(compiled, slots, threads, EnvConfig { horizon, ..EnvConfig::default() })?;
@@ -176,16 +181,14 @@ pub fn evaluate_until(
     };
     let mut running: Vec<Option<Episode>> = (0..slots).map(|slot| start(&mut pool, slot)).collect();
     let mut finished = Vec::with_capacity(episodes);
-    let mut step = 0usize;
     loop {
         let active: Vec<usize> = (0..slots).filter(|&i| running[i].is_some()).collect();
         if active.is_empty() {
             break;
         }
-        if step.is_multiple_of(50) && stop() {
+        if stop() {
             return Err(crate::error::Error::Cancelled);
         }
-        step += 1;
         let obs: Vec<f32> = active
             .iter()
             .flat_map(|&i| to_f32(&running[i].as_ref().expect("active").obs))

@@ -57,7 +57,7 @@ pub enum Progress {
     },
     /// A kept checkpoint (or the last) re-tested.
     Tested(Test),
-    /// Asked every 50 steps of a re-test (nothing to record).
+    /// Asked before every step of a re-test (nothing to record).
     Testing,
     /// `out/last`, then `out/best` (the best re-tested checkpoint), were written.
     CheckpointSaved {
