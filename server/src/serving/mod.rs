@@ -31,7 +31,7 @@ pub async fn off_executor<T: Send + 'static>(
     tokio::task::spawn_blocking(f).await.map_err(|e| Error::Internal(e.into()))?
 }
 
-/// The nice value of background work in a serving process (videos, evaluations): Act and
+/// The nice value of background work in a serving process (training, videos, evaluations): Act and
 /// Control answer robots in real time, so CPU-bound work a user asked for yields the cores to
 /// them (a weight of about a tenth against a normal thread's).
 pub const BACKGROUND_NICE: libc::c_int = 10;
@@ -58,22 +58,38 @@ pub fn lower_this_threads_priority() {
     }
 }
 
-/// Runs blocking background work (an evaluation) on a thread of its own named `name` at
-/// [`BACKGROUND_NICE`], off the executor.
-pub async fn in_background<T: Send + 'static>(
+/// Runs `f` on a thread of its own named `name` at [`BACKGROUND_NICE`] (a training attempt,
+/// an evaluation), off the executor; its value, or what it panicked with.
+pub async fn on_background_thread<T: Send + 'static>(
     name: &str,
-    f: impl FnOnce() -> Result<T> + Send + 'static,
-) -> Result<T> {
+    f: impl FnOnce() -> T + Send + 'static,
+) -> std::result::Result<T, String> {
     let (tx, rx) = oneshot::channel();
     std::thread::Builder::new()
         .name(name.to_owned())
         .spawn(move || {
             lower_this_threads_priority();
-            let _ = tx.send(f());
+            let outcome = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+            let _ = tx.send(outcome.map_err(|panic| {
+                panic
+                    .downcast_ref::<&str>()
+                    .map(|s| (*s).to_owned())
+                    .or_else(|| panic.downcast_ref::<String>().cloned())
+                    .unwrap_or_else(|| "a panic".to_owned())
+            }));
         })
-        .map_err(|e| Error::Internal(e.into()))?;
-    let name = name.to_owned();
-    rx.await.map_err(|_| Error::Internal(anyhow::anyhow!("the {name} thread panicked")))?
+        .map_err(|e| format!("starting the {name} thread: {e}"))?;
+    rx.await.map_err(|_| format!("the {name} thread ended without an answer"))?
+}
+
+/// [`on_background_thread`] for work that returns this crate's errors; a panic is INTERNAL.
+pub async fn in_background<T: Send + 'static>(
+    name: &str,
+    f: impl FnOnce() -> Result<T> + Send + 'static,
+) -> Result<T> {
+    on_background_thread(name, f)
+        .await
+        .map_err(|panic| Error::Internal(anyhow::anyhow!("the {name} thread panicked: {panic}")))?
 }
 
 struct Request {
@@ -534,7 +550,8 @@ mod tests {
         unsafe { libc::getpriority(libc::PRIO_PROCESS, libc::gettid() as libc::id_t) }
     }
 
-    /// Found by the soak: videos rendered in software and evaluations at the priority of the
+    /// Found by the soak: videos rendered in software, evaluations and (in `serve`, whose
+    /// embedded worker trains in the serving process) training at the priority of the
     /// inference threads raised Act's p99 (11.2 ms against 8.0 ms at nice 10, on 2 cores);
     /// they run at a lower one, and so do the threads they start.
     #[tokio::test]
@@ -547,6 +564,15 @@ mod tests {
         .await
         .unwrap();
         assert_eq!((own, child), (BACKGROUND_NICE.max(base), BACKGROUND_NICE.max(base)));
+        let trained = on_background_thread("train", || {
+            (this_threads_nice(), std::thread::current().name().map(str::to_owned))
+        })
+        .await
+        .unwrap();
+        assert_eq!(trained, (BACKGROUND_NICE.max(base), Some("train".to_owned())));
+        // A panic on it is an answer, not a lost thread.
+        let panicked = on_background_thread::<()>("train", || panic!("at step {}", 7)).await;
+        assert_eq!(panicked, Err("at step 7".to_owned()));
         let rendered = crate::video::record::spawn(|| Ok(this_threads_nice()))
             .unwrap()
             .join()

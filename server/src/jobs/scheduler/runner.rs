@@ -118,14 +118,14 @@ impl Attempt {
         Some(Self { out, published, config, demos, device, threads, resumed_from_step })
     }
 
-    /// Trains on a blocking thread, each report of the run stored as its event
+    /// Trains on a thread of its own (`train`, at the background priority), each report of the run stored as its event
     /// ([`ProgressMap`]) before the run goes on.
     async fn train(
         self,
         inner: &Arc<Inner>,
         job: &JobRow,
         claim: &Arc<Claim>,
-    ) -> std::result::Result<Result<train::TrainOutcome>, tokio::task::JoinError> {
+    ) -> std::result::Result<Result<train::TrainOutcome>, String> {
         let handle = tokio::runtime::Handle::current();
         let (inner, job, claim) = (inner.clone(), job.clone(), claim.clone());
         let span = tracing::Span::current();
@@ -134,7 +134,10 @@ impl Attempt {
             metrics::counter!(crate::telemetry::JOB_SCREENINGS),
             metrics::counter!(crate::telemetry::JOB_RETESTS),
         );
-        tokio::task::spawn_blocking(move || {
+        // At the background priority: where the API serves from the same process (`serve`'s
+        // embedded worker), robots' Act and Control calls come first; alone on a worker's
+        // machine, training has the cores all the same.
+        crate::serving::on_background_thread("train", move || {
             // The attempt's span goes on over the training thread's phases.
             let _attempt = span.enter();
             let compiled = CompiledEnv::build(&job.env, job.seed, &inner.config.assets)?;
