@@ -130,8 +130,9 @@ fn serve_refuses_an_address_in_use_with_a_clear_error() {
     assert!(err.contains(&format!("binding {addr}")), "{err}");
 }
 
-/// Each of the server's threads named `name`: its nice value, from /proc/PID/task/TID/stat.
-fn nice_of_threads_named(server: &Server, name: &str) -> Vec<i64> {
+/// Each of the server's threads named `name`: its nice value and scheduling policy (5 is
+/// SCHED_IDLE), from /proc/PID/task/TID/stat.
+fn threads_named(server: &Server, name: &str) -> Vec<(i64, i64)> {
     let tasks = std::fs::read_dir(format!("/proc/{}/task", server.child.id())).unwrap();
     tasks
         .flatten()
@@ -140,47 +141,50 @@ fn nice_of_threads_named(server: &Server, name: &str) -> Vec<i64> {
         })
         .filter_map(|t| {
             let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
-            // After the command's closing parenthesis: state is field 3, nice field 19.
+            // After the command's closing parenthesis: state is field 3, nice field 19,
+            // policy field 41.
             let fields: Vec<&str> = stat[stat.rfind(')')? + 2..].split_whitespace().collect();
-            fields.get(16)?.parse().ok()
+            Some((fields.get(16)?.parse().ok()?, fields.get(38)?.parse().ok()?))
         })
         .collect()
 }
 
 /// Found by the soak: `serve`'s embedded worker trained at the priority of the inference
 /// threads, so a job on the same cores raised Act's p99. The training thread, and the
-/// threads it starts (libtorch's), run at the background nice of 10 while Act keeps the
-/// process's own.
+/// threads it starts (libtorch's), run in the idle scheduling class at nice 10 while Act
+/// keeps the process's own.
 #[tokio::test]
 async fn training_in_the_serving_process_yields_the_cores_to_act() {
     use ciql_proto::v1 as pb;
     use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+    const SCHED_IDLE: i64 = 5;
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);
     let mut c = Clients::new(server.channel().await, None);
-    let base = nice_of_threads_named(&server, "ciqld");
+    let base = threads_named(&server, "ciqld");
     assert!(!base.is_empty(), "the main thread is named ciqld");
     let d = c.dataset("long", vec![trajectory(40, 3)]).await;
     let long = c.job(d.id, quick_settings(1_000_000)).await.id;
     let started = std::time::Instant::now();
     let training = loop {
-        let nices = nice_of_threads_named(&server, "train");
-        if !nices.is_empty() {
-            break nices;
+        let threads = threads_named(&server, "train");
+        if !threads.is_empty() {
+            break threads;
         }
         assert!(started.elapsed() < Duration::from_secs(60), "no thread named train");
         tokio::time::sleep(Duration::from_millis(50)).await;
     };
-    let expected = base[0].max(10);
+    let expected = (base[0].0.max(10), SCHED_IDLE);
     assert!(
-        training.iter().all(|&n| n == expected),
-        "train threads at {training:?}, not {expected}"
+        training.iter().all(|&t| t == expected),
+        "train threads at {training:?}, not {expected:?}"
     );
-    println!("{} train thread(s) at nice {expected}, the process at {}", training.len(), base[0]);
+    println!("{} train thread(s) at {expected:?}, the process at {:?}", training.len(), base[0]);
     // The process's own threads (the executor, the inference threads) keep their priority.
-    for name in ["ciqld", "tokio-runtime-w"] {
-        let own = nice_of_threads_named(&server, name);
-        assert!(own.iter().all(|&n| n == base[0]), "{name} threads at {own:?}, not {}", base[0]);
+    for name in ["ciqld", "tokio-rt-worker"] {
+        let own = threads_named(&server, name);
+        assert!(!own.is_empty(), "no thread named {name}");
+        assert!(own.iter().all(|&t| t == base[0]), "{name} threads at {own:?}, not {:?}", base[0]);
     }
     c.jobs.cancel(pb::CancelJobRequest { id: long }).await.unwrap();
 }

@@ -864,11 +864,20 @@ fn main() {
     let args = parse();
     let runtime =
         tokio::runtime::Builder::new_multi_thread().worker_threads(2).enable_all().build().unwrap();
-    let code = runtime.block_on(soak(args));
+    // The robots on threads of their own: a robot is another machine, and the users' tasks
+    // (building uploads, following Watch streams) must not delay the polling of a robot's
+    // answer and so count in its latency.
+    let robots = tokio::runtime::Builder::new_multi_thread()
+        .worker_threads(2)
+        .thread_name("robots")
+        .enable_all()
+        .build()
+        .unwrap();
+    let code = runtime.block_on(soak(args, robots.handle().clone()));
     std::process::exit(code);
 }
 
-async fn soak(args: Args) -> i32 {
+async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
     let work = tempfile::Builder::new().prefix("ciql-soak-").tempdir().unwrap();
     std::fs::create_dir_all(&args.out).unwrap();
     let logs = args.out.join(format!("{}-logs", name(args.backend)));
@@ -993,8 +1002,8 @@ async fn soak(args: Args) -> i32 {
     });
     let mut tasks = Vec::new();
     for i in 0..8 {
-        tasks.push(tokio::spawn(control_loop(shared.clone(), i)));
-        tasks.push(tokio::spawn(act_caller(shared.clone(), i)));
+        tasks.push(robots.spawn(control_loop(shared.clone(), i)));
+        tasks.push(robots.spawn(act_caller(shared.clone(), i)));
     }
     for u in 0..2u64 {
         let ch = channel(&url);
