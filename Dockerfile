@@ -1,5 +1,5 @@
-# ciqld in a container. The build stage runs the project's own `make deps` and `make build`
-# (the steps CI exercises); the runtime stage holds the binaries, the native libraries
+# ciqld in a container. The build stage runs the project's own `make build` (its `make deps`
+# limited to what a build needs, CIQL_DEPS=build); the runtime stage holds the binaries, the native libraries
 # beside them (rpath $ORIGIN/../lib), the robosuite assets, and EGL with Mesa's software
 # renderer (videos, with no GPU), run as a non-root user.
 
@@ -9,7 +9,9 @@ RUN apt-get update \
  && rm -rf /var/lib/apt/lists/*
 WORKDIR /src
 COPY . .
-RUN make deps && make build
+# CIQL_DEPS=build: what building needs, not what only the tests use (PostgreSQL's server,
+# Chromium, Prometheus, the Python SDK's test environment).
+RUN CIQL_DEPS=build make build
 RUN mkdir -p /opt/ciql/bin /opt/ciql/lib \
  && cp target/release/ciqld target/release/ciql /opt/ciql/bin/ \
  && cp -a .deps/libtorch/lib/. .deps/mujoco/lib/. /opt/ciql/lib/ \

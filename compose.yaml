@@ -53,7 +53,10 @@ services:
     image: postgres:15-bookworm
     environment:
       POSTGRES_USER: ciql
-      POSTGRES_PASSWORD: ${CIQL_PG_PASSWORD:?set CIQL_PG_PASSWORD, e.g. export CIQL_PG_PASSWORD=$(openssl rand -hex 16)}
+      # Not `${...:?}`: compose interpolates every service, also those of profiles not started,
+      # so a mandatory value here would stop `docker compose up` of the single server. Without
+      # it PostgreSQL refuses to initialise and says so in its log.
+      POSTGRES_PASSWORD: ${CIQL_PG_PASSWORD:-}
       POSTGRES_DB: ciql
     volumes:
       - ciql-pg:/var/lib/postgresql/data
@@ -71,7 +74,7 @@ services:
       - "127.0.0.1:50052:50051"
     environment:
       CIQL_TOKEN: ${CIQL_TOKEN:?set CIQL_TOKEN}
-      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD:-}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
       CIQL_METRICS_ADDR: 0.0.0.0:9464
@@ -88,7 +91,7 @@ services:
     image: ciql:0.1.0
     command: ["worker", "--name", "worker-1"]
     environment:
-      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD:-}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
       CIQL_METRICS_ADDR: 0.0.0.0:9464
@@ -114,7 +117,7 @@ services:
     image: ciql:0.1.0
     command: ["worker", "--name", "worker-2"]
     environment:
-      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD}@postgres:5432/ciql
+      CIQL_DATABASE: postgres://ciql:${CIQL_PG_PASSWORD:-}@postgres:5432/ciql
       CIQL_ARTIFACTS: /var/lib/ciql-artifacts
       CIQL_LOG: info
       CIQL_METRICS_ADDR: 0.0.0.0:9464
@@ -153,10 +156,13 @@ services:
   grafana:
     profiles: ["observability"]
     image: grafana/grafana-oss:11.4.0
+    # The admin password is required when this profile starts, not when compose reads the file
+    # (it interpolates every service, also those of profiles not started).
+    entrypoint: ["/bin/sh", "-c", "if [ -z \"$$GF_SECURITY_ADMIN_PASSWORD\" ]; then echo 'set CIQL_GRAFANA_PASSWORD, e.g. export CIQL_GRAFANA_PASSWORD=$$(openssl rand -hex 16)' >&2; exit 1; fi; exec /run.sh"]
     ports:
       - "127.0.0.1:3000:3000"
     environment:
-      GF_SECURITY_ADMIN_PASSWORD: ${CIQL_GRAFANA_PASSWORD:?set CIQL_GRAFANA_PASSWORD, e.g. export CIQL_GRAFANA_PASSWORD=$(openssl rand -hex 16)}
+      GF_SECURITY_ADMIN_PASSWORD: ${CIQL_GRAFANA_PASSWORD:-}
       GF_DASHBOARDS_DEFAULT_HOME_DASHBOARD_PATH: /var/lib/grafana/dashboards/ciql.json
     volumes:
       - ./deploy/grafana/provisioning:/etc/grafana/provisioning:ro

@@ -42,12 +42,17 @@ if ! have_egl; then
   fi
 fi
 
+# What the tests alone need (PostgreSQL's server, Chromium, Prometheus) is skipped with
+# CIQL_DEPS=build: the Docker image's build stage builds and runs no test.
+only_build=0
+[ "${CIQL_DEPS:-all}" = build ] && only_build=1
+
 # PostgreSQL's server binaries (initdb, pg_ctl): the tests start a real PostgreSQL server
 # to run the store and the service on it (`ciqld serve --database postgres://...`). Installed
 # here when missing and this is root with apt-get (CI); else named. ciqld itself needs none:
 # SQLite is the embedded default, and a cluster's PostgreSQL runs where the lab runs it.
 have_postgres() { compgen -G '/usr/lib/postgresql/*/bin/initdb' >/dev/null || [ -x "${CIQL_PG_BIN:-/nonexistent}/initdb" ]; }
-if ! have_postgres; then
+if [ $only_build = 0 ] && ! have_postgres; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "deps: installing postgresql (the tests start a real PostgreSQL server)"
     DEBIAN_FRONTEND=noninteractive apt-get update -qq
@@ -62,7 +67,7 @@ fi
 # (tests/tests/ui.rs) drive a real headless browser. Installed here when missing and this is
 # root with apt-get (CI); else named. `ciql ui` itself needs no browser on the server.
 have_chromium() { command -v chromedriver >/dev/null 2>&1 && command -v chromium >/dev/null 2>&1; }
-if ! have_chromium; then
+if [ $only_build = 0 ] && ! have_chromium; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "deps: installing chromium and chromium-driver (the dashboard's tests drive a real browser)"
     DEBIAN_FRONTEND=noninteractive apt-get update -qq
@@ -77,7 +82,7 @@ fi
 # check ciqld's /metrics with `promtool check metrics`, and the dashboard's queries against a
 # real Prometheus scraping ciqld. Installed here when missing and this is root with apt-get
 # (CI); else named. ciqld itself needs neither.
-if ! command -v promtool >/dev/null 2>&1 || ! command -v prometheus >/dev/null 2>&1; then
+if [ $only_build = 0 ] && { ! command -v promtool >/dev/null 2>&1 || ! command -v prometheus >/dev/null 2>&1; }; then
   if [ "$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then
     echo "deps: installing prometheus (the metrics tests parse /metrics with its promtool)"
     DEBIAN_FRONTEND=noninteractive apt-get update -qq

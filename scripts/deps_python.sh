@@ -7,6 +7,10 @@
 # Idempotent: a stamp names the lock, this script and the interpreter.
 set -euo pipefail
 
+if [ "${CIQL_DEPS:-all}" = build ]; then
+  echo "deps: CIQL_DEPS=build: the SDK's test environment (.deps/python) is not made"
+  exit 0
+fi
 root=$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)
 venv="$root/.deps/python"
 lock="$root/python/requirements-dev.txt"

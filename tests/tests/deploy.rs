@@ -80,7 +80,12 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
         let words: Vec<&str> = r.split_whitespace().collect();
         // `make X` where a command starts (not the apt package `make`).
         for (i, w) in words.iter().enumerate() {
-            let starts = i == 0 || matches!(words[i - 1], "&&" | ";" | "||");
+            // After an operator, or after the variables set for the command.
+            let starts = words[..i]
+                .iter()
+                .rev()
+                .find(|w| !(w.contains('=') && !w.starts_with('-')))
+                .is_none_or(|w| matches!(*w, "&&" | ";" | "||"));
             if *w == "make" && starts {
                 let target = words.get(i + 1).copied().unwrap_or_default();
                 assert!(
@@ -102,10 +107,26 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
             assert!(exists, "the Dockerfile copies {path}, which this checkout does not make");
         }
     }
+    assert!(made.contains(&"build".to_owned()), "the build stage runs make build");
     assert!(
-        made.contains(&"deps".to_owned()) && made.contains(&"build".to_owned()),
-        "the build stage runs make deps and make build"
+        read("Makefile").lines().any(|l| l.starts_with("build:") && l.contains("deps")),
+        "make build makes its deps first"
     );
+    // Limited to what a build needs: `make deps` in full also makes the Python SDK's test
+    // environment, which wants python3-venv, a package the build stage does not install (the
+    // image failed to build that way). Both scripts of `make deps` honour it.
+    assert!(
+        runs.iter().any(|r| r.contains("CIQL_DEPS=build make build")),
+        "the build stage runs CIQL_DEPS=build make build"
+    );
+    let skipped = std::process::Command::new(checkout().join("scripts/deps_python.sh"))
+        .env("CIQL_DEPS", "build")
+        .env("PYTHON", "/nonexistent/python3")
+        .output()
+        .unwrap();
+    assert!(skipped.status.success(), "{}", String::from_utf8_lossy(&skipped.stderr));
+    assert!(String::from_utf8_lossy(&skipped.stdout).contains("is not made"));
+    assert!(read("scripts/deps.sh").contains(r#"[ "${CIQL_DEPS:-all}" = build ]"#));
 
     // The runtime's port, data folder, entrypoint and health check agree.
     let env = env_of(&ins);
@@ -395,4 +416,49 @@ fn the_observability_profile_scrapes_every_ciqld_and_its_board_reads_only_docume
     for wanted in ["Act latency", "Jobs by state", "Updates per second, by job", "Worker leases"] {
         assert!(titles.contains(&wanted), "the board has no panel {wanted:?}: {titles:?}");
     }
+}
+
+/// compose interpolates every service when it reads the file, also those of profiles not
+/// started: a `${VAR:?}` (required) in the cluster's PostgreSQL or the observability
+/// profile's Grafana stopped `docker compose up` of the single server, and of the cluster,
+/// unless every profile's secrets were set. A required variable is one every profile needs:
+/// one the default services require too.
+#[test]
+fn only_variables_every_profile_needs_are_required_when_compose_reads_the_file() {
+    let docs = YamlLoader::load_from_str(&read("compose.yaml")).expect("compose.yaml is YAML");
+    let services = docs[0]["services"].as_hash().expect("services");
+    let required = |service: &Yaml| -> Vec<String> {
+        let text = format!("{service:?}");
+        text.match_indices("${")
+            .filter_map(|(at, _)| {
+                let rest = &text[at + 2..];
+                let name: String =
+                    rest.chars().take_while(|c| c.is_ascii_alphanumeric() || *c == '_').collect();
+                rest[name.len()..].starts_with(":?").then_some(name)
+            })
+            .collect()
+    };
+    let (mut default, mut profiled) = (Vec::new(), Vec::new());
+    for (name, service) in services {
+        let name = name.as_str().unwrap().to_owned();
+        for var in required(service) {
+            if service["profiles"].is_badvalue() {
+                default.push(var);
+            } else {
+                profiled.push((name.clone(), var));
+            }
+        }
+    }
+    assert!(default.contains(&"CIQL_TOKEN".to_owned()), "the server requires CIQL_TOKEN");
+    for (service, var) in &profiled {
+        assert!(
+            default.contains(var),
+            "{service} requires ${{{var}:?}}, which `docker compose up` of the default services \
+             would then need too"
+        );
+    }
+    // The profiles' secrets are checked where they are used: PostgreSQL refuses an empty
+    // password, and Grafana's entrypoint stops with the variable's name.
+    let grafana = format!("{:?}", services[&Yaml::String("grafana".into())]["entrypoint"]);
+    assert!(grafana.contains("CIQL_GRAFANA_PASSWORD") && grafana.contains("exit 1"), "{grafana}");
 }
