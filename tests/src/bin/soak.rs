@@ -114,9 +114,6 @@ impl Rng {
 /// A ciqld process the soak starts, kills and restarts, logging into one file.
 struct Proc {
     name: String,
-    /// Run as batch work (`chrt --idle 0`: the trainers, so that the API keeps the cores for
-    /// the robots).
-    nice: bool,
     args: Vec<String>,
     env: Vec<(String, String)>,
     log: PathBuf,
@@ -128,7 +125,6 @@ impl Proc {
     fn new(name: &str, args: Vec<String>, env: Vec<(String, String)>, dir: &Path) -> Proc {
         Proc {
             name: name.into(),
-            nice: false,
             args,
             env,
             log: dir.join(format!("{name}.log")),
@@ -139,16 +135,8 @@ impl Proc {
 
     fn spawn(&mut self) {
         let log = std::fs::OpenOptions::new().create(true).append(true).open(&self.log).unwrap();
-        let mut command = if self.nice {
-            // Batch work: it runs when no serving thread wants the core (SCHED_IDLE), as an
-            // operator runs training beside a server that drives robots.
-            let mut c = std::process::Command::new("chrt");
-            c.args(["--idle", "0"]).arg(ciql_tests::bin("ciqld")).env_remove("LD_LIBRARY_PATH");
-            c
-        } else {
-            ciql_tests::command("ciqld")
-        };
-        let child = command
+        // As an operator starts them: ciqld itself runs its training in the idle class.
+        let child = ciql_tests::command("ciqld")
             .args(&self.args)
             .envs(self.env.iter().map(|(k, v)| (k, v)))
             .env("CIQL_LOG", "info")
@@ -959,9 +947,7 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
                 .iter()
                 .map(|s| s.to_string())
                 .collect();
-                let mut worker = Proc::new(name, worker_args, env.clone(), &logs);
-                worker.nice = true;
-                procs.push(worker);
+                procs.push(Proc::new(name, worker_args, env.clone(), &logs));
                 health_files.push(health);
             }
             pg = Some(server);
