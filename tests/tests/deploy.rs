@@ -84,7 +84,7 @@ fn the_dockerfile_names_only_existing_stages_targets_files_and_ports() {
             let starts = words[..i]
                 .iter()
                 .rev()
-                .find(|w| !(w.contains('=') && !w.starts_with('-')))
+                .find(|w| !w.contains('=') || w.starts_with('-'))
                 .is_none_or(|w| matches!(*w, "&&" | ";" | "||"));
             if *w == "make" && starts {
                 let target = words.get(i + 1).copied().unwrap_or_default();
