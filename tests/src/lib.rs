@@ -220,6 +220,27 @@ pub mod hostile {
         status_kb(server, "VmRSS:") * 1024
     }
 
+    /// Each of the server's threads named `name`: its nice value and scheduling policy (5 is
+    /// SCHED_IDLE), from /proc/PID/task/TID/stat; empty when none runs.
+    pub fn threads_named(server: &Server, name: &str) -> Vec<(i64, i64)> {
+        let Ok(tasks) = std::fs::read_dir(format!("/proc/{}/task", server.child.id())) else {
+            return Vec::new();
+        };
+        tasks
+            .flatten()
+            .filter(|t| {
+                std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim_end() == name)
+            })
+            .filter_map(|t| {
+                let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
+                // After the command's closing parenthesis: state is field 3, nice field 19,
+                // policy field 41.
+                let fields: Vec<&str> = stat[stat.rfind(')')? + 2..].split_whitespace().collect();
+                Some((fields.get(16)?.parse().ok()?, fields.get(38)?.parse().ok()?))
+            })
+            .collect()
+    }
+
     /// Waits until none of the server's threads is named `name` (a background evaluation or
     /// render winding down after its caller went away), at most `timeout`; how long it took.
     pub fn wait_for_threads_to_end(
@@ -228,17 +249,7 @@ pub mod hostile {
         timeout: std::time::Duration,
     ) -> std::time::Duration {
         let started = std::time::Instant::now();
-        let named = || {
-            std::fs::read_dir(format!("/proc/{}/task", server.child.id()))
-                .map(|tasks| {
-                    tasks.flatten().any(|t| {
-                        std::fs::read_to_string(t.path().join("comm"))
-                            .is_ok_and(|comm| comm.trim_end() == name)
-                    })
-                })
-                .unwrap_or(false)
-        };
-        while named() {
+        while !threads_named(server, name).is_empty() {
             assert!(
                 started.elapsed() < timeout,
                 "a thread named {name:?} still runs after {timeout:?}"

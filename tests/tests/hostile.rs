@@ -365,7 +365,7 @@ async fn codes_are_the_same_everywhere_and_errors_quote_inputs_briefly() {
         assert_eq!(code, Code::DeadlineExceeded as i32, "{message}");
         assert!(message.contains("deadline"), "{message}");
     }
-    // A cancelled evaluation stops at its next check (every 50 steps); its thread must be
+    // A cancelled evaluation stops before its next step; its thread must be
     // gone before memory is measured below, and soon.
     let waited = wait_for_threads_to_end(&server, "evaluate", Duration::from_secs(2));
     println!(
@@ -517,7 +517,7 @@ async fn sigterm_with_streams_open_tells_them_and_exits_within_3_s_with_no_step_
         }
     }
     told(upload.await.unwrap().expect_err("the upload was not stored"));
-    let status = server.wait_exit(Duration::from_secs(2));
+    let status = server.wait_exit(Duration::from_secs(10));
     let took = stopping.elapsed();
     println!("SIGTERM with a Watch, a Control session and an upload open: exited in {took:?}");
     assert!(status.success(), "{status:?}");

@@ -130,25 +130,6 @@ fn serve_refuses_an_address_in_use_with_a_clear_error() {
     assert!(err.contains(&format!("binding {addr}")), "{err}");
 }
 
-/// Each of the server's threads named `name`: its nice value and scheduling policy (5 is
-/// SCHED_IDLE), from /proc/PID/task/TID/stat.
-fn threads_named(server: &Server, name: &str) -> Vec<(i64, i64)> {
-    let tasks = std::fs::read_dir(format!("/proc/{}/task", server.child.id())).unwrap();
-    tasks
-        .flatten()
-        .filter(|t| {
-            std::fs::read_to_string(t.path().join("comm")).is_ok_and(|c| c.trim_end() == name)
-        })
-        .filter_map(|t| {
-            let stat = std::fs::read_to_string(t.path().join("stat")).ok()?;
-            // After the command's closing parenthesis: state is field 3, nice field 19,
-            // policy field 41.
-            let fields: Vec<&str> = stat[stat.rfind(')')? + 2..].split_whitespace().collect();
-            Some((fields.get(16)?.parse().ok()?, fields.get(38)?.parse().ok()?))
-        })
-        .collect()
-}
-
 /// Found by the soak: `serve`'s embedded worker trained at the priority of the inference
 /// threads, so a job on the same cores raised Act's p99. The training thread, and the
 /// threads it starts (libtorch's), run in the idle scheduling class at nice 10 while Act
@@ -157,6 +138,7 @@ fn threads_named(server: &Server, name: &str) -> Vec<(i64, i64)> {
 async fn training_in_the_serving_process_yields_the_cores_to_act() {
     use ciql_proto::v1 as pb;
     use ciql_tests::grpc::{Clients, quick_settings, trajectory};
+    use ciql_tests::hostile::threads_named;
     const SCHED_IDLE: i64 = 5;
     let dir = tempfile::tempdir().unwrap();
     let server = Server::start(dir.path(), &[]);

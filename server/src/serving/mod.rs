@@ -34,7 +34,8 @@ pub async fn off_executor<T: Send + 'static>(
 /// The nice value of background work (training, videos, evaluations), beside its scheduling
 /// class [`SCHED_IDLE`](libc::SCHED_IDLE): Act and Control answer robots in real time, so
 /// CPU-bound work takes only the cores they leave. Under the soak on 2 cores (4 minutes, the
-/// same seed), Act's p99 outside faults was 11.1 ms with that work at nice 10 alone and 6.1 ms
+/// same seed; both builds also gave the serving threads a 0.1 ms scheduler slice, since
+/// dropped), Act's p99 outside faults was 11.1 ms with that work at nice 10 alone and 6.1 ms
 /// in SCHED_IDLE: a woken inference or executor thread preempts an idle-class thread at once,
 /// while a nice 10 thread may first finish its slice.
 pub const BACKGROUND_NICE: libc::c_int = 10;
@@ -63,8 +64,9 @@ pub fn lower_this_threads_priority() {
     }
 }
 
-/// Runs `f` on a thread of its own named `name` at [`BACKGROUND_NICE`] (a training attempt,
-/// an evaluation), off the executor; its value, or what it panicked with.
+/// Runs `f` on a thread of its own named `name` at the background priority
+/// ([`lower_this_threads_priority`]: a training attempt, an evaluation), off the executor;
+/// its value, or what it panicked with.
 pub async fn on_background_thread<T: Send + 'static>(
     name: &str,
     f: impl FnOnce() -> T + Send + 'static,

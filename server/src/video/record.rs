@@ -192,8 +192,8 @@ pub fn replays(
     Ok(())
 }
 
-/// Runs `work` on a thread of its own (named `render`, at the background priority
-/// [`crate::serving::BACKGROUND_NICE`]), returning its result through the join handle: the
+/// Runs `work` on a thread of its own (named `render`, at the background priority of
+/// [`crate::serving::lower_this_threads_priority`]), returning its result through the join handle: the
 /// thread that makes a renderer's EGL context is the one that uses it.
 pub fn spawn<T: Send + 'static>(
     work: impl FnOnce() -> Result<T> + Send + 'static,

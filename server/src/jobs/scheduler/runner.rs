@@ -118,8 +118,8 @@ impl Attempt {
         Some(Self { out, published, config, demos, device, threads, resumed_from_step })
     }
 
-    /// Trains on a thread of its own (`train`, at the background priority), each report of the run stored as its event
-    /// ([`ProgressMap`]) before the run goes on.
+    /// Trains on a thread of its own (`train`, at the background priority), each report of
+    /// the run stored as its event ([`ProgressMap`]) before the run goes on.
     async fn train(
         self,
         inner: &Arc<Inner>,
