@@ -112,8 +112,12 @@ if ! "$python" -m pip --version >/dev/null 2>&1; then
   exit 1
 fi
 
-echo "deps: installing libtorch 2.13.0 ($variant), libmujoco 3.17.0 and robosuite 1.5.2 assets into .deps"
 mkdir -p "$deps"
+# The wheels (about 0.5 GiB for the CPU variant) and what is copied out of them (0.65 GiB).
+# shellcheck source=scripts/disk.sh
+. "$root/scripts/disk.sh"
+need_free_mib "$deps" 1600 "downloading libtorch, MuJoCo and robosuite's assets" || exit 1
+echo "deps: installing libtorch 2.13.0 ($variant), libmujoco 3.17.0 and robosuite 1.5.2 assets into .deps"
 download="$deps/.download"
 rm -rf "$download"
 mkdir -p "$download"
@@ -123,7 +127,7 @@ for tag in manylinux_2_28 manylinux_2_27 manylinux_2_25 manylinux_2_17 manylinux
 done
 for lock in "${locks[@]}"; do
   # Fixed platform tags: every machine gets exactly the pinned files, whatever its Python.
-  if ! "$python" -m pip download --quiet --no-deps --require-hashes --only-binary=:all: \
+  if ! "$python" -m pip download --quiet --no-cache-dir --no-deps --require-hashes --only-binary=:all: \
       "${platforms[@]}" --python-version 3.11 --implementation cp \
       --dest "$download" -r "$lock"; then
     echo "deps: downloading the wheels pinned in ${lock#"$root"/} failed (see pip's message above); PyPI must be reachable" >&2

@@ -26,10 +26,16 @@ if [ -f "$venv/.stamp" ] && [ "$(cat "$venv/.stamp")" = "$want" ] && [ -x "$venv
   exit 0
 fi
 
+# The environment takes 1.4 GiB (robosuite's 0.5 GiB of meshes and demonstrations among it),
+# and pip unpacks each wheel beside it first; nothing is kept in pip's cache.
+# shellcheck source=scripts/disk.sh
+. "$root/scripts/disk.sh"
+mkdir -p "$root/.deps"
+need_free_mib "$root/.deps" 2200 "the SDK's test environment (.deps/python)" || exit 1
 echo "deps: creating .deps/python (SDK tests: grpcio, pytest, mypy, Gymnasium, robosuite 1.5.2)"
 rm -rf "$venv"
 "$python" -m venv "$venv"
-if ! "$venv/bin/python" -m pip install --quiet --no-deps --require-hashes --only-binary=:all: -r "$lock"; then
+if ! "$venv/bin/python" -m pip install --quiet --no-cache-dir --no-deps --require-hashes --only-binary=:all: -r "$lock"; then
   echo "deps: installing python/requirements-dev.txt failed (see pip's message above); PyPI must be reachable" >&2
   exit 1
 fi

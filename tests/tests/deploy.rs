@@ -462,3 +462,33 @@ fn only_variables_every_profile_needs_are_required_when_compose_reads_the_file()
     let grafana = format!("{:?}", services[&Yaml::String("grafana".into())]["entrypoint"]);
     assert!(grafana.contains("CIQL_GRAFANA_PASSWORD") && grafana.contains("exit 1"), "{grafana}");
 }
+
+/// `make deps` on a disk that cannot take the downloads stops before it starts them and says
+/// how much it needs and has (CI once ran out of space half-way through pip's install of the
+/// SDK's test environment, with only pip's `[Errno 28]` to show for it); a disk that can, passes.
+#[test]
+fn make_deps_says_when_the_disk_cannot_take_the_downloads() {
+    let check = |need_mib: u64| {
+        std::process::Command::new("bash")
+            .arg("-c")
+            .arg(format!(
+                ". scripts/disk.sh && need_free_mib {} {need_mib} 'the test download'",
+                std::env::temp_dir().display()
+            ))
+            .current_dir(checkout())
+            .output()
+            .unwrap()
+    };
+    let refused = check(u64::MAX / 2);
+    assert!(!refused.status.success());
+    let message = String::from_utf8_lossy(&refused.stderr);
+    assert!(message.contains("the test download needs about"), "{message}");
+    assert!(message.contains("MiB free on the disk holding"), "{message}");
+    let passed = check(1);
+    assert!(passed.status.success(), "{}", String::from_utf8_lossy(&passed.stderr));
+    for script in ["scripts/deps.sh", "scripts/deps_python.sh"] {
+        let text = read(script);
+        assert!(text.contains("need_free_mib"), "{script} checks the free space first");
+        assert!(text.contains("--no-cache-dir"), "{script} keeps no second copy in pip's cache");
+    }
+}
