@@ -54,7 +54,17 @@ struct Args {
     fault_gap: f64,
     out: PathBuf,
     seed: u64,
+    /// The nice value of the robots' threads (default 0). A robot is another machine; with
+    /// `--robots-nice -10` its loop runs ahead of the users' simulated work and the server's
+    /// processes on these cores, to tell the load generator's share of the latency from the
+    /// service's (on 2 cores it made no difference: docs/operations.md).
+    robots_nice: i32,
 }
+
+/// Whether a robot thread was refused its nice value (setpriority needs CAP_SYS_NICE for a
+/// negative one); the report says which it ran at.
+static ROBOTS_NICE_REFUSED: std::sync::atomic::AtomicBool =
+    std::sync::atomic::AtomicBool::new(false);
 
 fn parse() -> Args {
     let minutes = std::env::var("SOAK_MINUTES").ok().and_then(|m| m.parse().ok()).unwrap_or(30.0);
@@ -64,6 +74,7 @@ fn parse() -> Args {
         fault_gap: 150.0,
         out: PathBuf::from("soak-report"),
         seed: 1,
+        robots_nice: 0,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -80,9 +91,10 @@ fn parse() -> Args {
             "--fault-gap" => args.fault_gap = value().parse().expect("--fault-gap SECONDS"),
             "--out" => args.out = PathBuf::from(value()),
             "--seed" => args.seed = value().parse().expect("--seed N"),
+            "--robots-nice" => args.robots_nice = value().parse().expect("--robots-nice N"),
             "-h" | "--help" => {
                 println!(
-                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--fault-gap S (150)] [--out DIR] [--seed N]"
+                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--fault-gap S (150)] [--out DIR] [--seed N] [--robots-nice N (0)]"
                 );
                 std::process::exit(0);
             }
@@ -90,6 +102,7 @@ fn parse() -> Args {
         }
     }
     assert!(args.minutes > 0.0 && args.minutes <= 24.0 * 60.0, "--minutes in (0, 1440]");
+    assert!((-20..=19).contains(&args.robots_nice), "--robots-nice in [-20, 19]");
     args
 }
 
@@ -229,6 +242,12 @@ struct Shared {
     tally: Mutex<Tally>,
     references: Vec<Reference>,
     hostile_sent: AtomicU64,
+    /// The API's Act handling counters [`act_handling`], the last scrape of each of its
+    /// processes by pid (a restarted API counts from 0 again); the report sums them.
+    act_handling: Mutex<BTreeMap<u32, [f64; 3]>>,
+    /// (t s, share of the CPUs' time the hypervisor took since the last sample): `steal` of
+    /// /proc/stat every 5 s. On a virtual machine it is the one load the soak does not make.
+    steal: Mutex<Vec<(f64, f64)>>,
 }
 
 fn code_name(code: Code) -> String {
@@ -747,6 +766,48 @@ fn fill(dir: &Path) -> PathBuf {
 }
 
 /// RSS (kB) and open files of `pid`.
+/// The API's own Act handling times from its `/metrics`: (calls, under 2.5 ms, under 5 ms),
+/// summed over the codes, from `ciql_grpc_server_handling_seconds{grpc_method="Act"}`'s
+/// cumulative buckets. `None` while it does not answer.
+fn act_handling(metrics_port: u16) -> Option<[f64; 3]> {
+    use std::io::{Read, Write};
+    let mut stream = std::net::TcpStream::connect(("127.0.0.1", metrics_port)).ok()?;
+    stream.set_read_timeout(Some(Duration::from_secs(2))).ok()?;
+    stream.write_all(b"GET /metrics HTTP/1.0\r\nHost: 127.0.0.1\r\n\r\n").ok()?;
+    let mut text = String::new();
+    stream.read_to_string(&mut text).ok()?;
+    let mut sums = [0.0; 3];
+    for line in text.lines() {
+        let Some(rest) = line.strip_prefix("ciql_grpc_server_handling_seconds_bucket{") else {
+            continue;
+        };
+        if !rest.contains(r#"grpc_method="Act""#) {
+            continue;
+        }
+        let slot = if rest.contains(r#"le="+Inf""#) {
+            0
+        } else if rest.contains(r#"le="0.0025""#) {
+            1
+        } else if rest.contains(r#"le="0.005""#) {
+            2
+        } else {
+            continue;
+        };
+        sums[slot] += line.rsplit(' ').next()?.parse::<f64>().ok()?;
+    }
+    text.starts_with("HTTP/1.").then_some(sums)
+}
+
+/// (all, steal) jiffies of every CPU together, from /proc/stat's first line.
+fn cpu_jiffies() -> Option<(u64, u64)> {
+    let stat = std::fs::read_to_string("/proc/stat").ok()?;
+    let fields: Vec<u64> =
+        stat.lines().next()?.split_whitespace().skip(1).filter_map(|f| f.parse().ok()).collect();
+    // user nice system idle iowait irq softirq steal (guest and guest_nice are inside user
+    // and nice already).
+    (fields.len() >= 8).then(|| (fields[..8].iter().sum(), fields[7]))
+}
+
 fn resources(pid: u32) -> Option<(u64, u64)> {
     let status = std::fs::read_to_string(format!("/proc/{pid}/status")).ok()?;
     let rss = status
@@ -855,9 +916,17 @@ fn main() {
     // The robots on threads of their own: a robot is another machine, and the users' tasks
     // (building uploads, following Watch streams) must not delay the polling of a robot's
     // answer and so count in its latency.
+    let nice = args.robots_nice;
     let robots = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
         .thread_name("robots")
+        .on_thread_start(move || {
+            // On Linux a thread has a nice value of its own; `who` 0 is the calling thread.
+            // SAFETY: setpriority only reads its arguments.
+            if nice != 0 && unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) } != 0 {
+                ROBOTS_NICE_REFUSED.store(true, std::sync::atomic::Ordering::Relaxed);
+            }
+        })
         .enable_all()
         .build()
         .unwrap();
@@ -882,12 +951,17 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
     let mut procs: Vec<Proc> = Vec::new();
     let mut health_files = Vec::new();
     let data = work.path().join("api");
+    // The API's Prometheus metrics, for its own Act handling times beside the client's.
+    let metrics_port =
+        std::net::TcpListener::bind("127.0.0.1:0").unwrap().local_addr().unwrap().port();
     let api_args = |extra: &[String]| -> Vec<String> {
         let mut a: Vec<String> = ["serve", "--addr", &format!("127.0.0.1:{port}"), "--data-dir"]
             .iter()
             .map(|s| s.to_string())
             .collect();
         a.push(data.display().to_string());
+        a.push("--metrics-addr".into());
+        a.push(format!("127.0.0.1:{metrics_port}"));
         a.extend_from_slice(extra);
         a
     };
@@ -985,6 +1059,8 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
         tally: Mutex::new(Tally::default()),
         references,
         hostile_sent: AtomicU64::new(0),
+        act_handling: Mutex::new(BTreeMap::new()),
+        steal: Mutex::new(Vec::new()),
     });
     let mut tasks = Vec::new();
     for i in 0..8 {
@@ -1045,12 +1121,31 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
     let sampler = {
         let (pids, sampled, shared) = (pids.clone(), sampled.clone(), shared.clone());
         tokio::spawn(async move {
+            let mut jiffies = cpu_jiffies();
             while !shared.stopping() {
                 let t = shared.now();
+                let next = cpu_jiffies();
+                if let (Some((all0, steal0)), Some((all1, steal1))) = (jiffies, next)
+                    && all1 > all0
+                {
+                    let share = (steal1 - steal0) as f64 / (all1 - all0) as f64;
+                    shared.steal.lock().unwrap().push((t, share));
+                }
+                jiffies = next;
                 let now: Vec<(String, Option<u32>)> = pids.lock().unwrap().clone();
                 for (name, pid) in now {
                     if let Some((rss, files)) = pid.and_then(resources) {
-                        sampled.lock().unwrap().push((t, name, rss, files));
+                        sampled.lock().unwrap().push((t, name.clone(), rss, files));
+                    }
+                    if let (Some(pid), "api") = (pid, name.as_str()) {
+                        let scraped =
+                            tokio::task::spawn_blocking(move || act_handling(metrics_port))
+                                .await
+                                .ok()
+                                .flatten();
+                        if let Some(sums) = scraped {
+                            shared.act_handling.lock().unwrap().insert(pid, sums);
+                        }
                     }
                 }
                 tokio::time::sleep(Duration::from_secs(5)).await;
@@ -1166,6 +1261,11 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
     }
     eprintln!("soak: load stopped at {:.0} s; checking the invariants", shared.now());
     let invariants = check_invariants(&shared, &url, &procs, &data).await;
+    if let Some(pid) = procs[0].pid()
+        && let Some(sums) = act_handling(metrics_port)
+    {
+        shared.act_handling.lock().unwrap().insert(pid, sums);
+    }
     let report = report(&args, &shared, &faults, &samples, &stayed_down, &invariants, &procs);
     let path = args.out.join(format!("{}.md", name(args.backend)));
     std::fs::write(&path, &report.0).unwrap();
@@ -1345,6 +1445,56 @@ async fn check_invariants(
 }
 
 /// The report (markdown) and whether the soak passed.
+/// The latency outside fault windows by how much CPU time the hypervisor took in the same
+/// 5 s (the machine's `steal`): on a shared host it rises and falls with the neighbours'
+/// load, which is no part of the service, so the report shows it beside each figure.
+fn latency_by_steal(
+    latency: &[(f64, &'static str, f64)],
+    steal: &[(f64, f64)],
+    outside: &dyn Fn(f64) -> bool,
+) -> String {
+    if steal.is_empty() {
+        return String::new();
+    }
+    let mean = 100.0 * steal.iter().map(|s| s.1).sum::<f64>() / steal.len() as f64;
+    let peak = 100.0 * steal.iter().map(|s| s.1).fold(0.0, f64::max);
+    // A sample at t covers (t - 5 s, t].
+    let steal_at = |time: f64| {
+        let i = steal.partition_point(|s| s.0 < time);
+        steal.get(i).or(steal.last()).map_or(0.0, |s| 100.0 * s.1)
+    };
+    let bands: [(&str, f64, f64); 3] =
+        [("under 2%", 0.0, 2.0), ("2% to 10%", 2.0, 10.0), ("10% or more", 10.0, f64::MAX)];
+    let mut out = format!(
+        "The hypervisor took {mean:.1}% of the CPUs' time on average (`steal` in /proc/stat, sampled every 5 s; at most {peak:.1}% over 5 s). Latency outside fault windows by the steal of the 5 s it fell in:\n\n| steal | time (s) | act answers | act p50 | act p99 | control answers | control p99 |\n|---|---|---|---|---|---|---|\n"
+    );
+    for (label, low, high) in bands {
+        let seconds =
+            5.0 * steal.iter().filter(|s| (low..high).contains(&(100.0 * s.1))).count() as f64;
+        let pick = |kind: &str| {
+            let mut v: Vec<f64> = latency
+                .iter()
+                .filter(|l| l.1 == kind && outside(l.0) && (low..high).contains(&steal_at(l.0)))
+                .map(|l| l.2)
+                .collect();
+            v.sort_by(f64::total_cmp);
+            v
+        };
+        let (act, control) = (pick("act"), pick("control"));
+        let _ = writeln!(
+            out,
+            "| {label} | {seconds:.0} | {} | {:.2} | {:.2} | {} | {:.2} |",
+            act.len(),
+            percentile(&act, 0.5),
+            percentile(&act, 0.99),
+            control.len(),
+            percentile(&control, 0.99)
+        );
+    }
+    out.push('\n');
+    out
+}
+
 fn report(
     args: &Args,
     shared: &Shared,
@@ -1380,10 +1530,16 @@ fn report(
         .unwrap_or_default();
     let _ = writeln!(
         r,
-        "`soak --backend {} --minutes {} --seed {}` (binaries of target/{profile}) on {model}, {cores} cores; the processes: {}.\n",
+        "`soak --backend {} --minutes {} --seed {} --robots-nice {}` (binaries of target/{profile}) on {model}, {cores} cores; the robots' threads ran at nice {}; the processes: {}.\n",
         name(args.backend),
         args.minutes,
         args.seed,
+        args.robots_nice,
+        if ROBOTS_NICE_REFUSED.load(std::sync::atomic::Ordering::Relaxed) {
+            "0 (setpriority was refused)".to_owned()
+        } else {
+            args.robots_nice.to_string()
+        },
         procs
             .iter()
             .map(|p| format!("{} (started {}x)", p.name, p.starts))
@@ -1467,6 +1623,19 @@ fn report(
         r,
         "## Latency (ms, the client's round trip on loopback)\n\n| call | answers outside faults | p50 | p99 | max | all answers | p99 | max |\n|---|---|---|---|---|---|---|---|\n{lat}"
     );
+    let handling: Vec<[f64; 3]> = shared.act_handling.lock().unwrap().values().copied().collect();
+    let calls: f64 = handling.iter().map(|h| h[0]).sum();
+    if calls > 0.0 {
+        let share = |i: usize| 100.0 * handling.iter().map(|h| h[i]).sum::<f64>() / calls;
+        let _ = writeln!(
+            r,
+            "The API's own Act handling time (its `ciql_grpc_server_handling_seconds{{grpc_method=\"Act\"}}`, read from its /metrics every 5 s and summed over the {} API process(es) of the run, so up to 5 s of calls before each kill are missing; fault windows included): {calls:.0} calls, {:.2}% under 2.5 ms, {:.2}% under 5 ms.\n",
+            handling.len(),
+            share(1),
+            share(2)
+        );
+    }
+    let _ = write!(r, "{}", latency_by_steal(&t.latency, &shared.steal.lock().unwrap(), &outside));
     let _ = writeln!(r, "![latency](./{}-latency.png)\n", name(args.backend));
 
     // RSS flat.
