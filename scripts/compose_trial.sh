@@ -9,7 +9,8 @@
 #      starts the worker again and waits until both jobs end (job 1 resumes from its last
 #      checkpoint, saved every 1000 updates);
 #   4. SIGSTOPs the other worker until Docker reports it unhealthy, then SIGCONTs it;
-#   5. runs `down` and `up` and lists the jobs and datasets again (the volumes keep them).
+#   5. runs `down` and `up` and lists the jobs and datasets again (the volumes keep them),
+#      then removes the trial's containers and volumes (project `ciql-trial`).
 # Usage: scripts/compose_trial.sh [DEMOS.hdf5]
 set -uo pipefail
 cd "$(dirname "${BASH_SOURCE[0]}")/.."
@@ -20,7 +21,9 @@ export CIQL_TOKEN CIQL_PG_PASSWORD
 ciql() { target/release/ciql --addr http://127.0.0.1:50052 --token "$CIQL_TOKEN" "$@"; }
 mask() { sed "s/$CIQL_TOKEN/\$CIQL_TOKEN/g;s/$CIQL_PG_PASSWORD/\$CIQL_PG_PASSWORD/g"; }
 run() { echo "\$ $*" | mask; "$@" 2>&1 | mask; echo; }
-compose() { docker-compose --profile cluster "$@"; }
+# A compose project of its own (its own containers and volumes), removed with its volumes
+# before and after: the trial starts from nothing, as a new user does.
+compose() { docker-compose --project-name ciql-trial --profile cluster "$@"; }
 cid() { compose ps -q "$1"; }
 health() { docker inspect -f '{{.State.Health.Status}}' "$(cid "$1")" 2>/dev/null; }
 # Wait up to $2 s until service $1's health is $3.
@@ -32,6 +35,7 @@ wait_health() {
   done
   echo "# $1 not $3 after $2 s (it is $(health "$1"))"; return 1
 }
+compose down -v >/dev/null 2>&1
 job() { ciql --json job "$1" | python3 -c "import json,sys; print(json.load(sys.stdin).get('$2', ''))" 2>/dev/null; }
 
 run compose up -d postgres api worker-1 worker-2
@@ -80,4 +84,4 @@ for s in postgres api worker-1 worker-2; do wait_health $s 180 healthy; done
 run compose ps
 run ciql jobs
 run ciql datasets list
-run compose down
+run compose down -v
