@@ -65,6 +65,7 @@ for _ in $(seq 360); do
 done
 run ciql jobs
 run ciql job 1
+echo '$ ciql watch 1 | grep attempt'; ciql watch 1 2>&1 | grep attempt | mask; echo
 run compose ps
 
 # A worker that stops heart-beating is reported unhealthy, and healthy again once it goes on.
