@@ -156,22 +156,15 @@ impl Loaded {
     }
 }
 
-/// How long the inference thread keeps polling after a batch before it sleeps. A caller in
-/// a control loop sends its next observation within a few hundred microseconds; a thread
-/// that is still awake (and whose weights are still in cache) answers it about twice as fast
-/// as one woken from sleep. Idle policies cost nothing after this.
-const SPIN: std::time::Duration = std::time::Duration::from_micros(500);
-
-/// The next request: polled for [`SPIN`], then waited for; `None` once every sender is gone.
+/// The next request, waited for asleep; `None` once every sender is gone.
+///
+/// The thread never polls for it. A poll that yields between tries hands the core to whatever
+/// else is runnable, the training and rendering threads of the idle class included, and a
+/// thread that yielded is not woken when the request comes: it waits for the scheduler's next
+/// tick (4 ms at HZ 250) to be run again. Under the soak (SQLite, 4 minutes, training beside
+/// it), polling for 0.5 ms after each batch left 4.0% of requests waiting over 2.5 ms for this
+/// thread; waiting asleep, which a request's arrival wakes at once, 1.0%.
 fn next_request(requests: &mpsc::Receiver<Request>) -> Option<Request> {
-    let until = std::time::Instant::now() + SPIN;
-    while std::time::Instant::now() < until {
-        match requests.try_recv() {
-            Ok(r) => return Some(r),
-            Err(mpsc::TryRecvError::Disconnected) => return None,
-            Err(mpsc::TryRecvError::Empty) => std::thread::yield_now(),
-        }
-    }
     requests.recv().ok()
 }
 
@@ -495,6 +488,37 @@ mod tests {
     use crate::learn::checkpoint::Manifest;
     use crate::learn::learner::LearnerConfig;
     use crate::learn::objectives::Algorithm;
+
+    /// CPU time the calling thread has used.
+    fn thread_cpu() -> std::time::Duration {
+        let mut t = libc::timespec { tv_sec: 0, tv_nsec: 0 };
+        // SAFETY: clock_gettime writes the timespec it is given.
+        assert_eq!(unsafe { libc::clock_gettime(libc::CLOCK_THREAD_CPUTIME_ID, &mut t) }, 0);
+        std::time::Duration::new(t.tv_sec as u64, t.tv_nsec as u32)
+    }
+
+    /// The inference thread waits for a request asleep: polling would hand its core to the
+    /// idle-class training threads and leave it there until the next scheduler tick (the soak's
+    /// Act tail). 20 ms of waiting must cost it almost no CPU (a 0.5 ms poll cost it 0.5 ms).
+    #[test]
+    fn the_inference_thread_waits_for_a_request_asleep() {
+        let (tx, rx) = mpsc::sync_channel(4);
+        let waiter = std::thread::spawn(move || {
+            let before = thread_cpu();
+            let got = next_request(&rx).map(|r| r.rows);
+            (got, thread_cpu() - before, next_request(&rx).is_none())
+        });
+        std::thread::sleep(std::time::Duration::from_millis(20));
+        let (reply, _answer) = oneshot::channel();
+        let sent = std::time::Instant::now();
+        tx.send(Request { observations: vec![0.0; 3], rows: 1, sample: false, reply, sent })
+            .unwrap();
+        drop(tx);
+        let (got, cpu, ended) = waiter.join().unwrap();
+        assert_eq!(got, Some(1), "the request arrives");
+        assert!(ended, "None once every sender is gone");
+        assert!(cpu < std::time::Duration::from_micros(200), "waiting took {cpu:?} of CPU");
+    }
 
     /// A store in `dir` holding one freshly initialised policy; its id.
     async fn policy(dir: &Path) -> (Store, i64) {
