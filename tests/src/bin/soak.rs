@@ -59,6 +59,8 @@ struct Args {
     /// processes on these cores, to tell the load generator's share of the latency from the
     /// service's (on 2 cores it made no difference: docs/operations.md).
     robots_nice: i32,
+    /// Every robot ticks at the same instants (default: each at a phase of its own).
+    robots_aligned: bool,
 }
 
 /// Whether a robot thread was refused its nice value (setpriority needs CAP_SYS_NICE for a
@@ -75,6 +77,7 @@ fn parse() -> Args {
         out: PathBuf::from("soak-report"),
         seed: 1,
         robots_nice: 0,
+        robots_aligned: false,
     };
     let mut it = std::env::args().skip(1);
     while let Some(flag) = it.next() {
@@ -92,9 +95,10 @@ fn parse() -> Args {
             "--out" => args.out = PathBuf::from(value()),
             "--seed" => args.seed = value().parse().expect("--seed N"),
             "--robots-nice" => args.robots_nice = value().parse().expect("--robots-nice N"),
+            "--robots-aligned" => args.robots_aligned = true,
             "-h" | "--help" => {
                 println!(
-                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--fault-gap S (150)] [--out DIR] [--seed N] [--robots-nice N (0)]"
+                    "soak [--backend postgres|sqlite] [--minutes M (SOAK_MINUTES, 30)] [--fault-gap S (150)] [--out DIR] [--seed N] [--robots-nice N (0)] [--robots-aligned]"
                 );
                 std::process::exit(0);
             }
@@ -248,6 +252,9 @@ struct Shared {
     /// (t s, share of the CPUs' time the hypervisor took since the last sample): `steal` of
     /// /proc/stat every 5 s. On a virtual machine it is the one load the soak does not make.
     steal: Mutex<Vec<(f64, f64)>>,
+    /// The seed of the robots' phases, or None where every robot ticks at the same instants
+    /// (`--robots-aligned`).
+    phases: Option<u64>,
 }
 
 fn code_name(code: Code) -> String {
@@ -257,6 +264,26 @@ fn code_name(code: Code) -> String {
 impl Shared {
     fn now(&self) -> f64 {
         self.started.elapsed().as_secs_f64()
+    }
+
+    /// A 20 Hz ticker for one robot's loop. Robots are separate machines whose clocks keep no
+    /// step with each other, so by default each loop (and each Control session it opens) starts
+    /// at a phase of its own in the 50 ms period, drawn from the soak's seed; with
+    /// `--robots-aligned` all sixteen tick at once, a burst of sixteen calls every 50 ms.
+    fn robot_ticker(&self, rng: &mut Rng) -> tokio::time::Interval {
+        let period = Duration::from_millis(50);
+        let phase = match self.phases {
+            Some(_) => Duration::from_micros(rng.below(50_000)),
+            None => Duration::ZERO,
+        };
+        tokio::time::interval_at(tokio::time::Instant::now() + phase, period)
+    }
+
+    /// The generator of robot `index`'s phases ([`Shared::robot_ticker`]).
+    fn robot_rng(&self, index: usize, kind: u64) -> Rng {
+        let seed =
+            self.phases.unwrap_or(0) ^ (0x9e37_79b9_7f4a_7c15 * (2 * index as u64 + kind + 1));
+        Rng(seed | 1)
     }
 
     /// Whether `t` falls in a fault window (or the 2 s after one).
@@ -343,7 +370,7 @@ fn check_actions(
 async fn act_caller(shared: Arc<Shared>, index: usize) {
     let reference = shared.references[index % shared.references.len()].clone();
     let mut client = PoliciesClient::new(channel(&shared.url));
-    let mut tick = tokio::time::interval(Duration::from_millis(50));
+    let mut tick = shared.robot_ticker(&mut shared.robot_rng(index, 0));
     tick.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
     let mut n = 0u64;
     while !shared.stopping() {
@@ -387,6 +414,7 @@ async fn act_caller(shared: Arc<Shared>, index: usize) {
 async fn control_loop(shared: Arc<Shared>, index: usize) {
     let reference = shared.references[index % shared.references.len()].clone();
     let mut client = PoliciesClient::new(channel(&shared.url));
+    let mut phases = shared.robot_rng(index, 1);
     while !shared.stopping() {
         let (tx, rx) = tokio::sync::mpsc::channel(4);
         let open =
@@ -402,7 +430,7 @@ async fn control_loop(shared: Arc<Shared>, index: usize) {
                     continue;
                 }
             };
-        let mut tick = tokio::time::interval(Duration::from_millis(50));
+        let mut tick = shared.robot_ticker(&mut phases);
         let mut n = 0u64;
         let ended: Result<(), tonic::Status> = loop {
             tick.tick().await;
@@ -1061,6 +1089,7 @@ async fn soak(args: Args, robots: tokio::runtime::Handle) -> i32 {
         hostile_sent: AtomicU64::new(0),
         act_handling: Mutex::new(BTreeMap::new()),
         steal: Mutex::new(Vec::new()),
+        phases: (!args.robots_aligned).then_some(args.seed),
     });
     let mut tasks = Vec::new();
     for i in 0..8 {
@@ -1530,15 +1559,21 @@ fn report(
         .unwrap_or_default();
     let _ = writeln!(
         r,
-        "`soak --backend {} --minutes {} --seed {} --robots-nice {}` (binaries of target/{profile}) on {model}, {cores} cores; the robots' threads ran at nice {}; the processes: {}.\n",
+        "`soak --backend {} --minutes {} --seed {} --robots-nice {}{}` (binaries of target/{profile}) on {model}, {cores} cores; the robots' threads ran at nice {}, {}; the processes: {}.\n",
         name(args.backend),
         args.minutes,
         args.seed,
         args.robots_nice,
+        if args.robots_aligned { " --robots-aligned" } else { "" },
         if ROBOTS_NICE_REFUSED.load(std::sync::atomic::Ordering::Relaxed) {
             "0 (setpriority was refused)".to_owned()
         } else {
             args.robots_nice.to_string()
+        },
+        if args.robots_aligned {
+            "all sixteen ticking at the same instants"
+        } else {
+            "each ticking at a phase of its own in the 50 ms period (drawn from the seed)"
         },
         procs
             .iter()
