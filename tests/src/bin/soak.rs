@@ -281,8 +281,9 @@ impl Shared {
 
     /// The generator of robot `index`'s phases ([`Shared::robot_ticker`]).
     fn robot_rng(&self, index: usize, kind: u64) -> Rng {
-        let seed =
-            self.phases.unwrap_or(0) ^ (0x9e37_79b9_7f4a_7c15 * (2 * index as u64 + kind + 1));
+        // Wrapping, as the release build the soaks ran in computes it (and debug would panic).
+        let spread = 0x9e37_79b9_7f4a_7c15u64.wrapping_mul(2 * index as u64 + kind + 1);
+        let seed = self.phases.unwrap_or(0) ^ spread;
         Rng(seed | 1)
     }
 
