@@ -28,8 +28,9 @@ pub const DEFAULT_LR_DECAY_UPDATES: usize = 60_000;
 /// The default preset's weight of the confidence-weighted behaviour-cloning term on the actor
 /// ([`LearnerConfig::bc_weight`]). Measured on human Better(30), CIQL-A, the authors' protocol
 /// (docs/study.md, "Learning that holds"): the re-tested best 72.5%, 58.0% and 33.5% on
-/// training seeds 0-2 at 60 000 updates against 37.0%, 29.0% and 45.5% without it, and on
-/// seeds 0-4 at 100 000 updates the figures of the acceptance table there.
+/// training seeds 0-2 at 60 000 updates against 37.0%, 29.0% and 45.5% without it; at
+/// 100 000 updates on seeds 0-4, 57.6% on the mean against 54.1%, level within the seeds'
+/// spread, with last checkpoints lower (36.5% against 44.4%).
 pub const DEFAULT_BC_WEIGHT: f64 = 1.5;
 
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
