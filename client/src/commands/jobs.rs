@@ -42,9 +42,9 @@ pub struct SettingsArgs {
     #[arg(long)]
     pub env: Option<String>,
     /// default (batch 256, lr 3e-5 falling linearly to 3e-6 by update 60 000 and held there,
-    /// alpha 1e-3, behaviour cloning at 1.5), paper (all the authors' run settings: batch
-    /// 1024, lr 5e-6, 500 000 updates, re-test on 10 test seeds) or iq-learn (IQ-Learn's
-    /// MuJoCo settings: critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
+    /// alpha 1e-3), paper (all the authors' run settings: batch 1024, lr 5e-6, 500 000
+    /// updates, re-test on 10 test seeds) or iq-learn (IQ-Learn's MuJoCo settings: critic lr
+    /// 3e-4, actor lr 3e-5, alpha 1e-2).
     #[arg(long, default_value = "default")]
     pub preset: String,
     /// Updates (the budget).
@@ -73,8 +73,7 @@ pub struct SettingsArgs {
     /// The actor steps once every N critic updates (default 1).
     #[arg(long)]
     pub actor_every: Option<u32>,
-    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form):
-    /// 1.5 in the default preset, 0 (none) in paper and iq-learn.
+    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form).
     #[arg(long)]
     pub bc_weight: Option<f64>,
     /// lambda of a gradient penalty on the critic between expert and agent samples.

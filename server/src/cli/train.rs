@@ -32,8 +32,8 @@ pub struct TrainArgs {
     #[arg(long, default_value = "cpu")]
     device: String,
     /// default (batch 256, lr 3e-5 falling linearly to 3e-6 by update 60 000 and held there,
-    /// alpha 1e-3, behaviour cloning at 1.5), paper (all the authors' run settings: batch
-    /// 1024, lr 5e-6, alpha 1e-3, 500 000 updates, re-test on 10 test seeds) or iq-learn
+    /// alpha 1e-3), paper (all the authors' run settings: batch 1024, lr 5e-6, alpha 1e-3,
+    /// 500 000 updates, re-test on 10 test seeds) or iq-learn
     /// (IQ-Learn's MuJoCo settings: batch 256, critic lr 3e-4, actor lr 3e-5, alpha 1e-2).
     /// Each flag below left out keeps the preset's value.
     #[arg(long, default_value = "default")]
@@ -64,8 +64,7 @@ pub struct TrainArgs {
     /// The actor steps once every N critic updates (every preset: 1).
     #[arg(long)]
     actor_every: Option<usize>,
-    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form):
-    /// 1.5 in the default preset, 0 (none) in paper and iq-learn.
+    /// beta of a confidence-weighted behaviour-cloning term on the actor (TD3+BC's form).
     #[arg(long)]
     bc_weight: Option<f64>,
     /// lambda of a gradient penalty on the critic between expert and agent samples.

@@ -25,14 +25,6 @@ pub const DEFAULT_LR_END_FACTOR: f64 = 0.1;
 /// points on the mean.
 pub const DEFAULT_LR_DECAY_UPDATES: usize = 60_000;
 
-/// The default preset's weight of the confidence-weighted behaviour-cloning term on the actor
-/// ([`LearnerConfig::bc_weight`]). Measured on human Better(30), CIQL-A, the authors' protocol
-/// (docs/study.md, "Learning that holds"): the re-tested best 72.5%, 58.0% and 33.5% on
-/// training seeds 0-2 at 60 000 updates against 37.0%, 29.0% and 45.5% without it; at
-/// 100 000 updates on seeds 0-4, 57.6% on the mean against 54.1%, level within the seeds'
-/// spread, with last checkpoints lower (36.5% against 44.4%).
-pub const DEFAULT_BC_WEIGHT: f64 = 1.5;
-
 /// A training run's settings. Defaults start from the paper's where they cost nothing and
 /// from IQ-Learn's MuJoCo settings for the optimiser (see [`LearnerConfig`]).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -268,16 +260,15 @@ impl TrainConfig {
     /// Q network), 500 000 updates, warm-up by the initial policy, agent batches without
     /// replacement, screening every 1000 updates and the re-test on 10 test seeds x 100
     /// episodes. `default` lowers both learning rates linearly to [`DEFAULT_LR_END_FACTOR`]
-    /// of theirs over the run's first [`DEFAULT_LR_DECAY_UPDATES`] and holds them there, and
-    /// adds behaviour cloning at [`DEFAULT_BC_WEIGHT`]; `iq-learn` keeps the rates constant
-    /// and clones nothing. Both share the rest of [`TrainConfig::new`].
+    /// of theirs over the run's first [`DEFAULT_LR_DECAY_UPDATES`] and holds them there;
+    /// `iq-learn` keeps them constant. Both share the rest of
+    /// [`TrainConfig::new`].
     pub fn preset(name: &str, algorithm: Algorithm) -> Result<Self> {
         let learner = LearnerConfig::preset(name, algorithm)?;
         let base = Self { learner, ..Self::new(algorithm) };
         Ok(match name {
             "paper" => Self { updates: 500_000, test_seeds: 10, ..base },
             "" | "default" => Self {
-                learner: LearnerConfig { bc_weight: DEFAULT_BC_WEIGHT, ..base.learner },
                 lr_end_factor: DEFAULT_LR_END_FACTOR,
                 lr_decay_updates: DEFAULT_LR_DECAY_UPDATES,
                 ..base
@@ -510,13 +501,7 @@ mod tests {
         assert_eq!((d.lr_decay_updates, p.lr_decay_updates), (DEFAULT_LR_DECAY_UPDATES, 0));
         assert_eq!(TrainConfig::preset("", Algorithm::CiqlA).unwrap(), d);
         assert_eq!(p.lr_end_factor, 1.0);
-        let iq = TrainConfig::preset("iq-learn", Algorithm::CiqlA).unwrap();
-        assert_eq!(iq.lr_end_factor, 1.0);
-        // Only the default clones the demonstrations (docs/study.md, "Learning that holds").
-        assert_eq!(
-            (d.learner.bc_weight, p.learner.bc_weight, iq.learner.bc_weight),
-            (DEFAULT_BC_WEIGHT, 0.0, 0.0)
-        );
+        assert_eq!(TrainConfig::preset("iq-learn", Algorithm::CiqlA).unwrap().lr_end_factor, 1.0);
         assert!(TrainConfig::preset("fast", Algorithm::CiqlA).is_err());
     }
 
